@@ -1,0 +1,84 @@
+"""The one block type for samples, and the event type, shared by acquisition, pipeline and replay.
+
+Times are integer nanoseconds (since the Unix epoch for host time, or the device's epoch mapped
+onto it). A block stores its start time, its rate and its values; the end time and dt are derived.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SampleBlock:
+    """Consecutive, uniformly sampled values of one channel.
+
+    channel: channel name as in the CSV header, e.g. ``"w:s4"`` (displacement, m),
+        ``"e:g1"`` (strain, 1), ``"F:T1a1"`` (force, N), ``"x:T1"`` (position, m).
+    start_ns: time of ``values[0]`` in integer nanoseconds.
+    rate_hz: sample rate in Hz.
+    values: float64 samples in SI units (after the device's scale and offset).
+    seq: block sequence number of this channel, starting at 0, +1 per block.
+    units: SI unit string (``"m"``, ``"N"``, ``"1"``).
+    source: id of the device that produced the block.
+    time_source: ``"device"`` when the protocol carries device time, ``"host"`` otherwise.
+    """
+
+    channel: str
+    start_ns: int
+    rate_hz: float
+    values: np.ndarray
+    seq: int
+    units: str = ""
+    source: str = ""
+    time_source: str = "host"
+
+    def __post_init__(self) -> None:
+        values = np.asarray(self.values)
+        if values.dtype != np.float64:
+            # Never truncate silently: integer counts become float64 exactly.
+            values = values.astype(np.float64)
+        object.__setattr__(self, "values", values)
+        object.__setattr__(self, "start_ns", int(self.start_ns))
+        if not self.rate_hz > 0:
+            raise ValueError(f"block of {self.channel!r}: rate_hz must be > 0, got {self.rate_hz}")
+
+    @property
+    def n(self) -> int:
+        """Number of samples."""
+        return int(self.values.shape[0])
+
+    @property
+    def dt(self) -> float:
+        """Sample interval, s."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def end_ns(self) -> int:
+        """Time one sample interval after the last sample (start of the next block), ns."""
+        return self.start_ns + round(self.n * 1e9 / self.rate_hz)
+
+    def times(self) -> np.ndarray:
+        """Sample times in s (float64, epoch-relative)."""
+        return self.start_ns * 1e-9 + np.arange(self.n) / self.rate_hz
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something that happened at one instant: an axle detector hit, a fault, a rejected sample.
+
+    kind: e.g. ``"axle"``, ``"fault"``, ``"rejected"``, ``"gap"``, ``"passage_start"``.
+    time_ns: integer nanoseconds.
+    source: device or stage that raised it; channel: the channel concerned, if any.
+    data: small JSON-serialisable mapping (e.g. ``{"x": 0.0, "vehicle": "T1"}``);
+    raw: raw bytes that caused it (for rejected input), kept for the log.
+    """
+
+    kind: str
+    time_ns: int
+    source: str = ""
+    channel: str = ""
+    data: dict = field(default_factory=dict)
+    raw: bytes = b""

@@ -1,0 +1,254 @@
+"""Estimators: one EI from several sensors, FE multi-parameter least squares, the modal series,
+the second-moment estimator, and inverse-variance combination of passages.
+
+All pure functions on passage integrals; no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+
+from pipeline.errors import IdentifiabilityError
+from pipeline.structure.beam import Beam, Modes, StaticSolver, Support
+from pipeline.structure.influence import SensorSpec, sensor_load_vectors
+
+
+@dataclass(frozen=True)
+class ScalarEstimate:
+    """EI (N m²) with its standard uncertainty, and the χ² of the fit (n − 1 degrees of freedom)."""
+
+    EI: float
+    EI_std: float
+    chi2: float
+    dof: int
+
+
+def single_ei(A: np.ndarray, W: np.ndarray, W_std: np.ndarray,
+              A_std: np.ndarray | None = None) -> ScalarEstimate:
+    """Weighted least squares for c = 1/EI in W_i = A_i·c (A_i: response integral at EI = 1).
+
+    Fitting the flexibility c (linear in the data) avoids the bias of averaging ratios. The
+    variance of each residual is σ_Wᵢ² + c² σ_Aᵢ² (noise in measured loads), iterated twice.
+    Returns EI = 1/c and σ_EI = σ_c/c².
+    """
+    A = np.asarray(A, float)
+    W = np.asarray(W, float)
+    W_std = np.asarray(W_std, float)
+    A_std = np.zeros_like(A) if A_std is None else np.asarray(A_std, float)
+    c = float(np.sum(A * W) / np.sum(A * A))
+    for _ in range(2):
+        var = W_std**2 + c**2 * A_std**2
+        if np.all(var == 0):
+            var = np.ones_like(var)  # noise-free data: plain least squares, σ = 0
+            c = float(np.sum(A * W) / np.sum(A * A))
+            return ScalarEstimate(1.0 / c, 0.0, 0.0, len(A) - 1)
+        var = np.where(var > 0, var, np.min(var[var > 0]))
+        wts = 1.0 / var
+        c = float(np.sum(wts * A * W) / np.sum(wts * A * A))
+    c_std = float(1.0 / np.sqrt(np.sum(wts * A * A)))
+    chi2 = float(np.sum(wts * (W - A * c) ** 2))
+    return ScalarEstimate(1.0 / c, c_std / c**2, chi2, len(A) - 1)
+
+
+def combine(values: np.ndarray, stds: np.ndarray) -> tuple[float, float]:
+    """Inverse-variance weighted mean and its standard uncertainty (the seed's "arithmetic
+    mean" remark done properly)."""
+    values = np.asarray(values, float)
+    stds = np.asarray(stds, float)
+    if np.any(stds <= 0):
+        return float(np.mean(values)), 0.0
+    w = 1.0 / stds**2
+    return float(np.sum(w * values) / np.sum(w)), float(1.0 / np.sqrt(np.sum(w)))
+
+
+def modal_series_ei(modes: Modes, sensor_vector: np.ndarray, R0: np.ndarray, corr: float,
+                    W: float, n_terms: list[int]) -> dict[int, float]:
+    """Seed eq. (18) on the FE model (EI = 1 modes), cut after N eigenfunctions:
+
+        W₀ = (1/EI) Σₙ ψₙ (φₙᵀR₀) / μₙ,  μₙ = ωₙ²(EI = 1),  ψₙ = sensor reading of mode n.
+
+    Returns {N: EI_N}. Only N ≤ number of modes computed are reported.
+    """
+    mu = modes.omega**2
+    terms = (sensor_vector @ modes.shapes) * (modes.shapes.T @ R0) / mu
+    cum = np.cumsum(terms)
+    return {n: float((cum[n - 1] + corr) / W) for n in n_terms if n <= len(mu)}
+
+
+# --- FE multi-parameter identification (seed §5, eq. 29) -------------------------------------
+
+@dataclass(frozen=True)
+class Parameter:
+    """One stiffness parameter. kind: 'EI_group' (scales EI of the elements in ``elements``),
+    'k_v' / 'k_r' (support ``index``), 'eta' (lateral factor). value in SI units."""
+
+    name: str
+    kind: str
+    value: float
+    index: int = -1
+    elements: tuple[int, ...] = ()
+    unit: str = "N m^2"
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Least-squares estimate: values, standard uncertainties and covariance (SI units), the
+    weighted residuals, χ² and the singular values of the weighted Jacobian (identifiability)."""
+
+    names: tuple[str, ...]
+    values: np.ndarray
+    stds: np.ndarray
+    cov: np.ndarray
+    residuals: np.ndarray
+    chi2: float
+    dof: int
+    singular_values: np.ndarray
+    condition: float
+    predicted: np.ndarray
+
+
+def apply_parameters(beam: Beam, params: list[Parameter], values: np.ndarray) -> tuple[Beam, float]:
+    """The beam with the parameters set, and η (1 unless a parameter sets it)."""
+    EI = beam.EI.copy()
+    supports = list(beam.supports)
+    eta = 1.0
+    for p, v in zip(params, values):
+        if p.kind == "EI_group":
+            idx = np.asarray(p.elements)
+            # Keep the element ratios inside the group (segments of known relative stiffness).
+            EI[idx] = beam.EI[idx] / beam.EI[idx].max() * v
+        elif p.kind == "k_v":
+            s = supports[p.index]
+            supports[p.index] = Support(s.x, v, s.k_r)
+        elif p.kind == "k_r":
+            s = supports[p.index]
+            supports[p.index] = Support(s.x, s.k_v, v)
+        elif p.kind == "eta":
+            eta = v
+    out = beam.with_EI(EI)
+    if any(p.kind in ("k_v", "k_r") for p in params):
+        out = out.with_supports(tuple(supports))
+    return out, eta
+
+
+def predict_integrals(beam: Beam, sensors: list[SensorSpec], R0: np.ndarray,
+                      corr: np.ndarray) -> np.ndarray:
+    """Predicted response integrals (n_sensors, n_passages) = Qᵀ K⁻¹ R₀ + z/EI_e · corr.
+
+    R0: (n_dof, n_passages); corr: (n_sensors, n_passages) clamped-end terms (zero for
+    displacement sensors).
+    """
+    Q, meta = sensor_load_vectors(beam, sensors)
+    q = StaticSolver.of(beam).solve(R0)
+    scale = np.array([m[2] for m in meta])[:, None]
+    return Q.T @ q + scale * corr
+
+
+def fit_parameters(beam: Beam, sensors: list[SensorSpec], params: list[Parameter],
+                   R0: np.ndarray, corr: np.ndarray, W: np.ndarray, W_std: np.ndarray,
+                   *, cond_limit: float = 1e8) -> FitResult:
+    """Weighted non-linear least squares for the parameters (in log space, so all stay positive)
+    with covariance (JᵀJ)⁻¹ from the weighted Jacobian at the solution.
+
+    W, W_std: (n_sensors, n_passages). Refuses (IdentifiabilityError) a parameter set the
+    sensors cannot determine: fewer equations than parameters, or a weighted Jacobian whose
+    condition number exceeds cond_limit, naming the parameters in the unresolved direction.
+    """
+    W = np.atleast_2d(W)
+    W_std = np.atleast_2d(W_std)
+    R0 = R0.reshape(beam.n_dof, -1)
+    corr = corr.reshape(len(sensors), -1)
+    sigma = np.where(W_std > 0, W_std, np.abs(W).max() * 1e-9 + 1e-300)
+    n_eq = W.size
+    names = tuple(p.name for p in params)
+    if n_eq < len(params):
+        raise IdentifiabilityError(
+            f"{len(params)} parameters ({', '.join(names)}) cannot be identified from {n_eq} "
+            f"equations ({len(sensors)} sensor(s) × {W.shape[1]} passage(s)); add sensors")
+    x0 = np.log([p.value for p in params])
+
+    def residual(x):
+        b, eta = apply_parameters(beam, params, np.exp(x))
+        return ((eta * predict_integrals(b, sensors, R0, corr) - W) / sigma).ravel()
+
+    def jac(x):
+        r0 = residual(x)
+        J = np.empty((len(r0), len(x)))
+        for k in range(len(x)):
+            h = 1e-6
+            xp = x.copy()
+            xp[k] += h
+            xm = x.copy()
+            xm[k] -= h
+            J[:, k] = (residual(xp) - residual(xm)) / (2 * h)
+        return J
+
+    _check_rank(jac(x0), names, cond_limit)
+    sol = scipy.optimize.least_squares(residual, x0, jac=jac, method="trf", x_scale=1.0,
+                                       xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=200)
+    J = jac(sol.x)
+    s = _check_rank(J, names, cond_limit)
+    cov_log = np.linalg.inv(J.T @ J)
+    vals = np.exp(sol.x)
+    cov = cov_log * np.outer(vals, vals)
+    r = residual(sol.x)
+    b, eta = apply_parameters(beam, params, vals)
+    predicted = eta * predict_integrals(b, sensors, R0, corr)
+    return FitResult(names, vals, np.sqrt(np.diag(cov)), cov, r, float(r @ r),
+                     n_eq - len(params), s, float(s[0] / s[-1]), predicted)
+
+
+def _check_rank(J: np.ndarray, names: tuple[str, ...], cond_limit: float) -> np.ndarray:
+    """Singular values of J; raises IdentifiabilityError when J is (numerically) rank-deficient."""
+    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    if s[0] == 0 or s[-1] < s[0] / cond_limit:
+        v = Vt[-1]
+        involved = [f"{n} ({v_:+.2f})" for n, v_ in zip(names, v) if abs(v_) > 0.1]
+        cond = np.inf if s[-1] == 0 else s[0] / s[-1]
+        raise IdentifiabilityError(
+            f"parameters not identifiable from these sensors: the combination "
+            f"{', '.join(involved)} leaves the measured integrals unchanged (Jacobian condition "
+            f"number {cond:.3g} > {cond_limit:.0e}); add sensors in other spans or fix some of "
+            f"these parameters")
+    return s
+
+
+# --- Second-moment estimator (seed eqs. 23a, 24) ----------------------------------------------
+
+def load_autocorrelation(P: np.ndarray, max_lag: int) -> np.ndarray:
+    """K_PP(τ) at lags 0..max_lag samples from one measured load history (seed eq. 24), N²:
+    the time average of P(t)P(t+τ) over the record (stationary, ergodic load)."""
+    P = np.asarray(P, float)
+    n = len(P)
+    nfft = 1 << int(np.ceil(np.log2(2 * n)))
+    F = np.fft.rfft(P, nfft)
+    acf = np.fft.irfft(F * np.conj(F), nfft)[: max_lag + 1]
+    return acf / (n - np.arange(max_lag + 1))
+
+
+def second_moment_ei(W0: np.ndarray, g: np.ndarray, K_pp: np.ndarray) -> tuple[float, float]:
+    """Seed eq. (23a) discretised: EI² = gᵀ K_PP g / E[W₀²].
+
+    W0: passage integrals of the ensemble (m s); g: (n,) weights cⱼ·g(x₀, s(tⱼ)) for EI = 1 along
+    the common path (m³ s per N·…); K_pp: autocorrelation at lags 0..n−1 (N²), a Toeplitz
+    K_PP(τ₁ − τ₂). Returns (EI, σ_EI) with σ from the spread of W₀² over the ensemble.
+    """
+    W0 = np.asarray(W0, float)
+    n = len(g)
+    lags = min(len(K_pp), n)
+    # gᵀ K g = Σ_τ K(τ)·r_g(τ)·(2 − δ_τ0), r_g the autocorrelation of g.
+    nfft = 1 << int(np.ceil(np.log2(2 * n)))
+    G = np.fft.rfft(g, nfft)
+    r_g = np.fft.irfft(G * np.conj(G), nfft)[:lags]
+    quad = K_pp[0] * r_g[0] + 2.0 * float(np.sum(K_pp[1:lags] * r_g[1:lags]))
+    m2 = float(np.mean(W0**2))
+    EI = float(np.sqrt(quad / m2))
+    if len(W0) > 1:
+        m2_std = float(np.std(W0**2, ddof=1) / np.sqrt(len(W0)))
+        EI_std = 0.5 * EI * m2_std / m2
+    else:
+        EI_std = float("nan")
+    return EI, EI_std

@@ -1,0 +1,146 @@
+"""Time integrals of measured channels over a passage, with baseline and uncertainty.
+
+method.md §4: the passage integral of a channel is
+
+    W = Σⱼ cⱼ (yⱼ − a − b (tⱼ − t_ref))
+
+with cⱼ the trapezoidal weights of the window [start, end] times a tail kernel k(t) that is 1 until
+end − τ and falls linearly to 0 at end: W is then the running integral averaged over the last τ
+seconds, which cancels most of the oscillation the truncation leaves (a whole number of
+fundamental periods cancels that mode exactly). The baseline a + b(t − t_ref) is fitted on the
+quiet data before the event (and after it, for drift, when the record has it).
+
+Uncertainty: Var W = S·Σcⱼ²/Δt + [C₀ C₁] Cov(a, b) [C₀ C₁]ᵀ, with S the long-run variance rate of
+the noise (σ²Δt for white noise; batch means of quiet-window integrals when the noise is
+coloured), C₀ = Σcⱼ and C₁ = Σcⱼ(tⱼ − t_ref).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.errors import DataError
+
+
+@dataclass(frozen=True)
+class Window:
+    """Integration window, s: from start to end, with the last ``tail`` s averaged."""
+
+    start: float
+    end: float
+    tail: float = 0.0
+    timed_out: bool = False
+
+    @property
+    def duration(self) -> float:
+        return self.end - self.start
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """Quiet-data baseline a + b (t − t_ref) of one channel.
+
+    offset a and drift b in the channel's unit and unit/s; sigma: residual noise std; rate_var: S,
+    long-run variance rate (unit² s); cov: 2×2 covariance of (a, b); coloured: S exceeded the
+    white-noise value significantly.
+    """
+
+    offset: float
+    drift: float
+    t_ref: float
+    sigma: float
+    rate_var: float
+    cov: np.ndarray
+    n: int
+    coloured: bool = False
+
+    def __call__(self, t) -> np.ndarray:
+        return self.offset + self.drift * (np.asarray(t) - self.t_ref)
+
+
+def fit_baseline(t: np.ndarray, y: np.ndarray, t_ref: float, *, drift: bool = False,
+                 channel: str = "") -> Baseline:
+    """Least-squares baseline on quiet samples (t, y) and the noise statistics of its residual."""
+    n = len(t)
+    if n < 20:
+        raise DataError(f"channel {channel}: only {n} quiet samples before the event; need ≥ 20 "
+                        "(start recording earlier or shorten identify.pre_window)")
+    X = np.ones((n, 2 if drift else 1))
+    if drift:
+        X[:, 1] = t - t_ref
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    resid = y - X @ coef
+    dof = max(n - X.shape[1], 1)
+    sigma = float(np.sqrt(resid @ resid / dof))
+    dt = float(np.median(np.diff(t)))
+    S_white = sigma**2 * dt
+    S = S_white
+    coloured = False
+    # Batch means: integrals of the residual over non-overlapping stretches of length τ.
+    # Consecutive runs only (the quiet data may be two stretches, before and after the event).
+    n_b = 16
+    m = n // n_b
+    if m >= 10:
+        seg = resid[: m * n_b].reshape(n_b, m)
+        S_bm = float(np.var(seg.sum(axis=1) * dt, ddof=1) / (m * dt))
+        # Use the coloured estimate only when it exceeds the white one beyond chance
+        # (var of a variance estimate from n_b batches ~ 2/(n_b − 1)).
+        if S_bm > S_white * (1.0 + 3.0 * np.sqrt(2.0 / (n_b - 1))):
+            S, coloured = S_bm, True
+    # Covariance of the coefficients, inflated by S/S_white for correlated noise.
+    cov_small = np.linalg.inv(X.T @ X) * sigma**2 * (S / S_white if S_white > 0 else 1.0)
+    cov = np.zeros((2, 2))
+    cov[: X.shape[1], : X.shape[1]] = cov_small
+    return Baseline(float(coef[0]), float(coef[1]) if drift else 0.0, t_ref, sigma, S, cov, n,
+                    coloured)
+
+
+def window_weights(t: np.ndarray, window: Window) -> np.ndarray:
+    """Weights cⱼ (s) on the samples t: trapezoid over [start, end] times the tail kernel.
+
+    Samples outside the window get 0. The window is snapped to the sample grid.
+    """
+    c = np.zeros(len(t))
+    i0 = int(np.searchsorted(t, window.start - 1e-9))
+    i1 = int(np.searchsorted(t, window.end + 1e-9))
+    if i1 - i0 < 2:
+        raise DataError(f"window [{window.start}, {window.end}] s holds fewer than 2 samples")
+    dt = np.diff(t[i0:i1])
+    c[i0:i1 - 1] += dt / 2
+    c[i0 + 1:i1] += dt / 2
+    if window.tail > 0:
+        t_end = t[i1 - 1]
+        k = np.clip((t_end - t[i0:i1]) / window.tail, 0.0, 1.0)
+        c[i0:i1] *= k
+    return c
+
+
+@dataclass(frozen=True)
+class ChannelIntegral:
+    """Passage integral of one channel: W (unit·s), its standard uncertainty, and the baseline."""
+
+    channel: str
+    W: float
+    W_std: float
+    baseline: Baseline | None
+
+
+def integrate_channel(t: np.ndarray, y: np.ndarray, weights: np.ndarray, window: Window,
+                      quiet_mask: np.ndarray | None, *, channel: str = "",
+                      drift: bool = False) -> ChannelIntegral:
+    """W = Σ cⱼ (yⱼ − baseline(tⱼ)) with the baseline fitted on the quiet samples.
+
+    quiet_mask None: no baseline (e.g. an axle-load channel that reads absolute load); W_std 0.
+    """
+    if quiet_mask is None:
+        return ChannelIntegral(channel, float(weights @ y), 0.0, None)
+    base = fit_baseline(t[quiet_mask], y[quiet_mask], window.start, drift=drift, channel=channel)
+    C0 = float(weights.sum())
+    C1 = float(weights @ (t - window.start))
+    W = float(weights @ y) - base.offset * C0 - base.drift * C1
+    dt = float(np.median(np.diff(t)))
+    C = np.array([C0, C1])
+    var = base.rate_var * float(weights @ weights) / dt + float(C @ base.cov @ C)
+    return ChannelIntegral(channel, W, float(np.sqrt(var)), base)

@@ -1,0 +1,39 @@
+"""Readable summaries of identification results for the terminal."""
+
+from __future__ import annotations
+
+from pipeline.config import SiteConfig
+from pipeline.identify.passage import Identification
+
+
+def format_identification(site: SiteConfig, res: Identification, source: str = "") -> str:
+    """A plain-text table: the combined EI, every parameter, and one row per sensor."""
+    lines = [f"bridgeid — site {site.name}" + (f", data {source}" if source else ""),
+             f"method: {res.method}",
+             f"window: {res.window.start:.3f} … {res.window.end:.3f} s "
+             f"(tail averaged over {res.window.tail:.2f} s; f1 = {res.f1_hz:.3f} Hz)"
+             + ("  TIMED OUT" if res.window.timed_out else "")]
+    design = site.structure.EI_design
+    rel = f"  ({res.EI / design - 1:+.2%} vs design)" if design else ""
+    lines.append(f"EI = {res.EI:.6e} ± {res.EI_std:.2e} N m²{rel}")
+    if len(res.params) > 1:
+        lines.append("parameters:")
+        for name, (v, sd, unit) in res.params.items():
+            lines.append(f"  {name:<14} {v:.6e} ± {sd:.2e} {unit}")
+    lines.append(f"chi2 = {res.chi2:.2f} on {res.dof} degrees of freedom")
+    lines.append("")
+    lines.append(f"{'sensor':<8} {'x [m]':>8} {'quantity':<12} {'W0':>13} {'± W0':>10} "
+                 f"{'EI [N m²]':>13} {'± EI':>10}")
+    for s in res.per_sensor:
+        lines.append(f"{s.id:<8} {s.x:8.3f} {s.quantity:<12} {s.W0:13.6e} {s.W0_std:10.2e} "
+                     f"{s.EI:13.6e} {s.EI_std:10.2e}")
+    if res.modal_series:
+        lines.append("")
+        lines.append("modal series (seed eq. 18), EI after N eigenfunctions:")
+        for n, v in res.modal_series.items():
+            lines.append(f"  N = {n:>3}: {v:.6e} N m²  ({v / res.EI - 1:+.2%} vs exact)")
+    for note in res.notes:
+        lines.append(f"note: {note}")
+    for ident, src in res.load_sources.items():
+        lines.append(f"load {ident}: {src}")
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""bridgeid replay: read MCAP logs, republish or feed them to the pipeline."""

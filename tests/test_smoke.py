@@ -1,0 +1,6 @@
+from pipeline.cli import main
+
+
+def test_demo_runs(capsys):
+    assert main(["demo"]) == 0
+    assert "EI =" in capsys.readouterr().out
