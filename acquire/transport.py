@@ -1,0 +1,504 @@
+"""Zenoh transport for bridgeid: settings, safe session configuration, key names, publish, subscribe.
+
+Key space (one site per deployment)::
+
+    bridgeid/<site>/raw/<sensor>       SampleBlock, protobuf (wire.py)
+    bridgeid/<site>/preview/<sensor>   decimated preview, JSON
+    bridgeid/<site>/event              Event, JSON
+    bridgeid/<site>/result             identification result, JSON
+    bridgeid/<site>/status             status, JSON
+
+``<site>`` and ``<sensor>`` are single key chunks. A channel name such as ``"w:s4"`` is mapped to a
+chunk by percent-encoding every byte outside ``[A-Za-z0-9_.-]`` as ``%XX`` (upper-case hex of its
+UTF-8 bytes): ``"w:s4"`` -> ``"w%3As4"``. The mapping is reversible (:func:`chunk_to_name`), keeps
+``/``, ``*``, ``$``, ``?``, ``#`` (which Zenoh reserves) and ``:`` out of keys, and leaves plain
+names unchanged. Zenoh itself accepts ``:``, but keys also become file and storage names in
+Zenoh storages, where ``:`` is not portable.
+
+Sessions are never opened with Zenoh's default configuration (which listens on every interface and
+multicasts): :func:`make_config` always disables multicast scouting and sets the listen and
+connect endpoints explicitly, from validated :class:`ZenohSettings`.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import re
+import socket
+import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple, Self
+
+import zenoh
+
+from acquire import wire
+from acquire.block import Event, SampleBlock
+from pipeline.errors import ConfigError, DataError
+
+__all__ = [
+    "Publisher",
+    "Received",
+    "Subscriber",
+    "ZenohSettings",
+    "chunk_to_name",
+    "event_key",
+    "free_port",
+    "loopback_settings",
+    "make_config",
+    "name_to_chunk",
+    "open_session",
+    "parse_key",
+    "parse_zenoh",
+    "preview_key",
+    "raw_key",
+    "result_key",
+    "site_prefix",
+    "status_key",
+]
+
+KEY_ROOT = "bridgeid"
+_MODES = ("peer", "client", "router")
+_PROTOCOLS = ("tcp", "udp", "tls", "quic")
+_WILDCARD_HOSTS = {"0.0.0.0", "::", "[::]", "*", ""}
+_ENDPOINT_RE = re.compile(r"^(?P<proto>[a-z]+)/(?P<host>\[[0-9A-Fa-f:.]+\]|[^:/\[\]]+):(?P<port>\d+)$")
+
+
+# --------------------------------------------------------------------------------------------
+# Settings
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """Validated ``[zenoh]`` settings.
+
+    mode: ``peer`` (default), ``client`` or ``router``.
+    listen: endpoints to listen on, e.g. ``("tcp/127.0.0.1:7447",)``.
+    connect: endpoints to connect to.
+    Every endpoint is ``<proto>/<host>:<port>`` with an explicit host (no ``0.0.0.0``/``[::]``)
+    and port.
+    """
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+
+
+def _check_endpoint(ep: Any, where: str, key: str) -> str:
+    if not isinstance(ep, str):
+        raise ConfigError(f"{where}: [zenoh] {key}: endpoint must be a string, got {ep!r}")
+    m = _ENDPOINT_RE.match(ep)
+    if m is None:
+        raise ConfigError(f"{where}: [zenoh] {key}: endpoint {ep!r} is not "
+                          f"'<proto>/<host>:<port>' (e.g. 'tcp/127.0.0.1:7447')")
+    if m["proto"] not in _PROTOCOLS:
+        raise ConfigError(f"{where}: [zenoh] {key}: endpoint {ep!r}: protocol must be one of "
+                          f"{list(_PROTOCOLS)}")
+    if m["host"] in _WILDCARD_HOSTS:
+        raise ConfigError(f"{where}: [zenoh] {key}: endpoint {ep!r}: give an explicit interface "
+                          f"address, not a wildcard")
+    port = int(m["port"])
+    if not 1 <= port <= 65535:
+        raise ConfigError(f"{where}: [zenoh] {key}: endpoint {ep!r}: port must be 1..65535")
+    return ep
+
+
+def parse_zenoh(table: dict, where: str) -> ZenohSettings:
+    """Validate a TOML ``[zenoh]`` table: keys ``mode``, ``listen``, ``connect``.
+
+    ``where`` names the file (for error messages). Unknown keys, bad modes and endpoints raise
+    ConfigError naming ``where`` and the key. A client needs ``connect``; a router needs
+    ``listen``; a peer needs at least one of them.
+    """
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: [zenoh] must be a table, got {type(table).__name__}")
+    allowed = {"mode", "listen", "connect"}
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(f"{where}: [zenoh] unknown key {unknown[0]!r} "
+                          f"(allowed: {sorted(allowed)})")
+    mode = table.get("mode", "peer")
+    if mode not in _MODES:
+        raise ConfigError(f"{where}: [zenoh] mode: expected one of {list(_MODES)}, got {mode!r}")
+    lists: dict[str, tuple[str, ...]] = {}
+    for key in ("listen", "connect"):
+        value = table.get(key, [])
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: [zenoh] {key}: expected a list of endpoints, "
+                              f"got {value!r}")
+        lists[key] = tuple(_check_endpoint(ep, where, key) for ep in value)
+    if mode == "client" and not lists["connect"]:
+        raise ConfigError(f"{where}: [zenoh] connect: a client needs at least one endpoint")
+    if mode == "router" and not lists["listen"]:
+        raise ConfigError(f"{where}: [zenoh] listen: a router needs at least one endpoint")
+    if mode == "peer" and not (lists["listen"] or lists["connect"]):
+        raise ConfigError(f"{where}: [zenoh] a peer needs 'listen' or 'connect' endpoints")
+    return ZenohSettings(mode=mode, listen=lists["listen"], connect=lists["connect"])
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (bind to port 0 and read it back)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def loopback_settings(port: int | None = None, *, listen: bool = True) -> ZenohSettings:
+    """Peer settings on ``tcp/127.0.0.1:<port>``: listening (default) or connecting to it.
+
+    ``port=None`` picks a free port (meaningful for the listening side only).
+    """
+    if port is None:
+        if not listen:
+            raise ConfigError("loopback_settings: a connecting peer needs the listener's port")
+        port = free_port()
+    ep = (f"tcp/127.0.0.1:{int(port)}",)
+    return ZenohSettings(mode="peer", listen=ep if listen else (), connect=() if listen else ep)
+
+
+def make_config(settings: ZenohSettings) -> zenoh.Config:
+    """A zenoh.Config from settings: multicast scouting off, explicit listen/connect only.
+
+    The listen list is always set (possibly empty) so Zenoh never falls back to its default of
+    every interface. Reconnection starts after 100 ms (default 1 s) so a restarted peer is found
+    quickly.
+    """
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000,
+                                                   "period_increase_factor": 2}))
+    return conf
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """Open a Zenoh session from validated settings (never the default configuration)."""
+    return zenoh.open(make_config(settings))
+
+
+# --------------------------------------------------------------------------------------------
+# Keys
+
+_SAFE = frozenset(b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789_.-")
+_PCT_RE = re.compile(r"%([0-9A-F]{2})")
+
+
+def name_to_chunk(name: str) -> str:
+    """Map a channel or site name to one legal key chunk (percent-encoding, see module doc)."""
+    if not name:
+        raise DataError("empty name cannot be a Zenoh key chunk")
+    return "".join(chr(c) if c in _SAFE else f"%{c:02X}" for c in name.encode("utf-8"))
+
+
+def chunk_to_name(chunk: str) -> str:
+    """Inverse of :func:`name_to_chunk`."""
+    raw = bytearray()
+    i = 0
+    while i < len(chunk):
+        if chunk[i] == "%":
+            m = _PCT_RE.match(chunk, i)
+            if m is None:
+                raise DataError(f"key chunk {chunk!r}: bad escape at position {i}")
+            raw.append(int(m[1], 16))
+            i += 3
+        else:
+            raw += chunk[i].encode("utf-8")
+            i += 1
+    return raw.decode("utf-8")
+
+
+def site_prefix(site: str) -> str:
+    """``bridgeid/<site>``."""
+    return f"{KEY_ROOT}/{name_to_chunk(site)}"
+
+
+def raw_key(site: str, channel: str) -> str:
+    """``bridgeid/<site>/raw/<sensor>``, e.g. ``raw_key("a9", "w:s4") == "bridgeid/a9/raw/w%3As4"``."""
+    return f"{site_prefix(site)}/raw/{name_to_chunk(channel)}"
+
+
+def preview_key(site: str, channel: str) -> str:
+    """``bridgeid/<site>/preview/<sensor>``."""
+    return f"{site_prefix(site)}/preview/{name_to_chunk(channel)}"
+
+
+def event_key(site: str) -> str:
+    """``bridgeid/<site>/event``."""
+    return f"{site_prefix(site)}/event"
+
+
+def result_key(site: str) -> str:
+    """``bridgeid/<site>/result``."""
+    return f"{site_prefix(site)}/result"
+
+
+def status_key(site: str) -> str:
+    """``bridgeid/<site>/status``."""
+    return f"{site_prefix(site)}/status"
+
+
+def key_for(site: str, kind: str, channel: str = "") -> str:
+    """The key of a topic kind (``raw``, ``preview`` need a channel)."""
+    spec = wire.topic_spec(kind)
+    if spec.per_channel:
+        if not channel:
+            raise DataError(f"topic kind {kind!r} needs a channel name")
+        return f"{site_prefix(site)}/{kind}/{name_to_chunk(channel)}"
+    return f"{site_prefix(site)}/{kind}"
+
+
+def parse_key(key: str) -> tuple[str, str, str]:
+    """``"bridgeid/a9/raw/w%3As4"`` -> ``("a9", "raw", "w:s4")``; channel ``""`` for global kinds."""
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[0] != KEY_ROOT:
+        raise DataError(f"key {key!r}: expected '{KEY_ROOT}/<site>/<kind>[/<sensor>]'")
+    site, kind = chunk_to_name(parts[1]), parts[2]
+    spec = wire.topic_spec(kind)
+    rest = parts[3:]
+    if spec.per_channel:
+        if len(rest) != 1:
+            raise DataError(f"key {key!r}: kind {kind!r} needs exactly one sensor chunk")
+        return site, kind, chunk_to_name(rest[0])
+    if rest:
+        raise DataError(f"key {key!r}: kind {kind!r} takes no sensor chunk")
+    return site, kind, ""
+
+
+# --------------------------------------------------------------------------------------------
+# Publisher
+
+
+class Publisher:
+    """Publishes bridgeid messages of one site; a context manager.
+
+    ``target`` is ZenohSettings (the Publisher opens and closes its own session) or an open
+    zenoh.Session (shared; not closed here). Zenoh publishers are declared lazily, one per key.
+    Raw data, events, results and status use ``CongestionControl.BLOCK`` (the default DROP
+    loses samples silently under load); previews use DROP, a viewer may skip frames.
+
+    ``publish_*`` return the bytes they sent, so a recorder in the same process can log exactly
+    those bytes. Counts per kind are in :attr:`counts`. Thread-safe.
+    """
+
+    def __init__(self, target: ZenohSettings | zenoh.Session, site: str) -> None:
+        if isinstance(target, ZenohSettings):
+            self._session = open_session(target)
+            self._own = True
+        else:
+            self._session = target
+            self._own = False
+        self.site = site
+        site_prefix(site)  # validate early
+        self._publishers: dict[str, Any] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+        self.counts: dict[str, int] = {k: 0 for k in wire.TOPICS}
+
+    @property
+    def session(self) -> zenoh.Session:
+        return self._session
+
+    def _publisher(self, kind: str, channel: str) -> Any:
+        key = key_for(self.site, kind, channel)
+        pub = self._publishers.get(key)
+        if pub is None:
+            with self._lock:
+                if self._closed:
+                    raise DataError(f"publisher of site {self.site!r} is closed")
+                pub = self._publishers.get(key)
+                if pub is None:
+                    spec = wire.topic_spec(kind)
+                    cc = (zenoh.CongestionControl.DROP if kind == "preview"
+                          else zenoh.CongestionControl.BLOCK)
+                    pub = self._session.declare_publisher(
+                        key, encoding=zenoh.Encoding(spec.zenoh_encoding), congestion_control=cc)
+                    self._publishers[key] = pub
+        return pub
+
+    def publish_bytes(self, kind: str, data: bytes, channel: str = "") -> None:
+        """Publish already-encoded bytes of a kind (replay uses this to send what it read)."""
+        if self._closed:
+            raise DataError(f"publisher of site {self.site!r} is closed")
+        self._publisher(kind, channel).put(data)
+        self.counts[kind] += 1
+
+    def publish_block(self, b: SampleBlock) -> bytes:
+        data = wire.encode_block(b)
+        self.publish_bytes("raw", data, b.channel)
+        return data
+
+    def publish_preview(self, b: SampleBlock, factor: int) -> bytes:
+        data = wire.encode_preview(b, factor)
+        self.publish_bytes("preview", data, b.channel)
+        return data
+
+    def publish_event(self, e: Event) -> bytes:
+        data = wire.encode_event(e)
+        self.publish_bytes("event", data)
+        return data
+
+    def publish_result(self, result: dict) -> bytes:
+        data = wire.encode_json(result, "bridgeid.Result")
+        self.publish_bytes("result", data)
+        return data
+
+    def publish_status(self, status: dict) -> bytes:
+        data = wire.encode_json(status, "bridgeid.Status")
+        self.publish_bytes("status", data)
+        return data
+
+    def wait_for_subscribers(self, kind: str, channel: str = "", timeout: float = 10.0) -> bool:
+        """Wait until a subscriber matches the key of (kind, channel); True when one does.
+
+        Zenoh keeps no history for a late subscriber, so a sender that must not lose the first
+        messages (replay, tests) waits here first.
+        """
+        pub = self._publisher(kind, channel)
+        matched = threading.Event()
+
+        def on_status(status: Any) -> None:
+            if status.matching:
+                matched.set()
+
+        listener = pub.declare_matching_listener(on_status)
+        try:
+            if pub.matching_status:
+                return True
+            return matched.wait(timeout)
+        finally:
+            listener.undeclare()
+
+    def close(self) -> None:
+        """Undeclare the publishers and close the session if this object opened it. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            pubs, self._publishers = list(self._publishers.values()), {}
+        for pub in pubs:
+            try:
+                pub.undeclare()
+            except zenoh.ZError:
+                pass  # the shared session may already be closed
+        if self._own:
+            self._session.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Subscriber
+
+
+class Received(NamedTuple):
+    """One message received: kind, Zenoh key, channel (``""`` for global kinds), the payload bytes
+    exactly as published, and the decoded object (SampleBlock, Event or dict)."""
+
+    kind: str
+    key: str
+    channel: str
+    payload: bytes
+    decoded: Any
+
+
+@dataclass
+class SubscriberStats:
+    """Counters of a Subscriber: messages delivered per kind, rejected (undecodable or foreign
+    keys) with the last reason."""
+
+    delivered: dict[str, int] = field(default_factory=lambda: {k: 0 for k in wire.TOPICS})
+    rejected: int = 0
+    last_error: str = ""
+
+
+class Subscriber:
+    """Subscribes to ``bridgeid/<site>/**`` and delivers :class:`Received` messages.
+
+    Either ``callback`` (called on Zenoh's thread, must be quick) or a bounded FIFO queue of
+    ``maxsize`` items read with :meth:`get` / iteration. When the queue is full, Zenoh's delivery
+    thread waits: with BLOCK congestion control on the publisher that back-pressure reaches the
+    sender, so nothing is dropped. Undecodable messages are counted in :attr:`stats`, not
+    delivered. ``kinds`` restricts delivery (e.g. ``{"raw", "event"}``); ``decode=False`` gives
+    ``decoded=None`` (the recorder needs only the bytes).
+    """
+
+    def __init__(self, target: ZenohSettings | zenoh.Session, site: str, *,
+                 callback: Callable[[Received], None] | None = None, maxsize: int = 4096,
+                 kinds: set[str] | frozenset[str] | None = None, decode: bool = True) -> None:
+        if isinstance(target, ZenohSettings):
+            self._session = open_session(target)
+            self._own = True
+        else:
+            self._session = target
+            self._own = False
+        self.site = site
+        self.stats = SubscriberStats()
+        self._callback = callback
+        self._queue: queue.Queue[Received] = queue.Queue(maxsize=maxsize)
+        self._kinds = frozenset(kinds) if kinds is not None else None
+        self._decode = decode
+        self._closed = False
+        self._sub = self._session.declare_subscriber(f"{site_prefix(site)}/**", self._on_sample)
+
+    @property
+    def session(self) -> zenoh.Session:
+        return self._session
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            _, kind, channel = parse_key(key)
+            if self._kinds is not None and kind not in self._kinds:
+                return
+            payload = sample.payload.to_bytes()
+            decoded = wire.decode(kind, payload) if self._decode else None
+        except DataError as exc:
+            self.stats.rejected += 1
+            self.stats.last_error = f"{key}: {exc}"
+            return
+        msg = Received(kind, key, channel, payload, decoded)
+        self.stats.delivered[kind] += 1
+        if self._callback is not None:
+            self._callback(msg)
+        else:
+            while not self._closed:
+                try:
+                    self._queue.put(msg, timeout=0.5)
+                    return
+                except queue.Full:
+                    continue  # back-pressure; re-check closed so close() never deadlocks
+
+    def get(self, timeout: float | None = None) -> Received:
+        """Next message (FIFO); raises ``queue.Empty`` after ``timeout`` seconds."""
+        if self._callback is not None:
+            raise DataError("this Subscriber delivers to a callback, not a queue")
+        return self._queue.get(timeout=timeout)
+
+    def __iter__(self) -> Iterator[Received]:
+        while True:
+            yield self.get()
+
+    def close(self) -> None:
+        """Undeclare the subscriber and close the session if this object opened it. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._sub.undeclare()
+        except zenoh.ZError:
+            pass
+        if self._own:
+            self._session.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,105 @@
+"""Republish a recorded MCAP log over Zenoh: the recorded bytes, untouched, in log-time order.
+
+Pacing follows the log times (receipt times of the run) against a monotonic clock: ``speed=1``
+replays in real time, ``speed=N`` N times faster, ``speed=None`` as fast as the transport takes
+it. This is real-time pacing of the output, not synchronisation. Nothing in the log is executed.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+from acquire.transport import Publisher
+from pipeline.errors import DataError
+from replay.reader import open_log
+
+__all__ = ["PlayReport", "Player", "Progress"]
+
+
+@dataclass(frozen=True)
+class Progress:
+    """Progress of a replay: messages sent of the total, log time reached (ns), wall time (s)."""
+
+    sent: int
+    total: int
+    log_time_ns: int
+    elapsed_s: float
+
+
+@dataclass(frozen=True)
+class PlayReport:
+    """What a replay sent: messages per kind, the log-time span covered (ns), wall time (s),
+    and whether it was stopped early."""
+
+    sent: dict[str, int] = field(default_factory=dict)
+    total: int = 0
+    log_span_ns: int = 0
+    elapsed_s: float = 0.0
+    stopped: bool = False
+
+
+class Player:
+    """Republishes a log through a :class:`~acquire.transport.Publisher`.
+
+    path: MCAP log. publisher: where to send (its site may differ from the recorded one).
+    speed: replay speed factor (> 0) or None for as fast as possible.
+    kinds: topic kinds to republish; default raw blocks and events (results, status and
+        previews are what a live pipeline computes again).
+    progress: called every ``progress_every`` messages and at the end with a Progress.
+    """
+
+    def __init__(self, path: str | os.PathLike, publisher: Publisher, speed: float | None = 1.0,
+                 *, kinds: Iterable[str] = ("raw", "event"),
+                 progress: Callable[[Progress], None] | None = None,
+                 progress_every: int = 1000) -> None:
+        if speed is not None and not speed > 0:
+            raise DataError(f"replay speed must be > 0 or None, got {speed!r}")
+        self.path = path
+        self.publisher = publisher
+        self.speed = speed
+        self.kinds = tuple(kinds)
+        self.progress = progress
+        self.progress_every = max(1, int(progress_every))
+        self._stop = threading.Event()
+
+    def stop(self) -> None:
+        """Ask a running :meth:`run` (on another thread) to stop after the current message."""
+        self._stop.set()
+
+    def run(self) -> PlayReport:
+        """Send the log; returns when done or stopped."""
+        sent: dict[str, int] = {}
+        n = 0
+        first_log: int | None = None
+        last_log = 0
+        t0 = time.monotonic()
+        with open_log(self.path) as log:
+            total = sum(info.count for info in log.metadata.topics.values()
+                        if info.kind in self.kinds)
+            for msg in log.messages(kinds=self.kinds, decode=False):
+                if self._stop.is_set():
+                    break
+                if first_log is None:
+                    first_log = msg.log_time_ns
+                last_log = msg.log_time_ns
+                if self.speed is not None:
+                    due = t0 + (msg.log_time_ns - first_log) * 1e-9 / self.speed
+                    delay = due - time.monotonic()
+                    # Event.wait as the pacing sleep, so stop() interrupts it.
+                    if delay > 0 and self._stop.wait(delay):
+                        break
+                self.publisher.publish_bytes(msg.kind, msg.data, msg.channel)
+                sent[msg.kind] = sent.get(msg.kind, 0) + 1
+                n += 1
+                if self.progress is not None and n % self.progress_every == 0:
+                    self.progress(Progress(n, total, msg.log_time_ns, time.monotonic() - t0))
+        elapsed = time.monotonic() - t0
+        if self.progress is not None:
+            self.progress(Progress(n, total, last_log, elapsed))
+        return PlayReport(sent=sent, total=total,
+                          log_span_ns=0 if first_log is None else last_log - first_log,
+                          elapsed_s=elapsed, stopped=self._stop.is_set())

@@ -1,0 +1,359 @@
+"""Read bridgeid MCAP logs: metadata, a streaming message iterator, per-channel sample arrays.
+
+Decoding uses only :mod:`acquire.wire` (protobuf ``bridgeid.SampleBlock`` and JSON), chosen by the
+channel's message encoding and schema name; nothing in a log is unpickled or executed. Messages
+of unknown schemas are yielded with ``decoded=None``.
+
+Memory: :meth:`LogFile.messages` streams through the mcap reader (one chunk, or the chunks
+overlapping in time, at a time), so it does not grow with the log. Only
+:func:`load_passage_arrays`, whose result is the arrays, holds the samples.
+
+A file without footer (writer killed) raises LogError pointing at :func:`replay.recover.recover`.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, NamedTuple, Self
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader, make_reader
+from mcap.records import Channel, Schema
+
+from acquire import wire
+from acquire.block import SampleBlock
+from pipeline.errors import DataError, LogError
+from pipeline.recorder import CONFIG_ATTACHMENT, METADATA_NAME
+
+__all__ = [
+    "ChannelSeries",
+    "Gap",
+    "LogFile",
+    "LogMessage",
+    "LogMetadata",
+    "PassageArrays",
+    "TopicInfo",
+    "load_passage_arrays",
+    "open_log",
+]
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """One MCAP channel: topic, kind and channel name (from the topic), schema, encoding, count."""
+
+    topic: str
+    kind: str
+    channel: str
+    schema_name: str
+    message_encoding: str
+    count: int
+
+
+@dataclass(frozen=True)
+class LogMetadata:
+    """What a log says about itself.
+
+    site / software_version / site_config_text: written by the recorder (``""`` if absent).
+    topics: topic -> TopicInfo. counts: topic -> messages. start_ns / end_ns: log-time range
+    (receipt times, ns). message_count: all messages. extra: every Metadata record by name.
+    """
+
+    path: Path
+    site: str
+    software_version: str
+    site_config_text: str
+    topics: dict[str, TopicInfo]
+    counts: dict[str, int]
+    start_ns: int
+    end_ns: int
+    message_count: int
+    extra: dict[str, dict[str, str]] = field(default_factory=dict)
+
+
+class LogMessage(NamedTuple):
+    """One message: topic, its kind and channel, log and publish time (ns), the bytes as recorded
+    (the bytes that were on Zenoh), and the decoded object (SampleBlock, Event, dict or None)."""
+
+    topic: str
+    kind: str
+    channel: str
+    log_time_ns: int
+    publish_time_ns: int
+    data: bytes
+    decoded: Any
+
+
+def _kind_of(channel: Channel, schema: Schema | None) -> tuple[str, str]:
+    """(kind, channel name) of an MCAP channel when it is a bridgeid topic, else ("", "")."""
+    try:
+        kind, name = wire.parse_mcap_topic(channel.topic)
+    except DataError:
+        return "", ""
+    spec = wire.TOPICS[kind]
+    if (schema is None or schema.name != spec.schema_name
+            or channel.message_encoding != spec.message_encoding):
+        return "", ""
+    return kind, name
+
+
+class LogFile:
+    """An open MCAP log (use :func:`open_log`). A context manager; iterate :meth:`messages`."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        try:
+            self._file: IO[bytes] = open(self.path, "rb")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise LogError(f"cannot open MCAP log {self.path}: {exc}") from exc
+        try:
+            self._reader = make_reader(self._file)
+            assert isinstance(self._reader, SeekingReader)
+            self.metadata = self._read_metadata()
+        except (McapError, ValueError, OSError, EOFError) as exc:
+            self._file.close()
+            raise LogError(f"{self.path} is not a complete MCAP log ({type(exc).__name__}: "
+                           f"{exc}); a log cut short by a crash has no footer: rebuild it "
+                           f"with replay.recover.recover()") from exc
+        except BaseException:
+            self._file.close()
+            raise
+
+    def _read_metadata(self) -> LogMetadata:
+        summary = self._reader.get_summary()
+        if summary is None or summary.statistics is None:
+            raise LogError(f"{self.path}: MCAP log has no summary/statistics section")
+        stats = summary.statistics
+        topics: dict[str, TopicInfo] = {}
+        counts: dict[str, int] = {}
+        for cid, ch in summary.channels.items():
+            schema = summary.schemas.get(ch.schema_id)
+            kind, name = _kind_of(ch, schema)
+            n = int(stats.channel_message_counts.get(cid, 0))
+            counts[ch.topic] = counts.get(ch.topic, 0) + n
+            topics[ch.topic] = TopicInfo(ch.topic, kind, name, schema.name if schema else "",
+                                         ch.message_encoding, counts[ch.topic])
+        extra = {m.name: dict(m.metadata) for m in self._reader.iter_metadata()}
+        ours = extra.get(METADATA_NAME, {})
+        config_text = ""
+        for att in self._reader.iter_attachments():
+            if att.name == CONFIG_ATTACHMENT:
+                config_text = att.data.decode("utf-8", errors="replace")
+        return LogMetadata(
+            path=self.path, site=ours.get("site", ""),
+            software_version=ours.get("software_version", ""), site_config_text=config_text,
+            topics=topics, counts=counts, start_ns=int(stats.message_start_time),
+            end_ns=int(stats.message_end_time), message_count=int(stats.message_count),
+            extra=extra,
+        )
+
+    def messages(self, topics: Iterable[str] | None = None, *, kinds: Iterable[str] | None = None,
+                 decode: bool = True) -> Iterator[LogMessage]:
+        """Messages in log-time order, streamed; filter by MCAP topics and/or kinds.
+
+        ``decode=False`` gives ``decoded=None`` (replay republishes the bytes untouched).
+        A message that does not decode raises DataError naming the file, topic and log time.
+        """
+        wanted = None if topics is None else list(topics)
+        if kinds is not None:
+            kind_set = set(kinds)
+            by_kind = [t for t, info in self.metadata.topics.items() if info.kind in kind_set]
+            wanted = by_kind if wanted is None else [t for t in wanted if t in by_kind]
+        kind_cache: dict[int, tuple[str, str]] = {}
+        try:
+            for schema, channel, message in self._reader.iter_messages(
+                    topics=wanted, log_time_order=True):
+                kc = kind_cache.get(channel.id)
+                if kc is None:
+                    kc = kind_cache[channel.id] = _kind_of(channel, schema)
+                kind, name = kc
+                decoded = None
+                if decode and kind:
+                    try:
+                        decoded = wire.decode(kind, message.data)
+                    except DataError as exc:
+                        raise DataError(f"{self.path}: topic {channel.topic!r} message at "
+                                        f"log time {message.log_time} ns: {exc}") from exc
+                yield LogMessage(channel.topic, kind, name, message.log_time,
+                                 message.publish_time, message.data, decoded)
+        except (McapError, ValueError, EOFError) as exc:
+            raise LogError(f"{self.path}: cannot read messages: {exc}") from exc
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_log(path: str | os.PathLike) -> LogFile:
+    """Open an MCAP log: ``.metadata`` (LogMetadata) and ``.messages()`` (LogMessage iterator)."""
+    return LogFile(path)
+
+
+# --------------------------------------------------------------------------------------------
+# Per-channel arrays for offline identification
+
+
+@dataclass(frozen=True)
+class Gap:
+    """Missing samples of a channel between two blocks (``on_gap="mark"`` fills them with NaN).
+
+    after_seq / next_seq: block numbers around the gap; missing: samples missing
+    (0 when only block numbers are missing but the times join up); start_ns: time of the first
+    missing sample.
+    """
+
+    channel: str
+    after_seq: int
+    next_seq: int
+    missing: int
+    start_ns: int
+
+
+@dataclass(frozen=True)
+class ChannelSeries:
+    """Uniformly sampled values of one channel: ``t_k = start_ns*1e-9 + k / rate_hz`` s."""
+
+    channel: str
+    start_ns: int
+    rate_hz: float
+    values: np.ndarray
+    units: str
+    first_seq: int
+    last_seq: int
+
+    def times(self) -> np.ndarray:
+        """Sample times, s since the epoch (float64)."""
+        return self.start_ns * 1e-9 + np.arange(self.values.shape[0]) / self.rate_hz
+
+
+@dataclass(frozen=True)
+class PassageArrays:
+    """Channels of a log reassembled from blocks.
+
+    series: channel -> ChannelSeries (each on its own grid).
+    t / channels: the common grid and values over the interval all channels cover, when they
+        share one rate and their starts differ by whole samples; otherwise ``t`` is empty and
+        ``channels`` is empty (use ``series``). ``t`` is in s relative to ``start_ns``.
+    gaps: every gap found (only with ``on_gap="mark"``).
+    """
+
+    series: dict[str, ChannelSeries]
+    t: np.ndarray
+    channels: dict[str, np.ndarray]
+    start_ns: int
+    rate_hz: float
+    gaps: list[Gap]
+
+
+class _Assembler:
+    def __init__(self, first: SampleBlock, where: str, on_gap: str) -> None:
+        self.first = first
+        self.where = where
+        self.on_gap = on_gap
+        self.parts: list[np.ndarray] = [first.values]
+        self.n = first.n
+        self.last = first
+        self.gaps: list[Gap] = []
+
+    def add(self, b: SampleBlock) -> None:
+        last, ch = self.last, b.channel
+        if b.rate_hz != self.first.rate_hz:
+            raise DataError(f"{self.where}: channel {ch!r} block seq {b.seq}: rate changed from "
+                            f"{self.first.rate_hz} Hz to {b.rate_hz} Hz")
+        dt_ns = 1e9 / b.rate_hz
+        # Position of this block on the channel's grid, in samples from the first block.
+        pos = (b.start_ns - self.first.start_ns) / dt_ns
+        k = round(pos)
+        if abs(pos - k) > 0.25:
+            raise DataError(f"{self.where}: channel {ch!r} block seq {b.seq} starts at "
+                            f"{b.start_ns} ns, {pos - k:+.2f} samples off the grid of the "
+                            f"previous blocks")
+        missing = k - self.n
+        if b.seq <= last.seq or missing < 0:
+            raise DataError(f"{self.where}: channel {ch!r}: block seq {b.seq} at {b.start_ns} ns "
+                            f"overlaps or repeats block seq {last.seq} (ends {last.end_ns} ns)")
+        if b.seq != last.seq + 1 or missing > 0:
+            gap = Gap(ch, last.seq, b.seq, missing,
+                      self.first.start_ns + round(self.n * dt_ns))
+            if self.on_gap == "error":
+                raise DataError(f"{self.where}: channel {ch!r}: gap after block seq {last.seq}: "
+                                f"next seq {b.seq}, {missing} samples missing from "
+                                f"{gap.start_ns} ns")
+            self.gaps.append(gap)
+            if missing:
+                self.parts.append(np.full(missing, np.nan))
+                self.n += missing
+        self.parts.append(b.values)
+        self.n += b.n
+        self.last = b
+
+    def series(self) -> ChannelSeries:
+        return ChannelSeries(self.first.channel, self.first.start_ns, self.first.rate_hz,
+                             np.concatenate(self.parts), self.first.units, self.first.seq,
+                             self.last.seq)
+
+
+def load_passage_arrays(path: str | os.PathLike, channels: Iterable[str] | None = None, *,
+                        on_gap: str = "error") -> PassageArrays:
+    """Reassemble per-channel uniformly sampled arrays from the raw blocks of a log.
+
+    Blocks of a channel must follow each other: seq + 1 and start on the grid where the previous
+    block ended (within a quarter sample). A gap raises DataError naming the channel, seq and
+    time (``on_gap="error"``, default) or is filled with NaN and listed (``on_gap="mark"``);
+    it is never silently bridged. Overlaps, repeats and rate changes always raise.
+    """
+    if on_gap not in ("error", "mark"):
+        raise DataError(f"on_gap must be 'error' or 'mark', got {on_gap!r}")
+    wanted = None if channels is None else set(channels)
+    asm: dict[str, _Assembler] = {}
+    where = str(path)
+    with open_log(path) as log:
+        topics = [t for t, info in log.metadata.topics.items()
+                  if info.kind == "raw" and (wanted is None or info.channel in wanted)]
+        if wanted is not None:
+            absent = wanted - {log.metadata.topics[t].channel for t in topics}
+            if absent:
+                raise DataError(f"{where}: no raw blocks of channel(s) {sorted(absent)}")
+        for msg in log.messages(topics):
+            b = msg.decoded
+            a = asm.get(b.channel)
+            if a is None:
+                asm[b.channel] = _Assembler(b, where, on_gap)
+            else:
+                a.add(b)
+    if not asm:
+        raise DataError(f"{where}: the log holds no raw sample blocks")
+    series = {name: a.series() for name, a in sorted(asm.items())}
+    gaps = [g for a in asm.values() for g in a.gaps]
+    return _common_grid(series, gaps)
+
+
+def _common_grid(series: dict[str, ChannelSeries], gaps: list[Gap]) -> PassageArrays:
+    rates = {s.rate_hz for s in series.values()}
+    first = next(iter(series.values()))
+    empty = PassageArrays(series, np.empty(0), {}, first.start_ns, first.rate_hz, gaps)
+    if len(rates) != 1:
+        return empty
+    rate = first.rate_hz
+    dt_ns = 1e9 / rate
+    start = max(s.start_ns for s in series.values())
+    offsets: dict[str, int] = {}
+    for name, s in series.items():
+        pos = (start - s.start_ns) / dt_ns
+        if abs(pos - round(pos)) > 0.25:
+            return empty
+        offsets[name] = round(pos)
+    n = min(s.values.shape[0] - offsets[name] for name, s in series.items())
+    if n <= 0:
+        return empty
+    chans = {name: s.values[offsets[name]:offsets[name] + n] for name, s in series.items()}
+    return PassageArrays(series, np.arange(n) / rate, chans, start, rate, gaps)

@@ -1,0 +1,232 @@
+"""Zenoh transport: validated settings, safe configs, key mapping, two processes on loopback."""
+
+from __future__ import annotations
+
+import json
+import queue
+import subprocess
+import sys
+import textwrap
+import threading
+
+import numpy as np
+import pytest
+import zenoh
+from hypothesis import given
+from hypothesis import strategies as st
+
+from acquire import transport as tr
+from acquire import wire
+from acquire.block import Event, SampleBlock
+from pipeline.errors import ConfigError, DataError
+
+WHERE = "sites/a9.toml"
+
+
+# ------------------------------------------------------------------ settings and config
+
+
+def test_parse_zenoh_valid() -> None:
+    s = tr.parse_zenoh({"mode": "peer", "listen": ["tcp/127.0.0.1:7447"],
+                        "connect": ["tcp/127.0.0.1:7448", "tcp/[::1]:7449"]}, WHERE)
+    assert s == tr.ZenohSettings("peer", ("tcp/127.0.0.1:7447",),
+                                 ("tcp/127.0.0.1:7448", "tcp/[::1]:7449"))
+    c = tr.parse_zenoh({"mode": "client", "connect": ["tcp/10.1.2.3:7447"]}, WHERE)
+    assert c.mode == "client" and c.listen == ()
+
+
+@pytest.mark.parametrize("table,needle", [
+    ({"listen": ["tcp/127.0.0.1:1"], "scouting": True}, "unknown key 'scouting'"),
+    ({"mode": "mesh", "listen": ["tcp/127.0.0.1:1"]}, "mode"),
+    ({"listen": "tcp/127.0.0.1:1"}, "listen: expected a list"),
+    ({"listen": ["tcp/0.0.0.0:7447"]}, "wildcard"),
+    ({"listen": ["tcp/[::]:7447"]}, "wildcard"),
+    ({"listen": ["tcp/127.0.0.1"]}, "'<proto>/<host>:<port>'"),
+    ({"connect": ["ws/127.0.0.1:80"]}, "protocol"),
+    ({"connect": ["tcp/127.0.0.1:70000"]}, "port"),
+    ({"mode": "client"}, "client needs"),
+    ({"mode": "router", "connect": ["tcp/127.0.0.1:1"]}, "router needs"),
+    ({}, "peer needs"),
+])
+def test_parse_zenoh_errors_name_file_and_key(table: dict, needle: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        tr.parse_zenoh(table, WHERE)
+    assert WHERE in str(info.value) and needle in str(info.value)
+
+
+def test_make_config_is_loopback_only_without_multicast() -> None:
+    listen = tr.loopback_settings()
+    port = int(listen.listen[0].rsplit(":", 1)[1])
+    connect = tr.loopback_settings(port, listen=False)
+    for s in (listen, connect):
+        conf = tr.make_config(s)
+        assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+        assert json.loads(conf.get_json("mode")) == "peer"
+        assert json.loads(conf.get_json("listen/endpoints")) == list(s.listen)
+        assert json.loads(conf.get_json("connect/endpoints")) == list(s.connect)
+    # A connect-only peer must not fall back to Zenoh's default listen on every interface.
+    assert json.loads(tr.make_config(connect).get_json("listen/endpoints")) == []
+    with pytest.raises(ConfigError):
+        tr.loopback_settings(listen=False)
+
+
+# ------------------------------------------------------------------ keys
+
+
+def test_key_helpers() -> None:
+    assert tr.raw_key("a9", "w:s4") == "bridgeid/a9/raw/w%3As4"
+    assert tr.preview_key("a9", "w:s4") == "bridgeid/a9/preview/w%3As4"
+    assert tr.event_key("a9") == "bridgeid/a9/event"
+    assert tr.result_key("a9") == "bridgeid/a9/result"
+    assert tr.status_key("a9") == "bridgeid/a9/status"
+    assert tr.parse_key("bridgeid/a9/raw/w%3As4") == ("a9", "raw", "w:s4")
+    assert tr.parse_key("bridgeid/a9/event") == ("a9", "event", "")
+    for bad in ["other/a9/event", "bridgeid/a9/raw", "bridgeid/a9/event/x", "bridgeid/a9/zz",
+                "bridgeid/a9/raw/w%3"]:
+        with pytest.raises(DataError):
+            tr.parse_key(bad)
+
+
+@given(st.text(min_size=1, max_size=30))
+def test_name_chunk_mapping_is_reversible_and_legal(name: str) -> None:
+    chunk = tr.name_to_chunk(name)
+    assert tr.chunk_to_name(chunk) == name
+    assert "/" not in chunk and ":" not in chunk
+    key = tr.raw_key(name, name)
+    zenoh.KeyExpr(key)  # raises on an illegal key
+    assert tr.parse_key(key) == (name, "raw", name)
+
+
+# ------------------------------------------------------------------ in-process pub/sub
+
+
+@pytest.fixture
+def peers():
+    """A listening subscriber session and a connecting publisher session on loopback."""
+    listen = tr.loopback_settings()
+    port = int(listen.listen[0].rsplit(":", 1)[1])
+    a = tr.open_session(listen)
+    b = tr.open_session(tr.loopback_settings(port, listen=False))
+    try:
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+    assert a.is_closed() and b.is_closed()
+
+
+def test_publish_all_kinds_to_callback(peers) -> None:
+    sa, sb = peers
+    got: list[tr.Received] = []
+    done = threading.Event()
+
+    def on_msg(m: tr.Received) -> None:
+        got.append(m)
+        if len(got) == 5:
+            done.set()
+
+    b = SampleBlock("w:s4", 10, 100.0, np.arange(20.0), 0, "m")
+    e = Event("axle", 11, "det0", "x:T1", {"axle": 1}, b"\x00")
+    with tr.Subscriber(sa, "a9", callback=on_msg) as sub, tr.Publisher(sb, "a9") as pub:
+        assert pub.wait_for_subscribers("raw", "w:s4", timeout=10)
+        sent = [pub.publish_block(b)]
+        assert pub.wait_for_subscribers("status", timeout=10)
+        sent += [pub.publish_event(e), pub.publish_result({"EI": 1.0}),
+                 pub.publish_status({"state": "ok"}), pub.publish_preview(b, 5)]
+        assert done.wait(10), f"received {len(got)} of 5"
+        assert sub.stats.rejected == 0
+    assert [m.kind for m in got] == ["raw", "event", "result", "status", "preview"]
+    assert [m.payload for m in got] == sent  # the bytes on Zenoh are the encoded bytes
+    assert got[0].decoded.seq == 0 and np.array_equal(got[0].decoded.values, b.values)
+    assert got[1].decoded == e and got[2].decoded == {"EI": 1.0}
+    assert got[0].key == "bridgeid/a9/raw/w%3As4" and got[0].channel == "w:s4"
+    assert pub.counts["raw"] == 1 and pub.counts["preview"] == 1
+
+
+def test_subscriber_counts_undecodable_messages(peers) -> None:
+    sa, sb = peers
+    with tr.Subscriber(sa, "a9", maxsize=10) as sub, tr.Publisher(sb, "a9") as pub:
+        assert pub.wait_for_subscribers("event", timeout=10)
+        pub.publish_bytes("event", b"not json")
+        pub.publish_event(Event("axle", 1))
+        m = sub.get(timeout=10)
+        assert m.kind == "event" and m.decoded.kind == "axle"
+        assert sub.stats.rejected == 1 and "event" in sub.stats.last_error
+        with pytest.raises(queue.Empty):
+            sub.get(timeout=0.05)
+
+
+def test_closed_publisher_refuses() -> None:
+    pub = tr.Publisher(tr.loopback_settings(), "a9")
+    pub.close()
+    pub.close()  # idempotent
+    assert pub.session.is_closed()
+    with pytest.raises(DataError, match="closed"):
+        pub.publish_event(Event("axle", 1))
+
+
+# ------------------------------------------------------------------ two processes
+
+CHILD = textwrap.dedent("""
+    import sys, threading
+    import numpy as np
+    from acquire import transport as tr
+    from acquire.block import SampleBlock
+    port, n = int(sys.argv[1]), int(sys.argv[2])
+    settings = tr.loopback_settings(port, listen=False)
+    session = tr.open_session(settings)
+    done = threading.Event()
+    try:
+        # The parent answers on status when it has everything: close only then, so nothing
+        # still queued in the transport is dropped by close().
+        sub = tr.Subscriber(session, "a9", kinds={"status"},
+                            callback=lambda m: done.set() if m.decoded.get("done") else None)
+        with tr.Publisher(session, "a9") as pub:
+            if not pub.wait_for_subscribers("raw", "w:s4", timeout=20):
+                sys.exit(3)
+            rng = np.random.default_rng(42)
+            for i in range(n):
+                pub.publish_block(SampleBlock("w:s4", 1_000_000_000 + i * 100_000_000, 1000.0,
+                                              rng.standard_normal(100), i, "m", "child"))
+            if not done.wait(60):
+                sys.exit(4)
+        sub.close()
+    finally:
+        session.close()
+""")
+
+
+def test_two_processes_10000_blocks_in_order_none_lost() -> None:
+    n = 10_000
+    listen = tr.loopback_settings()
+    port = int(listen.listen[0].rsplit(":", 1)[1])
+    with tr.Subscriber(listen, "a9", kinds={"raw"}, maxsize=256) as sub:
+        child = subprocess.Popen([sys.executable, "-c", CHILD, str(port), str(n)],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        try:
+            rng = np.random.default_rng(42)
+            for i in range(n):
+                m = sub.get(timeout=30)
+                b = m.decoded
+                assert b.seq == i, f"expected seq {i}, got {b.seq}"
+                assert b.start_ns == 1_000_000_000 + i * 100_000_000
+                np.testing.assert_array_equal(b.values, rng.standard_normal(100))
+            with tr.Publisher(sub.session, "a9") as pub:
+                assert pub.wait_for_subscribers("status", timeout=20)
+                pub.publish_status({"done": True})
+            _out, err = child.communicate(timeout=30)
+            assert child.returncode == 0, err.decode()
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.wait(10)
+        assert sub.stats.delivered["raw"] == n and sub.stats.rejected == 0
+        with pytest.raises(queue.Empty):
+            sub.get(timeout=0.1)
+    assert sub.session.is_closed()
+
+
+def test_topics_registry_covers_every_key_kind() -> None:
+    for kind, spec in wire.TOPICS.items():
+        key = tr.key_for("a9", kind, "w:s4" if spec.per_channel else "")
+        assert tr.parse_key(key)[1] == kind
