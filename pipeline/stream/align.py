@@ -1,0 +1,277 @@
+"""Align per-channel sample blocks onto one time base, releasing multi-channel frames.
+
+What is implemented
+-------------------
+Blocks of several channels (same nominal rate, possibly different start times, arriving
+interleaved in any order between channels) are placed on a common sample grid whose origin is the
+start of the first block seen: sample k lies at ``grid_t0 + round(k·1e9/rate)`` ns. A channel's
+first block is placed at the nearest grid index (its sub-sample phase is kept in ``phase_ns``, not
+interpolated away); each later block continues at the next index when it is contiguous: its ``seq``
+is the previous + 1 and its ``start_ns`` is the previous block's end within half a sample.
+
+Anything else is a discontinuity, reported as a :class:`Gap` (``kind`` ``"time"`` for a hole,
+``"overlap"`` for data that starts before the previous end, ``"seq"`` for a sequence jump with
+contiguous times) and never bridged: no frame crosses it. Frames are released up to the latest
+grid index every channel has reached. At the start, and again after a gap, the frames resume at
+the first index where every channel has data; samples of other channels before it are dropped
+and counted (``dropped``), as are overlapping samples.
+
+``pop()`` returns released :class:`AlignedFrame` and :class:`Gap` items in time order.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from acquire.block import SampleBlock
+from pipeline.errors import DataError
+from pipeline.stream._grid import sample_time_ns
+
+
+@dataclass(frozen=True)
+class AlignedFrame:
+    """Samples of every channel on the common grid: ``channels[name][k]`` is at grid index
+    ``index + k``, time ``start_ns`` for k = 0. All arrays have ``n`` samples."""
+
+    start_ns: int
+    rate_hz: float
+    index: int
+    channels: dict[str, np.ndarray]
+
+    @property
+    def n(self) -> int:
+        """Samples per channel."""
+        return next(iter(self.channels.values())).shape[0] if self.channels else 0
+
+
+@dataclass(frozen=True)
+class Gap:
+    """A discontinuity in one channel; the aligned output breaks at grid ``index``.
+
+    kind: ``"time"``, ``"overlap"`` or ``"seq"``. expected_ns / got_ns: where the block should have
+    started and where it did (int ns). expected_seq / got_seq: block sequence numbers.
+    missing_samples: samples missing by time (negative for an overlap, 0 for a pure seq jump).
+    """
+
+    channel: str
+    kind: str
+    index: int
+    expected_ns: int
+    got_ns: int
+    expected_seq: int
+    got_seq: int
+    missing_samples: int
+
+
+@dataclass
+class _Channel:
+    pieces: deque = field(default_factory=deque)  # [grid start index, values], contiguous
+    expect_ns: int | None = None
+    expect_seq: int = 0
+    expect_idx: int = 0
+    received: int = 0
+    released: int = 0
+    dropped: int = 0
+    phase_ns: int = 0
+
+    def first_index(self) -> int | None:
+        return self.pieces[0][0] if self.pieces else None
+
+    def covered_until(self, start: int) -> int:
+        """End (exclusive) of the contiguous data from ``start``; ``start`` when none."""
+        end = start
+        for s, v in self.pieces:
+            if s > end:
+                break
+            end = max(end, s + v.shape[0])
+        return end
+
+    def drop_before(self, index: int) -> int:
+        n = 0
+        while self.pieces and self.pieces[0][0] < index:
+            s, v = self.pieces[0]
+            cut = min(index - s, v.shape[0])
+            n += cut
+            if cut == v.shape[0]:
+                self.pieces.popleft()
+            else:
+                self.pieces[0] = [index, v[cut:]]
+        self.dropped += n
+        return n
+
+    def take(self, start: int, stop: int) -> np.ndarray:
+        parts = []
+        while self.pieces and self.pieces[0][0] < stop:
+            s, v = self.pieces[0]
+            k = min(stop - s, v.shape[0])
+            parts.append(v[:k])
+            if k == v.shape[0]:
+                self.pieces.popleft()
+            else:
+                self.pieces[0] = [s + k, v[k:]]
+        out = parts[0] if len(parts) == 1 else np.concatenate(parts)
+        self.released += out.shape[0]
+        return out
+
+
+class ChannelAligner:
+    """Streaming aligner of ``channels`` (names) sampled at ``rate_hz`` Hz.
+
+    ``update(block)`` takes one SampleBlock of any of the channels and returns ``self``;
+    ``pop()`` returns the frames and gaps released since the last call. ``received``,
+    ``released`` and ``dropped`` count samples per channel (received = released + dropped +
+    pending).
+    """
+
+    def __init__(self, channels: Sequence[str], rate_hz: float) -> None:
+        if not channels:
+            raise DataError("aligner needs at least one channel")
+        if len(set(channels)) != len(channels):
+            raise DataError(f"duplicate channel names in {list(channels)}")
+        if not rate_hz > 0:
+            raise DataError(f"rate_hz must be > 0, got {rate_hz}")
+        self.rate_hz = float(rate_hz)
+        self._names = list(channels)
+        self._ch = {name: _Channel() for name in self._names}
+        self._grid_t0: int | None = None
+        self._next: int | None = None  # next grid index to release; None while (re)syncing
+        self._gaps: list[Gap] = []  # pending, sorted by index
+        self._out: list[AlignedFrame | Gap] = []
+
+    # -- counters ----------------------------------------------------------------------------
+    @property
+    def received(self) -> dict[str, int]:
+        return {n: c.received for n, c in self._ch.items()}
+
+    @property
+    def released(self) -> dict[str, int]:
+        return {n: c.released for n, c in self._ch.items()}
+
+    @property
+    def dropped(self) -> dict[str, int]:
+        return {n: c.dropped for n, c in self._ch.items()}
+
+    @property
+    def pending(self) -> dict[str, int]:
+        return {n: sum(v.shape[0] for _, v in c.pieces) for n, c in self._ch.items()}
+
+    @property
+    def phase_ns(self) -> dict[str, int]:
+        """Offset of each channel's latest block start from the grid, ns (|.| <= half a sample
+        for contiguous data; grows if a device clock runs off the nominal rate)."""
+        return {n: c.phase_ns for n, c in self._ch.items()}
+
+    def grid_time(self, index: int) -> int:
+        return sample_time_ns(self._grid_t0, self.rate_hz, index)
+
+    # -- input -------------------------------------------------------------------------------
+    def update(self, block: SampleBlock) -> ChannelAligner:
+        """Place one block and release what every channel now covers."""
+        ch = self._ch.get(block.channel)
+        if ch is None:
+            raise DataError(f"block of unknown channel {block.channel!r} (aligner has "
+                            f"{self._names})")
+        if abs(block.rate_hz - self.rate_hz) > 1e-9 * self.rate_hz:
+            raise DataError(f"channel {block.channel!r}: block seq {block.seq} at "
+                            f"{block.rate_hz} Hz, aligner expects {self.rate_hz} Hz")
+        if not np.all(np.isfinite(block.values)):
+            raise DataError(f"channel {block.channel!r}: block seq {block.seq} has non-finite "
+                            "samples")
+        if self._grid_t0 is None:
+            self._grid_t0 = block.start_ns
+        half = 0.5e9 / self.rate_hz
+        values = block.values
+        ch.received += block.n
+        if ch.expect_ns is None:
+            idx = self._nearest(block.start_ns)
+        elif abs(block.start_ns - ch.expect_ns) <= half and block.seq == ch.expect_seq:
+            idx = ch.expect_idx
+        else:
+            if abs(block.start_ns - ch.expect_ns) <= half:
+                kind, idx = "seq", ch.expect_idx
+            else:
+                idx = self._nearest(block.start_ns)
+                kind = "time" if idx > ch.expect_idx else "overlap"
+                if idx == ch.expect_idx:  # off by more than half a sample but rounds back
+                    kind = "time" if block.start_ns > ch.expect_ns else "overlap"
+            gap = Gap(block.channel, kind, ch.expect_idx, ch.expect_ns, block.start_ns,
+                      ch.expect_seq, block.seq, idx - ch.expect_idx)
+            self._gaps.append(gap)
+            self._gaps.sort(key=lambda g: g.index)
+            if idx < ch.expect_idx:  # overlap: what comes before the previous end is dropped
+                cut = min(ch.expect_idx - idx, values.shape[0])
+                ch.dropped += cut
+                values = values[cut:]
+                placed = idx + cut
+            else:
+                placed = idx
+            end_idx = idx + block.n
+            if values.shape[0]:
+                ch.pieces.append([placed, values])
+            ch.expect_ns, ch.expect_seq, ch.expect_idx = block.end_ns, block.seq + 1, end_idx
+            ch.phase_ns = block.start_ns - self.grid_time(idx)
+            self._release()
+            return self
+        if values.shape[0]:
+            ch.pieces.append([idx, values])
+        ch.phase_ns = block.start_ns - self.grid_time(idx)
+        ch.expect_ns, ch.expect_seq, ch.expect_idx = block.end_ns, block.seq + 1, idx + block.n
+        self._release()
+        return self
+
+    def pop(self) -> list[AlignedFrame | Gap]:
+        """Frames and gaps released since the last call, in time order."""
+        out, self._out = self._out, []
+        return out
+
+    # -- internals ---------------------------------------------------------------------------
+    def _nearest(self, t_ns: int) -> int:
+        k = round((t_ns - self._grid_t0) * self.rate_hz / 1e9)
+        # settle float round-off on the exact grid
+        while abs(self.grid_time(k + 1) - t_ns) < abs(self.grid_time(k) - t_ns):
+            k += 1
+        while abs(self.grid_time(k - 1) - t_ns) < abs(self.grid_time(k) - t_ns):
+            k -= 1
+        return k
+
+    def _resync(self) -> bool:
+        firsts = [c.first_index() for c in self._ch.values()]
+        if any(f is None for f in firsts):
+            return False
+        start = max(firsts)
+        if self._next is not None:
+            start = max(start, self._next)
+        for c in self._ch.values():
+            c.drop_before(start)
+        self._next = start
+        return True
+
+    def _release(self) -> None:
+        while True:
+            if self._next is None and not self._resync():
+                return
+            if self._gaps and self._gaps[0].index <= self._next:
+                self._out.append(self._gaps.pop(0))
+                # every channel's data before the break is released; resume where all have data
+                # (all data before the break has been released, so what is left lies after it)
+                self._next = None
+                if not self._resync():
+                    return
+                continue
+            # Samples arriving for indices already released or skipped are dropped, counted.
+            for c in self._ch.values():
+                if c.pieces and c.pieces[0][0] < self._next:
+                    c.drop_before(self._next)
+            stop = min(c.covered_until(self._next) for c in self._ch.values())
+            if self._gaps:
+                stop = min(stop, self._gaps[0].index)
+            if stop <= self._next:
+                return
+            start = self._next
+            chans = {name: self._ch[name].take(start, stop) for name in self._names}
+            self._out.append(AlignedFrame(self.grid_time(start), self.rate_hz, start, chans))
+            self._next = stop

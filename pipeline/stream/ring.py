@@ -1,0 +1,62 @@
+"""Fixed-capacity multi-channel ring buffer of float64 samples (bounded memory for quiet windows)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class RingBuffer:
+    """The last ``capacity`` samples of ``n_channels`` channels, oldest first on read.
+
+    ``total`` counts every sample ever pushed, so ``total - len(self)`` is the absolute index of
+    the oldest sample held.
+    """
+
+    def __init__(self, n_channels: int, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"ring capacity must be >= 1, got {capacity}")
+        self._buf = np.zeros((n_channels, capacity))
+        self._cap = capacity
+        self._head = 0  # next write position
+        self._len = 0
+        self.total = 0
+
+    def __len__(self) -> int:
+        return self._len
+
+    @property
+    def capacity(self) -> int:
+        return self._cap
+
+    @property
+    def nbytes(self) -> int:
+        return int(self._buf.nbytes)
+
+    def push(self, x: np.ndarray) -> None:
+        """Append samples ``x`` of shape (n_channels, n)."""
+        n = x.shape[1]
+        self.total += n
+        if n >= self._cap:
+            self._buf[:, :] = x[:, n - self._cap:]
+            self._head = 0
+            self._len = self._cap
+            return
+        first = min(n, self._cap - self._head)
+        self._buf[:, self._head:self._head + first] = x[:, :first]
+        if first < n:
+            self._buf[:, : n - first] = x[:, first:]
+        self._head = (self._head + n) % self._cap
+        self._len = min(self._cap, self._len + n)
+
+    def last(self, k: int) -> np.ndarray:
+        """A C-contiguous copy of the newest ``k`` samples, shape (n_channels, k), oldest first."""
+        if k > self._len:
+            raise ValueError(f"ring holds {self._len} samples, {k} requested")
+        start = (self._head - k) % self._cap
+        if start + k <= self._cap:
+            return self._buf[:, start:start + k].copy()
+        return np.concatenate((self._buf[:, start:], self._buf[:, : (start + k) - self._cap]), axis=1)
+
+    def clear(self) -> None:
+        self._head = 0
+        self._len = 0
