@@ -1,0 +1,206 @@
+"""CAN adapter: frames from a python-can bus decoded with a DBC database (cantools).
+
+The bus is ``can.Bus(interface=spec.interface, channel=spec.can_channel, [bitrate=...],
+**spec.bus_options)`` -- ``socketcan`` in the field, ``virtual`` in tests, ``slcan`` with a pty path
+across processes. ``poll(timeout)`` waits for the first frame with ``bus.recv(timeout)`` and then
+takes what is queued with ``recv(0)`` (at most ``MAX_FRAMES_PER_POLL``).
+
+Decoding: the configuration maps (message, signal) -> channel; ``si = physical * scale + offset``
+with ``physical`` the DBC-scaled value (e.g. mm, kN). A message with a ``Counter`` signal (sample
+counter, wraps at 2**bits) gives each sample its index, so lost frames show up as a gap event and
+do not shift later samples: sample ``k`` of a message is at ``t0 + (k - k0) / rate_hz`` with
+``(k0, t0)`` the counter and host receive time of the message's first frame after ``open()``
+(``time_source="host"``; the mapping is emitted as a ``clock_map`` event with ``message``). A
+message without a counter numbers its frames in arrival order.
+
+Event channels (``axle:<x>``): every frame of the message becomes ``Event(kind="axle",
+time_ns=<host receive time>, channel=<name>, data={"detector": int(value)})``.
+
+Rejected frames (counted and emitted as ``rejected`` events; ``raw`` is the frame as a Linux
+``struct can_frame``: u32 can_id little-endian with the EFF/RTR/ERR flag bits, u8 dlc, 3 pad
+bytes, 8 data bytes): ``unknown_id`` (not a mapped DBC message), ``error_frame``,
+``remote_frame``, ``truncated`` (fewer data bytes than the message), ``malformed`` (cantools
+cannot decode it), and per sample ``nonfinite`` / ``saturated`` (outside the channel's range).
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from cantools.database.errors import DecodeError
+
+from acquire.adapter import Adapter, DeviceClock
+from acquire.block import Event
+from acquire.dbc import load_dbc
+from acquire.device_config import ChannelSpec, DeviceSpec
+
+try:
+    import can
+except ImportError as exc:  # pragma: no cover - python-can is a declared dependency
+    raise ImportError("the CAN adapter needs python-can (pip install python-can)",
+                      name="can") from exc
+
+MAX_FRAMES_PER_POLL = 50_000
+_EFF, _RTR, _ERR = 0x80000000, 0x40000000, 0x20000000
+
+
+def can_frame_bytes(msg: can.Message) -> bytes:
+    """``msg`` as a Linux ``struct can_frame`` (16 bytes; flags in the id as SocketCAN does)."""
+    can_id = msg.arbitration_id
+    if msg.is_extended_id:
+        can_id |= _EFF
+    if msg.is_remote_frame:
+        can_id |= _RTR
+    if msg.is_error_frame:
+        can_id |= _ERR
+    data = bytes(msg.data or b"")[:8]
+    return struct.pack("<IB3x8s", can_id, msg.dlc, data.ljust(8, b"\0"))
+
+
+@dataclass
+class _MessageMap:
+    message: object  # cantools Message
+    samples: list[ChannelSpec]
+    events: list[ChannelSpec]
+    counter: DeviceClock | None
+    frames: list[tuple[int, dict, bytes]] = field(default_factory=list)  # per poll
+    t0: int | None = None
+    k0: int = 0
+    next_k: int = 0  # for messages without counter
+
+
+class CanAdapter(Adapter):
+    """DBC-decoding adapter on a python-can bus."""
+
+    kind = "can"
+
+    def __init__(self, spec: DeviceSpec) -> None:
+        super().__init__(spec)
+        self.db = load_dbc(spec.dbc)
+        self._maps: dict[tuple[int, bool], _MessageMap] = {}
+        by_name: dict[str, _MessageMap] = {}
+        for ch in spec.channels:
+            mm = by_name.get(ch.message)
+            if mm is None:
+                msg = self.db.get_message_by_name(ch.message)
+                counter = next((s for s in msg.signals if s.name == "Counter"), None)
+                mm = _MessageMap(msg, [], [],
+                                 DeviceClock(counter.length) if counter is not None else None)
+                by_name[ch.message] = mm
+                self._maps[(msg.frame_id, bool(msg.is_extended_frame))] = mm
+            (mm.events if ch.is_event else mm.samples).append(ch)
+        self._bus: can.BusABC | None = None
+
+    def _open_device(self) -> None:
+        kwargs = dict(self.spec.bus_options)
+        if self.spec.bitrate is not None:
+            kwargs["bitrate"] = self.spec.bitrate
+        try:
+            self._bus = can.Bus(interface=self.spec.interface, channel=self.spec.can_channel,
+                                **kwargs)
+        except (can.CanError, ValueError) as exc:
+            raise can.CanInitializationError(
+                f"{self.spec.interface}:{self.spec.can_channel}: {exc}") from exc
+
+    def _on_open(self) -> None:
+        for mm in self._maps.values():
+            if mm.counter is not None:
+                mm.counter.reset()
+            mm.t0, mm.k0, mm.next_k = None, 0, 0
+        self._reset_timers()
+
+    def _close_device(self) -> None:
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            bus.shutdown()
+
+    def _read(self, timeout: float) -> None:
+        bus = self._bus
+        assert bus is not None
+        msg = bus.recv(timeout)
+        if msg is None:
+            return
+        n = 0
+        maps = self._maps
+        while msg is not None:
+            self._take(msg, maps)
+            n += 1
+            if n >= MAX_FRAMES_PER_POLL:
+                break
+            msg = bus.recv(0)
+        for mm in maps.values():
+            if mm.frames:
+                self._flush_message(mm)
+
+    def _take(self, msg: can.Message, maps: dict[tuple[int, bool], _MessageMap]) -> None:
+        t_ns = int(msg.timestamp * 1e9) if msg.timestamp else time.time_ns()
+        if msg.is_error_frame:
+            self._emit_reject("error_frame", can_frame_bytes(msg), "", t_ns)
+            return
+        mm = maps.get((msg.arbitration_id, bool(msg.is_extended_id)))
+        if mm is None:
+            self._emit_reject("unknown_id", can_frame_bytes(msg), "", t_ns,
+                              can_id=msg.arbitration_id)
+            return
+        if msg.is_remote_frame:
+            self._emit_reject("remote_frame", can_frame_bytes(msg), "", t_ns)
+            return
+        data = bytes(msg.data)
+        if len(data) < mm.message.length:
+            self._emit_reject("truncated", can_frame_bytes(msg), "", t_ns,
+                              message=mm.message.name)
+            return
+        try:
+            decoded = mm.message.decode(data, decode_choices=False)
+        except (DecodeError, ValueError, KeyError) as exc:
+            self._emit_reject("malformed", can_frame_bytes(msg), "", t_ns,
+                              message=mm.message.name, error=str(exc))
+            return
+        mm.frames.append((t_ns, decoded, data))
+
+    def _flush_message(self, mm: _MessageMap) -> None:
+        frames, mm.frames = mm.frames, []
+        arrival = np.array([f[0] for f in frames], dtype=np.int64)
+        for ch in mm.events:
+            for t_ns, dec, _ in frames:
+                self._emit(Event(kind="axle", time_ns=t_ns, source=self.id, channel=ch.name,
+                                 data={"detector": int(dec[ch.signal]),
+                                       "message": mm.message.name}))
+        if not mm.samples:
+            return
+        if mm.counter is not None:
+            k = mm.counter.unwrap(np.array([f[1]["Counter"] for f in frames], dtype=np.int64))
+        else:
+            k = mm.next_k + np.arange(len(frames), dtype=np.int64)
+            mm.next_k += len(frames)
+        if mm.t0 is None:
+            mm.t0, mm.k0 = int(arrival[0]), int(k[0])
+            self._emit(Event(kind="clock_map", time_ns=mm.t0, source=self.id,
+                             data={"sample_index": mm.k0, "host_ns": mm.t0,
+                                   "rate_hz": self.spec.rate_hz, "time_source": "host",
+                                   "message": mm.message.name}))
+        period = 1e9 / self.spec.rate_hz
+        t = mm.t0 + np.round((k - mm.k0) * period).astype(np.int64)
+        self.stats.host_lag_ns = int(arrival[-1] - t[-1])
+        for ch in mm.samples:
+            phys = np.array([f[1][ch.signal] for f in frames], dtype=np.float64)
+            with np.errstate(over="ignore", invalid="ignore"):
+                si = phys * ch.scale + ch.offset
+            ok = np.isfinite(si)
+            if ch.range is not None:
+                ok &= (si >= ch.range[0]) & (si <= ch.range[1])
+            if not ok.all():
+                for i in np.flatnonzero(~ok).tolist():
+                    reason = "nonfinite" if not np.isfinite(si[i]) else "saturated"
+                    self._emit_reject(reason, _frame_raw(mm, frames[i][2]), ch.name,
+                                      int(arrival[i]))
+            self._emit_timed(ch.name, si[ok], t[ok])
+
+
+def _frame_raw(mm: _MessageMap, data: bytes) -> bytes:
+    msg = can.Message(arbitration_id=mm.message.frame_id,
+                      is_extended_id=bool(mm.message.is_extended_frame), data=data)
+    return can_frame_bytes(msg)

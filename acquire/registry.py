@@ -1,0 +1,53 @@
+"""Registry: device kind -> adapter class, imported lazily by dotted path (python-can style).
+
+Importing an adapter pulls in its optional dependency (pyserial, python-can, cantools) only when a
+device of that kind is configured; a missing dependency becomes a DeviceError naming the module.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from acquire.adapter import Adapter
+from pipeline.errors import DeviceError
+
+_REGISTRY: dict[str, str] = {
+    "serial": "acquire.serial_adapter:SerialAdapter",
+    "can": "acquire.can_adapter:CanAdapter",
+    "sim_serial": "acquire.sim_serial:SimSerialAdapter",
+    "sim_can": "acquire.sim_can:SimCanAdapter",
+}
+
+
+def kinds() -> tuple[str, ...]:
+    """Registered device kinds."""
+    return tuple(_REGISTRY)
+
+
+def register(kind: str, target: str) -> None:
+    """Register (or replace) ``kind`` -> ``"package.module:ClassName"``."""
+    if ":" not in target:
+        raise ValueError(f"target must be 'module:Class', got {target!r}")
+    _REGISTRY[kind] = target
+
+
+def adapter_class(kind: str) -> type[Adapter]:
+    """Import and return the adapter class of ``kind``."""
+    try:
+        target = _REGISTRY[kind]
+    except KeyError:
+        raise DeviceError(f"unknown device kind {kind!r} (known: {', '.join(_REGISTRY)})") from None
+    module_name, _, cls_name = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        missing = exc.name or module_name
+        raise DeviceError(f"device kind {kind!r} needs module {missing!r}, which cannot be "
+                          f"imported: {exc}") from exc
+    try:
+        cls = getattr(module, cls_name)
+    except AttributeError:
+        raise DeviceError(f"device kind {kind!r}: {module_name} has no {cls_name}") from None
+    if not (isinstance(cls, type) and issubclass(cls, Adapter)):
+        raise DeviceError(f"device kind {kind!r}: {target} is not an Adapter")
+    return cls

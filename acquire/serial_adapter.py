@@ -1,0 +1,169 @@
+"""Serial (RS-232/RS-422/USB-serial) sensor adapter using pyserial.
+
+The port is opened by path with ``serial.Serial(path, baudrate, timeout=0, exclusive=True)`` at
+every ``open()`` (so a udev symlink or a ``port`` callable that now points elsewhere is followed)
+and read in bulk: ``select`` on the descriptor up to the poll timeout, then
+``read(max(1, in_waiting))`` until the input buffer is empty. ``readline()`` is never used: it reads
+byte by byte and caps a port near 14 k lines/s.
+
+Time base (see ``acquire/adapter.py``):
+
+* ``plain_ts`` and ``binary`` carry a device µs counter: ``time_source="device"``. The last sample
+  of the first read after ``open()`` is mapped onto the host arrival time of that read.
+* ``keyence`` and ``plain`` do not: ``time_source="host"``; sample slot ``i`` of a head is at
+  ``t0 + i / rate_hz`` with ``t0`` the arrival time of the first read. A rejected line whose head
+  is known (saturated, alarm, non-finite) still occupies its head's slot, so the time base does not
+  slip; on a one-channel device so does a malformed line. On a multi-head device a malformed line
+  cannot be given a head and occupies no slot (the rejected event records it).
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import time
+
+import numpy as np
+
+from acquire.adapter import Adapter, DeviceClock
+from acquire.block import Event
+from acquire.device_config import DeviceSpec
+from acquire.serial_protocols import Conversion, ParseResult, make_parser
+
+try:
+    import serial
+except ImportError as exc:  # pragma: no cover - pyserial is a declared dependency
+    raise ImportError("the serial adapter needs pyserial (pip install pyserial)",
+                      name="serial") from exc
+
+#: at most this many bytes are read per poll, so one poll stays short under a flood
+MAX_BYTES_PER_POLL = 1 << 20
+# Line rejects that say nothing about the head (a one-channel device loses one slot on them).
+_HEADLESS = {"malformed", "overlong"}
+
+
+class SerialAdapter(Adapter):
+    """Adapter for the serial protocols of ``acquire/serial_protocols.py``."""
+
+    kind = "serial"
+
+    def __init__(self, spec: DeviceSpec) -> None:
+        super().__init__(spec)
+        self._head_channel = {ch.head: ch.name for ch in spec.channels}
+        convs = {}
+        for ch in spec.channels:
+            lo, hi = ch.range if ch.range is not None else (-np.inf, np.inf)
+            convs[ch.head] = Conversion(ch.scale, ch.offset, lo, hi)
+        self._parser = make_parser(spec.protocol, convs, spec.max_line)
+        self._ser: serial.Serial | None = None
+        self._clock = DeviceClock()
+        self._t0: int | None = None  # host-time anchor, ns
+        self._next_slot = {ch.name: 0 for ch in spec.channels}
+        self.port_opened = ""  # device actually opened last (symlinks resolved)
+
+    def _time_source(self) -> str:
+        return "device" if self.spec.protocol in ("plain_ts", "binary") else "host"
+
+    # ---- hooks --------------------------------------------------------------------------
+
+    def _open_device(self) -> None:
+        path = self.spec.resolve_port()
+        self._ser = serial.Serial(path, self.spec.baudrate, timeout=0, exclusive=True)
+        self.port_opened = os.path.realpath(path)
+
+    def _on_open(self) -> None:
+        self._parser.reset()
+        self._clock.reset()
+        self._t0 = None
+        self._next_slot = {name: 0 for name in self._next_slot}
+        self._reset_timers()
+
+    def _close_device(self) -> None:
+        ser, self._ser = self._ser, None
+        try:
+            self._process(self._parser.flush(), time.time_ns())
+        finally:
+            if ser is not None:
+                ser.close()
+
+    def _read(self, timeout: float) -> None:
+        ser = self._ser
+        assert ser is not None
+        ready, _, _ = select.select([ser.fileno()], [], [], timeout)
+        if not ready:
+            return
+        chunks: list[bytes] = []
+        total = 0
+        while total < MAX_BYTES_PER_POLL:
+            data = ser.read(max(1, ser.in_waiting))
+            if not data:
+                break
+            chunks.append(data)
+            total += len(data)
+        if not chunks:
+            # readable but nothing came: pyserial raises on a hung-up port; be sure anyway
+            raise serial.SerialException("port readable but returned no data (disconnected?)")
+        arrival = time.time_ns()
+        self._process(self._parser.feed(b"".join(chunks)), arrival)
+
+    # ---- decoding -----------------------------------------------------------------------
+
+    def _process(self, res: ParseResult, arrival_ns: int) -> None:
+        channels = self.spec.channels
+        one_channel = channels[0].name if len(channels) == 1 else None
+        for rej in res.rejects:
+            name = self._head_channel.get(rej.head, "") if rej.head is not None else ""
+            if not name and one_channel and rej.reason != "truncated":
+                name = one_channel
+            self._emit_reject(rej.reason, rej.raw, name, arrival_ns)
+        if self._time_source() == "device":
+            self._process_device_time(res, arrival_ns)
+        else:
+            self._process_host_time(res, arrival_ns, one_channel)
+
+    def _process_device_time(self, res: ParseResult, arrival_ns: int) -> None:
+        assert res.device_times is not None
+        if res.values.size == 0:
+            return
+        dev_ns = self._clock.unwrap(res.device_times) * 1000
+        if self._clock.offset_ns is None:
+            self._clock.map(int(dev_ns[-1]), arrival_ns)
+            self._emit(Event(kind="clock_map", time_ns=arrival_ns, source=self.id,
+                             data={"device_ns": int(dev_ns[-1]), "host_ns": arrival_ns,
+                                   "time_source": "device"}))
+        host_ns = dev_ns + self._clock.offset_ns
+        for head, name in self._head_channel.items():
+            m = res.heads == head
+            if m.any():
+                self._emit_timed(name, res.values[m], host_ns[m])
+
+    def _process_host_time(self, res: ParseResult, arrival_ns: int,
+                           one_channel: str | None) -> None:
+        # rejects that occupy a sample slot, per channel, as "accepted values before it"
+        slot_rejects: dict[str, list[int]] = {}
+        for rej in res.rejects:
+            if rej.head is not None and rej.head in self._head_channel:
+                name = self._head_channel[rej.head]
+            elif rej.head is None and one_channel and rej.reason in _HEADLESS:
+                name = one_channel
+            else:
+                continue
+            slot_rejects.setdefault(name, []).append(rej.index)
+        if res.values.size == 0 and not slot_rejects:
+            return
+        if self._t0 is None:
+            self._t0 = arrival_ns
+            self._emit(Event(kind="clock_map", time_ns=arrival_ns, source=self.id,
+                             data={"sample_index": 0, "host_ns": arrival_ns,
+                                   "rate_hz": self.spec.rate_hz, "time_source": "host"}))
+        period = 1e9 / self.spec.rate_hz
+        for head, name in self._head_channel.items():
+            pos = np.flatnonzero(res.heads == head)
+            rej_idx = np.asarray(slot_rejects.get(name, []), dtype=np.int64)
+            base = self._next_slot[name]
+            slots = base + np.arange(pos.size) + np.searchsorted(rej_idx, pos, side="right")
+            self._next_slot[name] = base + pos.size + rej_idx.size
+            if pos.size:
+                t_ns = self._t0 + np.round(slots * period).astype(np.int64)
+                self._emit_timed(name, res.values[pos], t_ns)
+                self.stats.host_lag_ns = arrival_ns - int(t_ns[-1])

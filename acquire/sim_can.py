@@ -1,0 +1,356 @@
+"""Simulated CAN nodes: DBC-encoded frames on a python-can bus, or an slcan adapter on a pty.
+
+``SimulatedCanNode`` sends, for every sample ``i``, one frame per mapped DBC message (in frame-id
+order) on its own python-can bus (``interface="virtual"`` in-process). ``SlcanPtyNode`` presents
+itself as an slcan USB adapter on a pty: it acks every command with ``\\r``, starts sending after
+the host's ``O`` (open) command and sends frames as ``t<id:3><dlc><data hex>\\r``, so
+``can.Bus(interface="slcan", channel=<pty path>, sleep_after_open=0)`` in another process reads
+them. ``python -m acquire.sim_can slcan --n N`` runs one in a process and prints its pty path.
+
+Encoding: the physical value of a signal is ``(si - offset) / scale`` of the channel mapped to it
+(inverse of the adapter), clipped to the DBC signal's [min, max] (cantools refuses out-of-range
+values) and rounded to the signal's resolution (e.g. 0.0001 mm for ``Disp1``, 1 N for ``Axle1``).
+``Counter`` signals carry ``(start_counter + i) mod 2**bits``. Event channels (``axle:<x>``):
+the message is sent at sample ``i`` only where ``signals[name][i] >= 0``, carrying that detector
+number. Faults after sample ``i``, ``faults={i: kind}``: ``"unknown_id"`` (an extra frame with id
+0x7FF), ``"error_frame"``, ``"truncated"`` (the first message of sample ``i`` with its last data
+byte cut), ``"drop"`` (the frames of sample ``i`` are not sent).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import select
+import sys
+import threading
+import time
+import tty
+from collections.abc import Mapping, Sequence
+from typing import Self
+
+import can
+import numpy as np
+
+from acquire.can_adapter import CanAdapter
+from acquire.dbc import BRIDGEID_DBC, load_dbc
+from acquire.device_config import ChannelSpec, DeviceSpec
+from pipeline.errors import ConfigError
+
+UNKNOWN_ID = 0x7FF
+
+
+def encode_frames(signals: Mapping[str, np.ndarray], channels: Sequence[ChannelSpec],
+                  dbc: str = BRIDGEID_DBC, start_counter: int = 0,
+                  faults: Mapping[int, str] | None = None) -> list[can.Message]:
+    """All frames of the simulated stream, in send order (pure; see the module docstring)."""
+    db = load_dbc(dbc)
+    faults = dict(faults or {})
+    lengths = {len(np.asarray(signals[ch.name])) for ch in channels}
+    if len(lengths) != 1:
+        raise ValueError(f"signals must all have one length, got lengths {sorted(lengths)}")
+    n = lengths.pop()
+    per_msg: dict[str, list[ChannelSpec]] = {}
+    for ch in channels:
+        per_msg.setdefault(ch.message, []).append(ch)
+    plans = []
+    for name, chans in per_msg.items():
+        msg = db.get_message_by_name(name)
+        sigs = {s.name: s for s in msg.signals}
+        cols = {}
+        for ch in chans:
+            s = sigs[ch.signal]
+            x = np.asarray(signals[ch.name], dtype=np.float64)
+            if ch.is_event:
+                cols[ch.signal] = x
+                continue
+            phys = (x - ch.offset) / ch.scale
+            lo = s.minimum if s.minimum is not None else -np.inf
+            hi = s.maximum if s.maximum is not None else np.inf
+            phys = np.clip(np.round(phys / s.scale) * s.scale, lo, hi)
+            cols[ch.signal] = phys
+        counter = sigs.get("Counter")
+        event = any(ch.is_event for ch in chans)
+        plans.append((msg, cols, counter, event))
+    plans.sort(key=lambda p: p[0].frame_id)
+    frames: list[can.Message] = []
+    for i in range(n):
+        fault = faults.get(i)
+        row: list[can.Message] = []
+        for msg, cols, counter, event in plans:
+            if event and all(col[i] < 0 for col in cols.values()):
+                continue
+            values = {s.name: 0 for s in msg.signals}
+            for sig, col in cols.items():
+                values[sig] = int(col[i]) if event else float(col[i])
+            if counter is not None:
+                values["Counter"] = (start_counter + i) % (1 << counter.length)
+            data = msg.encode(values, scaling=True, strict=True)
+            row.append(can.Message(arbitration_id=msg.frame_id,
+                                   is_extended_id=bool(msg.is_extended_frame), data=data))
+        if fault == "drop":
+            continue
+        if fault == "truncated" and row:
+            row[0] = can.Message(arbitration_id=row[0].arbitration_id,
+                                 is_extended_id=row[0].is_extended_id, data=row[0].data[:-1])
+        frames.extend(row)
+        if fault == "unknown_id":
+            frames.append(can.Message(arbitration_id=UNKNOWN_ID, is_extended_id=False,
+                                      data=b"\x01\x02"))
+        elif fault == "error_frame":
+            frames.append(can.Message(is_error_frame=True, is_extended_id=False, data=b""))
+        elif fault not in (None, "truncated"):
+            raise ValueError(f"unknown fault {fault!r}")
+    return frames
+
+
+class SimulatedCanNode:
+    """Sends DBC-encoded frames of ``signals`` (channel -> SI array) on a python-can bus.
+
+    rate_hz: sample rate, Hz (used for pacing); channels: the channel mapping (the same
+    ChannelSpecs the adapter uses); dbc: DBC path; bus_kwargs: for ``can.Bus`` (default an
+    in-process virtual bus ``channel="bridgeid"``); pace: None = as fast as possible, else ×
+    real time; faults: see the module docstring.
+    """
+
+    def __init__(self, signals: Mapping[str, np.ndarray], rate_hz: float,
+                 channels: Sequence[ChannelSpec], dbc: str = BRIDGEID_DBC,
+                 bus_kwargs: Mapping[str, object] | None = None, pace: float | None = None, *,
+                 start_counter: int = 0, faults: Mapping[int, str] | None = None) -> None:
+        self.rate_hz = float(rate_hz)
+        self.pace = pace
+        self.frames = encode_frames(signals, channels, dbc, start_counter, faults)
+        self._per_sample = max(1, len({ch.message for ch in channels if not ch.is_event}))
+        kwargs = dict(bus_kwargs or {"interface": "virtual", "channel": "bridgeid"})
+        self.bus = can.Bus(**kwargs)
+        self.sent = 0
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    def start(self) -> SimulatedCanNode:
+        """Start sending from a thread (idempotent)."""
+        if self._thread is None and not self._closed:
+            self._thread = threading.Thread(target=self._run, name="sim-can", daemon=True)
+            self._thread.start()
+        return self
+
+    def wait_done(self, timeout: float) -> bool:
+        return self.done.wait(timeout)
+
+    def close(self) -> None:
+        """Stop sending and shut the bus down. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self.bus.shutdown()
+        self.done.set()
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _run(self) -> None:
+        t_start = time.monotonic()
+        try:
+            for msg in self.frames:
+                if self._stop.is_set():
+                    break
+                if self.pace is not None:
+                    due = t_start + (self.sent // self._per_sample) / (self.rate_hz * self.pace)
+                    delay = due - time.monotonic()
+                    if delay > 0 and self._stop.wait(delay):  # pacing, not synchronisation
+                        break
+                self.bus.send(msg)
+                self.sent += 1
+        except can.CanError as exc:
+            self.error = exc
+        finally:
+            self.done.set()
+
+
+def slcan_line(msg: can.Message) -> bytes:
+    """A frame in slcan ASCII: ``t<id:3><dlc><hex>\\r`` (``T<id:8>...`` for extended ids)."""
+    data = bytes(msg.data or b"")
+    if msg.is_extended_id:
+        head = f"T{msg.arbitration_id:08X}{len(data)}"
+    else:
+        head = f"t{msg.arbitration_id:03X}{len(data)}"
+    return (head + data.hex().upper() + "\r").encode("ascii")
+
+
+class SlcanPtyNode:
+    """An slcan adapter on a pty sending ``frames`` once the host opened the channel.
+
+    Error frames cannot be expressed in slcan and are skipped. ``port_path`` is the path for
+    ``can.Bus(interface="slcan", channel=port_path, sleep_after_open=0)``.
+    """
+
+    def __init__(self, frames: Sequence[can.Message], rate_hz: float = 1000.0,
+                 pace: float | None = None, per_sample: int = 1) -> None:
+        self.lines = [slcan_line(m) for m in frames if not m.is_error_frame]
+        self.rate_hz, self.pace, self.per_sample = float(rate_hz), pace, per_sample
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        os.set_blocking(self._master, False)
+        self.port_path = os.ttyname(self._slave)
+        self.opened = threading.Event()  # the host sent "O"
+        self.done = threading.Event()  # every frame written
+        self.commands: list[bytes] = []
+        self.sent = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="slcan-pty", daemon=True)
+        self._closed = False
+        self._thread.start()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        for fd in (self._master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _run(self) -> None:
+        cmd = bytearray()
+        out = bytearray()
+        t_open = 0.0
+        try:
+            while not self._stop.is_set():
+                want_write = bool(out) or (self.opened.is_set() and self.sent < len(self.lines))
+                r, w, _ = select.select([self._master], [self._master] if want_write else [],
+                                        [], 0.05)
+                if r:
+                    try:
+                        data = os.read(self._master, 4096)
+                    except BlockingIOError:
+                        data = b""
+                    for b in data:
+                        if b == 0x0D:
+                            self.commands.append(bytes(cmd))
+                            out += b"\r"  # ack
+                            if cmd[:1] in (b"O", b"L"):
+                                self.opened.set()
+                                t_open = time.monotonic()
+                            cmd.clear()
+                        else:
+                            cmd.append(b)
+                if self.opened.is_set() and not out and self.sent < len(self.lines):
+                    limit = len(self.lines)
+                    if self.pace is not None:
+                        elapsed = time.monotonic() - t_open
+                        limit = min(limit, int(elapsed * self.rate_hz * self.pace *
+                                               self.per_sample) + 1)
+                    batch = self.lines[self.sent:min(limit, self.sent + 256)]
+                    out += b"".join(batch)
+                    self.sent += len(batch)
+                if w and out:
+                    try:
+                        k = os.write(self._master, out)
+                        del out[:k]
+                    except BlockingIOError:
+                        pass
+                if self.sent == len(self.lines) and not out:
+                    self.done.set()
+        except OSError:
+            pass
+        finally:
+            self.done.set()
+
+
+class SimCanAdapter(CanAdapter):
+    """Registry kind ``sim_can``: a :class:`SimulatedCanNode` on a virtual bus fed with
+    ``signals``, read through the real :class:`CanAdapter`. Each ``open()`` starts the node afresh.
+    """
+
+    kind = "sim_can"
+
+    def __init__(self, spec: DeviceSpec, signals: Mapping[str, np.ndarray]) -> None:
+        super().__init__(spec)
+        missing = [ch.name for ch in spec.channels if ch.name not in signals]
+        if missing:
+            raise ConfigError(f"device {spec.id!r}: no signal given for channel(s) {missing}")
+        self._signals = dict(signals)
+        self.node: SimulatedCanNode | None = None
+
+    def _open_device(self) -> None:
+        super()._open_device()  # the receiving bus first: a virtual bus keeps no history
+        self.node = SimulatedCanNode(
+            self._signals, self.spec.rate_hz, self.spec.channels, self.spec.dbc,
+            {"interface": self.spec.interface, "channel": self.spec.can_channel}, self.spec.pace,
+        ).start()
+
+    def _close_device(self) -> None:
+        try:
+            if self.node is not None:
+                self.node.close()
+        finally:
+            super()._close_device()
+
+
+# ---- a node in its own process ------------------------------------------------------------
+
+DEMO_CHANNELS = (
+    ChannelSpec("w:s1", scale=1e-3, message="DISP_A", signal="Disp1"),
+    ChannelSpec("w:s2", scale=1e-3, message="DISP_A", signal="Disp2"),
+)
+
+
+def demo_signals(n: int, rate_hz: float, seed: int) -> dict[str, np.ndarray]:
+    """Deterministic test signals for DEMO_CHANNELS (m): a sine plus seeded noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / rate_hz
+    return {"w:s1": 0.004 * np.sin(2 * np.pi * 2.0 * t) + 1e-4 * rng.standard_normal(n),
+            "w:s2": -0.003 * np.sin(2 * np.pi * 3.0 * t) + 1e-4 * rng.standard_normal(n)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``slcan`` subcommand: run an SlcanPtyNode with demo signals; print its pty path; exit
+    when stdin closes."""
+    ap = argparse.ArgumentParser(prog="python -m acquire.sim_can")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("slcan", help="serve demo frames as an slcan adapter on a pty")
+    p.add_argument("--n", type=int, default=1000, help="samples")
+    p.add_argument("--rate", type=float, default=1000.0, help="sample rate, Hz")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--pace", type=float, default=None, help="× real time (default: unpaced)")
+    p.add_argument("--faults", default="", help="comma list i:kind, e.g. 10:unknown_id")
+    args = ap.parse_args(argv)
+    faults = {int(k): v for k, v in (f.split(":") for f in args.faults.split(",") if f)}
+    frames = encode_frames(demo_signals(args.n, args.rate, args.seed), DEMO_CHANNELS,
+                           faults=faults)
+    with SlcanPtyNode(frames, args.rate, args.pace) as node:
+        print(node.port_path, flush=True)
+        sys.stdin.read()  # the parent closes stdin to stop us
+    return 0
+
+
+__all__ = [
+    "DEMO_CHANNELS",
+    "SimCanAdapter",
+    "SimulatedCanNode",
+    "SlcanPtyNode",
+    "demo_signals",
+    "encode_frames",
+    "slcan_line",
+]
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,312 @@
+"""A simulated serial sensor on a real pty, speaking the protocols of ``serial_protocols.py``.
+
+``SimulatedSerialSensor`` opens ``os.openpty()``, puts the slave in raw mode and exposes its path
+(``port_path``) for :class:`~acquire.serial_adapter.SerialAdapter` to open like a USB-serial
+device. A writer thread sends the protocol's encoding of the SI values it was given, as fast as
+the pty accepts (``pace=None``) or paced at ``pace`` × real time. ``close()`` closes the master:
+to the adapter that is exactly an unplugged device (its read raises ``SerialException``, later
+``OSError(EIO)``). The master fd is non-inheritable (``os.openpty`` default); a process that forks
+a child while a sensor is open must close the master copy in the child, or the hang-up is never
+seen.
+
+Encoding (``si = raw * scale + offset`` inverted): ``raw = (si - offset) / scale``. Resolution is
+that of the protocol: text sends ``decimals`` decimals of ``raw`` (resolution ``10**-decimals *
+scale`` in SI), binary one int32 count (``scale`` in SI). NaN is sent as the device's "no valid
+reading" (``XXXXXXXX`` / ``nan``), ±inf and out-of-range counts as over-range. Noise, offsets and
+drift are not added here: the caller's values are sent as they are.
+
+Device time (``plain_ts``, ``binary``): sample ``i`` carries ``(start_us + round(i * 1e6 /
+rate_hz)) mod 2**32`` µs.
+
+Faults, replacing sample ``i`` (row ``i``, first column, for multi-head sensors) -- ``faults={i:
+kind}``: ``"malformed"`` (text: a garbled line; binary: three junk bytes instead of the frame),
+``"checksum"`` (binary: wrong CRC), ``"drop"`` (the sample is not sent).
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import select
+import threading
+import time
+import tty
+from collections.abc import Mapping, Sequence
+from typing import Self
+
+import numpy as np
+
+from acquire.serial_adapter import SerialAdapter
+from acquire.serial_protocols import (
+    CRC8_TABLE,
+    FRAME_LEN,
+    INT32_MAX,
+    INT32_MIN,
+    PAYLOAD_LEN,
+    SYNC,
+)
+from pipeline.errors import ConfigError
+
+_FAULTS = ("malformed", "checksum", "drop")
+
+
+def _per_column(x: float | Sequence[float], k: int, what: str) -> list[float]:
+    if isinstance(x, (int, float)):
+        return [float(x)] * k
+    out = [float(v) for v in x]
+    if len(out) != k:
+        raise ValueError(f"{what}: expected {k} values (one per column), got {len(out)}")
+    return out
+
+
+def encode_samples(values: np.ndarray, rate_hz: float, protocol: str,
+                   heads: Sequence[int], scale: Sequence[float], offset: Sequence[float],
+                   decimals: int = 4, start_us: int = 0,
+                   faults: Mapping[int, str] | None = None) -> tuple[bytes, np.ndarray]:
+    """Encode ``values`` (n × k, SI) -> (stream bytes, byte offset where each row ends)."""
+    n, k = values.shape
+    faults = dict(faults or {})
+    raw = (values - np.asarray(offset)) / np.asarray(scale)
+    t_us = (start_us + np.round(np.arange(n) * 1e6 / rate_hz).astype(np.int64)) % 2**32
+    if protocol == "binary":
+        return _encode_binary(raw, t_us, heads, faults)
+    pieces: list[bytes] = []
+    ends = np.empty(n, dtype=np.int64)
+    total = 0
+    width = decimals + 4
+    for i in range(n):
+        row: list[bytes] = []
+        for j in range(k):
+            v = raw[i, j]
+            if np.isnan(v):
+                txt = "XXXXXXXX" if protocol == "keyence" else "nan"
+            elif np.isinf(v):
+                txt = ("+" if v > 0 else "-") + "FFFFFFF"
+            else:
+                txt = f"{v:+0{width}.{decimals}f}"
+            if protocol == "keyence":
+                line = f"M{heads[j]},{txt}\r"
+            elif protocol == "plain":
+                line = f"D{txt}\r\n"
+            elif protocol == "plain_ts":
+                line = f"T{t_us[i]},D{txt}\r\n"
+            else:
+                raise ValueError(f"unknown protocol {protocol!r}")
+            b = line.encode("ascii")
+            if j == 0 and i in faults:
+                kind = faults[i]
+                if kind == "drop":
+                    b = b""
+                elif kind == "malformed":
+                    b = b[:2] + b"#" + b[3:]  # garble a character, keep the terminator
+                else:
+                    raise ValueError(f"fault {kind!r} needs the binary protocol")
+            row.append(b)
+        rb = b"".join(row)
+        pieces.append(rb)
+        total += len(rb)
+        ends[i] = total
+    return b"".join(pieces), ends
+
+
+def _encode_binary(raw: np.ndarray, t_us: np.ndarray, heads: Sequence[int],
+                   faults: Mapping[int, str]) -> tuple[bytes, np.ndarray]:
+    n, k = raw.shape
+    frames = np.zeros((n, k, FRAME_LEN), dtype=np.uint8)
+    frames[:, :, 0] = SYNC
+    frames[:, :, 1] = PAYLOAD_LEN
+    frames[:, :, 2] = np.asarray(heads, dtype=np.uint8)
+    frames[:, :, 3:7] = t_us.astype("<u4").view(np.uint8).reshape(n, 1, 4)
+    with np.errstate(invalid="ignore"):
+        r = np.round(raw)
+        counts = np.where(np.isnan(r), INT32_MIN, np.clip(np.nan_to_num(r), INT32_MIN + 1,
+                                                          INT32_MAX - 1))
+        counts = np.where(np.isinf(r), np.where(r > 0, INT32_MAX, INT32_MIN), counts)
+    frames[:, :, 7:11] = counts.astype("<i4").view(np.uint8).reshape(n, k, 4)
+    crc = np.zeros((n, k), dtype=np.uint8)
+    for col in range(1, FRAME_LEN - 1):
+        crc = CRC8_TABLE[crc ^ frames[:, :, col]]
+    frames[:, :, FRAME_LEN - 1] = crc
+    if not faults:
+        ends = np.arange(1, n + 1, dtype=np.int64) * (k * FRAME_LEN)
+        return frames.tobytes(), ends
+    pieces: list[bytes] = []
+    ends = np.empty(n, dtype=np.int64)
+    total = 0
+    for i in range(n):
+        row = frames[i].copy()
+        b = row.tobytes()
+        if i in faults:
+            kind = faults[i]
+            first = row[0].tobytes()
+            if kind == "checksum":
+                first = first[:-1] + bytes([first[-1] ^ 0x5A])
+            elif kind == "malformed":
+                first = b"\x55\x13\x37"
+            elif kind == "drop":
+                first = b""
+            else:
+                raise ValueError(f"unknown fault {kind!r} (expected one of {_FAULTS})")
+            b = first + row[1:].tobytes()
+        pieces.append(b)
+        total += len(b)
+        ends[i] = total
+    return b"".join(pieces), ends
+
+
+class SimulatedSerialSensor:
+    """A serial sensor on a pty (see the module docstring).
+
+    values: (n,) or (n, k) SI samples, column j from head ``heads[j]`` (default 0..k-1);
+    rate_hz: sample rate, Hz (device time and pacing); protocol: ``keyence`` | ``plain`` |
+    ``plain_ts`` | ``binary``; pace: None = as fast as possible, else × real time; scale, offset:
+    raw -> SI of the device (per column or one for all); decimals: decimals sent (text);
+    start_us: device counter of sample 0; faults: ``{row: "malformed" | "checksum" | "drop"}``.
+    """
+
+    def __init__(self, values: np.ndarray, rate_hz: float, protocol: str = "keyence",
+                 pace: float | None = None, *, heads: Sequence[int] | None = None,
+                 scale: float | Sequence[float] = 1e-3, offset: float | Sequence[float] = 0.0,
+                 decimals: int = 4, start_us: int = 0,
+                 faults: Mapping[int, str] | None = None) -> None:
+        v = np.asarray(values, dtype=np.float64)
+        if v.ndim == 1:
+            v = v[:, None]
+        if v.ndim != 2:
+            raise ValueError(f"values must be 1-D or 2-D, got shape {v.shape}")
+        k = v.shape[1]
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        if pace is not None and not pace > 0:
+            raise ValueError(f"pace must be > 0 or None, got {pace}")
+        self.rate_hz = float(rate_hz)
+        self.protocol = protocol
+        self.pace = pace
+        self.heads = list(heads) if heads is not None else list(range(k))
+        if len(self.heads) != k:
+            raise ValueError(f"heads: expected {k}, got {len(self.heads)}")
+        self._data, self._ends = encode_samples(
+            v, rate_hz, protocol, self.heads, _per_column(scale, k, "scale"),
+            _per_column(offset, k, "offset"), decimals, start_us, faults)
+        self.n_samples = v.shape[0]
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)  # no echo, no CR/LF translation before the adapter opens it
+        os.set_blocking(self._master, False)
+        self.port_path = os.ttyname(self._slave)
+        self.bytes_written = 0
+        self.done = threading.Event()  # set when every byte was written (or the pty closed)
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    def start(self) -> SimulatedSerialSensor:
+        """Start the writer thread (idempotent)."""
+        if self._thread is None and not self._closed:
+            self._thread = threading.Thread(target=self._run, name=f"sim-serial {self.port_path}",
+                                            daemon=True)
+            self._thread.start()
+        return self
+
+    def wait_done(self, timeout: float) -> bool:
+        """Wait until all data was written to the pty; True if it was."""
+        return self.done.wait(timeout)
+
+    def close(self) -> None:
+        """Stop writing and close the pty (the adapter sees an unplugged device). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        for fd in (self._master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self.done.set()
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _run(self) -> None:
+        data = memoryview(self._data)
+        total = len(data)
+        t_start = time.monotonic()
+        try:
+            while self.bytes_written < total and not self._stop.is_set():
+                limit = total
+                if self.pace is not None:
+                    due = int((time.monotonic() - t_start) * self.rate_hz * self.pace)
+                    if due <= 0:
+                        self._stop.wait(0.5 / (self.rate_hz * self.pace))
+                        continue
+                    limit = int(self._ends[min(due, self.n_samples) - 1])
+                    if limit <= self.bytes_written:
+                        # pacing: wait for the next sample's time (not synchronisation)
+                        self._stop.wait(min(0.01, 1.0 / (self.rate_hz * self.pace)))
+                        continue
+                _, writable, _ = select.select([], [self._master], [], 0.05)
+                if not writable:
+                    continue
+                end = min(limit, self.bytes_written + 65536)
+                try:
+                    self.bytes_written += os.write(self._master, data[self.bytes_written:end])
+                except BlockingIOError:
+                    continue
+        except OSError as exc:
+            if exc.errno not in (errno.EBADF, errno.EIO):
+                self.error = exc
+        finally:
+            self.done.set()
+
+
+class SimSerialAdapter(SerialAdapter):
+    """Registry kind ``sim_serial``: a :class:`SimulatedSerialSensor` fed with ``signals``
+    (channel -> SI values, all the same length), read through the real :class:`SerialAdapter`.
+
+    Each ``open()`` starts a fresh simulated sensor (the signals replay from the start) and
+    ``close()`` closes it. Text protocols send 9 decimals of the raw unit.
+    """
+
+    kind = "sim_serial"
+
+    def __init__(self, spec, signals: Mapping[str, np.ndarray]) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(spec)
+        missing = [ch.name for ch in spec.channels if ch.name not in signals]
+        if missing:
+            raise ConfigError(f"device {spec.id!r}: no signal given for channel(s) {missing}")
+        cols = [np.asarray(signals[ch.name], dtype=np.float64) for ch in spec.channels]
+        if len({c.shape for c in cols}) != 1 or cols[0].ndim != 1:
+            raise ConfigError(f"device {spec.id!r}: signals must be 1-D arrays of one length")
+        self._values = np.stack(cols, axis=1)
+        self.sensor: SimulatedSerialSensor | None = None
+
+    def _open_device(self) -> None:
+        spec = self.spec
+        self.sensor = SimulatedSerialSensor(
+            self._values, spec.rate_hz, spec.protocol, spec.pace,
+            heads=[ch.head for ch in spec.channels], scale=[ch.scale for ch in spec.channels],
+            offset=[ch.offset for ch in spec.channels], decimals=9)
+        import serial
+
+        try:
+            self._ser = serial.Serial(self.sensor.port_path, spec.baudrate, timeout=0,
+                                      exclusive=True)
+        except BaseException:
+            self.sensor.close()
+            raise
+        self.port_opened = self.sensor.port_path
+        # only now: pyserial flushes the input buffer when it opens the port
+        self.sensor.start()
+
+    def _close_device(self) -> None:
+        try:
+            super()._close_device()
+        finally:
+            if self.sensor is not None:
+                self.sensor.close()
