@@ -14,7 +14,10 @@ do not shift later samples: sample ``k`` of a message is at ``t0 + (k - k0) / ra
 message without a counter numbers its frames in arrival order.
 
 Event channels (``axle:<x>``): every frame of the message becomes ``Event(kind="axle",
-time_ns=<host receive time>, channel=<name>, data={"detector": int(value)})``.
+time_ns=..., channel=<name>, data={"detector": int(value)})``, timed on the samples' timeline:
+the time of the sample frame received just before it (its host receive time when the adapter has
+no sample message). Events and samples then share one clock even when a simulated node runs
+faster than real time, and a field bus gives the same within one sample period.
 
 Rejected frames (counted and emitted as ``rejected`` events; ``raw`` is the frame as a Linux
 ``struct can_frame``: u32 can_id little-endian with the EFF/RTR/ERR flag bits, u8 dlc, 3 pad
@@ -93,6 +96,9 @@ class CanAdapter(Adapter):
                 self._maps[(msg.frame_id, bool(msg.is_extended_frame))] = mm
             (mm.events if ch.is_event else mm.samples).append(ch)
         self._bus: can.BusABC | None = None
+        # The first message with samples times the events (see _event_time).
+        self._ref_map = next((m for m in self._maps.values() if m.samples), None)
+        self._ref_t: np.ndarray | None = None
 
     def _open_device(self) -> None:
         kwargs = dict(self.spec.bus_options)
@@ -131,7 +137,9 @@ class CanAdapter(Adapter):
             if n >= MAX_FRAMES_PER_POLL:
                 break
             msg = bus.recv(0)
-        for mm in maps.values():
+        # Samples first: the events of this poll are timed on the sample frames before them.
+        self._ref_t = None
+        for mm in sorted(maps.values(), key=lambda m: not m.samples):
             if mm.frames:
                 self._flush_message(mm)
 
@@ -159,18 +167,28 @@ class CanAdapter(Adapter):
             self._emit_reject("malformed", can_frame_bytes(msg), "", t_ns,
                               message=mm.message.name, error=str(exc))
             return
+        if mm.events and not mm.samples and self._ref_map is not None:
+            # Position of this event among the reference sample frames of this poll.
+            t_ns = -1 - len(self._ref_map.frames) if self._ref_map.frames else t_ns
         mm.frames.append((t_ns, decoded, data))
+
+    def _event_time(self, t_ns: int) -> int:
+        """Event time on the sample timeline (see the module docstring)."""
+        if t_ns >= 0:
+            return t_ns - self.stats.host_lag_ns if self._ref_map is not None else t_ns
+        k = -t_ns - 2  # index of the reference sample frame received just before the event
+        return int(self._ref_t[k]) if self._ref_t is not None else k
 
     def _flush_message(self, mm: _MessageMap) -> None:
         frames, mm.frames = mm.frames, []
-        arrival = np.array([f[0] for f in frames], dtype=np.int64)
         for ch in mm.events:
             for t_ns, dec, _ in frames:
-                self._emit(Event(kind="axle", time_ns=t_ns, source=self.id, channel=ch.name,
-                                 data={"detector": int(dec[ch.signal]),
-                                       "message": mm.message.name}))
+                self._emit(Event(kind="axle", time_ns=self._event_time(t_ns), source=self.id,
+                                 channel=ch.name, data={"detector": int(dec[ch.signal]),
+                                                        "message": mm.message.name}))
         if not mm.samples:
             return
+        arrival = np.array([f[0] for f in frames], dtype=np.int64)
         if mm.counter is not None:
             k = mm.counter.unwrap(np.array([f[1]["Counter"] for f in frames], dtype=np.int64))
         else:
@@ -185,6 +203,8 @@ class CanAdapter(Adapter):
         period = 1e9 / self.spec.rate_hz
         t = mm.t0 + np.round((k - mm.k0) * period).astype(np.int64)
         self.stats.host_lag_ns = int(arrival[-1] - t[-1])
+        if mm is self._ref_map:
+            self._ref_t = t
         for ch in mm.samples:
             phys = np.array([f[1][ch.signal] for f in frames], dtype=np.float64)
             with np.errstate(over="ignore", invalid="ignore"):

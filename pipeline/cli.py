@@ -36,7 +36,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", metavar="OUT", required=True, help="write the record here")
     p.add_argument("--seed", type=int, help="override [simulation].seed")
 
-    sub.add_parser("demo", help="the embedded default: a simulated test on the seed's bridge")
+    p = sub.add_parser("demo", help="the embedded default: simulated serial and CAN devices on "
+                       "the seed's bridge, three truck passages through Zenoh, logged to MCAP")
+    p.add_argument("--log-dir", default="recordings", help="where the MCAP log goes")
+    p.add_argument("--offline", action="store_true",
+                   help="no devices or Zenoh: simulate one passage and identify it in-process")
+
+    p = sub.add_parser("live", help="acquire from the site's devices and identify every passage")
+    _add_config(p)
+    p.add_argument("--log-dir", default="recordings", help="where the MCAP logs go")
+    p.add_argument("--timeout", type=float, help="stop after this many s")
+
+    p = sub.add_parser("pipeline", help="the pipeline process alone: subscribe, log, identify")
+    _add_config(p)
+    p.add_argument("--listen", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--connect", metavar="ENDPOINT", help="e.g. tcp/10.0.0.2:7447 (a router)")
+    p.add_argument("--log-dir", help="where the MCAP logs go (default: no log)")
+    p.add_argument("--passages", type=int, help="stop after this many results (drained)")
+    p.add_argument("--timeout", type=float, help="stop after this many s")
+    p.add_argument("--json-lines", action="store_true", help="machine-readable output")
 
     p = sub.add_parser("example", help="worked examples (the seed's five-span bridge)")
     p.add_argument("name", choices=["seed"], help="which example")
@@ -94,9 +112,29 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from pipeline.demo import run_offline_demo
+    if args.offline:
+        from pipeline.demo import run_offline_demo
 
-    return run_offline_demo()
+        return run_offline_demo()
+    from pipeline.live import run_demo
+
+    return run_demo(args.log_dir)
+
+
+def _cmd_live(args) -> int:
+    from pipeline.live import run_live
+
+    return run_live(args.config, args.log_dir, args.timeout)
+
+
+def _cmd_pipeline(args) -> int:
+    from pipeline.config import load_site
+    from pipeline.live import pipeline_settings, run_pipeline
+
+    site = load_site(args.config)
+    return run_pipeline(site, pipeline_settings(site, args.listen, args.connect),
+                        log_dir=args.log_dir, passages=args.passages, timeout=args.timeout,
+                        json_lines=args.json_lines)
 
 
 def _cmd_example(args) -> int:
@@ -112,7 +150,8 @@ def _cmd_bench(args) -> int:
 
 
 _COMMANDS = {"identify": _cmd_identify, "simulate": _cmd_simulate, "demo": _cmd_demo,
-             "example": _cmd_example, "bench": _cmd_bench}
+             "live": _cmd_live, "pipeline": _cmd_pipeline, "example": _cmd_example,
+             "bench": _cmd_bench}
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ N/m, N m/rad, s, m/s.
 
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -49,6 +50,16 @@ class Pulse:
     id: str
     x: float  # m
     channel: str  # e.g. "F:hammer"
+
+
+@dataclass(frozen=True)
+class AxleDetector:
+    """An axle detector (pressure tube, piezo strip) at x (m; negative = before the bridge).
+
+    id: the detector number as the axle events carry it (``data["detector"]``)."""
+
+    id: str
+    x: float
 
 
 @dataclass(frozen=True)
@@ -107,6 +118,7 @@ class SiteConfig:
     identify: IdentifyOptions
     # Tables owned by the acquisition, transport and logging layers, validated there.
     devices: tuple[dict, ...] = ()
+    axle_detectors: tuple[AxleDetector, ...] = ()
     zenoh: dict = field(default_factory=dict)
     logging: dict = field(default_factory=dict)
     simulation: dict = field(default_factory=dict)
@@ -114,21 +126,29 @@ class SiteConfig:
 
     def beam(self, EI: float | None = None, *, extra_points=()) -> Beam:
         """The FE model with sensors, pulses and segment ends as nodes (EI default: design or 1)."""
-        st = self.structure
-        EI = EI if EI is not None else (st.EI_design or 1.0)
-        points = [s.x for s in self.sensors] + [p.x for p in self.pulses] + list(extra_points)
-        scale = EI / (st.EI_design or EI)
-        return build_beam(
-            list(st.spans), EI, st.mass_per_length, list(st.supports),
-            elements_per_span=st.elements_per_span, points=points,
-            segment_EI=[(g.x_start, g.x_end, g.EI * scale) for g in st.segments],
-        )
+        points = tuple(s.x for s in self.sensors) + tuple(p.x for p in self.pulses) + tuple(
+            extra_points)
+        return structure_beam(self.structure, points, EI)
 
     def sensor(self, sensor_id: str) -> SensorSpec:
         for s in self.sensors:
             if s.id == sensor_id:
                 return s
         raise ConfigError(f"{self.path}: no sensor {sensor_id!r}")
+
+
+@functools.lru_cache(maxsize=64)
+def structure_beam(st: Structure, points: tuple[float, ...], EI: float | None = None) -> Beam:
+    """The FE model of a structure with the given points as nodes, EI (N m²) scaling the
+    design stiffness (default: the design EI, or 1). Cached: the live pipeline asks for the same
+    model at every passage, and Beam is immutable."""
+    EI = EI if EI is not None else (st.EI_design or 1.0)
+    scale = EI / (st.EI_design or EI)
+    return build_beam(
+        list(st.spans), EI, st.mass_per_length, list(st.supports),
+        elements_per_span=st.elements_per_span, points=list(points),
+        segment_EI=[(g.x_start, g.x_end, g.EI * scale) for g in st.segments],
+    )
 
 
 class _Table:
@@ -356,13 +376,23 @@ def parse_site(text: str, where: str = "<site config>") -> SiteConfig:
         t.done()
     top.seen.add("identify")
 
+    detectors = []
+    for t in top.list_of_tables("axle_detectors"):
+        det_id = t.get("id", (str, int))
+        x = t.get("x", _NUM)
+        if x > ends[-1]:
+            t.fail(t.key("x"), f"an axle detector must lie before the bridge end ({ends[-1]} m)")
+        t.done()
+        detectors.append(AxleDetector(str(det_id), x))
+    if len({d.id for d in detectors}) != len(detectors):
+        top.fail("axle_detectors", "duplicate detector id")
     devices = tuple(top.get("devices", list, []))
     zenoh = top.get("zenoh", dict, {})
     logging = top.get("logging", dict, {})
     simulation = top.get("simulation", dict, {})
     top.done()
     return SiteConfig(where, name, structure, tuple(sensors), tuple(vehicles), tuple(pulses),
-                      ident, devices, zenoh, logging, simulation, text)
+                      ident, devices, tuple(detectors), zenoh, logging, simulation, text)
 
 
 def _valid_parameter(p: str, n_supports: int) -> bool:

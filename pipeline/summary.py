@@ -37,3 +37,15 @@ def format_identification(site: SiteConfig, res: Identification, source: str = "
     for ident, src in res.load_sources.items():
         lines.append(f"load {ident}: {src}")
     return "\n".join(lines)
+
+
+def format_result_line(r: dict, truth: float | None = None) -> str:
+    """One line per passage result, as the live pipeline prints it."""
+    head = f"passage {r.get('passage')}: {r.get('status')}"
+    if r.get("status") not in ("ok", "timed_out") or r.get("EI") is None:
+        return f"{head} — {r.get('reason', '')}"
+    vs = ", ".join(f"{v['id']} {v['speed'] * 3.6:.1f} km/h" for v in r.get("vehicles", []))
+    err = f"  (truth {r['EI'] / truth - 1:+.3%})" if truth else ""
+    lat = f"  latency {r['latency_ms']:.1f} ms" if r.get("latency_ms") is not None else ""
+    return (f"{head}  EI = {r['EI']:.5e} ± {r['EI_std']:.2e} N m²{err}  "
+            f"window {r['window']['end'] - r['window']['start']:.1f} s  {vs}{lat}")

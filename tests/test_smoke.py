@@ -2,5 +2,5 @@ from pipeline.cli import main
 
 
 def test_demo_runs(capsys):
-    assert main(["demo"]) == 0
+    assert main(["demo", "--offline"]) == 0
     assert "EI =" in capsys.readouterr().out

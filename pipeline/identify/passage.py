@@ -102,9 +102,25 @@ def response_channels(site: SiteConfig, channels: dict[str, np.ndarray]) -> list
     return out
 
 
+_MODES: dict[tuple[int, int], tuple] = {}
+
+
+def cached_modes(beam, n_modes: int):
+    """eigenmodes(beam, n_modes), remembered for the (cached, immutable) beams of a site: the
+    live pipeline identifies passage after passage on the same model."""
+    key = (id(beam), n_modes)
+    hit = _MODES.get(key)
+    if hit is None or hit[0] is not beam:
+        if len(_MODES) > 64:
+            _MODES.clear()
+        hit = (beam, eigenmodes(beam, n_modes))
+        _MODES[key] = hit
+    return hit[1]
+
+
 def fundamental_frequency(site: SiteConfig, EI: float) -> float:
     """f₁ (Hz) of the FE model at the given EI."""
-    return float(eigenmodes(site.beam(EI), 1).frequencies_hz[0])
+    return float(cached_modes(site.beam(EI), 1).frequencies_hz[0])
 
 
 def load_times(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray]) -> tuple:
@@ -319,7 +335,7 @@ def modal_series(beam, sensors, loads: LoadIntegral, W, W_std, A_std,
     """EI from the seed's modal series (eq. 18) cut after N modes, combined over sensors as the
     exact estimate is, for comparison with the exact influence-line result."""
     n_max = max(modal_terms)
-    modes = eigenmodes(beam, n_max)
+    modes = cached_modes(beam, n_max)
     Q, meta = sensor_load_vectors(beam, sensors)
     per_n = {n: [] for n in modal_terms if n <= len(modes.omega)}
     for j, sen in enumerate(sensors):

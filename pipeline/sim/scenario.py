@@ -51,6 +51,9 @@ class SimulationOptions:
     pulse_duration: float = 0.02  # s
     pulse_time: float = 1.0  # s after `pre`
     seed: int = 0
+    passages: int = 1  # repeat the site's vehicles this many times ...
+    interval: float = 60.0  # ... this many s apart (streaming demo and simulate)
+    pace: float | None = None  # simulated devices: × real time (None: as fast as possible)
     sensor_errors: dict = field(default_factory=dict)  # sensor id -> SensorErrors
 
 
@@ -74,6 +77,9 @@ def parse_simulation(table: dict, where: str) -> SimulationOptions:
         pulse_duration=t.get("pulse_duration", num, 0.02, positive=True),
         pulse_time=t.get("pulse_time", num, 1.0, nonneg=True),
         seed=t.get("seed", int, 0),
+        passages=t.get("passages", int, 1, positive=True),
+        interval=t.get("interval", num, 60.0, positive=True),
+        pace=t.get("pace", num, None, positive=True),
     )
     t.done()
     return opts

@@ -1,0 +1,156 @@
+"""The pipeline process: Zenoh → log everything → identify each passage → publish the result.
+
+Every message received on ``bridgeid/<site>/**`` is written to MCAP as the very bytes received
+(raw blocks, events, previews); raw blocks and events also feed the :class:`PassagePipeline`.
+Each result is published on ``…/result`` and logged; a status message (channels, rates, last
+values, event state, last result, current log file) goes on ``…/status`` every ``status_every``
+seconds and to the terminal through ``on_status``.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from acquire.transport import Publisher, Subscriber, ZenohSettings, open_session
+from pipeline import __version__
+from pipeline.config import SiteConfig
+from pipeline.passages import PassagePipeline
+from pipeline.recorder import LoggingSettings, McapRecorder, parse_logging
+
+
+def finite_json(obj):
+    """The object with every non-finite float replaced by None (JSON has no NaN/inf)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    return obj
+
+
+class PipelineService:
+    """Subscribe, log, identify, publish. Run :meth:`run` in the calling thread.
+
+    log_dir: where MCAP files go (None: no log). on_result/on_status: callbacks (terminal output).
+    """
+
+    def __init__(self, site: SiteConfig, zenoh: ZenohSettings, *, log_dir: str | Path | None,
+                 logging: LoggingSettings | None = None,
+                 on_result: Callable[[dict], None] | None = None,
+                 on_status: Callable[[dict], None] | None = None,
+                 status_every: float = 1.0) -> None:
+        self.site = site
+        self.session = open_session(zenoh)
+        self.publisher = Publisher(self.session, site.name)
+        self.recorder = None
+        if log_dir is not None:
+            settings = logging or parse_logging(dict(site.logging), site.path)
+            self.recorder = McapRecorder(log_dir, site.name, site.text, __version__, settings,
+                                         on_new_file=self._announce_file)
+        self._on_result = on_result or (lambda r: None)
+        self._on_status = on_status
+        self.status_every = status_every
+        self.pipeline = PassagePipeline(site, on_result=self._result)
+        self.subscriber = Subscriber(self.session, site.name, kinds={"raw", "event", "preview"},
+                                     maxsize=8192)
+        self.stop_event = threading.Event()
+        self.results: list[dict] = []
+        self.latencies_ms: list[float] = []
+        self.received = {"raw": 0, "event": 0, "preview": 0}
+        self._last_block_rx = 0.0
+        self._started = time.monotonic()
+        self._rates: dict[str, tuple[float, int]] = {}
+
+    def _announce_file(self, path: Path) -> None:
+        # Called by the recorder under its lock when a file starts: publish, do not log here.
+        try:
+            self.publisher.publish_status({"state": "logging", "current_file": str(path)})
+        except Exception:  # noqa: BLE001 - status is best effort; the log itself is what counts
+            pass
+
+    def _result(self, result: dict) -> None:
+        result = finite_json({**result, "software_version": __version__})
+        if self._last_block_rx:
+            # Latency from the arrival of the block that completed the passage to the result.
+            result["latency_ms"] = (time.monotonic() - self._last_block_rx) * 1e3
+            self.latencies_ms.append(result["latency_ms"])
+        data = self.publisher.publish_result(result)
+        if self.recorder is not None:
+            self.recorder.write_bytes("result", data)
+        self.results.append(result)
+        self._on_result(result)
+
+    def status(self) -> dict:
+        """The status message: per channel blocks, samples, rate, last value; passages."""
+        c = self.pipeline.counters
+        now = time.monotonic()
+        channels = {}
+        for ch, n in c.samples.items():
+            t_prev, n_prev = self._rates.get(ch, (self._started, 0))
+            rate = (n - n_prev) / max(now - t_prev, 1e-9)
+            self._rates[ch] = (now, n)
+            channels[ch] = {"blocks": c.blocks.get(ch, 0), "samples": n, "rate_hz": rate,
+                            "live_integral": self.pipeline.live_integrals.get(ch)}
+        last = self.results[-1] if self.results else None
+        return finite_json({
+            "state": "passage" if self.pipeline.active else "idle",
+            "channels": channels, "passages": c.passages, "aborted": c.aborted,
+            "failed": c.failed, "events": c.events, "received": dict(self.received),
+            "rejected_messages": self.subscriber.stats.rejected,
+            "last_result": None if last is None else {
+                k: last.get(k) for k in ("passage", "status", "EI", "EI_std")},
+            "current_file": str(self.recorder.current_path) if self.recorder else None,
+        })
+
+    def run(self, *, until_passages: int | None = None, timeout: float | None = None) -> None:
+        """Process messages until stop_event, ``until_passages`` results or ``timeout`` s."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        next_status = time.monotonic() + self.status_every
+        while not self.stop_event.is_set():
+            if deadline is not None and time.monotonic() > deadline:
+                break
+            if until_passages is not None and len(self.results) >= until_passages:
+                break
+            try:
+                msg = self.subscriber.get(timeout=0.1)
+            except queue.Empty:
+                msg = None
+            if msg is not None:
+                self.received[msg.kind] += 1
+                if self.recorder is not None:
+                    self.recorder.write_bytes(msg.kind, msg.payload, channel=msg.channel)
+                if msg.kind == "raw":
+                    self._last_block_rx = time.monotonic()
+                    self.pipeline.feed_block(msg.decoded)
+                elif msg.kind == "event":
+                    self.pipeline.feed_event(msg.decoded)
+            if time.monotonic() >= next_status:
+                next_status += self.status_every
+                st = self.status()
+                data = self.publisher.publish_status(st)
+                if self.recorder is not None:
+                    self.recorder.write_bytes("status", data)
+                if self._on_status is not None:
+                    self._on_status(st)
+
+    def close(self) -> None:
+        """Stop subscribing, close the log (footer written), then the session. Idempotent."""
+        self.stop_event.set()
+        self.subscriber.close()
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
+        self.publisher.close()
+        self.session.close()
+
+    def __enter__(self) -> "PipelineService":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

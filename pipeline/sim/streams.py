@@ -1,0 +1,58 @@
+"""Signals for the simulated devices: a series of passages over a site, as device channels.
+
+The site's vehicles cross ``passages`` times, ``interval`` s apart; the response channels come
+from :func:`~pipeline.sim.scenario.simulate_site`, and every axle-detector channel
+(``axle:<name>``) gets the detector number at the sample where an axle crosses it (−1 elsewhere),
+which is how the simulated CAN node sends axle hits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from pipeline.config import SiteConfig, Vehicle
+from pipeline.sim.scenario import Recording, SimulationOptions, parse_simulation, simulate_site
+
+
+@dataclass(frozen=True)
+class PassageSeries:
+    """Signals for the devices (channel → SI values at the simulation rate) and the truth."""
+
+    signals: dict[str, np.ndarray]
+    rate_hz: float
+    vehicles: list[Vehicle]
+    recording: Recording
+
+
+def repeated_vehicles(site: SiteConfig, passages: int, interval: float) -> list[Vehicle]:
+    """The site's vehicles, repeated ``passages`` times ``interval`` s apart (new ids)."""
+    out = []
+    for k in range(passages):
+        for v in site.vehicles:
+            axles = tuple(replace(a, id=f"{a.id}.{k + 1}") for a in v.axles)
+            out.append(replace(v, id=f"{v.id}.{k + 1}", entry_time=v.entry_time + k * interval,
+                               axles=axles))
+    return out
+
+
+def passage_series(site: SiteConfig, opts: SimulationOptions | None = None) -> PassageSeries:
+    """Simulate the series and build every device channel the site's devices ask for."""
+    opts = opts or parse_simulation(site.simulation, site.path)
+    vehicles = repeated_vehicles(site, opts.passages, opts.interval)
+    rec = simulate_site(site, opts, vehicles=vehicles)
+    signals = dict(rec.channels)
+    detector_channels = [ch.get("name") for dev in site.devices for ch in dev.get("channels", [])
+                         if str(ch.get("name", "")).startswith("axle:")]
+    for name in detector_channels:
+        hits = np.full(len(rec.t), -1.0)
+        for v in vehicles:
+            for a in v.axles:
+                for d in site.axle_detectors:
+                    t_hit = v.entry_time + (d.x + a.offset) / v.speed
+                    i = int(np.searchsorted(rec.t, t_hit))
+                    if 0 <= i < len(hits):
+                        hits[i] = float(d.id)
+        signals[name] = hits
+    return PassageSeries(signals, rec.rate_hz, vehicles, rec)
