@@ -72,14 +72,15 @@ def read_csv(path: str | Path) -> Record:
     bad = np.nonzero(dt <= 0)[0]
     if len(bad):
         i = int(bad[0])
-        raise DataError(f"{path}: row {i + 3}, column 't': time {t[i + 1]!r} s does not "
-                        f"increase (previous row has {t[i]!r} s)")
+        # float(): a numpy scalar's repr reads "np.float64(…)" in a message.
+        raise DataError(f"{path}: row {i + 3}, column 't': time {float(t[i + 1])!r} s does not "
+                        f"increase (previous row has {float(t[i])!r} s)")
     med = float(np.median(dt))
     jitter = np.nonzero(np.abs(dt - med) > 0.01 * med)[0]
     if len(jitter):
         i = int(jitter[0])
-        raise DataError(f"{path}: row {i + 3}, column 't': step {dt[i]!r} s differs from the "
-                        f"sample interval {med!r} s by more than 1 % (resample to a uniform "
+        raise DataError(f"{path}: row {i + 3}, column 't': step {float(dt[i])!r} s differs from "
+                        f"the sample interval {med!r} s by more than 1 % (resample to a uniform "
                         "grid; a gap in the record must not be bridged silently)")
     return Record(str(path), t, {name: data[:, j] for j, name in enumerate(header) if j > 0})
 

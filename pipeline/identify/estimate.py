@@ -12,7 +12,7 @@ import numpy as np
 import scipy.optimize
 
 from pipeline.errors import IdentifiabilityError
-from pipeline.structure.beam import Beam, Modes, StaticSolver, Support
+from pipeline.structure.beam import Beam, Modes, StaticSolver, Support, stiffness_matrix
 from pipeline.structure.influence import SensorSpec, sensor_load_vectors
 
 
@@ -175,16 +175,10 @@ def fit_parameters(beam: Beam, sensors: list[SensorSpec], params: list[Parameter
         return ((eta * predict_integrals(b, sensors, R0, corr) - W) / sigma).ravel()
 
     def jac(x):
-        r0 = residual(x)
-        J = np.empty((len(r0), len(x)))
-        for k in range(len(x)):
-            h = 1e-6
-            xp = x.copy()
-            xp[k] += h
-            xm = x.copy()
-            xm[k] -= h
-            J[:, k] = (residual(xp) - residual(xm)) / (2 * h)
-        return J
+        # Exact derivatives, not finite differences: a difference quotient divides the solver's
+        # rounding (≈ cond(K)·ε) by the step, a noise floor (~1e-6 relative) that makes an exact
+        # confounding such as EI with eta look conditioned (~1e6 < cond_limit).
+        return log_jacobian(beam, sensors, params, np.exp(x), R0, corr) / sigma.reshape(-1, 1)
 
     _check_rank(jac(x0), names, cond_limit)
     sol = scipy.optimize.least_squares(residual, x0, jac=jac, method="trf", x_scale=1.0,
@@ -201,9 +195,47 @@ def fit_parameters(beam: Beam, sensors: list[SensorSpec], params: list[Parameter
                      n_eq - len(params), s, float(s[0] / s[-1]), predicted)
 
 
+def log_jacobian(beam: Beam, sensors: list[SensorSpec], params: list[Parameter],
+                 values: np.ndarray, R0: np.ndarray, corr: np.ndarray) -> np.ndarray:
+    """∂(predicted integrals)/∂(log parameter), shape (n_sensors·n_passages, n_params), exact.
+
+    With q = K⁻¹R₀ and predicted = η (Qᵀq + z/EI_e·corr): an EI group scales its elements'
+    stiffness K_g, so ∂q/∂log v = −K⁻¹K_g q (and the strain term of a gauge in the group scales
+    as 1/v); a support spring k adds k·e eᵀ, so ∂q/∂log k = −K⁻¹(k q_d e_d); η multiplies all.
+    """
+    b, eta = apply_parameters(beam, params, values)
+    R0 = R0.reshape(b.n_dof, -1)
+    corr = corr.reshape(len(sensors), -1)
+    solver = StaticSolver.of(b)
+    Q, meta = sensor_load_vectors(b, sensors)
+    q = solver.solve(R0)
+    strain = np.array([m[2] for m in meta])[:, None] * corr
+    gauge_el = np.array([m[0] if m[2] else -1 for m in meta])
+    no_springs = tuple(Support(s.x) for s in b.supports)
+    cols = []
+    for p, v in zip(params, values):
+        if p.kind == "eta":
+            d = eta * (Q.T @ q + strain)
+        elif p.kind == "EI_group":
+            EI_g = np.zeros_like(b.EI)
+            idx = np.asarray(p.elements, dtype=int)
+            EI_g[idx] = b.EI[idx]
+            K_g = stiffness_matrix(b.with_EI(EI_g).with_supports(no_springs))
+            dq = -solver.solve(K_g @ q)
+            in_g = np.isin(gauge_el, idx)[:, None]
+            d = eta * (Q.T @ dq - np.where(in_g, strain, 0.0))
+        else:  # k_v / k_r of support p.index
+            dof = 2 * b.support_nodes[p.index] + (1 if p.kind == "k_r" else 0)
+            f = np.zeros_like(q)
+            f[dof] = v * q[dof]
+            d = eta * (Q.T @ -solver.solve(f))
+        cols.append(d.ravel())
+    return np.stack(cols, axis=1)
+
+
 def _check_rank(J: np.ndarray, names: tuple[str, ...], cond_limit: float) -> np.ndarray:
     """Singular values of J; raises IdentifiabilityError when J is (numerically) rank-deficient."""
-    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    _, s, Vt = np.linalg.svd(J, full_matrices=False)
     if s[0] == 0 or s[-1] < s[0] / cond_limit:
         v = Vt[-1]
         involved = [f"{n} ({v_:+.2f})" for n, v_ in zip(names, v) if abs(v_) > 0.1]
@@ -223,6 +255,9 @@ def load_autocorrelation(P: np.ndarray, max_lag: int) -> np.ndarray:
     the time average of P(t)P(t+τ) over the record (stationary, ergodic load)."""
     P = np.asarray(P, float)
     n = len(P)
+    if not 0 <= max_lag < n:
+        # Lags ≥ n have no sample pairs (the normalisation would divide by zero).
+        raise ValueError(f"max_lag must be in [0, {n - 1}] for {n} samples, got {max_lag}")
     nfft = 1 << int(np.ceil(np.log2(2 * n)))
     F = np.fft.rfft(P, nfft)
     acf = np.fft.irfft(F * np.conj(F), nfft)[: max_lag + 1]

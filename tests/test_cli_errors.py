@@ -1,0 +1,151 @@
+"""Bad input through the command line (issue #2, must show 9): ``bridgeid identify`` exits with 2
+and prints one message on stderr naming the file and the row and column (CSV) or the key (TOML).
+A valid pair of files identifies (exit 0), so each failure is the defect's, not the setup's.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+from conftest import site_text, vehicle
+
+from pipeline.cli import main
+
+SENSORS = [{"id": "m1", "x": 5.0}, {"id": "m2", "x": 16.0}]
+TRUCK = [vehicle("T", 10.0, 1.0, [(1.0e5, 0.0), (1.5e5, 3.0)])]
+
+
+def _good_toml(**kw) -> str:
+    return site_text([10.0, 12.0], SENSORS, TRUCK, EI=5.0e8, mass=3.0e4, elements_per_span=8,
+                     simulation={"rate_hz": 50.0, "pre": 4.0, "noise_std": 1.0e-5, "seed": 3},
+                     **kw)
+
+
+def _csv_lines(n: int = 40) -> list[str]:
+    t = np.arange(n) * 0.02
+    lines = ["t,w:m1,w:m2,F:Ta1"]
+    lines += [f"{ti:.2f},{1e-4 * np.sin(ti):.6e},{2e-4 * np.cos(ti):.6e},100000.0" for ti in t]
+    return lines
+
+
+def _run(capsys, tmp_path, toml: str, csv_lines: list[str] | None = None) -> tuple[int, str]:
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(toml)
+    data = tmp_path / "rec.csv"
+    data.write_text("\n".join(csv_lines if csv_lines is not None else _csv_lines()) + "\n")
+    capsys.readouterr()
+    rc = main(["identify", str(data), "--config", str(cfg)])
+    out = capsys.readouterr()
+    return rc, out.err
+
+
+def test_valid_files_identify(tmp_path, capsys):
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(_good_toml())
+    data = tmp_path / "sim.csv"
+    assert main(["simulate", "--config", str(cfg), "--csv", str(data)]) == 0
+    assert main(["identify", str(data), "--config", str(cfg),
+                 "--json", str(tmp_path / "r.json")]) == 0
+    out = capsys.readouterr()
+    assert "EI =" in out.out and out.err == ""
+
+
+def _set_line(lines: list[str], lineno: int, col: int, value: str) -> list[str]:
+    """Replace column col (0-based) of file line lineno (1-based, header = 1)."""
+    cells = lines[lineno - 1].split(",")
+    cells[col] = value
+    lines = list(lines)
+    lines[lineno - 1] = ",".join(cells)
+    return lines
+
+
+@pytest.mark.parametrize("defect, pattern", [
+    (lambda ls: _set_line(ls, 7, 1, "nan"), r"row 7, column 'w:m1': nan is not a finite number"),
+    (lambda ls: _set_line(ls, 12, 2, "inf"), r"row 12, column 'w:m2': inf is not a finite"),
+    (lambda ls: _set_line(ls, 9, 2, "abc"), r"row 9, column 'w:m2': not a number: 'abc'"),
+    (lambda ls: _set_line(ls, 5, 3, ""), r"row 5, column 'F:Ta1': not a number: ''"),
+    (lambda ls: _set_line(ls, 10, 0, "0.10"), (r"row 10, column 't': time 0.1 s does not "
+                                               r"increase \(previous row has 0.14 s\)")),
+    (lambda ls: _set_line(ls, 10, 0, "0.14"), (r"row 10, column 't': time 0.14 s does not "
+                                               r"increase \(previous row has 0.14 s\)")),
+    (lambda ls: _set_line(ls, 15, 0, "0.265"), (r"row 15, column 't': step 0\.025\d* s "
+                                                r"differs from the sample interval 0\.02\d* s")),
+    (lambda ls: _set_line(ls, 1, 2, "q:m2"), r"row 1, column 3: 'q:m2' is not a channel name"),
+    (lambda ls: _set_line(ls, 1, 2, "m2"), r"row 1, column 3: 'm2' is not a channel name"),
+    (lambda ls: _set_line(ls, 1, 0, "time"), r"row 1, column 1: the first column must be 't'"),
+    (lambda ls: ls[:20] + [ls[20] + ",1.0"] + ls[21:], r"row 21: 5 values, header has 4"),
+])
+def test_csv_errors_name_row_and_column(tmp_path, capsys, defect, pattern):
+    rc, err = _run(capsys, tmp_path, _good_toml(), defect(_csv_lines()))
+    assert rc == 2
+    assert err.startswith("bridgeid: error: ")
+    assert str(tmp_path / "rec.csv") in err
+    assert re.search(pattern, err), err
+
+
+def _edit(toml: str, old: str, new: str) -> str:
+    assert old in toml, old
+    return toml.replace(old, new, 1)
+
+
+_SUPPORTS = [{"x": 0.0}, {"x": 10.0}, {"x": 22.0}]
+
+TOML_CASES = {
+    "unknown key": (
+        lambda: _edit(_good_toml(), "damping_ratio = 0.02", "damping_ratio = 0.02\ncolour = 1"),
+        r"structure\.colour: unknown key"),
+    "unknown top-level table": (
+        lambda: _good_toml() + "[sensorz]\nx = 1\n", r"sensorz: unknown key"),
+    "missing key": (
+        lambda: _edit(_good_toml(), "mass_per_length = 30000.0\n", ""),
+        r"structure\.mass_per_length: missing required key"),
+    "missing axle load": (
+        lambda: _edit(_good_toml(), 'load = 150000.0\n', ""),
+        r"vehicles\[0\]\.axles\[1\]\.load: missing required key"),
+    "wrong type": (
+        lambda: _edit(_good_toml(), "speed = 10.0", 'speed = "fast"'),
+        r"vehicles\[0\]\.speed: expected an integer or a number, got str 'fast'"),
+    "wrong type (bool)": (
+        lambda: _edit(_good_toml(), "elements_per_span = 8", "elements_per_span = true"),
+        r"structure\.elements_per_span: expected an integer, got a boolean"),
+    "negative span": (
+        lambda: _edit(_good_toml(), "spans = [10.0, 12.0]", "spans = [10.0, -12.0]"),
+        r"structure\.spans\[1\]: must be > 0, got -12\.0"),
+    "sensor outside": (
+        lambda: _edit(_good_toml(), "x = 16.0", "x = 30.0"),
+        r"sensors\[1\]\.x: sensor outside the structure \[0, 22\.0\] m: x = 30\.0 m"),
+    "two supports at one point": (
+        lambda: _good_toml(supports=[{"x": 0.0}, {"x": 10.0}, {"x": 10.0}]),
+        r"structure\.supports\[2\]\.x: two supports at x = 10\.0 m"),
+    "support off a span end": (
+        lambda: _good_toml(supports=[{"x": 0.0}, {"x": 11.0}, {"x": 22.0}]),
+        r"structure\.supports\[1\]\.x: support 1 must sit at span end x = 10\.0 m"),
+    "not TOML": (lambda: _good_toml() + "spans = [\n", r"not valid TOML"),
+}
+
+
+@pytest.mark.parametrize("name", list(TOML_CASES))
+def test_toml_errors_name_the_key(tmp_path, capsys, name):
+    make, pattern = TOML_CASES[name]
+    rc, err = _run(capsys, tmp_path, make())
+    assert rc == 2
+    assert err.startswith("bridgeid: error: ")
+    assert str(tmp_path / "site.toml") in err
+    assert re.search(pattern, err), err
+    assert err.count("\n") == 1  # one message, no traceback
+
+
+def test_identify_without_config_is_an_error(tmp_path, capsys):
+    data = tmp_path / "rec.csv"
+    data.write_text("\n".join(_csv_lines()) + "\n")
+    assert main(["identify", str(data)]) == 2
+    assert "--config" in capsys.readouterr().err
+
+
+def test_missing_data_file_is_an_error(tmp_path, capsys):
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(_good_toml())
+    assert main(["identify", str(tmp_path / "nope.csv"), "--config", str(cfg)]) == 2
+    assert "nope.csv: cannot read" in capsys.readouterr().err
