@@ -1,9 +1,9 @@
 """Reported uncertainty is honest (issue #2, must show 5): over many seeds the true EI lies within
 ±2 reported σ in ≥ 90 % of them, and the reported σ is within a factor 1.5 of the observed spread.
 
-White displacement noise, and AR(1) coloured noise (correlation time 0.05 s, i.e. a fifth of the
-0.25 s batches the batch-means estimator in ``integrals.fit_baseline`` cuts the 4 s pre-window
-into). Each seed is a full dynamic simulation and a full identification (window search included).
+White displacement noise, and AR(1) coloured noise with correlation times 0.05 s and 0.2 s (the
+latter close to the 0.25 s batches of the batch-means estimator in ``integrals.fit_baseline``,
+where the AR(1) estimate carries the uncertainty). Each seed is a full dynamic simulation and a full identification (window search included).
 """
 
 from __future__ import annotations
@@ -74,13 +74,13 @@ def test_white_noise_two_spans_two_sensors_coverage():
     _check_honest(EI, sd)
 
 
-@pytest.mark.parametrize("corr_time", [0.05])
+@pytest.mark.parametrize("corr_time", [0.05, 0.2])
 def test_coloured_noise_coverage(corr_time):
     site = _site([10.0], [5.0])
     noise = SensorErrors(noise_std=2.0e-4, noise_corr_time=corr_time)
     EI, sd, coloured, S_ratio = _ensemble(site, noise, range(2000, 2000 + N_SEEDS))
     _check_honest(EI, sd)
-    # Batch means detect the colour and estimate the long-run rate; batches of 5 correlation
-    # times underestimate it by ≈ τ/b = 20 % (the bias of batch means for an AR(1) process).
+    # The colour is detected and the long-run rate recovered (AR(1) estimate from the lag-1
+    # autocorrelation; batch means alone underestimate it by ≈ τ/b once τ nears the batch).
     assert np.mean(coloured) > 0.9
-    assert 0.65 < np.mean(S_ratio) < 1.1
+    assert 0.8 < np.mean(S_ratio) < 1.25

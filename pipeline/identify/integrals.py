@@ -11,8 +11,8 @@ fundamental periods cancels that mode exactly). The baseline a + b(t − t_ref) 
 quiet data before the event (and after it, for drift, when the record has it).
 
 Uncertainty: Var W = S·Σcⱼ²/Δt + [C₀ C₁] Cov(a, b) [C₀ C₁]ᵀ, with S the long-run variance rate of
-the noise (σ²Δt for white noise; batch means of quiet-window integrals when the noise is
-coloured), C₀ = Σcⱼ and C₁ = Σcⱼ(tⱼ − t_ref).
+the noise (σ²Δt for white noise; from the lag-1 autocorrelation, or batch means of
+quiet-window integrals, when the noise is coloured), C₀ = Σcⱼ and C₁ = Σcⱼ(tⱼ − t_ref).
 """
 
 from __future__ import annotations
@@ -78,16 +78,24 @@ def fit_baseline(t: np.ndarray, y: np.ndarray, t_ref: float, *, drift: bool = Fa
     S_white = sigma**2 * dt
     S = S_white
     coloured = False
-    # Batch means: integrals of the residual over non-overlapping stretches of length τ.
-    # Consecutive runs only (the quiet data may be two stretches, before and after the event).
+    # Correlated noise, two estimates of the long-run variance rate S:
+    # (1) AR(1): S = σ²Δt (1+ρ)/(1−ρ) with ρ the lag-1 autocorrelation — exact for first-order
+    #     noise and free of the batch-means bias when the correlation time nears the batch length;
+    # (2) batch means: var of the integrals over 16 stretches / their length — for noise that
+    #     is not first-order (1/f wander), biased low once correlations outlast a batch.
+    # The larger estimate that is significant wins; white noise keeps S = σ²Δt.
+    rho = float(resid[1:] @ resid[:-1] / (resid @ resid)) if sigma > 0 else 0.0
+    if rho > 3.0 / np.sqrt(n):
+        rho = min(rho, 0.999)
+        S, coloured = S_white * (1 + rho) / (1 - rho), True
     n_b = 16
     m = n // n_b
     if m >= 10:
         seg = resid[: m * n_b].reshape(n_b, m)
         S_bm = float(np.var(seg.sum(axis=1) * dt, ddof=1) / (m * dt))
-        # Use the coloured estimate only when it exceeds the white one beyond chance
-        # (var of a variance estimate from n_b batches ~ 2/(n_b − 1)).
-        if S_bm > S_white * (1.0 + 3.0 * np.sqrt(2.0 / (n_b - 1))):
+        # Only when it exceeds the white value beyond chance (a variance from n_b batches has
+        # relative spread √(2/(n_b − 1))).
+        if S_bm > max(S, S_white * (1.0 + 3.0 * np.sqrt(2.0 / (n_b - 1)))):
             S, coloured = S_bm, True
     # Covariance of the coefficients, inflated by S/S_white for correlated noise.
     cov_small = np.linalg.inv(X.T @ X) * sigma**2 * (S / S_white if S_white > 0 else 1.0)

@@ -1,0 +1,83 @@
+"""Re-identify an MCAP log in-process: the logged raw blocks and events, in log-time order (the
+order the live pipeline received them), through the same :class:`PassagePipeline`.
+
+Since the streaming stages do not depend on how the stream was cut and the identification is the
+same function, re-identifying a log reproduces the results it holds; :func:`compare_results`
+says by how much (it should be zero).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from pipeline.config import SiteConfig, parse_site
+from pipeline.errors import LogError
+from pipeline.passages import PassagePipeline
+from replay.reader import open_log
+
+#: Result fields compared between a log and its re-identification.
+COMPARED = ("EI", "EI_std")
+
+
+@dataclass(frozen=True)
+class Reidentification:
+    """Results recomputed from a log, the results logged in it, and the site used."""
+
+    site: SiteConfig
+    results: list[dict]
+    logged: list[dict]
+    messages: int
+
+
+def log_site(path: str, site: SiteConfig | None = None) -> SiteConfig:
+    """The site of a log: the given one, else the configuration stored in the log."""
+    if site is not None:
+        return site
+    with open_log(path) as log:
+        text = log.metadata.site_config_text
+    if not text:
+        raise LogError(f"{path}: the log stores no site configuration; pass --config SITE.toml")
+    return parse_site(text, f"{path} (stored site configuration)")
+
+
+def reidentify(path: str, site: SiteConfig | None = None, *,
+               on_result: Callable[[dict], None] | None = None,
+               progress: Callable[[int, int], None] | None = None) -> Reidentification:
+    """Feed the log's raw blocks and events to a fresh pipeline; collect its results."""
+    site = log_site(path, site)
+    pipe = PassagePipeline(site, on_result=on_result)
+    logged: list[dict] = []
+    n = 0
+    with open_log(path) as log:
+        total = log.metadata.message_count
+        for msg in log.messages(kinds=("raw", "event", "result")):
+            n += 1
+            if msg.kind == "raw":
+                pipe.feed_block(msg.decoded)
+            elif msg.kind == "event":
+                pipe.feed_event(msg.decoded)
+            else:
+                logged.append(msg.decoded)
+            if progress is not None and n % 5000 == 0:
+                progress(n, total)
+    return Reidentification(site, pipe.results, logged, n)
+
+
+def compare_results(new: list[dict], logged: list[dict]) -> float:
+    """Largest relative difference of EI and EI_std between matching passages (0 = identical);
+    inf when the passages differ in number or status."""
+    if len(new) != len(logged):
+        return float("inf")
+    worst = 0.0
+    for a, b in zip(new, logged):
+        if a.get("status") != b.get("status"):
+            return float("inf")
+        for key in COMPARED:
+            x, y = a.get(key), b.get(key)
+            if x is None and y is None:
+                continue
+            if x is None or y is None:
+                return float("inf")
+            worst = max(worst, abs(x - y) / max(abs(y), 1e-300))
+    return worst
