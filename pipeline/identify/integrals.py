@@ -148,7 +148,9 @@ def integrate_channel(t: np.ndarray, y: np.ndarray, weights: np.ndarray, window:
     C0 = float(weights.sum())
     C1 = float(weights @ (t - window.start))
     W = float(weights @ y) - base.offset * C0 - base.drift * C1
-    dt = float(np.median(np.diff(t)))
+    # Sample interval from the quiet stretch (uniform sampling is checked on input): a median
+    # over the whole record would cost more than the integral itself.
+    dt = float(np.median(np.diff(t[quiet_mask])))
     C = np.array([C0, C1])
     var = base.rate_var * float(weights @ weights) / dt + float(C @ base.cov @ C)
     return ChannelIntegral(channel, W, float(np.sqrt(var)), base)
