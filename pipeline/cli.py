@@ -30,11 +30,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="OUT", help="write the JSON report here")
     p.add_argument("--window", nargs=2, type=float, metavar=("START", "END"),
                    help="integration window in s (default: onset to decay, found in the data)")
+    p.add_argument("--tail", type=float, default=0.0, metavar="S",
+                   help="with --window: average the running integral over its last S seconds")
+    p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
+                   help="close the loop: residuals, effect library, EI before/after (default on)")
+    p.add_argument("--report", metavar="DIR", help="write a Markdown report with figures here")
 
-    p = sub.add_parser("simulate", help="simulate a test on a site and write it as CSV")
+    p = sub.add_parser("simulate", help="start simulated devices for a site's [[devices]] (pty "
+                       "paths and CAN channels printed) to rehearse `live`, or write a CSV")
     _add_config(p)
-    p.add_argument("--csv", metavar="OUT", required=True, help="write the record here")
+    p.add_argument("--csv", metavar="OUT", help="write a simulated record here instead")
     p.add_argument("--seed", type=int, help="override [simulation].seed")
+    p.add_argument("--pace", type=float, default=1.0, help="× real time (default 1)")
+
+    p = sub.add_parser("replay", help="replay an MCAP log: re-identify in-process, or republish")
+    p.add_argument("log", metavar="LOG.mcap")
+    _add_config(p, required=False)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--speed", type=float, default=1.0, help="× real time when republishing")
+    g.add_argument("--max", action="store_true", help="as fast as possible")
+    p.add_argument("--to", metavar="ENDPOINT",
+                   help="republish over Zenoh to a pipeline listening here (default: feed the "
+                        "pipeline in-process)")
+
+    p = sub.add_parser("recover", help="rebuild a readable MCAP from a log cut short (SIGKILL)")
+    p.add_argument("broken", metavar="BROKEN.mcap")
+    p.add_argument("fixed", metavar="FIXED.mcap")
 
     p = sub.add_parser("demo", help="the embedded default: simulated serial and CAN devices on "
                        "the seed's bridge, three truck passages through Zenoh, logged to MCAP")
@@ -81,15 +102,86 @@ def _cmd_identify(args) -> int:
     from pipeline.identify.passage import identify_passage
     from pipeline.summary import format_identification
 
+    if str(args.data).endswith(".mcap"):
+        return _identify_log(args)
     if args.config is None:
         raise ConfigError("identify needs --config SITE.toml for a CSV record")
     site = load_site(args.config)
     rec = read_csv(args.data)
-    window = Window(args.window[0], args.window[1]) if args.window else None
+    window = Window(args.window[0], args.window[1], args.tail) if args.window else None
     result = identify_passage(site, rec.t, rec.channels, window=window)
     print(format_identification(site, result, source=args.data))
+    report = result.to_json()
+    if args.diagnose or args.report:
+        from pipeline.loop.diagnose import diagnose, format_diagnosis
+
+        diag = diagnose(site, rec.t, rec.channels, result)
+        print(format_diagnosis(diag))
+        report.update(diag.to_json())
+        if args.report:
+            from pipeline.loop.report import write_report
+
+            print(f"report: {write_report(diag, result, args.report, title=args.data)}")
     if args.json:
-        Path(args.json).write_text(json.dumps(result.to_json(), indent=2) + "\n")
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+def _identify_log(args) -> int:
+    from pipeline.config import load_site
+    from pipeline.summary import format_result_line
+    from replay.reidentify import compare_results, reidentify
+
+    site = load_site(args.config) if args.config else None
+    re = reidentify(args.data, site, on_result=lambda r: print(format_result_line(r)))
+    diff = compare_results(re.results, re.logged)
+    if re.logged:
+        print(f"{len(re.results)} passage(s) re-identified from {re.messages} messages; logged "
+              f"results reproduced: {'yes' if diff == 0 else f'no (max rel. diff {diff:.3g})'}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(re.results, indent=2) + "\n")
+    return 0
+
+
+def _cmd_replay(args) -> int:
+    from pipeline.config import load_site
+    from pipeline.summary import format_result_line
+    from replay.reidentify import compare_results, reidentify
+
+    site = load_site(args.config) if args.config else None
+    if args.to is None:
+        def progress(n, total):
+            print(f"\rreplay: {n}/{total} messages ({n / max(total, 1):.0%})", end="",
+                  file=sys.stderr, flush=True)
+
+        re = reidentify(args.log, site, on_result=lambda r: print(format_result_line(r)),
+                        progress=progress)
+        print(file=sys.stderr)
+        diff = compare_results(re.results, re.logged)
+        print(f"replayed {re.messages} messages in-process: {len(re.results)} passage(s); "
+              f"logged results reproduced: {'yes' if diff == 0 else f'no ({diff:.3g})'}")
+        return 0
+    from acquire.transport import Publisher, ZenohSettings
+    from replay.player import Player
+    from replay.reidentify import log_site
+
+    site = log_site(args.log, site)
+    with Publisher(ZenohSettings("peer", (), (args.to,)), site.name) as pub:
+        speed = None if args.max else args.speed
+        report = Player(args.log, pub, speed, progress=lambda p: print(
+            f"\rreplay: {p.sent}/{p.total} messages, {p.elapsed_s:.1f} s", end="",
+            file=sys.stderr, flush=True)).run()
+    print(f"\nrepublished: {report}")
+    return 0
+
+
+def _cmd_recover(args) -> int:
+    from replay.recover import recover
+
+    rep = recover(args.broken, args.fixed)
+    print(f"recovered {rep.messages} messages on {rep.channels} topics into {args.fixed}; "
+          f"{rep.bytes_lost} bytes after the last complete record dropped"
+          + ("" if rep.complete else f" ({rep.error})"))
     return 0
 
 
@@ -104,6 +196,10 @@ def _cmd_simulate(args) -> int:
     opts = parse_simulation(site.simulation, site.path)
     if args.seed is not None:
         opts = replace(opts, seed=args.seed)
+    if args.csv is None:
+        from acquire.rehearse import rehearse
+
+        return rehearse(site, opts, pace=args.pace)
     rec = simulate_site(site, opts)
     write_csv(args.csv, rec.t, rec.channels)
     print(f"wrote {len(rec.t)} samples × {len(rec.channels)} channels to {args.csv} "
@@ -151,7 +247,7 @@ def _cmd_bench(args) -> int:
 
 _COMMANDS = {"identify": _cmd_identify, "simulate": _cmd_simulate, "demo": _cmd_demo,
              "live": _cmd_live, "pipeline": _cmd_pipeline, "example": _cmd_example,
-             "bench": _cmd_bench}
+             "bench": _cmd_bench, "replay": _cmd_replay, "recover": _cmd_recover}
 
 
 if __name__ == "__main__":

@@ -1,0 +1,14 @@
+"""Closing the loop (issue #4; method.md §5): after an identification, compare the model with the
+measurement in every form (W₀, the low-passed time history, the quiet windows), trace a
+significant residual to an effect the declared model lacks, add it only when the evidence (BIC)
+says so and it is identifiable, and report EI before and after — or say that the residual is
+unexplained and EI unreliable.
+
+Modules: forward (the passage's forward model), residuals, effects (the library), diagnose (model
+selection), trend (across passages: environmental trend, linearity), report (Markdown + PNG),
+table (before/after table), bench_loop (timing), scenarios (simulated undeclared effects).
+"""
+
+from pipeline.loop.diagnose import Diagnosis, diagnose
+
+__all__ = ["Diagnosis", "diagnose"]

@@ -1,0 +1,372 @@
+"""Diagnosis: trace the residual of an identification to the effect the model lacks
+(issue #4 §3; method.md §5).
+
+Procedure, on the stacked residual vector of :mod:`pipeline.loop.residuals`:
+
+1. Fit the declared model (EI only) by weighted least squares.
+2. For every effect of the library not yet in the model and identifiable from this passage,
+   fit model + effect (``scipy.optimize.least_squares``, screened starting grid, warm start for
+   the parameters already fitted). Criterion: BIC = χ² + k·ln N (Gaussian residuals with known
+   σ; N the number of stacked, nearly independent residuals; k the number of parameters).
+3. Numerical identifiability of each candidate at its solution: the column-normalised weighted
+   Jacobian must have full rank and condition ≤ ``COND_LIMIT``; otherwise the candidate is
+   rejected as not identifiable with these sensors.
+4. Add the best candidate only when ΔBIC = BIC(current) − BIC(candidate) > ``DELTA_BIC``
+   (10: "very strong evidence" on the Kass–Raftery scale). When no single candidate qualifies
+   but the residual is significant, the pairs of the three best singles are tried (the pair
+   must beat the current model by ``DELTA_BIC`` and each single by ``DELTA_BIC`` too).
+5. Repeat until nothing significant is left, at most ``MAX_EFFECTS`` effects (the guard against
+   piling up effects until the residual vanishes: each one must pay ln N per parameter and
+   beat the threshold).
+6. If the final residual is still significant (χ² test at level 10⁻³, see residuals.py), the
+   result is ``unexplained: true``: its size and shape are reported and EI is marked unreliable
+   with an inflated σ (below).
+
+EI and its σ: ``EI_before`` is the core identification. ``EI_after`` is the EI of the final
+model (the core's when no effect was added). ``EI_std`` is the fit σ times the Birge ratio
+max(1, √(χ²/dof)); when unexplained it is further raised to at least the spread between
+EI_before, EI_after and the per-sensor EIs, and ``EI_reliable`` is false.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.optimize
+
+from pipeline.config import SiteConfig
+from pipeline.identify.passage import Identification
+from pipeline.loop.effects import GAIN_NOTE, Effect, Param, library
+from pipeline.loop.forward import ModelState, Passage
+from pipeline.loop.residuals import Residuals, shape_of, summarize
+
+DELTA_BIC = 10.0
+COND_LIMIT = 1.0e4
+MAX_EFFECTS = 3
+N_REFINE = 2  # screened starts refined by the full fit
+
+
+@dataclass
+class ModelFit:
+    """One fitted model: the effects in it, all parameters (EI first), their σ, the residuals,
+    BIC and identifiability of the fit."""
+
+    effects: tuple[Effect, ...]
+    values: np.ndarray
+    stds: np.ndarray
+    u: np.ndarray  # internal coordinates at the solution
+    residuals: Residuals
+    bic: float
+    condition: float
+    identifiable: bool
+    state: ModelState
+    note: str = ""
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(e.name for e in self.effects)
+
+    @property
+    def EI(self) -> float:
+        return float(self.values[0])
+
+    @property
+    def EI_std(self) -> float:
+        return float(self.stds[0])
+
+
+class _Model:
+    """Maps internal coordinates to a model state: u[0] = ln(EI/EI0), then each effect's."""
+
+    def __init__(self, p: Passage, effects: tuple[Effect, ...]):
+        self.p = p
+        self.effects = effects
+        self.params: list[list[Param]] = [e.params(p) for e in effects]
+        # EI, the nonlinear parameters, every sensor's offset, and the linear ones of effects.
+        self.k = 1 + sum(len(q) for q in self.params) + p.n_sensors + sum(
+            e.n_linear(p) for e in effects)
+
+    def state(self, u: np.ndarray) -> ModelState:
+        st = self.p.base_state(self.p.EI0 * math.exp(u[0]))
+        off = 1
+        for e, prm in zip(self.effects, self.params):
+            vals = np.array([q.to_value(u[off + j]) for j, q in enumerate(prm)])
+            e.apply(self.p, st, vals)
+            off += len(prm)
+        return st
+
+    def residual(self, u: np.ndarray) -> np.ndarray:
+        return self.p.residual_vector(self.state(u))
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = [-5.0], [5.0]
+        for prm in self.params:
+            for q in prm:
+                a, b = q.bounds()
+                lo.append(a)
+                hi.append(b)
+        return np.array(lo), np.array(hi)
+
+    def values(self, u: np.ndarray) -> np.ndarray:
+        out = [self.p.EI0 * math.exp(u[0])]
+        off = 1
+        for prm in self.params:
+            out += [float(q.to_value(u[off + j])) for j, q in enumerate(prm)]
+            off += len(prm)
+        return np.array(out)
+
+    def stds(self, u: np.ndarray, su: np.ndarray) -> np.ndarray:
+        """σ of the values from σ of the internal coordinates (first order)."""
+        vals = self.values(u)
+        out = [vals[0] * su[0]]
+        off = 1
+        for prm in self.params:
+            for j, q in enumerate(prm):
+                out.append(abs(vals[off + j]) * su[off + j] if q.log else q.scale * su[off + j])
+            off += len(prm)
+        return np.array(out)
+
+
+def fit_model(p: Passage, effects: tuple[Effect, ...], *, warm: ModelFit | None = None,
+              max_nfev: int = 60) -> ModelFit:
+    """Weighted least squares of EI and the effects' parameters; the last effect's starts are
+    screened by cost and the ``N_REFINE`` best refined. ``warm``: a fit of the same effects
+    minus the last one (its parameters start there)."""
+    m = _Model(p, effects)
+    lo, hi = m.bounds()
+    u_prev = warm.u if warm is not None else np.array([math.log(_ei_start(p) / p.EI0)])
+    starts = [u_prev]
+    if effects and warm is not None and len(warm.effects) == len(effects) - 1:
+        new = effects[-1]
+        prm = m.params[-1]
+        warm_state = warm.state
+        starts = []
+        for v in new.starts(p, warm_state, warm.residuals.vector):
+            u_new = np.array([q.to_internal(float(x)) for q, x in zip(prm, v)])
+            starts.append(np.concatenate([u_prev, np.clip(u_new, lo[len(u_prev):],
+                                                          hi[len(u_prev):])]))
+    elif effects and (warm is None or len(warm.u) != m.k):
+        # Cold start: every effect at its first start.
+        parts = [u_prev[:1]]
+        for e, prm in zip(effects, m.params):
+            v = e.starts(p, p.base_state(p.EI0), np.zeros(0))[0] if e.name != "other_traffic" \
+                else [q.init for q in prm]
+            parts.append(np.array([q.to_internal(float(x)) for q, x in zip(prm, v)]))
+        starts = [np.concatenate(parts)]
+    starts = [np.clip(s, lo + 1e-12, hi - 1e-12) for s in starts]
+    if len(starts) > N_REFINE:
+        # Screen with EI re-scaled at each start: the prediction is ∝ 1/EI to first order, so
+        # the best scale c follows linearly from the residuals at zero and full prediction.
+        res0 = p.residual_from_prediction(np.zeros((len(p.t), p.n_sensors)))
+        costs = []
+        for s in starts:
+            st = m.state(s)
+            res1 = p.residual_from_prediction(p.predict(st), st.drift_free)
+            pm = res0 - res1
+            c = float(res0 @ pm / (pm @ pm)) if pm @ pm > 0 else 1.0
+            c = min(max(c, 0.2), 5.0)
+            s[0] = np.clip(s[0] - math.log(c), lo[0], hi[0])
+            costs.append(float(np.sum((res0 - c * pm) ** 2)))
+        starts = [starts[i] for i in np.argsort(costs)[:N_REFINE]]
+    best = None
+    for s in starts:
+        sol = scipy.optimize.least_squares(m.residual, s, bounds=(lo, hi), method="trf",
+                                           x_scale=1.0, ftol=1e-7, xtol=1e-7, gtol=1e-8,
+                                           max_nfev=max_nfev * m.k)
+        if best is None or sol.cost < best.cost:
+            best = sol
+    r = best.fun
+    J = best.jac
+    norms = np.linalg.norm(J, axis=0)
+    ok_cols = norms > 0
+    if np.all(ok_cols):
+        sv = np.linalg.svd(J / norms, compute_uv=False)
+        cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    else:
+        cond = math.inf
+    JtJ = J.T @ J
+    cov = np.linalg.pinv(JtJ)
+    su = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    res = summarize(p, r, m.k)
+    bic = res.chi2 + m.k * math.log(res.n)
+    identifiable = cond <= COND_LIMIT
+    note = "" if identifiable else (f"Jacobian condition {cond:.3g} > {COND_LIMIT:.0e}: "
+                                    "not identifiable with these sensors")
+    return ModelFit(effects, m.values(best.x), m.stds(best.x, su), best.x, res, bic, cond,
+                    identifiable, m.state(best.x), note)
+
+
+def _ei_start(p: Passage) -> float:
+    return p.EI0
+
+
+@dataclass
+class Candidate:
+    """One candidate tried in a round: its fit (or why it was not tried) and ΔBIC."""
+
+    name: str
+    tried: bool
+    reason: str = ""
+    delta_bic: float = float("nan")
+    fit: ModelFit | None = None
+
+
+@dataclass
+class Diagnosis:
+    """The closed-loop result of one passage (issue #4 §4)."""
+
+    EI_before: float
+    EI_before_std: float
+    EI_after: float
+    EI_std: float
+    EI_reliable: bool
+    base: ModelFit
+    final: ModelFit
+    rounds: list[list[Candidate]]
+    criteria: dict[str, float]
+    unexplained: bool
+    unexplained_shape: dict | None
+    notes: list[str] = field(default_factory=list)
+    passage: Passage | None = None
+
+    @property
+    def effect_names(self) -> tuple[str, ...]:
+        return self.final.names
+
+    def to_json(self) -> dict:
+        """The keys issue #4 asks for, to merge into Identification.to_json()."""
+        p = self.passage
+        effects = []
+        off = 1
+        _, coef, coef_std = p.residual_from_prediction(
+            p.predict(self.final.state), self.final.state.drift_free, coefficients=True)
+        for e in self.final.effects:
+            n = len(e.params(p))
+            vals, stds = e.describe(p, self.final.values[off:off + n],
+                                    self.final.stds[off:off + n], (coef, coef_std))
+            effects.append({"name": e.name, "params": vals, "params_std": stds,
+                            "criterion": {"name": "BIC", "delta_bic": self.criteria[e.name],
+                                          "threshold": DELTA_BIC}})
+            off += n
+        tried = [{"round": i + 1, "name": c.name, "tried": c.tried, "reason": c.reason,
+                  "delta_bic": None if not math.isfinite(c.delta_bic) else c.delta_bic,
+                  "EI": c.fit.EI if c.fit is not None else None}
+                 for i, rnd in enumerate(self.rounds) for c in rnd]
+        return {
+            "EI": self.EI_after, "EI_before": self.EI_before, "EI_after": self.EI_after,
+            "EI_std": self.EI_std, "EI_reliable": self.EI_reliable,
+            "residual_before": self.base.residuals.nrms,
+            "residual_after": self.final.residuals.nrms,
+            "effects": effects, "unexplained": self.unexplained,
+            # When the residual stays unexplained the effects added on the way did not explain
+            # it: they are listed but tentative.
+            "effects_tentative": self.unexplained,
+            "unexplained_shape": self.unexplained_shape,
+            "diagnosis": {"criterion": f"BIC = chi2 + k ln N; add when delta BIC > {DELTA_BIC}",
+                          "significance": "chi2 test, level 1e-3",
+                          "residual_before": self.base.residuals.to_json(),
+                          "residual_after": self.final.residuals.to_json(),
+                          "candidates": tried, "notes": self.notes},
+        }
+
+
+def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
+             ident: Identification, *, effects: list[Effect] | None = None,
+             passage: Passage | None = None) -> Diagnosis:
+    """Run the loop of the module docstring on one passage and its core identification."""
+    p = passage or Passage.build(site, t, channels, ident)
+    lib = library() if effects is None else list(effects)
+    base = fit_model(p, ())
+    current = base
+    rounds: list[list[Candidate]] = []
+    criteria: dict[str, float] = {}
+    notes = [GAIN_NOTE]
+    for e in lib:
+        ok, why = e.identifiable(p)
+        if not ok:
+            notes.append(f"{e.name}: not identifiable here: {why}")
+    while len(current.effects) < MAX_EFFECTS:
+        if current.effects and not current.residuals.significant:
+            break  # the residual is noise: nothing left to explain (the pile-up guard)
+        cands = []
+        for e in lib:
+            if any(e.name == x.name for x in current.effects):
+                continue
+            ok, why = e.identifiable(p)
+            if not ok:
+                cands.append(Candidate(e.name, False, why))
+                continue
+            fit = fit_model(p, current.effects + (e,), warm=current)
+            c = Candidate(e.name, True, fit.note, current.bic - fit.bic, fit)
+            cands.append(c)
+        rounds.append(cands)
+        good = [c for c in cands if c.tried and c.fit.identifiable]
+        good.sort(key=lambda c: -c.delta_bic)
+        if good and good[0].delta_bic > DELTA_BIC:
+            criteria[good[0].name] = good[0].delta_bic
+            current = good[0].fit
+            continue
+        if current.residuals.significant and len(good) >= 2 and \
+                len(current.effects) + 2 <= MAX_EFFECTS:
+            pair = _best_pair(p, current, good[:3])
+            if pair is not None:
+                fit, _ = pair
+                criteria[fit.effects[-2].name] = current.bic - fit.bic
+                criteria[fit.effects[-1].name] = current.bic - fit.bic
+                rounds.append([Candidate("+".join(fit.names[-2:]), True, "pair",
+                                         current.bic - fit.bic, fit)])
+                current = fit
+                continue
+        break
+    unexplained = bool(current.residuals.significant)
+    shape = shape_of(p, current.state, current.residuals) if unexplained else None
+    added = bool(current.effects)
+    EI_after = current.EI if added else float(ident.EI)
+    birge = math.sqrt(max(1.0, current.residuals.chi2 / current.residuals.dof))
+    EI_std = (current.EI_std if added else float(ident.EI_std)) * birge
+    if unexplained:
+        spread = [abs(EI_after - ident.EI)] + [abs(s.EI - EI_after) for s in ident.per_sensor]
+        EI_std = max(EI_std, max(spread), 0.01 * EI_after)
+        notes.append("residual still significant and no candidate explains it: EI unreliable, "
+                     "σ inflated to the spread of the estimates")
+    return Diagnosis(float(ident.EI), float(ident.EI_std), float(EI_after), float(EI_std),
+                     not unexplained, base, current, rounds, criteria, unexplained, shape, notes,
+                     p)
+
+
+def _best_pair(p: Passage, current: ModelFit, top: list[Candidate]):
+    best = None
+    for i in range(len(top)):
+        for j in range(i + 1, len(top)):
+            fit = fit_model(p, current.effects + (top[i].fit.effects[-1],
+                                                  top[j].fit.effects[-1]), warm=top[i].fit)
+            if not fit.identifiable:
+                continue
+            if current.bic - fit.bic <= DELTA_BIC:
+                continue
+            if any(c.fit.bic - fit.bic <= DELTA_BIC for c in (top[i], top[j])):
+                continue
+            if best is None or fit.bic < best.bic:
+                best = fit
+    return None if best is None else (best, top)
+
+
+def format_diagnosis(d: Diagnosis) -> str:
+    """Plain-text summary for the terminal."""
+    js = d.to_json()
+    rel = d.EI_after / d.EI_before - 1 if d.EI_before else float("nan")
+    lines = ["closed loop (issue #4):",
+             (f"  residual (normalised RMS): before {js['residual_before']:.3f}, after "
+              f"{js['residual_after']:.3f}"),
+             f"  EI before {d.EI_before:.6e}, after {d.EI_after:.6e} ± {d.EI_std:.2e} N m² "
+             f"({rel:+.2%})" + ("" if d.EI_reliable else "  UNRELIABLE")]
+    for e in js["effects"]:
+        ps = ", ".join(f"{k} = {v:.4g}" for k, v in e["params"].items())
+        lines.append(f"  effect {e['name']} (ΔBIC {e['criterion']['delta_bic']:.1f}): {ps}")
+    if not js["effects"]:
+        lines.append("  no effect added")
+    if d.unexplained:
+        lines.append(f"  UNEXPLAINED residual: {d.unexplained_shape}")
+    return "\n".join(lines)

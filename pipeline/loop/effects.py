@@ -1,0 +1,357 @@
+"""The effect library: what a real passage has that the declared model lacks (issue #4 §2).
+
+Each effect is a small object with its name, its parameters (initial values and bounds), how it
+changes the forward model (:meth:`Effect.apply` on a :class:`~pipeline.loop.forward.ModelState`),
+when it is identifiable at all from the passage at hand (:meth:`Effect.identifiable`), and a grid
+of starting points for the least-squares fit (:meth:`Effect.starts`). The numerical
+identifiability (rank and condition of the Jacobian) is checked by the diagnosis after the fit.
+
+Not in the library, on purpose: a sensor gain. Within one passage a gain g on a channel and EI
+enter as g/EI only, so they cannot be told apart; the report says so instead of fitting it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.loop.forward import ModelState, Passage, Track
+
+GAIN_NOTE = ("sensor gain is not identifiable against EI within one passage (both enter as "
+             "gain/EI); it is not fitted: calibrate the sensors or compare passages")
+
+
+@dataclass(frozen=True)
+class Param:
+    """One effect parameter. Internal coordinate for the optimiser: ln(value) when ``log``,
+    else value/scale, so every internal coordinate is O(1)."""
+
+    name: str
+    init: float
+    lower: float
+    upper: float
+    unit: str
+    scale: float = 1.0
+    log: bool = False
+
+    def to_internal(self, v: float) -> float:
+        return math.log(v) if self.log else v / self.scale
+
+    def to_value(self, u):
+        return np.exp(u) if self.log else u * self.scale
+
+    def bounds(self) -> tuple[float, float]:
+        if self.log:
+            return math.log(self.lower), math.log(self.upper)
+        return self.lower / self.scale, self.upper / self.scale
+
+
+class Effect:
+    """Base class. Subclasses set ``name`` and implement params/apply (and may refine
+    identifiable/starts/describe)."""
+
+    name = ""
+
+    def params(self, p: Passage) -> list[Param]:
+        raise NotImplementedError
+
+    def identifiable(self, p: Passage) -> tuple[bool, str]:
+        return True, ""
+
+    def apply(self, p: Passage, state: ModelState, values: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def starts(self, p: Passage, state: ModelState, residual: np.ndarray) -> list[np.ndarray]:
+        """Starting values (parameter values, not internal) to screen; default the inits.
+        state/residual: the current model (without this effect) at its fit."""
+        return [np.array([q.init for q in self.params(p)])]
+
+    def n_linear(self, p: Passage) -> int:
+        """Parameters fitted by linear least squares inside the residual (counted in BIC)."""
+        return 0
+
+    def describe(self, p: Passage, values: np.ndarray, stds: np.ndarray,
+                 linear=None) -> tuple[dict, dict]:
+        """Public parameters (name -> value) and their standard uncertainties; linear: the
+        (coef, coef_std) of the per-sensor offsets and drifts, (n_s, 2) each."""
+        names = [q.name for q in self.params(p)]
+        return (dict(zip(names, map(float, values))), dict(zip(names, map(float, stds))))
+
+
+class BaselineDrift(Effect):
+    """A linear drift b_i (unit/s) per sensor during the passage: reading += b (t − t₀). The
+    offset a_i of every sensor is fitted in every model (by linear least squares, the core does
+    the same from its quiet window); this effect frees the drift too, also linearly. A drift
+    that a baseline from pre-event data misses adds b T²/2 to W₀ (method.md §4)."""
+
+    name = "baseline_drift"
+
+    def params(self, p):
+        return []
+
+    def n_linear(self, p) -> int:
+        return p.n_sensors
+
+    def identifiable(self, p):
+        post = p.t[-1] - p.window.end
+        if post < 1.0 and p.site.identify.pre_window < 2.0:
+            return False, "needs ≥ 1 s of record after the decay or ≥ 2 s before the event"
+        return True, ""
+
+    def apply(self, p, state, values):
+        state.drift_free = True
+
+    def describe(self, p, values, stds, linear=None):
+        coef, coef_std = linear
+        return ({f"drift:{s.id}": float(coef[i, 1]) for i, s in enumerate(p.sensors)},
+                {f"drift:{s.id}": float(coef_std[i, 1]) for i, s in enumerate(p.sensors)})
+
+
+class SupportSprings(Effect):
+    """One common vertical bearing stiffness k_v (N/m) at every support declared rigid."""
+
+    name = "support_springs"
+
+    def _scale(self, p) -> float:
+        return 48.0 * p.EI0 / max(p.site.structure.spans) ** 3
+
+    def params(self, p):
+        k = self._scale(p)
+        return [Param("k_v", 30.0 * k, 1e-2 * k, 1e5 * k, "N/m", log=True)]
+
+    def identifiable(self, p):
+        if all(kv is not None for kv in p.base_k_v):
+            return False, "no rigid support to make elastic (all supports declared as springs)"
+        return True, ""
+
+    def apply(self, p, state, values):
+        state.k_v = [values[0] if kv is None else kv for kv in state.k_v]
+
+    def starts(self, p, state, residual):
+        k = self._scale(p)
+        return [np.array([c * k]) for c in (1.0, 5.0, 30.0, 300.0)]
+
+
+class RotationalRestraint(Effect):
+    """Partial fixity k_r (N m/rad) at the two end supports (one common value)."""
+
+    name = "rotational_restraint"
+
+    def _scale(self, p) -> float:
+        return p.EI0 / p.site.structure.spans[0]
+
+    def params(self, p):
+        k = self._scale(p)
+        return [Param("k_r", 0.3 * k, 1e-4 * k, 1e4 * k, "N m/rad", log=True)]
+
+    def apply(self, p, state, values):
+        state.k_r = list(state.k_r)
+        for i in (0, len(state.k_r) - 1):
+            state.k_r[i] = values[0] + (state.k_r[i] or 0.0)
+
+    def starts(self, p, state, residual):
+        k = self._scale(p)
+        return [np.array([c * k]) for c in (0.05, 0.3, 1.0, 5.0)]
+
+
+class StiffnessLoss(Effect):
+    """A weakened segment centred at x_c (m) of stated length ℓ = ``rel_length`` × span, with
+    flexibility excess δ = ℓ (1/f − 1) (m), f = EI_segment / EI. With it, EI is the sound
+    stiffness. Quasi-static data determine δ (the extra ∫(1/EI) dx) far better than ℓ and f
+    separately, so ℓ is fixed and f reported for that ℓ. Elements partly covered get their
+    compliance averaged, so the model is smooth in x_c."""
+
+    name = "stiffness_loss"
+    rel_length = 0.1
+
+    def _length(self, p) -> float:
+        return self.rel_length * max(p.site.structure.spans)
+
+    def params(self, p):
+        L = p.site.structure.length
+        return [Param("x_c", 0.5 * L, 0.0, L, "m", scale=0.1 * L),
+                Param("delta", 0.5, 1e-3, 100.0, "m", log=True)]
+
+    def apply(self, p, state, values):
+        xc, delta = values
+        ell = self._length(p)
+        a, b = xc - ell / 2, xc + ell / 2
+        n = p.beam.nodes
+        overlap = np.clip(np.minimum(n[1:], b) - np.maximum(n[:-1], a), 0.0, None)
+        frac = overlap / np.diff(n)
+        state.el_factor = state.el_factor / (1.0 + frac * delta / ell)
+
+    def starts(self, p, state, residual):
+        out = []
+        for x0, span in zip(p.site.structure.span_ends[:-1], p.site.structure.spans):
+            for xi in np.linspace(0.1, 0.9, 9):
+                for d in (0.3, 3.0):
+                    out.append(np.array([x0 + xi * span, d]))
+        return out
+
+    def describe(self, p, values, stds, linear=None):
+        ell = self._length(p)
+        xc, delta = values
+        f = 1.0 / (1.0 + delta / ell)
+        f_std = f * f * stds[1] / ell
+        return ({"x_c": float(xc), "delta": float(delta), "length": ell, "factor": float(f)},
+                {"x_c": float(stds[0]), "delta": float(stds[1]), "length": 0.0,
+                 "factor": float(f_std)})
+
+
+class SpeedProfile(Effect):
+    """Speed correction Δv (m/s) and constant acceleration a (m/s²) from the entry time, for
+    each vehicle whose position is not measured (an ``x:`` channel is used as measured). The
+    speed never falls below ``v_min`` (the vehicle keeps rolling)."""
+
+    name = "speed_profile"
+    v_min = 0.5
+
+    def _vehicles(self, p):
+        return [v for v in p.site.vehicles if not p.positions_measured.get(v.id, False)]
+
+    def params(self, p):
+        out = []
+        for v in self._vehicles(p):
+            out.append(Param(f"dv:{v.id}", 0.0, -0.8 * v.speed, v.speed, "m/s", 1.0))
+            out.append(Param(f"a:{v.id}", 0.0, -6.0, 4.0, "m/s^2", 1.0))
+        return out
+
+    def identifiable(self, p):
+        if not self._vehicles(p):
+            return False, "every vehicle's position is measured (x: channels)"
+        return True, ""
+
+    def apply(self, p, state, values):
+        for k, v in enumerate(self._vehicles(p)):
+            v0 = v.speed + values[2 * k]
+            acc = values[2 * k + 1]
+            tau = p.t - v.entry_time
+            s = _accelerated(tau, v0, acc, self.v_min)
+            state.tracks = [Track(tr.id, tr.vehicle, s - tr.offset, tr.P, tr.eta, tr.offset)
+                            if tr.vehicle == v.id else tr for tr in state.tracks]
+
+    def starts(self, p, state, residual):
+        n = len(self._vehicles(p))
+        return [np.tile([0.0, a], n) for a in (0.0, -1.5, 1.0)]
+
+
+def _accelerated(tau: np.ndarray, v0: float, acc: float, v_min: float) -> np.ndarray:
+    """Position (m) at time tau after entry: constant speed v0 before, v0 + acc·tau after,
+    held at v_min once reached (deceleration) — the speed stays positive."""
+    v0 = max(v0, v_min)
+    s = v0 * tau
+    after = tau > 0
+    if acc < 0:
+        t_stop = (v0 - v_min) / -acc
+        ta = np.minimum(tau, t_stop)
+        s_acc = v0 * ta + 0.5 * acc * ta**2 + v_min * np.maximum(tau - t_stop, 0.0)
+    else:
+        s_acc = v0 * tau + 0.5 * acc * tau**2
+    return np.where(after, s_acc, s)
+
+
+class LateralFactor(Effect):
+    """η of every vehicle after the first relative to its declared value (ratio). With one
+    vehicle η and EI enter W₀ and r(t) only as η/EI: not identifiable, and said so."""
+
+    name = "lateral_factor"
+
+    def params(self, p):
+        return [Param(f"eta_ratio:{v.id}", 1.0, 0.05, 5.0, "1", log=True)
+                for v in p.site.vehicles[1:]]
+
+    def identifiable(self, p):
+        if len(p.site.vehicles) < 2:
+            return False, ("one vehicle: η and EI are confounded (the data fix η/EI only); "
+                           "a second vehicle in another lane, or a known η, is needed")
+        return True, ""
+
+    def apply(self, p, state, values):
+        ratio = {v.id: r for v, r in zip(p.site.vehicles[1:], values)}
+        state.tracks = [Track(tr.id, tr.vehicle, tr.s, tr.P, tr.eta * ratio[tr.vehicle],
+                              tr.offset) if tr.vehicle in ratio else tr for tr in state.tracks]
+
+    def starts(self, p, state, residual):
+        n = len(p.site.vehicles) - 1
+        return [np.full(n, r) for r in (1.0, 0.6, 1.5)]
+
+
+class TimeLag(Effect):
+    """A time lag τ_i (s) of each response channel relative to the load timing: reading(t) =
+    r(t − τ). It shifts the time history only; W₀ is unchanged once the response has decayed,
+    so a lag biases EI little — its signature is in the time-domain residual."""
+
+    name = "time_lag"
+
+    def params(self, p):
+        lim = 1.0 / p.f_c
+        return [Param(f"lag:{s.id}", 0.0, -lim, lim, "s", 0.01) for s in p.sensors]
+
+    def apply(self, p, state, values):
+        state.lag = state.lag + np.asarray(values)
+
+    def starts(self, p, state, residual):
+        n = p.n_sensors
+        return [np.zeros(n), np.full(n, 0.05), np.full(n, -0.05)]
+
+
+class OtherTraffic(Effect):
+    """An undeclared vehicle: one equivalent axle of load P (N) entering at t_e (s) at constant
+    speed v (m/s) in the declared direction. Grid over (t_e, v) with P solved linearly at each
+    node, then refined by the joint fit."""
+
+    name = "other_traffic"
+
+    def _P_scale(self, p) -> float:
+        return max((v.total_load for v in p.site.vehicles), default=1e5)
+
+    def params(self, p):
+        P0 = self._P_scale(p)
+        return [Param("t_entry", p.window.start, p.t[0], p.t[-1], "s", 1.0),
+                Param("speed", 15.0, 2.0, 45.0, "m/s", 1.0),
+                Param("load", 0.3 * P0, 0.0, 5.0 * P0, "N", 0.1 * P0)]
+
+    def apply(self, p, state, values):
+        te, v, P = values
+        s = v * (p.t - te)
+        state.tracks = state.tracks + [Track("other", "other", s, np.full(len(p.t), P), 1.0)]
+
+    def starts(self, p, state, residual):
+        L = p.site.structure.length
+        U, _, _ = p.fields(state)
+        cols, nodes = [], []
+        t_last = p.window.end - p.window.tail
+        for v in (6.0, 10.0, 15.0, 20.0, 28.0):
+            for te in np.arange(p.window.start - 0.5 * L / v, t_last - L / v, 0.2):
+                tr = Track("other", "other", v * (p.t - te), np.ones(len(p.t)), 1.0)
+                cols.append(p.track_response(U, tr))
+                nodes.append((te, v))
+        if not cols:
+            return super().starts(p, state, residual)
+        R = np.stack(cols, axis=2)  # (n_t, n_s, n_grid)
+        J = np.concatenate([
+            -np.einsum("t,tsg->sg", p.weights, R) / p.W_std[:, None],
+            -(p.lowpass_columns(R)[p.td_index] / p.sigma_td[None, :, None]).transpose(
+                1, 0, 2).reshape(-1, R.shape[2])], axis=0)
+        num = J.T @ residual
+        den = np.einsum("ig,ig->g", J, J)
+        P = -num / np.where(den > 0, den, np.inf)
+        gain = np.where(P > 0, num**2 / np.where(den > 0, den, np.inf), 0.0)
+        best = np.argsort(gain)[::-1][:3]
+        return [np.array([nodes[g][0], nodes[g][1], max(P[g], 1.0)]) for g in best]
+
+
+def _unit(s) -> str:
+    return "m" if s.quantity == "displacement" else "1"
+
+
+def library() -> list[Effect]:
+    """The single-passage effect library, in a fixed order (ties go to the earlier one)."""
+    return [BaselineDrift(), SupportSprings(), RotationalRestraint(), StiffnessLoss(),
+            SpeedProfile(), LateralFactor(), TimeLag(), OtherTraffic()]
+
+
+EFFECT_NAMES = tuple(e.name for e in library()) + ("environmental_trend",)

@@ -1,0 +1,438 @@
+"""Forward model of one passage for closing the loop (method.md §5).
+
+Given parameters (EI and the parameters of the effects in the model) the model predicts, at every
+response sensor i and every sample t, the reading
+
+    r_i(t) = Σ_k η_k P_k(t) g_i(s_k(t); θ)                  quasi-static (influence lines)
+             − [Qᵀ K⁻¹ M q̈_qs(t)]_i                           first-order inertia correction
+             − Σ_n ψ_in (2ζ/ω_n³) ṗ_n(t)                      first-order damping correction
+             + a_i + b_i (t − t_start)                        baseline (effect baseline_drift)
+
+evaluated at t − τ_i (effect time_lag). q_qs = K⁻¹ f(t) is the quasi-static nodal field,
+ψ_in the reading of mode n and p_n = φ_nᵀ f the modal load. Both corrections follow from
+M q̈ + C q̇ + K q = f expanded about q_qs to first order in (load frequency / f₁)²; they make the
+prediction comparable with the measurement below f₁. The passage integral of the prediction,
+Σ c_j r_i(t_j) with the identification's window weights c_j, is the predicted W₀ (= Qᵀ K⁻¹ R₀ of
+the core, since the corrections integrate to zero over a passage that starts and ends at rest).
+
+Everything that does not depend on θ is precomputed in :class:`Passage`: the relative beam, the
+sensor load vectors, the mass matrix, the banded assembly pattern, the measured channels with
+the pre-event offset removed, their low-passed version and the noise statistics. One model
+evaluation costs one banded Cholesky factorisation, 2 + n_modes solves with n_s right-hand sides,
+a few gathers along the axle paths and a zero-phase filter of n_s series.
+
+Units: SI (m, N, s, N m²); strain sensors read strain (1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+import scipy.sparse
+
+from pipeline.config import SiteConfig
+from pipeline.errors import DataError
+from pipeline.identify.integrals import Window, fit_baseline, window_weights
+from pipeline.identify.passage import Identification, load_times, response_channels
+from pipeline.structure.beam import Beam, eigenmodes, hermite_shape, mass_matrix
+from pipeline.structure.influence import SensorSpec, clamped_end_moment, sensor_load_vectors
+
+_U = 3  # half-bandwidth of the Hermite beam stiffness in node order
+
+#: Low-pass cut-off as a fraction of the fundamental frequency f₁ (zero-phase Butterworth).
+FC_RATIO = 0.5
+#: Order of the Butterworth low-pass (applied forwards and backwards: twice the attenuation).
+LP_ORDER = 4
+#: Model-error floor: relative to each sensor's peak quasi-static response, added in quadrature
+#: to the low-passed noise σ of the time-domain residual. The forward model is first order in
+#: (load frequency / f₁)² and uses the design mass; this floor keeps its second-order error
+#: from reading as an effect. Stated, not tuned per test.
+MODEL_FLOOR = 5.0e-4
+#: Minimum number of elements per span of the diagnosis mesh.
+MIN_ELEMENTS = 40
+#: Modes used in the first-order damping correction.
+N_DAMPING_MODES = 3
+
+
+@dataclass
+class Track:
+    """One load path: position s (m) and load P (N) on the samples, lateral factor eta."""
+
+    id: str
+    vehicle: str
+    s: np.ndarray
+    P: np.ndarray
+    eta: float = 1.0
+    offset: float = 0.0  # m behind the vehicle's front axle
+
+
+@dataclass
+class ModelState:
+    """Everything an effect may change, built fresh from the passage for each evaluation.
+
+    EI: reference flexural rigidity, N m² (the sound stiffness); el_factor: per-element factor on
+    the relative EI (stiffness loss); k_v, k_r: per support, N/m and N m/rad (None: rigid
+    vertically / free to rotate); tracks: load paths; lag (s) per sensor; drift_free: fit a
+    linear drift per sensor besides the offset (effect baseline_drift).
+    """
+
+    EI: float
+    el_factor: np.ndarray
+    k_v: list
+    k_r: list
+    tracks: list[Track]
+    lag: np.ndarray
+    drift_free: bool = False
+
+
+class BandedStiffness:
+    """Fast assembly and Cholesky factorisation of K(θ) = Σ_e EI_e K_e + springs, in the upper
+    banded storage of ``scipy.linalg.solveh_banded``. Rigid dofs are replaced by identity rows
+    (exact elimination: the solution is zero there when the right-hand side is)."""
+
+    def __init__(self, beam: Beam):
+        self.n_dof = beam.n_dof
+        self.support_nodes = beam.support_nodes
+        L = np.diff(beam.nodes)
+        n_el = len(L)
+        k = np.array([[12, 6, -12, 6], [6, 4, -6, 2], [-12, -6, 12, -6], [6, 2, -6, 4]], float)
+        powers = np.array([[0, 1, 0, 1], [1, 2, 1, 2], [0, 1, 0, 1], [1, 2, 1, 2]])
+        blocks = k[None] * L[:, None, None] ** powers[None] / L[:, None, None] ** 3
+        a_idx, b_idx = np.triu_indices(4)
+        self._vals = blocks[:, a_idx, b_idx]  # (n_el, 10) for unit EI
+        cols = 2 * np.arange(n_el)[:, None] + b_idx[None]
+        rows = _U + a_idx[None] - b_idx[None]
+        self._flat = (rows * self.n_dof + cols).ravel()
+
+    def factor(self, EI_el: np.ndarray, k_v: list, k_r: list):
+        """Cholesky factor of K for element rigidities EI_el (N m²) and the support springs."""
+        ab = np.bincount(self._flat, weights=(self._vals * EI_el[:, None]).ravel(),
+                         minlength=(_U + 1) * self.n_dof).reshape(_U + 1, self.n_dof)
+        rigid = []
+        for node, kv, kr in zip(self.support_nodes, k_v, k_r):
+            if kv is None:
+                rigid.append(2 * node)
+            else:
+                ab[_U, 2 * node] += kv
+            if kr is not None:
+                ab[_U, 2 * node + 1] += kr
+        for d in rigid:
+            ab[:, d] = 0.0
+            for j in range(d, min(d + _U + 1, self.n_dof)):
+                ab[_U - (j - d), j] = 0.0
+            ab[_U, d] = 1.0
+        try:
+            cho = scipy.linalg.cholesky_banded(ab, lower=False, check_finite=False)
+        except np.linalg.LinAlgError as exc:
+            raise DataError("the model is a mechanism (singular stiffness)") from exc
+        return cho, np.array(rigid, dtype=int)
+
+    @staticmethod
+    def solve(factor, rhs: np.ndarray) -> np.ndarray:
+        cho, rigid = factor
+        rhs = np.array(rhs, dtype=float, copy=True)
+        if len(rigid):
+            rhs[rigid] = 0.0
+        return scipy.linalg.cho_solve_banded((cho, False), rhs, check_finite=False)
+
+
+def lowpass_sos(f_c: float, rate_hz: float) -> np.ndarray:
+    """Butterworth low-pass (second-order sections), cut-off f_c (Hz)."""
+    return scipy.signal.butter(LP_ORDER, min(f_c, 0.45 * rate_hz), btype="lowpass",
+                               fs=rate_hz, output="sos")
+
+
+def lowpass(sos: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Zero-phase filter along axis 0 (applied to measurement and prediction alike)."""
+    return scipy.signal.sosfiltfilt(sos, x, axis=0)
+
+
+def noise_gain(sos: np.ndarray, n: int = 4096) -> float:
+    """Σ h² of the zero-phase filter: white noise of variance σ² comes out with σ²·gain."""
+    x = np.zeros(n)
+    x[n // 2] = 1.0
+    h = scipy.signal.sosfiltfilt(sos, x)
+    return float(h @ h)
+
+
+@dataclass
+class Passage:
+    """The θ-independent data of one passage and the forward model on it.
+
+    Build with :meth:`Passage.build`. Arrays are (n_t, n_s) with sensors in the order of
+    ``sensors``; ``y`` is the measurement minus its pre-event offset (the core's baseline).
+    """
+
+    site: SiteConfig
+    t: np.ndarray
+    sensors: list[SensorSpec]
+    channel_names: list[str]
+    y: np.ndarray
+    y_lp: np.ndarray
+    weights: np.ndarray
+    window: Window
+    W_meas: np.ndarray
+    W_std: np.ndarray
+    sigma: np.ndarray  # raw noise σ per sensor
+    sigma_lp: np.ndarray  # low-passed noise σ per sensor
+    sigma_td: np.ndarray  # σ of the time-domain residual (noise and model floor)
+    td_index: np.ndarray  # decimated sample indices used in the time-domain residual
+    quiet_pre: np.ndarray  # bool on td_index
+    quiet_post: np.ndarray
+    sos: np.ndarray
+    f1_hz: float
+    f_c: float
+    EI0: float
+    beam: Beam
+    stiff: BandedStiffness
+    Q: np.ndarray
+    corr_z: np.ndarray  # per sensor z for strain (0 for displacement)
+    corr_el: list  # per sensor (element, end) of the strain correction, or None
+    M: object
+    modes_shapes: np.ndarray
+    modes_omega: np.ndarray  # at EI0
+    zeta: float
+    tracks: list[Track]
+    positions_measured: dict[str, bool]
+    base_k_v: list
+    base_k_r: list
+    meta: dict = field(default_factory=dict)
+    _ops: dict = field(default_factory=dict, repr=False)
+    _basis: np.ndarray | None = field(default=None, repr=False)
+    _psi: np.ndarray | None = field(default=None, repr=False)
+
+    # --- construction ------------------------------------------------------------------------
+    @classmethod
+    def build(cls, site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
+              ident: Identification) -> Passage:
+        """Precompute everything θ-independent from the record and its core identification."""
+        t = np.asarray(t, float)
+        dt = float(t[1] - t[0])
+        rate = 1.0 / dt
+        responses = response_channels(site, channels)
+        sensors = [s for s, _ in responses]
+        names = [n for _, n in responses]
+        window = ident.window
+        quiet = (t >= window.start - site.identify.pre_window) & (t < window.start)
+        y = np.empty((len(t), len(sensors)))
+        sigma = np.empty(len(sensors))
+        rate_var = np.empty(len(sensors))
+        for i, name in enumerate(names):
+            base = fit_baseline(t[quiet], channels[name][quiet], window.start, channel=name)
+            y[:, i] = channels[name] - base.offset
+            # The noise level from a fit with a slope: a drift must not read as noise.
+            noise = fit_baseline(t[quiet], channels[name][quiet], window.start, drift=True,
+                                 channel=name)
+            sigma[i], rate_var[i] = noise.sigma, noise.rate_var
+        w = window_weights(t, window)
+        W_meas = w @ y
+        W_std = np.array([next(s.W0_std for s in ident.per_sensor if s.id == sen.id)
+                          for sen in sensors])
+        # Noise-free records: a relative floor instead of σ = 0 (no division by zero).
+        W_std = np.maximum(W_std, 1e-6 * np.abs(W_meas) + 1e-300)
+        f1 = ident.f1_hz
+        f1_meas = measured_f1(t, y, load_times(site, t, channels)[1], window.end, f1)
+        # The cut-off follows the lower of the model's and the measured fundamental: an
+        # undeclared soft bearing lowers f₁, and free vibration must not leak through.
+        f_c = FC_RATIO * min(f1, f1_meas or f1)
+        sos = lowpass_sos(f_c, rate)
+        y_lp = lowpass(sos, y)
+        gain = noise_gain(sos)
+        # Long-run variance rate S covers coloured noise too (S = σ²Δt for white noise).
+        sigma_lp = np.sqrt(np.maximum(rate_var, sigma**2 * dt) * gain / dt)
+        step = max(1, int(np.floor(rate / (2.0 * f_c))))
+        edge = int(np.ceil(0.5 / f_c / dt))  # filter start-up at the record ends
+        td_index = np.arange(edge, len(t) - edge, step)
+        t_td = t[td_index]
+        # A mesh at least MIN_ELEMENTS per span: a stiffness loss is smeared over the elements
+        # it covers (compliance average), so finer elements model it closer.
+        st = site.structure
+        fine = replace(site, structure=replace(st, elements_per_span=max(
+            st.elements_per_span, MIN_ELEMENTS)))
+        beam = fine.beam(1.0)
+        Q, meta = sensor_load_vectors(beam, sensors)
+        corr_el = [(m[0], m[1]) if m[2] else None for m in meta]
+        corr_z = np.array([s.z if s.quantity == "strain" else 0.0 for s in sensors])
+        EI0 = float(ident.EI)
+        n_modes = min(N_DAMPING_MODES, beam.n_dof - 2)
+        modes = eigenmodes(beam.with_EI(beam.EI * EI0), n_modes)
+        tracks, measured = _tracks(site, t, channels, quiet)
+        st = site.structure
+        p = cls(site, t, sensors, names, y, y_lp, w, window, W_meas, W_std, sigma, sigma_lp,
+                sigma_lp.copy(), td_index, t_td < window.start, t_td > window.end, sos, f1, f_c,
+                EI0, beam, BandedStiffness(beam), Q, corr_z, corr_el, mass_matrix(beam),
+                modes.shapes, modes.omega, st.damping_ratio, tracks, measured,
+                [s.k_v for s in st.supports], [s.k_r for s in st.supports])
+        p.meta["f1_measured_hz"] = f1_meas
+        p._psi = Q.T @ modes.shapes
+        tt = t - window.start
+        p._basis = np.stack([
+            np.concatenate([[w.sum()], lowpass(sos, np.ones(len(t)))[td_index]]),
+            np.concatenate([[w @ tt], lowpass(sos, tt)[td_index]])], axis=1)
+        # Model-error floor from the peak of the identified quasi-static response.
+        r0 = p.predict(p.base_state(EI0))
+        peak = np.abs(r0).max(axis=0)
+        p.sigma_td = np.sqrt(sigma_lp**2 + (MODEL_FLOOR * peak) ** 2) + 1e-300
+        p.meta["peak"] = peak
+        return p
+
+    # --- model states ------------------------------------------------------------------------
+    def base_state(self, EI: float) -> ModelState:
+        """The model as configured (no effect) at the given EI."""
+        n_s = len(self.sensors)
+        return ModelState(EI, np.ones(len(self.beam.EI)), list(self.base_k_v),
+                          list(self.base_k_r),
+                          [Track(k.id, k.vehicle, k.s, k.P, k.eta, k.offset) for k in self.tracks],
+                          np.zeros(n_s))
+
+    @property
+    def n_sensors(self) -> int:
+        return len(self.sensors)
+
+    @property
+    def dt(self) -> float:
+        return float(self.t[1] - self.t[0])
+
+    # --- prediction --------------------------------------------------------------------------
+    def fields(self, state: ModelState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(U, V, EI_el): sensor influence fields U = K⁻¹Q, inertia fields V = K⁻¹ M U."""
+        EI_el = state.EI * self.beam.EI * state.el_factor
+        fac = self.stiff.factor(EI_el, state.k_v, state.k_r)
+        U = self.stiff.solve(fac, self.Q)
+        V = self.stiff.solve(fac, self.M @ U)
+        return U, V, EI_el
+
+    def operator(self, track: Track) -> scipy.sparse.csr_matrix:
+        """Sparse (n_t, n_dof) operator: row t holds η P(t) N(s(t)), so operator @ X gives
+        Σ η P N·X along the track. Cached for the θ-independent tracks."""
+        key = (id(track.s), id(track.P), track.eta)
+        hit = self._ops.get(key)
+        if hit is not None and hit[0] is track.s and hit[1] is track.P:
+            return hit[2]
+        dofs, N = hermite_shape(self.beam, track.s)
+        load = track.eta * np.broadcast_to(track.P, track.s.shape)
+        on = np.nonzero(np.any(N != 0, axis=1))[0]
+        rows = np.repeat(on, 4)
+        op = scipy.sparse.csr_matrix(((N[on] * load[on, None]).ravel(), (rows,
+                                      dofs[on].ravel())), shape=(len(self.t), self.beam.n_dof))
+        if len(self._ops) < 64:
+            self._ops[key] = (track.s, track.P, op)
+        return op
+
+    def track_response(self, X: np.ndarray, track: Track) -> np.ndarray:
+        """Σ η P(t) N(s(t))·X over one track, (n_t, n_cols)."""
+        return self.operator(track) @ X
+
+    def predict(self, state: ModelState, *, parts: bool = False):
+        """Predicted readings (n_t, n_s) without the per-sensor offsets and drifts (those are
+        fitted linearly, see :meth:`residual_vector`); with parts=True a dict of the terms."""
+        U, V, EI_el = self.fields(state)
+        omega = self.modes_omega * np.sqrt(state.EI / self.EI0)
+        n_s = self.n_sensors
+        stacked = np.concatenate([U, V, self.modes_shapes], axis=1)
+        op = None
+        for tr in state.tracks:
+            o = self.operator(tr)
+            op = o if op is None else op + o
+        out = op @ stacked
+        qs = out[:, :n_s]
+        inert = out[:, n_s:2 * n_s]
+        pm = out[:, 2 * n_s:]
+        for i, ce in enumerate(self.corr_el):
+            if ce is not None:
+                for tr in state.tracks:
+                    load = tr.eta * np.broadcast_to(tr.P, tr.s.shape)
+                    qs[:, i] += (self.corr_z[i] / EI_el[ce[0]]) * load * clamped_end_moment(
+                        self.beam, ce[0], ce[1], tr.s)
+        dt = self.dt
+        acc = np.gradient(np.gradient(inert, dt, axis=0), dt, axis=0)
+        damp = np.gradient(pm, dt, axis=0) @ ((2.0 * self.zeta / omega**3)[:, None] * self._psi.T)
+        r = qs - acc - damp
+        if np.any(state.lag):
+            for i, lag in enumerate(state.lag):
+                if lag:
+                    r[:, i] = np.interp(self.t - lag, self.t, r[:, i], left=0.0, right=0.0)
+        if parts:
+            return {"total": r, "quasi_static": qs, "inertia": -acc, "damping": -damp}
+        return r
+
+    def residual_vector(self, state: ModelState) -> np.ndarray:
+        """Stacked weighted residual: W₀ per sensor in σ units, then the low-passed time-domain
+        residual on the decimated grid in units of σ_td (sensor-major), with each sensor's
+        offset (and drift, when ``state.drift_free``) eliminated by linear least squares."""
+        return self.residual_from_prediction(self.predict(state), state.drift_free)
+
+    def residual_from_prediction(self, r: np.ndarray, drift_free: bool = False,
+                                 coefficients: bool = False):
+        """See :meth:`residual_vector`; coefficients=True also returns (coef, coef_std), each
+        (n_s, 2) with offset (unit) and drift (unit/s)."""
+        W_res = (self.W_meas - self.weights @ r) / self.W_std  # (n_s,)
+        td = (self.y_lp[self.td_index] - lowpass(self.sos, r)[self.td_index]) / self.sigma_td
+        res = np.concatenate([W_res[None, :], td], axis=0)  # (1 + n_td, n_s)
+        B = self._basis if drift_free else self._basis[:, :1]  # (1 + n_td, nb) unscaled
+        scale = np.concatenate([1.0 / self.W_std[None, :],
+                                np.broadcast_to(1.0 / self.sigma_td, (self.n_td, self.n_sensors))
+                                ], axis=0)  # (1 + n_td, n_s)
+        # Per sensor: normal equations of the (1 or 2) linear columns, solved as a batch.
+        A = B[None, :, :] * scale.T[:, :, None]  # (n_s, 1 + n_td, nb)
+        N = np.einsum("sij,sik->sjk", A, A)
+        rhs = np.einsum("sij,is->sj", A, res)
+        sol = np.linalg.solve(N, rhs[:, :, None])[:, :, 0]
+        res = res - np.einsum("sij,sj->is", A, sol)
+        coef = np.zeros((self.n_sensors, 2))
+        coef_std = np.zeros((self.n_sensors, 2))
+        nb = B.shape[1]
+        coef[:, :nb] = sol
+        if coefficients:
+            coef_std[:, :nb] = np.sqrt(np.diagonal(np.linalg.inv(N), axis1=1, axis2=2))
+        vec = res.T.ravel()
+        return (vec, coef, coef_std) if coefficients else vec
+
+    def lowpass_columns(self, x: np.ndarray) -> np.ndarray:
+        """The passage's low-pass along time (axis 0) of any array (n_t, ...)."""
+        return lowpass(self.sos, x)
+
+    @property
+    def n_td(self) -> int:
+        return len(self.td_index)
+
+
+def measured_f1(t: np.ndarray, y: np.ndarray, t_left: float, t_end: float,
+                f1_model: float) -> float | None:
+    """Fundamental frequency (Hz) of the free vibration after the last load left, from the
+    peak of the summed power spectrum in [0.4, 2.5]·f1_model; None when the record after the
+    load is shorter than 3 model periods or the peak does not stand 10× above the median."""
+    sel = (t > t_left) & (t <= t_end)
+    if sel.sum() * (t[1] - t[0]) < 3.0 / f1_model:
+        return None
+    seg = y[sel] - y[sel].mean(axis=0)
+    n = 8 * len(seg)
+    spec = np.abs(np.fft.rfft(seg * np.hanning(len(seg))[:, None], n, axis=0)) ** 2
+    f = np.fft.rfftfreq(n, t[1] - t[0])
+    band = (f >= 0.4 * f1_model) & (f <= 2.5 * f1_model)
+    power = spec.sum(axis=1)[band]
+    if power.size == 0 or power.max() < 10.0 * np.median(power):
+        return None
+    return float(f[band][np.argmax(power)])
+
+
+def _tracks(site: SiteConfig, t: np.ndarray, channels: dict, quiet: np.ndarray):
+    """Load paths from the site and the record: measured x:/F: channels where present."""
+    out: list[Track] = []
+    measured: dict[str, bool] = {}
+    for v in site.vehicles:
+        pos = channels.get(f"x:{v.id}")
+        measured[v.id] = pos is not None
+        for a in v.axles:
+            s = (pos - a.offset) if pos is not None else v.speed * (t - v.entry_time) - a.offset
+            F = channels.get(f"F:{a.id}")
+            P = np.asarray(F, float) if F is not None else np.full(len(t), a.load)
+            out.append(Track(a.id, v.id, np.asarray(s, float), P, v.lateral_factor, a.offset))
+    for p in site.pulses:
+        F = channels[p.channel]
+        F = F - float(np.mean(F[quiet]))
+        out.append(Track(p.id, "", np.full(len(t), p.x), F, 1.0))
+    return out, measured

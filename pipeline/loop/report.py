@@ -1,0 +1,148 @@
+"""A report a person reads: Markdown with PNG figures (issue #4 §4).
+
+``write_report(diagnosis, ident, directory)`` writes ``report.md`` and four figures:
+
+- ``fit.png``: measured (low-passed) against the model before and after, per sensor;
+- ``residuals.png``: the time-domain residual in σ units before and after, with the window;
+- ``integrals.png``: the running integral of every channel with the window, its averaged tail
+  and the predicted W₀ before and after;
+- ``effects.png``: ΔBIC of every candidate in each round, with the threshold.
+
+matplotlib with the Agg backend (no display needed).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from pipeline.identify.passage import Identification
+from pipeline.loop.diagnose import DELTA_BIC, Diagnosis
+
+
+def _lp_prediction(d: Diagnosis, fit) -> np.ndarray:
+    p = d.passage
+    r = p.predict(fit.state)
+    _, coef, _ = p.residual_from_prediction(r, fit.state.drift_free, coefficients=True)
+    tt = p.t - p.window.start
+    r = r + coef[:, 0][None, :] + coef[:, 1][None, :] * tt[:, None]
+    return p.lowpass_columns(r)
+
+
+def write_report(d: Diagnosis, ident: Identification, directory: str | Path,
+                 *, title: str = "") -> Path:
+    """Write report.md and the figures into directory (created); returns the Markdown path."""
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    p = d.passage
+    t = p.t
+    before = _lp_prediction(d, d.base)
+    after = _lp_prediction(d, d.final)
+    n_s = p.n_sensors
+    w = p.window
+
+    fig, axes = plt.subplots(n_s, 1, figsize=(9, 2.2 * n_s), sharex=True, squeeze=False)
+    for i, ax in enumerate(axes[:, 0]):
+        ax.plot(t, p.y_lp[:, i], "k", lw=1.2, label="measured (low-passed)")
+        ax.plot(t, before[:, i], "C3--", lw=1, label="model before")
+        ax.plot(t, after[:, i], "C0", lw=1, label="model after")
+        ax.axvspan(w.start, w.end, color="0.93", zorder=0)
+        ax.set_ylabel(p.sensors[i].id)
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle(f"measured vs model (low-pass {p.f_c:.2f} Hz)")
+    fig.tight_layout()
+    fig.savefig(out / "fit.png", dpi=90)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(n_s, 1, figsize=(9, 2.0 * n_s), sharex=True, squeeze=False)
+    t_td = t[p.td_index]
+    for i, ax in enumerate(axes[:, 0]):
+        for fit, style, lab in ((d.base, "C3.", "before"), (d.final, "C0.", "after")):
+            v = fit.residuals.vector[n_s:].reshape(n_s, p.n_td)[i]
+            ax.plot(t_td, v, style, ms=3, label=lab)
+        ax.axhline(0, color="k", lw=0.5)
+        ax.axvspan(w.start, w.end, color="0.93", zorder=0)
+        ax.set_ylabel(f"{p.sensors[i].id} [σ]")
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle("time-domain residual in σ units (grey: integration window)")
+    fig.tight_layout()
+    fig.savefig(out / "residuals.png", dpi=90)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(n_s, 1, figsize=(9, 2.0 * n_s), sharex=True, squeeze=False)
+    for i, ax in enumerate(axes[:, 0]):
+        run = np.concatenate([[0.0], np.cumsum(0.5 * (p.y[1:, i] + p.y[:-1, i]) * np.diff(t))])
+        sel = t >= w.start
+        ax.plot(t[sel], run[sel] - np.interp(w.start, t, run), "k", lw=1, label="running ∫")
+        ax.axhline(p.W_meas[i], color="k", ls=":", lw=1, label="W₀ measured")
+        for fit, c, lab in ((d.base, "C3", "W₀ before"), (d.final, "C0", "W₀ after")):
+            Wp = p.W_meas[i] - fit.residuals.vector[i] * p.W_std[i]
+            ax.axhline(Wp, color=c, ls="--", lw=1, label=lab)
+        ax.axvspan(w.end - w.tail, w.end, color="C2", alpha=0.2, label="averaged tail")
+        ax.set_ylabel(f"{p.sensors[i].id} [unit·s]")
+    axes[0, 0].legend(loc="lower right", fontsize=7)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle("running integrals and the decay window")
+    fig.tight_layout()
+    fig.savefig(out / "integrals.png", dpi=90)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(9, 3))
+    labels, values, colors = [], [], []
+    for k, rnd in enumerate(d.rounds):
+        for c in rnd:
+            if c.tried and math.isfinite(c.delta_bic):
+                labels.append(f"{k + 1}:{c.name}")
+                values.append(c.delta_bic)
+                colors.append("C0" if c.fit and c.fit.identifiable else "0.6")
+    if values:
+        ax.bar(range(len(values)), np.sign(values) * np.log10(1 + np.abs(values)), color=colors)
+        ax.set_xticks(range(len(values)), labels, rotation=60, ha="right", fontsize=7)
+    ax.axhline(np.log10(1 + DELTA_BIC), color="C3", ls="--", lw=1, label="threshold")
+    ax.set_ylabel("sign·log10(1 + |ΔBIC|)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "effects.png", dpi=90)
+    plt.close(fig)
+
+    js = d.to_json()
+    lines = [f"# Closed-loop identification{': ' + title if title else ''}", "",
+             f"- EI before (core): {d.EI_before:.6e} ± {d.EI_before_std:.2e} N m²",
+             f"- EI after: {d.EI_after:.6e} ± {d.EI_std:.2e} N m²"
+             + ("" if d.EI_reliable else "  **UNRELIABLE**"),
+             (f"- residual (normalised RMS): before {js['residual_before']:.3f}, "
+              f"after {js['residual_after']:.3f}"),
+             f"- unexplained: {str(d.unexplained).lower()}",
+             (f"- criterion: BIC = χ² + k ln N, add an effect when ΔBIC > {DELTA_BIC:g}; "
+              "significance: χ² test at 10⁻³"), "", "## Effects found", ""]
+    if js["effects"]:
+        lines += ["| effect | ΔBIC | parameters |", "| --- | ---: | --- |"]
+        for e in js["effects"]:
+            ps = ", ".join(f"{k} = {v:.4g} ± {e['params_std'].get(k, 0.0):.2g}"
+                           for k, v in e["params"].items())
+            lines.append(f"| {e['name']} | {e['criterion']['delta_bic']:.1f} | {ps} |")
+    else:
+        lines.append("none: the declared model explains the passage.")
+    if d.unexplained_shape:
+        lines += ["", "## Unexplained residual", ""]
+        lines += [f"- {k}: {v}" for k, v in d.unexplained_shape.items()]
+    lines += ["", "## Candidates", "", "| round | effect | ΔBIC | note |",
+              "| ---: | --- | ---: | --- |"]
+    for c in js["diagnosis"]["candidates"]:
+        db = "" if c["delta_bic"] is None else f"{c['delta_bic']:.1f}"
+        lines.append(f"| {c['round']} | {c['name']} | {db} | {c['reason']} |")
+    lines += ["", "## Notes", ""] + [f"- {n}" for n in d.notes]
+    lines += ["", "## Figures", "", "![measured vs model](fit.png)", "",
+              "![residuals](residuals.png)", "", "![running integrals](integrals.png)", "",
+              "![candidates](effects.png)", ""]
+    md = out / "report.md"
+    md.write_text("\n".join(lines), encoding="utf-8")
+    return md

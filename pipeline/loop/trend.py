@@ -1,0 +1,148 @@
+"""Effects across passages: the environmental trend of EI and the linearity check
+(issue #4 §2–3; method.md §5).
+
+``environmental_trend``: over a series of passages EI moves with temperature (asphalt, bearings,
+composite action). With a temperature per passage (°C, e.g. the mean of a ``T:<id>`` channel)
+
+    EI_i = EI_ref + β (T_i − T_ref)
+
+is fitted by weighted least squares (σ_i from each identification, inflated by the Birge ratio
+when the scatter exceeds them) and reported as EI at the stated reference temperature T_ref
+(default 20 °C). Without a temperature, the daily cycle of time of day h (hours) is used instead:
+
+    EI_i = EI_0 + a cos(2π h_i/24) + b sin(2π h_i/24),   EI reported as the daily mean EI_0.
+
+The trend is kept when ΔBIC against a constant EI exceeds ``DELTA_BIC`` (the single-passage
+criterion). The scatter of EI corrected to the reference is reported beside the raw scatter.
+
+``linearity_check``: W₀ must scale with the load across passages of different weights; a
+quadratic term significant at level 10⁻³ (χ² test on Δχ², one degree of freedom) exposes an
+effect outside any linear library (a bearing that stiffens with load, a settling support).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.stats
+
+from pipeline.loop.diagnose import DELTA_BIC
+
+T_REF_DEFAULT = 20.0  # °C
+LINEARITY_LEVEL = 1e-3
+
+
+@dataclass(frozen=True)
+class TrendFit:
+    """Environmental trend over a series (SI units; temperature in °C, time of day in h)."""
+
+    covariate: str  # "temperature" or "time_of_day"
+    reference: float  # T_ref (°C); for time of day the daily mean is reported (reference nan)
+    EI_ref: float
+    EI_ref_std: float
+    coefficients: dict[str, float]  # slope (N m²/°C) or cos/sin amplitudes (N m²)
+    coefficients_std: dict[str, float]
+    delta_bic: float
+    significant: bool
+    scatter_raw: float  # relative std of the EIs
+    scatter_corrected: float  # relative std of the EIs corrected to the reference
+    corrected: np.ndarray  # EI_i corrected to the reference (raw when not significant)
+
+    def to_json(self) -> dict:
+        return {"name": "environmental_trend", "covariate": self.covariate,
+                "reference": None if math.isnan(self.reference) else self.reference,
+                "EI_ref": self.EI_ref, "EI_ref_std": self.EI_ref_std,
+                "params": self.coefficients, "params_std": self.coefficients_std,
+                "criterion": {"name": "BIC", "delta_bic": self.delta_bic,
+                              "threshold": DELTA_BIC},
+                "significant": self.significant, "scatter_raw": self.scatter_raw,
+                "scatter_corrected": self.scatter_corrected}
+
+
+def _wls(X: np.ndarray, y: np.ndarray, s: np.ndarray):
+    A = X / s[:, None]
+    b = y / s
+    coef, *_ = np.linalg.lstsq(A, b, rcond=None)
+    r = b - A @ coef
+    chi2 = float(r @ r)
+    dof = max(len(y) - X.shape[1], 1)
+    cov = np.linalg.inv(A.T @ A) * max(1.0, chi2 / dof)
+    return coef, cov, chi2
+
+
+def fit_environmental_trend(EI, EI_std, *, temperature=None, hours=None,
+                            T_ref: float = T_REF_DEFAULT) -> TrendFit:
+    """Fit the trend of EI (N m², per passage, with σ) against temperature (°C) or, when no
+    temperature is given, time of day (h). Needs ≥ 4 passages."""
+    EI = np.asarray(EI, float)
+    s = np.asarray(EI_std, float)
+    if len(EI) < 4:
+        raise ValueError(f"a trend needs ≥ 4 passages, got {len(EI)}")
+    s = np.where(s > 0, s, np.max(s) if np.any(s > 0) else 1e-6 * np.abs(EI).mean())
+    n = len(EI)
+    X0 = np.ones((n, 1))
+    _, _, chi2_0 = _wls(X0, EI, s)
+    if temperature is not None:
+        T = np.asarray(temperature, float)
+        X = np.column_stack([np.ones(n), T - T_ref])
+        names, ref, cov_name = ["slope"], float(T_ref), "temperature"
+    elif hours is not None:
+        h = 2 * np.pi * np.asarray(hours, float) / 24.0
+        X = np.column_stack([np.ones(n), np.cos(h), np.sin(h)])
+        names, ref, cov_name = ["cos", "sin"], float("nan"), "time_of_day"
+    else:
+        raise ValueError("give temperature (°C) or hours (time of day) per passage")
+    coef, cov, chi2 = _wls(X, EI, s)
+    dbic = (chi2_0 + 1 * math.log(n)) - (chi2 + X.shape[1] * math.log(n))
+    significant = dbic > DELTA_BIC
+    corrected = EI - X[:, 1:] @ coef[1:] if significant else EI.copy()
+    if not significant:
+        c0, cov0, _ = _wls(X0, EI, s)
+        EI_ref, EI_ref_std = float(c0[0]), float(math.sqrt(cov0[0, 0]))
+    else:
+        EI_ref, EI_ref_std = float(coef[0]), float(math.sqrt(cov[0, 0]))
+    sd = np.sqrt(np.diag(cov))
+    return TrendFit(cov_name, ref, EI_ref, EI_ref_std,
+                    {k: float(v) for k, v in zip(names, coef[1:])},
+                    {k: float(v) for k, v in zip(names, sd[1:])}, float(dbic), bool(significant),
+                    float(np.std(EI, ddof=1) / np.mean(EI)),
+                    float(np.std(corrected, ddof=1) / np.mean(corrected)), corrected)
+
+
+@dataclass(frozen=True)
+class LinearityCheck:
+    """W₀ against load over passages: slope through the origin, the quadratic coefficient
+    relative to it (1/N·…), Δχ², p-value and the verdict."""
+
+    slope: float
+    curvature: float
+    delta_chi2: float
+    p_value: float
+    linear: bool
+
+    def to_json(self) -> dict:
+        return {"slope": self.slope, "relative_curvature": self.curvature,
+                "delta_chi2": self.delta_chi2, "p_value": self.p_value, "linear": self.linear}
+
+
+def linearity_check(load, W0, W0_std) -> LinearityCheck:
+    """Test W₀ = c·load against W₀ = c·load + c₂·load² (weighted; load e.g. the passages'
+    load integrals A at EI = 1 or total axle loads, W₀ in m s with σ). Needs ≥ 3 passages
+    of at least two different loads."""
+    x = np.asarray(load, float)
+    y = np.asarray(W0, float)
+    s = np.asarray(W0_std, float)
+    if len(x) < 3 or np.ptp(x) <= 0:
+        raise ValueError("the linearity check needs ≥ 3 passages of different loads")
+    c1, _, chi2_1 = _wls(x[:, None], y, s)
+    c2, _, chi2_2 = _wls(np.column_stack([x, x**2]), y, s)
+    # Scale-free test: Δχ² of the extra term, relative to the remaining scatter when the
+    # σ are too small to explain it (Birge), with one degree of freedom.
+    dof = max(len(x) - 2, 1)
+    scale = max(1.0, chi2_2 / dof)
+    d = max(chi2_1 - chi2_2, 0.0) / scale
+    pv = float(scipy.stats.chi2.sf(d, 1))
+    return LinearityCheck(float(c1[0]), float(c2[1] / c2[0]) if c2[0] else float("nan"),
+                          float(d), pv, pv >= LINEARITY_LEVEL)
