@@ -99,6 +99,8 @@ class CanAdapter(Adapter):
         # The first message with samples times the events (see _event_time).
         self._ref_map = next((m for m in self._maps.values() if m.samples), None)
         self._ref_t: np.ndarray | None = None
+        self._ref_last_ns: int | None = None  # time of the last reference sample frame
+        self._ref_prev_ns: int | None = None  # ... as it was before the current poll
 
     def _open_device(self) -> None:
         kwargs = dict(self.spec.bus_options)
@@ -116,6 +118,7 @@ class CanAdapter(Adapter):
             if mm.counter is not None:
                 mm.counter.reset()
             mm.t0, mm.k0, mm.next_k = None, 0, 0
+        self._ref_last_ns = self._ref_prev_ns = None
         self._reset_timers()
 
     def _close_device(self) -> None:
@@ -137,8 +140,10 @@ class CanAdapter(Adapter):
             if n >= MAX_FRAMES_PER_POLL:
                 break
             msg = bus.recv(0)
-        # Samples first: the events of this poll are timed on the sample frames before them.
+        # Samples first: the events of this poll are timed on the sample frames before them;
+        # the previous poll's last frame times an event that came before all of them.
         self._ref_t = None
+        self._ref_prev_ns = self._ref_last_ns
         for mm in sorted(maps.values(), key=lambda m: not m.samples):
             if mm.frames:
                 self._flush_message(mm)
@@ -168,16 +173,21 @@ class CanAdapter(Adapter):
                               message=mm.message.name, error=str(exc))
             return
         if mm.events and not mm.samples and self._ref_map is not None:
-            # Position of this event among the reference sample frames of this poll.
-            t_ns = -1 - len(self._ref_map.frames) if self._ref_map.frames else t_ns
+            # Position of this event among the reference sample frames of this poll (−1: the
+            # event came before any of them, so it follows the last frame of the previous poll).
+            t_ns = -1 - len(self._ref_map.frames)
         mm.frames.append((t_ns, decoded, data))
 
     def _event_time(self, t_ns: int) -> int:
         """Event time on the sample timeline (see the module docstring)."""
         if t_ns >= 0:
-            return t_ns - self.stats.host_lag_ns if self._ref_map is not None else t_ns
+            return t_ns
         k = -t_ns - 2  # index of the reference sample frame received just before the event
-        return int(self._ref_t[k]) if self._ref_t is not None else k
+        if k >= 0 and self._ref_t is not None:
+            return int(self._ref_t[k])
+        if self._ref_prev_ns is not None:
+            return self._ref_prev_ns
+        return time.time_ns()  # no sample yet: host time
 
     def _flush_message(self, mm: _MessageMap) -> None:
         frames, mm.frames = mm.frames, []
@@ -205,6 +215,7 @@ class CanAdapter(Adapter):
         self.stats.host_lag_ns = int(arrival[-1] - t[-1])
         if mm is self._ref_map:
             self._ref_t = t
+            self._ref_last_ns = int(t[-1])
         for ch in mm.samples:
             phys = np.array([f[1][ch.signal] for f in frames], dtype=np.float64)
             with np.errstate(over="ignore", invalid="ignore"):

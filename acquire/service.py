@@ -11,11 +11,14 @@ is lost while no subscriber is listening.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Self
 
 import numpy as np
 
+from acquire import sim_clock
 from acquire.axle_detector import AxleTracker, Detector
 from acquire.block import Event, SampleBlock
 from acquire.device_config import DeviceSpec, make_adapter, parse_devices
@@ -41,18 +44,21 @@ class AcquisitionService:
 
     zenoh: where to publish (ZenohSettings or an open session); signals: channel → SI values
     for the simulated device kinds; preview_factor: decimation of the preview topic;
-    recorder: optional local McapRecorder receiving the published bytes.
+    recorder: optional local McapRecorder receiving the published bytes; adapters: adapters
+    built by the caller (e.g. simulated devices with injected faults) instead of the site's.
     """
 
     def __init__(self, site: SiteConfig, zenoh, *, signals: Mapping[str, np.ndarray] | None = None,
                  specs: list[DeviceSpec] | None = None, preview_factor: int = 20,
-                 recorder=None) -> None:
+                 recorder=None, adapters: list | None = None) -> None:
         self.site = site
+        if adapters is not None:
+            specs = [ad.spec for ad in adapters]
         self.specs = specs if specs is not None else parse_devices(list(site.devices), site.path)
         if not self.specs:
             raise ConfigError(f"{site.path}: devices: no [[devices]] to acquire from")
-        self.adapters = []
-        for spec in self.specs:
+        self.adapters = list(adapters or [])
+        for spec in self.specs if adapters is None else ():
             sig = None
             if spec.kind.startswith("sim_"):
                 if signals is None:
@@ -60,8 +66,16 @@ class AcquisitionService:
                                       f"({spec.kind}) but no simulated signals were given")
                 sig = {ch.name: signals[ch.name] for ch in spec.channels if ch.name in signals}
             self.adapters.append(make_adapter(spec, sig))
-        self.tracker = AxleTracker([Detector(d.id, d.x) for d in site.axle_detectors]) \
-            if site.axle_detectors else None
+        self._detector_sources = {spec.id for spec in self.specs if any(
+            ch.name.startswith("axle:") for ch in spec.channels)}
+        self.tracker = None
+        if site.axle_detectors:
+            xs = [d.x for d in site.axle_detectors]
+            slowest = min((v.speed for v in site.vehicles), default=1.0)
+            # Hits of one vehicle may be apart by the travel time between the outer detectors.
+            gap = max(1.0, 1.5 * (max(xs) - min(xs)) / slowest)
+            self.tracker = AxleTracker([Detector(d.id, d.x) for d in site.axle_detectors],
+                                       vehicle_gap_s=gap)
         self.publisher = Publisher(zenoh, site.name)
         self.recorder = recorder
         self.preview_factor = preview_factor
@@ -74,7 +88,11 @@ class AcquisitionService:
         out = [item]
         if self.tracker is not None and (isinstance(item, Event) and item.kind == "axle"):
             out += self.tracker.update(item)
-        elif self.tracker is not None and isinstance(item, SampleBlock):
+        elif (self.tracker is not None and isinstance(item, SampleBlock)
+              and item.source in self._detector_sources):
+            # Time advances for the tracker only on the clock of the device that reports the
+            # hits: another device's host clock may run ahead of it by a fraction of a second,
+            # which would close every vehicle after its first hit.
             out += self.tracker.tick(item.end_ns)
         for it in out:
             self._publish(it)
@@ -102,7 +120,10 @@ class AcquisitionService:
             if self.recorder is not None:
                 self.recorder.write_bytes("event", data, publish_time_ns=item.time_ns)
 
-    def start(self) -> "AcquisitionService":
+    def start(self) -> AcquisitionService:
+        if any(ad.spec.kind.startswith("sim_") for ad in self.adapters):
+            # Simulated devices share one start, after every device has had time to open.
+            sim_clock.set_epoch(time.monotonic() + 1.0 + 0.5 * len(self.adapters))
         self.node.start()
         return self
 
@@ -114,7 +135,7 @@ class AcquisitionService:
                 self._publish(ev)
         self.publisher.close()
 
-    def __enter__(self) -> "AcquisitionService":
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc) -> None:

@@ -32,6 +32,7 @@ from typing import Self
 import can
 import numpy as np
 
+from acquire import sim_clock
 from acquire.can_adapter import CanAdapter
 from acquire.dbc import BRIDGEID_DBC, load_dbc
 from acquire.device_config import ChannelSpec, DeviceSpec
@@ -158,8 +159,11 @@ class SimulatedCanNode:
         self.close()
 
     def _run(self) -> None:
-        t_start = time.monotonic()
+        t_start = sim_clock.start_time()
         try:
+            # The shared start of the simulated world (acquire/sim_clock.py), not a sync sleep.
+            if self._stop.wait(max(0.0, t_start - time.monotonic())):
+                return
             for msg in self.frames:
                 if self._stop.is_set():
                     break
@@ -278,12 +282,15 @@ class SlcanPtyNode:
 class SimCanAdapter(CanAdapter):
     """Registry kind ``sim_can``: a :class:`SimulatedCanNode` on a virtual bus fed with
     ``signals``, read through the real :class:`CanAdapter`. Each ``open()`` starts the node afresh.
+    ``faults`` (``{sample index: kind}``, see the module docstring) are sent by every node run.
     """
 
     kind = "sim_can"
 
-    def __init__(self, spec: DeviceSpec, signals: Mapping[str, np.ndarray]) -> None:
+    def __init__(self, spec: DeviceSpec, signals: Mapping[str, np.ndarray],
+                 faults: Mapping[int, str] | None = None) -> None:
         super().__init__(spec)
+        self.faults = dict(faults or {})
         missing = [ch.name for ch in spec.channels if ch.name not in signals]
         if missing:
             raise ConfigError(f"device {spec.id!r}: no signal given for channel(s) {missing}")
@@ -295,6 +302,7 @@ class SimCanAdapter(CanAdapter):
         self.node = SimulatedCanNode(
             self._signals, self.spec.rate_hz, self.spec.channels, self.spec.dbc,
             {"interface": self.spec.interface, "channel": self.spec.can_channel}, self.spec.pace,
+            faults=self.faults,
         ).start()
 
     def _close_device(self) -> None:

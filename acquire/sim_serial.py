@@ -20,7 +20,10 @@ rate_hz)) mod 2**32`` µs.
 
 Faults, replacing sample ``i`` (row ``i``, first column, for multi-head sensors) -- ``faults={i:
 kind}``: ``"malformed"`` (text: a garbled line; binary: three junk bytes instead of the frame),
-``"checksum"`` (binary: wrong CRC), ``"drop"`` (the sample is not sent).
+``"checksum"`` (binary: wrong CRC), ``"drop"`` (the sample is not sent), ``"time_ahead"`` /
+``"time_back"`` (protocols with device time: sample ``i`` carries a device time
+``TIME_JUMP_US`` later / earlier than it should, a glitching device clock; the rows of a
+multi-head sensor share the jump).
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from typing import Self
 
 import numpy as np
 
+from acquire import sim_clock
 from acquire.serial_adapter import SerialAdapter
 from acquire.serial_protocols import (
     CRC8_TABLE,
@@ -47,7 +51,9 @@ from acquire.serial_protocols import (
 )
 from pipeline.errors import ConfigError
 
-_FAULTS = ("malformed", "checksum", "drop")
+_FAULTS = ("malformed", "checksum", "drop", "time_ahead", "time_back")
+#: size of a simulated device-clock glitch (``time_ahead`` / ``time_back``), µs
+TIME_JUMP_US = 1_000_000
 
 
 def _per_column(x: float | Sequence[float], k: int, what: str) -> list[float]:
@@ -67,7 +73,14 @@ def encode_samples(values: np.ndarray, rate_hz: float, protocol: str,
     n, k = values.shape
     faults = dict(faults or {})
     raw = (values - np.asarray(offset)) / np.asarray(scale)
-    t_us = (start_us + np.round(np.arange(n) * 1e6 / rate_hz).astype(np.int64)) % 2**32
+    t_us = start_us + np.round(np.arange(n) * 1e6 / rate_hz).astype(np.int64)
+    for i, kind in list(faults.items()):
+        if kind in ("time_ahead", "time_back"):
+            if protocol not in ("plain_ts", "binary"):
+                raise ValueError(f"fault {kind!r} needs a protocol with device time")
+            t_us[i] += TIME_JUMP_US if kind == "time_ahead" else -TIME_JUMP_US
+            del faults[i]  # the sample itself is sent intact
+    t_us %= 2**32
     if protocol == "binary":
         return _encode_binary(raw, t_us, heads, faults)
     pieces: list[bytes] = []
@@ -161,7 +174,7 @@ class SimulatedSerialSensor:
     rate_hz: sample rate, Hz (device time and pacing); protocol: ``keyence`` | ``plain`` |
     ``plain_ts`` | ``binary``; pace: None = as fast as possible, else × real time; scale, offset:
     raw -> SI of the device (per column or one for all); decimals: decimals sent (text);
-    start_us: device counter of sample 0; faults: ``{row: "malformed" | "checksum" | "drop"}``.
+    start_us: device counter of sample 0; faults: ``{row: kind}``, kinds in the module docstring.
     """
 
     def __init__(self, values: np.ndarray, rate_hz: float, protocol: str = "keyence",
@@ -236,8 +249,11 @@ class SimulatedSerialSensor:
     def _run(self) -> None:
         data = memoryview(self._data)
         total = len(data)
-        t_start = time.monotonic()
+        t_start = sim_clock.start_time()
         try:
+            # The shared start of the simulated world (acquire/sim_clock.py), not a sync sleep.
+            if self._stop.wait(max(0.0, t_start - time.monotonic())):
+                return
             while self.bytes_written < total and not self._stop.is_set():
                 limit = total
                 if self.pace is not None:
@@ -270,13 +286,16 @@ class SimSerialAdapter(SerialAdapter):
     (channel -> SI values, all the same length), read through the real :class:`SerialAdapter`.
 
     Each ``open()`` starts a fresh simulated sensor (the signals replay from the start) and
-    ``close()`` closes it. Text protocols send 9 decimals of the raw unit.
+    ``close()`` closes it. Text protocols send 9 decimals of the raw unit. ``faults`` (``{sample
+    index: kind}``, see the module docstring) are injected into every run of the sensor.
     """
 
     kind = "sim_serial"
 
-    def __init__(self, spec, signals: Mapping[str, np.ndarray]) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, spec, signals: Mapping[str, np.ndarray],  # type: ignore[no-untyped-def]
+                 faults: Mapping[int, str] | None = None) -> None:
         super().__init__(spec)
+        self.faults = dict(faults or {})
         missing = [ch.name for ch in spec.channels if ch.name not in signals]
         if missing:
             raise ConfigError(f"device {spec.id!r}: no signal given for channel(s) {missing}")
@@ -291,7 +310,7 @@ class SimSerialAdapter(SerialAdapter):
         self.sensor = SimulatedSerialSensor(
             self._values, spec.rate_hz, spec.protocol, spec.pace,
             heads=[ch.head for ch in spec.channels], scale=[ch.scale for ch in spec.channels],
-            offset=[ch.offset for ch in spec.channels], decimals=9)
+            offset=[ch.offset for ch in spec.channels], decimals=9, faults=self.faults)
         import serial
 
         try:

@@ -18,11 +18,33 @@ Zenoh storages, where ``:`` is not portable.
 Sessions are never opened with Zenoh's default configuration (which listens on every interface and
 multicasts): :func:`make_config` always disables multicast scouting and sets the listen and
 connect endpoints explicitly, from validated :class:`ZenohSettings`.
+
+Field network (TLS and user/password authentication). On a network others can reach, the
+acquisition nodes and the pipeline talk TLS only, each side proves it holds a certificate signed
+by the site's CA, and every session is authenticated by user and password::
+
+    [zenoh]
+    mode = "peer"
+    listen = ["tls/10.0.0.2:7447"]          # the pipeline laptop's address on the field LAN
+    [zenoh.tls]
+    root_ca = "pki/site-ca.pem"             # relative paths: from the site file's folder
+    certificate = "pki/pipeline.pem"        # this node's certificate (SAN = its address)
+    private_key = "pki/pipeline.key"        # keep it 0600
+    mutual = true                           # connecting peers must present a CA-signed cert
+    [zenoh.auth]
+    user = "pipeline"
+    password_file = "pki/pipeline.password" # first line = the password (never in the site file)
+    dictionary_file = "pki/users.txt"       # "user:password" lines accepted from peers
+
+An acquisition node connects with ``connect = ["tls/10.0.0.2:7447"]``, its own certificate, and
+its user/password listed in the pipeline's dictionary. A peer with a certificate the CA did not
+sign, or a wrong password, is refused (``tests/test_security_tls.py``).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import queue
 import re
 import socket
@@ -38,9 +60,11 @@ from acquire.block import Event, SampleBlock
 from pipeline.errors import ConfigError, DataError
 
 __all__ = [
+    "AuthSettings",
     "Publisher",
     "Received",
     "Subscriber",
+    "TlsSettings",
     "ZenohSettings",
     "chunk_to_name",
     "event_key",
@@ -70,12 +94,44 @@ _ENDPOINT_RE = re.compile(r"^(?P<proto>[a-z]+)/(?P<host>\[[0-9A-Fa-f:.]+\]|[^:/\
 
 
 @dataclass(frozen=True)
+class TlsSettings:
+    """Validated ``[zenoh.tls]``: paths of PEM files (Zenoh's ``transport/link/tls`` keys).
+
+    root_ca: CA certificate that signed the peers' certificates (``root_ca_certificate``); a
+    peer whose certificate it did not sign is refused. certificate / private_key: this node's
+    certificate and key, required to listen on ``tls/`` endpoints (``listen_certificate``,
+    ``listen_private_key``) and, with ``mutual``, also presented when connecting
+    (``connect_certificate``, ``connect_private_key``; ``enable_mtls``).
+    """
+
+    root_ca: str
+    certificate: str = ""
+    private_key: str = ""
+    mutual: bool = False
+
+
+@dataclass(frozen=True)
+class AuthSettings:
+    """Validated ``[zenoh.auth]``: user/password authentication (``transport/auth/usrpwd``).
+
+    user: the name this node presents when it connects; password_file: a file holding its
+    password (first line; the password is never written in the site file); dictionary_file: for
+    a node that accepts connections, a file of ``user:password`` lines it accepts.
+    """
+
+    user: str
+    password_file: str
+    dictionary_file: str = ""
+
+
+@dataclass(frozen=True)
 class ZenohSettings:
     """Validated ``[zenoh]`` settings.
 
     mode: ``peer`` (default), ``client`` or ``router``.
     listen: endpoints to listen on, e.g. ``("tcp/127.0.0.1:7447",)``.
     connect: endpoints to connect to.
+    tls: ``[zenoh.tls]`` (needed by ``tls/`` endpoints); auth: ``[zenoh.auth]``.
     Every endpoint is ``<proto>/<host>:<port>`` with an explicit host (no ``0.0.0.0``/``[::]``)
     and port.
     """
@@ -83,6 +139,8 @@ class ZenohSettings:
     mode: str = "peer"
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
+    tls: TlsSettings | None = None
+    auth: AuthSettings | None = None
 
 
 def _check_endpoint(ep: Any, where: str, key: str) -> str:
@@ -113,7 +171,7 @@ def parse_zenoh(table: dict, where: str) -> ZenohSettings:
     """
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: [zenoh] must be a table, got {type(table).__name__}")
-    allowed = {"mode", "listen", "connect"}
+    allowed = {"mode", "listen", "connect", "tls", "auth"}
     unknown = sorted(set(table) - allowed)
     if unknown:
         raise ConfigError(f"{where}: [zenoh] unknown key {unknown[0]!r} "
@@ -134,7 +192,84 @@ def parse_zenoh(table: dict, where: str) -> ZenohSettings:
         raise ConfigError(f"{where}: [zenoh] listen: a router needs at least one endpoint")
     if mode == "peer" and not (lists["listen"] or lists["connect"]):
         raise ConfigError(f"{where}: [zenoh] a peer needs 'listen' or 'connect' endpoints")
-    return ZenohSettings(mode=mode, listen=lists["listen"], connect=lists["connect"])
+    tls = _parse_tls(table["tls"], where) if "tls" in table else None
+    auth = _parse_auth(table["auth"], where) if "auth" in table else None
+    uses_tls = [ep for ep in lists["listen"] + lists["connect"] if ep.startswith(("tls/", "quic/"))]
+    if uses_tls and tls is None:
+        raise ConfigError(f"{where}: [zenoh] endpoint {uses_tls[0]!r} needs a [zenoh.tls] table "
+                          "(root_ca, and certificate/private_key to listen)")
+    if tls is not None and any(ep.startswith(("tls/", "quic/")) for ep in lists["listen"]) and \
+            not (tls.certificate and tls.private_key):
+        raise ConfigError(f"{where}: [zenoh.tls] certificate, private_key: a node listening on "
+                          "tls/ endpoints needs its certificate and private key")
+    if auth is not None and lists["listen"] and not auth.dictionary_file:
+        raise ConfigError(f"{where}: [zenoh.auth] dictionary_file: a listening node needs the "
+                          "file of accepted 'user:password' lines")
+    return ZenohSettings(mode=mode, listen=lists["listen"], connect=lists["connect"], tls=tls,
+                         auth=auth)
+
+
+def _file_key(table: dict, key: str, where: str, section: str, required: bool) -> str:
+    value = table.get(key, "")
+    if not isinstance(value, str):
+        raise ConfigError(f"{where}: [{section}] {key}: expected a file path, got {value!r}")
+    if not value:
+        if required:
+            raise ConfigError(f"{where}: [{section}] {key}: required")
+        return ""
+    path = value if os.path.isabs(value) or where.startswith("<") else \
+        os.path.join(os.path.dirname(os.path.abspath(where)), value)
+    if not os.path.isfile(path):
+        raise ConfigError(f"{where}: [{section}] {key}: no such file {value!r}")
+    return path
+
+
+def _parse_tls(table: Any, where: str) -> TlsSettings:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: [zenoh.tls] must be a table, got {type(table).__name__}")
+    allowed = {"root_ca", "certificate", "private_key", "mutual"}
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(f"{where}: [zenoh.tls] unknown key {unknown[0]!r} "
+                          f"(allowed: {sorted(allowed)})")
+    mutual = table.get("mutual", False)
+    if not isinstance(mutual, bool):
+        raise ConfigError(f"{where}: [zenoh.tls] mutual: expected true or false, got {mutual!r}")
+    cert = _file_key(table, "certificate", where, "zenoh.tls", mutual)
+    key = _file_key(table, "private_key", where, "zenoh.tls", mutual or bool(cert))
+    if key and not cert:
+        raise ConfigError(f"{where}: [zenoh.tls] certificate: required with private_key")
+    return TlsSettings(root_ca=_file_key(table, "root_ca", where, "zenoh.tls", True),
+                       certificate=cert, private_key=key, mutual=mutual)
+
+
+def _parse_auth(table: Any, where: str) -> AuthSettings:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: [zenoh.auth] must be a table, got {type(table).__name__}")
+    allowed = {"user", "password_file", "dictionary_file"}
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(f"{where}: [zenoh.auth] unknown key {unknown[0]!r} "
+                          f"(allowed: {sorted(allowed)})")
+    user = table.get("user", "")
+    if not isinstance(user, str) or not user or ":" in user:
+        raise ConfigError(f"{where}: [zenoh.auth] user: expected a non-empty name without ':', "
+                          f"got {user!r}")
+    return AuthSettings(user=user,
+                        password_file=_file_key(table, "password_file", where, "zenoh.auth", True),
+                        dictionary_file=_file_key(table, "dictionary_file", where, "zenoh.auth",
+                                                  False))
+
+
+def _read_password(path: str) -> str:
+    try:
+        with open(path, encoding="utf-8") as f:
+            password = f.readline().rstrip("\r\n")
+    except OSError as exc:
+        raise ConfigError(f"[zenoh.auth] password_file: cannot read {path}: {exc}") from exc
+    if not password:
+        raise ConfigError(f"[zenoh.auth] password_file: {path} holds no password")
+    return password
 
 
 def free_port() -> int:
@@ -171,6 +306,21 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000,
                                                    "period_increase_factor": 2}))
+    if settings.tls is not None:
+        t = settings.tls
+        tls: dict[str, Any] = {"root_ca_certificate": t.root_ca}
+        if t.certificate:
+            tls.update(listen_certificate=t.certificate, listen_private_key=t.private_key)
+        if t.mutual:
+            tls.update(connect_certificate=t.certificate, connect_private_key=t.private_key,
+                       enable_mtls=True)
+        conf.insert_json5("transport/link/tls", json.dumps(tls))
+    if settings.auth is not None:
+        a = settings.auth
+        usrpwd = {"user": a.user, "password": _read_password(a.password_file)}
+        if a.dictionary_file:
+            usrpwd["dictionary_file"] = a.dictionary_file
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
     return conf
 
 

@@ -190,7 +190,7 @@ class _Table:
             value = float(value) if float in kinds else value
         return value
 
-    def list_of_tables(self, name: str, required=False) -> list["_Table"]:
+    def list_of_tables(self, name: str, required=False) -> list[_Table]:
         self.seen.add(name)
         items = self.raw.get(name, ...)
         if items is ...:

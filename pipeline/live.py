@@ -64,9 +64,10 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
             svc.run(timeout=idle)
             if deadline is not None and time.monotonic() > deadline:
                 break
-            if passages is not None and len(svc.results) >= passages and (
-                    time.monotonic() - max(svc._last_block_rx, 0.0) > idle):
+            if passages is not None and svc.pipeline.counters.passages >= passages and (
+                    time.monotonic() - svc.last_message_at > idle):
                 break
+        svc.drain()
         summary = {"results": len(svc.results), "received": svc.received,
                    "blocks": svc.pipeline.counters.blocks,
                    "log": svc.recorder.summary() if svc.recorder else None,
@@ -125,6 +126,12 @@ class PipelineChild:
         self.done.set()
         self.changed.set()
 
+    def finished_passages(self) -> int:
+        """Passages with their last result in: the diagnosis, or an identification that
+        failed or was aborted (no diagnosis follows those)."""
+        return sum(1 for r in self.results if r.get("stage") == "diagnosis"
+                   or r.get("status") not in ("ok", "timed_out"))
+
     def stop(self, timeout: float = 10.0) -> int:
         """Ask the child to stop (SIGTERM) unless it has, and wait for it."""
         if self.proc.poll() is None:
@@ -168,7 +175,7 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                 acq.start()
                 deadline = time.monotonic() + timeout
                 while time.monotonic() < deadline and not child.done.is_set():
-                    if passages is not None and len(child.results) >= passages:
+                    if passages is not None and child.finished_passages() >= passages:
                         break
                     child.changed.wait(0.5)
                     child.changed.clear()
@@ -208,7 +215,7 @@ def run_demo(log_dir: str = "recordings", timeout: float = 180.0) -> int:
           f"{sum(counters.events.values())} events; pipeline received "
           f"{summary.get('received', {}).get('raw', 0)} blocks; log: "
           + ", ".join(log.get("files", [])))
-    ok = [r for r in child.results if r.get("status") == "ok"]
+    ok = [r for r in child.results if r.get("status") == "ok" and r.get("stage") == "identify"]
     return 0 if len(ok) == n else 1
 
 

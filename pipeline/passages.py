@@ -6,6 +6,12 @@ to :func:`~pipeline.identify.passage.identify_passage` together with the window 
 found. The live pipeline, replay and ``bridgeid identify LOG.mcap`` all run this class, so they
 give the same results on the same samples; the streaming stages themselves are chunk-invariant.
 
+After each identification the loop is closed (:func:`pipeline.loop.diagnose.diagnose`: residuals,
+effect library, EI before/after) and a second result with ``stage = "diagnosis"`` follows the
+first (``stage = "identify"``, published as soon as the passage has decayed). Over the series of
+passages the environmental trend of EI is fitted against the mean of a ``T:`` temperature
+channel when one is streamed, else against the time of day.
+
 Vehicle timing: a ``vehicle`` event (from axle detectors: entry time and measured speed) moves
 the site's declared vehicles to that entry time and speed; without one, the declared vehicles are
 placed at the detected onset with their declared speeds (only the time-domain shape depends on
@@ -14,8 +20,9 @@ the entry time; W₀ and hence EI do not).
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable
 
 import numpy as np
 
@@ -24,9 +31,11 @@ from pipeline.config import SiteConfig
 from pipeline.errors import BridgeidError
 from pipeline.identify.integrals import Window
 from pipeline.identify.passage import fundamental_frequency, identify_passage
-from pipeline.stream.align import ChannelAligner
+from pipeline.stream.align import ChannelAligner, Gap
 from pipeline.stream.detect import AxleEvent, DetectParams
 from pipeline.stream.passage import CompletedPassage, PassageAssembler
+
+log = logging.getLogger(__name__)
 
 
 def detect_params(site: SiteConfig) -> DetectParams:
@@ -62,6 +71,7 @@ class PassageCounters:
     aborted: int = 0
     failed: int = 0
     events: int = 0
+    errors: int = 0  # blocks the streaming stages refused (each restarts them, see feed_block)
 
 
 class PassagePipeline:
@@ -72,8 +82,18 @@ class PassagePipeline:
     """
 
     def __init__(self, site: SiteConfig, *, on_result: Callable[[dict], None] | None = None,
-                 channels: list[str] | None = None, params: DetectParams | None = None):
+                 channels: list[str] | None = None, params: DetectParams | None = None,
+                 diagnose: bool = True):
         self.site = site
+        self.diagnose = diagnose
+        # Start of the data after the last gap (or of the stream: a pipeline restarted mid-
+        # passage sees its data resume): a passage that may have begun before it is incomplete.
+        self._resume_ns: int | None = None
+        self._resume_pending = True
+        self._axle_times: list[int] = []
+        self._series: list[tuple[float, float, float, float | None]] = []  # EI, σ, h, T
+        self._last_identification = None
+        self._temperature: dict[str, tuple[float, int]] = {}  # T: channel → (sum, n)
         self.params = params or detect_params(site)
         self.channels = channels or site_channels(site)
         self.on_result = on_result or (lambda r: None)
@@ -83,27 +103,63 @@ class PassagePipeline:
         self._assembler = PassageAssembler(self.params)
         self._vehicle_events: list[Event] = []
         self._n_aborted_seen = 0
+        self.last_error = ""
 
     # -- inputs ------------------------------------------------------------------------------
     def feed_block(self, block: SampleBlock) -> None:
+        """Feed one block. A block the streaming stages refuse (another rate, non-finite values)
+        or that trips them never stops the pipeline: the passage in progress is reported
+        aborted with the reason, the stages restart from the next block (``counters.errors``)."""
         c = self.counters
+        if block.channel.startswith("T:") and block.n:
+            # Temperature: slow, not aligned; its mean since the last passage goes with the next.
+            total, n = self._temperature.get(block.channel, (0.0, 0))
+            self._temperature[block.channel] = (total + float(block.values.sum()), n + block.n)
         if block.channel not in self.channels:
             c.ignored_blocks += 1
             return
         c.blocks[block.channel] = c.blocks.get(block.channel, 0) + 1
         c.samples[block.channel] = c.samples.get(block.channel, 0) + block.n
-        if self._aligner is None:
-            self._aligner = ChannelAligner(self.channels, block.rate_hz)
-        self._aligner.update(block)
-        for item in self._aligner.pop():
-            self._assembler.update(item)
+        try:
+            if self._aligner is None:
+                self._aligner = ChannelAligner(self.channels, block.rate_hz)
+            self._aligner.update(block)
+            for item in self._aligner.pop():
+                if isinstance(item, Gap):
+                    self._resume_pending = True
+                elif self._resume_pending and item.n:
+                    self._resume_ns, self._resume_pending = item.start_ns, False
+                self._assembler.update(item)
+        except (BridgeidError, ValueError, IndexError, ArithmeticError) as exc:
+            self._restart(f"block seq {block.seq} of {block.channel!r} refused: "
+                          f"{type(exc).__name__}: {exc}")
         self._collect()
+
+    def _restart(self, reason: str) -> None:
+        # Report the passage in progress (if any) as aborted, then start the stages afresh:
+        # nothing is integrated across the block that could not be placed.
+        self.counters.errors += 1
+        self.last_error = reason
+        log.warning("pipeline restarts its streaming stages: %s", reason)
+        self._collect()
+        if self._assembler.active:
+            self.counters.aborted += 1
+            result = {"passage": self.counters.passages + self.counters.aborted,
+                      "status": "aborted", "reason": reason, "site": self.site.name}
+            self.results.append(result)
+            self.on_result(result)
+        self._aligner = None
+        self._assembler = PassageAssembler(self.params)
+        for ev in self._vehicle_events:
+            self._assembler.add_axle(self._axle_of(ev))
+        self._n_aborted_seen = 0
 
     def feed_event(self, event: Event) -> None:
         """Axle hits start a passage (they come before the vehicle enters); a vehicle event
         (speed, entry time) sets the vehicle's timing and the earliest possible end."""
         self.counters.events += 1
         if event.kind == "axle":
+            self._axle_times = [t for t in self._axle_times[-63:]] + [event.time_ns]
             slowest = min((v.speed for v in self.site.vehicles), default=None)
             if slowest:
                 first = min((d.x for d in self.site.axle_detectors), default=0.0)
@@ -115,11 +171,14 @@ class PassagePipeline:
         if event.kind != "vehicle":
             return
         self._vehicle_events.append(event)
+        self._assembler.add_axle(self._axle_of(event))
+
+    def _axle_of(self, event: Event) -> AxleEvent:
         entry = int(event.data["entry_time_ns"])
         speed = float(event.data["speed"])
         v = self._vehicle(event.data.get("vehicle"))
         L = self.site.structure.length + (v.length if v else 0.0)
-        self._assembler.add_axle(AxleEvent(entry, entry + int(L / speed * 1e9)))
+        return AxleEvent(entry, entry + int(L / speed * 1e9))
 
     # -- outputs -----------------------------------------------------------------------------
     @property
@@ -136,9 +195,24 @@ class PassagePipeline:
     def _collect(self) -> None:
         for cp in self._assembler.pop_completed():
             self.counters.passages += 1
+            reason = self.incomplete_reason(cp)
+            if reason:
+                self.counters.aborted += 1
+                result = {"passage": self.counters.passages, "site": self.site.name,
+                          "stage": "identify", "status": "aborted", "reason": reason,
+                          "t0_ns": cp.t0_ns, "window_ns": {
+                              "start": cp.window.start_ns, "onset": cp.window.onset_ns,
+                              "decay": cp.window.decay_ns, "end": cp.window.end_ns}}
+                self.results.append(result)
+                self.on_result(result)
+                continue
             result = self.identify(cp)
             self.results.append(result)
             self.on_result(result)
+            if self.diagnose and result.get("status") in ("ok", "timed_out"):
+                diag = self.diagnosis(cp, result)
+                self.results.append(diag)
+                self.on_result(diag)
         aborted = self._assembler.aborted
         for a in aborted[self._n_aborted_seen:]:
             self.counters.aborted += 1
@@ -157,7 +231,13 @@ class PassagePipeline:
         events = [e for e in self._vehicle_events
                   if w.start_ns - 1e9 * self.params.pre_s <= int(e.data["entry_time_ns"])
                   <= w.end_ns]
+        # Vehicle events name vehicles by the tracker's count, not the site's ids: match them to
+        # the declared vehicles in order of arrival (by id where the ids agree).
+        declared = sorted(self.site.vehicles, key=lambda v: v.entry_time)
         by_id = {e.data.get("vehicle"): e for e in events}
+        if not any(v.id in by_id for v in declared):
+            by_id = {v.id: e for v, e in zip(declared, sorted(
+                events, key=lambda e: int(e.data["entry_time_ns"])))}
         first_declared = min(v.entry_time for v in self.site.vehicles)
         anchor = (events[0].data["entry_time_ns"] if events else w.onset_ns) - cp.t0_ns
         vehicles = []
@@ -170,6 +250,47 @@ class PassagePipeline:
                 vehicles.append(replace(v, entry_time=anchor / 1e9 + v.entry_time -
                                         first_declared))
         return replace(self.site, vehicles=tuple(vehicles))
+
+    def incomplete_reason(self, cp: CompletedPassage) -> str:
+        """Why a detected passage cannot be a whole passage, or "" when it can.
+
+        After a gap (or when the stream starts, e.g. a pipeline restarted mid-passage) a vehicle
+        may already be on the structure: a passage whose onset comes sooner after the data
+        resumed than the slowest declared vehicle takes to cross, with no axle hit after the
+        resumption to show where it began, may have been cut, and is never identified.
+        """
+        if self._resume_ns is None or not self.site.vehicles:
+            return ""
+        w = cp.window
+        crossing = (self.site.structure.length + max(v.length for v in self.site.vehicles)) / min(
+            v.speed for v in self.site.vehicles)
+        if w.onset_ns - self._resume_ns >= crossing * 1e9:
+            return ""
+        if any(self._resume_ns <= t <= w.onset_ns + 1e9 * self.params.lead_s
+               for t in self._axle_times):
+            return ""
+        return (f"incomplete: the data resumed {(w.onset_ns - self._resume_ns) / 1e9:.1f} s "
+                f"before the onset (after a gap or a restart), less than a vehicle takes to "
+                f"cross ({crossing:.1f} s), and no axle hit shows the vehicle entered after it")
+
+    def speed_uncertainty(self, cp: CompletedPassage) -> float:
+        """Relative standard uncertainty of a speed measured by the axle detectors: each hit is
+        timed to one sample (uniform error, σ_t = Δt/√12), so per axle σ_v/v = √2·σ_t·v/Δx over
+        the detector spacing Δx, averaged over the axles. 0 without detector events."""
+        dets = self.site.axle_detectors
+        if len(dets) < 2:
+            return 0.0
+        w = cp.window
+        events = [e for e in self._vehicle_events
+                  if w.start_ns - 1e9 * self.params.pre_s <= int(e.data["entry_time_ns"])
+                  <= w.end_ns]
+        if not events:
+            return 0.0
+        dx = max(d.x for d in dets) - min(d.x for d in dets)
+        sigma_t = 1.0 / (cp.rate_hz * np.sqrt(12.0))
+        rel = [np.sqrt(2.0) * sigma_t * float(e.data["speed"]) / dx
+               / np.sqrt(max(1, int(e.data.get("n_axles") or 1))) for e in events]
+        return float(np.sqrt(np.mean(np.square(rel))))
 
     def identify(self, cp: CompletedPassage) -> dict:
         """Identify one completed passage; returns the result dict published on …/result."""
@@ -184,9 +305,50 @@ class PassagePipeline:
         except BridgeidError as exc:
             self.counters.failed += 1
             return {**head, "status": "failed", "reason": str(exc)}
-        return {**head, "status": "timed_out" if w.timed_out else "ok", **res.to_json(),
-                "vehicles": [{"id": v.id, "speed": v.speed, "entry_time": v.entry_time}
-                             for v in site.vehicles]}
+        speed_rel = self.speed_uncertainty(cp)
+        if speed_rel:
+            # W₀ ∝ 1/v for declared loads at a measured constant speed: the speed's relative
+            # uncertainty enters EI one to one, beside the noise (independent, so in quadrature).
+            res = replace(res, EI_std=float(np.hypot(res.EI_std, res.EI * speed_rel)),
+                          notes=[*res.notes, (f"EI_std includes the measured speed's relative "
+                                              f"uncertainty {speed_rel:.2e} (axle detectors)")])
+        self._last_identification = res
+        return {**head, "stage": "identify", "status": "timed_out" if w.timed_out else "ok",
+                **res.to_json(), "vehicles": [{"id": v.id, "speed": v.speed,
+                                               "entry_time": v.entry_time}
+                                              for v in site.vehicles]}
+
+    def diagnosis(self, cp: CompletedPassage, result: dict) -> dict:
+        """Close the loop on the passage just identified; add the series' trend."""
+        from pipeline.loop.diagnose import diagnose
+        from pipeline.loop.trend import fit_environmental_trend
+
+        t, channels, _ = passage_arrays(cp)
+        head = {"passage": result["passage"], "site": self.site.name, "stage": "diagnosis",
+                "t0_ns": cp.t0_ns, "window_ns": result["window_ns"]}
+        try:
+            d = diagnose(self.passage_site(cp), t, channels, self._last_identification).to_json()
+        except BridgeidError as exc:
+            return {**head, "status": "failed", "reason": str(exc)}
+        temps = {ch: total / n for ch, (total, n) in self._temperature.items() if n}
+        self._temperature = {}
+        temperature = float(np.mean(list(temps.values()))) if temps else None
+        hours = (cp.t0_ns / 3.6e12) % 24.0
+        self._series.append((d["EI_after"], d["EI_std"], hours, temperature))
+        trend = None
+        if len(self._series) >= 4:
+            EI, sd, h, T = (np.array(col, dtype=object) for col in zip(*self._series))
+            use_T = all(x is not None for x in T)
+            try:
+                fit = fit_environmental_trend(
+                    EI.astype(float), sd.astype(float),
+                    temperature=T.astype(float) if use_T else None,
+                    hours=None if use_T else h.astype(float))
+                trend = fit.to_json()
+            except ValueError as exc:
+                trend = {"name": "environmental_trend", "error": str(exc)}
+        return {**head, "status": "ok", "temperature": temperature, **d,
+                "environmental_trend": trend}
 
 
 def passage_arrays(cp: CompletedPassage) -> tuple[np.ndarray, dict[str, np.ndarray], Window]:

@@ -9,18 +9,22 @@ seconds and to the terminal through ``on_status``.
 
 from __future__ import annotations
 
+import logging
 import math
 import queue
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Self
 
 from acquire.transport import Publisher, Subscriber, ZenohSettings, open_session
 from pipeline import __version__
 from pipeline.config import SiteConfig
 from pipeline.passages import PassagePipeline
 from pipeline.recorder import LoggingSettings, McapRecorder, parse_logging
+
+log = logging.getLogger(__name__)
 
 
 def finite_json(obj):
@@ -60,23 +64,25 @@ class PipelineService:
         self.subscriber = Subscriber(self.session, site.name, kinds={"raw", "event", "preview"},
                                      maxsize=8192)
         self.stop_event = threading.Event()
-        self.results: list[dict] = []
+        self.results: list[dict] = []  # every result message, both stages
         self.latencies_ms: list[float] = []
         self.received = {"raw": 0, "event": 0, "preview": 0}
         self._last_block_rx = 0.0
+        self.last_message_at = 0.0  # monotonic time a message was last taken from the queue
         self._started = time.monotonic()
         self._rates: dict[str, tuple[float, int]] = {}
+        self.errors = 0  # messages the pipeline failed on (each logged and reported, see run)
 
     def _announce_file(self, path: Path) -> None:
         # Called by the recorder under its lock when a file starts: publish, do not log here.
         try:
             self.publisher.publish_status({"state": "logging", "current_file": str(path)})
-        except Exception:  # noqa: BLE001 - status is best effort; the log itself is what counts
-            pass
+        except Exception as exc:  # noqa: BLE001 - status is best effort; the log is what counts
+            log.warning("could not announce the new log file %s: %s", path, exc)
 
     def _result(self, result: dict) -> None:
         result = finite_json({**result, "software_version": __version__})
-        if self._last_block_rx:
+        if self._last_block_rx and result.get("stage") != "diagnosis":
             # Latency from the arrival of the block that completed the passage to the result.
             result["latency_ms"] = (time.monotonic() - self._last_block_rx) * 1e3
             self.latencies_ms.append(result["latency_ms"])
@@ -102,9 +108,10 @@ class PipelineService:
             "state": "passage" if self.pipeline.active else "idle",
             "channels": channels, "passages": c.passages, "aborted": c.aborted,
             "failed": c.failed, "events": c.events, "received": dict(self.received),
+            "errors": self.errors,
             "rejected_messages": self.subscriber.stats.rejected,
             "last_result": None if last is None else {
-                k: last.get(k) for k in ("passage", "status", "EI", "EI_std")},
+                k: last.get(k) for k in ("passage", "stage", "status", "EI", "EI_std")},
             "current_file": str(self.recorder.current_path) if self.recorder else None,
         })
 
@@ -122,14 +129,26 @@ class PipelineService:
             except queue.Empty:
                 msg = None
             if msg is not None:
+                self.last_message_at = time.monotonic()
                 self.received[msg.kind] += 1
                 if self.recorder is not None:
                     self.recorder.write_bytes(msg.kind, msg.payload, channel=msg.channel)
-                if msg.kind == "raw":
-                    self._last_block_rx = time.monotonic()
-                    self.pipeline.feed_block(msg.decoded)
-                elif msg.kind == "event":
-                    self.pipeline.feed_event(msg.decoded)
+                try:
+                    if msg.kind == "raw":
+                        self._last_block_rx = time.monotonic()
+                        self.pipeline.feed_block(msg.decoded)
+                    elif msg.kind == "event":
+                        self.pipeline.feed_event(msg.decoded)
+                except Exception as exc:
+                    # one message: it is logged already; say what went wrong and go on.
+                    self.errors += 1
+                    log.exception("pipeline failed on a %s message", msg.kind)
+                    self._result({"passage": None, "site": self.site.name, "stage": "pipeline",
+                                  "status": "failed",
+                                  "reason": f"{msg.kind} message on {msg.key}: "
+                                            f"{type(exc).__name__}: {exc}"})
+                # After the work too: a diagnosis may take a second, the queue filled meanwhile.
+                self.last_message_at = time.monotonic()
             if time.monotonic() >= next_status:
                 next_status += self.status_every
                 st = self.status()
@@ -138,6 +157,20 @@ class PipelineService:
                     self.recorder.write_bytes("status", data)
                 if self._on_status is not None:
                     self._on_status(st)
+
+    def drain(self, quiet_s: float = 0.3) -> int:
+        """Log the messages still queued (a stop must not lose what already arrived), until none
+        has come for ``quiet_s``; they are not identified. Returns how many were logged."""
+        n = 0
+        while True:
+            try:
+                msg = self.subscriber.get(timeout=quiet_s)
+            except queue.Empty:
+                return n
+            self.received[msg.kind] += 1
+            n += 1
+            if self.recorder is not None:
+                self.recorder.write_bytes(msg.kind, msg.payload, channel=msg.channel)
 
     def close(self) -> None:
         """Stop subscribing, close the log (footer written), then the session. Idempotent."""
@@ -149,7 +182,7 @@ class PipelineService:
         self.publisher.close()
         self.session.close()
 
-    def __enter__(self) -> "PipelineService":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

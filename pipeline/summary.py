@@ -44,6 +44,16 @@ def format_result_line(r: dict, truth: float | None = None) -> str:
     head = f"passage {r.get('passage')}: {r.get('status')}"
     if r.get("status") not in ("ok", "timed_out") or r.get("EI") is None:
         return f"{head} — {r.get('reason', '')}"
+    if r.get("stage") == "diagnosis":
+        effects = ", ".join(e["name"] for e in r.get("effects", [])) or "none"
+        err = f"  (truth {r['EI_after'] / truth - 1:+.3%})" if truth else ""
+        tr = r.get("environmental_trend") or {}
+        trend = (f"; trend over the series: {tr['covariate']}, EI_ref = {tr['EI_ref']:.5e}"
+                 if tr.get("significant") else "")
+        return (f"passage {r.get('passage')}: loop closed — effects: {effects}; residual "
+                f"{r['residual_before']:.2f} → {r['residual_after']:.2f}; EI "
+                f"{r['EI_before']:.5e} → {r['EI_after']:.5e} ± {r['EI_std']:.2e}{err}"
+                + ("  UNEXPLAINED residual" if r.get("unexplained") else "") + trend)
     vs = ", ".join(f"{v['id']} {v['speed'] * 3.6:.1f} km/h" for v in r.get("vehicles", []))
     err = f"  (truth {r['EI'] / truth - 1:+.3%})" if truth else ""
     lat = f"  latency {r['latency_ms']:.1f} ms" if r.get("latency_ms") is not None else ""

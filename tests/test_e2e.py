@@ -29,7 +29,7 @@ from replay.reidentify import compare_results, reidentify
 T0_NS = 1_760_000_000_000_000_000
 
 
-def demo_text(passages: int = 2, pace: float = 50.0) -> str:
+def demo_text(passages: int = 2, pace: float = 20.0) -> str:
     text = resources.files("pipeline.sites").joinpath("demo.toml").read_text("utf-8")
     return text.replace("passages = 3", f"passages = {passages}").replace(
         "pace = 20.0", f"pace = {pace}")
@@ -49,10 +49,23 @@ def e2e(tmp_path_factory):
 
 
 def test_e2e_identifies_every_passage_within_tolerance(e2e):
-    site, series, child, _, _ = e2e
+    _, series, child, _, _ = e2e
     assert child.proc.returncode == 0, child.lines[-5:]
-    results = child.results
+    results = [r for r in child.results if r["stage"] == "identify"]
     assert [r["status"] for r in results] == ["ok", "ok"], results
+    loop = [r for r in child.results if r["stage"] == "diagnosis"]
+    # The loop ran on each passage. The simulated site has no undeclared effect but one: the
+    # axle detectors time each hit to a sample (5 ms at 200 Hz), so the vehicle's entry may be
+    # found a few ms late — at most a time lag that small may be added, nothing else.
+    assert len(loop) == 2
+    for d in loop:
+        assert not d["unexplained"], d
+        for e in d["effects"]:
+            # ... or, the same timing error seen as a slightly different speed.
+            assert e["name"] in ("time_lag", "speed_profile"), d["effects"]
+            if e["name"] == "time_lag":
+                assert all(abs(v) < 0.02 for v in e["params"].values()), e
+        assert abs(d["EI_after"] / series.recording.EI - 1) < 5e-3
     for r in results:
         err = r["EI"] - series.recording.EI
         # Within the core tolerance: a noisy passage is within 3 reported σ and 0.5 %.
@@ -81,7 +94,7 @@ def test_e2e_every_published_block_is_logged(e2e):
 def test_replay_reproduces_logged_results(e2e):
     _, _, child, _, logs = e2e
     re = reidentify(str(logs[0]))
-    assert len(re.logged) == len(child.results) == 2
+    assert len(re.logged) == len(child.results) == 4  # identification + diagnosis per passage
     assert compare_results(re.results, re.logged) == 0.0
     # The CLI says the same.
     assert main(["identify", str(logs[0])]) == 0
@@ -113,7 +126,7 @@ def test_streaming_equals_offline_identification(tmp_path):
     series = passage_series(site, SimulationOptions(rate_hz=100.0, pre=36.0, noise_std=2e-5,
                                                     passages=2, interval=70.0, seed=3))
     signals = {k: v for k, v in series.signals.items() if k.startswith("w:")}
-    pipe = PassagePipeline(site)
+    pipe = PassagePipeline(site, diagnose=False)
     for b in _blocks(signals, series.rate_hz, np.random.default_rng(11)):
         pipe.feed_block(b)
     streamed = pipe.results
@@ -144,7 +157,7 @@ def test_axle_events_start_the_passage_before_the_vehicle_enters():
     site = parse_site(demo_text(passages=1), "<demo>")
     series = passage_series(site)
     rate = series.rate_hz
-    pipe = PassagePipeline(site)
+    pipe = PassagePipeline(site, diagnose=False)
     hits = np.nonzero(series.signals["axle:detectors"] >= 0)[0]
     for i in hits:
         pipe.feed_event(Event("axle", T0_NS + round(i * 1e9 / rate),
@@ -155,6 +168,7 @@ def test_axle_events_start_the_passage_before_the_vehicle_enters():
     (r,) = pipe.results
     assert r["status"] == "ok"
     first_hit_ns = T0_NS + round(hits[0] * 1e9 / rate)
-    entry_ns = T0_NS + round((site.vehicles[0].entry_time + 6.0) * 1e9)  # record starts at −6 s
+    pre = series.recording.t[0]  # the record starts `pre` s before t = 0 (negative)
+    entry_ns = T0_NS + round((site.vehicles[0].entry_time - pre) * 1e9)
     assert r["window_ns"]["start"] <= first_hit_ns < entry_ns
     assert abs(r["EI"] / series.recording.EI - 1) < 3 * r["EI_std"] / r["EI"]

@@ -15,12 +15,16 @@ def test_golden_recording_reproduces_expected_and_logged_results():
     log = HERE / "demo-golden.mcap"
     expected = json.loads((HERE / "demo-golden.expected.json").read_text())
     re = reidentify(str(log))
-    assert [r["status"] for r in re.results] == ["ok"] * 3
+    assert [(r["stage"], r["status"]) for r in re.results] == [
+        ("identify", "ok"), ("diagnosis", "ok")] * 3
     assert compare_results(re.results, expected) == 0.0
     assert compare_results(re.results, re.logged) == 0.0
     for new, old in zip(re.results, expected):
         assert new["window_ns"] == old["window_ns"]
-        assert [s["W0"] for s in new["per_sensor"]] == [s["W0"] for s in old["per_sensor"]]
+        if new["stage"] == "identify":
+            assert [s["W0"] for s in new["per_sensor"]] == [s["W0"] for s in old["per_sensor"]]
+        else:
+            assert new["effects"] == old["effects"]
 
 
 def test_golden_recording_is_self_describing():

@@ -13,9 +13,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from pipeline.config import Axle, Vehicle
+from pipeline.config import Axle, Vehicle, parse_site
 from pipeline.demo import seed_site_text
-from pipeline.config import parse_site
 from pipeline.identify.passage import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 
@@ -24,7 +23,7 @@ TERMS = (1, 2, 4, 6, 10, 20, 50)
 
 def trucks(speed_kmh: float, arrangement: str) -> list[Vehicle]:
     v = speed_kmh / 3.6
-    axles = lambda p: (Axle(f"{p}a1", 152000.0, 0.0), Axle(f"{p}a2", 257000.0, 4.5))  # noqa: E731
+    axles = lambda p: (Axle(f"{p}a1", 152000.0, 0.0), Axle(f"{p}a2", 257000.0, 4.5))
     second_entry = 5.0 + (33.0 / v if arrangement == "one behind the other" else 0.0)
     return [Vehicle("T1", v, 5.0, 1.0, axles("T1")), Vehicle("T2", v, second_entry, 1.0,
                                                                 axles("T2"))]

@@ -19,10 +19,17 @@ import scipy.ndimage
 from pipeline.config import SiteConfig
 from pipeline.errors import DataError, IdentifiabilityError
 from pipeline.identify.estimate import (
-    Parameter, fit_parameters, modal_series_ei, single_ei,
+    Parameter,
+    fit_parameters,
+    modal_series_ei,
+    single_ei,
 )
 from pipeline.identify.integrals import (
-    ChannelIntegral, Window, fit_baseline, integrate_channel, window_weights,
+    ChannelIntegral,
+    Window,
+    fit_baseline,
+    integrate_channel,
+    window_weights,
 )
 from pipeline.identify.loads import AxleHistory, LoadIntegral, load_integral, passage_histories
 from pipeline.structure.beam import StaticSolver, eigenmodes
@@ -180,7 +187,7 @@ def find_window(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray]
                                          origin=0)
     below = env < 1.0
     i_last = int(np.searchsorted(t, last))
-    n_hold = max(2, int(round(hold / dt)))
+    n_hold = max(2, round(hold / dt))
     run = 0
     for i in range(i_last, len(t)):
         run = run + 1 if below[i] else 0
@@ -341,8 +348,8 @@ def modal_series(beam, sensors, loads: LoadIntegral, W, W_std, A_std,
     for j, sen in enumerate(sensors):
         corr = meta[j][2] * loads.corr.get(sen.id, 0.0)
         series = modal_series_ei(modes, Q[:, j], loads.R0, corr, 1.0, list(per_n))
-        for n in per_n:
-            per_n[n].append(series[n])
+        for n, values in per_n.items():
+            values.append(series[n])
     return {n: single_ei(np.array(a), W, W_std, A_std).EI for n, a in per_n.items()}
 
 

@@ -175,5 +175,12 @@ def simulate_site(site: SiteConfig, opts: SimulationOptions | None = None, *,
     return Recording(t, channels, response, tracks, EI)
 
 
-__all__ = ["Recording", "SensorErrors", "SimulationOptions", "parse_simulation",
-           "simulate_site", "random_load_factor", "half_sine_pulse"]
+__all__ = [
+    "Recording",
+    "SensorErrors",
+    "SimulationOptions",
+    "half_sine_pulse",
+    "parse_simulation",
+    "random_load_factor",
+    "simulate_site",
+]

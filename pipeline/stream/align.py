@@ -14,7 +14,9 @@ Anything else is a discontinuity, reported as a :class:`Gap` (``kind`` ``"time"`
 contiguous times) and never bridged: no frame crosses it. Frames are released up to the latest
 grid index every channel has reached. At the start, and again after a gap, the frames resume at
 the first index where every channel has data; samples of other channels before it are dropped
-and counted (``dropped``), as are overlapping samples.
+and counted (``dropped``), as are overlapping samples: when a block starts before the previous
+end (a device clock that went back), it replaces the channel's pending samples it overlaps, and its
+samples at indices already released are dropped.
 
 ``pop()`` returns released :class:`AlignedFrame` and :class:`Gap` items in time order.
 """
@@ -100,6 +102,20 @@ class _Channel:
                 self.pieces.popleft()
             else:
                 self.pieces[0] = [index, v[cut:]]
+        self.dropped += n
+        return n
+
+    def drop_from(self, index: int) -> int:
+        """Drop the pending samples at grid indices >= ``index`` (counted)."""
+        n = 0
+        while self.pieces and self.pieces[-1][0] + self.pieces[-1][1].shape[0] > index:
+            s, v = self.pieces[-1]
+            keep = max(index - s, 0)
+            n += v.shape[0] - keep
+            if keep == 0:
+                self.pieces.pop()
+            else:
+                self.pieces[-1] = [s, v[:keep]]
         self.dropped += n
         return n
 
@@ -202,16 +218,15 @@ class ChannelAligner:
                       ch.expect_seq, block.seq, idx - ch.expect_idx)
             self._gaps.append(gap)
             self._gaps.sort(key=lambda g: g.index)
-            if idx < ch.expect_idx:  # overlap: what comes before the previous end is dropped
-                cut = min(ch.expect_idx - idx, values.shape[0])
-                ch.dropped += cut
-                values = values[cut:]
-                placed = idx + cut
-            else:
-                placed = idx
+            if idx < ch.expect_idx:
+                # Overlap (the device clock went back): the newer block wins over the pending,
+                # unreleased samples it overlaps, which are dropped and counted, so the pieces stay
+                # ordered by index. New samples at indices already released are dropped by
+                # _release (a released frame cannot be taken back).
+                ch.drop_from(idx)
             end_idx = idx + block.n
             if values.shape[0]:
-                ch.pieces.append([placed, values])
+                ch.pieces.append([idx, values])
             ch.expect_ns, ch.expect_seq, ch.expect_idx = block.end_ns, block.seq + 1, end_idx
             ch.phase_ns = block.start_ns - self.grid_time(idx)
             self._release()

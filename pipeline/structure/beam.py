@@ -12,6 +12,7 @@ The stiffness is kept banded (half-bandwidth 3 in the natural node order) and so
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -78,12 +79,12 @@ class Beam:
         off = (s < self.nodes[0]) | (s > self.nodes[-1])
         return np.where(off, -1, e)
 
-    def with_EI(self, EI: np.ndarray) -> "Beam":
+    def with_EI(self, EI: np.ndarray) -> Beam:
         """The same mesh with other element rigidities, N m²."""
         return Beam(self.nodes, np.asarray(EI, float), self.mass, self.supports,
                     self.support_nodes, self.free)
 
-    def with_supports(self, supports: tuple[Support, ...]) -> "Beam":
+    def with_supports(self, supports: tuple[Support, ...]) -> Beam:
         """The same mesh with other support stiffnesses at the same positions."""
         if [s.x for s in supports] != [s.x for s in self.supports]:
             raise ValueError("with_supports keeps the support positions")
@@ -136,7 +137,7 @@ def build_beam(
         mandatory.update((round(float(a), 9), round(float(b), 9)))
     key = np.array(sorted(mandatory))
     nodes = [key[0]]
-    for a, b in zip(key[:-1], key[1:]):
+    for a, b in itertools.pairwise(key):
         span_len = spans[min(np.searchsorted(ends, a, side="right") - 1, len(spans) - 1)]
         if max_element is not None:
             h = max_element
@@ -220,7 +221,7 @@ class StaticSolver:
     cho: np.ndarray = field(repr=False)
 
     @classmethod
-    def of(cls, beam: Beam) -> "StaticSolver":
+    def of(cls, beam: Beam) -> StaticSolver:
         K = stiffness_matrix(beam)[beam.free][:, beam.free]
         ab = _upper_banded(K.tocsr(), _HALF_BAND)
         try:
@@ -328,7 +329,10 @@ def eigenmodes(beam: Beam, n_modes: int) -> Modes:
     if n_modes >= n_free - 1 or n_free < 200:
         lam, vec = scipy.linalg.eigh(K.toarray(), M.toarray(), subset_by_index=[0, n_modes - 1])
     else:
-        lam, vec = scipy.sparse.linalg.eigsh(K, k=n_modes, M=M, sigma=0.0, which="LM")
+        # A fixed starting vector: ARPACK's default is random, which makes the modes (and all
+        # that uses them) differ in the last digits from one call to the next.
+        v0 = np.linspace(1.0, 2.0, n_free)
+        lam, vec = scipy.sparse.linalg.eigsh(K, k=n_modes, M=M, sigma=0.0, which="LM", v0=v0)
         order = np.argsort(lam)
         lam, vec = lam[order], vec[:, order]
     # Normalise exactly against M (eigsh's normalisation is to within its tolerance).
