@@ -2,7 +2,8 @@
 
 Format: a header row; ``t`` in s, strictly increasing and uniformly sampled; ``w:<sensor>``
 displacement in m (positive downward); ``e:<sensor>`` strain; ``F:<axle or pulse>`` force in N;
-``x:<vehicle>`` front-axle position in m. Every value must be a finite number: a NaN, an empty cell
+``x:<vehicle>`` front-axle position in m; ``T:<sensor>`` temperature in °C (for the
+environmental trend over a series of passages). Every value must be a finite number: a NaN, an empty cell
 or text is an error naming the file, the row (line number in the file) and the column. Nothing is
 dropped silently.
 """
@@ -18,7 +19,8 @@ import numpy as np
 
 from pipeline.errors import DataError
 
-PREFIXES = {"w": "displacement (m)", "e": "strain (1)", "F": "force (N)", "x": "position (m)"}
+PREFIXES = {"w": "displacement (m)", "e": "strain (1)", "F": "force (N)", "x": "position (m)",
+            "T": "temperature (°C)"}
 
 
 @dataclass(frozen=True)

@@ -147,7 +147,7 @@ class PipelineChild:
 
 def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                             log_dir: str | None, passages: int | None, timeout: float,
-                            on_result=None, port: int | None = None) -> tuple:
+                            on_result=None, port: int | None = None, on_child=None) -> tuple:
     """Acquisition here, pipeline in a child process, joined by Zenoh on loopback.
 
     Returns (child, acquisition service counters). Stops the acquisition once ``passages``
@@ -163,6 +163,8 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
         cfg.write_text(config_text, encoding="utf-8")
         child = PipelineChild(str(cfg), listen, log_dir=log_dir, passages=passages,
                               timeout=timeout, on_result=on_result)
+        if on_child is not None:
+            on_child(child)
         try:
             if not child.ready.wait(30.0):
                 raise DeviceError("the pipeline process did not start: "

@@ -170,7 +170,9 @@ class PassagePipeline:
             return
         if event.kind != "vehicle":
             return
-        self._vehicle_events.append(event)
+        # The recent ones are enough (a passage looks back one pre-window); bounded for days
+        # of operation.
+        self._vehicle_events = [*self._vehicle_events[-63:], event]
         self._assembler.add_axle(self._axle_of(event))
 
     def _axle_of(self, event: Event) -> AxleEvent:
