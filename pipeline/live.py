@@ -65,7 +65,8 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
             if deadline is not None and time.monotonic() > deadline:
                 break
             if passages is not None and svc.pipeline.counters.passages >= passages and (
-                    time.monotonic() - svc.last_message_at > idle):
+                    svc.pipeline.pending_diagnoses == 0
+                    and time.monotonic() - svc.last_message_at > idle):
                 break
         svc.drain()
         summary = {"results": len(svc.results), "received": svc.received,

@@ -21,6 +21,8 @@ the entry time; W₀ and hence EI do not).
 from __future__ import annotations
 
 import logging
+import queue
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -83,9 +85,18 @@ class PassagePipeline:
 
     def __init__(self, site: SiteConfig, *, on_result: Callable[[dict], None] | None = None,
                  channels: list[str] | None = None, params: DetectParams | None = None,
-                 diagnose: bool = True):
+                 diagnose: bool = True, diagnose_async: bool = False):
         self.site = site
         self.diagnose = diagnose
+        # The live pipeline closes the loop on a worker thread (a diagnosis takes seconds; the
+        # stream must go on); replay and tests do it in line, so results come in a fixed order.
+        self._jobs: queue.Queue | None = None
+        self._worker: threading.Thread | None = None
+        if diagnose and diagnose_async:
+            self._jobs = queue.Queue()
+            self._worker = threading.Thread(target=self._diagnose_loop, name="diagnosis",
+                                            daemon=True)
+            self._worker.start()
         # Start of the data after the last gap (or of the stream: a pipeline restarted mid-
         # passage sees its data resume): a passage that may have begun before it is incomplete.
         self._resume_ns: int | None = None
@@ -212,9 +223,12 @@ class PassagePipeline:
             self.results.append(result)
             self.on_result(result)
             if self.diagnose and result.get("status") in ("ok", "timed_out"):
-                diag = self.diagnosis(cp, result)
-                self.results.append(diag)
-                self.on_result(diag)
+                job = (cp, result, self._last_identification, self.passage_site(cp),
+                       self._take_temperature())
+                if self._jobs is not None:
+                    self._jobs.put(job)
+                else:
+                    self._run_diagnosis(job)
         aborted = self._assembler.aborted
         for a in aborted[self._n_aborted_seen:]:
             self.counters.aborted += 1
@@ -320,8 +334,43 @@ class PassagePipeline:
                                                "entry_time": v.entry_time}
                                               for v in site.vehicles]}
 
-    def diagnosis(self, cp: CompletedPassage, result: dict) -> dict:
-        """Close the loop on the passage just identified; add the series' trend."""
+    @property
+    def pending_diagnoses(self) -> int:
+        """Diagnoses queued or running on the worker (0 without one)."""
+        return self._jobs.unfinished_tasks if self._jobs is not None else 0
+
+    def close(self) -> None:
+        """Finish the queued diagnoses and stop the worker (idempotent)."""
+        if self._worker is not None:
+            self._jobs.put(None)
+            self._worker.join()
+            self._worker = None
+
+    def _diagnose_loop(self) -> None:
+        while True:
+            job = self._jobs.get()
+            try:
+                if job is None:
+                    return
+                self._run_diagnosis(job)
+            finally:
+                self._jobs.task_done()
+
+    def _run_diagnosis(self, job) -> None:
+        diag = self.diagnosis(*job)
+        self.results.append(diag)
+        self.on_result(diag)
+
+    def _take_temperature(self) -> float | None:
+        """Mean of the T: channels since the last passage (and start a new mean)."""
+        temps = {ch: total / n for ch, (total, n) in self._temperature.items() if n}
+        self._temperature = {}
+        return float(np.mean(list(temps.values()))) if temps else None
+
+    def diagnosis(self, cp: CompletedPassage, result: dict, ident, site: SiteConfig,
+                  temperature: float | None) -> dict:
+        """Close the loop on a passage identified (``ident``, on ``site`` with the vehicles
+        placed); add the series' environmental trend."""
         from pipeline.loop.diagnose import diagnose
         from pipeline.loop.trend import fit_environmental_trend
 
@@ -329,12 +378,9 @@ class PassagePipeline:
         head = {"passage": result["passage"], "site": self.site.name, "stage": "diagnosis",
                 "t0_ns": cp.t0_ns, "window_ns": result["window_ns"]}
         try:
-            d = diagnose(self.passage_site(cp), t, channels, self._last_identification).to_json()
+            d = diagnose(site, t, channels, ident).to_json()
         except BridgeidError as exc:
             return {**head, "status": "failed", "reason": str(exc)}
-        temps = {ch: total / n for ch, (total, n) in self._temperature.items() if n}
-        self._temperature = {}
-        temperature = float(np.mean(list(temps.values()))) if temps else None
         hours = (cp.t0_ns / 3.6e12) % 24.0
         self._series.append((d["EI_after"], d["EI_std"], hours, temperature))
         trend = None

@@ -18,6 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Self
 
+from acquire import wire
 from acquire.transport import Publisher, Subscriber, ZenohSettings, open_session
 from pipeline import __version__
 from pipeline.config import SiteConfig
@@ -52,6 +53,13 @@ class PipelineService:
         self.site = site
         self.session = open_session(zenoh)
         self.publisher = Publisher(self.session, site.name)
+        # Outgoing messages go through a queue to a publishing thread: the loop that drains the
+        # subscriber must never block on Zenoh itself, or a full inbound queue (whose Zenoh
+        # delivery thread waits on us) and a BLOCK publish (which waits on Zenoh) deadlock.
+        self._outbox: queue.Queue = queue.Queue()
+        self._sender = threading.Thread(target=self._send_loop, name="pipeline-publish",
+                                        daemon=True)
+        self._sender.start()
         self.recorder = None
         if log_dir is not None:
             settings = logging or parse_logging(dict(site.logging), site.path)
@@ -60,7 +68,7 @@ class PipelineService:
         self._on_result = on_result or (lambda r: None)
         self._on_status = on_status
         self.status_every = status_every
-        self.pipeline = PassagePipeline(site, on_result=self._result)
+        self.pipeline = PassagePipeline(site, on_result=self._result, diagnose_async=True)
         self.subscriber = Subscriber(self.session, site.name, kinds={"raw", "event", "preview"},
                                      maxsize=8192)
         self.stop_event = threading.Event()
@@ -72,13 +80,23 @@ class PipelineService:
         self._started = time.monotonic()
         self._rates: dict[str, tuple[float, int]] = {}
         self.errors = 0  # messages the pipeline failed on (each logged and reported, see run)
+        self._closed = False
+
+    def _send_loop(self) -> None:
+        while True:
+            item = self._outbox.get()
+            if item is None:
+                return
+            kind, data = item
+            try:
+                self.publisher.publish_bytes(kind, data)
+            except Exception as exc:  # noqa: BLE001 - the log holds it; keep publishing others
+                log.warning("could not publish a %s message: %s", kind, exc)
 
     def _announce_file(self, path: Path) -> None:
         # Called by the recorder under its lock when a file starts: publish, do not log here.
-        try:
-            self.publisher.publish_status({"state": "logging", "current_file": str(path)})
-        except Exception as exc:  # noqa: BLE001 - status is best effort; the log is what counts
-            log.warning("could not announce the new log file %s: %s", path, exc)
+        self._outbox.put(("status", wire.encode_json(
+            {"state": "logging", "current_file": str(path)}, "bridgeid.Status")))
 
     def _result(self, result: dict) -> None:
         result = finite_json({**result, "software_version": __version__})
@@ -86,7 +104,8 @@ class PipelineService:
             # Latency from the arrival of the block that completed the passage to the result.
             result["latency_ms"] = (time.monotonic() - self._last_block_rx) * 1e3
             self.latencies_ms.append(result["latency_ms"])
-        data = self.publisher.publish_result(result)
+        data = wire.encode_json(result, "bridgeid.Result")
+        self._outbox.put(("result", data))
         if self.recorder is not None:
             self.recorder.write_bytes("result", data)
         self.results.append(result)
@@ -152,7 +171,8 @@ class PipelineService:
             if time.monotonic() >= next_status:
                 next_status += self.status_every
                 st = self.status()
-                data = self.publisher.publish_status(st)
+                data = wire.encode_json(st, "bridgeid.Status")
+                self._outbox.put(("status", data))
                 if self.recorder is not None:
                     self.recorder.write_bytes("status", data)
                 if self._on_status is not None:
@@ -174,8 +194,14 @@ class PipelineService:
 
     def close(self) -> None:
         """Stop subscribing, close the log (footer written), then the session. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
         self.stop_event.set()
         self.subscriber.close()
+        self.pipeline.close()  # finishes the diagnoses in progress (their results are logged)
+        self._outbox.put(None)
+        self._sender.join(timeout=10.0)
         if self.recorder is not None:
             self.recorder.close()
             self.recorder = None

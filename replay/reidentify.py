@@ -69,8 +69,14 @@ def compare_results(new: list[dict], logged: list[dict]) -> float:
     inf when the passages differ in number or status."""
     if len(new) != len(logged):
         return float("inf")
+
+    def key(r):
+        return (r.get("passage", 0), r.get("stage", ""))
+
+    # Match by passage and stage: live diagnoses run on a worker, so a passage's diagnosis may
+    # be logged after the next passage's identification.
     worst = 0.0
-    for a, b in zip(new, logged):
+    for a, b in zip(sorted(new, key=key), sorted(logged, key=key)):
         if a.get("status") != b.get("status"):
             return float("inf")
         for key in COMPARED:

@@ -322,20 +322,25 @@ class OtherTraffic(Effect):
     def starts(self, p, state, residual):
         L = p.site.structure.length
         U, _, _ = p.fields(state)
-        cols, nodes = [], []
+        nodes = []
         t_last = p.window.end - p.window.tail
         for v in (6.0, 10.0, 15.0, 20.0, 28.0):
             for te in np.arange(p.window.start - 0.5 * L / v, t_last - L / v, 0.2):
-                tr = Track("other", "other", v * (p.t - te), np.ones(len(p.t)), 1.0)
-                cols.append(p.track_response(U, tr))
                 nodes.append((te, v))
-        if not cols:
+        if not nodes:
             return super().starts(p, state, residual)
-        R = np.stack(cols, axis=2)  # (n_t, n_s, n_grid)
-        J = np.concatenate([
-            -np.einsum("t,tsg->sg", p.weights, R) / p.W_std[:, None],
-            -(p.lowpass_columns(R)[p.td_index] / p.sigma_td[None, :, None]).transpose(
-                1, 0, 2).reshape(-1, R.shape[2])], axis=0)
+        # The grid's Jacobian columns, built a chunk of nodes at a time: all the responses at
+        # once would hold n_t × n_s × n_grid floats (over a GB for a minute at 200 Hz).
+        ones = np.ones(len(p.t))
+        blocks = []
+        for k in range(0, len(nodes), 32):
+            R = np.stack([p.track_response(U, Track("other", "other", v * (p.t - te), ones, 1.0))
+                          for te, v in nodes[k:k + 32]], axis=2)  # (n_t, n_s, chunk)
+            blocks.append(np.concatenate([
+                -np.einsum("t,tsg->sg", p.weights, R) / p.W_std[:, None],
+                -(p.lowpass_columns(R)[p.td_index] / p.sigma_td[None, :, None]).transpose(
+                    1, 0, 2).reshape(-1, R.shape[2])], axis=0))
+        J = np.concatenate(blocks, axis=1)
         num = J.T @ residual
         den = np.einsum("ig,ig->g", J, J)
         P = -num / np.where(den > 0, den, np.inf)
