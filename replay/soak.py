@@ -77,10 +77,15 @@ def soak(passages: int, *, pace: float = PACE, log_dir: str | None = None,
     # gets fresh noise, the axle hits repeat.
     one = passage_series(site, replace(opts, passages=1, noise_std=0.0, tail=opts.interval))
     n_cycle = round(opts.interval * one.rate_hz)
+    # The quiet lead-in of a cycle closes the series: the last passage's decay hold may end
+    # just after its cycle does (as each passage's does, into the next cycle's lead-in).
+    first_hit = int(np.argmax(one.signals[next(k for k in one.signals if k.startswith("axle:"))]
+                              >= 0)) if any(k.startswith("axle:") for k in one.signals) else 0
+    n_tail = max(first_hit - round(1.0 * one.rate_hz), 0)
     rng = np.random.default_rng(seed)
     signals = {}
     for name, y in one.signals.items():
-        tiled = np.tile(y[:n_cycle], passages)
+        tiled = np.concatenate([np.tile(y[:n_cycle], passages), y[:n_tail]])
         if not name.startswith("axle:"):
             tiled = tiled + opts.noise_std * rng.standard_normal(len(tiled))
         signals[name] = tiled
