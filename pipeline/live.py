@@ -133,7 +133,7 @@ class PipelineChild:
         return sum(1 for r in self.results if r.get("stage") == "diagnosis"
                    or r.get("status") not in ("ok", "timed_out"))
 
-    def stop(self, timeout: float = 10.0) -> int:
+    def stop(self, timeout: float = 30.0) -> int:
         """Ask the child to stop (SIGTERM) unless it has, and wait for it."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)

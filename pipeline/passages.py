@@ -340,11 +340,26 @@ class PassagePipeline:
         return self._jobs.unfinished_tasks if self._jobs is not None else 0
 
     def close(self) -> None:
-        """Finish the queued diagnoses and stop the worker (idempotent)."""
-        if self._worker is not None:
-            self._jobs.put(None)
-            self._worker.join()
-            self._worker = None
+        """Stop the worker (idempotent): the diagnosis in progress finishes; those still queued
+        are reported as skipped, not dropped silently."""
+        if self._worker is None:
+            return
+        while True:
+            try:
+                job = self._jobs.get_nowait()
+            except queue.Empty:
+                break
+            cp, result = job[0], job[1]
+            skipped = {"passage": result["passage"], "site": self.site.name, "stage": "diagnosis",
+                       "t0_ns": cp.t0_ns, "window_ns": result["window_ns"], "status": "skipped",
+                       "reason": "the pipeline stopped before the loop was closed on this "
+                                 "passage (re-run `bridgeid identify` on the log)"}
+            self.results.append(skipped)
+            self.on_result(skipped)
+            self._jobs.task_done()
+        self._jobs.put(None)
+        self._worker.join()
+        self._worker = None
 
     def _diagnose_loop(self) -> None:
         while True:
