@@ -76,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--passages", type=int, help="stop after this many results (drained)")
     p.add_argument("--timeout", type=float, help="stop after this many s")
     p.add_argument("--json-lines", action="store_true", help="machine-readable output")
+    p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
+                   help="close the loop after each passage (default on)")
 
     p = sub.add_parser("example", help="worked examples (the seed's five-span bridge)")
     p.add_argument("name", choices=["seed"], help="which example")
@@ -230,7 +232,7 @@ def _cmd_pipeline(args) -> int:
     site = load_site(args.config)
     return run_pipeline(site, pipeline_settings(site, args.listen, args.connect),
                         log_dir=args.log_dir, passages=args.passages, timeout=args.timeout,
-                        json_lines=args.json_lines)
+                        json_lines=args.json_lines, diagnose=args.diagnose)
 
 
 def _cmd_example(args) -> int:

@@ -36,7 +36,7 @@ def pipeline_settings(site: SiteConfig, listen: str | None, connect: str | None)
 
 def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | None,
                  passages: int | None, timeout: float | None, idle: float = 1.0,
-                 json_lines: bool = False, quiet: bool = False) -> int:
+                 json_lines: bool = False, quiet: bool = False, diagnose: bool = True) -> int:
     """The pipeline process (``bridgeid pipeline``). Stops on SIGTERM/SIGINT, after ``timeout``
     s, or once ``passages`` results are out and no message has come for ``idle`` s (drained)."""
     from pipeline.service import PipelineService
@@ -53,7 +53,7 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
             print(format_status_line(st), flush=True)
 
     svc = PipelineService(site, settings, log_dir=log_dir, on_result=on_result,
-                          on_status=on_status)
+                          on_status=on_status, diagnose=diagnose)
     stop = svc.stop_event
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -92,9 +92,13 @@ class PipelineChild:
     """A ``bridgeid pipeline`` child process; its output lines are parsed on a thread."""
 
     def __init__(self, config_path: str, listen: str, *, log_dir: str | None,
-                 passages: int | None, timeout: float, on_result=None) -> None:
+                 passages: int | None, timeout: float, on_result=None,
+                 diagnose: bool = True) -> None:
         cmd = [sys.executable, "-m", "pipeline.cli", "pipeline", "--config", config_path,
                "--listen", listen, "--timeout", str(timeout), "--json-lines"]
+        if not diagnose:
+            cmd.append("--no-diagnose")
+        self.diagnose = diagnose
         if log_dir is not None:
             cmd += ["--log-dir", log_dir]
         if passages is not None:
@@ -130,6 +134,8 @@ class PipelineChild:
     def finished_passages(self) -> int:
         """Passages with their last result in: the diagnosis, or an identification that
         failed or was aborted (no diagnosis follows those)."""
+        if not self.diagnose:
+            return sum(1 for r in self.results if r.get("stage") != "diagnosis")
         return sum(1 for r in self.results if r.get("stage") == "diagnosis"
                    or r.get("status") not in ("ok", "timed_out"))
 
@@ -148,7 +154,8 @@ class PipelineChild:
 
 def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                             log_dir: str | None, passages: int | None, timeout: float,
-                            on_result=None, port: int | None = None, on_child=None) -> tuple:
+                            on_result=None, port: int | None = None, on_child=None,
+                            diagnose: bool = True) -> tuple:
     """Acquisition here, pipeline in a child process, joined by Zenoh on loopback.
 
     Returns (child, acquisition service counters). Stops the acquisition once ``passages``
@@ -163,7 +170,7 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
         cfg = Path(tmp) / "site.toml"
         cfg.write_text(config_text, encoding="utf-8")
         child = PipelineChild(str(cfg), listen, log_dir=log_dir, passages=passages,
-                              timeout=timeout, on_result=on_result)
+                              timeout=timeout, on_result=on_result, diagnose=diagnose)
         if on_child is not None:
             on_child(child)
         try:

@@ -49,7 +49,7 @@ class PipelineService:
                  logging: LoggingSettings | None = None,
                  on_result: Callable[[dict], None] | None = None,
                  on_status: Callable[[dict], None] | None = None,
-                 status_every: float = 1.0) -> None:
+                 status_every: float = 1.0, diagnose: bool = True) -> None:
         self.site = site
         self.session = open_session(zenoh)
         self.publisher = Publisher(self.session, site.name)
@@ -68,7 +68,8 @@ class PipelineService:
         self._on_result = on_result or (lambda r: None)
         self._on_status = on_status
         self.status_every = status_every
-        self.pipeline = PassagePipeline(site, on_result=self._result, diagnose_async=True)
+        self.pipeline = PassagePipeline(site, on_result=self._result, diagnose=diagnose,
+                                        diagnose_async=True)
         self.subscriber = Subscriber(self.session, site.name, kinds={"raw", "event", "preview"},
                                      maxsize=8192)
         self.stop_event = threading.Event()

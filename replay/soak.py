@@ -6,6 +6,10 @@ loopback and the pipeline process into MCAP. The pipeline process's resident mem
 from /proc every few seconds; at the end the log is read back to check that every published
 block is in it (sequence numbers complete) and every passage was identified.
 
+The loop (diagnosis) is off by default: at 10× real time a passage comes every 7 s of wall
+time and a diagnosis of one takes about as long, so its queue would only grow (``--diagnose``
+keeps it on).
+
     python -m replay.soak --minutes 30      # the long version (README)
     python -m replay.soak --passages 6      # what tests/test_soak.py runs
 """
@@ -67,7 +71,7 @@ def _rss_mb(pid: int) -> float | None:
 
 
 def soak(passages: int, *, pace: float = PACE, log_dir: str | None = None,
-         seed: int = 11) -> SoakReport:
+         seed: int = 11, diagnose: bool = False) -> SoakReport:
     """Run ``passages`` simulated passages at ``pace`` × real time; see the module docstring."""
     text = resources.files("pipeline.sites").joinpath("demo.toml").read_text("utf-8")
     text = text.replace("pace = 20.0", f"pace = {pace}")
@@ -113,7 +117,7 @@ def soak(passages: int, *, pace: float = PACE, log_dir: str | None = None,
         child, counters = run_with_child_pipeline(
             site, text, signals=signals, log_dir=log_dir, passages=passages,
             timeout=passages * opts.interval / pace * 3 + 120,
-            on_child=lambda c: holder.__setitem__("child", c))
+            on_child=lambda c: holder.__setitem__("child", c), diagnose=diagnose)
     finally:
         stop.set()
         th.join(5.0)
@@ -140,11 +144,14 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--minutes", type=float, help="wall-clock duration (passages derived)")
     g.add_argument("--passages", type=int, default=6)
     ap.add_argument("--pace", type=float, default=PACE)
+    ap.add_argument("--diagnose", action="store_true",
+                    help="close the loop on every passage too (a diagnosis takes seconds: at 10× "
+                         "real time it falls behind a passage every 7 s)")
     args = ap.parse_args(argv)
     interval = 70.0
     passages = args.passages if args.minutes is None else max(
         1, math.floor(args.minutes * 60 * args.pace / interval))
-    r = soak(passages, pace=args.pace)
+    r = soak(passages, pace=args.pace, diagnose=args.diagnose)
     print(f"soak: {r.passages} passages at {args.pace:g}× real time in {r.wall_s:.0f} s: "
           f"{r.identified} identified; blocks published {r.blocks_published}, logged "
           f"{r.blocks_logged}, sequence numbers complete: {r.seq_complete}")
