@@ -39,21 +39,36 @@ by the site's CA, and every session is authenticated by user and password::
 An acquisition node connects with ``connect = ["tls/10.0.0.2:7447"]``, its own certificate, and
 its user/password listed in the pipeline's dictionary. A peer with a certificate the CA did not
 sign, or a wrong password, is refused (``tests/test_security_tls.py``).
+
+History for a late or restarted subscriber (``[zenoh] history_s``, default 60 s). Zenoh keeps
+nothing for a subscriber that was not there: every publisher except previews is a
+``zenoh.ext`` advanced publisher that caches its last ``history_s`` seconds of messages per key
+and numbers them (sample miss detection), and a subscriber created with ``history=True``
+(the pipeline's) queries those caches when it is declared, then receives the live stream in
+order, without duplicates; misses that the sequence numbers reveal are counted. The cache costs
+about ``history_s`` × the raw data rate (≈ 8.5 bytes per sample: 16 channels at 1 kHz for 60 s
+≈ 8 MB). Measured on this machine (zenoh 1.10): the history query reaches only the nodes the
+session is connected to when the subscriber is declared, so :func:`wait_connected` first; with
+``detect_late_publishers`` the history of some keys was lost whenever live samples arrived before
+the publisher's liveliness token, so it is not used.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import re
 import socket
 import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Self
 
 import zenoh
+import zenoh.ext as zext
 
 from acquire import wire
 from acquire.block import Event, SampleBlock
@@ -66,13 +81,16 @@ __all__ = [
     "Subscriber",
     "TlsSettings",
     "ZenohSettings",
+    "cache_depth",
     "chunk_to_name",
+    "connected",
     "event_key",
     "free_port",
     "loopback_settings",
     "make_config",
     "name_to_chunk",
     "open_session",
+    "parse_history",
     "parse_key",
     "parse_zenoh",
     "preview_key",
@@ -80,11 +98,14 @@ __all__ = [
     "result_key",
     "site_prefix",
     "status_key",
+    "wait_connected",
 ]
 
 KEY_ROOT = "bridgeid"
 _MODES = ("peer", "client", "router")
 _PROTOCOLS = ("tcp", "udp", "tls", "quic")
+DEFAULT_HISTORY_S = 60.0
+MAX_HISTORY_S = 3600.0
 _WILDCARD_HOSTS = {"0.0.0.0", "::", "[::]", "*", ""}
 _ENDPOINT_RE = re.compile(r"^(?P<proto>[a-z]+)/(?P<host>\[[0-9A-Fa-f:.]+\]|[^:/\[\]]+):(?P<port>\d+)$")
 
@@ -132,6 +153,8 @@ class ZenohSettings:
     listen: endpoints to listen on, e.g. ``("tcp/127.0.0.1:7447",)``.
     connect: endpoints to connect to.
     tls: ``[zenoh.tls]`` (needed by ``tls/`` endpoints); auth: ``[zenoh.auth]``.
+    history_s: seconds of messages each publisher keeps for a late or restarted subscriber
+    (0: none; see the module docstring).
     Every endpoint is ``<proto>/<host>:<port>`` with an explicit host (no ``0.0.0.0``/``[::]``)
     and port.
     """
@@ -141,6 +164,7 @@ class ZenohSettings:
     connect: tuple[str, ...] = ()
     tls: TlsSettings | None = None
     auth: AuthSettings | None = None
+    history_s: float = DEFAULT_HISTORY_S
 
 
 def _check_endpoint(ep: Any, where: str, key: str) -> str:
@@ -163,7 +187,8 @@ def _check_endpoint(ep: Any, where: str, key: str) -> str:
 
 
 def parse_zenoh(table: dict, where: str) -> ZenohSettings:
-    """Validate a TOML ``[zenoh]`` table: keys ``mode``, ``listen``, ``connect``.
+    """Validate a TOML ``[zenoh]`` table: keys ``mode``, ``listen``, ``connect``, ``history_s``,
+    and the ``tls`` / ``auth`` sub-tables.
 
     ``where`` names the file (for error messages). Unknown keys, bad modes and endpoints raise
     ConfigError naming ``where`` and the key. A client needs ``connect``; a router needs
@@ -171,7 +196,7 @@ def parse_zenoh(table: dict, where: str) -> ZenohSettings:
     """
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: [zenoh] must be a table, got {type(table).__name__}")
-    allowed = {"mode", "listen", "connect", "tls", "auth"}
+    allowed = {"mode", "listen", "connect", "tls", "auth", "history_s"}
     unknown = sorted(set(table) - allowed)
     if unknown:
         raise ConfigError(f"{where}: [zenoh] unknown key {unknown[0]!r} "
@@ -206,7 +231,19 @@ def parse_zenoh(table: dict, where: str) -> ZenohSettings:
         raise ConfigError(f"{where}: [zenoh.auth] dictionary_file: a listening node needs the "
                           "file of accepted 'user:password' lines")
     return ZenohSettings(mode=mode, listen=lists["listen"], connect=lists["connect"], tls=tls,
-                         auth=auth)
+                         auth=auth, history_s=parse_history(table, where))
+
+
+def parse_history(table: dict, where: str) -> float:
+    """``history_s`` of a ``[zenoh]`` table (seconds, 0 ≤ h ≤ 3600; default 60)."""
+    value = table.get("history_s", DEFAULT_HISTORY_S)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{where}: [zenoh] history_s: expected a number of seconds, "
+                          f"got {value!r}")
+    if not 0.0 <= float(value) <= MAX_HISTORY_S:
+        raise ConfigError(f"{where}: [zenoh] history_s: must be between 0 and "
+                          f"{MAX_HISTORY_S:g} s, got {value!r}")
+    return float(value)
 
 
 def _file_key(table: dict, key: str, where: str, section: str, required: bool) -> str:
@@ -329,6 +366,44 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
     return zenoh.open(make_config(settings))
 
 
+def connected(session: zenoh.Session) -> bool:
+    """True when the session has a transport to at least one peer or router."""
+    info = session.info
+    return bool(list(info.peers_zid()) or list(info.routers_zid()))
+
+
+def wait_connected(session: zenoh.Session, timeout: float) -> bool:
+    """Wait up to ``timeout`` s for the session's first connection; True when it has one.
+
+    Zenoh has no connection callback in Python: poll every 10 ms (``Event.wait`` as a
+    deadline-bounded pause).
+    """
+    pause = threading.Event()
+    deadline = time.monotonic() + timeout
+    while not connected(session):
+        if time.monotonic() >= deadline:
+            return False
+        pause.wait(0.01)
+    return True
+
+
+def cache_depth(kind: str, history_s: float, block_s: float | None = None) -> int:
+    """Messages an advanced publisher of ``kind`` caches per key to cover ``history_s`` seconds.
+
+    raw: one block every ``block_s`` seconds (the first block's duration; 100 blocks/s assumed
+    when unknown), plus one; events: up to 20 per second (axle hits of a convoy); results: one per
+    second at most; status: only the last.
+    """
+    if kind == "raw":
+        per_s = 100.0 if not block_s or block_s <= 0 else 1.0 / block_s
+        return max(2, math.ceil(history_s * per_s) + 1)
+    if kind == "event":
+        return max(64, math.ceil(20.0 * history_s))
+    if kind == "result":
+        return max(16, math.ceil(history_s))
+    return 1
+
+
 # --------------------------------------------------------------------------------------------
 # Keys
 
@@ -431,15 +506,24 @@ class Publisher:
 
     ``publish_*`` return the bytes they sent, so a recorder in the same process can log exactly
     those bytes. Counts per kind are in :attr:`counts`. Thread-safe.
+
+    history_s: seconds of messages kept per key for a late subscriber (default: the settings'
+    ``history_s``, or 60 s with a shared session; 0: plain publishers). Every kind but previews
+    then goes through a ``zenoh.ext`` advanced publisher with a cache of :func:`cache_depth`
+    messages and sequence numbers.
     """
 
-    def __init__(self, target: ZenohSettings | zenoh.Session, site: str) -> None:
+    def __init__(self, target: ZenohSettings | zenoh.Session, site: str, *,
+                 history_s: float | None = None) -> None:
         if isinstance(target, ZenohSettings):
             self._session = open_session(target)
             self._own = True
+            default_history = target.history_s
         else:
             self._session = target
             self._own = False
+            default_history = DEFAULT_HISTORY_S
+        self.history_s = default_history if history_s is None else float(history_s)
         self.site = site
         site_prefix(site)  # validate early
         self._publishers: dict[str, Any] = {}
@@ -451,7 +535,7 @@ class Publisher:
     def session(self) -> zenoh.Session:
         return self._session
 
-    def _publisher(self, kind: str, channel: str) -> Any:
+    def _publisher(self, kind: str, channel: str, block_s: float | None = None) -> Any:
         key = key_for(self.site, kind, channel)
         pub = self._publishers.get(key)
         if pub is None:
@@ -460,24 +544,41 @@ class Publisher:
                     raise DataError(f"publisher of site {self.site!r} is closed")
                 pub = self._publishers.get(key)
                 if pub is None:
-                    spec = wire.topic_spec(kind)
-                    cc = (zenoh.CongestionControl.DROP if kind == "preview"
-                          else zenoh.CongestionControl.BLOCK)
-                    pub = self._session.declare_publisher(
-                        key, encoding=zenoh.Encoding(spec.zenoh_encoding), congestion_control=cc)
+                    pub = self._declare(key, kind, block_s)
                     self._publishers[key] = pub
         return pub
 
-    def publish_bytes(self, kind: str, data: bytes, channel: str = "") -> None:
-        """Publish already-encoded bytes of a kind (replay uses this to send what it read)."""
+    def _declare(self, key: str, kind: str, block_s: float | None) -> Any:
+        encoding = zenoh.Encoding(wire.topic_spec(kind).zenoh_encoding)
+        if kind == "preview":  # a viewer may skip frames: DROP, no history
+            return self._session.declare_publisher(
+                key, encoding=encoding, congestion_control=zenoh.CongestionControl.DROP)
+        if self.history_s <= 0:
+            return self._session.declare_publisher(
+                key, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK)
+        # Sequence numbers (miss detection) are required: without them the cache orders by
+        # timestamps, which Zenoh adds only with timestamping enabled.
+        return zext.declare_advanced_publisher(
+            self._session, key, encoding=encoding,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            cache=zext.CacheConfig(cache_depth(kind, self.history_s, block_s)),
+            sample_miss_detection=zext.MissDetectionConfig(heartbeat=None,
+                                                           sporadic_heartbeat=None))
+
+    def publish_bytes(self, kind: str, data: bytes, channel: str = "",
+                      block_s: float | None = None) -> None:
+        """Publish already-encoded bytes of a kind (replay uses this to send what it read).
+
+        block_s: for raw data, the duration of a block (sizes the history cache of a new key).
+        """
         if self._closed:
             raise DataError(f"publisher of site {self.site!r} is closed")
-        self._publisher(kind, channel).put(data)
+        self._publisher(kind, channel, block_s).put(data)
         self.counts[kind] += 1
 
     def publish_block(self, b: SampleBlock) -> bytes:
         data = wire.encode_block(b)
-        self.publish_bytes("raw", data, b.channel)
+        self.publish_bytes("raw", data, b.channel, b.n / b.rate_hz if b.rate_hz > 0 else None)
         return data
 
     def publish_preview(self, b: SampleBlock, factor: int) -> bytes:
@@ -503,10 +604,13 @@ class Publisher:
     def wait_for_subscribers(self, kind: str, channel: str = "", timeout: float = 10.0) -> bool:
         """Wait until a subscriber matches the key of (kind, channel); True when one does.
 
-        Zenoh keeps no history for a late subscriber, so a sender that must not lose the first
-        messages (replay, tests) waits here first.
+        A sender that must not lose the first messages to a subscriber without history (replay,
+        tests) waits here first. An advanced publisher has no matching listener: a plain one
+        on the same key stands in for it (matching depends on the key only).
         """
-        pub = self._publisher(kind, channel)
+        if self._closed:
+            raise DataError(f"publisher of site {self.site!r} is closed")
+        pub = self._session.declare_publisher(key_for(self.site, kind, channel))
         matched = threading.Event()
 
         def on_status(status: Any) -> None:
@@ -520,6 +624,7 @@ class Publisher:
             return matched.wait(timeout)
         finally:
             listener.undeclare()
+            pub.undeclare()
 
     def close(self) -> None:
         """Undeclare the publishers and close the session if this object opened it. Idempotent."""
@@ -561,11 +666,13 @@ class Received(NamedTuple):
 @dataclass
 class SubscriberStats:
     """Counters of a Subscriber: messages delivered per kind, rejected (undecodable or foreign
-    keys) with the last reason."""
+    keys) with the last reason, and (with history) messages the publishers' sequence numbers
+    show were missed."""
 
     delivered: dict[str, int] = field(default_factory=lambda: {k: 0 for k in wire.TOPICS})
     rejected: int = 0
     last_error: str = ""
+    missed: int = 0
 
 
 class Subscriber:
@@ -577,11 +684,17 @@ class Subscriber:
     sender, so nothing is dropped. Undecodable messages are counted in :attr:`stats`, not
     delivered. ``kinds`` restricts delivery (e.g. ``{"raw", "event"}``); ``decode=False`` gives
     ``decoded=None`` (the recorder needs only the bytes).
+
+    history: declare a ``zenoh.ext`` advanced subscriber that first receives what the advanced
+    publishers cached (see the module docstring), then the live stream, in order per publisher;
+    gaps in their sequence numbers are counted in ``stats.missed``. Declare it once the session
+    is connected (:func:`wait_connected`): the history query goes to the nodes connected then.
     """
 
     def __init__(self, target: ZenohSettings | zenoh.Session, site: str, *,
                  callback: Callable[[Received], None] | None = None, maxsize: int = 4096,
-                 kinds: set[str] | frozenset[str] | None = None, decode: bool = True) -> None:
+                 kinds: set[str] | frozenset[str] | None = None, decode: bool = True,
+                 history: bool = False) -> None:
         if isinstance(target, ZenohSettings):
             self._session = open_session(target)
             self._own = True
@@ -595,11 +708,23 @@ class Subscriber:
         self._kinds = frozenset(kinds) if kinds is not None else None
         self._decode = decode
         self._closed = False
-        self._sub = self._session.declare_subscriber(f"{site_prefix(site)}/**", self._on_sample)
+        self.history = history
+        self._miss_listener = None
+        key = f"{site_prefix(site)}/**"
+        if history:
+            self._sub = zext.declare_advanced_subscriber(self._session, key, self._on_sample,
+                                                         history=zext.HistoryConfig())
+            self._miss_listener = self._sub.sample_miss_listener(self._on_miss)
+        else:
+            self._sub = self._session.declare_subscriber(key, self._on_sample)
 
     @property
     def session(self) -> zenoh.Session:
         return self._session
+
+    def _on_miss(self, miss: Any) -> None:
+        self.stats.missed += int(miss.nb)
+        self.stats.last_error = f"{miss.nb} message(s) missed from publisher {miss.source}"
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -640,10 +765,12 @@ class Subscriber:
         if self._closed:
             return
         self._closed = True
-        try:
-            self._sub.undeclare()
-        except zenoh.ZError:
-            pass
+        for entity in (self._miss_listener, self._sub):
+            try:
+                if entity is not None:
+                    entity.undeclare()
+            except zenoh.ZError:
+                pass
         if self._own:
             self._session.close()
 

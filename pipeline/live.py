@@ -19,16 +19,18 @@ import threading
 import time
 from pathlib import Path
 
-from acquire.transport import ZenohSettings, free_port, parse_zenoh
+from acquire.transport import ZenohSettings, free_port, parse_history, parse_zenoh
 from pipeline.config import SiteConfig, load_site, parse_site
 from pipeline.errors import BridgeidError, DeviceError
 
 
 def pipeline_settings(site: SiteConfig, listen: str | None, connect: str | None) -> ZenohSettings:
     """Zenoh settings of the pipeline process: the command line wins, then [zenoh], then the
-    loopback default tcp/127.0.0.1:7447 (listening)."""
+    loopback default tcp/127.0.0.1:7447 (listening). Endpoints given on the command line keep
+    the site's ``[zenoh] history_s``."""
     if listen or connect:
-        return ZenohSettings("peer", (listen,) if listen else (), (connect,) if connect else ())
+        return ZenohSettings("peer", (listen,) if listen else (), (connect,) if connect else (),
+                             history_s=parse_history(dict(site.zenoh or {}), site.path))
     if site.zenoh:
         return parse_zenoh(dict(site.zenoh), site.path)
     return ZenohSettings("peer", ("tcp/127.0.0.1:7447",), ())

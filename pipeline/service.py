@@ -5,10 +5,20 @@ Every message received on ``bridgeid/<site>/**`` is written to MCAP as the very 
 Each result is published on ``…/result`` and logged; a status message (channels, rates, last
 values, event state, last result, current log file) goes on ``…/status`` every ``status_every``
 seconds and to the terminal through ``on_status``.
+
+Catch-up after a (re)start (``[zenoh] history_s`` > 0): the subscriber is declared once the
+session has its first connection (a restarted pipeline waits for the acquisition to reconnect,
+at most ``CONNECT_WAIT_S``), so its history query reaches the acquisition's caches. For
+``catch_up_s`` after that, messages are logged as they arrive but fed to the passage pipeline
+only at the end, merged in time order: the history of each key comes as a burst in no order
+across keys, and an axle event must reach the detector before the data after its time. Results
+of passages that began in that burst say ``"from_history": true`` (a passage the previous
+instance reported already is reported again, with the same data: de-duplicate by window).
 """
 
 from __future__ import annotations
 
+import heapq
 import logging
 import math
 import queue
@@ -19,13 +29,22 @@ from pathlib import Path
 from typing import Self
 
 from acquire import wire
-from acquire.transport import Publisher, Subscriber, ZenohSettings, open_session
+from acquire.transport import (
+    Publisher,
+    Received,
+    Subscriber,
+    ZenohSettings,
+    connected,
+    open_session,
+)
 from pipeline import __version__
 from pipeline.config import SiteConfig
 from pipeline.passages import PassagePipeline
 from pipeline.recorder import LoggingSettings, McapRecorder, parse_logging
 
 log = logging.getLogger(__name__)
+
+CONNECT_WAIT_S = 5.0  # longest wait for a first connection before subscribing anyway
 
 
 def finite_json(obj):
@@ -43,16 +62,19 @@ class PipelineService:
     """Subscribe, log, identify, publish. Run :meth:`run` in the calling thread.
 
     log_dir: where MCAP files go (None: no log). on_result/on_status: callbacks (terminal output).
+    catch_up_s: how long after subscribing with history the messages are merged in time order
+    before they are identified (see the module docstring).
     """
 
     def __init__(self, site: SiteConfig, zenoh: ZenohSettings, *, log_dir: str | Path | None,
                  logging: LoggingSettings | None = None,
                  on_result: Callable[[dict], None] | None = None,
                  on_status: Callable[[dict], None] | None = None,
-                 status_every: float = 1.0, diagnose: bool = True) -> None:
+                 status_every: float = 1.0, diagnose: bool = True,
+                 catch_up_s: float = 1.0) -> None:
         self.site = site
         self.session = open_session(zenoh)
-        self.publisher = Publisher(self.session, site.name)
+        self.publisher = Publisher(self.session, site.name, history_s=zenoh.history_s)
         # Outgoing messages go through a queue to a publishing thread: the loop that drains the
         # subscriber must never block on Zenoh itself, or a full inbound queue (whose Zenoh
         # delivery thread waits on us) and a BLOCK publish (which waits on Zenoh) deadlock.
@@ -70,8 +92,15 @@ class PipelineService:
         self.status_every = status_every
         self.pipeline = PassagePipeline(site, on_result=self._result, diagnose=diagnose,
                                         diagnose_async=True)
-        self.subscriber = Subscriber(self.session, site.name, kinds={"raw", "event", "preview"},
-                                     maxsize=8192)
+        self.history = zenoh.history_s > 0
+        self.catch_up_s = catch_up_s
+        self._subscribe_by = time.monotonic() + CONNECT_WAIT_S
+        self._catch_up: list[Received] | None = None  # messages held during the catch-up
+        self._catch_up_until = 0.0
+        self.history_until_ns: int | None = None  # end of the data that came in the catch-up
+        self.subscriber: Subscriber | None = None
+        if not self.history:
+            self._subscribe()
         self.stop_event = threading.Event()
         self.results: list[dict] = []  # every result message, both stages
         self.latencies_ms: list[float] = []
@@ -82,6 +111,17 @@ class PipelineService:
         self._rates: dict[str, tuple[float, int]] = {}
         self.errors = 0  # messages the pipeline failed on (each logged and reported, see run)
         self._closed = False
+
+    def _subscribe(self) -> None:
+        self.subscriber = Subscriber(self.session, self.site.name,
+                                     kinds={"raw", "event", "preview"}, maxsize=8192,
+                                     history=self.history)
+        if self.history:
+            self._catch_up = []
+            self._catch_up_until = time.monotonic() + self.catch_up_s
+
+    def _ready_to_subscribe(self) -> bool:
+        return connected(self.session) or time.monotonic() >= self._subscribe_by
 
     def _send_loop(self) -> None:
         while True:
@@ -101,7 +141,12 @@ class PipelineService:
 
     def _result(self, result: dict) -> None:
         result = finite_json({**result, "software_version": __version__})
-        if self._last_block_rx and result.get("stage") != "diagnosis":
+        window = result.get("window_ns") or {}
+        start = window.get("start", result.get("start_ns"))
+        if self.history_until_ns is not None and start is not None and \
+                start < self.history_until_ns:
+            result["from_history"] = True
+        elif self._last_block_rx and result.get("stage") != "diagnosis":
             # Latency from the arrival of the block that completed the passage to the result.
             result["latency_ms"] = (time.monotonic() - self._last_block_rx) * 1e3
             self.latencies_ms.append(result["latency_ms"])
@@ -129,7 +174,8 @@ class PipelineService:
             "channels": channels, "passages": c.passages, "aborted": c.aborted,
             "failed": c.failed, "events": c.events, "received": dict(self.received),
             "errors": self.errors,
-            "rejected_messages": self.subscriber.stats.rejected,
+            "rejected_messages": self.subscriber.stats.rejected if self.subscriber else 0,
+            "missed_messages": self.subscriber.stats.missed if self.subscriber else 0,
             "last_result": None if last is None else {
                 k: last.get(k) for k in ("passage", "stage", "status", "EI", "EI_std")},
             "current_file": str(self.recorder.current_path) if self.recorder else None,
@@ -144,6 +190,11 @@ class PipelineService:
                 break
             if until_passages is not None and len(self.results) >= until_passages:
                 break
+            if self.subscriber is None:
+                if not self._ready_to_subscribe():
+                    self.stop_event.wait(0.01)  # waiting for the first connection
+                    continue
+                self._subscribe()
             try:
                 msg = self.subscriber.get(timeout=0.1)
             except queue.Empty:
@@ -153,22 +204,14 @@ class PipelineService:
                 self.received[msg.kind] += 1
                 if self.recorder is not None:
                     self.recorder.write_bytes(msg.kind, msg.payload, channel=msg.channel)
-                try:
-                    if msg.kind == "raw":
-                        self._last_block_rx = time.monotonic()
-                        self.pipeline.feed_block(msg.decoded)
-                    elif msg.kind == "event":
-                        self.pipeline.feed_event(msg.decoded)
-                except Exception as exc:
-                    # one message: it is logged already; say what went wrong and go on.
-                    self.errors += 1
-                    log.exception("pipeline failed on a %s message", msg.kind)
-                    self._result({"passage": None, "site": self.site.name, "stage": "pipeline",
-                                  "status": "failed",
-                                  "reason": f"{msg.kind} message on {msg.key}: "
-                                            f"{type(exc).__name__}: {exc}"})
+                if self._catch_up is not None:
+                    self._catch_up.append(msg)
+                else:
+                    self._feed(msg)
                 # After the work too: a diagnosis may take a second, the queue filled meanwhile.
                 self.last_message_at = time.monotonic()
+            if self._catch_up is not None and time.monotonic() >= self._catch_up_until:
+                self._end_catch_up()
             if time.monotonic() >= next_status:
                 next_status += self.status_every
                 st = self.status()
@@ -179,11 +222,48 @@ class PipelineService:
                 if self._on_status is not None:
                     self._on_status(st)
 
+    def _feed(self, msg: Received) -> None:
+        try:
+            if msg.kind == "raw":
+                self._last_block_rx = time.monotonic()
+                self.pipeline.feed_block(msg.decoded)
+            elif msg.kind == "event":
+                self.pipeline.feed_event(msg.decoded)
+        except Exception as exc:
+            # one message: it is logged already; say what went wrong and go on.
+            self.errors += 1
+            log.exception("pipeline failed on a %s message", msg.kind)
+            self._result({"passage": None, "site": self.site.name, "stage": "pipeline",
+                          "status": "failed",
+                          "reason": f"{msg.kind} message on {msg.key}: "
+                                    f"{type(exc).__name__}: {exc}"})
+
+    def _end_catch_up(self) -> None:
+        """Feed the messages held since subscribing, merged in time order (each key's own order
+        kept: a device clock that jumped back stays as it came)."""
+        held, self._catch_up = self._catch_up or [], None
+        streams: dict[str, list[tuple[int, int, Received]]] = {}
+        for msg in held:
+            if msg.kind == "raw":
+                t = msg.decoded.start_ns
+            elif msg.kind == "event":
+                t = msg.decoded.time_ns
+            else:
+                continue
+            # events before blocks of the same time: an axle hit opens the passage
+            streams.setdefault(msg.key, []).append((t, 0 if msg.kind == "event" else 1, msg))
+        ends = [m.decoded.end_ns for m in held if m.kind == "raw"]
+        self.history_until_ns = max(ends) if ends else None
+        log.info("catch-up: %d messages from %d keys merged in time order", len(held),
+                 len(streams))
+        for _, _, msg in heapq.merge(*streams.values(), key=lambda e: (e[0], e[1])):
+            self._feed(msg)
+
     def drain(self, quiet_s: float = 0.3) -> int:
         """Log the messages still queued (a stop must not lose what already arrived), until none
         has come for ``quiet_s``; they are not identified. Returns how many were logged."""
         n = 0
-        while True:
+        while self.subscriber is not None:
             try:
                 msg = self.subscriber.get(timeout=quiet_s)
             except queue.Empty:
@@ -192,6 +272,7 @@ class PipelineService:
             n += 1
             if self.recorder is not None:
                 self.recorder.write_bytes(msg.kind, msg.payload, channel=msg.channel)
+        return n
 
     def close(self) -> None:
         """Stop subscribing, close the log (footer written), then the session. Idempotent."""
@@ -199,7 +280,8 @@ class PipelineService:
             return
         self._closed = True
         self.stop_event.set()
-        self.subscriber.close()
+        if self.subscriber is not None:
+            self.subscriber.close()
         self.pipeline.close()  # finishes the diagnoses in progress (their results are logged)
         self._outbox.put(None)
         self._sender.join(timeout=10.0)

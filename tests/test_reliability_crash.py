@@ -6,8 +6,11 @@ real pty, real-time pace) goes on publishing and logging locally. Then:
 
 * its MCAP log, cut without a footer, is rebuilt by ``bridgeid recover``; every block it received
   more than one flush interval before the kill is in the rebuilt file (the loss is measured);
-* a restarted pipeline child starts a fresh segment: the interrupted passage is never reported
-  as identified, the next passage is;
+* a restarted pipeline child catches up from the acquisition's Zenoh history (``zenoh.ext``
+  advanced publisher cache, ``[zenoh] history_s``): the interrupted passage is identified whole,
+  flagged ``from_history``, and so is the passage before it (reported again, same window);
+* without history (``history_s = 0``) the restarted child starts a fresh segment: the
+  interrupted passage is never reported as identified, the next passage is;
 * the acquisition's own local log holds every block, including those published while no
   pipeline was subscribed.
 """
@@ -19,6 +22,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import pytest
 from reliability_harness import SHORT_SPAN, Run, logged_blocks, read_messages, specs_of
 
 from acquire.sim_serial import SimSerialAdapter
@@ -30,9 +34,11 @@ from replay.reader import open_log
 FLUSH_S = 0.5
 
 
-def test_sigkill_mid_passage_recover_and_restart(tmp_path: Path) -> None:
+@pytest.mark.parametrize("history_s", [60.0, 0.0], ids=["history", "no-history"])
+def test_sigkill_mid_passage_recover_and_restart(tmp_path: Path, history_s: float) -> None:
     text = SHORT_SPAN.replace("interval = 5.0", "interval = 7.0") + (
-        f"\n[logging]\nflush_interval_s = {FLUSH_S}\nfsync = false\n")
+        f"\n[logging]\nflush_interval_s = {FLUSH_S}\nfsync = false\n"
+        f"\n[zenoh]\nhistory_s = {history_s}\n")
     site = parse_site(text, "<short span>")
     series = passage_series(site)
     rate = series.rate_hz
@@ -48,7 +54,7 @@ def test_sigkill_mid_passage_recover_and_restart(tmp_path: Path) -> None:
         first.proc.wait(10.0)
         first_results = list(first.results)
         second = run.start_child()  # same endpoint; the acquisition's session reconnects
-        results = run.wait_results(1, timeout=40.0, child=second)
+        results = run.wait_results(3 if history_s else 1, timeout=40.0, child=second)
         assert laser.sensor is not None and laser.sensor.wait_done(40.0)
         acq.stop()
         run.acq = None
@@ -83,11 +89,35 @@ def test_sigkill_mid_passage_recover_and_restart(tmp_path: Path) -> None:
           f"({len(lost) * spec.block_size} samples); the acquisition's local log kept all "
           f"{sent['w:s1']}")
 
-    # -- the restarted pipeline: the interrupted passage is never reported identified
-    assert [r["status"] for r in first_results if r.get("stage") != "diagnosis"] == ["ok"]
+    first_passages = [r for r in first_results if r.get("stage") != "diagnosis"]
+    assert [r["status"] for r in first_passages] == ["ok"]
+    t0 = local[0][1].start_ns
+
+    def onset_s(r: dict) -> float:
+        return (r["window_ns"]["onset"] - t0) / 1e9
+
+    if history_s:
+        # -- caught up from the acquisition's cache: passages 1 (again) and 2 (interrupted)
+        assert [r["status"] for r in results[:3]] == ["ok", "ok", "ok"], results
+        again, interrupted, after = results[:3]
+        assert again["from_history"] and interrupted["from_history"]
+        assert again["window_ns"] == first_passages[0]["window_ns"]  # the same passage, again
+        assert abs(again["EI"] / first_passages[0]["EI"] - 1) < 1e-9
+        assert 10.0 < onset_s(interrupted) < 14.0 and onset_s(after) > 17.0
+        # the restarted child's own log holds every block, from its cache and live, once each
+        caught = sorted(b.seq for b in logged_blocks(_files(run, second)))
+        assert caught == list(range(sent["w:s1"])), (len(caught), sent)
+        for r in (interrupted, after):
+            assert abs(r["EI"] / series.recording.EI - 1) < 1e-2
+            assert abs(r["EI"] / series.recording.EI - 1) < 4 * r["EI_std"] / r["EI"]
+        print(f"history: the restarted child logged {len(caught)} of {sent['w:s1']} blocks "
+              f"(cache + live, no duplicate); interrupted passage EI {interrupted['EI']:.5e} "
+              f"± {interrupted['EI_std']:.2e} (true {series.recording.EI:.5e})")
+        return
+
+    # -- no history: the interrupted passage is never reported identified
     assert results and results[0]["status"] == "ok", results
     t_passage3 = results[0]["window_ns"]["onset"]
-    t0 = local[0][1].start_ns
     assert (t_passage3 - t0) / 1e9 > 17.0, "the first result after the restart is passage 3"
     assert all(r["status"] != "ok" or (r["window_ns"]["onset"] - t0) / 1e9 > 17.0
                for r in results)

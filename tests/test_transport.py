@@ -156,6 +156,121 @@ def test_subscriber_counts_undecodable_messages(peers) -> None:
             sub.get(timeout=0.05)
 
 
+def _collect(n: int):
+    """A callback that keeps messages and sets an event once it has ``n`` raw blocks."""
+    got: list[tr.Received] = []
+    done = threading.Event()
+
+    def on_msg(m: tr.Received) -> None:
+        got.append(m)
+        if sum(1 for g in got if g.kind == "raw") >= n:
+            done.set()
+
+    return got, done, on_msg
+
+
+def _block(i: int, channel: str = "w:s4") -> SampleBlock:
+    # 100 samples at 1 kHz: 0.1 s per block
+    return SampleBlock(channel, 1_000_000_000 + i * 100_000_000, 1000.0, np.full(100, i * 1.0),
+                       i, "m")
+
+
+@pytest.mark.parametrize("history", [True, False], ids=["history", "no-history"])
+def test_late_subscriber_catches_up_from_the_publishers_cache(history: bool) -> None:
+    """Blocks published before any subscriber existed reach a late subscriber declared with
+    history, in order and once each, followed by the live ones; without history only the live
+    ones come. The cache keeps history_s seconds per key: 2 s of 0.1 s blocks = 21 blocks."""
+    listen = tr.loopback_settings()
+    port = int(listen.listen[0].rsplit(":", 1)[1])
+    with tr.Publisher(listen, "a9", history_s=2.0) as pub:
+        for i in range(30):
+            pub.publish_block(_block(i))
+            pub.publish_block(_block(i, "w:s5"))
+        pub.publish_event(Event("axle", 5, "det0"))
+        pub.publish_result({"passage": 1, "EI": 1.0})
+        session = tr.open_session(tr.loopback_settings(port, listen=False))
+        try:
+            assert tr.wait_connected(session, 10.0)
+            n_history = 21 if history else 0
+            got, done, on_msg = _collect(2 * (n_history + 10))
+            with tr.Subscriber(session, "a9", callback=on_msg, history=history) as sub:
+                assert pub.wait_for_subscribers("raw", "w:s4", timeout=10)
+                for i in range(30, 40):
+                    pub.publish_block(_block(i))
+                    pub.publish_block(_block(i, "w:s5"))
+                assert done.wait(20), f"{len(got)} messages"
+                assert sub.stats.missed == 0 and sub.stats.rejected == 0
+        finally:
+            session.close()
+    for ch in ("w:s4", "w:s5"):
+        seqs = [m.decoded.seq for m in got if m.kind == "raw" and m.channel == ch]
+        assert seqs == list(range(40 - n_history - 10, 40)), (ch, seqs)
+    kinds = {m.kind for m in got}
+    assert ("event" in kinds and "result" in kinds) == history
+
+
+def test_history_subscriber_counts_messages_it_missed(peers) -> None:
+    """A publisher that drops under congestion (as previews do) against a subscriber whose
+    callback is held: the sequence numbers show every message that never came, so delivered +
+    missed = published."""
+    import zenoh.ext as zext
+
+    sa, sb = peers
+    gate, last = threading.Event(), threading.Event()
+    got: list[tr.Received] = []
+
+    def on_msg(m: tr.Received) -> None:
+        gate.wait(30)
+        got.append(m)
+        if m.payload == b'{"last": 1}':
+            last.set()
+
+    assert tr.wait_connected(sa, 10.0)
+    with tr.Subscriber(sa, "a9", callback=on_msg, history=True, decode=False) as sub, \
+            tr.Publisher(sb, "a9") as matcher:
+        assert matcher.wait_for_subscribers("status", timeout=10)
+        pub = zext.declare_advanced_publisher(
+            sb, tr.status_key("a9"), congestion_control=zenoh.CongestionControl.DROP,
+            sample_miss_detection=zext.MissDetectionConfig(heartbeat=None,
+                                                           sporadic_heartbeat=None))
+        big = b'{"x": "' + b"a" * 60_000 + b'"}'
+        n = 2000
+        for _ in range(n):
+            pub.put(big)
+        gate.set()
+        # A closing message, repeated until one gets through the congested link (a gap after
+        # the last message that arrived cannot be seen): each one sent counts.
+        for n_last in range(1, 300):
+            pub.put(b'{"last": 1}')
+            if last.wait(0.1):
+                break
+        assert last.is_set()
+        sent = n + n_last
+        wait = threading.Event()
+        for _ in range(100):  # the miss notice may come just after the last sample
+            if len(got) + sub.stats.missed == sent:
+                break
+            wait.wait(0.05)
+        pub.undeclare()
+        assert sub.stats.missed > 0 and len(got) + sub.stats.missed == sent, (
+            len(got), sub.stats.missed, sent)
+        assert "missed from publisher" in sub.stats.last_error
+
+
+def test_history_settings() -> None:
+    assert tr.parse_zenoh({"listen": ["tcp/127.0.0.1:1"]}, WHERE).history_s == 60.0
+    assert tr.parse_zenoh({"listen": ["tcp/127.0.0.1:1"], "history_s": 0}, WHERE).history_s == 0
+    for bad, needle in [(-1, "between 0 and 3600"), (1e5, "between"), ("60", "number"),
+                        (True, "number")]:
+        with pytest.raises(ConfigError) as info:
+            tr.parse_history({"history_s": bad}, WHERE)
+        assert WHERE in str(info.value) and "history_s" in str(info.value) and needle in str(
+            info.value)
+    assert tr.cache_depth("raw", 60.0, 0.1) == 601
+    assert tr.cache_depth("raw", 60.0, None) == 6001
+    assert tr.cache_depth("status", 60.0) == 1
+
+
 def test_closed_publisher_refuses() -> None:
     pub = tr.Publisher(tr.loopback_settings(), "a9")
     pub.close()
