@@ -71,10 +71,10 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
                     and time.monotonic() - svc.last_message_at > idle):
                 break
         svc.drain()
-        summary = {"results": len(svc.results), "received": svc.received,
+        summary = {"results": svc.n_results, "received": svc.received,
                    "blocks": svc.pipeline.counters.blocks,
                    "log": svc.recorder.summary() if svc.recorder else None,
-                   "latency_ms": svc.latencies_ms}
+                   "latency_ms": list(svc.latencies_ms)}
     finally:
         svc.close()
     print("SUMMARY " + json.dumps(summary), flush=True)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -38,6 +39,8 @@ from pipeline.stream.detect import AxleEvent, DetectParams
 from pipeline.stream.passage import CompletedPassage, PassageAssembler
 
 log = logging.getLogger(__name__)
+
+SERIES_MAX = 5000  # passages kept for the environmental trend
 
 
 def detect_params(site: SiteConfig) -> DetectParams:
@@ -81,11 +84,14 @@ class PassagePipeline:
 
     channels: the channels to align; default the site's response channels plus any ``F:``/``x:``
     channel named by the site's vehicles. Blocks of other channels are counted and ignored.
+    keep_results: keep only the last this many result dicts in :attr:`results` (a live pipeline
+    runs for days; every result went to ``on_result`` already); None keeps all (replay).
     """
 
     def __init__(self, site: SiteConfig, *, on_result: Callable[[dict], None] | None = None,
                  channels: list[str] | None = None, params: DetectParams | None = None,
-                 diagnose: bool = True, diagnose_async: bool = False):
+                 diagnose: bool = True, diagnose_async: bool = False,
+                 keep_results: int | None = None):
         self.site = site
         self.diagnose = diagnose
         # The live pipeline closes the loop on a worker thread (a diagnosis takes seconds; the
@@ -102,18 +108,20 @@ class PassagePipeline:
         self._resume_ns: int | None = None
         self._resume_pending = True
         self._axle_times: list[int] = []
-        self._series: list[tuple[float, float, float, float | None]] = []  # EI, σ, h, T
+        # EI, σ, hour, T of the passages diagnosed: the environmental trend's data (the last
+        # SERIES_MAX: weeks of passages; older ones are dropped)
+        self._series: deque[tuple[float, float, float, float | None]] = deque(maxlen=SERIES_MAX)
         self._last_identification = None
         self._temperature: dict[str, tuple[float, int]] = {}  # T: channel → (sum, n)
         self.params = params or detect_params(site)
         self.channels = channels or site_channels(site)
         self.on_result = on_result or (lambda r: None)
         self.counters = PassageCounters()
-        self.results: list[dict] = []
+        self.results: list[dict] | deque[dict] = (
+            [] if keep_results is None else deque(maxlen=keep_results))
         self._aligner: ChannelAligner | None = None
         self._assembler = PassageAssembler(self.params)
         self._vehicle_events: list[Event] = []
-        self._n_aborted_seen = 0
         self.last_error = ""
 
     # -- inputs ------------------------------------------------------------------------------
@@ -163,7 +171,6 @@ class PassagePipeline:
         self._assembler = PassageAssembler(self.params)
         for ev in self._vehicle_events:
             self._assembler.add_axle(self._axle_of(ev))
-        self._n_aborted_seen = 0
 
     def feed_event(self, event: Event) -> None:
         """Axle hits start a passage (they come before the vehicle enters); a vehicle event
@@ -230,14 +237,14 @@ class PassagePipeline:
                 else:
                     self._run_diagnosis(job)
         aborted = self._assembler.aborted
-        for a in aborted[self._n_aborted_seen:]:
+        for a in aborted:
             self.counters.aborted += 1
             result = {"passage": self.counters.passages + self.counters.aborted,
                       "status": "aborted", "reason": a.reason, "start_ns": a.start_ns,
                       "onset_ns": a.onset_ns, "site": self.site.name}
             self.results.append(result)
             self.on_result(result)
-        self._n_aborted_seen = len(aborted)
+        aborted.clear()  # reported: the assembler's list must not grow for days
 
     def passage_site(self, cp: CompletedPassage) -> SiteConfig:
         """The site with its vehicles placed at this passage's entry time (s from cp.t0_ns)."""

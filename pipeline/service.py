@@ -24,6 +24,7 @@ import math
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Self
@@ -44,6 +45,8 @@ from pipeline.recorder import LoggingSettings, McapRecorder, parse_logging
 
 log = logging.getLogger(__name__)
 
+KEEP_RESULTS = 1000
+KEEP_LATENCIES = 100_000
 CONNECT_WAIT_S = 5.0  # longest wait for a first connection before subscribing anyway
 
 
@@ -91,7 +94,7 @@ class PipelineService:
         self._on_status = on_status
         self.status_every = status_every
         self.pipeline = PassagePipeline(site, on_result=self._result, diagnose=diagnose,
-                                        diagnose_async=True)
+                                        diagnose_async=True, keep_results=KEEP_RESULTS)
         self.history = zenoh.history_s > 0
         self.catch_up_s = catch_up_s
         self._subscribe_by = time.monotonic() + CONNECT_WAIT_S
@@ -102,8 +105,11 @@ class PipelineService:
         if not self.history:
             self._subscribe()
         self.stop_event = threading.Event()
-        self.results: list[dict] = []  # every result message, both stages
-        self.latencies_ms: list[float] = []
+        # The last KEEP_RESULTS result messages (both stages; all were published and logged)
+        # and passage latencies: bounded, the service runs for days.
+        self.results: deque[dict] = deque(maxlen=KEEP_RESULTS)
+        self.n_results = 0
+        self.latencies_ms: deque[float] = deque(maxlen=KEEP_LATENCIES)
         self.received = {"raw": 0, "event": 0, "preview": 0}
         self._last_block_rx = 0.0
         self.last_message_at = 0.0  # monotonic time a message was last taken from the queue
@@ -155,6 +161,7 @@ class PipelineService:
         if self.recorder is not None:
             self.recorder.write_bytes("result", data)
         self.results.append(result)
+        self.n_results += 1
         self._on_result(result)
 
     def status(self) -> dict:
@@ -188,7 +195,7 @@ class PipelineService:
         while not self.stop_event.is_set():
             if deadline is not None and time.monotonic() > deadline:
                 break
-            if until_passages is not None and len(self.results) >= until_passages:
+            if until_passages is not None and self.n_results >= until_passages:
                 break
             if self.subscriber is None:
                 if not self._ready_to_subscribe():
