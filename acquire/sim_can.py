@@ -25,18 +25,15 @@ import select
 import sys
 import threading
 import time
-import tty
 from collections.abc import Mapping, Sequence
-from typing import Self
 
 import can
 import numpy as np
 
-from acquire import sim_clock
 from acquire.can_adapter import CanAdapter
 from acquire.dbc import BRIDGEID_DBC, load_dbc
 from acquire.device_config import ChannelSpec, DeviceSpec
-from pipeline.errors import ConfigError
+from acquire.sim_device import SimulatedDevice, close_fds, open_raw_pty, require_signals
 
 UNKNOWN_ID = 0x7FF
 
@@ -105,7 +102,7 @@ def encode_frames(signals: Mapping[str, np.ndarray], channels: Sequence[ChannelS
     return frames
 
 
-class SimulatedCanNode:
+class SimulatedCanNode(SimulatedDevice):
     """Sends DBC-encoded frames of ``signals`` (channel -> SI array) on a python-can bus.
 
     rate_hz: sample rate, Hz (used for pacing); channels: the channel mapping (the same
@@ -113,6 +110,8 @@ class SimulatedCanNode:
     in-process virtual bus ``channel="bridgeid"``); pace: None = as fast as possible, else ×
     real time; faults: see the module docstring.
     """
+
+    thread_name = "sim-can"
 
     def __init__(self, signals: Mapping[str, np.ndarray], rate_hz: float,
                  channels: Sequence[ChannelSpec], dbc: str = BRIDGEID_DBC,
@@ -125,44 +124,15 @@ class SimulatedCanNode:
         kwargs = dict(bus_kwargs or {"interface": "virtual", "channel": "bridgeid"})
         self.bus = can.Bus(**kwargs)
         self.sent = 0
-        self.done = threading.Event()
-        self.error: BaseException | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._closed = False
+        self._init_device()
 
-    def start(self) -> SimulatedCanNode:
-        """Start sending from a thread (idempotent)."""
-        if self._thread is None and not self._closed:
-            self._thread = threading.Thread(target=self._run, name="sim-can", daemon=True)
-            self._thread.start()
-        return self
-
-    def wait_done(self, timeout: float) -> bool:
-        return self.done.wait(timeout)
-
-    def close(self) -> None:
-        """Stop sending and shut the bus down. Idempotent."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
+    def _release(self) -> None:
         self.bus.shutdown()
-        self.done.set()
-
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def _run(self) -> None:
-        t_start = sim_clock.start_time()
         try:
-            # The shared start of the simulated world (acquire/sim_clock.py), not a sync sleep.
-            if self._stop.wait(max(0.0, t_start - time.monotonic())):
+            t_start = self._wait_for_start()
+            if t_start is None:
                 return
             for msg in self.frames:
                 if self._stop.is_set():
@@ -190,47 +160,28 @@ def slcan_line(msg: can.Message) -> bytes:
     return (head + data.hex().upper() + "\r").encode("ascii")
 
 
-class SlcanPtyNode:
+class SlcanPtyNode(SimulatedDevice):
     """An slcan adapter on a pty sending ``frames`` once the host opened the channel.
 
     Error frames cannot be expressed in slcan and are skipped. ``port_path`` is the path for
     ``can.Bus(interface="slcan", channel=port_path, sleep_after_open=0)``.
     """
 
+    thread_name = "slcan-pty"
+
     def __init__(self, frames: Sequence[can.Message], rate_hz: float = 1000.0,
                  pace: float | None = None, per_sample: int = 1) -> None:
         self.lines = [slcan_line(m) for m in frames if not m.is_error_frame]
         self.rate_hz, self.pace, self.per_sample = float(rate_hz), pace, per_sample
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        os.set_blocking(self._master, False)
-        self.port_path = os.ttyname(self._slave)
+        self._master, self._slave, self.port_path = open_raw_pty()
         self.opened = threading.Event()  # the host sent "O"
-        self.done = threading.Event()  # every frame written
         self.commands: list[bytes] = []
         self.sent = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="slcan-pty", daemon=True)
-        self._closed = False
-        self._thread.start()
+        self._init_device()
+        self.start()  # it answers the host's commands from the start
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def _release(self) -> None:
+        close_fds(self._master, self._slave)
 
     def _run(self) -> None:
         cmd = bytearray()
@@ -291,10 +242,7 @@ class SimCanAdapter(CanAdapter):
                  faults: Mapping[int, str] | None = None) -> None:
         super().__init__(spec)
         self.faults = dict(faults or {})
-        missing = [ch.name for ch in spec.channels if ch.name not in signals]
-        if missing:
-            raise ConfigError(f"device {spec.id!r}: no signal given for channel(s) {missing}")
-        self._signals = dict(signals)
+        self._signals = require_signals(spec, signals)
         self.node: SimulatedCanNode | None = None
 
     def _open_device(self) -> None:

@@ -31,15 +31,11 @@ from __future__ import annotations
 import errno
 import os
 import select
-import threading
 import time
-import tty
 from collections.abc import Mapping, Sequence
-from typing import Self
 
 import numpy as np
 
-from acquire import sim_clock
 from acquire.serial_adapter import SerialAdapter
 from acquire.serial_protocols import (
     CRC8_TABLE,
@@ -49,6 +45,7 @@ from acquire.serial_protocols import (
     PAYLOAD_LEN,
     SYNC,
 )
+from acquire.sim_device import SimulatedDevice, close_fds, open_raw_pty, require_signals
 from pipeline.errors import ConfigError
 
 _FAULTS = ("malformed", "checksum", "drop", "time_ahead", "time_back")
@@ -167,7 +164,7 @@ def _encode_binary(raw: np.ndarray, t_us: np.ndarray, heads: Sequence[int],
     return b"".join(pieces), ends
 
 
-class SimulatedSerialSensor:
+class SimulatedSerialSensor(SimulatedDevice):
     """A serial sensor on a pty (see the module docstring).
 
     values: (n,) or (n, k) SI samples, column j from head ``heads[j]`` (default 0..k-1);
@@ -202,57 +199,20 @@ class SimulatedSerialSensor:
             v, rate_hz, protocol, self.heads, _per_column(scale, k, "scale"),
             _per_column(offset, k, "offset"), decimals, start_us, faults)
         self.n_samples = v.shape[0]
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)  # no echo, no CR/LF translation before the adapter opens it
-        os.set_blocking(self._master, False)
-        self.port_path = os.ttyname(self._slave)
+        self._master, self._slave, self.port_path = open_raw_pty()
+        self.thread_name = f"sim-serial {self.port_path}"
         self.bytes_written = 0
-        self.done = threading.Event()  # set when every byte was written (or the pty closed)
-        self.error: BaseException | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._closed = False
+        self._init_device()
 
-    def start(self) -> SimulatedSerialSensor:
-        """Start the writer thread (idempotent)."""
-        if self._thread is None and not self._closed:
-            self._thread = threading.Thread(target=self._run, name=f"sim-serial {self.port_path}",
-                                            daemon=True)
-            self._thread.start()
-        return self
-
-    def wait_done(self, timeout: float) -> bool:
-        """Wait until all data was written to the pty; True if it was."""
-        return self.done.wait(timeout)
-
-    def close(self) -> None:
-        """Stop writing and close the pty (the adapter sees an unplugged device). Idempotent."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        self.done.set()
-
-    def __enter__(self) -> Self:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def _release(self) -> None:
+        close_fds(self._master, self._slave)  # the adapter sees an unplugged device
 
     def _run(self) -> None:
         data = memoryview(self._data)
         total = len(data)
-        t_start = sim_clock.start_time()
         try:
-            # The shared start of the simulated world (acquire/sim_clock.py), not a sync sleep.
-            if self._stop.wait(max(0.0, t_start - time.monotonic())):
+            t_start = self._wait_for_start()
+            if t_start is None:
                 return
             while self.bytes_written < total and not self._stop.is_set():
                 limit = total
@@ -296,9 +256,7 @@ class SimSerialAdapter(SerialAdapter):
                  faults: Mapping[int, str] | None = None) -> None:
         super().__init__(spec)
         self.faults = dict(faults or {})
-        missing = [ch.name for ch in spec.channels if ch.name not in signals]
-        if missing:
-            raise ConfigError(f"device {spec.id!r}: no signal given for channel(s) {missing}")
+        signals = require_signals(spec, signals)
         cols = [np.asarray(signals[ch.name], dtype=np.float64) for ch in spec.channels]
         if len({c.shape for c in cols}) != 1 or cols[0].ndim != 1:
             raise ConfigError(f"device {spec.id!r}: signals must be 1-D arrays of one length")

@@ -493,10 +493,43 @@ def parse_key(key: str) -> tuple[str, str, str]:
 
 
 # --------------------------------------------------------------------------------------------
-# Publisher
+# Publisher and Subscriber share how they hold a session
 
 
-class Publisher:
+class _SessionUser:
+    """Holds a Zenoh session: its own (opened from ZenohSettings, closed with it) or a shared
+    open one (left open); a context manager."""
+
+    def _take_session(self, target: ZenohSettings | zenoh.Session) -> None:
+        self._own = isinstance(target, ZenohSettings)
+        self._session = open_session(target) if self._own else target
+
+    @property
+    def session(self) -> zenoh.Session:
+        return self._session
+
+    def _release(self, entities: list[Any]) -> None:
+        """Undeclare Zenoh entities (a shared session may be closed already), then close the
+        session if it is this object's own."""
+        for entity in entities:
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                pass
+        if self._own:
+            self._session.close()
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class Publisher(_SessionUser):
     """Publishes bridgeid messages of one site; a context manager.
 
     ``target`` is ZenohSettings (the Publisher opens and closes its own session) or an open
@@ -515,25 +548,17 @@ class Publisher:
 
     def __init__(self, target: ZenohSettings | zenoh.Session, site: str, *,
                  history_s: float | None = None) -> None:
-        if isinstance(target, ZenohSettings):
-            self._session = open_session(target)
-            self._own = True
-            default_history = target.history_s
-        else:
-            self._session = target
-            self._own = False
-            default_history = DEFAULT_HISTORY_S
-        self.history_s = default_history if history_s is None else float(history_s)
+        if history_s is None:
+            history_s = (target.history_s if isinstance(target, ZenohSettings)
+                         else DEFAULT_HISTORY_S)
+        self.history_s = float(history_s)
+        self._take_session(target)
         self.site = site
         site_prefix(site)  # validate early
         self._publishers: dict[str, Any] = {}
         self._lock = threading.Lock()
         self._closed = False
         self.counts: dict[str, int] = {k: 0 for k in wire.TOPICS}
-
-    @property
-    def session(self) -> zenoh.Session:
-        return self._session
 
     def _publisher(self, kind: str, channel: str, block_s: float | None = None) -> Any:
         key = key_for(self.site, kind, channel)
@@ -633,19 +658,7 @@ class Publisher:
                 return
             self._closed = True
             pubs, self._publishers = list(self._publishers.values()), {}
-        for pub in pubs:
-            try:
-                pub.undeclare()
-            except zenoh.ZError:
-                pass  # the shared session may already be closed
-        if self._own:
-            self._session.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        self._release(pubs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -675,7 +688,7 @@ class SubscriberStats:
     missed: int = 0
 
 
-class Subscriber:
+class Subscriber(_SessionUser):
     """Subscribes to ``bridgeid/<site>/**`` and delivers :class:`Received` messages.
 
     Either ``callback`` (called on Zenoh's thread, must be quick) or a bounded FIFO queue of
@@ -695,12 +708,7 @@ class Subscriber:
                  callback: Callable[[Received], None] | None = None, maxsize: int = 4096,
                  kinds: set[str] | frozenset[str] | None = None, decode: bool = True,
                  history: bool = False) -> None:
-        if isinstance(target, ZenohSettings):
-            self._session = open_session(target)
-            self._own = True
-        else:
-            self._session = target
-            self._own = False
+        self._take_session(target)
         self.site = site
         self.stats = SubscriberStats()
         self._callback = callback
@@ -717,10 +725,6 @@ class Subscriber:
             self._miss_listener = self._sub.sample_miss_listener(self._on_miss)
         else:
             self._sub = self._session.declare_subscriber(key, self._on_sample)
-
-    @property
-    def session(self) -> zenoh.Session:
-        return self._session
 
     def _on_miss(self, miss: Any) -> None:
         self.stats.missed += int(miss.nb)
@@ -765,17 +769,4 @@ class Subscriber:
         if self._closed:
             return
         self._closed = True
-        for entity in (self._miss_listener, self._sub):
-            try:
-                if entity is not None:
-                    entity.undeclare()
-            except zenoh.ZError:
-                pass
-        if self._own:
-            self._session.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        self._release([e for e in (self._miss_listener, self._sub) if e is not None])

@@ -114,6 +114,62 @@ def test_aligner_reports_gaps_and_never_bridges_them():
     assert sum(f.n for f in frames) == 1900
 
 
+class _FullScanAligner(ChannelAligner):
+    """The aligner without its shortcut (every block scans every channel): the reference."""
+
+    @property
+    def _waiting(self):
+        return None
+
+    @_waiting.setter
+    def _waiting(self, value) -> None:
+        pass
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_aligner_shortcut_releases_exactly_what_a_full_scan_does(seed):
+    """40 channels, different starts, random block sizes and interleaving, a lost block, a
+    sequence jump and a clock that goes back: the same frames, gaps and counters as the aligner
+    that scans every channel on every block."""
+    rng = np.random.default_rng(seed)
+    names = [f"w:{i}" for i in range(40)]
+    n = 4000
+    data = {c: rng.standard_normal(n) for c in names}
+    pos = {c: int(rng.integers(0, 50)) for c in names}
+    seq = dict.fromkeys(names, 0)
+    blocks = []
+    while any(pos[c] < n for c in names):
+        c = names[int(rng.integers(len(names)))]
+        if pos[c] >= n:
+            continue
+        k = min(int(rng.integers(0, 120)), n - pos[c])
+        start = pos[c]
+        if c == "w:3" and seq[c] == 9:
+            start -= 30  # the device clock went back 30 samples
+        blocks.append(SampleBlock(c, start * NS, RATE, data[c][start:start + k], seq[c]))
+        if c == "w:7" and seq[c] == 5:
+            blocks.pop()  # lost
+        if c == "w:11" and seq[c] == 12:
+            seq[c] += 1  # sequence jump, times contiguous
+        pos[c] = start + k
+        seq[c] += 1
+    fast, full = ChannelAligner(names, RATE), _FullScanAligner(names, RATE)
+    out_fast, out_full = [], []
+    for b in blocks:
+        out_fast += fast.update(b).pop()
+        out_full += full.update(b).pop()
+    assert [type(i) for i in out_fast] == [type(i) for i in out_full]
+    assert sum(isinstance(i, Gap) for i in out_fast) == 3
+    for a, b in zip(out_fast, out_full):
+        if isinstance(a, Gap):
+            assert a == b
+        else:
+            assert (a.index, a.start_ns, a.n) == (b.index, b.start_ns, b.n)
+            assert all(np.array_equal(a.channels[c], b.channels[c]) for c in names)
+    assert (fast.received, fast.released, fast.dropped, fast.pending) == (
+        full.received, full.released, full.dropped, full.pending)
+
+
 def test_aligner_rejects_bad_blocks():
     aligner = ChannelAligner(["w:a"], RATE)
     with pytest.raises(DataError, match="w:zz"):

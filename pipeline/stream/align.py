@@ -157,6 +157,12 @@ class ChannelAligner:
         self._next: int | None = None  # next grid index to release; None while (re)syncing
         self._gaps: list[Gap] = []  # pending, sorted by index
         self._out: list[AlignedFrame | Gap] = []
+        # The channels with no data at _next (or, while syncing, with no data at all), which
+        # hold every release back; None = not known. While one of them still has none, a
+        # contiguous block cannot release anything and update() skips the scan over every
+        # channel, which would make a round of one block per channel quadratic in the number
+        # of channels.
+        self._waiting: set[str] | None = None
 
     # -- counters ----------------------------------------------------------------------------
     @property
@@ -235,6 +241,11 @@ class ChannelAligner:
             ch.pieces.append([idx, values])
         ch.phase_ns = block.start_ns - self.grid_time(idx)
         ch.expect_ns, ch.expect_seq, ch.expect_idx = block.end_ns, block.seq + 1, idx + block.n
+        if self._waiting is not None:
+            if values.shape[0]:
+                self._waiting.discard(block.channel)  # its data now reaches past _next
+            if self._waiting:
+                return self  # still held back: nothing to release
         self._release()
         return self
 
@@ -256,6 +267,7 @@ class ChannelAligner:
     def _resync(self) -> bool:
         firsts = [c.first_index() for c in self._ch.values()]
         if any(f is None for f in firsts):
+            self._waiting = {n for n, c in self._ch.items() if c.first_index() is None}
             return False
         start = max(firsts)
         if self._next is not None:
@@ -266,6 +278,7 @@ class ChannelAligner:
         return True
 
     def _release(self) -> None:
+        self._waiting = None
         while True:
             if self._next is None and not self._resync():
                 return
@@ -281,11 +294,13 @@ class ChannelAligner:
             for c in self._ch.values():
                 if c.pieces and c.pieces[0][0] < self._next:
                     c.drop_before(self._next)
-            stop = min(c.covered_until(self._next) for c in self._ch.values())
+            covered = {n: c.covered_until(self._next) for n, c in self._ch.items()}
+            stop = min(covered.values())
+            if stop <= self._next:
+                self._waiting = {n for n, end in covered.items() if end <= self._next}
+                return
             if self._gaps:
                 stop = min(stop, self._gaps[0].index)
-            if stop <= self._next:
-                return
             start = self._next
             chans = {name: self._ch[name].take(start, stop) for name in self._names}
             self._out.append(AlignedFrame(self.grid_time(start), self.rate_hz, start, chans))

@@ -12,6 +12,8 @@ import time
 
 import numpy as np
 
+from acquire.block import SampleBlock
+from pipeline.stream.align import ChannelAligner
 from pipeline.stream.detect import DecayDetector, DetectParams
 from pipeline.stream.integrator import RunningIntegrator
 from pipeline.stream.synth import SynthPassage, synth_record
@@ -101,7 +103,43 @@ def main(argv: list[str] | None = None) -> int:
           "  (<= 1 s extra latency)")
     print(f"real-time factor (integrator + detector): "
           f"{args.seconds / (t_int + t_det2):.0f}x")
+    bench_aligner(args.block, args.rate, args.repeat)
     return 0
+
+
+class _FullScanAligner(ChannelAligner):
+    """The aligner without its waiting-channels shortcut: every block scans every channel."""
+
+    @property
+    def _waiting(self):
+        return None
+
+    @_waiting.setter
+    def _waiting(self, value) -> None:
+        pass
+
+
+def bench_aligner(block: int, rate: float, repeat: int) -> None:
+    """ChannelAligner cost per block, channels in round robin (one block each per round), for
+    16 to 2048 channels; the full-scan variant shows what the shortcut saves."""
+    print(f"ChannelAligner, {block}-sample blocks in round robin (µs per block):")
+    for nch in (16, 256, 2048):
+        names = [f"w:{i}" for i in range(nch)]
+        rounds = max(4, 20_000 // nch)
+        values = np.zeros(block)
+        blocks = [SampleBlock(c, int(r * block * 1e9 / rate), rate, values, r)
+                  for r in range(rounds) for c in names]
+        cost = {}
+        for label, cls in (("shortcut", ChannelAligner), ("full scan", _FullScanAligner)):
+            def run(cls=cls, names=names, blocks=blocks):
+                al = cls(names, rate)
+                for b in blocks:
+                    al.update(b)
+                    al.pop()
+            cost[label] = _best(run, repeat) / len(blocks) * 1e6
+        print(f"  {nch:5d} channels: {cost['shortcut']:8.1f} with the shortcut, "
+              f"{cost['full scan']:8.1f} scanning every channel "
+              f"({cost['full scan'] / cost['shortcut']:.0f}x)")
 
 
 if __name__ == "__main__":
