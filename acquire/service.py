@@ -11,7 +11,6 @@ is lost while no subscriber is listening.
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Self
@@ -121,9 +120,10 @@ class AcquisitionService:
                 self.recorder.write_bytes("event", data, publish_time_ns=item.time_ns)
 
     def start(self) -> AcquisitionService:
-        if any(ad.spec.kind.startswith("sim_") for ad in self.adapters):
-            # Simulated devices share one start, after every device has had time to open.
-            sim_clock.set_epoch(time.monotonic() + 1.0 + 0.5 * len(self.adapters))
+        n_sim = sum(1 for ad in self.adapters if ad.spec.kind.startswith("sim_"))
+        if n_sim:
+            # Simulated devices share one start, once every one of them has opened.
+            sim_clock.expect(n_sim)
         self.node.start()
         return self
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import threading
-import time
 import tty
 from typing import Self
 
@@ -89,12 +88,9 @@ class SimulatedDevice:
         self.done.set()
 
     def _wait_for_start(self) -> float | None:
-        """Wait for the shared start of the simulated world (acquire/sim_clock.py; a start
-        time, not a synchronisation sleep). Its monotonic time, or None if closed meanwhile."""
-        t_start = sim_clock.start_time()
-        if self._stop.wait(max(0.0, t_start - time.monotonic())):
-            return None
-        return t_start
+        """Wait for the shared start of the simulated world (acquire/sim_clock.py: a barrier
+        across the devices, then the start time). Its monotonic time, or None if closed."""
+        return sim_clock.wait_start(self._stop)
 
     def _run(self) -> None:
         raise NotImplementedError

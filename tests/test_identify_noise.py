@@ -84,3 +84,37 @@ def test_coloured_noise_coverage(corr_time):
     # autocorrelation; batch means alone underestimate it by ≈ τ/b once τ nears the batch).
     assert np.mean(coloured) > 0.9
     assert 0.8 < np.mean(S_ratio) < 1.25
+
+
+@pytest.mark.parametrize("corr_time", [0.05, 0.2, 0.3])
+def test_noise_model_alone_on_ar1_noise(corr_time):
+    """The baseline and integral of pure AR(1) noise, 4 s quiet + 15 s window at 100 Hz, 2000
+    seeds: the reported σ of W matches the observed spread. Without the Marriott–Pope
+    correction of the lag-1 estimate the σ was 9 % (τ = 0.2 s) and 13 % (0.3 s) low. With
+    τ = 0.3 s there are only about 7 independent stretches in the quiet window, so the ±2σ
+    coverage of an estimated σ falls below 95 % (as with Student's t at few degrees of freedom)."""
+    from scipy.signal import lfilter
+
+    from pipeline.identify.integrals import Window, integrate_channel, window_weights
+
+    rate = 100.0
+    dt = 1.0 / rate
+    t = np.arange(int(19.0 * rate) + 1) * dt
+    window = Window(4.0, 19.0, 1.0)
+    c = window_weights(t, window)
+    quiet = t < 4.0
+    rho = np.exp(-dt / corr_time)
+    rng = np.random.default_rng(11)
+    W, sd = [], []
+    for _ in range(2000):
+        e = rng.standard_normal(t.size) * np.sqrt(1 - rho**2)
+        e[0] = rng.standard_normal()  # stationary start
+        y = lfilter([1.0], [1.0, -rho], e)
+        ci = integrate_channel(t, y, c, window, quiet)
+        W.append(ci.W)
+        sd.append(ci.W_std)
+    W, sd = np.array(W), np.array(sd)
+    ratio = float(np.mean(sd) / np.std(W))
+    coverage = float(np.mean(np.abs(W / sd) <= 2.0))
+    assert 0.95 <= ratio <= 1.1, (ratio, coverage)
+    assert coverage >= (0.93 if corr_time < 0.1 else 0.88), (ratio, coverage)

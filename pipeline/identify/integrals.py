@@ -86,7 +86,10 @@ def fit_baseline(t: np.ndarray, y: np.ndarray, t_ref: float, *, drift: bool = Fa
     # The larger estimate that is significant wins; white noise keeps S = σ²Δt.
     rho = float(resid[1:] @ resid[:-1] / (resid @ resid)) if sigma > 0 else 0.0
     if rho > 3.0 / np.sqrt(n):
-        rho = min(rho, 0.999)
+        # The lag-1 estimate of a short record whose mean was fitted is biased low,
+        # E[ρ̂] ≈ ρ − (1 + 3ρ)/n (Marriott & Pope 1954), and (1+ρ)/(1−ρ) magnifies that near
+        # ρ = 1: with 4 s of quiet data and τ = 0.3 s it left S 25 % low. Undo the bias.
+        rho = min((n * rho + 1.0) / (n - 3.0), 0.999)
         S, coloured = S_white * (1 + rho) / (1 - rho), True
     n_b = 16
     m = n // n_b

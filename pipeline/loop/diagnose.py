@@ -12,9 +12,14 @@ Procedure, on the stacked residual vector of :mod:`pipeline.loop.residuals`:
    Jacobian must have full rank and condition ≤ ``COND_LIMIT``; otherwise the candidate is
    rejected as not identifiable with these sensors.
 4. Add the best candidate only when ΔBIC = BIC(current) − BIC(candidate) > ``DELTA_BIC``
-   (10: "very strong evidence" on the Kass–Raftery scale). When no single candidate qualifies
-   but the residual is significant, the pairs of the three best singles are tried (the pair
-   must beat the current model by ``DELTA_BIC`` and each single by ``DELTA_BIC`` too).
+   (10: "very strong evidence" on the Kass–Raftery scale) and it is the missing effect, not a
+   part-fit: either its residual is no longer significant, or it removes at least
+   ``MIN_SHARE`` of the excess χ² − dof. Measured: every library effect, injected alone,
+   removes 100 % of it (2 seeds each); on an out-of-library sensor gain step the best wrong
+   candidates removed 64–67 %, and were added one after the other before this rule. When no
+   single candidate qualifies but the residual is significant, the pairs of the three best
+   singles are tried (the pair must beat the current model by ``DELTA_BIC``, each single by
+   ``DELTA_BIC`` too, and pass the same share rule).
 5. Repeat until nothing significant is left, at most ``MAX_EFFECTS`` effects (the guard against
    piling up effects until the residual vanishes: each one must pay ln N per parameter and
    beat the threshold).
@@ -43,6 +48,7 @@ from pipeline.loop.forward import ModelState, Passage
 from pipeline.loop.residuals import Residuals, shape_of, summarize
 
 DELTA_BIC = 10.0
+MIN_SHARE = 0.9  # of the excess χ² − dof an effect must remove while the residual stays significant
 COND_LIMIT = 1.0e4
 MAX_EFFECTS = 3
 N_REFINE = 2  # screened starts refined by the full fit
@@ -305,9 +311,14 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
         good = [c for c in cands if c.tried and c.fit.identifiable]
         good.sort(key=lambda c: -c.delta_bic)
         if good and good[0].delta_bic > DELTA_BIC:
-            criteria[good[0].name] = good[0].delta_bic
-            current = good[0].fit
-            continue
+            if explains(current, good[0].fit):
+                criteria[good[0].name] = good[0].delta_bic
+                current = good[0].fit
+                continue
+            notes.append(f"{good[0].name}: ΔBIC {good[0].delta_bic:.0f} but it removes only "
+                         f"{excess_share(current, good[0].fit):.0%} of the excess χ² (needs "
+                         f"{MIN_SHARE:.0%}, or no significant residual left): a part-fit, not "
+                         "the missing effect")
         if current.residuals.significant and len(good) >= 2 and \
                 len(current.effects) + 2 <= MAX_EFFECTS:
             pair = _best_pair(p, current, good[:3])
@@ -336,6 +347,21 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
                      p)
 
 
+def excess_share(current: ModelFit, fit: ModelFit) -> float:
+    """Share of the current excess χ² − dof that ``fit`` removes (1 when none is left)."""
+    r0, r1 = current.residuals, fit.residuals
+    excess = r0.chi2 - r0.dof
+    if excess <= 0:
+        return 1.0
+    return (r0.chi2 - r1.chi2) / excess
+
+
+def explains(current: ModelFit, fit: ModelFit) -> bool:
+    """The added effect(s) explain the misfit: nothing significant is left, or at least
+    MIN_SHARE of the excess χ² is gone."""
+    return not fit.residuals.significant or excess_share(current, fit) >= MIN_SHARE
+
+
 def _best_pair(p: Passage, current: ModelFit, top: list[Candidate]):
     best = None
     for i in range(len(top)):
@@ -347,6 +373,8 @@ def _best_pair(p: Passage, current: ModelFit, top: list[Candidate]):
             if current.bic - fit.bic <= DELTA_BIC:
                 continue
             if any(c.fit.bic - fit.bic <= DELTA_BIC for c in (top[i], top[j])):
+                continue
+            if not explains(current, fit):
                 continue
             if best is None or fit.bic < best.bic:
                 best = fit
