@@ -12,8 +12,11 @@ at most ``CONNECT_WAIT_S``), so its history query reaches the acquisition's cach
 ``catch_up_s`` after that, messages are logged as they arrive but fed to the passage pipeline
 only at the end, merged in time order: the history of each key comes as a burst in no order
 across keys, and an axle event must reach the detector before the data after its time. Results
-of passages that began in that burst say ``"from_history": true`` (a passage the previous
-instance reported already is reported again, with the same data: de-duplicate by window).
+of passages whose data began in what was held say ``"catch_up": true``: they may come from the
+publishers' caches, and a passage a previous pipeline reported already is then reported again
+from the same data (de-duplicate by ``window_ns``). Zenoh does not mark which samples came from
+a cache, so the flag covers the first ``catch_up_s`` of live data too (a false alarm there
+finds no duplicate).
 """
 
 from __future__ import annotations
@@ -100,7 +103,7 @@ class PipelineService:
         self._subscribe_by = time.monotonic() + CONNECT_WAIT_S
         self._catch_up: list[Received] | None = None  # messages held during the catch-up
         self._catch_up_until = 0.0
-        self.history_until_ns: int | None = None  # end of the data that came in the catch-up
+        self.catch_up_until_ns: int | None = None  # end of the data held in the catch-up
         self.subscriber: Subscriber | None = None
         if not self.history:
             self._subscribe()
@@ -149,10 +152,10 @@ class PipelineService:
         result = finite_json({**result, "software_version": __version__})
         window = result.get("window_ns") or {}
         start = window.get("start", result.get("start_ns"))
-        if self.history_until_ns is not None and start is not None and \
-                start < self.history_until_ns:
-            result["from_history"] = True
-        elif self._last_block_rx and result.get("stage") != "diagnosis":
+        if self.catch_up_until_ns is not None and start is not None and \
+                start < self.catch_up_until_ns:
+            result["catch_up"] = True
+        if self._last_block_rx and result.get("stage") != "diagnosis":
             # Latency from the arrival of the block that completed the passage to the result.
             result["latency_ms"] = (time.monotonic() - self._last_block_rx) * 1e3
             self.latencies_ms.append(result["latency_ms"])
@@ -260,7 +263,7 @@ class PipelineService:
             # events before blocks of the same time: an axle hit opens the passage
             streams.setdefault(msg.key, []).append((t, 0 if msg.kind == "event" else 1, msg))
         ends = [m.decoded.end_ns for m in held if m.kind == "raw"]
-        self.history_until_ns = max(ends) if ends else None
+        self.catch_up_until_ns = max(ends) if ends else None
         log.info("catch-up: %d messages from %d keys merged in time order", len(held),
                  len(streams))
         for _, _, msg in heapq.merge(*streams.values(), key=lambda e: (e[0], e[1])):

@@ -8,7 +8,7 @@ real pty, real-time pace) goes on publishing and logging locally. Then:
   more than one flush interval before the kill is in the rebuilt file (the loss is measured);
 * a restarted pipeline child catches up from the acquisition's Zenoh history (``zenoh.ext``
   advanced publisher cache, ``[zenoh] history_s``): the interrupted passage is identified whole,
-  flagged ``from_history``, and so is the passage before it (reported again, same window);
+  flagged ``catch_up``, and so is the passage before it (reported again, same window);
 * without history (``history_s = 0``) the restarted child starts a fresh segment: the
   interrupted passage is never reported as identified, the next passage is;
 * the acquisition's own local log holds every block, including those published while no
@@ -100,7 +100,7 @@ def test_sigkill_mid_passage_recover_and_restart(tmp_path: Path, history_s: floa
         # -- caught up from the acquisition's cache: passages 1 (again) and 2 (interrupted)
         assert [r["status"] for r in results[:3]] == ["ok", "ok", "ok"], results
         again, interrupted, after = results[:3]
-        assert again["from_history"] and interrupted["from_history"]
+        assert again["catch_up"] and interrupted["catch_up"]
         assert again["window_ns"] == first_passages[0]["window_ns"]  # the same passage, again
         assert abs(again["EI"] / first_passages[0]["EI"] - 1) < 1e-9
         assert 10.0 < onset_s(interrupted) < 14.0 and onset_s(after) > 17.0
