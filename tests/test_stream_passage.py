@@ -8,6 +8,7 @@ import pytest
 from acquire.block import SampleBlock
 from pipeline.errors import DataError
 from pipeline.stream.align import AlignedFrame, ChannelAligner, Gap
+from pipeline.stream.bench_stream import FullScanAligner
 from pipeline.stream.detect import AxleEvent, DetectParams, SampleCounts, detect_passages
 from pipeline.stream.integrator import integrate
 from pipeline.stream.passage import PassageAssembler, assemble_passages
@@ -114,18 +115,6 @@ def test_aligner_reports_gaps_and_never_bridges_them():
     assert sum(f.n for f in frames) == 1900
 
 
-class _FullScanAligner(ChannelAligner):
-    """The aligner without its shortcut (every block scans every channel): the reference."""
-
-    @property
-    def _waiting(self):
-        return None
-
-    @_waiting.setter
-    def _waiting(self, value) -> None:
-        pass
-
-
 @pytest.mark.parametrize("seed", [5, 6])
 def test_aligner_shortcut_releases_exactly_what_a_full_scan_does(seed):
     """40 channels, different starts, random block sizes and interleaving, a lost block, a
@@ -153,7 +142,7 @@ def test_aligner_shortcut_releases_exactly_what_a_full_scan_does(seed):
             seq[c] += 1  # sequence jump, times contiguous
         pos[c] = start + k
         seq[c] += 1
-    fast, full = ChannelAligner(names, RATE), _FullScanAligner(names, RATE)
+    fast, full = ChannelAligner(names, RATE), FullScanAligner(names, RATE)
     out_fast, out_full = [], []
     for b in blocks:
         out_fast += fast.update(b).pop()

@@ -107,8 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-class _FullScanAligner(ChannelAligner):
-    """The aligner without its waiting-channels shortcut: every block scans every channel."""
+class FullScanAligner(ChannelAligner):
+    """The aligner without its waiting-channels shortcut: every block scans every channel (the
+    reference the shortcut is measured against here and tested against in the suite)."""
 
     @property
     def _waiting(self):
@@ -130,7 +131,7 @@ def bench_aligner(block: int, rate: float, repeat: int) -> None:
         blocks = [SampleBlock(c, int(r * block * 1e9 / rate), rate, values, r)
                   for r in range(rounds) for c in names]
         cost = {}
-        for label, cls in (("shortcut", ChannelAligner), ("full scan", _FullScanAligner)):
+        for label, cls in (("shortcut", ChannelAligner), ("full scan", FullScanAligner)):
             def run(cls=cls, names=names, blocks=blocks):
                 al = cls(names, rate)
                 for b in blocks:
