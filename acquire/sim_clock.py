@@ -31,14 +31,6 @@ _deadline = 0.0
 _margin = 0.2
 
 
-def set_epoch(monotonic_s: float | None) -> None:
-    """Set (or clear, with None) the shared start directly, time.monotonic() s; no barrier."""
-    global _epoch, _expected
-    with _cond:
-        _epoch, _expected = monotonic_s, 0
-        _cond.notify_all()
-
-
 def expect(n: int, *, margin_s: float = 0.2, timeout_s: float = 120.0) -> None:
     """``n`` simulated devices are about to open: their common start is set once all are ready
     (``margin_s`` later), or ``timeout_s`` from now at the latest."""
@@ -80,9 +72,3 @@ def wait_start(stop: threading.Event) -> float | None:
         return None
     return t_start
 
-
-def start_time() -> float:
-    """When sample 0 is due: the shared epoch if it is still ahead, else now (monotonic s)."""
-    now = time.monotonic()
-    with _cond:
-        return _epoch if _epoch is not None and _epoch > now else now

@@ -41,6 +41,7 @@ from pipeline.stream.passage import CompletedPassage, PassageAssembler
 log = logging.getLogger(__name__)
 
 SERIES_MAX = 5000  # passages kept for the environmental trend
+RECENT_EVENTS = 64  # axle hits and vehicle events kept
 
 
 def detect_params(site: SiteConfig) -> DetectParams:
@@ -107,7 +108,9 @@ class PassagePipeline:
         # passage sees its data resume): a passage that may have begun before it is incomplete.
         self._resume_ns: int | None = None
         self._resume_pending = True
-        self._axle_times: list[int] = []
+        # The recent axle hits and vehicle events are enough (a passage looks back one
+        # pre-window); bounded for days of operation.
+        self._axle_times: deque[int] = deque(maxlen=RECENT_EVENTS)
         # EI, σ, hour, T of the passages diagnosed: the environmental trend's data (the last
         # SERIES_MAX: weeks of passages; older ones are dropped)
         self._series: deque[tuple[float, float, float, float | None]] = deque(maxlen=SERIES_MAX)
@@ -121,7 +124,7 @@ class PassagePipeline:
             [] if keep_results is None else deque(maxlen=keep_results))
         self._aligner: ChannelAligner | None = None
         self._assembler = PassageAssembler(self.params)
-        self._vehicle_events: list[Event] = []
+        self._vehicle_events: deque[Event] = deque(maxlen=RECENT_EVENTS)
         self.last_error = ""
 
     # -- inputs ------------------------------------------------------------------------------
@@ -177,7 +180,7 @@ class PassagePipeline:
         (speed, entry time) sets the vehicle's timing and the earliest possible end."""
         self.counters.events += 1
         if event.kind == "axle":
-            self._axle_times = [t for t in self._axle_times[-63:]] + [event.time_ns]
+            self._axle_times.append(event.time_ns)
             slowest = min((v.speed for v in self.site.vehicles), default=None)
             if slowest:
                 first = min((d.x for d in self.site.axle_detectors), default=0.0)
@@ -188,9 +191,7 @@ class PassagePipeline:
             return
         if event.kind != "vehicle":
             return
-        # The recent ones are enough (a passage looks back one pre-window); bounded for days
-        # of operation.
-        self._vehicle_events = [*self._vehicle_events[-63:], event]
+        self._vehicle_events.append(event)
         self._assembler.add_axle(self._axle_of(event))
 
     def _axle_of(self, event: Event) -> AxleEvent:
@@ -220,9 +221,7 @@ class PassagePipeline:
                 self.counters.aborted += 1
                 result = {"passage": self.counters.passages, "site": self.site.name,
                           "stage": "identify", "status": "aborted", "reason": reason,
-                          "t0_ns": cp.t0_ns, "window_ns": {
-                              "start": cp.window.start_ns, "onset": cp.window.onset_ns,
-                              "decay": cp.window.decay_ns, "end": cp.window.end_ns}}
+                          "t0_ns": cp.t0_ns, "window_ns": window_json(cp)}
                 self.results.append(result)
                 self.on_result(result)
                 continue
@@ -246,14 +245,18 @@ class PassagePipeline:
             self.on_result(result)
         aborted.clear()  # reported: the assembler's list must not grow for days
 
+    def _vehicle_events_of(self, cp: CompletedPassage) -> list[Event]:
+        """Vehicle events whose entry lies in the passage's window or one pre-window before."""
+        w = cp.window
+        return [e for e in self._vehicle_events
+                if w.start_ns - 1e9 * self.params.pre_s <= int(e.data["entry_time_ns"])
+                <= w.end_ns]
+
     def passage_site(self, cp: CompletedPassage) -> SiteConfig:
         """The site with its vehicles placed at this passage's entry time (s from cp.t0_ns)."""
         if not self.site.vehicles:
             return self.site
-        w = cp.window
-        events = [e for e in self._vehicle_events
-                  if w.start_ns - 1e9 * self.params.pre_s <= int(e.data["entry_time_ns"])
-                  <= w.end_ns]
+        events = self._vehicle_events_of(cp)
         # Vehicle events name vehicles by the tracker's count, not the site's ids: match them to
         # the declared vehicles in order of arrival (by id where the ids agree).
         declared = sorted(self.site.vehicles, key=lambda v: v.entry_time)
@@ -262,7 +265,7 @@ class PassagePipeline:
             by_id = {v.id: e for v, e in zip(declared, sorted(
                 events, key=lambda e: int(e.data["entry_time_ns"])))}
         first_declared = min(v.entry_time for v in self.site.vehicles)
-        anchor = (events[0].data["entry_time_ns"] if events else w.onset_ns) - cp.t0_ns
+        anchor = (events[0].data["entry_time_ns"] if events else cp.window.onset_ns) - cp.t0_ns
         vehicles = []
         for v in self.site.vehicles:
             ev = by_id.get(v.id)
@@ -303,10 +306,7 @@ class PassagePipeline:
         dets = self.site.axle_detectors
         if len(dets) < 2:
             return 0.0
-        w = cp.window
-        events = [e for e in self._vehicle_events
-                  if w.start_ns - 1e9 * self.params.pre_s <= int(e.data["entry_time_ns"])
-                  <= w.end_ns]
+        events = self._vehicle_events_of(cp)
         if not events:
             return 0.0
         dx = max(d.x for d in dets) - min(d.x for d in dets)
@@ -320,8 +320,7 @@ class PassagePipeline:
         t, channels, window = passage_arrays(cp)
         w = cp.window
         head = {"passage": self.counters.passages, "site": self.site.name, "t0_ns": cp.t0_ns,
-                "window_ns": {"start": w.start_ns, "onset": w.onset_ns, "decay": w.decay_ns,
-                              "end": w.end_ns}}
+                "window_ns": window_json(cp)}
         try:
             site = self.passage_site(cp)
             res = identify_passage(site, t, channels, window=window)
@@ -419,6 +418,12 @@ class PassagePipeline:
                 trend = {"name": "environmental_trend", "error": str(exc)}
         return {**head, "status": "ok", "temperature": temperature, **d,
                 "environmental_trend": trend}
+
+
+def window_json(cp: CompletedPassage) -> dict[str, int]:
+    """The passage's window in a result: start, onset, decay and end, ns."""
+    w = cp.window
+    return {"start": w.start_ns, "onset": w.onset_ns, "decay": w.decay_ns, "end": w.end_ns}
 
 
 def passage_arrays(cp: CompletedPassage) -> tuple[np.ndarray, dict[str, np.ndarray], Window]:
