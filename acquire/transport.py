@@ -633,8 +633,7 @@ class Publisher(_SessionUser):
         tests) waits here first. An advanced publisher has no matching listener: a plain one
         on the same key stands in for it (matching depends on the key only).
         """
-        if self._closed:
-            raise DataError(f"publisher of site {self.site!r} is closed")
+        self._publisher(kind, channel)  # the real one exists before matching is trusted
         pub = self._session.declare_publisher(key_for(self.site, kind, channel))
         matched = threading.Event()
 

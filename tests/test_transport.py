@@ -128,9 +128,10 @@ def test_publish_all_kinds_to_callback(peers) -> None:
     b = SampleBlock("w:s4", 10, 100.0, np.arange(20.0), 0, "m")
     e = Event("axle", 11, "det0", "x:T1", {"axle": 1}, b"\x00")
     with tr.Subscriber(sa, "a9", callback=on_msg) as sub, tr.Publisher(sb, "a9") as pub:
-        assert pub.wait_for_subscribers("raw", "w:s4", timeout=10)
+        for kind, channel in (("raw", "w:s4"), ("event", ""), ("result", ""), ("status", ""),
+                              ("preview", "w:s4")):
+            assert pub.wait_for_subscribers(kind, channel, timeout=10)
         sent = [pub.publish_block(b)]
-        assert pub.wait_for_subscribers("status", timeout=10)
         sent += [pub.publish_event(e), pub.publish_result({"EI": 1.0}),
                  pub.publish_status({"state": "ok"}), pub.publish_preview(b, 5)]
         assert done.wait(10), f"received {len(got)} of 5"
