@@ -41,16 +41,15 @@ its user/password listed in the pipeline's dictionary. A peer with a certificate
 sign, or a wrong password, is refused (``tests/test_security_tls.py``).
 
 History for a late or restarted subscriber (``[zenoh] history_s``, default 60 s). Zenoh keeps
-nothing for a subscriber that was not there: every publisher except previews is a
-``zenoh.ext`` advanced publisher that caches its last ``history_s`` seconds of messages per key
-and numbers them (sample miss detection), and a subscriber created with ``history=True``
-(the pipeline's) queries those caches when it is declared, then receives the live stream in
-order, without duplicates; misses that the sequence numbers reveal are counted. The cache costs
+nothing for a subscriber that was not there. Every message but previews is numbered per key
+(stream id and sequence number in its attachment), each publisher keeps its last ``history_s``
+seconds per key and answers history queries, and a subscriber created with ``history=True`` (the
+pipeline's) asks for them, stitches them to the live stream in order, once each, and says when
+its catch-up is complete; gaps the numbers reveal are counted. The protocol, and why it replaced
+``zenoh.ext``'s advanced publisher/subscriber, are in :mod:`acquire.history`. The cache costs
 about ``history_s`` × the raw data rate (≈ 8.5 bytes per sample: 16 channels at 1 kHz for 60 s
-≈ 8 MB). Measured on this machine (zenoh 1.10): the history query reaches only the nodes the
-session is connected to when the subscriber is declared, so :func:`wait_connected` first; with
-``detect_late_publishers`` the history of some keys was lost whenever live samples arrived before
-the publisher's liveliness token, so it is not used.
+≈ 8 MB). Declare the subscriber once its session is connected (:func:`wait_connected`): the first
+query then reaches the caches at once instead of after ``history_wait_s``.
 """
 
 from __future__ import annotations
@@ -68,8 +67,8 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Self
 
 import zenoh
-import zenoh.ext as zext
 
+from acquire import history as hist
 from acquire import wire
 from acquire.block import Event, SampleBlock
 from pipeline.errors import ConfigError, DataError
@@ -529,6 +528,20 @@ class _SessionUser:
         self.close()
 
 
+class _Outlet:
+    """One key of a Publisher: its Zenoh publisher and, for numbered kinds, the next sequence
+    number and the lock that keeps numbering, caching and sending in one order."""
+
+    __slots__ = ("key", "zpub", "numbered", "seq", "lock")
+
+    def __init__(self, key: str, zpub: Any, numbered: bool) -> None:
+        self.key = key
+        self.zpub = zpub
+        self.numbered = numbered
+        self.seq = 0
+        self.lock = threading.Lock()
+
+
 class Publisher(_SessionUser):
     """Publishes bridgeid messages of one site; a context manager.
 
@@ -537,13 +550,17 @@ class Publisher(_SessionUser):
     Raw data, events, results and status use ``CongestionControl.BLOCK`` (the default DROP
     loses samples silently under load); previews use DROP, a viewer may skip frames.
 
+    Every message but previews is numbered: a 16-byte attachment holds this publisher's stream
+    id and the message's sequence number on its key (:mod:`acquire.history`), so a subscriber
+    puts them in order, drops duplicates and counts what it missed.
+
     ``publish_*`` return the bytes they sent, so a recorder in the same process can log exactly
     those bytes. Counts per kind are in :attr:`counts`. Thread-safe.
 
     history_s: seconds of messages kept per key for a late subscriber (default: the settings'
-    ``history_s``, or 60 s with a shared session; 0: plain publishers). Every kind but previews
-    then goes through a ``zenoh.ext`` advanced publisher with a cache of :func:`cache_depth`
-    messages and sequence numbers.
+    ``history_s``, or 60 s with a shared session; 0: none). The last :func:`cache_depth`
+    messages of each numbered key are then kept and served to history queries
+    (:class:`acquire.history.HistoryCache`).
     """
 
     def __init__(self, target: ZenohSettings | zenoh.Session, site: str, *,
@@ -554,41 +571,36 @@ class Publisher(_SessionUser):
         self.history_s = float(history_s)
         self._take_session(target)
         self.site = site
-        site_prefix(site)  # validate early
-        self._publishers: dict[str, Any] = {}
+        self._prefix = site_prefix(site)  # validates the site name early
+        self.stream_id = hist.new_stream_id()
+        self._cache = (hist.HistoryCache(self._session, self._prefix, self.stream_id)
+                       if self.history_s > 0 else None)
+        self._outlets: dict[str, _Outlet] = {}
         self._lock = threading.Lock()
         self._closed = False
         self.counts: dict[str, int] = {k: 0 for k in wire.TOPICS}
 
-    def _publisher(self, kind: str, channel: str, block_s: float | None = None) -> Any:
+    def _outlet(self, kind: str, channel: str, block_s: float | None = None) -> _Outlet:
         key = key_for(self.site, kind, channel)
-        pub = self._publishers.get(key)
-        if pub is None:
+        out = self._outlets.get(key)
+        if out is None:
             with self._lock:
                 if self._closed:
                     raise DataError(f"publisher of site {self.site!r} is closed")
-                pub = self._publishers.get(key)
-                if pub is None:
-                    pub = self._declare(key, kind, block_s)
-                    self._publishers[key] = pub
-        return pub
+                out = self._outlets.get(key)
+                if out is None:
+                    out = self._outlets[key] = self._declare(key, kind, block_s)
+        return out
 
-    def _declare(self, key: str, kind: str, block_s: float | None) -> Any:
+    def _declare(self, key: str, kind: str, block_s: float | None) -> _Outlet:
         encoding = zenoh.Encoding(wire.topic_spec(kind).zenoh_encoding)
-        if kind == "preview":  # a viewer may skip frames: DROP, no history
-            return self._session.declare_publisher(
-                key, encoding=encoding, congestion_control=zenoh.CongestionControl.DROP)
-        if self.history_s <= 0:
-            return self._session.declare_publisher(
-                key, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK)
-        # Sequence numbers (miss detection) are required: without them the cache orders by
-        # timestamps, which Zenoh adds only with timestamping enabled.
-        return zext.declare_advanced_publisher(
-            self._session, key, encoding=encoding,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            cache=zext.CacheConfig(cache_depth(kind, self.history_s, block_s)),
-            sample_miss_detection=zext.MissDetectionConfig(heartbeat=None,
-                                                           sporadic_heartbeat=None))
+        if kind == "preview":  # a viewer may skip frames: DROP, not numbered, no history
+            return _Outlet(key, self._session.declare_publisher(
+                key, encoding=encoding, congestion_control=zenoh.CongestionControl.DROP), False)
+        if self._cache is not None:
+            self._cache.add_key(key, encoding, cache_depth(kind, self.history_s, block_s))
+        return _Outlet(key, self._session.declare_publisher(
+            key, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK), True)
 
     def publish_bytes(self, kind: str, data: bytes, channel: str = "",
                       block_s: float | None = None) -> None:
@@ -598,7 +610,16 @@ class Publisher(_SessionUser):
         """
         if self._closed:
             raise DataError(f"publisher of site {self.site!r} is closed")
-        self._publisher(kind, channel, block_s).put(data)
+        out = self._outlet(kind, channel, block_s)
+        if not out.numbered:
+            out.zpub.put(data)
+        else:
+            with out.lock:  # one order for the number, the cache and the wire
+                seq = out.seq
+                out.seq += 1
+                if self._cache is not None:
+                    self._cache.append(out.key, seq, data)  # before the put: overlap, no hole
+                out.zpub.put(data, attachment=hist.header(self.stream_id, seq))
         self.counts[kind] += 1
 
     def publish_block(self, b: SampleBlock) -> bytes:
@@ -630,11 +651,10 @@ class Publisher(_SessionUser):
         """Wait until a subscriber matches the key of (kind, channel); True when one does.
 
         A sender that must not lose the first messages to a subscriber without history (replay,
-        tests) waits here first. An advanced publisher has no matching listener: a plain one
-        on the same key stands in for it (matching depends on the key only).
+        tests) waits here first. Zenoh reports matching once the subscriber's declaration has
+        reached this session, after which a BLOCK put reaches it.
         """
-        self._publisher(kind, channel)  # the real one exists before matching is trusted
-        pub = self._session.declare_publisher(key_for(self.site, kind, channel))
+        pub = self._outlet(kind, channel).zpub
         matched = threading.Event()
 
         def on_status(status: Any) -> None:
@@ -643,12 +663,9 @@ class Publisher(_SessionUser):
 
         listener = pub.declare_matching_listener(on_status)
         try:
-            if pub.matching_status:
-                return True
-            return matched.wait(timeout)
+            return bool(pub.matching_status.matching) or matched.wait(timeout)
         finally:
             listener.undeclare()
-            pub.undeclare()
 
     def close(self) -> None:
         """Undeclare the publishers and close the session if this object opened it. Idempotent."""
@@ -656,7 +673,10 @@ class Publisher(_SessionUser):
             if self._closed:
                 return
             self._closed = True
-            pubs, self._publishers = list(self._publishers.values()), {}
+            pubs = [out.zpub for out in self._outlets.values()]
+            self._outlets = {}
+        if self._cache is not None:
+            self._cache.close()
         self._release(pubs)
 
 
@@ -666,25 +686,33 @@ class Publisher(_SessionUser):
 
 class Received(NamedTuple):
     """One message received: kind, Zenoh key, channel (``""`` for global kinds), the payload bytes
-    exactly as published, and the decoded object (SampleBlock, Event or dict)."""
+    exactly as published, the decoded object (SampleBlock, Event or dict), and whether it came
+    from a publisher's history cache rather than live."""
 
     kind: str
     key: str
     channel: str
     payload: bytes
     decoded: Any
+    from_history: bool = False
 
 
 @dataclass
 class SubscriberStats:
     """Counters of a Subscriber: messages delivered per kind, rejected (undecodable or foreign
-    keys) with the last reason, and (with history) messages the publishers' sequence numbers
-    show were missed."""
+    keys) with the last reason, messages the publishers' sequence numbers show were missed (a
+    lower bound: a loss after the last message that came cannot be seen), duplicates dropped,
+    and messages delivered from the publishers' caches."""
 
     delivered: dict[str, int] = field(default_factory=lambda: {k: 0 for k in wire.TOPICS})
     rejected: int = 0
     last_error: str = ""
     missed: int = 0
+    duplicates: int = 0
+    from_history: int = 0
+
+
+HISTORY_WAIT_S = 2.0  # longest wait for a remote history cache to be known before asking
 
 
 class Subscriber(_SessionUser):
@@ -697,16 +725,22 @@ class Subscriber(_SessionUser):
     delivered. ``kinds`` restricts delivery (e.g. ``{"raw", "event"}``); ``decode=False`` gives
     ``decoded=None`` (the recorder needs only the bytes).
 
-    history: declare a ``zenoh.ext`` advanced subscriber that first receives what the advanced
-    publishers cached (see the module docstring), then the live stream, in order per publisher;
-    gaps in their sequence numbers are counted in ``stats.missed``. Declare it once the session
-    is connected (:func:`wait_connected`): the history query goes to the nodes connected then.
+    Numbered messages (see :class:`Publisher`) come in order per publisher and key, once each;
+    gaps in their numbers are counted in ``stats.missed``.
+
+    history: first catch up from the remote publishers' caches (:mod:`acquire.history`): live
+    messages are held until the caches have answered, then each stream is delivered as its
+    history followed by the live messages, once each and in order
+    (``Received.from_history`` tells which is which). :attr:`history_complete` is set when the
+    catch-up is over, and :attr:`catch_up_count` is then the number of messages it delivered.
+    Declare it once the session is connected (:func:`wait_connected`); it waits up to
+    ``history_wait_s`` for a remote cache to be known before it asks.
     """
 
     def __init__(self, target: ZenohSettings | zenoh.Session, site: str, *,
                  callback: Callable[[Received], None] | None = None, maxsize: int = 4096,
                  kinds: set[str] | frozenset[str] | None = None, decode: bool = True,
-                 history: bool = False) -> None:
+                 history: bool = False, history_wait_s: float = HISTORY_WAIT_S) -> None:
         self._take_session(target)
         self.site = site
         self.stats = SubscriberStats()
@@ -716,42 +750,95 @@ class Subscriber(_SessionUser):
         self._decode = decode
         self._closed = False
         self.history = history
-        self._miss_listener = None
-        key = f"{site_prefix(site)}/**"
-        if history:
-            self._sub = zext.declare_advanced_subscriber(self._session, key, self._on_sample,
-                                                         history=zext.HistoryConfig())
-            self._miss_listener = self._sub.sample_miss_listener(self._on_miss)
-        else:
-            self._sub = self._session.declare_subscriber(key, self._on_sample)
+        self._history_wait_s = history_wait_s
+        prefix = site_prefix(site)
+        self._history_root = hist.history_prefix(prefix)
+        self._tracker = hist.StreamTracker(self._deliver, self._history_query, prefix,
+                                           history=history, on_miss=self._on_miss)
+        self.history_complete = self._tracker.complete
+        self._sub = self._session.declare_subscriber(f"{prefix}/**", self._on_sample)
+        self._tracker.start()
 
-    def _on_miss(self, miss: Any) -> None:
-        self.stats.missed += int(miss.nb)
-        self.stats.last_error = f"{miss.nb} message(s) missed from publisher {miss.source}"
+    @property
+    def catch_up_count(self) -> int:
+        """Messages delivered by the catch-up (final once :attr:`history_complete` is set)."""
+        return self._tracker.catch_up_delivered
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
+    def _on_miss(self, n: int, key: str) -> None:
+        self.stats.missed = self._tracker.missed
+        self.stats.last_error = f"{key}: {n} message(s) missed"
+
+    def _accept(self, key: str, payload_bytes: Callable[[], bytes],
+                from_history: bool) -> Received | None | bool:
+        """The Received for a message on ``key``; None when it is rejected (counted); False when
+        its kind is not wanted here."""
         try:
             _, kind, channel = parse_key(key)
             if self._kinds is not None and kind not in self._kinds:
-                return
-            payload = sample.payload.to_bytes()
+                return False
+            payload = payload_bytes()
             decoded = wire.decode(kind, payload) if self._decode else None
         except DataError as exc:
             self.stats.rejected += 1
             self.stats.last_error = f"{key}: {exc}"
+            return None
+        return Received(kind, key, channel, payload, decoded, from_history)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        msg = self._accept(key, sample.payload.to_bytes, False)
+        if msg is False:
             return
-        msg = Received(kind, key, channel, payload, decoded)
-        self.stats.delivered[kind] += 1
+        numbered = hist.parse_header(sample.attachment)
+        if numbered is None or (msg is not None and msg.kind == "preview"):
+            if msg is not None:
+                self._deliver(msg, False)
+            return
+        self._tracker.live(key, numbered[0], numbered[1], msg)
+
+    def _history_query(self, selector: str | None) -> Iterator[tuple[str, int, int, Any]]:
+        """Run one history query (None: everything, after waiting for a remote cache to be
+        known) and yield (live key, stream, seq, Received or None) for each reply."""
+        if self._closed:
+            return
+        querier = self._session.declare_querier(
+            f"{self._history_root}/**" if selector is None else selector.split("?", 1)[0],
+            consolidation=zenoh.ConsolidationMode.NONE, target=zenoh.QueryTarget.ALL,
+            allowed_destination=zenoh.Locality.REMOTE, timeout=hist.QUERY_TIMEOUT_S)
+        try:
+            if selector is None and not querier.matching_status.matching:
+                _wait_matching(querier, self._history_wait_s)
+            params = selector.split("?", 1)[1] if selector is not None else None
+            for reply in querier.get(parameters=params):
+                sample = reply.ok
+                numbered = hist.parse_header(sample.attachment) if sample is not None else None
+                hkey = str(sample.key_expr) if sample is not None else ""
+                if numbered is None or not hkey.startswith(self._history_root + "/"):
+                    continue
+                key = self._history_root[:-len("/history")] + hkey[len(self._history_root):]
+                msg = self._accept(key, sample.payload.to_bytes, True)
+                if msg is not False:
+                    yield key, numbered[0], numbered[1], msg
+        finally:
+            try:
+                querier.undeclare()
+            except zenoh.ZError:
+                pass  # the session closed meanwhile
+
+    def _deliver(self, msg: Received, from_history: bool) -> None:
+        self.stats.delivered[msg.kind] += 1
+        if from_history:
+            self.stats.from_history += 1
         if self._callback is not None:
-            self._callback(msg)
-        else:
-            while not self._closed:
-                try:
-                    self._queue.put(msg, timeout=0.5)
-                    return
-                except queue.Full:
-                    continue  # back-pressure; re-check closed so close() never deadlocks
+            if not self._closed:
+                self._callback(msg)
+            return
+        while not self._closed:
+            try:
+                self._queue.put(msg, timeout=0.5)
+                return
+            except queue.Full:
+                continue  # back-pressure; re-check closed so close() never deadlocks
 
     def get(self, timeout: float | None = None) -> Received:
         """Next message (FIFO); raises ``queue.Empty`` after ``timeout`` seconds."""
@@ -768,4 +855,17 @@ class Subscriber(_SessionUser):
         if self._closed:
             return
         self._closed = True
-        self._release([e for e in (self._miss_listener, self._sub) if e is not None])
+        self._tracker.close()
+        self.stats.duplicates = self._tracker.duplicates
+        self._release([self._sub])
+
+
+def _wait_matching(querier: Any, timeout: float) -> bool:
+    """Wait up to ``timeout`` s until ``querier`` matches a queryable; True when it does."""
+    matched = threading.Event()
+    listener = querier.declare_matching_listener(
+        lambda status: matched.set() if status.matching else None)
+    try:
+        return bool(querier.matching_status.matching) or matched.wait(timeout)
+    finally:
+        listener.undeclare()

@@ -8,15 +8,14 @@ seconds and to the terminal through ``on_status``.
 
 Catch-up after a (re)start (``[zenoh] history_s`` > 0): the subscriber is declared once the
 session has its first connection (a restarted pipeline waits for the acquisition to reconnect,
-at most ``CONNECT_WAIT_S``), so its history query reaches the acquisition's caches. For
-``catch_up_s`` after that, messages are logged as they arrive but fed to the passage pipeline
-only at the end, merged in time order: the history of each key comes as a burst in no order
-across keys, and an axle event must reach the detector before the data after its time. Results
-of passages whose data began in what was held say ``"catch_up": true``: they may come from the
-publishers' caches, and a passage a previous pipeline reported already is then reported again
-from the same data (de-duplicate by ``window_ns``). Zenoh does not mark which samples came from
-a cache, so the flag covers the first ``catch_up_s`` of live data too (a false alarm there
-finds no duplicate).
+at most ``CONNECT_WAIT_S``), so its history query reaches the acquisition's caches
+(:mod:`acquire.history`). Until the subscriber says the catch-up is complete and every message
+it delivered by then has been taken, messages are logged as they arrive but held back from the
+passage pipeline; then they are fed merged in time order: each key's history comes whole and in
+order, but the keys come one after another, and an axle event must reach the detector before the
+data after its time. Results of passages whose data began in what came from the publishers'
+caches say ``"catch_up": true``: a passage a previous pipeline reported already is then reported
+again from the same data (de-duplicate by ``window_ns``).
 """
 
 from __future__ import annotations
@@ -68,8 +67,8 @@ class PipelineService:
     """Subscribe, log, identify, publish. Run :meth:`run` in the calling thread.
 
     log_dir: where MCAP files go (None: no log). on_result/on_status: callbacks (terminal output).
-    catch_up_s: how long after subscribing with history the messages are merged in time order
-    before they are identified (see the module docstring).
+    catch_up_s: the longest the messages are held for the catch-up (see the module docstring)
+    when the subscriber's catch-up does not complete sooner.
     """
 
     def __init__(self, site: SiteConfig, zenoh: ZenohSettings, *, log_dir: str | Path | None,
@@ -77,7 +76,7 @@ class PipelineService:
                  on_result: Callable[[dict], None] | None = None,
                  on_status: Callable[[dict], None] | None = None,
                  status_every: float = 1.0, diagnose: bool = True,
-                 catch_up_s: float = 1.0) -> None:
+                 catch_up_s: float = 60.0) -> None:
         self.site = site
         self.session = open_session(zenoh)
         self.publisher = Publisher(self.session, site.name, history_s=zenoh.history_s)
@@ -102,7 +101,7 @@ class PipelineService:
         self.catch_up_s = catch_up_s
         self._subscribe_by = time.monotonic() + CONNECT_WAIT_S
         self._catch_up: list[Received] | None = None  # messages held during the catch-up
-        self._catch_up_until = 0.0
+        self._catch_up_until = 0.0  # monotonic time the hold ends at the latest
         self.catch_up_until_ns: int | None = None  # end of the data held in the catch-up
         self.subscriber: Subscriber | None = None
         if not self.history:
@@ -220,7 +219,7 @@ class PipelineService:
                     self._feed(msg)
                 # After the work too: a diagnosis may take a second, the queue filled meanwhile.
                 self.last_message_at = time.monotonic()
-            if self._catch_up is not None and time.monotonic() >= self._catch_up_until:
+            if self._catch_up is not None and self._catch_up_over():
                 self._end_catch_up()
             if time.monotonic() >= next_status:
                 next_status += self.status_every
@@ -248,6 +247,16 @@ class PipelineService:
                           "reason": f"{msg.kind} message on {msg.key}: "
                                     f"{type(exc).__name__}: {exc}"})
 
+    def _catch_up_over(self) -> bool:
+        """The subscriber's catch-up is complete and all it delivered is held here (it counts
+        what it delivered; nothing is lost between, the queue is FIFO), or the hold timed out."""
+        sub = self.subscriber
+        if sub is not None and sub.history_complete.is_set():
+            numbered = sum(1 for m in self._catch_up or () if m.kind != "preview")
+            if numbered >= sub.catch_up_count:  # previews are not numbered nor counted
+                return True
+        return time.monotonic() >= self._catch_up_until
+
     def _end_catch_up(self) -> None:
         """Feed the messages held since subscribing, merged in time order (each key's own order
         kept: a device clock that jumped back stays as it came)."""
@@ -262,10 +271,10 @@ class PipelineService:
                 continue
             # events before blocks of the same time: an axle hit opens the passage
             streams.setdefault(msg.key, []).append((t, 0 if msg.kind == "event" else 1, msg))
-        ends = [m.decoded.end_ns for m in held if m.kind == "raw"]
+        ends = [m.decoded.end_ns for m in held if m.kind == "raw" and m.from_history]
         self.catch_up_until_ns = max(ends) if ends else None
-        log.info("catch-up: %d messages from %d keys merged in time order", len(held),
-                 len(streams))
+        log.info("catch-up: %d messages (%d from the caches) from %d keys merged in time order",
+                 len(held), sum(m.from_history for m in held), len(streams))
         for _, _, msg in heapq.merge(*streams.values(), key=lambda e: (e[0], e[1])):
             self._feed(msg)
 

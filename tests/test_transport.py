@@ -176,11 +176,16 @@ def _block(i: int, channel: str = "w:s4") -> SampleBlock:
                        i, "m")
 
 
+def _seqs(got: list[tr.Received], ch: str) -> list[int]:
+    return [m.decoded.seq for m in got if m.kind == "raw" and m.channel == ch]
+
+
 @pytest.mark.parametrize("history", [True, False], ids=["history", "no-history"])
 def test_late_subscriber_catches_up_from_the_publishers_cache(history: bool) -> None:
     """Blocks published before any subscriber existed reach a late subscriber declared with
-    history, in order and once each, followed by the live ones; without history only the live
-    ones come. The cache keeps history_s seconds per key: 2 s of 0.1 s blocks = 21 blocks."""
+    history, in order and once each; it knows when the catch-up is complete, and the live ones
+    follow. Without history only the live ones come. The cache keeps history_s seconds per key:
+    2 s of 0.1 s blocks = 21 blocks (9..29 of 0..29)."""
     listen = tr.loopback_settings()
     port = int(listen.listen[0].rsplit(":", 1)[1])
     with tr.Publisher(listen, "a9", history_s=2.0) as pub:
@@ -195,6 +200,9 @@ def test_late_subscriber_catches_up_from_the_publishers_cache(history: bool) -> 
             n_history = 21 if history else 0
             got, done, on_msg = _collect(2 * (n_history + 10))
             with tr.Subscriber(session, "a9", callback=on_msg, history=history) as sub:
+                assert sub.history_complete.wait(20)
+                assert sub.catch_up_count == len(got) == (2 * 21 + 2 if history else 0)
+                assert all(m.from_history for m in got)
                 assert pub.wait_for_subscribers("raw", "w:s4", timeout=10)
                 for i in range(30, 40):
                     pub.publish_block(_block(i))
@@ -203,20 +211,70 @@ def test_late_subscriber_catches_up_from_the_publishers_cache(history: bool) -> 
                 assert sub.stats.missed == 0 and sub.stats.rejected == 0
         finally:
             session.close()
+    assert sub.stats.duplicates == 0
     for ch in ("w:s4", "w:s5"):
-        seqs = [m.decoded.seq for m in got if m.kind == "raw" and m.channel == ch]
-        assert seqs == list(range(40 - n_history - 10, 40)), (ch, seqs)
+        assert _seqs(got, ch) == list(range(40 - n_history - 10, 40)), (ch, _seqs(got, ch))
+        assert [m.from_history for m in got if m.channel == ch] == [True] * n_history + [False] * 10
     kinds = {m.kind for m in got}
     assert ("event" in kinds and "result" in kinds) == history
 
 
+def test_catch_up_racing_live_data_is_complete_in_order_once() -> None:
+    """Live blocks published while the catch-up is still running (no wait at all): each key is
+    delivered whole, 0..N-1, in order, once each, whichever arrived first."""
+    listen = tr.loopback_settings()
+    port = int(listen.listen[0].rsplit(":", 1)[1])
+    n = 300
+    with tr.Publisher(listen, "a9", history_s=60.0) as pub:
+        for i in range(100):
+            pub.publish_block(_block(i))
+            pub.publish_block(_block(i, "w:s5"))
+        session = tr.open_session(tr.loopback_settings(port, listen=False))
+        try:
+            assert tr.wait_connected(session, 10.0)
+            got, done, on_msg = _collect(2 * n)
+            with tr.Subscriber(session, "a9", callback=on_msg, history=True) as sub:
+                for i in range(100, n):  # races the history query
+                    pub.publish_block(_block(i))
+                    pub.publish_block(_block(i, "w:s5"))
+                assert done.wait(30), f"{len(got)} messages"
+                assert sub.history_complete.is_set()
+                assert sub.stats.missed == 0
+        finally:
+            session.close()
+    for ch in ("w:s4", "w:s5"):
+        assert _seqs(got, ch) == list(range(n)), ch
+        flags = [m.from_history for m in got if m.channel == ch]
+        assert flags[:100] == [True] * 100  # what was published before subscribing: history
+        assert flags == sorted(flags, reverse=True)  # history first, then live
+
+
+def test_publisher_reached_after_the_catch_up_is_asked_for_its_cache() -> None:
+    """A subscriber that started before it could reach the publisher (catch-up found no cache)
+    sees the publisher's first message with sequence number 30 and asks its cache for exactly
+    what came before: 0..29 arrive before 30, nothing twice."""
+    port = tr.free_port()
+    with tr.Publisher(tr.loopback_settings(port, listen=False), "a9", history_s=60.0) as pub:
+        for i in range(30):  # nobody to hear them: cached only
+            pub.publish_block(_block(i))
+        got, done, on_msg = _collect(40)
+        with tr.Subscriber(tr.loopback_settings(port), "a9", callback=on_msg, history=True,
+                           history_wait_s=0.0) as sub:
+            assert sub.history_complete.wait(20) and got == []
+            assert pub.wait_for_subscribers("raw", "w:s4", timeout=20)
+            for i in range(30, 40):
+                pub.publish_block(_block(i))
+            assert done.wait(20), f"{len(got)} messages"
+            assert sub.stats.missed == 0 and sub.stats.from_history == 30
+    assert _seqs(got, "w:s4") == list(range(40))
+
+
 def test_history_subscriber_counts_messages_it_missed(peers) -> None:
-    """A publisher that drops under congestion (as previews do) against a subscriber whose
-    callback is held: the sequence numbers reveal messages that never came, and every one
-    counted as missed is one that was not delivered (delivered + missed ≤ sent). Exact
-    accounting does not hold: in one clean-clone run 228 of 2002 were neither delivered nor
-    reported missed (70 + 1704), so the equality is not asserted."""
-    import zenoh.ext as zext
+    """Numbered messages sent with DROP congestion control (as a lossy sender would) to a
+    subscriber whose callback is held: their sequence numbers reveal messages that never came,
+    and every one counted as missed is one that was not delivered (delivered + missed ≤ sent;
+    equality does not hold: a loss after the last message that arrived cannot be seen)."""
+    from acquire import history as hist
 
     sa, sb = peers
     gate, last = threading.Event(), threading.Event()
@@ -229,35 +287,32 @@ def test_history_subscriber_counts_messages_it_missed(peers) -> None:
             last.set()
 
     assert tr.wait_connected(sa, 10.0)
-    with tr.Subscriber(sa, "a9", callback=on_msg, history=True, decode=False) as sub, \
-            tr.Publisher(sb, "a9") as matcher:
-        assert matcher.wait_for_subscribers("status", timeout=10)
-        pub = zext.declare_advanced_publisher(
-            sb, tr.status_key("a9"), congestion_control=zenoh.CongestionControl.DROP,
-            sample_miss_detection=zext.MissDetectionConfig(heartbeat=None,
-                                                           sporadic_heartbeat=None))
+    with tr.Subscriber(sa, "a9", callback=on_msg, history=True, decode=False) as sub:
+        assert sub.history_complete.wait(20)
+        pub = sb.declare_publisher(tr.status_key("a9"),
+                                   congestion_control=zenoh.CongestionControl.DROP)
+        matched = threading.Event()
+        listener = pub.declare_matching_listener(lambda st: matched.set() if st.matching else None)
+        assert pub.matching_status.matching or matched.wait(10)
+        listener.undeclare()
+        stream = hist.new_stream_id()
         big = b'{"x": "' + b"a" * 60_000 + b'"}'
         n = 2000
-        for _ in range(n):
-            pub.put(big)
+        for i in range(n):
+            pub.put(big, attachment=hist.header(stream, i))
         gate.set()
         # A closing message, repeated until one gets through the congested link (a gap after
         # the last message that arrived cannot be seen): each one sent counts.
         for n_last in range(1, 300):
-            pub.put(b'{"last": 1}')
+            pub.put(b'{"last": 1}', attachment=hist.header(stream, n + n_last - 1))
             if last.wait(0.1):
                 break
         assert last.is_set()
         sent = n + n_last
-        wait = threading.Event()
-        for _ in range(100):  # the miss notice may come just after the last sample
-            if sub.stats.missed > 0:
-                break
-            wait.wait(0.05)
         pub.undeclare()
         assert sub.stats.missed > 0 and len(got) + sub.stats.missed <= sent, (
             len(got), sub.stats.missed, sent)
-        assert "missed from publisher" in sub.stats.last_error
+        assert "missed" in sub.stats.last_error
 
 
 def test_history_settings() -> None:
