@@ -575,21 +575,21 @@ class Publisher(_SessionUser):
         self.stream_id = hist.new_stream_id()
         self._cache = (hist.HistoryCache(self._session, self._prefix, self.stream_id)
                        if self.history_s > 0 else None)
-        self._outlets: dict[str, _Outlet] = {}
+        self._outlets: dict[tuple[str, str], _Outlet] = {}  # (kind, channel) →
         self._lock = threading.Lock()
         self._closed = False
         self.counts: dict[str, int] = {k: 0 for k in wire.TOPICS}
 
     def _outlet(self, kind: str, channel: str, block_s: float | None = None) -> _Outlet:
-        key = key_for(self.site, kind, channel)
-        out = self._outlets.get(key)
+        out = self._outlets.get((kind, channel))
         if out is None:
             with self._lock:
                 if self._closed:
                     raise DataError(f"publisher of site {self.site!r} is closed")
-                out = self._outlets.get(key)
+                out = self._outlets.get((kind, channel))
                 if out is None:
-                    out = self._outlets[key] = self._declare(key, kind, block_s)
+                    key = key_for(self.site, kind, channel)
+                    out = self._outlets[(kind, channel)] = self._declare(key, kind, block_s)
         return out
 
     def _declare(self, key: str, kind: str, block_s: float | None) -> _Outlet:

@@ -120,6 +120,7 @@ class PassagePipeline:
         self.channels = channels or site_channels(site)
         self.on_result = on_result or (lambda r: None)
         self.counters = PassageCounters()
+        self._reported = 0  # passages reported so far, any outcome: their numbers
         self.results: list[dict] | deque[dict] = (
             [] if keep_results is None else deque(maxlen=keep_results))
         self._aligner: ChannelAligner | None = None
@@ -166,7 +167,7 @@ class PassagePipeline:
         self._collect()
         if self._assembler.active:
             self.counters.aborted += 1
-            result = {"passage": self.counters.passages + self.counters.aborted,
+            result = {"passage": self._next_number(),
                       "status": "aborted", "reason": reason, "site": self.site.name}
             self.results.append(result)
             self.on_result(result)
@@ -216,16 +217,17 @@ class PassagePipeline:
     def _collect(self) -> None:
         for cp in self._assembler.pop_completed():
             self.counters.passages += 1
+            number = self._next_number()
             reason = self.incomplete_reason(cp)
             if reason:
                 self.counters.aborted += 1
-                result = {"passage": self.counters.passages, "site": self.site.name,
+                result = {"passage": number, "site": self.site.name,
                           "stage": "identify", "status": "aborted", "reason": reason,
                           "t0_ns": cp.t0_ns, "window_ns": window_json(cp)}
                 self.results.append(result)
                 self.on_result(result)
                 continue
-            result = self.identify(cp)
+            result = self.identify(cp, number)
             self.results.append(result)
             self.on_result(result)
             if self.diagnose and result.get("status") in ("ok", "timed_out"):
@@ -238,7 +240,7 @@ class PassagePipeline:
         aborted = self._assembler.aborted
         for a in aborted:
             self.counters.aborted += 1
-            result = {"passage": self.counters.passages + self.counters.aborted,
+            result = {"passage": self._next_number(),
                       "status": "aborted", "reason": a.reason, "start_ns": a.start_ns,
                       "onset_ns": a.onset_ns, "site": self.site.name}
             self.results.append(result)
@@ -315,11 +317,18 @@ class PassagePipeline:
                / np.sqrt(max(1, int(e.data.get("n_axles") or 1))) for e in events]
         return float(np.sqrt(np.mean(np.square(rel))))
 
-    def identify(self, cp: CompletedPassage) -> dict:
-        """Identify one completed passage; returns the result dict published on …/result."""
+    def _next_number(self) -> int:
+        """The number of the next passage reported, whatever its outcome (identified, failed,
+        aborted): one sequence, so no two passages share a number."""
+        self._reported += 1
+        return self._reported
+
+    def identify(self, cp: CompletedPassage, number: int | None = None) -> dict:
+        """Identify one completed passage; returns the result dict published on …/result.
+        ``number``: the passage's number (default: the next one)."""
         t, channels, window = passage_arrays(cp)
         w = cp.window
-        head = {"passage": self.counters.passages, "site": self.site.name, "t0_ns": cp.t0_ns,
+        head = {"passage": self._next_number() if number is None else number, "site": self.site.name, "t0_ns": cp.t0_ns,
                 "window_ns": window_json(cp)}
         try:
             site = self.passage_site(cp)

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from acquire import transport as tr
@@ -204,6 +205,51 @@ def bench_zenoh(seconds: float) -> None:
         print(f"  throughput {_rate(received, dt, 1000)}")
 
 
+def bench_history(n: int = 20_000) -> None:
+    """Publishing cost of numbering and caching (acquire/history.py), and how long a late
+    subscriber takes to catch up: ``n`` 1 kB raw messages on one key (0.1 s blocks), a subscriber session and
+    a publishing session in this process, on loopback."""
+    print(f"== history: {n} messages of 1 kB on one key, two sessions in one process")
+    payload = b"x" * 1000
+    listen = tr.loopback_settings()  # the publishers listen, as an acquisition node can
+    port = int(listen.listen[0].rsplit(":", 1)[1])
+    session = tr.open_session(listen)
+    pubs = [tr.Publisher(session, "bench", history_s=h) for h in (0.0, 3600.0)]
+    sub = tr.Subscriber(tr.loopback_settings(port, listen=False), "bench", kinds={"raw"},
+                        decode=False, callback=lambda m: None)
+    try:
+        assert tr.wait_connected(session, 10.0)
+        plain = session.declare_publisher(tr.raw_key("bench", "w:s1"),
+                                          congestion_control=zenoh.CongestionControl.BLOCK)
+        rows = [("plain zenoh publisher", lambda: plain.put(payload))]
+        for pub in pubs:
+            pub.wait_for_subscribers("raw", "w:s1", timeout=10)
+            rows.append((f"bridgeid Publisher, history_s={pub.history_s:g}",
+                         lambda pub=pub: pub.publish_bytes("raw", payload, "w:s1", 0.1)))
+        for label, fn in rows:
+            dt = _timeit(fn, n)
+            print(f"  {label:38s} {n / dt:10,.0f} puts/s  {dt / n * 1e6:6.2f} us/put")
+        plain.undeclare()
+        late = tr.open_session(tr.loopback_settings(port, listen=False))
+        got = [0]
+        try:
+            assert tr.wait_connected(late, 10.0)
+            t = time.perf_counter()
+            with tr.Subscriber(late, "bench", kinds={"raw"}, decode=False, history=True,
+                               callback=lambda m: got.__setitem__(0, got[0] + 1)) as s2:
+                s2.history_complete.wait(60)
+                dt = time.perf_counter() - t
+        finally:
+            late.close()
+        print(f"  late subscriber: catch-up complete after {dt * 1e3:.0f} ms with {got[0]} "
+              f"messages from the cache (it keeps {tr.cache_depth('raw', 3600.0, 0.1)})")
+    finally:
+        for pub in pubs:
+            pub.close()
+        sub.close()
+        session.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m replay.bench_io", description=__doc__)
     ap.add_argument("--seconds", type=float, default=10.0, help="Zenoh run length, s")
@@ -216,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         bench_mcap(Path(tmp))
     if not args.skip_zenoh:
+        bench_history()
         bench_zenoh(args.seconds)
     return 0
 

@@ -151,6 +151,8 @@ def test_every_fault_kind_counted_logged_with_raw_bytes_and_survived(tmp_path: P
     statuses = [r["status"] for r in results]
     assert statuses == ["ok", "aborted", "aborted", "ok"], [(r["status"], r.get("reason"))
                                                             for r in results]
+    # one number per passage reported, whatever its outcome (it was 1, 2, 2, 3)
+    assert [r["passage"] for r in results] == [1, 2, 3, 4]
     aborted = results[1]
     assert "gap" in aborted["reason"] and "w:s3" in aborted["reason"], aborted
     assert results[2]["reason"].startswith("incomplete: the data resumed"), results[2]
@@ -255,6 +257,7 @@ def test_unplug_replug_mid_passage_end_to_end(tmp_path: Path) -> None:
     assert 0.5 < outage_s < 3.0 and gap.data["missing"] > 0
     statuses = [r["status"] for r in results]
     assert statuses == ["ok", "aborted", "ok"], [(r["status"], r.get("reason")) for r in results]
+    assert [r["passage"] for r in results] == [1, 2, 3]
     assert "gap" in results[1]["reason"], results[1]
     for r in (results[0], results[2]):
         assert abs(r["EI"] / series.recording.EI - 1) < 1e-2, r
