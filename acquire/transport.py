@@ -804,7 +804,8 @@ class Subscriber(_SessionUser):
         querier = self._session.declare_querier(
             f"{self._history_root}/**" if selector is None else selector.split("?", 1)[0],
             consolidation=zenoh.ConsolidationMode.NONE, target=zenoh.QueryTarget.ALL,
-            allowed_destination=zenoh.Locality.REMOTE, timeout=hist.QUERY_TIMEOUT_S)
+            allowed_destination=zenoh.Locality.REMOTE, timeout=hist.QUERY_TIMEOUT_S,
+            congestion_control=zenoh.CongestionControl.BLOCK)  # replies take the query's QoS
         try:
             if selector is None and not querier.matching_status.matching:
                 _wait_matching(querier, self._history_wait_s)
