@@ -29,7 +29,9 @@ The protocol:
   reached the publisher) gets a second query for exactly that range; so does a stream first
   seen later with a sequence number above 0 (a publisher that was not reachable when the
   subscriber started). Only then is the catch-up complete (:attr:`StreamTracker.complete`).
-  Gaps that no cache can fill are counted as missed, and so are gaps in the live stream.
+* **Gaps.** A gap in a live stream (a link that dropped and came back) is filled the same way:
+  the stream is held, its cache is asked for exactly the missing range, and the stream goes on
+  in order. What no cache can fill is counted as missed.
 """
 
 from __future__ import annotations
@@ -168,8 +170,9 @@ class StreamTracker:
     query(selector) -> iterable of (live key, stream, seq, message): runs a history query and
     yields its replies until it completes; ``None`` asks every cache for everything (the
     Subscriber's waits first for a remote cache to be known, and decodes like live samples).
-    history: catch up (hold live messages until the caches have answered); without it the
-    tracker only orders and counts gaps. missed / on_miss: messages the numbering shows were lost.
+    history: catch up (hold live messages until the caches have answered), and fill a gap in a
+    live stream from its cache (the stream is held meanwhile); without it the tracker only
+    orders and counts gaps. missed / on_miss: messages the numbering shows were lost for good.
     """
 
     def __init__(self, deliver: Callable[[Any, bool], None],
@@ -188,6 +191,8 @@ class StreamTracker:
         self.missed = 0
         self.duplicates = 0
         self.from_history = 0
+        self.gaps_asked = 0  # live gaps the caches were asked to fill
+        self.recovered = 0  # messages of live gaps the caches filled
         self.catch_up_delivered = 0  # messages delivered before `complete` was set
         self.complete = threading.Event()
         if not history:
@@ -207,12 +212,18 @@ class StreamTracker:
                         query_range = (0, seq)  # a publisher we had not reached: its cache
                     else:
                         st.held = None
+            elif (self._history and st.held is None and st.next_seq is not None
+                  and seq > st.next_seq):
+                # A gap in the live stream (a link that dropped and came back): hold the
+                # stream and ask the cache for exactly what is missing.
+                st.held = []
+                query_range = (st.next_seq, seq)
             if st.held is not None:
                 st.held.append((seq, message))
             else:
                 self._deliver_live(st, key, seq, message)
         if query_range is not None:
-            self._spawn(self._fill_new_stream, stream, key, query_range)
+            self._spawn(self._fill, stream, key, *query_range)
 
     def _deliver_live(self, st: _Stream, key: str, seq: int, message: Any) -> None:
         if st.next_seq is not None:
@@ -274,10 +285,14 @@ class StreamTracker:
             self._catching_up = False
             self.complete.set()
 
-    def _fill_new_stream(self, stream: int, key: str, query_range: tuple[int, int]) -> None:
-        lo, hi = query_range
+    def _fill(self, stream: int, key: str, lo: int, hi: int) -> None:
+        """Ask one stream's cache for ``lo <= seq < hi`` (a new stream's past when ``lo`` is 0,
+        else a live gap), then deliver it and what was held meanwhile."""
         msgs = self._replies(self._range_selector(key, stream, lo, hi)).get((stream, key), {})
         with self._lock:
+            if lo > 0:
+                self.gaps_asked += 1
+                self.recovered += len(msgs)
             self._stitch(key, self._streams[(stream, key)], msgs)
 
     def _stitch(self, key: str, st: _Stream, history: dict[int, Any]) -> None:
@@ -286,8 +301,11 @@ class StreamTracker:
         first_live = held[0][0] if held else None
         seqs = sorted(s for s in history if first_live is None or s < first_live)
         for seq in seqs:
-            if st.next_seq is not None and seq > st.next_seq:
-                self._miss(seq - st.next_seq, key)
+            if st.next_seq is not None:
+                if seq < st.next_seq:
+                    continue  # delivered already
+                if seq > st.next_seq:
+                    self._miss(seq - st.next_seq, key)
             st.next_seq = seq + 1
             self.from_history += 1
             self._hand_over(history[seq], True)

@@ -700,9 +700,10 @@ class Received(NamedTuple):
 @dataclass
 class SubscriberStats:
     """Counters of a Subscriber: messages delivered per kind, rejected (undecodable or foreign
-    keys) with the last reason, messages the publishers' sequence numbers show were missed (a
-    lower bound: a loss after the last message that came cannot be seen), duplicates dropped,
-    and messages delivered from the publishers' caches."""
+    keys) with the last reason, messages the publishers' sequence numbers show were missed for
+    good (a lower bound: a loss after the last message that came cannot be seen), duplicates
+    dropped, messages delivered from the publishers' caches, and of those the ones that filled
+    gaps in live streams (``recovered``)."""
 
     delivered: dict[str, int] = field(default_factory=lambda: {k: 0 for k in wire.TOPICS})
     rejected: int = 0
@@ -710,9 +711,12 @@ class SubscriberStats:
     missed: int = 0
     duplicates: int = 0
     from_history: int = 0
+    recovered: int = 0
 
 
 HISTORY_WAIT_S = 2.0  # longest wait for a remote history cache to be known before asking
+RANGE_WAIT_S = 2.0  # the same for one stream's missing range (a live message proved it exists)
+RANGE_TIMEOUT_S = 5.0  # a range query holds its stream: a cache that never answers is given up
 
 
 class Subscriber(_SessionUser):
@@ -726,7 +730,8 @@ class Subscriber(_SessionUser):
     ``decoded=None`` (the recorder needs only the bytes).
 
     Numbered messages (see :class:`Publisher`) come in order per publisher and key, once each;
-    gaps in their numbers are counted in ``stats.missed``.
+    gaps in their numbers are counted in ``stats.missed``, unless (with history) the publisher's
+    cache fills them: the stream is then held until it has answered (``stats.recovered``).
 
     history: first catch up from the remote publishers' caches (:mod:`acquire.history`): live
     messages are held until the caches have answered, then each stream is delivered as its
@@ -765,7 +770,7 @@ class Subscriber(_SessionUser):
         return self._tracker.catch_up_delivered
 
     def _on_miss(self, n: int, key: str) -> None:
-        self.stats.missed = self._tracker.missed
+        self.stats.missed = self._tracker.missed  # (set here: the tracker counts under its lock)
         self.stats.last_error = f"{key}: {n} message(s) missed"
 
     def _accept(self, key: str, payload_bytes: Callable[[], bytes],
@@ -804,11 +809,13 @@ class Subscriber(_SessionUser):
         querier = self._session.declare_querier(
             f"{self._history_root}/**" if selector is None else selector.split("?", 1)[0],
             consolidation=zenoh.ConsolidationMode.NONE, target=zenoh.QueryTarget.ALL,
-            allowed_destination=zenoh.Locality.REMOTE, timeout=hist.QUERY_TIMEOUT_S,
+            allowed_destination=zenoh.Locality.REMOTE,
+            timeout=hist.QUERY_TIMEOUT_S if selector is None else RANGE_TIMEOUT_S,
             congestion_control=zenoh.CongestionControl.BLOCK)  # replies take the query's QoS
         try:
-            if selector is None and not querier.matching_status.matching:
-                _wait_matching(querier, self._history_wait_s)
+            if not querier.matching_status.matching:
+                _wait_matching(querier, self._history_wait_s if selector is None
+                               else RANGE_WAIT_S)
             params = selector.split("?", 1)[1] if selector is not None else None
             for reply in querier.get(parameters=params):
                 sample = reply.ok
@@ -830,6 +837,7 @@ class Subscriber(_SessionUser):
         self.stats.delivered[msg.kind] += 1
         if from_history:
             self.stats.from_history += 1
+            self.stats.recovered = self._tracker.recovered
         if self._callback is not None:
             if not self._closed:
                 self._callback(msg)

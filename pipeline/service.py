@@ -185,6 +185,7 @@ class PipelineService:
             "errors": self.errors,
             "rejected_messages": self.subscriber.stats.rejected if self.subscriber else 0,
             "missed_messages": self.subscriber.stats.missed if self.subscriber else 0,
+            "recovered_messages": self.subscriber.stats.recovered if self.subscriber else 0,
             "last_result": None if last is None else {
                 k: last.get(k) for k in ("passage", "stage", "status", "EI", "EI_std")},
             "current_file": str(self.recorder.current_path) if self.recorder else None,

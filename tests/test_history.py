@@ -127,6 +127,30 @@ def test_publisher_first_seen_after_the_catch_up_is_asked_for_what_came_before()
                               f"from=0;to=30"]
 
 
+def test_live_gap_is_filled_from_the_cache_in_order() -> None:
+    """A link that dropped and came back: 3..6 never arrived live; the stream is held, the cache
+    is asked for exactly 3..6, and the stream goes on in order, nothing missed."""
+    caches = Caches({(S1, KEY): list(range(0, 20))}, first={})
+    tr, out = tracker(caches)
+    tr.start()
+    assert tr.complete.wait(10)
+    for q in (0, 1, 2, 7, 8):
+        tr.live(KEY, S1, q, ("live", KEY, q))
+    tr.live(OTHER, S2, 0, ("live", OTHER, 0))  # another stream is not held
+    assert seqs(out) == [0, 1, 2] and seqs(out, OTHER) == [0]
+    caches.release.set()
+    pause = threading.Event()
+    for _ in range(1000):
+        if len(seqs(out)) == 9:
+            break
+        pause.wait(0.01)
+    assert seqs(out) == list(range(9)) and tr.missed == 0 and tr.recovered == 4
+    assert caches.queries == [f"{hist.history_prefix(PREFIX)}/raw/w%3As4?stream={S1:016x};"
+                              f"from=3;to=7"]
+    tr.live(KEY, S1, 9, ("live", KEY, 9))  # live again, not held
+    assert seqs(out)[-1] == 9
+
+
 def test_without_history_live_gaps_are_counted_and_rejects_are_not() -> None:
     caches = Caches({})
     tr, out = tracker(caches, history=False)

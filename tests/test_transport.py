@@ -269,9 +269,10 @@ def test_publisher_reached_after_the_catch_up_is_asked_for_its_cache() -> None:
     assert _seqs(got, "w:s4") == list(range(40))
 
 
-def test_history_subscriber_counts_messages_it_missed(peers) -> None:
-    """Numbered messages sent with DROP congestion control (as a lossy sender would) to a
-    subscriber whose callback is held: their sequence numbers reveal messages that never came,
+def test_subscriber_counts_messages_it_missed(peers) -> None:
+    """Numbered messages sent with DROP congestion control (as a lossy sender would, with no
+    cache to fill the gaps from) to a subscriber whose callback is held: their sequence numbers
+    reveal messages that never came,
     and every one counted as missed is one that was not delivered (delivered + missed ≤ sent;
     equality does not hold: a loss after the last message that arrived cannot be seen)."""
     from acquire import history as hist
@@ -287,8 +288,7 @@ def test_history_subscriber_counts_messages_it_missed(peers) -> None:
             last.set()
 
     assert tr.wait_connected(sa, 10.0)
-    with tr.Subscriber(sa, "a9", callback=on_msg, history=True, decode=False) as sub:
-        assert sub.history_complete.wait(20)
+    with tr.Subscriber(sa, "a9", callback=on_msg, decode=False) as sub:
         pub = sb.declare_publisher(tr.status_key("a9"),
                                    congestion_control=zenoh.CongestionControl.DROP)
         matched = threading.Event()
@@ -403,3 +403,50 @@ def test_topics_registry_covers_every_key_kind() -> None:
     for kind, spec in wire.TOPICS.items():
         key = tr.key_for("a9", kind, "w:s4" if spec.per_channel else "")
         assert tr.parse_key(key)[1] == kind
+
+
+def test_gap_from_a_dropped_link_is_filled_from_the_cache() -> None:
+    """Publisher and subscriber meet through a router; the router goes away while 10 blocks are
+    published and comes back. The subscriber sees 20 after 9, holds the stream, asks the cache
+    for exactly 10..19, and delivers 0..29 in order, once each, nothing missed."""
+    from acquire.router import router_settings
+
+    port = tr.free_port()
+    router_ep = [f"tcp/127.0.0.1:{port}"]
+    client = tr.ZenohSettings(mode="client", connect=tuple(router_ep))
+    router = tr.open_session(router_settings(router_ep))
+    pub_session = tr.open_session(client)
+    got, done, on_msg = _collect(30)
+    pause = threading.Event()
+
+    def until(pred, timeout: float = 20.0) -> bool:
+        for _ in range(int(timeout / 0.01)):  # polling a state Zenoh sets, with a deadline
+            if pred():
+                return True
+            pause.wait(0.01)
+        return pred()
+
+    try:
+        with tr.Publisher(pub_session, "a9", history_s=60.0) as pub, \
+                tr.Subscriber(client, "a9", callback=on_msg, history=True) as sub:
+            assert sub.history_complete.wait(20)
+            assert pub.wait_for_subscribers("raw", "w:s4", timeout=20)
+            for i in range(10):
+                pub.publish_block(_block(i))
+            assert until(lambda: len(got) == 10), len(got)
+            router.close()  # the link drops
+            assert until(lambda: not tr.connected(pub_session))
+            for i in range(10, 20):  # nobody hears these: cached only
+                pub.publish_block(_block(i))
+            router = tr.open_session(router_settings(router_ep))
+            assert until(lambda: tr.connected(pub_session) and tr.connected(sub.session))
+            assert pub.wait_for_subscribers("raw", "w:s4", timeout=20)
+            for i in range(20, 30):
+                pub.publish_block(_block(i))
+            assert done.wait(20), f"{len(got)} messages: {_seqs(got, 'w:s4')}"
+            assert sub.stats.missed == 0 and sub.stats.recovered == 10
+    finally:
+        pub_session.close()
+        router.close()
+    assert _seqs(got, "w:s4") == list(range(30))
+    assert [m.from_history for m in got] == [False] * 10 + [True] * 10 + [False] * 10
