@@ -387,7 +387,7 @@ def wait_connected(session: zenoh.Session, timeout: float) -> bool:
 
 
 def cache_depth(kind: str, history_s: float, block_s: float | None = None) -> int:
-    """Messages an advanced publisher of ``kind`` caches per key to cover ``history_s`` seconds.
+    """Messages a Publisher caches per key of ``kind`` to cover ``history_s`` seconds.
 
     raw: one block every ``block_s`` seconds (the first block's duration; 100 blocks/s assumed
     when unknown), plus one; events: up to 20 per second (axle hits of a convoy); results: one per

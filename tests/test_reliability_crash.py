@@ -6,8 +6,8 @@ real pty, real-time pace) goes on publishing and logging locally. Then:
 
 * its MCAP log, cut without a footer, is rebuilt by ``bridgeid recover``; every block it received
   more than one flush interval before the kill is in the rebuilt file (the loss is measured);
-* a restarted pipeline child catches up from the acquisition's Zenoh history (``zenoh.ext``
-  advanced publisher cache, ``[zenoh] history_s``): the interrupted passage is identified whole,
+* a restarted pipeline child catches up from the acquisition's history caches
+  (``acquire/history.py``, ``[zenoh] history_s``): the interrupted passage is identified whole,
   flagged ``catch_up``, and so is the passage before it (reported again, same window);
 * without history (``history_s = 0``) the restarted child starts a fresh segment: the
   interrupted passage is never reported as identified, the next passage is;
