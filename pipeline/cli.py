@@ -78,6 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json-lines", action="store_true", help="machine-readable output")
     p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
                    help="close the loop after each passage (default on)")
+    p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)  # stop when it is gone
 
     p = sub.add_parser("example", help="worked examples (the seed's five-span bridge)")
     p.add_argument("name", choices=["seed"], help="which example")
@@ -94,6 +95,11 @@ def main(argv: list[str] | None = None) -> int:
     except BridgeidError as exc:
         print(f"bridgeid: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Ctrl-C where no stop handler is installed: every `finally` has run on the way here
+        # (logs closed, children stopped); one line, the shell's exit status for SIGINT.
+        print(f"bridgeid {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 def _cmd_identify(args) -> int:
@@ -232,7 +238,8 @@ def _cmd_pipeline(args) -> int:
     site = load_site(args.config)
     return run_pipeline(site, pipeline_settings(site, args.listen, args.connect),
                         log_dir=args.log_dir, passages=args.passages, timeout=args.timeout,
-                        json_lines=args.json_lines, diagnose=args.diagnose)
+                        json_lines=args.json_lines, diagnose=args.diagnose,
+                        parent_pid=args.parent_pid)
 
 
 def _cmd_example(args) -> int:

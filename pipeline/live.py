@@ -5,6 +5,13 @@ a Zenoh endpoint and run the acquisition in this process, connected to it: two p
 by Zenoh, as on a field laptop or across machines (where the endpoints come from the site's
 ``[zenoh]`` table). The child prints one JSON line per result (``RESULT {...}``), a ``READY``
 line once it subscribes and a ``SUMMARY {...}`` line when it stops.
+
+Stopping. SIGTERM or SIGINT (Ctrl-C) to ``live`` or ``demo`` stops the acquisition, asks the
+child to stop (SIGTERM: it drains, writes its log's footer, prints its summary) and exits with
+128 + the signal's number after one line on stderr. The child is started with
+``--parent-pid``: if its parent dies without stopping it (SIGKILL), it sees that it has been
+re-parented and stops the same way, so no orphan keeps running and no log is left open. A
+child whose output pipe has closed stops printing and stops.
 """
 
 from __future__ import annotations
@@ -36,34 +43,60 @@ def pipeline_settings(site: SiteConfig, listen: str | None, connect: str | None)
     return ZenohSettings("peer", ("tcp/127.0.0.1:7447",), ())
 
 
+class _Lines:
+    """Prints lines to stdout from any thread; once the reader has gone (a closed pipe) it stops
+    printing and sets ``gone`` instead of raising BrokenPipeError."""
+
+    def __init__(self) -> None:
+        self.gone = threading.Event()
+        self._lock = threading.Lock()
+
+    def print(self, line: str) -> None:
+        with self._lock:
+            if self.gone.is_set():
+                return
+            try:
+                print(line, flush=True)
+            except (BrokenPipeError, OSError):
+                self.gone.set()
+                # Python flushes stdout again at exit: point it at nothing first.
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
 def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | None,
                  passages: int | None, timeout: float | None, idle: float = 1.0,
-                 json_lines: bool = False, quiet: bool = False, diagnose: bool = True) -> int:
+                 json_lines: bool = False, quiet: bool = False, diagnose: bool = True,
+                 parent_pid: int | None = None) -> int:
     """The pipeline process (``bridgeid pipeline``). Stops on SIGTERM/SIGINT, after ``timeout``
-    s, or once ``passages`` results are out and no message has come for ``idle`` s (drained)."""
+    s, once ``passages`` results are out and no message has come for ``idle`` s (drained),
+    when its output pipe closes, or when ``parent_pid`` is no longer its parent."""
     from pipeline.service import PipelineService
     from pipeline.summary import format_result_line
 
+    out = _Lines()
+
     def on_result(r: dict) -> None:
         if json_lines:
-            print("RESULT " + json.dumps(r), flush=True)
+            out.print("RESULT " + json.dumps(r))
         elif not quiet:
-            print(format_result_line(r), flush=True)
+            out.print(format_result_line(r))
 
     def on_status(st: dict) -> None:
         if not json_lines and not quiet:
-            print(format_status_line(st), flush=True)
+            out.print(format_status_line(st))
 
     svc = PipelineService(site, settings, log_dir=log_dir, on_result=on_result,
                           on_status=on_status, diagnose=diagnose)
     stop = svc.stop_event
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    print("READY", flush=True)
+    out.print("READY")
     try:
         deadline = None if timeout is None else time.monotonic() + timeout
         while not stop.is_set():
             svc.run(timeout=idle)
+            if out.gone.is_set() or (parent_pid is not None and os.getppid() != parent_pid):
+                break  # nobody reads us any more, or the parent died: stop, close the log
             if deadline is not None and time.monotonic() > deadline:
                 break
             if passages is not None and svc.pipeline.counters.passages >= passages and (
@@ -77,7 +110,7 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
                    "latency_ms": list(svc.latencies_ms)}
     finally:
         svc.close()
-    print("SUMMARY " + json.dumps(summary), flush=True)
+    out.print("SUMMARY " + json.dumps(summary))
     return 0
 
 
@@ -97,7 +130,8 @@ class PipelineChild:
                  passages: int | None, timeout: float, on_result=None,
                  diagnose: bool = True) -> None:
         cmd = [sys.executable, "-m", "pipeline.cli", "pipeline", "--config", config_path,
-               "--listen", listen, "--timeout", str(timeout), "--json-lines"]
+               "--listen", listen, "--timeout", str(timeout), "--json-lines",
+               "--parent-pid", str(os.getpid())]
         if not diagnose:
             cmd.append("--no-diagnose")
         self.diagnose = diagnose
@@ -154,15 +188,52 @@ class PipelineChild:
         return rc
 
 
+class StopSignals:
+    """SIGTERM and SIGINT set :attr:`event` (and :attr:`signum`) instead of ending the process,
+    while the context is open; installed from the main thread only (elsewhere Python refuses
+    signal handlers: the event is then never set by a signal). The previous handlers return on
+    exit."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signum: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def _on_signal(self, signum: int, _frame) -> None:
+        self.signum = signum
+        self.event.set()
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._previous[sig] = signal.signal(sig, self._on_signal)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def exit_status(self, command: str, log_dir: str | None) -> int | None:
+        """128 + the signal's number after a one-line notice, or None when no signal came."""
+        if self.signum is None:
+            return None
+        name = signal.Signals(self.signum).name
+        where = f"; logs closed in {log_dir}" if log_dir else ""
+        print(f"bridgeid {command}: stopped by {name}{where}", file=sys.stderr)
+        return 128 + self.signum
+
+
 def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                             log_dir: str | None, passages: int | None, timeout: float,
                             on_result=None, port: int | None = None, on_child=None,
-                            diagnose: bool = True) -> tuple:
+                            diagnose: bool = True,
+                            stop: threading.Event | None = None) -> tuple:
     """Acquisition here, pipeline in a child process, joined by Zenoh on loopback.
 
     Returns (child, acquisition service counters). Stops the acquisition once ``passages``
     results are in (or the simulated signals are exhausted and the child reports nothing more),
-    then lets the child drain and stop.
+    then lets the child drain and stop. When ``stop`` is set (a signal, see
+    :class:`StopSignals`) it stops the acquisition and the child at once.
     """
     from acquire.service import AcquisitionService
 
@@ -175,10 +246,16 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                               timeout=timeout, on_result=on_result, diagnose=diagnose)
         if on_child is not None:
             on_child(child)
+        stop = stop or threading.Event()
+        acq = None
         try:
-            if not child.ready.wait(30.0):
-                raise DeviceError("the pipeline process did not start: "
-                                  + " | ".join(child.lines[-5:]))
+            ready_by = time.monotonic() + 30.0
+            while not child.ready.wait(0.1):
+                if stop.is_set():
+                    return child, None
+                if time.monotonic() > ready_by or child.done.is_set():
+                    raise DeviceError("the pipeline process did not start: "
+                                      + " | ".join(child.lines[-5:]))
             acq = AcquisitionService(site, ZenohSettings("peer", (), (listen,)), signals=signals)
             try:
                 first = acq.specs[0].channels[0].name
@@ -186,17 +263,19 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                     raise DeviceError(f"no pipeline subscribed to {first} on {listen}")
                 acq.start()
                 deadline = time.monotonic() + timeout
-                while time.monotonic() < deadline and not child.done.is_set():
+                while (time.monotonic() < deadline and not child.done.is_set()
+                       and not stop.is_set()):
                     if passages is not None and child.finished_passages() >= passages:
                         break
                     child.changed.wait(0.5)
                     child.changed.clear()
             finally:
                 acq.stop()
-            child.done.wait(timeout=30.0)
+            if not stop.is_set():
+                child.done.wait(timeout=30.0)  # it drains and stops by itself
         finally:
             child.stop()
-    return child, acq.counters
+    return child, acq.counters if acq is not None else None
 
 
 def run_demo(log_dir: str = "recordings", timeout: float = 180.0) -> int:
@@ -217,10 +296,14 @@ def run_demo(log_dir: str = "recordings", timeout: float = 180.0) -> int:
     print("devices: " + ", ".join(f"{d['id']} ({d['kind']})" for d in site.devices)
           + "; pipeline in a child process over Zenoh on 127.0.0.1; results as they arrive:")
     os.makedirs(log_dir, exist_ok=True)
-    child, counters = run_with_child_pipeline(
-        site, text, signals=series.signals, log_dir=log_dir, passages=n, timeout=timeout,
-        on_result=lambda r: print("  " + format_result_line(r, truth=series.recording.EI),
-                                  flush=True))
+    with StopSignals() as stop:
+        child, counters = run_with_child_pipeline(
+            site, text, signals=series.signals, log_dir=log_dir, passages=n, timeout=timeout,
+            on_result=lambda r: print("  " + format_result_line(r, truth=series.recording.EI),
+                                      flush=True), stop=stop.event)
+    interrupted = stop.exit_status("demo", log_dir)
+    if interrupted is not None:
+        return interrupted
     summary = child.summary or {}
     log = summary.get("log") or {}
     print(f"published {sum(counters.blocks.values())} blocks, "
@@ -237,9 +320,13 @@ def run_live(config: str, log_dir: str, timeout: float | None) -> int:
     if any(str(d.get("kind", "")).startswith("sim_") for d in site.devices):
         raise BridgeidError(f"{config}: devices: live runs real devices; this file has "
                             "simulated ones (use `bridgeid demo` or `bridgeid simulate`)")
-    child, _ = run_with_child_pipeline(
-        site, site.text, log_dir=log_dir, passages=None, timeout=timeout or 10 * 86400.0,
-        on_result=lambda r: print(json.dumps(r), flush=True))
+    with StopSignals() as stop:
+        child, _ = run_with_child_pipeline(
+            site, site.text, log_dir=log_dir, passages=None, timeout=timeout or 10 * 86400.0,
+            on_result=lambda r: print(json.dumps(r), flush=True), stop=stop.event)
+    interrupted = stop.exit_status("live", log_dir)
+    if interrupted is not None:
+        return interrupted
     return 0 if child.proc.returncode in (0, -signal.SIGTERM) else 1
 
 

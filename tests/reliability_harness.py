@@ -132,8 +132,10 @@ class Run:
         return self.children[-1]
 
     def start_child(self) -> PipelineChild:
+        # No closed loop in these children: the tests check transport, logs and identification,
+        # and a diagnosis (seconds of CPU each) only slows them on a loaded machine.
         child = PipelineChild(str(self.cfg), self.listen, log_dir=str(self.pipe_log),
-                              passages=self.passages, timeout=self.timeout)
+                              passages=self.passages, timeout=self.timeout, diagnose=False)
         self.children.append(child)
         if not child.ready.wait(60.0):
             raise AssertionError("pipeline child not ready: " + " | ".join(child.lines[-5:]))

@@ -182,7 +182,10 @@ def test_passage_through_router_across_namespaces(topology, tmp_path):
     pipe = topology.run("pipe", "pipeline", [
         "-m", "pipeline.cli", "pipeline", "--config", str(DEMO),
         "--connect", f"tcp/{RTR_P_IP}:{PORT}", "--log-dir", str(log_dir), "--passages", "1",
-        "--timeout", "60", "--json-lines"])
+        "--timeout", "60", "--json-lines",
+        # no closed loop: its seconds of CPU after the passage held the exit past the wait below
+        # on a loaded machine (one fresh-clone run of two side by side); it is not checked here
+        "--no-diagnose"])
     pipe.wait_line("READY", 30)
     acq = topology.run("acq", "acquisition", [
         "-m", "acquire.run_sim", "--config", str(DEMO), "--connect", f"tcp/{RTR_A_IP}:{PORT}",
@@ -192,7 +195,6 @@ def test_passage_through_router_across_namespaces(topology, tmp_path):
 
     # The passage was identified on the pipeline host and its result reached the acquisition host.
     truth = load_site(DEMO).structure.EI_design
-    # (a passage's identification may be followed by a "diagnosis" result: not checked here)
     [res_pipe] = identifications(pipe.tagged("RESULT"))
     [res_acq] = identifications(acq.tagged("RESULT"))
     assert res_pipe["status"] == "ok", res_pipe
