@@ -361,8 +361,18 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:
-    """Open a Zenoh session from validated settings (never the default configuration)."""
-    return zenoh.open(make_config(settings))
+    """Open a Zenoh session from validated settings (never the default configuration).
+
+    A listen endpoint that cannot be bound (a port in use: another pipeline listening there) is
+    a ConfigError naming it, not Zenoh's trace."""
+    try:
+        return zenoh.open(make_config(settings))
+    except zenoh.ZError as exc:
+        text = str(exc)
+        reason = "address already in use" if "already in use" in text else text.split(" at /")[0]
+        eps = ", ".join(settings.listen) or "-"
+        raise ConfigError(f"cannot open a Zenoh session listening on {eps}: {reason} (is "
+                          "another bridgeid process using that port?)") from exc
 
 
 def connected(session: zenoh.Session) -> bool:

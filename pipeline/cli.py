@@ -169,12 +169,13 @@ def _cmd_replay(args) -> int:
         print(f"replayed {re.messages} messages in-process: {len(re.results)} passage(s); "
               f"logged results reproduced: {'yes' if diff == 0 else f'no ({diff:.3g})'}")
         return 0
-    from acquire.transport import Publisher, ZenohSettings
+    from acquire.transport import Publisher
+    from pipeline.live import command_line_settings
     from replay.player import Player
     from replay.reidentify import log_site
 
     site = log_site(args.log, site)
-    with Publisher(ZenohSettings("peer", (), (args.to,)), site.name) as pub:
+    with Publisher(command_line_settings(site, None, args.to), site.name) as pub:
         speed = None if args.max else args.speed
         report = Player(args.log, pub, speed, progress=lambda p: print(
             f"\rreplay: {p.sent}/{p.total} messages, {p.elapsed_s:.1f} s", end="",

@@ -31,13 +31,22 @@ from pipeline.config import SiteConfig, load_site, parse_site
 from pipeline.errors import BridgeidError, DeviceError
 
 
+def command_line_settings(site: SiteConfig, listen: str | None,
+                          connect: str | None) -> ZenohSettings:
+    """Peer settings from ``--listen``/``--connect``, validated by the rules of the site file's
+    ``[zenoh]`` table (no wildcard address, ``<proto>/<host>:<port>``), keeping its
+    ``history_s``."""
+    table = {"listen": [listen] if listen else [], "connect": [connect] if connect else [],
+             "history_s": parse_history(dict(site.zenoh or {}), site.path)}
+    return parse_zenoh(table, "command line (--listen/--connect/--to)")
+
+
 def pipeline_settings(site: SiteConfig, listen: str | None, connect: str | None) -> ZenohSettings:
     """Zenoh settings of the pipeline process: the command line wins, then [zenoh], then the
-    loopback default tcp/127.0.0.1:7447 (listening). Endpoints given on the command line keep
-    the site's ``[zenoh] history_s``."""
+    loopback default tcp/127.0.0.1:7447 (listening). Endpoints given on the command line obey
+    the site file's rules and keep its ``[zenoh] history_s``."""
     if listen or connect:
-        return ZenohSettings("peer", (listen,) if listen else (), (connect,) if connect else (),
-                             history_s=parse_history(dict(site.zenoh or {}), site.path))
+        return command_line_settings(site, listen, connect)
     if site.zenoh:
         return parse_zenoh(dict(site.zenoh), site.path)
     return ZenohSettings("peer", ("tcp/127.0.0.1:7447",), ())

@@ -6,6 +6,7 @@ A valid pair of files identifies (exit 0), so each failure is the defect's, not 
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -149,3 +150,37 @@ def test_missing_data_file_is_an_error(tmp_path, capsys):
     cfg.write_text(_good_toml())
     assert main(["identify", str(tmp_path / "nope.csv"), "--config", str(cfg)]) == 2
     assert "nope.csv: cannot read" in capsys.readouterr().err
+
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO_SITE = str(ROOT / "pipeline" / "sites" / "demo.toml")
+GOLDEN = str(ROOT / "recordings" / "demo-golden.mcap")
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["pipeline", "--config", DEMO_SITE, "--listen", "tcp/0.0.0.0:7448"], "wildcard"),
+    (["pipeline", "--config", DEMO_SITE, "--listen", "notanendpoint"], "'<proto>/<host>:<port>'"),
+    (["pipeline", "--config", DEMO_SITE, "--connect", "tcp/[::]:7447"], "wildcard"),
+    (["replay", GOLDEN, "--to", "tcp/0.0.0.0:7447"], "wildcard"),
+])
+def test_command_line_endpoints_obey_the_site_file_rules(capsys, args, needle):
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "command line" in err and needle in err, err
+
+
+def test_a_port_in_use_is_a_clear_error_naming_it(capsys):
+    from acquire import transport as tr
+
+    listening = tr.loopback_settings()
+    taken = tr.open_session(listening)
+    try:
+        capsys.readouterr()
+        rc = main(["pipeline", "--config", DEMO_SITE, "--listen", listening.listen[0],
+                   "--timeout", "1"])
+        err = capsys.readouterr().err
+    finally:
+        taken.close()
+    assert rc == 2 and listening.listen[0] in err and "already in use" in err, err
+    assert "Traceback" not in err and err.count("\n") == 1
