@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--to", metavar="ENDPOINT",
                    help="republish over Zenoh to a pipeline listening here (default: feed the "
                         "pipeline in-process)")
+    p.add_argument("--wait", type=float, default=10.0,
+                   help="with --to: s to wait for a subscriber before refusing (default 10)")
 
     p = sub.add_parser("recover", help="rebuild a readable MCAP from a log cut short (SIGKILL)")
     p.add_argument("broken", metavar="BROKEN.mcap")
@@ -170,12 +172,20 @@ def _cmd_replay(args) -> int:
               f"logged results reproduced: {'yes' if diff == 0 else f'no ({diff:.3g})'}")
         return 0
     from acquire.transport import Publisher
+    from pipeline.errors import DeviceError
     from pipeline.live import command_line_settings
+    from replay.reader import open_log
     from replay.player import Player
     from replay.reidentify import log_site
 
     site = log_site(args.log, site)
+    with open_log(args.log) as log:
+        raw = sorted(t.channel for t in log.metadata.topics.values() if t.kind == "raw")
     with Publisher(command_line_settings(site, None, args.to), site.name) as pub:
+        # A replay that reaches nobody did not do its job: wait for a subscriber, or refuse.
+        if raw and not pub.wait_for_subscribers("raw", raw[0], timeout=args.wait):
+            raise DeviceError(f"replay --to {args.to}: no pipeline subscribed to {raw[0]!r} "
+                              f"within {args.wait:g} s; nothing was sent")
         speed = None if args.max else args.speed
         report = Player(args.log, pub, speed, progress=lambda p: print(
             f"\rreplay: {p.sent}/{p.total} messages, {p.elapsed_s:.1f} s", end="",

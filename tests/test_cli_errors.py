@@ -184,3 +184,13 @@ def test_a_port_in_use_is_a_clear_error_naming_it(capsys):
         taken.close()
     assert rc == 2 and listening.listen[0] in err and "already in use" in err, err
     assert "Traceback" not in err and err.count("\n") == 1
+
+
+def test_replay_to_an_endpoint_nobody_listens_on_is_refused(capsys):
+    from acquire import transport as tr
+
+    capsys.readouterr()
+    rc = main(["replay", GOLDEN, "--to", f"tcp/127.0.0.1:{tr.free_port()}", "--max",
+               "--wait", "0.5"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "no pipeline subscribed" in err and "nothing was sent" in err, err

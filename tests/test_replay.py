@@ -280,3 +280,23 @@ def test_no_recorder_flush_thread_outlives_its_recorder() -> None:
     # Guard against leaks from the recorder's flush thread in this module's tests.
     names = [t.name for t in threading.enumerate() if t.name.startswith("mcap-flush")]
     assert names == []
+
+
+def test_replay_to_a_listening_pipeline_reaches_it(capsys) -> None:
+    """``bridgeid replay LOG --to EP`` waits for the subscriber, then every raw block arrives."""
+    from pipeline.cli import main
+
+    golden = Path(__file__).resolve().parents[1] / "recordings" / "demo-golden.mcap"
+    with open_log(golden) as log:
+        n_raw = sum(t.count for t in log.metadata.topics.values() if t.kind == "raw")
+        site = log.metadata.site
+    listen = tr.loopback_settings()
+    got: list[int] = []
+    with tr.Subscriber(listen, site, kinds={"raw"}, callback=lambda m: got.append(1)):
+        assert main(["replay", str(golden), "--to", listen.listen[0], "--max"]) == 0
+        done = threading.Event()
+        for _ in range(200):  # delivery to the callback, polled with a deadline
+            if len(got) >= n_raw:
+                break
+            done.wait(0.05)
+    assert len(got) == n_raw
