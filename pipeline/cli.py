@@ -139,9 +139,16 @@ def _cmd_identify(args) -> int:
 
 def _identify_log(args) -> int:
     from pipeline.config import load_site
+    from pipeline.errors import ConfigError
     from pipeline.summary import format_result_line
     from replay.reidentify import compare_results, reidentify
 
+    unused = [opt for opt, given in (("--window", args.window), ("--tail", args.tail),
+                                     ("--report", args.report)) if given]
+    if unused:
+        raise ConfigError(f"identify {args.data}: {', '.join(unused)} apply to a CSV record, "
+                          "not to a log (its passages are found and identified as when it was "
+                          "recorded)")
     site = load_site(args.config) if args.config else None
     re = reidentify(args.data, site, on_result=lambda r: print(format_result_line(r)))
     diff = compare_results(re.results, re.logged)
@@ -150,6 +157,15 @@ def _identify_log(args) -> int:
               f"results reproduced: {'yes' if diff == 0 else f'no (max rel. diff {diff:.3g})'}")
     if args.json:
         Path(args.json).write_text(json.dumps(re.results, indent=2) + "\n")
+    return _reproduced_status(re.logged, diff)
+
+
+def _reproduced_status(logged: list, diff: float) -> int:
+    """Exit status of a re-identification: 1 when the log's own results are not reproduced
+    (a different software version, a damaged log, a site file that is not the recorded one)."""
+    if logged and diff != 0:
+        print("bridgeid: the logged results were not reproduced", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -170,7 +186,7 @@ def _cmd_replay(args) -> int:
         diff = compare_results(re.results, re.logged)
         print(f"replayed {re.messages} messages in-process: {len(re.results)} passage(s); "
               f"logged results reproduced: {'yes' if diff == 0 else f'no ({diff:.3g})'}")
-        return 0
+        return _reproduced_status(re.logged, diff)
     from acquire.transport import Publisher
     from pipeline.errors import DeviceError
     from pipeline.live import command_line_settings

@@ -194,3 +194,29 @@ def test_replay_to_an_endpoint_nobody_listens_on_is_refused(capsys):
                "--wait", "0.5"])
     err = capsys.readouterr().err
     assert rc == 2 and "no pipeline subscribed" in err and "nothing was sent" in err, err
+
+
+def test_identify_a_log_refuses_options_for_csv_records(capsys, tmp_path):
+    capsys.readouterr()
+    rc = main(["identify", GOLDEN, "--report", str(tmp_path / "r"), "--window", "0", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--window, --report apply to a CSV record" in err, err
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_log_whose_results_do_not_reproduce_is_not_exit_0(capsys, tmp_path):
+    """The golden log replayed with another bridge (EI_design and stiffness changed in its site
+    file): passages are identified, but not as logged: exit 1, and it says so."""
+    from replay.reader import open_log
+
+    with open_log(GOLDEN) as log:
+        text = log.metadata.site_config_text
+    other = tmp_path / "other.toml"
+    assert "mass_per_length" in text
+    other.write_text(re.sub(r"mass_per_length\s*=\s*([0-9.e+]+)",
+                            lambda m: f"mass_per_length = {float(m[1]) * 1.5!r}", text, count=1))
+    capsys.readouterr()  # (as recorded it reproduces, exit 0: tests/test_e2e.py)
+    rc = main(["identify", GOLDEN, "--config", str(other)])
+    captured = capsys.readouterr()
+    assert "reproduced: no" in captured.out and "not reproduced" in captured.err
+    assert rc == 1
