@@ -3,15 +3,19 @@
 Format: a header row; ``t`` in s, strictly increasing and uniformly sampled; ``w:<sensor>``
 displacement in m (positive downward); ``e:<sensor>`` strain; ``F:<axle or pulse>`` force in N;
 ``x:<vehicle>`` front-axle position in m; ``T:<sensor>`` temperature in °C (for the
-environmental trend over a series of passages). Every value must be a finite number: a NaN, an empty cell
-or text is an error naming the file, the row (line number in the file) and the column. Nothing is
-dropped silently.
+environmental trend over a series of passages). Every value must be a finite number written
+as a plain decimal (``-1.5``, ``2e-3``; not Python's ``1_0`` or hex floats, which ``float()``
+would take): a NaN, an empty cell or text is an error naming the file, the row (line number in
+the file) and the column. So is a file that is not UTF-8 (naming the line and the byte) and a
+cell over the csv module's field limit. Nothing is dropped silently.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +23,7 @@ import numpy as np
 
 from pipeline.errors import DataError
 
+_DECIMAL = re.compile(r"\s*[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?\s*")
 PREFIXES = {"w": "displacement (m)", "e": "strain (1)", "F": "force (N)", "x": "position (m)",
             "T": "temperature (°C)"}
 
@@ -36,36 +41,58 @@ def read_csv(path: str | Path) -> Record:
     """Read and validate a CSV record."""
     path = Path(path)
     try:
-        fh = path.open(newline="", encoding="utf-8")
+        raw = path.read_bytes()
     except OSError as exc:
         raise DataError(f"{path}: cannot read: {exc.strerror}") from exc
-    with fh:
-        reader = csv.reader(fh)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise DataError(f"{path}: empty file, expected a header row") from None
-        header = [h.strip() for h in header]
-        _check_header(path, header)
-        ncol = len(header)
-        rows = []
-        for lineno, row in enumerate(reader, start=2):
-            if not row or all(not c.strip() for c in row):
-                continue
-            if len(row) != ncol:
-                raise DataError(f"{path}: row {lineno}: {len(row)} values, header has {ncol}")
-            values = []
-            for col, cell in zip(header, row):
-                try:
-                    v = float(cell)
-                except ValueError:
-                    raise DataError(f"{path}: row {lineno}, column {col!r}: not a number: "
-                                    f"{cell.strip()!r}") from None
-                if not math.isfinite(v):
-                    raise DataError(f"{path}: row {lineno}, column {col!r}: {cell.strip()} is "
-                                    "not a finite number")
-                values.append(v)
-            rows.append(values)
+    try:
+        text = raw.decode("utf-8").removeprefix("\ufeff")  # a BOM is not a column name
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise DataError(f"{path}: row {line}: byte 0x{raw[exc.start]:02X} at offset {exc.start} "
+                        "is not UTF-8 (export the file as UTF-8)") from None
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        rows, header = _rows(path, reader)
+    except csv.Error as exc:  # e.g. a field over the limit (131 072 characters)
+        raise DataError(f"{path}: row {reader.line_num}: {exc}") from None
+    return _record(path, header, rows)
+
+
+def _rows(path: Path, reader) -> tuple[list[list[float]], list[str]]:
+    """The header (checked) and the rows of numbers, each cell checked (see module doc)."""
+    try:
+        header = next(reader)
+    except StopIteration:
+        raise DataError(f"{path}: empty file, expected a header row") from None
+    header = [h.strip() for h in header]
+    _check_header(path, header)
+    ncol = len(header)
+    rows = []
+    for lineno, row in enumerate(reader, start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != ncol:
+            raise DataError(f"{path}: row {lineno}: {len(row)} values, header has {ncol}")
+        values = []
+        for col, cell in zip(header, row):
+            try:
+                if _DECIMAL.fullmatch(cell) is None and cell.strip().lower() not in (
+                        "nan", "inf", "-inf", "+inf"):
+                    raise ValueError(cell)
+                v = float(cell)
+            except ValueError:
+                raise DataError(f"{path}: row {lineno}, column {col!r}: not a number: "
+                                f"{cell.strip()!r}") from None
+            if not math.isfinite(v):
+                raise DataError(f"{path}: row {lineno}, column {col!r}: {cell.strip()} is "
+                                "not a finite number")
+            values.append(v)
+        rows.append(values)
+    return rows, header
+
+
+def _record(path: Path, header: list[str], rows: list[list[float]]) -> Record:
+    """The record, once the time column is strictly increasing and uniform."""
     if len(rows) < 2:
         raise DataError(f"{path}: {len(rows)} data rows; need at least 2")
     data = np.asarray(rows, dtype=np.float64)

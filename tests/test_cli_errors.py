@@ -35,7 +35,9 @@ def _run(capsys, tmp_path, toml: str, csv_lines: list[str] | None = None) -> tup
     cfg = tmp_path / "site.toml"
     cfg.write_text(toml)
     data = tmp_path / "rec.csv"
-    data.write_text("\n".join(csv_lines if csv_lines is not None else _csv_lines()) + "\n")
+    text = "\n".join(csv_lines if csv_lines is not None else _csv_lines()) + "\n"
+    # latin-1 keeps a test's "\xb0" one byte (not UTF-8); every other character is ASCII
+    data.write_bytes(text.encode("latin-1"))
     capsys.readouterr()
     rc = main(["identify", str(data), "--config", str(cfg)])
     out = capsys.readouterr()
@@ -77,6 +79,13 @@ def _set_line(lines: list[str], lineno: int, col: int, value: str) -> list[str]:
     (lambda ls: _set_line(ls, 1, 2, "m2"), r"row 1, column 3: 'm2' is not a channel name"),
     (lambda ls: _set_line(ls, 1, 0, "time"), r"row 1, column 1: the first column must be 't'"),
     (lambda ls: ls[:20] + [ls[20] + ",1.0"] + ls[21:], r"row 21: 5 values, header has 4"),
+    # float() would take these and change the record silently
+    (lambda ls: _set_line(ls, 8, 3, "1_00000.0"), r"row 8, column 'F:Ta1': not a number: '1_00000"),
+    (lambda ls: _set_line(ls, 6, 1, "0x1p-3"), r"row 6, column 'w:m1': not a number: '0x1p-3'"),
+    (lambda ls: _set_line(ls, 4, 2, "1e"), r"row 4, column 'w:m2': not a number: '1e'"),
+    # not UTF-8: a Windows-1252 degree sign; a field over the csv module's limit
+    (lambda ls: _set_line(ls, 3, 3, "1\xb0"), r"row 3: byte 0xB0 at offset \d+ is not UTF-8"),
+    (lambda ls: _set_line(ls, 11, 2, '"' + "1" * 200_000 + '"'), r"row 11: field larger than"),
 ])
 def test_csv_errors_name_row_and_column(tmp_path, capsys, defect, pattern):
     rc, err = _run(capsys, tmp_path, _good_toml(), defect(_csv_lines()))
@@ -136,6 +145,15 @@ def test_toml_errors_name_the_key(tmp_path, capsys, name):
     assert str(tmp_path / "site.toml") in err
     assert re.search(pattern, err), err
     assert err.count("\n") == 1  # one message, no traceback
+
+
+def test_csv_with_a_utf8_bom_and_plain_numbers_reads(tmp_path):
+    from pipeline.csvdata import read_csv
+
+    path = tmp_path / "bom.csv"
+    path.write_bytes("\ufeff".encode() + b"t,w:m1\n0.0,+1.5e-3\n0.5,.25\n1.0,-2.\n")
+    rec = read_csv(path)
+    assert list(rec.channels) == ["w:m1"] and rec.channels["w:m1"].tolist() == [1.5e-3, 0.25, -2.0]
 
 
 def test_identify_without_config_is_an_error(tmp_path, capsys):
