@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -235,30 +236,76 @@ def load_site(path: str | Path) -> SiteConfig:
     return parse_site(text, str(path))
 
 
+# Limits on a site file, checked before any work (a hostile or mistyped file must not take the
+# machine): its size, the dots in one key, and physical ranges (SI) of the structure.
+MAX_SITE_BYTES = 4 * 2**20
+MAX_KEY_PARTS = 64
+MAX_SPANS = 200
+SPAN_RANGE_M = (0.5, 2000.0)
+MAX_ELEMENTS_PER_SPAN = 500
+MAX_ELEMENTS = 5000
+MASS_RANGE = (1.0, 1.0e7)  # kg/m
+EI_RANGE = (1.0e3, 1.0e16)  # N m²
+_KEY_PART = re.compile(r"^\s*\[{0,2}([A-Za-z0-9_.\s-]*)")
+
+
+def _check_text(text: str, where: str) -> None:
+    """Size and key-length limits, before the TOML parser (which would spend gigabytes on a
+    dotted key of 20 000 parts)."""
+    if len(text) > MAX_SITE_BYTES:
+        raise ConfigError(f"{where}: {len(text)} characters; a site file has at most "
+                          f"{MAX_SITE_BYTES} (is this the right file?)")
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if line.count(".") > MAX_KEY_PARTS:
+            m = _KEY_PART.match(line)
+            if m and m[1].count(".") >= MAX_KEY_PARTS:
+                raise ConfigError(f"{where}: line {lineno}: a key of more than "
+                                  f"{MAX_KEY_PARTS} dotted parts")
+
+
+def _in_range(t: _Table, key: str, value: float, bounds: tuple[float, float], unit: str) -> None:
+    lo, hi = bounds
+    if not lo <= value <= hi:
+        t.fail(key, f"{value:g} {unit} is outside the physical range [{lo:g}, {hi:g}] {unit}")
+
+
 def parse_site(text: str, where: str = "<site config>") -> SiteConfig:
     """Validate a site TOML text; ``where`` names it in errors."""
+    _check_text(text, where)
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{where}: not valid TOML: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(f"{where}: not valid TOML: arrays or tables nested too deeply") from None
     top = _Table(raw, where, "")
     site = _Table(top.get("site", dict), where, "site")
     name = site.get("name", str)
-    if not name or any(c in name for c in "/*$?# "):
-        site.fail("site.name", f"must be a non-empty key-safe name (no / * $ ? # or spaces), "
-                  f"got {name!r}")
+    if not name or any(c in name for c in "/*$?# ") or not name.isprintable():
+        site.fail("site.name", f"must be a non-empty key-safe name (printable, no / * $ ? # or "
+                  f"spaces), got {name!r}")
     site.done()
 
     st = _Table(top.get("structure", dict), where, "structure")
     spans = _numbers(st, "spans", positive=True)
     if not spans:
         st.fail("structure.spans", "needs at least one span")
+    if len(spans) > MAX_SPANS:
+        st.fail("structure.spans", f"{len(spans)} spans; at most {MAX_SPANS}")
+    for i, span in enumerate(spans):
+        _in_range(st, f"structure.spans[{i}]", span, SPAN_RANGE_M, "m")
     mass = st.get("mass_per_length", _NUM, positive=True)
+    _in_range(st, "structure.mass_per_length", mass, MASS_RANGE, "kg/m")
     EI_design = st.get("EI_design", _NUM, None, positive=True)
+    if EI_design is not None:
+        _in_range(st, "structure.EI_design", EI_design, EI_RANGE, "N m²")
     damping = st.get("damping_ratio", _NUM, 0.02, nonneg=True)
     if damping >= 1:
         st.fail("structure.damping_ratio", f"must be < 1 (a fraction of critical), got {damping}")
     eps = st.get("elements_per_span", int, 20, positive=True)
+    if eps > MAX_ELEMENTS_PER_SPAN or eps * len(spans) > MAX_ELEMENTS:
+        st.fail("structure.elements_per_span", f"{eps} per span × {len(spans)} spans; at most "
+                f"{MAX_ELEMENTS_PER_SPAN} per span and {MAX_ELEMENTS} in all")
     ends = [0.0]
     for s in spans:
         ends.append(ends[-1] + s)
@@ -294,7 +341,9 @@ def parse_site(text: str, where: str = "<site config>") -> SiteConfig:
         if not (0 <= a < b <= ends[-1]):
             t.fail(t.key("x_end"), f"segment must satisfy 0 ≤ x_start < x_end ≤ {ends[-1]} m, "
                    f"got [{a}, {b}]")
-        segments.append(Segment(a, b, t.get("EI", _NUM, positive=True)))
+        seg_EI = t.get("EI", _NUM, positive=True)
+        _in_range(t, t.key("EI"), seg_EI, EI_RANGE, "N m²")
+        segments.append(Segment(a, b, seg_EI))
         t.done()
     st.done()
     structure = Structure(spans, mass, EI_design, tuple(supports), damping, eps, tuple(segments))

@@ -133,6 +133,29 @@ TOML_CASES = {
         lambda: _good_toml(supports=[{"x": 0.0}, {"x": 11.0}, {"x": 22.0}]),
         r"structure\.supports\[1\]\.x: support 1 must sit at span end x = 10\.0 m"),
     "not TOML": (lambda: _good_toml() + "spans = [\n", r"not valid TOML"),
+    # limits: each of these took seconds to hours, gigabytes, or ended in a traceback
+    "nested 100 000 deep": (lambda: _good_toml() + "deep = " + "[" * 100_000 + "]" * 100_000,
+                            r"nested too deeply"),
+    "dotted key of 20 000 parts": (lambda: _good_toml() + "\n" + ".".join(["a"] * 20_000)
+                                   + " = 1\n", r"line \d+: a key of more than 64 dotted parts"),
+    "100 000 spans": (
+        lambda: _edit(_good_toml(), "spans = [10.0, 12.0]", "spans = [" + "10.0, " * 10**5 + "]"),
+        r"structure\.spans: 100000 spans; at most 200"),
+    "a 6 MB file": (lambda: _good_toml() + "# " + "x" * 6_000_000 + "\n",
+                    r"6000\d+ characters; a site file has at most 4194304"),
+    "tiny span": (
+        lambda: _edit(_good_toml(), "spans = [10.0, 12.0]", "spans = [10.0, 1e-300]"),
+        r"structure\.spans\[1\]: 1e-300 m is outside the physical range"),
+    "ten million elements": (
+        lambda: _edit(_good_toml(), "elements_per_span = 8", "elements_per_span = 10000000"),
+        r"structure\.elements_per_span: 10000000 per span"),
+    "EI 1e-300": (lambda: _edit(_good_toml(), "EI_design = 500000000.0", "EI_design = 1e-300"),
+                  r"structure\.EI_design: 1e-300 N m² is outside the physical range"),
+    "mass 1e300": (lambda: _edit(_good_toml(), "mass_per_length = 30000.0",
+                                 "mass_per_length = 1e300"),
+                   r"structure\.mass_per_length: 1e\+300 kg/m is outside"),
+    "NUL in the site name": (lambda: _edit(_good_toml(), 'name = "', 'name = "a\\u0000'),
+                             r"site\.name: must be a non-empty key-safe name \(printable"),
 }
 
 
