@@ -32,6 +32,7 @@ import numpy as np
 from acquire.block import Event, SampleBlock
 from pipeline.config import SiteConfig
 from pipeline.errors import BridgeidError
+from pipeline.event_limits import event_problem
 from pipeline.identify.integrals import Window
 from pipeline.identify.passage import fundamental_frequency, identify_passage
 from pipeline.stream.align import ChannelAligner, Gap
@@ -77,6 +78,7 @@ class PassageCounters:
     aborted: int = 0
     failed: int = 0
     events: int = 0
+    rejected_events: int = 0  # events unfit to feed the detector (pipeline/event_limits.py)
     errors: int = 0  # blocks the streaming stages refused (each restarts them, see feed_block)
 
 
@@ -121,6 +123,7 @@ class PassagePipeline:
         self.on_result = on_result or (lambda r: None)
         self.counters = PassageCounters()
         self._reported = 0  # passages reported so far, any outcome: their numbers
+        self._clock_ns: int | None = None  # end of the latest block: the data clock
         self.results: list[dict] | deque[dict] = (
             [] if keep_results is None else deque(maxlen=keep_results))
         self._aligner: ChannelAligner | None = None
@@ -143,6 +146,7 @@ class PassagePipeline:
             return
         c.blocks[block.channel] = c.blocks.get(block.channel, 0) + 1
         c.samples[block.channel] = c.samples.get(block.channel, 0) + block.n
+        self._clock_ns = max(self._clock_ns or block.end_ns, block.end_ns)
         try:
             if self._aligner is None:
                 self._aligner = ChannelAligner(self.channels, block.rate_hz)
@@ -180,6 +184,12 @@ class PassagePipeline:
         """Axle hits start a passage (they come before the vehicle enters); a vehicle event
         (speed, entry time) sets the vehicle's timing and the earliest possible end."""
         self.counters.events += 1
+        problem = event_problem(event, self._clock_ns)
+        if problem is not None:
+            self.counters.rejected_events += 1
+            self.last_error = f"{event.kind} event from {event.source or '?'} rejected: {problem}"
+            log.warning("%s", self.last_error)
+            return
         if event.kind == "axle":
             self._axle_times.append(event.time_ns)
             slowest = min((v.speed for v in self.site.vehicles), default=None)

@@ -181,7 +181,8 @@ class PipelineService:
         return finite_json({
             "state": "passage" if self.pipeline.active else "idle",
             "channels": channels, "passages": c.passages, "aborted": c.aborted,
-            "failed": c.failed, "events": c.events, "received": dict(self.received),
+            "failed": c.failed, "events": c.events, "rejected_events": c.rejected_events,
+            "received": dict(self.received),
             "errors": self.errors,
             "rejected_messages": self.subscriber.stats.rejected if self.subscriber else 0,
             "missed_messages": self.subscriber.stats.missed if self.subscriber else 0,

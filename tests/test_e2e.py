@@ -172,3 +172,37 @@ def test_axle_events_start_the_passage_before_the_vehicle_enters():
     entry_ns = T0_NS + round((site.vehicles[0].entry_time - pre) * 1e9)
     assert r["window_ns"]["start"] <= first_hit_ns < entry_ns
     assert abs(r["EI"] / series.recording.EI - 1) < 3 * r["EI_std"] / r["EI"]
+
+
+def test_hostile_events_are_rejected_and_counted_and_change_nothing():
+    """Events anyone on the bus could publish: no entry time, speed 0 or "fast", times of 10⁴⁰
+    ns or a day away. Each is rejected and counted; the passage is identified exactly as
+    without them."""
+    site = parse_site(demo_text(passages=1), "<demo>")
+    series = passage_series(site)
+    rate = series.rate_hz
+    signals = {k: v for k, v in series.signals.items() if k.startswith("w:")}
+    blocks = _blocks(signals, rate, np.random.default_rng(5))
+    entry = T0_NS + round((site.vehicles[0].entry_time - series.recording.t[0]) * 1e9)
+    hostile = [Event("vehicle", T0_NS, data={"speed": 5.0}),
+               Event("vehicle", T0_NS, data={"speed": 0, "entry_time_ns": entry}),
+               Event("vehicle", T0_NS, data={"speed": "fast", "entry_time_ns": entry}),
+               Event("vehicle", T0_NS, data={"speed": 5.0, "entry_time_ns": 10**40}),
+               Event("axle", 10**40, data={"detector": 0}),
+               Event("axle", T0_NS + 86_400 * 10**9, data={"detector": 0})]
+    hits = [Event("axle", T0_NS + round(i * 1e9 / rate),
+                  data={"detector": int(series.signals["axle:detectors"][i])})
+            for i in np.nonzero(series.signals["axle:detectors"] >= 0)[0]]
+    results = []
+    for events in ([], hostile):
+        pipe = PassagePipeline(site, diagnose=False)
+        pipe.feed_block(blocks[0])  # the data clock starts
+        for e in events + hits:
+            pipe.feed_event(e)
+        for b in blocks[1:]:
+            pipe.feed_block(b)
+        assert pipe.counters.rejected_events == len(events)
+        results.append(pipe.results)
+    clean, attacked = results
+    assert [r["status"] for r in attacked] == ["ok"]
+    assert attacked[0]["EI"] == clean[0]["EI"] and attacked[0]["EI_std"] == clean[0]["EI_std"]
