@@ -4,9 +4,9 @@ Why not ``zenoh.ext``. Its advanced publisher/subscriber (zenoh 1.10) answer a n
 history query with whatever the cache holds *when the query reaches the publisher*: live puts made
 between the subscriber's declaration and that moment push the oldest entries out of a full cache
 (measured: a 21-deep cache answered 19..39 instead of 9..29 + live 30..39 in 36 of 40 rounds
-of ``tests/repro_zenoh_ext_history.py``), and the subscriber is never told when its history is complete, so a consumer that must
-merge history and live data in time order can only wait a fixed time and hope. Both gave flaky
-catch-up. This module builds catch-up on what Zenoh does guarantee: a reliable, ordered link per
+of ``tests/repro_zenoh_ext_history.py``), and the subscriber is never told when its history is
+complete, so a consumer that must merge history and live data in time order can only wait a
+fixed time and hope. Both gave flaky catch-up. This module builds catch-up on what Zenoh does guarantee: a reliable, ordered link per
 key with ``CongestionControl.BLOCK``, and queries that end when every matching queryable has
 answered (or the timeout passes).
 

@@ -211,13 +211,11 @@ def _cmd_replay(args) -> int:
 
 
 def _cmd_recover(args) -> int:
-    from replay.recover import recover
+    from replay.recover import exit_status, recover
 
     rep = recover(args.broken, args.fixed)
-    print(f"recovered {rep.messages} messages on {rep.channels} topics into {args.fixed}; "
-          f"{rep.bytes_lost} bytes after the last complete record dropped"
-          + ("" if rep.complete else f" ({rep.error})"))
-    return 0
+    print(rep.line(args.fixed))
+    return exit_status(rep)
 
 
 def _cmd_simulate(args) -> int:

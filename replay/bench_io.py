@@ -207,7 +207,8 @@ def bench_zenoh(seconds: float) -> None:
 
 def bench_history(n: int = 20_000) -> None:
     """Publishing cost of numbering and caching (acquire/history.py), and how long a late
-    subscriber takes to catch up: ``n`` 1 kB raw messages on one key (0.1 s blocks), a subscriber session and
+    subscriber takes to catch up: ``n`` 1 kB raw messages on one key (0.1 s blocks), a subscriber
+    session and
     a publishing session in this process, on loopback."""
     print(f"== history: {n} messages of 1 kB on one key, two sessions in one process")
     payload = b"x" * 1000

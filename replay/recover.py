@@ -11,6 +11,8 @@ CLI: ``python -m replay.recover BROKEN.mcap FIXED.mcap``.
 from __future__ import annotations
 
 import argparse
+import io
+import mmap
 import os
 import sys
 import zlib
@@ -18,8 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Attachment, Channel, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import (Attachment, Channel, Chunk, Footer, Header, Message, Metadata,
+                          Schema)
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from pipeline.errors import LogError
@@ -30,91 +33,206 @@ __all__ = ["RecoverReport", "main", "recover"]
 @dataclass(frozen=True)
 class RecoverReport:
     """messages: copied; channels: MCAP channels (topics) copied; bytes_lost: bytes of the input
-    after the last complete record; complete: the input had its footer (nothing was lost);
-    error: why reading stopped (``""`` when complete)."""
+    not copied (damaged records skipped and the unfinished tail); complete: the input had its
+    footer and nothing was skipped; error: why reading stopped (``""`` when complete);
+    damaged: (offset, length in bytes, reason) of each damaged record skipped."""
 
     messages: int
     channels: int
     bytes_lost: int
     complete: bool
     error: str = ""
+    damaged: tuple[tuple[int, int, str], ...] = ()
+
+    def line(self, fixed: str | os.PathLike) -> str:
+        """The one-line report both command lines print."""
+        skipped = (f"; {len(self.damaged)} damaged record(s) skipped "
+                   f"({sum(n for _, n, _ in self.damaged)} bytes, first at offset "
+                   f"{self.damaged[0][0]}: {self.damaged[0][2]})" if self.damaged else "")
+        tail = "" if self.complete or not self.error else f"; reading ended: {self.error}"
+        return (f"recovered {self.messages} messages on {self.channels} topics into {fixed}; "
+                f"{self.bytes_lost} bytes not recovered{skipped}{tail}")
+
+
+class _Damaged(Exception):
+    """A record that cannot be read although the file goes on (bad CRC, bad compression, a
+    message on a channel never declared): skip it by its own length and read on."""
+
+
+# Reading errors that mean "this record is damaged" (not "the file ends here").
+_DAMAGE = (McapError, ValueError, zlib.error, EOFError, UnicodeDecodeError, MemoryError,
+           OverflowError, _Damaged)
+
+
+def _is_codec_error(exc: Exception) -> bool:
+    return type(exc).__module__.split(".")[0] in ("zstandard", "lz4", "_zstd")
 
 
 def recover(broken_path: str | os.PathLike, fixed_path: str | os.PathLike, *,
             compression: CompressionType = CompressionType.ZSTD) -> RecoverReport:
-    """Copy every complete record of ``broken_path`` into a new, complete ``fixed_path``."""
+    """Copy every complete, intact record of ``broken_path`` into a new ``fixed_path``.
+
+    A damaged record (a chunk whose CRC or compression fails, a message on an unknown channel)
+    is skipped by its own length field and reading resynchronises on the next record, so every
+    intact chunk after it is kept; reading ends at the end of the data, at a record that runs
+    past the end (the cut of a killed writer) or at a length field that cannot be followed.
+    ``fixed_path`` must not exist (nothing is ever written over, the input least of all); the
+    output is written beside it under a temporary name and linked into place only when done.
+    """
     broken, fixed = Path(broken_path), Path(fixed_path)
-    if broken.resolve() == fixed.resolve():
-        raise LogError(f"recover: output {fixed} must differ from the input")
-    size = broken.stat().st_size
-    messages = 0
-    schema_ids: dict[int, int] = {}
-    channel_ids: dict[int, int] = {}
-    complete = False
-    error = ""
-    good_end = 0
+    if fixed.exists() or broken.resolve() == fixed.resolve():
+        raise LogError(f"recover: output {fixed} exists (recover never writes over a file, "
+                       "the input least of all): give a new name")
     try:
         src = open(broken, "rb")  # noqa: SIM115 - closed below
     except OSError as exc:
         raise LogError(f"recover: cannot open {broken}: {exc}") from exc
-    with src, open(fixed, "wb") as dst:
-        writer = Writer(dst, compression=compression)
-        started = False
-        try:
-            for record in StreamReader(src, validate_crcs=True).records:
-                if isinstance(record, Header):
-                    writer.start(profile=record.profile, library=record.library)
-                    started = True
-                    continue
-                if not started:
-                    error = "the first record is not an MCAP header"
+    tmp = fixed.with_name(f".{fixed.name}.recovering-{os.getpid()}")
+    try:
+        with src, open(tmp, "xb") as dst:
+            copy = _Copy(src, Writer(dst, compression=compression), broken)
+            copy.run()
+        if not copy.started:
+            raise LogError(f"recover: {broken} has no complete MCAP header ({copy.error})")
+        os.link(tmp, fixed)  # fails if fixed appeared meanwhile: still nothing written over
+    finally:
+        tmp.unlink(missing_ok=True)
+    return copy.report()
+
+
+class _Copy:
+    """The record-by-record copy behind :func:`recover`."""
+
+    def __init__(self, src, writer: Writer, broken: Path) -> None:
+        self.src, self.writer, self.broken = src, writer, broken
+        self.size = os.fstat(src.fileno()).st_size
+        self.schema_ids: dict[int, int] = {}
+        self.channel_ids: dict[int, int] = {}
+        self.messages = 0
+        self.started = self.complete = False
+        self.error = ""
+        self.good_end = 0  # end of the last record read whole
+        self.damaged: list[tuple[int, int, str]] = []
+
+    def run(self) -> None:
+        skip_magic = False
+        while True:
+            try:
+                reader = StreamReader(self.src, skip_magic=skip_magic, validate_crcs=True,
+                                      record_size_limit=self.size)
+                for record in reader.records:
+                    self._copy(record)
+                    # Records inside a chunk are yielded after the whole chunk was read, so the
+                    # position after any yielded record ends a complete top-level record.
+                    self.good_end = self.src.tell()
+                break
+            except EndOfFile as exc:  # the cut: a record that runs past the end of the file
+                self.error = f"EndOfFile: {exc}" if str(exc) else "EndOfFile"
+                break
+            except Exception as exc:  # noqa: BLE001 - classified just below
+                if not (isinstance(exc, _DAMAGE) or _is_codec_error(exc)):
+                    raise  # not a damaged file: a bug of ours, let it show
+                if not self.started:
+                    self.error = f"{type(exc).__name__}: {exc}"
                     break
-                if isinstance(record, Schema):
-                    if record.id not in schema_ids:
-                        schema_ids[record.id] = writer.register_schema(
-                            record.name, record.encoding, record.data)
-                elif isinstance(record, Channel):
-                    if record.id not in channel_ids:
-                        channel_ids[record.id] = writer.register_channel(
-                            record.topic, record.message_encoding,
-                            schema_ids.get(record.schema_id, 0), dict(record.metadata))
-                elif isinstance(record, Message):
-                    cid = channel_ids.get(record.channel_id)
-                    if cid is None:
-                        raise LogError(f"recover: {broken}: message on unknown channel id "
-                                       f"{record.channel_id} at offset {src.tell()}")
-                    writer.add_message(cid, record.log_time, record.data, record.publish_time,
-                                       record.sequence)
-                    messages += 1
-                elif isinstance(record, Metadata):
-                    writer.add_metadata(record.name, dict(record.metadata))
-                elif isinstance(record, Attachment):
-                    writer.add_attachment(record.create_time, record.log_time, record.name,
-                                          record.media_type, record.data)
-                elif isinstance(record, Footer):
-                    complete = True
-                # Records inside a chunk are yielded after the whole chunk was read, so the
-                # position after any yielded record is the end of a complete top-level record.
-                good_end = src.tell()
-        except (EndOfFile, McapError, ValueError, zlib.error, EOFError, UnicodeDecodeError) as exc:
-            # The cut: a record whose length or body runs past the end of the file.
-            error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-        except Exception as exc:  # zstd/lz4 raise their own types on a truncated chunk
-            if type(exc).__module__.split(".")[0] not in ("zstandard", "lz4", "_zstd"):
-                raise
-            error = f"{type(exc).__name__}: {exc}"
-        if started:
-            writer.finish()
-    if not started:
-        fixed.unlink(missing_ok=True)  # leave no empty "fixed" file behind
-        raise LogError(f"recover: {broken} has no complete MCAP header ({error})")
-    return RecoverReport(messages=messages, channels=len(channel_ids),
-                         bytes_lost=0 if complete else size - good_end, complete=complete,
-                         error="" if complete else error)
+                if not self._skip(exc):
+                    break
+                skip_magic = True
+        if self.started:
+            self.writer.finish()
+
+    def _skip(self, exc: Exception) -> bool:
+        """Step over the damaged record at ``good_end``: by its own length when that lands on a
+        record, else at the next intact chunk found by scanning. False when neither exists (the
+        cut of a killed writer, or damage up to the end)."""
+        reason = f"{type(exc).__name__}: {exc}"[:200]
+        self.src.seek(self.good_end)
+        head = self.src.read(9)
+        length = int.from_bytes(head[1:9], "little") if len(head) == 9 else -1
+        after = self.good_end + 9 + length
+        if not (0 <= length and after < self.size and self._opcode_at(after)):
+            after = self._next_intact_chunk(self.good_end + 1)
+        if after is None:
+            self.error = reason
+            return False
+        self.damaged.append((self.good_end, after - self.good_end, reason))
+        self.src.seek(after)
+        self.good_end = after
+        return True
+
+    def _opcode_at(self, offset: int) -> bool:
+        self.src.seek(offset)
+        b = self.src.read(1)
+        return len(b) == 1 and 0x01 <= b[0] <= 0x10
+
+    def _next_intact_chunk(self, start: int) -> int | None:
+        """Offset of the first chunk record at or after ``start`` whose CRC checks (a length
+        field that cannot be followed: resynchronise on the record structure)."""
+        with mmap.mmap(self.src.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+            p = mm.find(b"\x06", start)
+            while p != -1:
+                length = int.from_bytes(mm[p + 1:p + 9], "little")
+                end = p + 9 + length
+                lands = end == self.size or (end < self.size and 0x01 <= mm[end] <= 0x10)
+                if 40 <= length and lands:
+                    try:
+                        rec = next(iter(StreamReader(io.BytesIO(mm[p:end]), skip_magic=True,
+                                                     emit_chunks=True).records))
+                        if isinstance(rec, Chunk):
+                            breakup_chunk(rec, validate_crc=True)
+                            return p
+                    except Exception:  # noqa: BLE001 - not a chunk here: look further
+                        pass
+                p = mm.find(b"\x06", p + 1)
+        return None
+
+    def _copy(self, record) -> None:
+        w = self.writer
+        if isinstance(record, Header):
+            if not self.started:
+                w.start(profile=record.profile, library=record.library)
+                self.started = True
+            return
+        if not self.started:
+            raise McapError("the first record is not an MCAP header")
+        if isinstance(record, Schema):
+            if record.id not in self.schema_ids:
+                self.schema_ids[record.id] = w.register_schema(record.name, record.encoding,
+                                                               record.data)
+        elif isinstance(record, Channel):
+            if record.id not in self.channel_ids:
+                self.channel_ids[record.id] = w.register_channel(
+                    record.topic, record.message_encoding,
+                    self.schema_ids.get(record.schema_id, 0), dict(record.metadata))
+        elif isinstance(record, Message):
+            cid = self.channel_ids.get(record.channel_id)
+            if cid is None:
+                raise _Damaged(f"message on unknown channel id {record.channel_id}")
+            w.add_message(cid, record.log_time, record.data, record.publish_time,
+                          record.sequence)
+            self.messages += 1
+        elif isinstance(record, Metadata):
+            w.add_metadata(record.name, dict(record.metadata))
+        elif isinstance(record, Attachment):
+            w.add_attachment(record.create_time, record.log_time, record.name,
+                             record.media_type, record.data)
+        elif isinstance(record, Footer):
+            self.complete = True
+
+    def report(self) -> RecoverReport:
+        skipped = sum(n for _, n, _ in self.damaged)
+        tail = 0 if self.complete else self.size - self.good_end
+        return RecoverReport(messages=self.messages, channels=len(self.channel_ids),
+                             bytes_lost=skipped + tail,
+                             complete=self.complete and not self.damaged,
+                             error="" if self.complete and not self.damaged else self.error,
+                             damaged=tuple(self.damaged))
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m replay.recover BROKEN FIXED``: prints the report; 0 on success."""
+    """``python -m replay.recover BROKEN FIXED``: prints the report. Exit 0 when the log was
+    whole or only its unfinished tail was missing (a killed writer), 1 when damaged records had
+    to be skipped, 2 when nothing could be recovered (as ``bridgeid recover``)."""
     ap = argparse.ArgumentParser(prog="python -m replay.recover", description=__doc__.split("\n")[0])
     ap.add_argument("broken")
     ap.add_argument("fixed")
@@ -123,10 +241,14 @@ def main(argv: list[str] | None = None) -> int:
         r = recover(args.broken, args.fixed)
     except LogError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 1
-    print(f"{args.fixed}: {r.messages} messages on {r.channels} channels recovered; "
-          f"{r.bytes_lost} bytes lost" + (f" ({r.error})" if r.error else ""))
-    return 0
+        return 2
+    print(r.line(args.fixed))
+    return exit_status(r)
+
+
+def exit_status(report: RecoverReport) -> int:
+    """1 when intact data could not be reached past a damaged record, else 0."""
+    return 1 if report.damaged else 0
 
 
 if __name__ == "__main__":

@@ -3,8 +3,8 @@
 Use it before relying on a timing-sensitive test::
 
     .venv/bin/python tests/repeat.py 50 tests/test_transport.py
-    .venv/bin/python tests/repeat.py 20 "tests/test_transport.py::test_late_subscriber_catches_up_from_the_publishers_cache"
-    .venv/bin/python tests/repeat.py 5 tests/test_transport.py --load 2   # with 2 busy CPU hogs beside
+    .venv/bin/python tests/repeat.py 20 "tests/test_transport.py::test_history_settings"
+    .venv/bin/python tests/repeat.py 5 tests/test_transport.py --load 2  # 2 busy processes beside
 
 Each run is a fresh ``python -m pytest`` process (as in CI: no state survives between runs) with
 a JUnit XML report, read back for the outcome of every test. ``--load K`` starts K busy-looping

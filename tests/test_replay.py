@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -272,8 +273,68 @@ def test_recover_complete_file_and_cli(tmp_path, capsys) -> None:
     assert recover_main([str(cut), str(tmp_path / "fixed.mcap")]) == 0
     assert "messages on" in capsys.readouterr().out
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
-    assert recover_main([str(tmp_path / "junk.mcap"), str(tmp_path / "j2.mcap")]) == 1
+    assert recover_main([str(tmp_path / "junk.mcap"), str(tmp_path / "j2.mcap")]) == 2
     assert not (tmp_path / "j2.mcap").exists()
+
+
+def _chunks(path: Path) -> list[tuple[int, int]]:
+    """(offset, length in bytes) of each chunk record of a complete MCAP file, from its
+    summary."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    return sorted((c.chunk_start_offset, c.chunk_length) for c in summary.chunk_indexes)
+
+
+def _seqs_in(path: Path) -> list[int]:
+    with open(path, "rb") as f:
+        return sorted(wire.decode_block(m.data).seq for _, _, m in make_reader(f).iter_messages())
+
+
+@pytest.mark.parametrize("damage", ["bit flip", "length 2^40"])
+def test_recover_skips_a_damaged_chunk_and_keeps_every_intact_one_after_it(tmp_path,
+                                                                          damage) -> None:
+    rng = np.random.default_rng(4)
+    path = _record(tmp_path, [_block("w:s1", i, rng) for i in range(400)],
+                   settings=LoggingSettings(chunk_size=16 * 1024))
+    chunks = _chunks(path)
+    assert len(chunks) >= 5
+    data = bytearray(path.read_bytes())
+    start, length = chunks[2]
+    if damage == "bit flip":
+        data[start + length // 2] ^= 0x40  # inside the compressed records: the CRC fails
+    else:  # the chunk record's own length: it cannot be followed, the next chunk is found
+        data[start + 1: start + 9] = (2**40).to_bytes(8, "little")
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(bytes(data))
+    fixed = tmp_path / "fixed.mcap"
+    report = recover(broken, fixed)
+    assert len(report.damaged) == 1 and report.damaged[0][0] == start
+    # skipped: that chunk by its own length, or (length unusable) up to the next intact chunk
+    skipped = report.damaged[0][1]
+    assert report.bytes_lost == skipped
+    assert skipped == (length if damage == "bit flip" else chunks[3][0] - start)
+    kept = _seqs_in(fixed)
+    assert len(kept) == report.messages and 0 < len(kept) < 400
+    lost = sorted(set(range(400)) - set(kept))
+    assert lost == list(range(lost[0], lost[-1] + 1))  # one chunk's run of blocks, nothing else
+    assert kept[-1] == 399  # every chunk after the damaged one is there
+    assert recover_main([str(broken), str(tmp_path / "again.mcap")]) == 1  # something was lost
+
+
+def test_recover_never_writes_over_a_file_or_its_input(tmp_path) -> None:
+    rng = np.random.default_rng(5)
+    path = _record(tmp_path, [_block("w:s1", i, rng) for i in range(10)])
+    original = path.read_bytes()
+    other = tmp_path / "other.mcap"
+    other.write_bytes(b"precious")
+    linked = tmp_path / "linked.mcap"
+    os.link(path, linked)  # the same file under another name
+    for target in (other, path, linked):
+        with pytest.raises(LogError, match="never writes over"):
+            recover(path, target)
+    assert other.read_bytes() == b"precious" and path.read_bytes() == original
+    assert recover_main([str(path), str(other)]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
 
 
 def test_no_recorder_flush_thread_outlives_its_recorder() -> None:
