@@ -36,15 +36,19 @@ The protocol:
 
 from __future__ import annotations
 
+import logging
 import secrets
 import struct
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
+
+log = logging.getLogger(__name__)
 
 __all__ = ["HEADER_SIZE", "HistoryCache", "StreamTracker", "header", "history_prefix",
            "new_stream_id", "parse_header"]
@@ -265,7 +269,9 @@ class StreamTracker:
         return got
 
     def _catch_up(self) -> None:
+        t0 = time.monotonic()
         replies = self._replies(None) if not self._closed else {}
+        log.info("catch-up: %d stream(s) answered in %.3f s", len(replies), time.monotonic() - t0)
         gaps: list[tuple[int, str, int, int]] = []
         with self._lock:
             for sk, msgs in replies.items():
@@ -288,7 +294,10 @@ class StreamTracker:
     def _fill(self, stream: int, key: str, lo: int, hi: int) -> None:
         """Ask one stream's cache for ``lo <= seq < hi`` (a new stream's past when ``lo`` is 0,
         else a live gap), then deliver it and what was held meanwhile."""
+        t0 = time.monotonic()
         msgs = self._replies(self._range_selector(key, stream, lo, hi)).get((stream, key), {})
+        log.info("%s: asked the cache of stream %016x for %d..%d: %d in %.3f s", key, stream,
+                 lo, hi - 1, len(msgs), time.monotonic() - t0)
         with self._lock:
             if lo > 0:
                 self.gaps_asked += 1

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
 import sys
 from pathlib import Path
 
@@ -92,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    level = os.environ.get("BRIDGEID_LOG_LEVEL")  # e.g. INFO: what the stages do, on stderr
+    if level:
+        logging.basicConfig(level=level.upper(), stream=sys.stderr,
+                            format="%(asctime)s %(process)d %(name)s %(levelname)s %(message)s")
     try:
         return _COMMANDS[args.command](args)
     except BridgeidError as exc:
