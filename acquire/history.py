@@ -194,8 +194,6 @@ class StreamTracker:
         self._closed = False
         self.missed = 0
         self.duplicates = 0
-        self.from_history = 0
-        self.gaps_asked = 0  # live gaps the caches were asked to fill
         self.recovered = 0  # messages of live gaps the caches filled
         self.catch_up_delivered = 0  # messages delivered before `complete` was set
         self.complete = threading.Event()
@@ -300,7 +298,6 @@ class StreamTracker:
                  lo, hi - 1, len(msgs), time.monotonic() - t0)
         with self._lock:
             if lo > 0:
-                self.gaps_asked += 1
                 self.recovered += len(msgs)
             self._stitch(key, self._streams[(stream, key)], msgs)
 
@@ -316,7 +313,6 @@ class StreamTracker:
                 if seq > st.next_seq:
                     self._miss(seq - st.next_seq, key)
             st.next_seq = seq + 1
-            self.from_history += 1
             self._hand_over(history[seq], True)
         for seq, message in held:  # a gap left before the first is counted missed there
             self._deliver_live(st, key, seq, message)

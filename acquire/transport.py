@@ -664,18 +664,7 @@ class Publisher(_SessionUser):
         tests) waits here first. Zenoh reports matching once the subscriber's declaration has
         reached this session, after which a BLOCK put reaches it.
         """
-        pub = self._outlet(kind, channel).zpub
-        matched = threading.Event()
-
-        def on_status(status: Any) -> None:
-            if status.matching:
-                matched.set()
-
-        listener = pub.declare_matching_listener(on_status)
-        try:
-            return bool(pub.matching_status.matching) or matched.wait(timeout)
-        finally:
-            listener.undeclare()
+        return _wait_matching(self._outlet(kind, channel).zpub, timeout)
 
     def close(self) -> None:
         """Undeclare the publishers and close the session if this object opened it. Idempotent."""
@@ -766,7 +755,7 @@ class Subscriber(_SessionUser):
         self._closed = False
         self.history = history
         self._history_wait_s = history_wait_s
-        prefix = site_prefix(site)
+        self._prefix = prefix = site_prefix(site)
         self._history_root = hist.history_prefix(prefix)
         self._tracker = hist.StreamTracker(self._deliver, self._history_query, prefix,
                                            history=history, on_miss=self._on_miss)
@@ -823,9 +812,7 @@ class Subscriber(_SessionUser):
             timeout=hist.QUERY_TIMEOUT_S if selector is None else RANGE_TIMEOUT_S,
             congestion_control=zenoh.CongestionControl.BLOCK)  # replies take the query's QoS
         try:
-            if not querier.matching_status.matching:
-                _wait_matching(querier, self._history_wait_s if selector is None
-                               else RANGE_WAIT_S)
+            _wait_matching(querier, self._history_wait_s if selector is None else RANGE_WAIT_S)
             params = selector.split("?", 1)[1] if selector is not None else None
             for reply in querier.get(parameters=params):
                 sample = reply.ok
@@ -833,7 +820,7 @@ class Subscriber(_SessionUser):
                 hkey = str(sample.key_expr) if sample is not None else ""
                 if numbered is None or not hkey.startswith(self._history_root + "/"):
                     continue
-                key = self._history_root[:-len("/history")] + hkey[len(self._history_root):]
+                key = self._prefix + hkey[len(self._history_root):]  # the live key
                 msg = self._accept(key, sample.payload.to_bytes, True)
                 if msg is not False:
                     yield key, numbered[0], numbered[1], msg
@@ -879,12 +866,13 @@ class Subscriber(_SessionUser):
         self._release([self._sub])
 
 
-def _wait_matching(querier: Any, timeout: float) -> bool:
-    """Wait up to ``timeout`` s until ``querier`` matches a queryable; True when it does."""
+def _wait_matching(entity: Any, timeout: float) -> bool:
+    """Wait up to ``timeout`` s until a Zenoh publisher matches a subscriber, or a querier a
+    queryable; True when it does."""
     matched = threading.Event()
-    listener = querier.declare_matching_listener(
+    listener = entity.declare_matching_listener(
         lambda status: matched.set() if status.matching else None)
     try:
-        return bool(querier.matching_status.matching) or matched.wait(timeout)
+        return bool(entity.matching_status.matching) or matched.wait(timeout)
     finally:
         listener.undeclare()
