@@ -182,6 +182,7 @@ class PipelineService:
             "state": "passage" if self.pipeline.active else "idle",
             "channels": channels, "passages": c.passages, "aborted": c.aborted,
             "failed": c.failed, "events": c.events, "rejected_events": c.rejected_events,
+            "axle_events": self.pipeline.axle_event_timing,
             "received": dict(self.received),
             "errors": self.errors,
             "rejected_messages": self.subscriber.stats.rejected if self.subscriber else 0,

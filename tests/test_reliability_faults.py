@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from reliability_harness import Run, logged_blocks, logged_events, site_text, specs_of
+from reliability_harness import (Run, logged_blocks, logged_events, passage_results, site_text,
+                                 specs_of)
 
 from acquire.block import SampleBlock
 from acquire.sim_can import SimCanAdapter
@@ -84,7 +85,7 @@ def test_every_fault_kind_counted_logged_with_raw_bytes_and_survived(tmp_path: P
     with Run(site, text, [laser, ranger, node], tmp_path) as run:
         run.start_child()
         acq = run.start_acquisition()
-        results = run.wait_results(4, timeout=120.0)
+        results = run.wait_results(3, timeout=120.0)
         # every device has sent everything before acquisition stops
         for ad in (laser, ranger):
             assert ad.sensor is not None and ad.sensor.wait_done(30.0)
@@ -99,6 +100,7 @@ def test_every_fault_kind_counted_logged_with_raw_bytes_and_survived(tmp_path: P
                        >= blocks_sent, 20.0)
         run.child.stop()
     child = run.child
+    results = passage_results(child)  # all of them, also any that came after the three awaited
     # a clean stop on SIGTERM (the SUMMARY line is printed after the log is closed)
     assert child.summary is not None and child.proc.returncode in (0, -15), child.lines[-5:]
 
@@ -146,17 +148,17 @@ def test_every_fault_kind_counted_logged_with_raw_bytes_and_survived(tmp_path: P
     assert Counter(b.channel for b in local) == per_channel
 
     # -- the passage hit by the missing block is aborted with the reason; the others identified
-    # After the gap the rest of passage 2 is detected as a passage of its own: the data resumed
-    # while the vehicle was on the bridge, so it is rejected as incomplete, never identified.
+    # After the gap the data resume while the vehicle is still on the bridge: the detector takes
+    # no reference from them (not quiet) and arms once the bridge is at rest again, so the rest
+    # of passage 2 is never a passage of its own and passage 3 is found and identified, however
+    # late the vehicle events arrive (they once armed a passage there that never decayed).
     statuses = [r["status"] for r in results]
-    assert statuses == ["ok", "aborted", "aborted", "ok"], [(r["status"], r.get("reason"))
-                                                            for r in results]
+    assert statuses == ["ok", "aborted", "ok"], [(r["status"], r.get("reason")) for r in results]
     # one number per passage reported, whatever its outcome (it was 1, 2, 2, 3)
-    assert [r["passage"] for r in results] == [1, 2, 3, 4]
+    assert [r["passage"] for r in results] == [1, 2, 3]
     aborted = results[1]
     assert "gap" in aborted["reason"] and "w:s3" in aborted["reason"], aborted
-    assert results[2]["reason"].startswith("incomplete: the data resumed"), results[2]
-    for r in (results[0], results[3]):
+    for r in (results[0], results[2]):
         assert abs(r["EI"] / series.recording.EI - 1) < 5e-3, r
     print(f"\nFAULTS injected and survived: {sum(expected.values())} rejects "
           f"{dict(sorted(expected.items()))}; gaps laser {laser.stats.gaps}, ranger "
@@ -247,6 +249,7 @@ def test_unplug_replug_mid_passage_end_to_end(tmp_path: Path) -> None:
         sim1.close()
         if sim2 is not None:
             sim2.close()
+    results = passage_results(run.child)  # all of them, also any after the three awaited
     assert resumed_s < 2.0, resumed_s
     assert laser.stats.reconnects == 1 and laser.stats.faults >= 1
     events = logged_events(sorted(run.pipe_log.glob("*.mcap")))

@@ -162,3 +162,79 @@ def test_params_and_input_errors_name_the_key_or_channel():
         det.update({"w:a": np.zeros(5)})
     with pytest.raises(ConfigError, match="no response channel"):
         DecayDetector(1000.0, 0, ["F:x"], PARAMS)
+
+
+def stream_with_late_events(rec, params, events, lag_s, sizes_seed=5):
+    """Feed a record in seeded random blocks; each event is added only once the detector has
+    processed ``lag_s`` of data past its time (events and blocks travel separately)."""
+    rng = np.random.default_rng(sizes_seed)
+    det = DecayDetector(rec.rate_hz, rec.t0_ns, list(rec.channels), params)
+    pending = sorted(events, key=lambda e: e.time_ns)
+    n = len(next(iter(rec.channels.values())))
+    pos, out = 0, []
+    while pos < n:
+        k = min(int(rng.integers(1, 300)), n - pos)
+        det.update({c: v[pos:pos + k] for c, v in rec.channels.items()})
+        pos += k
+        now = rec.t0_ns + pos * 1_000_000
+        while pending and pending[0].time_ns + lag_s * 1e9 <= now:
+            det.add_axle(pending.pop(0))
+        out.extend(det.pop_completed())
+    return det, out
+
+
+@pytest.mark.parametrize("lag_s", [0.3, 2.0, 4.5])  # + < 0.3 s of block: within late_s
+def test_late_axle_events_give_the_windows_of_events_in_time(lag_s):
+    """An axle hit that reaches the detector after the samples at its time (up to late_s) starts
+    the passage at its own sample, and a vehicle event moves the earliest end, as in time."""
+    rec = three_passages(seed=4)
+    t0 = rec.t0_ns
+    events = [AxleEvent(t0 + 9_500_000_000, t0 + 20_000_000_000),   # before passage 1's onset
+              AxleEvent(t0 + 29_800_000_000, t0 + 33_000_000_000),  # passage 2
+              AxleEvent(t0 + 31_000_000_000, t0 + 34_000_000_000)]  # its vehicle event
+    batch = detect_passages(t0, rec.rate_hz, rec.channels, PARAMS, axles=events)
+    assert [w.onset_ns for w in batch[:2]] == [events[0].time_ns, events[1].time_ns]
+    det, windows = stream_with_late_events(rec, PARAMS, events, lag_s)
+    assert windows == batch
+    assert det.late_events == 3 and det.ignored_events == 0
+
+
+def test_an_axle_event_too_late_or_inside_an_ended_passage_starts_nothing():
+    rec = three_passages(seed=4)
+    t0 = rec.t0_ns
+    plain = detect_passages(t0, rec.rate_hz, rec.channels, PARAMS)
+    # 6 s late (late_s = 5) in the quiet between passages 2 and 3: acting at the sample it
+    # arrived would start a passage 6 s after the vehicle it announced
+    det, windows = stream_with_late_events(
+        rec, PARAMS, [AxleEvent(t0 + 40_000_000_000, t0 + 40_500_000_000)], lag_s=6.0)
+    assert windows == plain
+    assert det.late_events == 1 and det.ignored_events == 1
+    # a vehicle event of passage 1 that arrives after the passage ended
+    ended = plain[0].end_ns
+    det, windows = stream_with_late_events(
+        rec, PARAMS, [AxleEvent(ended - 500_000_000, ended)], lag_s=1.0)
+    assert windows == plain and det.ignored_events == 1
+
+
+def test_first_reference_after_a_gap_waits_for_the_structure_at_rest():
+    """Data that resume while a vehicle is on the structure are no quiet reference: given the
+    noise before the gap, the detector arms only once the response has died away, so the rest
+    of that passage is never a passage of its own, and the next one is found as in the whole
+    record. Without the hint it arms on the moving structure and never decays back to it."""
+    slow = SynthPassage(10.0, 20.0, amp=2e-2)  # a slow crossing: 10 s to 30 s
+    rec = synth_record(6, 90.0, (slow, SynthPassage(60.0, 2.0, amp=3e-3)), f1_hz=F1,
+                       zeta=ZETA, sigma=SIGMA)
+    params = DetectParams(f1_hz=F1, pre_s=2.0)
+    resume = 19_000  # samples: the data resume near the peak of the slow crossing
+    tail = {c: v[resume:] for c, v in rec.channels.items()}
+    t_resume = rec.t0_ns + resume * 1_000_000
+    whole = detect_passages(rec.t0_ns, rec.rate_hz, rec.channels, params)
+    assert len(whole) == 2
+    # the slow vehicle's event (its timing from the axle detectors) comes in after the resumption
+    vehicle = AxleEvent(t_resume + 2_500_000_000, rec.t0_ns + 30_000_000_000)
+    hinted = DecayDetector(rec.rate_hz, t_resume, list(tail), params,
+                           noise_hint=np.full(2, SIGMA)).add_axle(vehicle).update(tail)
+    assert hinted.pop_completed() == whole[1:]
+    assert hinted.refused_references >= 10 and hinted.armed and hinted.ignored_events == 1
+    blind = DecayDetector(rec.rate_hz, t_resume, list(tail), params).add_axle(vehicle)
+    assert blind.update(tail).pop_completed() == [] and blind.active is not None

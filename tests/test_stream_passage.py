@@ -219,7 +219,7 @@ def test_memory_bounded_on_long_noise():
                                 {c: v[pos:pos + 100] for c, v in rec.channels.items()}))
     c = SampleCounts.of(asm.params, RATE)
     assert asm.pop_completed() == [] and not asm.active
-    assert asm.max_buffered <= c.pre + c.lead + c.min_on + 1 + 100
+    assert asm.max_buffered <= c.pre + c.lead + c.min_on + 1 + c.late + 100
 
 
 def test_gap_during_passage_aborts_it_and_detection_restarts():

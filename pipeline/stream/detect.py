@@ -8,14 +8,24 @@ What is implemented (per sample i of the stream, in this order)
 1. Reference. While idle, at every multiple of ``ref_every_s`` once ``pre_s`` of data are held,
    each response channel's reference (mean μ and standard deviation σ of the last ``pre_s``)
    is refreshed. It is frozen during a passage and after one until a whole ``pre_s`` of data past
-   the decay is available. Until the first reference exists the detector is not armed.
+   the decay is available. Until the first reference exists the detector is not armed. Given the
+   noise of the data before a gap (``noise_hint``, σ per response channel), the first reference
+   after it is taken only when no channel's σ exceeds ``NOISE_RATIO`` times that noise: data that
+   resume while a vehicle is on the structure are not a quiet reference, and a passage armed on one
+   would never decay back to it (for at most ``max_duration_s``; then the reference is taken).
 2. Characteristic functions. ``d = (y − μ)/σ`` per response channel (displacement ``w:``,
    strain ``e:``). Onset evidence: ``d² > k_on²`` on any channel. Decay evidence: the RMS envelope
    ``sqrt(mean(d²))`` over the last ``env_s`` below ``k_off`` on *every* channel. The mean of d² is
    taken over d² clipped at 2²⁰ and quantised to 2⁻²⁰ as integers, so the moving sums are exact
    integer arithmetic and the triggers do not depend on how the stream is cut into blocks.
 3. Axle events (:class:`AxleEvent`) due at sample i: while idle they start a passage at i; while
-   in a passage they move its earliest end later.
+   in a passage they move its earliest end later. An event that arrives after the samples at its
+   time were processed (events and blocks travel separately) acts as if it had come in time when
+   it is at most ``late_s`` late: it starts the passage at its own sample, with the reference that
+   was in effect there, or moves the onset of the passage in progress back to it. An event older
+   than that, before the data, or inside a passage already ended cannot start one; it is counted
+   (``ignored_events``), never acted on at a later sample (a window starting after the vehicle
+   entered would be integrated silently short).
 4. Idle: a passage starts when a force channel exceeds ``force_threshold`` or the response onset
    evidence has held for ``min_on_s`` (onset = the first sample of that run).
    In a passage: it ends normally when the decay evidence, with no force above threshold and at or
@@ -46,6 +56,8 @@ CLIP = float(2**20)
 """d² is clipped here before quantising (far above any k_off², so decisions are unchanged)."""
 QMAX = int(CLIP * SCALE)
 """Quantised d² of a sample with no reference yet (counts as 'not quiet')."""
+NOISE_RATIO = 4.0
+"""A first reference after a gap whose σ exceeds this many times the noise before it is refused."""
 
 
 @dataclass(frozen=True)
@@ -57,7 +69,8 @@ class DetectParams:
     decay threshold on the RMS envelope and the envelope window. pre_s: reference (quiet) window;
     also the pre-window a completed passage carries for the baseline fit. ref_every_s: reference
     refresh interval while idle. lead_s: how far before the onset the integration window starts.
-    max_duration_s: time-out after the onset. force_threshold: N, or None to ignore force channels.
+    max_duration_s: time-out after the onset. late_s: how late (in data time) an axle event may
+    arrive and still act at its own sample. force_threshold: N, or None to ignore force channels.
     response_prefixes / force_prefixes: channel-name prefixes of each role. sigma_floor: lower bound
     of a reference σ (units of the channel), for noise-free simulated channels.
     """
@@ -72,6 +85,7 @@ class DetectParams:
     ref_every_s: float = 1.0
     lead_s: float = 0.5
     max_duration_s: float = 120.0
+    late_s: float = 5.0
     force_threshold: float | None = None
     response_prefixes: tuple[str, ...] = ("w:", "e:")
     force_prefixes: tuple[str, ...] = ("F:",)
@@ -85,7 +99,7 @@ class DetectParams:
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"detection parameter {key!r}: expected a finite number > 0, "
                                   f"got {value!r}")
-        for key in ("lead_s", "sigma_floor"):
+        for key in ("lead_s", "sigma_floor", "late_s"):
             value = getattr(self, key)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"detection parameter {key!r}: expected a finite number >= 0, "
@@ -149,6 +163,7 @@ class SampleCounts:
     env: int
     hold: int
     max_len: int
+    late: int
 
     @classmethod
     def of(cls, params: DetectParams, rate_hz: float) -> SampleCounts:
@@ -160,6 +175,7 @@ class SampleCounts:
             env=n_samples(params.env_s, rate_hz),
             hold=n_samples(params.hold_s, rate_hz),
             max_len=n_samples(params.max_duration_s, rate_hz),
+            late=n_samples(params.late_s, rate_hz, minimum=0),
         )
         # Bounds that keep the int64 moving sums exact (see SCALE/CLIP) and the clip harmless.
         if counts.env > 2**20 or counts.ref > 2**21:
@@ -226,8 +242,9 @@ class DecayDetector:
     takes a mapping name → 1-D array (or an object with ``.channels`` such a mapping and
     ``.start_ns``) of the next samples and returns ``self``; ``pop_completed()`` returns the
     passages that ended since the last call, each exactly once. ``add_axle`` schedules an axle
-    event; deliver it before the samples after its time (a late one acts at the next sample
-    and is counted in ``late_events``). coalesce: process input only once this many samples
+    event; one that arrives after the samples at its time is counted in ``late_events`` and
+    handled as the module docstring says (step 3). noise_hint: σ per response channel of the
+    data before a gap, or None (step 1). coalesce: process input only once this many samples
     are pending (0: at once); trades up to that much latency for throughput on small blocks,
     never changes the windows; ``flush()`` processes what is pending.
     """
@@ -239,6 +256,7 @@ class DecayDetector:
         channels: Sequence[str],
         params: DetectParams,
         coalesce: int = 0,
+        noise_hint: np.ndarray | None = None,
     ) -> None:
         if not rate_hz > 0:
             raise ConfigError(f"rate_hz must be > 0, got {rate_hz}")
@@ -273,6 +291,11 @@ class DecayDetector:
         self.fired = 0
         self.late_events = 0
         self.ignored_events = 0
+        self.refused_references = 0
+        self._noise = None if noise_hint is None else np.asarray(noise_hint, dtype=np.float64)
+        # The references of the last late_s (start index, μ, σ): a late event starts its passage
+        # with the one that was in effect at its sample.
+        self._refs: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
         if coalesce < 0:
             raise ConfigError(f"coalesce must be >= 0 samples, got {coalesce}")
         self.coalesce = coalesce
@@ -283,14 +306,46 @@ class DecayDetector:
     def add_axle(self, event: AxleEvent) -> DecayDetector:
         """Schedule an axle event (see module docstring, step 3)."""
         idx = index_at_or_after(self.t0_ns, self.rate_hz, event.time_ns)
-        if idx < self._i:
-            self.late_events += 1
-            idx = self._i
+        if self._i == 0:
+            idx = max(idx, 0)  # before any data: due at the first sample (as in the batch twin)
         ee = idx if event.earliest_end_ns is None else max(
             idx, index_at_or_after(self.t0_ns, self.rate_hz, event.earliest_end_ns))
+        if idx < self._i:
+            self.late_events += 1
+            self._late_event(idx, ee)
+            return self
         bisect.insort(self._events, (idx, self._n_events, ee))
         self._n_events += 1
         return self
+
+    def _late_event(self, idx: int, ee: int) -> None:
+        """An event whose sample ``idx`` was processed already: act as if it had come in time
+        when that is still possible (module docstring, step 3), else count it ignored."""
+        # Only within late_s, after the data began and after the previous passage ended; while
+        # idle every sample since idx was quiet of onset evidence, so starting there is what
+        # an event in time would have done.
+        retro = idx >= 0 and idx > self._prev_end and self._i - idx <= self.n.late
+        if self._active:
+            self._ee = max(self._ee, ee)
+            ref = self._reference_at(idx) if retro and idx < self._onset else None
+            if ref is not None:  # the reference freezes at the onset: the one in effect at idx
+                self._mu, self._sig = ref
+                self._onset = idx
+                self._start = max(idx - self.n.lead, self._prev_end + 1, 0)
+            return
+        ref = self._reference_at(idx) if retro else None
+        if ref is None:
+            self.ignored_events += 1
+            return
+        self._mu, self._sig = ref
+        self._activate(idx, ee)
+
+    def _reference_at(self, idx: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The reference (μ, σ) in effect at sample ``idx``, if it is still known."""
+        for start, mu, sig in reversed(self._refs):
+            if start <= idx:
+                return mu, sig
+        return None
 
     def update(self, frame: Mapping[str, np.ndarray] | object) -> DecayDetector:
         """Process the next samples of every channel (contiguous with the previous ones)."""
@@ -365,6 +420,11 @@ class DecayDetector:
         return ActivePassage(self._time(self._start), self._time(self._onset))
 
     @property
+    def noise(self) -> np.ndarray | None:
+        """σ per response channel of the reference in effect (None before the first)."""
+        return self._sig
+
+    @property
     def armed(self) -> bool:
         """True once a reference exists."""
         return self._mu is not None
@@ -389,7 +449,7 @@ class DecayDetector:
         base = self._i - pos  # absolute index of y[:, 0]
         a = self._i
         if a % n_.ref == 0 and not self._active and a >= n_.pre and a >= self._ref_ok_from:
-            self._mu, self._sig = reference_stats(self._ring.last(n_.pre), self.params.sigma_floor)
+            self._refresh_reference(a)
         end = min(y.shape[1], (a // n_.ref + 1) * n_.ref - base)
         if self._events and self._events[0][0] > a:
             end = min(end, self._events[0][0] - base)
@@ -466,6 +526,17 @@ class DecayDetector:
         self._ring.push(ys)
         self._i = base + end
         return end
+
+    def _refresh_reference(self, a: int) -> None:
+        mu, sig = reference_stats(self._ring.last(self.n.pre), self.params.sigma_floor)
+        if (self._mu is None and self._noise is not None and a < self.n.max_len
+                and np.any(sig > NOISE_RATIO * self._noise)):
+            self.refused_references += 1  # not quiet: the structure is still moving (step 1)
+            return
+        self._mu, self._sig = mu, sig
+        self._refs.append((a, mu, sig))
+        while len(self._refs) > 1 and self._refs[1][0] <= a - self.n.late:
+            self._refs.popleft()  # the one before is no longer in effect within late_s
 
     def _activate(self, onset: int, ee: int) -> None:
         self._active = True

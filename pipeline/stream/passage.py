@@ -3,7 +3,8 @@
 What is implemented
 -------------------
 :class:`PassageAssembler` keeps the last few seconds of every channel (bounded: ``pre_s`` +
-``lead_s`` + ``min_on_s`` while idle), runs the :class:`~pipeline.stream.detect.DecayDetector`,
+``lead_s`` + ``min_on_s`` + ``late_s`` while idle: an axle event up to ``late_s`` late still starts
+its passage at its own sample), runs the :class:`~pipeline.stream.detect.DecayDetector`,
 buffers a passage from its window start, keeps a live running ∫y dt per channel for a status
 display, and when the detector fires returns a :class:`CompletedPassage` holding the very samples
 an offline run on the same record would cut: ``pre_s`` of quiet data before the window start
@@ -12,7 +13,8 @@ those arrays by the caller; nothing here does identification.
 
 A gap reported by the aligner ends the current segment: a passage in progress is reported in
 ``aborted`` (never integrated across the gap), and detection restarts after the gap with a fresh
-reference. :func:`assemble_passages` is the batch twin on a whole record.
+reference, taken only once the data are as quiet as before the gap (the noise σ is handed on: data
+that resume with a vehicle on the structure are no reference to decay back to). :func:`assemble_passages` is the batch twin on a whole record.
 """
 
 from __future__ import annotations
@@ -132,6 +134,9 @@ class PassageAssembler:
         self._done: list[CompletedPassage] = []
         self.aborted: list[AbortedPassage] = []
         self.max_buffered = 0
+        self._noise = None  # σ per response channel before the last gap (DecayDetector hint)
+        # axle events of segments already ended (late / ignored, see DecayDetector)
+        self._late_before = self._ignored_before = 0
 
     # -- inputs ------------------------------------------------------------------------------
     def add_axle(self, event: AxleEvent) -> PassageAssembler:
@@ -203,7 +208,8 @@ class PassageAssembler:
 
     def _start_segment(self, t0_ns: int) -> None:
         self._seg_t0 = int(t0_ns)
-        self._det = DecayDetector(self.rate_hz, t0_ns, self._names, self.params)
+        self._det = DecayDetector(self.rate_hz, t0_ns, self._names, self.params,
+                                  noise_hint=self._noise)
         self._counts = SampleCounts.of(self.params, self.rate_hz)
         for ev in self._axles:
             if ev.time_ns >= t0_ns:
@@ -214,13 +220,33 @@ class PassageAssembler:
 
     def _break(self, gap: Gap, reason: str) -> None:
         self._gaps.append(gap)
-        if self._det is not None and self._det.active is not None:
+        if self._det is not None:
+            self._count_events(self._det)
+            if self._det.noise is not None:
+                # The noise before the gap: the next segment's first reference must be as quiet.
+                self._noise = self._det.noise
             a = self._det.active
-            self.aborted.append(AbortedPassage(a.start_ns, a.onset_ns, reason, gap))
+            if a is not None:
+                self.aborted.append(AbortedPassage(a.start_ns, a.onset_ns, reason, gap))
         self._det = None
         self._live = None
         self._live_onset = None
         self._buf = _FrameBuffer()
+
+    def _count_events(self, det: DecayDetector) -> None:
+        self._late_before += det.late_events
+        self._ignored_before += det.ignored_events
+
+    @property
+    def late_events(self) -> int:
+        """Axle events that arrived after the samples at their time (all segments)."""
+        return self._late_before + (self._det.late_events if self._det is not None else 0)
+
+    @property
+    def ignored_events(self) -> int:
+        """Axle events that could not act: before the data was armed, too late, or inside a
+        passage already ended (all segments)."""
+        return self._ignored_before + (self._det.ignored_events if self._det is not None else 0)
 
     def _open_live(self, start_ns: int, onset_ns: int) -> None:
         self._live = RunningIntegrator(self.rate_hz, start_ns, len(self._names))
@@ -254,7 +280,9 @@ class PassageAssembler:
 
     def _trim(self, active) -> None:
         c = self._counts
-        keep_from = self._buf.end - (c.pre + c.lead + c.min_on + 1)
+        # Idle, the buffer holds what a passage starting now needs (pre-window, lead, onset run),
+        # plus late_s for an axle event that arrives late and starts it at its own sample.
+        keep_from = self._buf.end - (c.pre + c.lead + c.min_on + 1 + c.late)
         if active is not None:
             keep_from = min(keep_from, self._idx(active.start_ns) - c.pre)
         self._buf.trim(keep_from)
