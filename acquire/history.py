@@ -90,7 +90,7 @@ def history_prefix(site_prefix: str) -> str:
 class _Cached:
     """The last ``depth`` messages of one key: (seq, payload bytes), oldest first."""
 
-    __slots__ = ("history_key", "encoding", "entries")
+    __slots__ = ("encoding", "entries", "history_key")
 
     def __init__(self, history_key: str, encoding: zenoh.Encoding, depth: int) -> None:
         self.history_key = history_key

@@ -542,7 +542,7 @@ class _Outlet:
     """One key of a Publisher: its Zenoh publisher and, for numbered kinds, the next sequence
     number and the lock that keeps numbering, caching and sending in one order."""
 
-    __slots__ = ("key", "zpub", "numbered", "seq", "lock")
+    __slots__ = ("key", "lock", "numbered", "seq", "zpub")
 
     def __init__(self, key: str, zpub: Any, numbered: bool) -> None:
         self.key = key

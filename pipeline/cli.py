@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "pipeline in-process)")
     p.add_argument("--wait", type=float, default=10.0,
                    help="with --to: s to wait for a subscriber before refusing (default 10)")
+    p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
+                   help="in-process: close the loop on each passage as the live pipeline did "
+                        "(default on; off compares the identifications only)")
 
     p = sub.add_parser("recover", help="rebuild a readable MCAP from a log cut short (SIGKILL)")
     p.add_argument("broken", metavar="BROKEN.mcap")
@@ -156,7 +159,8 @@ def _identify_log(args) -> int:
                           "not to a log (its passages are found and identified as when it was "
                           "recorded)")
     site = load_site(args.config) if args.config else None
-    re = reidentify(args.data, site, on_result=lambda r: print(format_result_line(r)))
+    re = reidentify(args.data, site, on_result=lambda r: print(format_result_line(r)),
+                    diagnose=args.diagnose)
     diff = compare_results(re.results, re.logged)
     if re.logged:
         print(f"{len(re.results)} passage(s) re-identified from {re.messages} messages; logged "
@@ -187,7 +191,7 @@ def _cmd_replay(args) -> int:
                   file=sys.stderr, flush=True)
 
         re = reidentify(args.log, site, on_result=lambda r: print(format_result_line(r)),
-                        progress=progress)
+                        progress=progress, diagnose=args.diagnose)
         print(file=sys.stderr)
         diff = compare_results(re.results, re.logged)
         print(f"replayed {re.messages} messages in-process: {len(re.results)} passage(s); "
@@ -196,8 +200,8 @@ def _cmd_replay(args) -> int:
     from acquire.transport import Publisher
     from pipeline.errors import DeviceError
     from pipeline.live import command_line_settings
-    from replay.reader import open_log
     from replay.player import Player
+    from replay.reader import open_log
     from replay.reidentify import log_site
 
     site = log_site(args.log, site)

@@ -246,6 +246,10 @@ MAX_ELEMENTS_PER_SPAN = 500
 MAX_ELEMENTS = 5000
 MASS_RANGE = (1.0, 1.0e7)  # kg/m
 EI_RANGE = (1.0e3, 1.0e16)  # N m²
+AXLE_LOAD_RANGE = (1.0, 1.0e7)  # N: a hand cart to 1000 t on one axle
+SPEED_RANGE = (0.01, 100.0)  # m/s, as for a measured vehicle event (pipeline/event_limits.py)
+TIME_RANGE_S = 1.0e6  # |entry_time| (s from the record start): 11 days
+LATERAL_RANGE = (1e-3, 10.0)  # η
 _KEY_PART = re.compile(r"^\s*\[{0,2}([A-Za-z0-9_.\s-]*)")
 
 
@@ -378,14 +382,19 @@ def parse_site(text: str, where: str = "<site config>") -> SiteConfig:
         vid = t.get("id", str)
         unique(t, vid)
         speed = t.get("speed", _NUM, positive=True)
+        _in_range(t, t.key("speed"), speed, SPEED_RANGE, "m/s")
         entry = t.get("entry_time", _NUM)
+        _in_range(t, t.key("entry_time"), entry, (-TIME_RANGE_S, TIME_RANGE_S), "s")
         eta = t.get("lateral_factor", _NUM, 1.0, positive=True)
+        _in_range(t, t.key("lateral_factor"), eta, LATERAL_RANGE, "")
         axles = []
         for a in t.list_of_tables("axles", required=True):
             aid = a.get("id", str)
             unique(a, aid)
             load = a.get("load", _NUM, positive=True)
+            _in_range(a, a.key("load"), load, AXLE_LOAD_RANGE, "N")
             off = a.get("offset", _NUM, 0.0, nonneg=True)
+            _in_range(a, a.key("offset"), off, (0.0, SPAN_RANGE_M[1]), "m")
             a.done()
             axles.append(Axle(aid, load, off))
         if not axles:

@@ -25,6 +25,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Self
 
 from acquire.transport import ZenohSettings, free_port, parse_history, parse_zenoh
 from pipeline.config import SiteConfig, load_site, parse_site
@@ -212,7 +213,7 @@ class StopSignals:
         self.signum = signum
         self.event.set()
 
-    def __enter__(self) -> StopSignals:
+    def __enter__(self) -> Self:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
                 self._previous[sig] = signal.signal(sig, self._on_signal)

@@ -14,12 +14,14 @@ A file without footer (writer killed) raises LogError pointing at :func:`replay.
 from __future__ import annotations
 
 import os
+import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, NamedTuple, Self
 
 import numpy as np
+import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader, make_reader
 from mcap.records import Channel, Schema
@@ -101,6 +103,44 @@ def _kind_of(channel: Channel, schema: Schema | None) -> tuple[str, str]:
     return kind, name
 
 
+#: What a damaged log can raise from inside the mcap reader: a bad length or offset (struct,
+#: overflow, a read of terabytes), a chunk that does not decompress (zstd, lz4), a bad record.
+READ_ERRORS = (McapError, ValueError, EOFError, OSError, struct.error, OverflowError, MemoryError,
+               zstandard.ZstdError, RuntimeError)
+CHUNK_OPCODE = 0x06
+_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, record length, start, end, size, crc
+
+
+def check_chunks(f: IO[bytes], size: int, chunk_indexes: Iterable[Any]) -> str:
+    """Why a chunk named by the summary cannot be read as it says, or "" when all can.
+
+    Reads each chunk's fixed header (41 bytes) and its compression name, and checks the lengths
+    against the index and the file: a damaged length would make the reader allocate it."""
+    for ci in chunk_indexes:
+        where = f"chunk at byte offset {ci.chunk_start_offset}"
+        if ci.chunk_start_offset + ci.chunk_length > size:
+            return f"{where}: its {ci.chunk_length} bytes run past the end of the file ({size})"
+        f.seek(ci.chunk_start_offset)
+        head = f.read(_CHUNK_HEAD.size + 4)
+        if len(head) < _CHUNK_HEAD.size + 4:
+            return f"{where}: cut short"
+        opcode, rec_len, _, _, usize, _ = _CHUNK_HEAD.unpack_from(head)
+        (clen,) = struct.unpack_from("<I", head, _CHUNK_HEAD.size)
+        if opcode != CHUNK_OPCODE or rec_len + 9 != ci.chunk_length:
+            return f"{where}: not the chunk record its index describes"
+        if clen > 64:
+            return f"{where}: damaged header (compression name of {clen} bytes)"
+        f.seek(ci.chunk_start_offset + _CHUNK_HEAD.size + 4 + clen)
+        raw = f.read(8)
+        if len(raw) < 8:
+            return f"{where}: cut short"
+        (data_len,) = struct.unpack("<Q", raw)
+        if data_len > rec_len or usize > 1 << 32:
+            return (f"{where}: damaged lengths (data {data_len} bytes, uncompressed {usize}, "
+                    f"in a record of {rec_len})")
+    return ""
+
+
 class LogFile:
     """An open MCAP log (use :func:`open_log`). A context manager; iterate :meth:`messages`."""
 
@@ -111,10 +151,15 @@ class LogFile:
         except OSError as exc:
             raise LogError(f"cannot open MCAP log {self.path}: {exc}") from exc
         try:
-            self._reader = make_reader(self._file)
+            # Chunk CRCs are checked: a flipped bit in an uncompressed chunk would otherwise
+            # reach the decoder (or, worse, decode into wrong samples).
+            self._reader = make_reader(self._file, validate_crcs=True)
             assert isinstance(self._reader, SeekingReader)
             self.metadata = self._read_metadata()
-        except (McapError, ValueError, OSError, EOFError) as exc:
+        except LogError:
+            self._file.close()
+            raise
+        except READ_ERRORS as exc:
             self._file.close()
             raise LogError(f"{self.path} is not a complete MCAP log ({type(exc).__name__}: "
                            f"{exc}); a log cut short by a crash has no footer: rebuild it "
@@ -128,6 +173,10 @@ class LogFile:
         if summary is None or summary.statistics is None:
             raise LogError(f"{self.path}: MCAP log has no summary/statistics section")
         stats = summary.statistics
+        problem = check_chunks(self._file, self.path.stat().st_size, summary.chunk_indexes)
+        if problem:
+            raise LogError(f"{self.path} is damaged: {problem}; `bridgeid recover` copies every "
+                           f"intact chunk to a new log")
         topics: dict[str, TopicInfo] = {}
         counts: dict[str, int] = {}
         for cid, ch in summary.channels.items():
@@ -180,8 +229,12 @@ class LogFile:
                                         f"log time {message.log_time} ns: {exc}") from exc
                 yield LogMessage(channel.topic, kind, name, message.log_time,
                                  message.publish_time, message.data, decoded)
-        except (McapError, ValueError, EOFError) as exc:
-            raise LogError(f"{self.path}: cannot read messages: {exc}") from exc
+        except DataError:
+            raise
+        except READ_ERRORS as exc:
+            raise LogError(f"{self.path}: cannot read messages ({type(exc).__name__}: {exc}); "
+                           f"the log is damaged: `bridgeid recover` copies every intact chunk "
+                           f"to a new log") from exc
 
     def close(self) -> None:
         self._file.close()

@@ -20,8 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import (Attachment, Channel, Chunk, Footer, Header, Message, Metadata,
-                          Schema)
+from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
@@ -129,7 +128,7 @@ class _Copy:
             except EndOfFile as exc:  # the cut: a record that runs past the end of the file
                 self.error = f"EndOfFile: {exc}" if str(exc) else "EndOfFile"
                 break
-            except Exception as exc:  # noqa: BLE001 - classified just below
+            except Exception as exc:
                 if not (isinstance(exc, _DAMAGE) or _is_codec_error(exc)):
                     raise  # not a damaged file: a bug of ours, let it show
                 if not self.started:
@@ -181,7 +180,7 @@ class _Copy:
                         if isinstance(rec, Chunk):
                             breakup_chunk(rec, validate_crc=True)
                             return p
-                    except Exception:  # noqa: BLE001 - not a chunk here: look further
+                    except Exception:  # noqa: BLE001, S110 - not a chunk here: look further
                         pass
                 p = mm.find(b"\x06", p + 1)
         return None

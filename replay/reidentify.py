@@ -43,10 +43,14 @@ def log_site(path: str, site: SiteConfig | None = None) -> SiteConfig:
 
 def reidentify(path: str, site: SiteConfig | None = None, *,
                on_result: Callable[[dict], None] | None = None,
-               progress: Callable[[int, int], None] | None = None) -> Reidentification:
-    """Feed the log's raw blocks and events to a fresh pipeline; collect its results."""
+               progress: Callable[[int, int], None] | None = None,
+               diagnose: bool = True) -> Reidentification:
+    """Feed the log's raw blocks and events to a fresh pipeline; collect its results.
+
+    diagnose=False skips closing the loop (seconds per passage); the logged diagnoses are then
+    left out of ``logged``, so :func:`compare_results` compares the identifications only."""
     site = log_site(path, site)
-    pipe = PassagePipeline(site, on_result=on_result)
+    pipe = PassagePipeline(site, on_result=on_result, diagnose=diagnose)
     logged: list[dict] = []
     n = 0
     with open_log(path) as log:
@@ -57,7 +61,7 @@ def reidentify(path: str, site: SiteConfig | None = None, *,
                 pipe.feed_block(msg.decoded)
             elif msg.kind == "event":
                 pipe.feed_event(msg.decoded)
-            else:
+            elif diagnose or msg.decoded.get("stage") != "diagnosis":
                 logged.append(msg.decoded)
             if progress is not None and n % 5000 == 0:
                 progress(n, total)

@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
                 proc = subprocess.run(
                     [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
                      f"--junitxml={xml}", *args.selection],
-                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, check=False)
                 outcomes = _outcomes(xml) if os.path.exists(xml) else {}
                 seen.update(outcomes)
                 bad = sorted(k for k, v in outcomes.items() if v in ("failed", "error"))

@@ -154,6 +154,12 @@ TOML_CASES = {
     "mass 1e300": (lambda: _edit(_good_toml(), "mass_per_length = 30000.0",
                                  "mass_per_length = 1e300"),
                    r"structure\.mass_per_length: 1e\+300 kg/m is outside"),
+    "axle load 1e300": (lambda: _edit(_good_toml(), "load = 100000.0", "load = 1e300"),
+                        r"vehicles\[0\]\.axles\[0\]\.load: 1e\+300 N is outside"),
+    "speed 1e-9": (lambda: _edit(_good_toml(), "speed = 10.0", "speed = 1e-9"),
+                   r"vehicles\[0\]\.speed: 1e-09 m/s is outside the physical range"),
+    "entry a year late": (lambda: _edit(_good_toml(), "entry_time = 1.0", "entry_time = 3.2e7"),
+                          r"vehicles\[0\]\.entry_time: 3\.2e\+07 s is outside"),
     "NUL in the site name": (lambda: _edit(_good_toml(), 'name = "', 'name = "a\\u0000'),
                              r"site\.name: must be a non-empty key-safe name \(printable"),
 }
@@ -261,3 +267,14 @@ def test_a_log_whose_results_do_not_reproduce_is_not_exit_0(capsys, tmp_path):
     captured = capsys.readouterr()
     assert "reproduced: no" in captured.out and "not reproduced" in captured.err
     assert rc == 1
+
+
+def test_identify_and_replay_a_log_without_the_loop_compare_the_identifications(capsys):
+    """--no-diagnose on a log: the passages are identified (no loop: seconds less each) and
+    compared with the logged identifications only, which they reproduce: exit 0."""
+    for argv in (["identify", GOLDEN, "--no-diagnose"], ["replay", GOLDEN, "--no-diagnose"]):
+        capsys.readouterr()
+        assert main(argv) == 0, argv
+        out = capsys.readouterr().out
+        assert "reproduced: yes" in out and "loop closed" not in out, out
+        assert out.count(": ok  EI = ") == 3, out

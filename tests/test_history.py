@@ -87,19 +87,19 @@ def test_history_then_live_once_each_in_order() -> None:
 def test_gap_between_history_and_live_is_asked_for_exactly() -> None:
     # The cache answered 0..9 first (10..14 were published after it answered, before the
     # subscription reached the publisher) ...
-    caches = Caches({(S1, KEY): list(range(0, 20))}, first={(S1, KEY): list(range(0, 10))})
+    caches = Caches({(S1, KEY): list(range(20))}, first={(S1, KEY): list(range(10))})
     tr, out = tracker(caches)
     tr.live(KEY, S1, 15, ("live", KEY, 15))  # ... and live began at 15
     tr.start()
     caches.release.set()
     assert tr.complete.wait(10)
-    assert caches.queries == [f"{hist.history_prefix(PREFIX)}/raw/w%3As4?stream={S1:016x};"
-                              f"from=10;to=15"]
+    assert caches.queries == [(f"{hist.history_prefix(PREFIX)}/raw/w%3As4?stream={S1:016x};"
+                              f"from=10;to=15")]
     assert seqs(out) == list(range(16)) and tr.missed == 0
 
 
 def test_gap_no_cache_can_fill_is_counted_missed() -> None:
-    caches = Caches({(S1, KEY): list(range(0, 10))})
+    caches = Caches({(S1, KEY): list(range(10))})
     caches.release.set()
     tr, out = tracker(caches)
     tr.live(KEY, S1, 15, ("live", KEY, 15))
@@ -109,7 +109,7 @@ def test_gap_no_cache_can_fill_is_counted_missed() -> None:
 
 
 def test_publisher_first_seen_after_the_catch_up_is_asked_for_what_came_before() -> None:
-    caches = Caches({(S2, KEY): list(range(0, 30))}, first={})  # not reachable at first
+    caches = Caches({(S2, KEY): list(range(30))}, first={})  # not reachable at first
     tr, out = tracker(caches)
     tr.start()
     assert tr.complete.wait(10) and out == []
@@ -123,14 +123,14 @@ def test_publisher_first_seen_after_the_catch_up_is_asked_for_what_came_before()
             break
         pause.wait(0.01)
     assert seqs(out) == list(range(32)) and tr.missed == 0
-    assert caches.queries == [f"{hist.history_prefix(PREFIX)}/raw/w%3As4?stream={S2:016x};"
-                              f"from=0;to=30"]
+    assert caches.queries == [(f"{hist.history_prefix(PREFIX)}/raw/w%3As4?stream={S2:016x};"
+                              f"from=0;to=30")]
 
 
 def test_live_gap_is_filled_from_the_cache_in_order() -> None:
     """A link that dropped and came back: 3..6 never arrived live; the stream is held, the cache
     is asked for exactly 3..6, and the stream goes on in order, nothing missed."""
-    caches = Caches({(S1, KEY): list(range(0, 20))}, first={})
+    caches = Caches({(S1, KEY): list(range(20))}, first={})
     tr, out = tracker(caches)
     tr.start()
     assert tr.complete.wait(10)
@@ -145,8 +145,8 @@ def test_live_gap_is_filled_from_the_cache_in_order() -> None:
             break
         pause.wait(0.01)
     assert seqs(out) == list(range(9)) and tr.missed == 0 and tr.recovered == 4
-    assert caches.queries == [f"{hist.history_prefix(PREFIX)}/raw/w%3As4?stream={S1:016x};"
-                              f"from=3;to=7"]
+    assert caches.queries == [(f"{hist.history_prefix(PREFIX)}/raw/w%3As4?stream={S1:016x};"
+                              f"from=3;to=7")]
     tr.live(KEY, S1, 9, ("live", KEY, 9))  # live again, not held
     assert seqs(out)[-1] == 9
 

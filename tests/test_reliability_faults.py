@@ -21,8 +21,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from reliability_harness import (Run, logged_blocks, logged_events, passage_results, site_text,
-                                 specs_of)
+from reliability_harness import (
+    Run,
+    logged_blocks,
+    logged_events,
+    passage_results,
+    site_text,
+    specs_of,
+)
 
 from acquire.block import SampleBlock
 from acquire.sim_can import SimCanAdapter

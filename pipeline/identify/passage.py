@@ -154,6 +154,10 @@ def load_times(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray])
         first, last = min(first, t[hit[0]]), max(last, t[hit[-1]])
     if not np.isfinite(first):
         raise DataError("the site declares no vehicle and no pulse: nothing loads the structure")
+    if first >= t[-1] or last <= t[0]:
+        raise DataError(f"the loads are on the structure from {first:.6g} s to {last:.6g} s, "
+                        f"outside the record ({t[0]:.6g} … {t[-1]:.6g} s): check the vehicles' "
+                        "entry_time (s from the record's time origin) and speed")
     return float(first), float(last)
 
 
@@ -247,6 +251,7 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     t = np.asarray(t, dtype=float)
     notes: list[str] = []
     responses = response_channels(site, channels)
+    check_physical_range(t, channels)
     EI_guess = site.structure.EI_design
     if EI_guess is None:
         # Without a design EI the fundamental period is unknown: a first pass to the end of the
@@ -294,6 +299,8 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
                   for ln in lines])
     A_std = _load_uncertainty(beam, lines, histories, pulse_std, w, t, quiet, channels)
 
+    check_load_is_seen([name for _, name in responses], W, W_std, A, site.structure.EI_design)
+
     rigid = all(s.k_v is None and s.k_r is None for s in site.structure.supports)
     params_spec = site.identify.parameters
     if params_spec == ("EI",) and rigid:
@@ -330,6 +337,85 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
         modal = modal_series(beam, sensors, loads, W, W_std, A_std, modal_terms)
     return Identification(EI, EI_std, method, window, per_sensor, modal, params, chi2, dof,
                           notes, load_sources, f1)
+
+
+#: Largest magnitude a measured channel can have, by name prefix, in SI units: beyond it the
+#: values are not a measurement of a bridge (a unit or scale error, a corrupt file), and the
+#: integrals would overflow. Displacement 10 m; strain 0.1 (10 %); force 1e8 N (10 000 t);
+#: position 1e5 m.
+PHYSICAL_LIMITS = {"w:": (10.0, "m"), "e:": (0.1, ""), "F:": (1e8, "N"), "x:": (1e5, "m")}
+
+
+#: EI (N m²) of any structure this tool can be used on: a footbridge plank to the stiffest
+#: box girder, with orders of magnitude to spare either side.
+PLAUSIBLE_EI = (1e2, 1e20)
+#: How far the identified EI may lie from the design value: a factor 30 either way is beyond
+#: any repair, damage or modelling error; the unit slips (1e-3, 1e-6, 1e3) are far beyond it.
+DESIGN_FACTOR = 30.0
+
+
+def check_physical_range(t: np.ndarray, channels: dict[str, np.ndarray]) -> None:
+    """Refuse a channel with a value beyond :data:`PHYSICAL_LIMITS` (DataError naming the
+    channel, the sample and its time)."""
+    for name, y in channels.items():
+        limit = PHYSICAL_LIMITS.get(name[:2])
+        if limit is None:
+            continue
+        y = np.asarray(y, dtype=float)
+        bad = np.flatnonzero(~(np.abs(y) <= limit[0]))
+        if bad.size:
+            i = int(bad[0])
+            raise DataError(
+                f"channel {name!r}: sample {i} (t = {float(t[i]):.6g} s) is {float(y[i]):.6g}"
+                f"{' ' + limit[1] if limit[1] else ''}, beyond the physical limit "
+                f"±{limit[0]:g}{' ' + limit[1] if limit[1] else ''} ({bad.size} such samples): "
+                "a unit or scale error (scale/units in the site file, a units row in the CSV)?")
+
+
+def check_load_is_seen(names: list[str], W: np.ndarray, W_std: np.ndarray, A: np.ndarray,
+                       EI_design: float | None = None) -> None:
+    """The response integrals must show the load: Wᵢ = Aᵢ·c with the flexibility c = 1/EI
+    significantly > 0 (weighted least squares, σ_Wᵢ), and 1/c a stiffness a bridge can have
+    (:data:`PLAUSIBLE_EI`, within :data:`DESIGN_FACTOR` of the design value when one is given).
+    Raises IdentifiabilityError when the channels are flat, carry only noise, respond with the
+    opposite sign of the model's, or by orders of magnitude more or less than any bridge."""
+    listing = ", ".join(f"{n}: W0 = {w:.4g} ± {s:.2g}" for n, w, s in zip(names, W, W_std))
+    if not np.any(W):
+        raise IdentifiabilityError(f"every response channel is zero over the window ({listing}): "
+                                   "no sensor saw the load (a channel not connected?)")
+    # In units of the largest |W| (responses of 1e-300 or 1e+300 must not under/overflow).
+    scale = float(np.max(np.abs(W)))
+    var = np.maximum((W_std / scale) ** 2, 1e-30)
+    norm = float(np.sum(A * A / var))
+    if not (np.isfinite(norm) and norm > 0):
+        return  # a model with no response at the sensors is refused elsewhere
+    c = float(np.sum(A * (W / scale) / var)) / norm * scale
+    c_std = scale / np.sqrt(norm)
+    if abs(c) < 3.0 * c_std:
+        raise IdentifiabilityError(
+            f"the response integrals are not distinguishable from their noise ({listing}; "
+            f"1/EI = {c:.3g} ± {c_std:.2g}): the load is not seen in this window")
+    if c < 0:
+        raise IdentifiabilityError(
+            f"the measured response has the opposite sign of the model's for this load "
+            f"({listing}): displacement is positive downward (in the direction of the load) "
+            "and strain positive in tension; a reversed channel needs a negative scale in the "
+            "site file")
+    lo, hi = PLAUSIBLE_EI
+    with np.errstate(over="ignore", divide="ignore"):
+        EI = 1.0 / c
+    if not lo <= EI <= hi:
+        raise IdentifiabilityError(
+            f"the responses ({listing}) would make EI = {EI:.3g} N m², outside anything a "
+            f"bridge can be ({lo:g} … {hi:g} N m²): a unit or scale error in the channels, "
+            "or loads declared in the wrong unit?")
+    if EI_design and not 1.0 / DESIGN_FACTOR <= EI / EI_design <= DESIGN_FACTOR:
+        raise IdentifiabilityError(
+            f"the responses ({listing}) would make EI = {EI:.3g} N m², {EI / EI_design:.3g} × "
+            f"the design value {EI_design:.3g}: no repair or damage does that; a unit or scale "
+            "error (mm read as m gives 1e-3, µm 1e-6; set scale/units in the site file or a "
+            "units row in the CSV), or loads in the wrong unit. If the design value is only a "
+            "guess, leave EI_design out")
 
 
 def beam_with_design_scale(beam, site: SiteConfig):

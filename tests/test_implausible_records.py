@@ -1,0 +1,94 @@
+"""Records no bridge can have (issue #11): flat, reversed, absurdly large or small channels are a
+clear refusal naming the channel, never a traceback, an overflow or an EI of ±inf.
+
+One clean simulated passage (20 m span, 200 Hz, 10 µm noise) is identified; then its
+displacement is replaced by zeros, reversed in sign, multiplied by 1e300 or 1e-300, or set to
+pure noise, and each goes through ``identify_passage`` and the command line.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main as cli_main
+from pipeline.config import parse_site
+from pipeline.csvdata import write_csv
+from pipeline.errors import DataError, IdentifiabilityError
+from pipeline.identify.passage import identify_passage
+from pipeline.sim.scenario import SimulationOptions, simulate_site
+
+SITE = """
+[site]
+name = "short"
+[structure]
+spans = [20.0]
+mass_per_length = 5000.0
+EI_design = 5e9
+damping_ratio = 0.02
+elements_per_span = 10
+[[sensors]]
+id = "s1"
+x = 10.0
+quantity = "displacement"
+[[vehicles]]
+id = "T"
+speed = 10.0
+entry_time = 2.0
+[[vehicles.axles]]
+id = "a1"
+load = 100000.0
+offset = 0.0
+"""
+
+
+@pytest.fixture(scope="module")
+def passage():
+    site = parse_site(SITE, "<short>")
+    rec = simulate_site(site, SimulationOptions(rate_hz=200.0, pre=3.0, noise_std=1e-5, seed=3))
+    return site, rec.t, dict(rec.channels)
+
+
+def test_the_clean_passage_is_identified(passage):
+    site, t, ch = passage
+    assert identify_passage(site, t, ch).EI == pytest.approx(5e9, rel=0.01)
+
+
+@pytest.mark.parametrize("change,error,needle", [
+    (lambda w, rng: np.zeros_like(w), IdentifiabilityError, "every response channel is zero"),
+    (lambda w, rng: -w, IdentifiabilityError, "opposite sign"),
+    (lambda w, rng: 1e-5 * rng.standard_normal(w.size), IdentifiabilityError,
+     "not distinguishable from their noise"),
+    (lambda w, rng: w * 1e-300, IdentifiabilityError, "outside anything a bridge can be"),
+    (lambda w, rng: w * 1e300, DataError, "beyond the physical limit ±10 m"),
+    (lambda w, rng: np.full_like(w, 1e300), DataError, "beyond the physical limit"),
+    (lambda w, rng: w * 1e3, IdentifiabilityError, "mm read as m"),  # mm read as m
+    (lambda w, rng: w * 1e-6, IdentifiabilityError, "design value"),  # µm read as m
+])
+def test_a_record_no_bridge_can_have_is_refused_by_name(passage, tmp_path, capsys, change, error,
+                                                         needle):
+    site, t, ch = passage
+    rng = np.random.default_rng(8)
+    bad = {**ch, "w:s1": change(np.asarray(ch["w:s1"]), rng)}
+    with pytest.raises(error, match=needle) as err:
+        identify_passage(site, t, bad)
+    assert "w:s1" in str(err.value)
+    # the command line, with and without the loop: exit 2, one line, no traceback
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(SITE)
+    csv = tmp_path / "rec.csv"
+    write_csv(csv, t, bad)
+    for extra in ([], ["--no-diagnose"]):
+        capsys.readouterr()
+        assert cli_main(["identify", str(csv), "--config", str(cfg), *extra]) == 2
+        err_text = capsys.readouterr().err
+        assert needle in err_text and "Traceback" not in err_text, err_text
+
+
+def test_a_vehicle_declared_outside_the_record_is_named(passage):
+    from dataclasses import replace
+
+    site, t, ch = passage
+    late = replace(site, vehicles=(replace(site.vehicles[0], entry_time=1000.0),))
+    with pytest.raises(DataError, match=r"from 1000 s .* outside the record \(-3 … "):
+        identify_passage(late, t, ch)
