@@ -34,6 +34,8 @@ def format_identification(site: SiteConfig, res: Identification, source: str = "
             lines.append(f"  N = {n:>3}: {v:.6e} N m²  ({v / res.EI - 1:+.2%} vs exact)")
     for note in res.notes:
         lines.append(f"note: {note}")
+    for f in res.findings:
+        lines.append(f"finding: {f.text}")
     for ident, src in res.load_sources.items():
         lines.append(f"load {ident}: {src}")
     return "\n".join(lines)
@@ -57,5 +59,6 @@ def format_result_line(r: dict, truth: float | None = None) -> str:
     vs = ", ".join(f"{v['id']} {v['speed'] * 3.6:.1f} km/h" for v in r.get("vehicles", []))
     err = f"  (truth {r['EI'] / truth - 1:+.3%})" if truth else ""
     lat = f"  latency {r['latency_ms']:.1f} ms" if r.get("latency_ms") is not None else ""
+    found = "".join(f"\n    finding: {f['text']}" for f in r.get("findings", []))
     return (f"{head}  EI = {r['EI']:.5e} ± {r['EI_std']:.2e} N m²{err}  "
-            f"window {r['window']['end'] - r['window']['start']:.1f} s  {vs}{lat}")
+            f"window {r['window']['end'] - r['window']['start']:.1f} s  {vs}{lat}{found}")

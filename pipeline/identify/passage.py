@@ -24,6 +24,7 @@ from pipeline.identify.estimate import (
     modal_series_ei,
     single_ei,
 )
+from pipeline.identify.findings import Finding, findings
 from pipeline.identify.integrals import (
     ChannelIntegral,
     Window,
@@ -70,6 +71,7 @@ class Identification:
     notes: list[str] = field(default_factory=list)
     load_sources: dict[str, str] = field(default_factory=dict)
     f1_hz: float = 0.0
+    findings: list[Finding] = field(default_factory=list)  # declared vs measured
 
     def to_json(self) -> dict:
         """The JSON report (issue #2 §5): EI, EI_std, method, window, per_sensor, modal_series."""
@@ -91,6 +93,7 @@ class Identification:
             "f1_hz": self.f1_hz,
             "load_sources": self.load_sources,
             "notes": self.notes,
+            "findings": [f.to_json() for f in self.findings],
         }
 
 
@@ -336,7 +339,7 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     if modal_terms and params_spec == ("EI",) and rigid:
         modal = modal_series(beam, sensors, loads, W, W_std, A_std, modal_terms)
     return Identification(EI, EI_std, method, window, per_sensor, modal, params, chi2, dof,
-                          notes, load_sources, f1)
+                          notes, load_sources, f1, findings(site, t, channels))
 
 
 #: Largest magnitude a measured channel can have, by name prefix, in SI units: beyond it the
