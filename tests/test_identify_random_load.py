@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from conftest import make_site, vehicle
 
+from pipeline.config import parse_site
 from pipeline.identify.estimate import load_autocorrelation, second_moment_ei
 from pipeline.identify.integrals import Window, window_weights
 from pipeline.identify.passage import identify_passage
@@ -172,3 +173,46 @@ def test_second_moment_estimator_converges_with_passages():
     for n in (20, 80):
         assert np.max(np.abs(errs[n]) / np.array(sigs[n])) < 4.0, n
     assert max(first[80]) < 3.0 * np.mean(spread) / np.sqrt(80)
+
+
+def test_sigma_with_measured_dynamic_loads_is_the_measurement_noise_only():
+    """Issue #12: one 200 kN axle with a 10 % dynamic load (1.5–20 Hz), measured on F: with 1 kN
+    white noise at 200 Hz, 10 m/s over 30 m. The dynamic load is measured, so it is no
+    uncertainty: σ(EI) comes from the load cell's noise (and the displacement noise), and over
+    50 seeds it matches the observed spread of EI (it was 90 × too large)."""
+    site = parse_site("""
+[site]
+name = "load-noise"
+[structure]
+spans = [30.0]
+mass_per_length = 8000.0
+EI_design = 2e10
+damping_ratio = 0.03
+elements_per_span = 10
+[[sensors]]
+id = "mid"
+x = 15.0
+quantity = "displacement"
+[[vehicles]]
+id = "T"
+speed = 10.0
+entry_time = 1.0
+[[vehicles.axles]]
+id = "Ta1"
+load = 200000.0
+offset = 0.0
+""", "<load noise>")
+    for w_noise in (0.0, 1e-5):  # load noise alone, and with displacement noise beside it
+        errs, sds = [], []
+        for seed in range(50):
+            opts = SimulationOptions(rate_hz=200.0, pre=3.0, noise_std=w_noise, load_rel_std=0.1,
+                                     measure_axle_loads=True, force_noise_std=1000.0, seed=seed)
+            rec = simulate_site(site, opts)
+            res = identify_passage(site, rec.t, rec.channels, modal_terms=())
+            errs.append(res.EI / 2e10 - 1)
+            sds.append(res.EI_std / res.EI)
+        errs, sds = np.array(errs), np.array(sds)
+        ratio = sds.mean() / errs.std(ddof=1)
+        assert 0.7 <= ratio <= 1.5, (w_noise, ratio)
+        assert 0.85 <= np.mean(np.abs(errs / sds) < 2) <= 1.0, w_noise
+        assert abs(errs.mean()) < 3 * errs.std(ddof=1) / np.sqrt(50)  # no bias

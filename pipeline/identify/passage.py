@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.ndimage
+import scipy.signal
 
 from pipeline.config import SiteConfig
 from pipeline.errors import DataError, IdentifiabilityError
@@ -460,21 +461,38 @@ def _check_coverage(site: SiteConfig, window: Window, histories: list[AxleHistor
 def _load_uncertainty(beam, lines, histories, pulse_std, w, t, quiet, channels) -> np.ndarray:
     """σ of each sensor's load integral A from the noise of measured force channels.
 
-    Pulses: σ(F₀)·|g(x, x_p)|. Measured axle loads: Var = S_F/Δt·Σ(cⱼ η g(sⱼ))², S_F the long-run
-    variance rate of the load channel estimated in the quiet window (the vehicle is off the
-    structure, its load cell reads the static load plus noise).
+    Pulses: σ(F₀)·|g(x, x_p)|. Measured axle loads: Var = σ_n²·Σ(cⱼ η g(sⱼ))², σ_n the
+    measurement noise of the load channel. A load cell on a moving truck reads its static load,
+    the dynamic load (the road's excitation, tens of % at a few Hz, the whole time) and noise:
+    the dynamic load is measured, it is load, not uncertainty. σ_n is therefore the white noise
+    floor of the channel in the quiet window, from its spectrum above the dynamic load's band:
+    σ_n² = (fs/2)·mean(PSD(f)) over f in [0.6, 0.95]·fs/2 (Welch, one-sided density), not the
+    scatter around the static level, which counts the dynamic load as noise. (A dynamic load
+    reaching that band would be counted as noise: conservative.)
     """
     var = np.zeros(len(lines))
+    dt = float(np.median(np.diff(t)))
     for x_p, sd in pulse_std.values():
         for i, ln in enumerate(lines):
             var[i] += (sd * ln(beam, np.array([x_p]))[0]) ** 2
-    dt = float(np.median(np.diff(t)))
+
     for h in histories:
         if h.s is None or not h.load_source.startswith("channel"):
             continue
-        F = channels[h.load_source.split(" ", 1)[1]]
-        base = fit_baseline(t[quiet], F[quiet], t[quiet][0], channel=h.load_source)
+        sigma_n = white_noise_floor(np.asarray(channels[h.load_source.split(" ", 1)[1]],
+                                               float)[quiet], 1.0 / dt)
         for i, ln in enumerate(lines):
             g = ln(beam, h.s) * w * h.eta
-            var[i] += base.rate_var / dt * float(g @ g)
+            var[i] += sigma_n**2 * float(g @ g)
     return np.sqrt(var)
+
+
+def white_noise_floor(y: np.ndarray, fs: float) -> float:
+    """σ of the white noise in ``y`` sampled at ``fs`` Hz, from the upper part of its spectrum:
+    sqrt((fs/2)·mean PSD) over [0.6, 0.95]·fs/2 (Welch, one-sided density, linear detrend)."""
+    nper = int(min(256, max(16, y.size // 4)))
+    f, psd = scipy.signal.welch(y, fs=fs, nperseg=nper, detrend="linear")
+    band = (f >= 0.6 * fs / 2) & (f <= 0.95 * fs / 2)
+    if not band.any():
+        return float(np.std(np.diff(y))) / np.sqrt(2.0)
+    return float(np.sqrt(fs / 2 * np.mean(psd[band])))
