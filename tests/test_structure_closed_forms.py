@@ -125,3 +125,50 @@ def test_modal_series_eq20_error_within_truncation_bound(x0):
     assert abs(err[-1]) < 1e-4
     # The full series is the closed form: (4/L)(L/π)⁵ Σ_odd sin(nπx0/L)/n⁵ = G(x0).
     assert rel_err(4.0 / L * (L / np.pi) ** 5 * total, ss.influence_area(L, x0)) < 1e-12
+
+
+def test_drop_weight_pulse_precision_and_honest_sigma_over_50_seeds():
+    """Issue #12: a 100 kN, 40 ms half-sine drop weight at 0.3 L of a 20 m span, 500 Hz, 5 µm
+    displacement and 0.5 kN force noise, a 16 s record. The force is integrated over the pulse's
+    own support and the decayed free vibration is found decayed (an RMS envelope, not a running
+    max that noise never lets settle): mean |error| ≤ 1.5 %, σ ≤ 2 %, true EI within 2σ in
+    90-98 % of 50 seeds, no window timed out. (It was -9.9 % ± 6.3 %, every window TIMED OUT.)"""
+
+    L = 20.0
+    site = make_site([L], [{"id": "p", "x": 0.3 * L}, {"id": "m", "x": 0.5 * L}],
+                     pulses=[{"id": "h", "x": 0.3 * L}], EI=5.0e9, mass=5000.0, damping=0.02,
+                     elements_per_span=20)
+    errs, sds = [], []
+    for seed in range(50):
+        opts = SimulationOptions(rate_hz=500.0, pre=3.0, tail=12.0, noise_std=5e-6,
+                                 force_noise_std=500.0, pulse_peak=1e5, pulse_duration=0.04,
+                                 pulse_time=1.0, seed=seed)
+        rec = simulate_site(site, opts)
+        res = identify_passage(site, rec.t, rec.channels, modal_terms=())
+        assert not res.window.timed_out, seed
+        errs.append(res.EI / 5.0e9 - 1)
+        sds.append(res.EI_std / res.EI)
+    errs, sds = np.array(errs), np.array(sds)
+    assert np.mean(np.abs(errs)) <= 0.015, np.mean(np.abs(errs))
+    assert np.mean(sds) <= 0.02, np.mean(sds)
+    assert 0.90 <= np.mean(np.abs(errs / sds) < 2) <= 0.98, np.mean(np.abs(errs / sds) < 2)
+
+
+def test_the_loop_leaves_a_pulse_test_with_its_w0_result():
+    """A lag cannot change W₀, and the quasi-static model cannot describe the free vibration:
+    on a pulse test the loop adds no effect and EI stays the W₀ result (it once added time_lag
+    and moved EI from -9.9 % to +10 %)."""
+    from pipeline.loop.diagnose import PULSE_NOTE, diagnose
+
+    L = 20.0
+    site = make_site([L], [{"id": "p", "x": 0.3 * L}], pulses=[{"id": "h", "x": 0.3 * L}],
+                     EI=5.0e9, mass=5000.0, damping=0.02, elements_per_span=20)
+    opts = SimulationOptions(rate_hz=500.0, pre=3.0, tail=12.0, noise_std=5e-6,
+                             force_noise_std=500.0, pulse_peak=1e5, pulse_duration=0.04,
+                             pulse_time=1.0, seed=2)
+    rec = simulate_site(site, opts)
+    res = identify_passage(site, rec.t, rec.channels, modal_terms=())
+    d = diagnose(site, rec.t, rec.channels, res)
+    assert d.effect_names == () and not d.unexplained and d.EI_reliable
+    assert (d.EI_after, d.EI_std) == (res.EI, res.EI_std)
+    assert PULSE_NOTE in d.notes

@@ -190,9 +190,13 @@ def find_window(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray]
         scale = max(base.sigma * opts.decay_k, 1e-4 * dev.max(), 1e-300)
         envelope = np.maximum(envelope, dev / scale)
     dt = float(t[1] - t[0])
-    # Envelope: running max over half a fundamental period, so zero crossings do not count.
-    env = scipy.ndimage.maximum_filter1d(envelope, size=max(1, int(0.5 * period / dt)),
-                                         origin=0)
+    # Envelope: RMS over half a fundamental period (zero crossings do not count), as the
+    # streaming detector's. A running max would never settle on a noisy record: the largest of
+    # n Gaussian samples is ≈ σ·sqrt(2 ln n), 2.9 σ for the 64 samples of half a period at
+    # 500 Hz, so a decayed free vibration was reported timed out.
+    size = max(1, int(0.5 * period / dt))
+    env = np.sqrt(np.maximum(scipy.ndimage.uniform_filter1d(envelope**2, size=size,
+                                                            origin=(size - 1) // 2), 0.0))
     below = env < 1.0
     i_last = int(np.searchsorted(t, last))
     n_hold = max(2, round(hold / dt))
@@ -288,7 +292,8 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     point_loads, pulse_std = [], {}
     for p in site.pulses:
         F = channels[p.channel]
-        fi = integrate_channel(t, F, w, window, quiet, channel=p.channel)
+        fi = integrate_channel(t, F, w * pulse_support(t, F, quiet), window, quiet,
+                               channel=p.channel)
         point_loads.append((p.x, fi.W))
         pulse_std[p.id] = (p.x, fi.W_std)
     histories = passage_histories(site, t, channels)
@@ -485,6 +490,28 @@ def _load_uncertainty(beam, lines, histories, pulse_std, w, t, quiet, channels) 
             g = ln(beam, h.s) * w * h.eta
             var[i] += sigma_n**2 * float(g @ g)
     return np.sqrt(var)
+
+
+def pulse_support(t: np.ndarray, F: np.ndarray, quiet: np.ndarray) -> np.ndarray:
+    """0/1 mask of the samples where a pulse's force acts: |F − baseline| above 5 σ (baseline
+    and σ from the quiet window), each run widened by its own length either side (the rise and
+    fall below the threshold). A hammer's or drop weight's force is zero outside its pulse, so
+    it is integrated there only: over the whole window the baseline's error times the window
+    length alone was ≈ 7 % of ∫F dt for a 40 ms pulse in a 14 s window."""
+    base = fit_baseline(t[quiet], F[quiet], t[quiet][0], channel="pulse")
+    dev = np.abs(np.asarray(F, float) - base.offset)
+    on = dev > max(5.0 * base.sigma, 1e-3 * float(dev.max()))
+    mask = np.zeros(len(t))
+    idx = np.flatnonzero(on)
+    if idx.size == 0:
+        return mask
+    breaks = np.flatnonzero(np.diff(idx) > 1)
+    starts = np.concatenate(([idx[0]], idx[breaks + 1]))
+    ends = np.concatenate((idx[breaks], [idx[-1]]))
+    for a, b in zip(starts, ends):
+        pad = b - a + 1
+        mask[max(a - pad, 0):min(b + pad + 1, len(t))] = 1.0
+    return mask
 
 
 def white_noise_floor(y: np.ndarray, fs: float) -> float:

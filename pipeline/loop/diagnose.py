@@ -27,6 +27,10 @@ Procedure, on the stacked residual vector of :mod:`pipeline.loop.residuals`:
    result is ``unexplained: true``: its size and shape are reported and EI is marked unreliable
    with an inflated σ (below).
 
+A pulse test (pulses, no vehicle) is not searched: its free vibration is outside the quasi-static
+forward model, so the residual says nothing about a missing effect; EI and σ stay the W₀ result
+(``PULSE_NOTE``).
+
 EI and its σ: ``EI_before`` is the core identification. ``EI_after`` is the EI of the final
 model (the core's when no effect was added). ``EI_std`` is the fit σ times the Birge ratio
 max(1, √(χ²/dof)); when unexplained it is further raised to at least the spread between
@@ -48,6 +52,8 @@ from pipeline.loop.forward import ModelState, Passage
 from pipeline.loop.residuals import Residuals, shape_of, summarize
 
 DELTA_BIC = 10.0
+PULSE_NOTE = ("pulse test: the quasi-static forward model does not describe the free vibration "
+              "after the pulse, so no effect is fitted to its residual; EI is the W0 result")
 MIN_SHARE = 0.9  # of the excess χ² − dof an effect must remove while the residual stays significant
 COND_LIMIT = 1.0e4
 MAX_EFFECTS = 3
@@ -285,6 +291,14 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
     p = passage or Passage.build(site, t, channels, ident)
     lib = library() if effects is None else list(effects)
     base = fit_model(p, ())
+    if site.pulses and not site.vehicles:
+        # A pulse test: after the pulse the structure vibrates freely, which the quasi-static
+        # forward model cannot describe, so its residual is no evidence of a missing effect
+        # (a time lag fitted to it moved EI by 10 %; a lag cannot change W₀). The loop stays
+        # with W₀: EI and σ as identified, the residual reported for information only.
+        return Diagnosis(float(ident.EI), float(ident.EI_std), float(ident.EI),
+                         float(ident.EI_std), True, base, base, [], {}, False, None,
+                         [PULSE_NOTE], p)
     current = base
     rounds: list[list[Candidate]] = []
     criteria: dict[str, float] = {}
