@@ -283,3 +283,26 @@ def test_adapter_close_twice_and_poll_closed():
         assert "closed" in repr(ad)
     finally:
         sim.close()
+
+
+@pytest.mark.parametrize("protocol", ["keyence", "plain_ts"])
+def test_a_stop_reads_what_the_port_holds_before_closing(protocol):
+    """Closing right after the device has written its last line: the adapter reads what the
+    port already holds (it once cut the line it was in the middle of as 'truncated', the fault
+    test's extra reject under load): every sample arrives, nothing is rejected."""
+    n = 150  # a couple of kB: all of it fits in the pty's buffer with nobody reading
+    vals = 0.01 * np.sin(np.linspace(0, 20, n))
+    sim = SimulatedSerialSensor(vals, 500.0, protocol, scale=1e-3)
+    ad = SerialAdapter(_spec(sim.port_path, protocol, [ChannelSpec("w:s4", scale=1e-3)],
+                             rate=500.0, block=64))
+    try:
+        ad.open()
+        sim.start()
+        assert sim.wait_done(10.0)  # every byte is in the pty; the adapter has read none yet
+        ad.close()
+        got = collect(ad, 0)
+    finally:
+        ad.close()
+        sim.close()
+    assert ad.stats.samples_ok == n and ad.stats.rejected_total == 0
+    assert got.values("w:s4").size == n
