@@ -79,31 +79,23 @@ class SerialAdapter(Adapter):
         self._reset_timers()
 
     def _close_device(self) -> None:
-        ser, self._ser = self._ser, None
         try:
-            if ser is not None:
-                self._drain(ser)
+            if self._ser is not None:
+                self._drain()
             # Only now is a partial last line truncated: the device stopped in mid-line.
             self._process(self._parser.flush(), time.time_ns())
         finally:
+            ser, self._ser = self._ser, None
             if ser is not None:
                 ser.close()
 
-    def _drain(self, ser) -> None:  # type: ignore[no-untyped-def]
+    def _drain(self) -> None:
         """Read what the port already holds before it is closed, so a clean stop loses none of
         the bytes that arrived (they would be cut as a 'truncated' line). Bounded: a device that
-        keeps streaming does not hold the stop."""
-        total = 0
+        keeps streaming does not hold the stop (at most 4 polls of MAX_BYTES_PER_POLL)."""
         try:
-            while total < 4 * MAX_BYTES_PER_POLL:
-                ready, _, _ = select.select([ser.fileno()], [], [], 0)
-                if not ready:
-                    return
-                data = ser.read(max(1, ser.in_waiting))
-                if not data:
-                    return
-                total += len(data)
-                self._process(self._parser.feed(data), time.time_ns())
+            for _ in range(4):
+                self._read(0.0)
         except (OSError, ValueError, serial.SerialException):
             return  # the port is gone (unplugged): nothing more to read
 

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.errors import ConfigError
+from pipeline.event_limits import MAX_SPEED_MS
 from pipeline.structure.beam import Beam, Support, build_beam
 from pipeline.structure.influence import SensorSpec
 
@@ -247,7 +248,7 @@ MAX_ELEMENTS = 5000
 MASS_RANGE = (1.0, 1.0e7)  # kg/m
 EI_RANGE = (1.0e3, 1.0e16)  # N m²
 AXLE_LOAD_RANGE = (1.0, 1.0e7)  # N: a hand cart to 1000 t on one axle
-SPEED_RANGE = (0.01, 100.0)  # m/s, as for a measured vehicle event (pipeline/event_limits.py)
+SPEED_RANGE = (0.01, MAX_SPEED_MS)  # m/s; the upper bound is a measured vehicle event's
 TIME_RANGE_S = 1.0e6  # |entry_time| (s from the record start): 11 days
 LATERAL_RANGE = (1e-3, 10.0)  # η
 _KEY_PART = re.compile(r"^\s*\[{0,2}([A-Za-z0-9_.\s-]*)")

@@ -128,7 +128,6 @@ class PassagePipeline:
             [] if keep_results is None else deque(maxlen=keep_results))
         self._aligner: ChannelAligner | None = None
         self._assembler = PassageAssembler(self.params)
-        self._events_before = {"late": 0, "ignored": 0}  # of the assemblers replaced by _restart
         self._vehicle_events: deque[Event] = deque(maxlen=RECENT_EVENTS)
         self.last_error = ""
 
@@ -177,8 +176,8 @@ class PassagePipeline:
             self.results.append(result)
             self.on_result(result)
         self._aligner = None
-        self._events_before = self.axle_event_timing
-        self._assembler = PassageAssembler(self.params)
+        self._assembler = PassageAssembler(self.params,
+                                           event_timing=self._assembler.event_timing)
         for ev in self._vehicle_events:
             self._assembler.add_axle(self._axle_of(ev))
 
@@ -225,12 +224,9 @@ class PassagePipeline:
 
     @property
     def axle_event_timing(self) -> dict[str, int]:
-        """Axle/vehicle events that reached the detector after the samples at their time
-        (``late``; within ``late_s`` they still act at their own sample) and those that could
-        not act at all (``ignored``: unarmed, too late, or inside a passage already ended)."""
-        a, before = self._assembler, self._events_before
-        return {"late": before["late"] + a.late_events,
-                "ignored": before["ignored"] + a.ignored_events}
+        """Late and ignored axle/vehicle events since the start, restarts included
+        (:attr:`PassageAssembler.event_timing`)."""
+        return self._assembler.event_timing
 
     def _vehicle(self, vid):
         return next((v for v in self.site.vehicles if v.id == vid), None)

@@ -111,30 +111,33 @@ CHUNK_OPCODE = 0x06
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, record length, start, end, size, crc
 
 
+MAX_COMPRESSION_NAME = 64  # bytes; the names in use are "", "zstd", "lz4"
+
+
 def check_chunks(f: IO[bytes], size: int, chunk_indexes: Iterable[Any]) -> str:
     """Why a chunk named by the summary cannot be read as it says, or "" when all can.
 
-    Reads each chunk's fixed header (41 bytes) and its compression name, and checks the lengths
-    against the index and the file: a damaged length would make the reader allocate it."""
+    Reads each chunk's header (fixed part, compression name, data length: one read of at most
+    117 bytes) and checks the lengths against the index and the file: a damaged length would
+    make the reader allocate it."""
     for ci in chunk_indexes:
         where = f"chunk at byte offset {ci.chunk_start_offset}"
         if ci.chunk_start_offset + ci.chunk_length > size:
             return f"{where}: its {ci.chunk_length} bytes run past the end of the file ({size})"
         f.seek(ci.chunk_start_offset)
-        head = f.read(_CHUNK_HEAD.size + 4)
+        head = f.read(_CHUNK_HEAD.size + 4 + MAX_COMPRESSION_NAME + 8)
         if len(head) < _CHUNK_HEAD.size + 4:
             return f"{where}: cut short"
         opcode, rec_len, _, _, usize, _ = _CHUNK_HEAD.unpack_from(head)
         (clen,) = struct.unpack_from("<I", head, _CHUNK_HEAD.size)
         if opcode != CHUNK_OPCODE or rec_len + 9 != ci.chunk_length:
             return f"{where}: not the chunk record its index describes"
-        if clen > 64:
+        if clen > MAX_COMPRESSION_NAME:
             return f"{where}: damaged header (compression name of {clen} bytes)"
-        f.seek(ci.chunk_start_offset + _CHUNK_HEAD.size + 4 + clen)
-        raw = f.read(8)
-        if len(raw) < 8:
+        at = _CHUNK_HEAD.size + 4 + clen
+        if len(head) < at + 8:
             return f"{where}: cut short"
-        (data_len,) = struct.unpack("<Q", raw)
+        (data_len,) = struct.unpack_from("<Q", head, at)
         if data_len > rec_len or usize > 1 << 32:
             return (f"{where}: damaged lengths (data {data_len} bytes, uncompressed {usize}, "
                     f"in a record of {rec_len})")
@@ -156,9 +159,6 @@ class LogFile:
             self._reader = make_reader(self._file, validate_crcs=True)
             assert isinstance(self._reader, SeekingReader)
             self.metadata = self._read_metadata()
-        except LogError:
-            self._file.close()
-            raise
         except READ_ERRORS as exc:
             self._file.close()
             raise LogError(f"{self.path} is not a complete MCAP log ({type(exc).__name__}: "
@@ -229,8 +229,6 @@ class LogFile:
                                         f"log time {message.log_time} ns: {exc}") from exc
                 yield LogMessage(channel.topic, kind, name, message.log_time,
                                  message.publish_time, message.data, decoded)
-        except DataError:
-            raise
         except READ_ERRORS as exc:
             raise LogError(f"{self.path}: cannot read messages ({type(exc).__name__}: {exc}); "
                            f"the log is damaged: `bridgeid recover` copies every intact chunk "

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 from conftest import make_site, vehicle
 
-from pipeline.config import parse_site
 from pipeline.identify.estimate import load_autocorrelation, second_moment_ei
 from pipeline.identify.integrals import Window, window_weights
 from pipeline.identify.passage import identify_passage
@@ -180,28 +179,8 @@ def test_sigma_with_measured_dynamic_loads_is_the_measurement_noise_only():
     white noise at 200 Hz, 10 m/s over 30 m. The dynamic load is measured, so it is no
     uncertainty: σ(EI) comes from the load cell's noise (and the displacement noise), and over
     50 seeds it matches the observed spread of EI (it was 90 × too large)."""
-    site = parse_site("""
-[site]
-name = "load-noise"
-[structure]
-spans = [30.0]
-mass_per_length = 8000.0
-EI_design = 2e10
-damping_ratio = 0.03
-elements_per_span = 10
-[[sensors]]
-id = "mid"
-x = 15.0
-quantity = "displacement"
-[[vehicles]]
-id = "T"
-speed = 10.0
-entry_time = 1.0
-[[vehicles.axles]]
-id = "Ta1"
-load = 200000.0
-offset = 0.0
-""", "<load noise>")
+    site = make_site([30.0], [{"id": "mid", "x": 15.0}], [vehicle("T", 10.0, 1.0, [(2.0e5, 0.0)])],
+                     EI=2.0e10, mass=8000.0, damping=0.03, elements_per_span=10)
     for w_noise in (0.0, 1e-5):  # load noise alone, and with displacement noise beside it
         errs, sds = [], []
         for seed in range(50):

@@ -94,19 +94,21 @@ def _slope(t: np.ndarray, x: np.ndarray) -> tuple[float, float, float, float]:
     return float(coef[1]), s_slope, s_x, tm
 
 
-def track_findings(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray]) -> list[Finding]:
-    """Findings from every vehicle's measured track (see the module docstring)."""
+def track_findings(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
+                   crossing: dict[str, tuple[float, float]]) -> list[Finding]:
+    """Findings from every vehicle's measured track (see the module docstring); ``crossing``
+    as :func:`crossing_times` gives it."""
     out: list[Finding] = []
     L = site.structure.length
     for v in site.vehicles:
         x = channels.get(f"x:{v.id}")
-        if x is None:
-            continue
+        if x is None or v.id not in crossing:
+            continue  # no track, or it does not hold the whole crossing: nothing to compare
         x = np.asarray(x, dtype=float)
         on = np.flatnonzero((x >= 0) & (x <= L + v.length))
-        t_in, t_out = _crossing(t, x, 0.0), _crossing(t, x, L + v.length)
-        if on.size < 10 or t_in is None or t_out is None:
-            continue  # the record does not hold the whole crossing: nothing to compare
+        t_in, t_out = crossing[v.id]
+        if on.size < 10:
+            continue
         k = max(5, int(END_FRACTION * on.size))
         v_in, s_in, sx_in, tm_in = _slope(t[on[:k]], x[on[:k]])
         v_out, s_out, sx_out, tm_out = _slope(t[on[-k:]], x[on[-k:]])
@@ -169,7 +171,8 @@ def load_findings(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarra
 
 def crossing_times(site: SiteConfig, t: np.ndarray,
                    channels: dict[str, np.ndarray]) -> dict[str, tuple[float, float]]:
-    """vehicle id → (t_in, t_out), s: from its track when measured, else as declared."""
+    """vehicle id → (t_in, t_out), s: from its track when measured (absent when the track does
+    not hold the whole crossing), else as declared."""
     L = site.structure.length
     out = {}
     for v in site.vehicles:
@@ -187,5 +190,5 @@ def crossing_times(site: SiteConfig, t: np.ndarray,
 def findings(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray]) -> list[Finding]:
     """Every finding of a passage (tracks, then axle loads)."""
     t = np.asarray(t, dtype=float)
-    return (track_findings(site, t, channels)
-            + load_findings(site, t, channels, crossing_times(site, t, channels)))
+    crossing = crossing_times(site, t, channels)
+    return track_findings(site, t, channels, crossing) + load_findings(site, t, channels, crossing)

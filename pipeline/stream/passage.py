@@ -14,7 +14,8 @@ those arrays by the caller; nothing here does identification.
 A gap reported by the aligner ends the current segment: a passage in progress is reported in
 ``aborted`` (never integrated across the gap), and detection restarts after the gap with a fresh
 reference, taken only once the data are as quiet as before the gap (the noise σ is handed on: data
-that resume with a vehicle on the structure are no reference to decay back to). :func:`assemble_passages` is the batch twin on a whole record.
+that resume with a vehicle on the structure are no reference to decay back to).
+:func:`assemble_passages` is the batch twin on a whole record.
 """
 
 from __future__ import annotations
@@ -111,14 +112,16 @@ class _FrameBuffer:
 class PassageAssembler:
     """Streaming passage assembler over aligned multi-channel frames.
 
-    params: detection parameters. ``update(item)`` takes an :class:`AlignedFrame` or a
+    params: detection parameters; event_timing: the counts of an assembler this one replaces
+    (see :attr:`event_timing`). ``update(item)`` takes an :class:`AlignedFrame` or a
     :class:`Gap` (as released by :class:`~pipeline.stream.align.ChannelAligner`) and returns
     ``self``; ``pop_completed()`` returns the passages completed since the last call.
     ``add_axle`` passes an axle event on to the detector. ``live_integrals()`` is the running
     ∫y dt per channel of the passage in progress.
     """
 
-    def __init__(self, params: DetectParams) -> None:
+    def __init__(self, params: DetectParams, *, event_timing: dict[str, int] | None = None
+                 ) -> None:
         self.params = params
         self._names: list[str] | None = None
         self.rate_hz: float | None = None
@@ -135,8 +138,8 @@ class PassageAssembler:
         self.aborted: list[AbortedPassage] = []
         self.max_buffered = 0
         self._noise = None  # σ per response channel before the last gap (DecayDetector hint)
-        # axle events of segments already ended (late / ignored, see DecayDetector)
-        self._late_before = self._ignored_before = 0
+        # axle events of the segments already ended (and of the assemblers this one replaces)
+        self._events_before = {"late": 0, "ignored": 0, **(event_timing or {})}
 
     # -- inputs ------------------------------------------------------------------------------
     def add_axle(self, event: AxleEvent) -> PassageAssembler:
@@ -221,7 +224,7 @@ class PassageAssembler:
     def _break(self, gap: Gap, reason: str) -> None:
         self._gaps.append(gap)
         if self._det is not None:
-            self._count_events(self._det)
+            self._events_before = self.event_timing
             if self._det.noise is not None:
                 # The noise before the gap: the next segment's first reference must be as quiet.
                 self._noise = self._det.noise
@@ -233,20 +236,15 @@ class PassageAssembler:
         self._live_onset = None
         self._buf = _FrameBuffer()
 
-    def _count_events(self, det: DecayDetector) -> None:
-        self._late_before += det.late_events
-        self._ignored_before += det.ignored_events
-
     @property
-    def late_events(self) -> int:
-        """Axle events that arrived after the samples at their time (all segments)."""
-        return self._late_before + (self._det.late_events if self._det is not None else 0)
-
-    @property
-    def ignored_events(self) -> int:
-        """Axle events that could not act: before the data was armed, too late, or inside a
-        passage already ended (all segments)."""
-        return self._ignored_before + (self._det.ignored_events if self._det is not None else 0)
+    def event_timing(self) -> dict[str, int]:
+        """Axle events over all segments that arrived after the samples at their time
+        (``late``; within ``late_s`` they still act at their own sample) and that could not
+        act (``ignored``: unarmed, too late, or inside a passage already ended)."""
+        late, ignored = self._events_before["late"], self._events_before["ignored"]
+        if self._det is not None:
+            late, ignored = late + self._det.late_events, ignored + self._det.ignored_events
+        return {"late": late, "ignored": ignored}
 
     def _open_live(self, start_ns: int, onset_ns: int) -> None:
         self._live = RunningIntegrator(self.rate_hz, start_ns, len(self._names))
