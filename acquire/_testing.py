@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from acquire.adapter import Adapter
-from acquire.block import Event, SampleBlock
+from pipeline.core.block import Event, SampleBlock
 
 
 @dataclass

@@ -17,7 +17,7 @@ What the base class does for every adapter:
 * rejected input is counted in :attr:`Adapter.stats` by reason and emitted as
   ``Event(kind="rejected", data={"reason": ...}, raw=<bytes>)`` -- never raised;
 * device faults (``OSError`` incl. ``SerialException``, ``can.CanError``) raised by a hook are
-  counted and re-raised as :class:`~pipeline.errors.DeviceError` (chained), which the
+  counted and re-raised as :class:`~pipeline.core.errors.DeviceError` (chained), which the
   acquisition loop (``acquire/node.py``) turns into fault/gap events and reconnects.
 
 Time base (integer ns):
@@ -43,11 +43,11 @@ from typing import TYPE_CHECKING, Self
 
 import numpy as np
 
-from acquire.block import Event, SampleBlock
-from pipeline.errors import DeviceError
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.errors import DeviceError
 
 if TYPE_CHECKING:
-    from acquire.device_config import DeviceSpec
+    from pipeline.core.devices import DeviceSpec
 
 #: Exceptions a device raises when it faults (unplugged, I/O error). ``serial.SerialException``
 #: subclasses ``OSError``; ``can.CanError`` is added lazily so this module does not need python-can.

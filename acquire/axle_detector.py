@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from acquire.block import Event, SampleBlock
+from pipeline.core.block import Event, SampleBlock
 
 
 @dataclass(frozen=True)

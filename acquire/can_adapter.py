@@ -36,9 +36,9 @@ import numpy as np
 from cantools.database.errors import DecodeError
 
 from acquire.adapter import Adapter, DeviceClock
-from acquire.block import Event
-from acquire.dbc import load_dbc
-from acquire.device_config import ChannelSpec, DeviceSpec
+from pipeline.core.block import Event
+from pipeline.core.dbc import load_dbc
+from pipeline.core.devices import ChannelSpec, DeviceSpec
 
 try:
     import can

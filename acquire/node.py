@@ -26,8 +26,8 @@ from dataclasses import dataclass
 from typing import Self
 
 from acquire.adapter import Adapter, fault_types
-from acquire.block import Event, SampleBlock
-from pipeline.errors import BridgeidError, DeviceError
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.errors import BridgeidError, DeviceError
 
 log = logging.getLogger(__name__)
 

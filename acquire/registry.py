@@ -7,9 +7,15 @@ device of that kind is configured; a missing dependency becomes a DeviceError na
 from __future__ import annotations
 
 import importlib
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 from acquire.adapter import Adapter
-from pipeline.errors import DeviceError
+from pipeline.core.devices import DeviceSpec
+from pipeline.core.errors import ConfigError, DeviceError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 _REGISTRY: dict[str, str] = {
     "serial": "acquire.serial_adapter:SerialAdapter",
@@ -51,3 +57,20 @@ def adapter_class(kind: str) -> type[Adapter]:
     if not (isinstance(cls, type) and issubclass(cls, Adapter)):
         raise DeviceError(f"device kind {kind!r}: {target} is not an Adapter")
     return cls
+
+
+def make_adapter(spec: DeviceSpec,
+                 signals: Mapping[str, np.ndarray] | None = None) -> Adapter:
+    """Build the adapter for ``spec`` through the registry.
+
+    ``signals`` (channel -> SI values) feed the simulated kinds and must be None for real ones.
+    """
+    cls = adapter_class(spec.kind)
+    if spec.kind.startswith("sim_"):
+        if signals is None:
+            raise ConfigError(f"device {spec.id!r}: kind {spec.kind!r} needs signals to simulate")
+        return cls(spec, signals)  # type: ignore[call-arg]
+    if signals is not None:
+        raise ConfigError(f"device {spec.id!r}: kind {spec.kind!r} is a real device; "
+                          "signals are only for sim_* kinds")
+    return cls(spec)

@@ -26,9 +26,9 @@ import time
 import numpy as np
 
 from acquire.adapter import Adapter, DeviceClock
-from acquire.block import Event
-from acquire.device_config import DeviceSpec
 from acquire.serial_protocols import Conversion, ParseResult, make_parser
+from pipeline.core.block import Event
+from pipeline.core.devices import DeviceSpec
 
 try:
     import serial

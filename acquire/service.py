@@ -19,12 +19,13 @@ import numpy as np
 
 from acquire import sim_clock
 from acquire.axle_detector import AxleTracker, Detector
-from acquire.block import Event, SampleBlock
-from acquire.device_config import DeviceSpec, make_adapter, parse_devices
 from acquire.node import AcquisitionNode
-from acquire.transport import Publisher
-from pipeline.config import SiteConfig
-from pipeline.errors import ConfigError
+from acquire.registry import make_adapter
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.config import SiteConfig
+from pipeline.core.devices import DeviceSpec, parse_devices
+from pipeline.core.errors import ConfigError
+from pipeline.core.transport import Publisher
 
 
 @dataclass

@@ -31,9 +31,9 @@ import can
 import numpy as np
 
 from acquire.can_adapter import CanAdapter
-from acquire.dbc import BRIDGEID_DBC, load_dbc
-from acquire.device_config import ChannelSpec, DeviceSpec
 from acquire.sim_device import SimulatedDevice, close_fds, open_raw_pty, require_signals
+from pipeline.core.dbc import BRIDGEID_DBC, load_dbc
+from pipeline.core.devices import ChannelSpec, DeviceSpec
 
 UNKNOWN_ID = 0x7FF
 

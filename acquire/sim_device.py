@@ -15,7 +15,7 @@ import tty
 from typing import Self
 
 from acquire import sim_clock
-from pipeline.errors import ConfigError
+from pipeline.core.errors import ConfigError
 
 
 def open_raw_pty() -> tuple[int, int, str]:

@@ -46,7 +46,7 @@ from acquire.serial_protocols import (
     SYNC,
 )
 from acquire.sim_device import SimulatedDevice, close_fds, open_raw_pty, require_signals
-from pipeline.errors import ConfigError
+from pipeline.core.errors import ConfigError
 
 _FAULTS = ("malformed", "checksum", "drop", "time_ahead", "time_back")
 #: size of a simulated device-clock glitch (``time_ahead`` / ``time_back``), µs

@@ -13,8 +13,8 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
-from acquire.transport import Publisher
-from pipeline.errors import DataError
+from pipeline.core.errors import DataError
+from pipeline.core.transport import Publisher
 from replay.reader import open_log
 
 __all__ = ["PlayReport", "Player", "Progress"]
@@ -43,7 +43,7 @@ class PlayReport:
 
 
 class Player:
-    """Republishes a log through a :class:`~acquire.transport.Publisher`.
+    """Republishes a log through a :class:`~pipeline.core.transport.Publisher`.
 
     path: MCAP log. publisher: where to send (its site may differ from the recorded one).
     speed: replay speed factor (> 0) or None for as fast as possible.

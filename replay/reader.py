@@ -1,6 +1,6 @@
 """Read bridgeid MCAP logs: metadata, a streaming message iterator, per-channel sample arrays.
 
-Decoding uses only :mod:`acquire.wire` (protobuf ``bridgeid.SampleBlock`` and JSON), chosen by the
+Decoding uses only :mod:`pipeline.core.wire` (protobuf ``bridgeid.SampleBlock`` and JSON), chosen by the
 channel's message encoding and schema name; nothing in a log is unpickled or executed. Messages
 of unknown schemas are yielded with ``decoded=None``.
 
@@ -26,10 +26,10 @@ from mcap.exceptions import McapError
 from mcap.reader import SeekingReader, make_reader
 from mcap.records import Channel, Schema
 
-from acquire import wire
-from acquire.block import SampleBlock
-from pipeline.errors import DataError, LogError
-from pipeline.recorder import CONFIG_ATTACHMENT, METADATA_NAME
+from pipeline.core import wire
+from pipeline.core.block import SampleBlock
+from pipeline.core.errors import DataError, LogError
+from pipeline.service.recorder import CONFIG_ATTACHMENT, METADATA_NAME
 
 __all__ = [
     "ChannelSeries",

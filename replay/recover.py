@@ -24,7 +24,7 @@ from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Me
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from pipeline.errors import LogError
+from pipeline.core.errors import LogError
 
 __all__ = ["RecoverReport", "main", "recover"]
 

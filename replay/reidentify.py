@@ -11,9 +11,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from pipeline.config import SiteConfig, parse_site
-from pipeline.errors import LogError
-from pipeline.passages import PassagePipeline
+from pipeline.core.config import SiteConfig, parse_site
+from pipeline.core.errors import LogError
+from pipeline.stream.identifier import PassagePipeline
 from replay.reader import open_log
 
 #: Result fields compared between a log and its re-identification.

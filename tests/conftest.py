@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import pytest
 
-from pipeline.config import SiteConfig, parse_site
+from pipeline.core.config import SiteConfig, parse_site
 
 
 def _value(v) -> str:

@@ -16,14 +16,14 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
-from acquire import wire
 from acquire.adapter import Adapter
-from acquire.device_config import parse_devices
 from acquire.service import AcquisitionService
-from acquire.transport import ZenohSettings, free_port
-from pipeline.config import SiteConfig, parse_site
-from pipeline.live import PipelineChild
-from pipeline.recorder import LoggingSettings, McapRecorder
+from pipeline.app.live import PipelineChild
+from pipeline.core import wire
+from pipeline.core.config import SiteConfig, parse_site
+from pipeline.core.devices import parse_devices
+from pipeline.core.transport import ZenohSettings, free_port
+from pipeline.service.recorder import LoggingSettings, McapRecorder
 
 #: A 12 m single span crossed in under 4 s (passage to decay), one laser on a simulated serial
 #: port at real-time pace: for tests that need wall-clock behaviour (unplug/replug) to be short.

@@ -14,9 +14,9 @@ import pytest
 
 from acquire._testing import collect, no_leaks
 from acquire.can_adapter import CanAdapter, can_frame_bytes
-from acquire.dbc import BRIDGEID_DBC, load_dbc
-from acquire.device_config import ChannelSpec, DeviceSpec
 from acquire.sim_can import DEMO_CHANNELS, SimulatedCanNode, demo_signals, slcan_line
+from pipeline.core.dbc import BRIDGEID_DBC, load_dbc
+from pipeline.core.devices import ChannelSpec, DeviceSpec
 
 
 @pytest.fixture(autouse=True)

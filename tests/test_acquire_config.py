@@ -9,14 +9,14 @@ import pytest
 
 from acquire import registry
 from acquire.can_adapter import CanAdapter
-from acquire.device_config import (
+from acquire.registry import make_adapter
+from acquire.serial_adapter import SerialAdapter
+from pipeline.core.devices import (
     DEFAULT_DBC,
     load_devices_toml,
-    make_adapter,
     parse_devices,
 )
-from acquire.serial_adapter import SerialAdapter
-from pipeline.errors import ConfigError, DeviceError
+from pipeline.core.errors import ConfigError, DeviceError
 
 GOOD = """
 [[devices]]

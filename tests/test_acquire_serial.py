@@ -10,7 +10,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from acquire._testing import collect, no_leaks
-from acquire.device_config import ChannelSpec, DeviceSpec
 from acquire.serial_adapter import SerialAdapter
 from acquire.serial_protocols import (
     Conversion,
@@ -20,6 +19,7 @@ from acquire.serial_protocols import (
     make_parser,
 )
 from acquire.sim_serial import SimulatedSerialSensor, encode_samples
+from pipeline.core.devices import ChannelSpec, DeviceSpec
 
 
 @pytest.fixture(autouse=True)

@@ -13,11 +13,12 @@ import pytest
 
 from acquire._testing import collect, no_leaks
 from acquire.axle_detector import AxleTracker, Detector
-from acquire.block import Event, SampleBlock
-from acquire.device_config import ChannelSpec, DeviceSpec, make_adapter, parse_devices
 from acquire.node import AcquisitionNode
+from acquire.registry import make_adapter
 from acquire.serial_adapter import SerialAdapter
 from acquire.sim_serial import SimulatedSerialSensor
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.devices import ChannelSpec, DeviceSpec, parse_devices
 
 
 @pytest.fixture(autouse=True)

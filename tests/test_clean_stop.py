@@ -47,7 +47,7 @@ class Demo:
     def __init__(self, log_dir: Path) -> None:
         self.log_dir = log_dir
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "pipeline.cli", "demo", "--log-dir", str(log_dir)],
+            [sys.executable, "-m", "pipeline.app.cli", "demo", "--log-dir", str(log_dir)],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.first_result = threading.Event()
         self.lines: list[str] = []

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from conftest import site_text, vehicle
 
-from pipeline.cli import main
+from pipeline.app.cli import main
 
 SENSORS = [{"id": "m1", "x": 5.0}, {"id": "m2", "x": 16.0}]
 TRUCK = [vehicle("T", 10.0, 1.0, [(1.0e5, 0.0), (1.5e5, 3.0)])]
@@ -177,7 +177,7 @@ def test_toml_errors_name_the_key(tmp_path, capsys, name):
 
 
 def test_csv_with_a_utf8_bom_and_plain_numbers_reads(tmp_path):
-    from pipeline.csvdata import read_csv
+    from pipeline.core.csvdata import read_csv
 
     path = tmp_path / "bom.csv"
     path.write_bytes("\ufeff".encode() + b"t,w:m1\n0.0,+1.5e-3\n0.5,.25\n1.0,-2.\n")
@@ -218,8 +218,7 @@ def test_command_line_endpoints_obey_the_site_file_rules(capsys, args, needle):
 
 
 def test_a_port_in_use_is_a_clear_error_naming_it(capsys):
-    from acquire import transport as tr
-
+    from pipeline.core import transport as tr
     listening = tr.loopback_settings()
     taken = tr.open_session(listening)
     try:
@@ -234,8 +233,7 @@ def test_a_port_in_use_is_a_clear_error_naming_it(capsys):
 
 
 def test_replay_to_an_endpoint_nobody_listens_on_is_refused(capsys):
-    from acquire import transport as tr
-
+    from pipeline.core import transport as tr
     capsys.readouterr()
     rc = main(["replay", GOLDEN, "--to", f"tcp/127.0.0.1:{tr.free_port()}", "--max",
                "--wait", "0.5"])

@@ -14,15 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acquire.block import Event, SampleBlock
-from pipeline.cli import main
-from pipeline.config import parse_site
-from pipeline.csvdata import write_csv
-from pipeline.live import run_with_child_pipeline
-from pipeline.passages import PassagePipeline, passage_arrays
+from pipeline.app.cli import main
+from pipeline.app.live import run_with_child_pipeline
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.config import parse_site
+from pipeline.core.csvdata import write_csv
 from pipeline.sim.scenario import SimulationOptions
 from pipeline.sim.streams import passage_series
-from pipeline.stream.passage import assemble_passages
+from pipeline.stream.identifier import PassagePipeline, passage_arrays
+from pipeline.stream.windows import assemble_passages
 from replay.reader import open_log
 from replay.reidentify import compare_results, reidentify
 

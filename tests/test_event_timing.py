@@ -16,10 +16,10 @@ import pytest
 from reliability_harness import site_text
 
 from acquire.axle_detector import AxleTracker, Detector
-from acquire.block import Event, SampleBlock
-from pipeline.config import parse_site
-from pipeline.passages import PassagePipeline
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.config import parse_site
 from pipeline.sim.streams import passage_series
+from pipeline.stream.identifier import PassagePipeline
 
 BLOCK = 50
 LOST = range(18_800, 18_860)  # samples of w:s3 lost (inside passage 2)

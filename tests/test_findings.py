@@ -9,10 +9,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from pipeline.config import parse_site
-from pipeline.identify.passage import identify_passage
+from pipeline.app.summary import format_identification
+from pipeline.core.config import parse_site
+from pipeline.identify.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
-from pipeline.summary import format_identification
 
 SITE = """
 [site]

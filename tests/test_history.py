@@ -1,4 +1,4 @@
-"""Stitching history to live data (acquire/history.py), with the order of arrival fixed by the test.
+"""Stitching history to live data (pipeline/core/history.py), with the order of arrival fixed by the test.
 
 The real Zenoh path is in tests/test_transport.py; here the caches are a dict served by a query
 function that the test releases when it chooses, so each interleaving that the network can
@@ -11,7 +11,7 @@ from __future__ import annotations
 import threading
 from urllib.parse import parse_qsl
 
-from acquire import history as hist
+from pipeline.core import history as hist
 
 PREFIX = "bridgeid/a9"
 KEY = f"{PREFIX}/raw/w%3As4"

@@ -17,10 +17,10 @@ import pytest
 from mcap.reader import make_reader
 from reliability_harness import SHORT_SPAN
 
-from acquire.block import SampleBlock
-from pipeline.cli import main as cli_main
-from pipeline.errors import LogError
-from pipeline.recorder import LoggingSettings, McapRecorder
+from pipeline.app.cli import main as cli_main
+from pipeline.core.block import SampleBlock
+from pipeline.core.errors import LogError
+from pipeline.service.recorder import LoggingSettings, McapRecorder
 from replay.reader import open_log
 from replay.recover import recover
 

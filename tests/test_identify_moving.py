@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from conftest import make_site, vehicle
 
-from pipeline.identify.passage import identify_passage
+from pipeline.identify.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 
 EI_TRUE, MASS = 5.0e8, 3.0e4

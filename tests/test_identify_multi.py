@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import make_site, vehicle
 
-from pipeline.errors import IdentifiabilityError
+from pipeline.core.errors import IdentifiabilityError
 from pipeline.identify.estimate import (
     Parameter,
     apply_parameters,
@@ -21,10 +21,11 @@ from pipeline.identify.estimate import (
     log_jacobian,
     predict_integrals,
 )
-from pipeline.identify.passage import identify_passage
+from pipeline.identify.record import identify_passage
 from pipeline.sim.scenario import SensorErrors, SimulationOptions, simulate_site
 from pipeline.structure.beam import Support, build_beam, consistent_load, uniform_load
 from pipeline.structure.influence import SensorSpec
+from pipeline.structure.site_model import site_beam
 
 EI_DESIGN, MASS = 5.0e8, 3.0e4
 SPANS = [8.0, 10.0, 8.0]
@@ -45,7 +46,7 @@ def _truth_site():
 def record():
     site = _truth_site()
     # The simulator takes per-span EI from the segments (scaled by EI/EI_design, here 1).
-    assert sorted(set(site.beam(EI_DESIGN).EI)) == TRUE
+    assert sorted(set(site_beam(site, EI_DESIGN).EI)) == TRUE
     return simulate_site(site, SimulationOptions(rate_hz=100.0, pre=3.0))
 
 

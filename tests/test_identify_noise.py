@@ -13,7 +13,7 @@ import pytest
 from conftest import make_site, vehicle
 
 from pipeline.identify.integrals import fit_baseline
-from pipeline.identify.passage import identify_passage
+from pipeline.identify.record import identify_passage
 from pipeline.sim.scenario import SensorErrors, SimulationOptions, simulate_site
 
 EI_TRUE = 5.0e8

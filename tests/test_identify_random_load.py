@@ -15,12 +15,13 @@ from conftest import make_site, vehicle
 
 from pipeline.identify.estimate import load_autocorrelation, second_moment_ei
 from pipeline.identify.integrals import Window, window_weights
-from pipeline.identify.passage import identify_passage
+from pipeline.identify.record import identify_passage
 from pipeline.sim.dynamics import choose_modes, simulate_response
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 from pipeline.sim.tracks import AxleTrack, braking_position, random_load_factor
 from pipeline.structure.beam import Beam
 from pipeline.structure.influence import InfluenceLine, influence_lines
+from pipeline.structure.site_model import site_beam
 
 EI_TRUE, MASS = 5.0e8, 3.0e4
 
@@ -114,11 +115,11 @@ def test_second_moment_estimator_converges_with_passages():
     L, v, rate = 10.0, 10.0, 100.0
     site = make_site([L], [{"id": "a", "x": 5.0}], EI=EI_TRUE, mass=MASS, damping=0.05)
     sensors = list(site.sensors)
-    beam_true = site.beam(EI_TRUE)
+    beam_true = site_beam(site, EI_TRUE)
     t = np.arange(-2.0, 16.0, 1.0 / rate)
     s = v * t
     c = window_weights(t, Window(float(t[0]), float(t[-1])))
-    beam1 = site.beam(1.0)
+    beam1 = site_beam(site, 1.0)
     line = influence_lines(beam1, sensors)[0]
     g = influence_weights(beam1, line, s, c)
     on = np.nonzero(g)[0]

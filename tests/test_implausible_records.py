@@ -11,11 +11,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.cli import main as cli_main
-from pipeline.config import parse_site
-from pipeline.csvdata import write_csv
-from pipeline.errors import DataError, IdentifiabilityError
-from pipeline.identify.passage import identify_passage
+from pipeline.app.cli import main as cli_main
+from pipeline.core.config import parse_site
+from pipeline.core.csvdata import write_csv
+from pipeline.core.errors import DataError, IdentifiabilityError
+from pipeline.identify.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 
 SITE = """

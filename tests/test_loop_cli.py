@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from pipeline.cli import main
-from pipeline.csvdata import write_csv
+from pipeline.app.cli import main
+from pipeline.core.csvdata import write_csv
 from pipeline.loop.scenarios import EI_TRUE, simulate, site_toml
 
 

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from benchmarks.loop_table import run
 from pipeline.loop.scenarios import SCENARIOS
-from pipeline.loop.table import run
 
 N_SEEDS = 20
 

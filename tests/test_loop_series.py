@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.identify.passage import identify_passage
+from pipeline.identify.record import identify_passage
 from pipeline.loop.diagnose import diagnose
 from pipeline.loop.scenarios import (
     EI_TRUE,

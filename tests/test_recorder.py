@@ -15,10 +15,10 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from acquire import wire
-from acquire.block import Event, SampleBlock
-from pipeline.errors import ConfigError, LogError
-from pipeline.recorder import LoggingSettings, McapRecorder, parse_logging
+from pipeline.core import wire
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.errors import ConfigError, LogError
+from pipeline.service.recorder import LoggingSettings, McapRecorder, parse_logging
 from replay.recover import recover
 
 CONFIG = '[site]\nname = "a9"\nspan_m = 24.0\n'

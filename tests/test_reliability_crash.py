@@ -7,7 +7,7 @@ real pty, real-time pace) goes on publishing and logging locally. Then:
 * its MCAP log, cut without a footer, is rebuilt by ``bridgeid recover``; every block it received
   more than one flush interval before the kill is in the rebuilt file (the loss is measured);
 * a restarted pipeline child catches up from the acquisition's history caches
-  (``acquire/history.py``, ``[zenoh] history_s``): the interrupted passage is identified whole,
+  (``pipeline/core/history.py``, ``[zenoh] history_s``): the interrupted passage is identified whole,
   flagged ``catch_up``, and so is the passage before it (reported again, same window);
 * without history (``history_s = 0``) the restarted child starts a fresh segment: the
   interrupted passage is never reported as identified, the next passage is;
@@ -26,8 +26,8 @@ import pytest
 from reliability_harness import SHORT_SPAN, Run, logged_blocks, read_messages, specs_of
 
 from acquire.sim_serial import SimSerialAdapter
-from pipeline.cli import main
-from pipeline.config import parse_site
+from pipeline.app.cli import main
+from pipeline.core.config import parse_site
 from pipeline.sim.streams import passage_series
 from replay.reader import open_log
 
@@ -132,6 +132,5 @@ def _files(run: Run, child) -> list[Path]:
 
 
 def _block(data: bytes):
-    from acquire import wire
-
+    from pipeline.core import wire
     return wire.decode_block(data)

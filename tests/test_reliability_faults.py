@@ -30,10 +30,10 @@ from reliability_harness import (
     specs_of,
 )
 
-from acquire.block import SampleBlock
 from acquire.sim_can import SimCanAdapter
 from acquire.sim_serial import SimSerialAdapter
-from pipeline.config import parse_site
+from pipeline.core.block import SampleBlock
+from pipeline.core.config import parse_site
 from pipeline.sim.streams import passage_series
 
 RANGER = """
@@ -176,7 +176,7 @@ def test_time_jumps_are_gaps_never_bridged(protocol: str) -> None:
     """A device clock glitch ahead or back starts a new run with a gap event; no block spans it
     and no block overlaps the one before."""
     from acquire._testing import collect
-    from acquire.device_config import ChannelSpec, DeviceSpec
+    from pipeline.core.devices import ChannelSpec, DeviceSpec
 
     n = 1000
     vals = np.linspace(0.0, 0.01, n)

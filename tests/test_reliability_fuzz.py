@@ -26,16 +26,16 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from acquire import wire
-from acquire.block import Event, SampleBlock
 from acquire.can_adapter import CanAdapter
-from acquire.device_config import ChannelSpec, DeviceSpec, parse_devices
 from acquire.serial_protocols import FRAME_LEN, Conversion, encode_frame, make_parser
-from acquire.transport import parse_zenoh
-from pipeline.config import parse_site
-from pipeline.csvdata import read_csv
-from pipeline.errors import ConfigError, DataError
-from pipeline.recorder import parse_logging
+from pipeline.core import wire
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.config import parse_site
+from pipeline.core.csvdata import read_csv
+from pipeline.core.devices import ChannelSpec, DeviceSpec, parse_devices
+from pipeline.core.errors import ConfigError, DataError
+from pipeline.core.transport import parse_zenoh
+from pipeline.service.recorder import parse_logging
 
 MIN_INPUTS = 10_000
 FUZZ = settings(max_examples=1_000, derandomize=True, database=None, deadline=None,

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from acquire import transport as tr
-from acquire import wire
-from acquire.block import Event, SampleBlock
-from pipeline.errors import DataError, LogError
-from pipeline.recorder import LoggingSettings, McapRecorder
+from pipeline.core import transport as tr
+from pipeline.core import wire
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.errors import DataError, LogError
+from pipeline.service.recorder import LoggingSettings, McapRecorder
 from replay.player import Player, Progress
 from replay.reader import load_passage_arrays, open_log
 from replay.recover import main as recover_main
@@ -212,8 +212,8 @@ def test_player_stop_interrupts_pacing(tmp_path) -> None:
 WRITER = textwrap.dedent("""
     import sys, time
     import numpy as np
-    from acquire.block import SampleBlock
-    from pipeline.recorder import LoggingSettings, McapRecorder
+    from pipeline.core.block import SampleBlock
+    from pipeline.service.recorder import LoggingSettings, McapRecorder
     rec = McapRecorder(sys.argv[1], "a9", "[site]\\n", "0.1.0",
                        LoggingSettings(flush_interval_s=0.2, fsync=False, chunk_size=1 << 20))
     print(rec.current_path, flush=True)
@@ -345,7 +345,7 @@ def test_no_recorder_flush_thread_outlives_its_recorder() -> None:
 
 def test_replay_to_a_listening_pipeline_reaches_it(capsys) -> None:
     """``bridgeid replay LOG --to EP`` waits for the subscriber, then every raw block arrives."""
-    from pipeline.cli import main
+    from pipeline.app.cli import main
 
     golden = Path(__file__).resolve().parents[1] / "recordings" / "demo-golden.mcap"
     with open_log(golden) as log:

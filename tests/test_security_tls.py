@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 from mcap.writer import Writer
 
-from acquire.block import SampleBlock
-from acquire.transport import (
+from pipeline.core.block import SampleBlock
+from pipeline.core.errors import ConfigError, DataError
+from pipeline.core.transport import (
     Publisher,
     Subscriber,
     ZenohSettings,
@@ -29,7 +30,6 @@ from acquire.transport import (
     make_config,
     parse_zenoh,
 )
-from pipeline.errors import ConfigError, DataError
 
 WHERE = "sites/field.toml"
 
@@ -161,9 +161,9 @@ class _Boom:
 def test_replay_and_identify_never_unpickle_a_log(tmp_path: Path) -> None:
     from importlib import resources
 
-    from acquire import wire
-    from pipeline.cli import main
-    from pipeline.recorder import CONFIG_ATTACHMENT, METADATA_NAME
+    from pipeline.app.cli import main
+    from pipeline.core import wire
+    from pipeline.service.recorder import CONFIG_ATTACHMENT, METADATA_NAME
     from replay.reader import open_log
     from replay.reidentify import reidentify
 

@@ -17,6 +17,7 @@ from conftest import make_site, rel_err, vehicle
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 from pipeline.structure import simple_span as ss
 from pipeline.structure.beam import StaticSolver, build_beam, consistent_load, eigenmodes
+from pipeline.structure.site_model import site_beam
 
 EI, MASS, L = 5.0e8, 3.0e4, 10.0
 
@@ -81,7 +82,7 @@ def test_integral_of_response_is_static_response_to_integrated_load(load_rel_std
     dt = t[1] - t[0]
     c = np.full(len(t), dt)
     c[0] = c[-1] = dt / 2
-    beam = site.beam(EI)
+    beam = site_beam(site, EI)
     R0 = np.zeros(beam.n_dof)
     for tr in rec.tracks:
         on = (tr.s >= 0) & (tr.s <= beam.length)

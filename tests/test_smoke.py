@@ -1,4 +1,4 @@
-from pipeline.cli import main
+from pipeline.app.cli import main
 
 
 def test_demo_runs(capsys):

@@ -1,11 +1,11 @@
 """Soak, short version (issue #5 item 7): simulated passages at 10× real time through the whole
 product (simulated devices → acquisition → Zenoh → pipeline process → MCAP): every passage
 identified, every published block logged, the pipeline's memory bounded. The long version is
-``python -m replay.soak --minutes 30``."""
+``python -m pipeline.app.soak --minutes 30``."""
 
 from __future__ import annotations
 
-from replay.soak import soak
+from pipeline.app.soak import soak
 
 
 def test_soak_short():

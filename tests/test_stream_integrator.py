@@ -9,8 +9,8 @@ import pytest
 import scipy.integrate
 import scipy.signal
 
-from acquire.block import SampleBlock
-from pipeline.errors import DataError
+from pipeline.core.block import SampleBlock
+from pipeline.core.errors import DataError
 from pipeline.stream.baseline import fit_baseline, integral_std
 from pipeline.stream.integrator import TILE, RunningIntegrator, integrate
 

@@ -15,7 +15,7 @@ import pytest
 from conftest import make_site, rel_err
 
 from pipeline.identify.integrals import window_weights
-from pipeline.identify.passage import identify_passage
+from pipeline.identify.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 from pipeline.structure import simple_span as ss
 from pipeline.structure.beam import build_beam

@@ -15,10 +15,10 @@ import zenoh
 from hypothesis import given
 from hypothesis import strategies as st
 
-from acquire import transport as tr
-from acquire import wire
-from acquire.block import Event, SampleBlock
-from pipeline.errors import ConfigError, DataError
+from pipeline.core import transport as tr
+from pipeline.core import wire
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.errors import ConfigError, DataError
 
 WHERE = "sites/a9.toml"
 
@@ -275,8 +275,7 @@ def test_subscriber_counts_messages_it_missed(peers) -> None:
     reveal messages that never came,
     and every one counted as missed is one that was not delivered (delivered + missed ≤ sent;
     equality does not hold: a loss after the last message that arrived cannot be seen)."""
-    from acquire import history as hist
-
+    from pipeline.core import history as hist
     sa, sb = peers
     gate, last = threading.Event(), threading.Event()
     got: list[tr.Received] = []
@@ -343,8 +342,8 @@ def test_closed_publisher_refuses() -> None:
 CHILD = textwrap.dedent("""
     import sys, threading
     import numpy as np
-    from acquire import transport as tr
-    from acquire.block import SampleBlock
+    from pipeline.core import transport as tr
+    from pipeline.core.block import SampleBlock
     port, n = int(sys.argv[1]), int(sys.argv[2])
     settings = tr.loopback_settings(port, listen=False)
     session = tr.open_session(settings)
@@ -409,7 +408,7 @@ def test_gap_from_a_dropped_link_is_filled_from_the_cache() -> None:
     """Publisher and subscriber meet through a router; the router goes away while 10 blocks are
     published and comes back. The subscriber sees 20 after 9, holds the stream, asks the cache
     for exactly 10..19, and delivers 0..29 in order, once each, nothing missed."""
-    from acquire.router import router_settings
+    from pipeline.app.router import router_settings
 
     port = tr.free_port()
     router_ep = [f"tcp/127.0.0.1:{port}"]

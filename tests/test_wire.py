@@ -10,9 +10,9 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acquire import wire
-from acquire.block import Event, SampleBlock
-from pipeline.errors import DataError
+from pipeline.core import wire
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.errors import DataError
 
 
 def _block(rng: np.random.Generator, n: int, **kw) -> SampleBlock:

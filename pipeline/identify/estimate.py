@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize
 
-from pipeline.errors import IdentifiabilityError
+from pipeline.core.errors import IdentifiabilityError
 from pipeline.structure.beam import Beam, Modes, StaticSolver, Support, stiffness_matrix
 from pipeline.structure.influence import SensorSpec, sensor_load_vectors
 

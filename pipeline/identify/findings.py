@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.config import SiteConfig
+from pipeline.core.config import SiteConfig
 
 K_SIGMA = 3.0
 """A discrepancy is a finding beyond this many standard uncertainties of the measured value."""

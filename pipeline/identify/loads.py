@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.config import SiteConfig
-from pipeline.errors import DataError
+from pipeline.core.config import SiteConfig
+from pipeline.core.errors import DataError
 from pipeline.structure.beam import Beam, consistent_load, uniform_load
 from pipeline.structure.influence import InfluenceLine, clamped_end_moment
 

@@ -45,8 +45,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize
 
-from pipeline.config import SiteConfig
-from pipeline.identify.passage import Identification
+from pipeline.core.config import SiteConfig
+from pipeline.identify.record import Identification
 from pipeline.loop.effects import GAIN_NOTE, Effect, Param, library
 from pipeline.loop.forward import ModelState, Passage
 from pipeline.loop.residuals import Residuals, shape_of, summarize

@@ -33,12 +33,13 @@ import scipy.linalg
 import scipy.signal
 import scipy.sparse
 
-from pipeline.config import SiteConfig
-from pipeline.errors import DataError
+from pipeline.core.config import SiteConfig
+from pipeline.core.errors import DataError
 from pipeline.identify.integrals import Window, fit_baseline, window_weights
-from pipeline.identify.passage import Identification, load_times, response_channels
+from pipeline.identify.record import Identification, load_times, response_channels
 from pipeline.structure.beam import Beam, eigenmodes, hermite_shape, mass_matrix
 from pipeline.structure.influence import SensorSpec, clamped_end_moment, sensor_load_vectors
+from pipeline.structure.site_model import site_beam
 
 _U = 3  # half-bandwidth of the Hermite beam stiffness in node order
 
@@ -252,7 +253,7 @@ class Passage:
         st = site.structure
         fine = replace(site, structure=replace(st, elements_per_span=max(
             st.elements_per_span, MIN_ELEMENTS)))
-        beam = fine.beam(1.0)
+        beam = site_beam(fine, 1.0)
         Q, meta = sensor_load_vectors(beam, sensors)
         corr_el = [(m[0], m[1]) if m[2] else None for m in meta]
         corr_z = np.array([s.z if s.quantity == "strain" else 0.0 for s in sensors])

@@ -22,7 +22,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from pipeline.identify.passage import Identification
+from pipeline.identify.record import Identification
 from pipeline.loop.diagnose import DELTA_BIC, Diagnosis
 
 

@@ -11,9 +11,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.signal
 
-from pipeline.config import SiteConfig, Vehicle, _Table
+from pipeline.core.config import SiteConfig, Vehicle, _Table
 from pipeline.sim.dynamics import Response, simulate_response
 from pipeline.sim.tracks import AxleTrack, random_load_factor, vehicle_tracks
+from pipeline.structure.site_model import site_beam
 
 
 @dataclass(frozen=True)
@@ -131,7 +132,7 @@ def simulate_site(site: SiteConfig, opts: SimulationOptions | None = None, *,
     opts = opts or parse_simulation(site.simulation, site.path)
     rng = np.random.default_rng(opts.seed)
     EI = opts.EI or site.structure.EI_design or 1.0
-    beam = site.beam(EI)
+    beam = site_beam(site, EI)
     zeta = site.structure.damping_ratio if opts.damping_ratio is None else opts.damping_ratio
     vehicles = list(site.vehicles if vehicles is None else vehicles)
     L = site.structure.length

@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pipeline.config import SiteConfig, Vehicle
+from pipeline.core.config import SiteConfig, Vehicle
 from pipeline.sim.scenario import Recording, SimulationOptions, parse_simulation, simulate_site
 
 

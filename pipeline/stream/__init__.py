@@ -16,7 +16,7 @@ from pipeline.stream.detect import (
     detect_passages_reference,
 )
 from pipeline.stream.integrator import IntegralResult, RunningIntegrator, integrate
-from pipeline.stream.passage import (
+from pipeline.stream.windows import (
     AbortedPassage,
     CompletedPassage,
     PassageAssembler,

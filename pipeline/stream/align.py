@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from acquire.block import SampleBlock
-from pipeline.errors import DataError
+from pipeline.core.block import SampleBlock
+from pipeline.core.errors import DataError
 from pipeline.stream._grid import sample_time_ns
 
 

@@ -46,7 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.errors import ConfigError, DataError
+from pipeline.core.errors import ConfigError, DataError
 from pipeline.stream._grid import index_at_or_after, n_samples, sample_time_ns
 from pipeline.stream.ring import RingBuffer
 

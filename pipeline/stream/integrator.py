@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from acquire.block import SampleBlock
-from pipeline.errors import DataError
+from pipeline.core.block import SampleBlock
+from pipeline.core.errors import DataError
 from pipeline.stream._grid import index_at_or_after, index_at_or_before, sample_time_ns
 
 TILE = 1024

@@ -20,23 +20,11 @@ import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 
-from pipeline.errors import ConfigError
+from pipeline.core.config import Support
+from pipeline.core.errors import ConfigError
 
 #: Half-bandwidth of K in node order (w₀, θ₀, w₁, θ₁, …): an element couples 4 consecutive dofs.
 _HALF_BAND = 3
-
-
-@dataclass(frozen=True)
-class Support:
-    """A support at x (m).
-
-    k_v: vertical stiffness, N/m; ``None`` means rigid (deflection fixed to zero).
-    k_r: rotational stiffness, N m/rad; ``None`` means free to rotate (a pin).
-    """
-
-    x: float
-    k_v: float | None = None
-    k_r: float | None = None
 
 
 @dataclass(frozen=True)

@@ -18,21 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.core.config import SensorSpec
 from pipeline.structure.beam import Beam, StaticSolver, hermite_shape, uniform_load
-
-
-@dataclass(frozen=True)
-class SensorSpec:
-    """A sensor on the structure.
-
-    quantity: ``"displacement"`` (m, positive downward) or ``"strain"`` (1, tension positive).
-    z: for strain, distance below the neutral axis, m (bottom-flange gauges have z > 0).
-    """
-
-    id: str
-    x: float
-    quantity: str = "displacement"
-    z: float = 0.0
 
 
 @dataclass(frozen=True)

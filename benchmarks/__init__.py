@@ -1,0 +1,1 @@
+"""Benchmarks that print figures (``make bench``). Not part of the installed product."""

@@ -1,0 +1,68 @@
+"""Benchmark: closed-loop diagnosis time for one passage with 8 sensors (issue #4: aim ≤ 2 s).
+
+``python -m benchmarks.bench_loop`` prints the figures: a three-span bridge (20 + 24 + 20 m),
+eight displacement sensors, one two-axle truck at 15 m/s, 100 Hz, clean data (the full first
+round over the library runs, nothing is added) and data with an undeclared rotational restraint
+(one effect added, a second round runs). Times are wall-clock medians of ``repeats`` runs.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from pipeline.core.config import parse_site
+from pipeline.identify.record import identify_passage
+from pipeline.loop.diagnose import diagnose
+from pipeline.loop.forward import Passage
+from pipeline.loop.scenarios import EI_TRUE, _opts, site_toml
+from pipeline.sim.scenario import simulate_site
+
+SPANS = (20.0, 24.0, 20.0)
+SENSORS = (5.0, 10.0, 15.0, 26.0, 32.0, 38.0, 49.0, 59.0)
+
+
+def _case(restrained: bool, seed: int):
+    declared = parse_site(site_toml(spans=SPANS, sensors=SENSORS), "<bench>")
+    true = declared
+    if restrained:
+        kr = 0.8 * EI_TRUE / SPANS[0]
+        sup = [{"x": 0.0, "kind": "pin", "k_r": kr}, {"x": 20.0, "kind": "pin"},
+               {"x": 44.0, "kind": "pin"}, {"x": 64.0, "kind": "pin", "k_r": kr}]
+        true = parse_site(site_toml(spans=SPANS, sensors=SENSORS, supports=sup), "<bench>")
+    rec = simulate_site(true, _opts(seed))
+    return declared, rec
+
+
+def main(repeats: int = 3) -> int:
+    print("closed-loop diagnosis, one passage, 8 displacement sensors, 3 spans, 100 Hz")
+    for restrained in (False, True):
+        declared, rec = _case(restrained, 1)
+        ident = identify_passage(declared, rec.t, rec.channels)
+        times, builds, evals = [], [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            p = Passage.build(declared, rec.t, rec.channels, ident)
+            t1 = time.perf_counter()
+            st = p.base_state(ident.EI)
+            for _ in range(20):
+                p.residual_vector(st)
+            t2 = time.perf_counter()
+            d = diagnose(declared, rec.t, rec.channels, ident, passage=p)
+            t3 = time.perf_counter()
+            builds.append(t1 - t0)
+            evals.append((t2 - t1) / 20)
+            times.append(t3 - t2)
+        label = "undeclared rotational restraint" if restrained else "clean"
+        print(f"  {label:<32} samples {len(rec.t)}, residuals {len(d.base.residuals.vector)}: "
+              f"diagnosis {np.median(times):.3f} s (build {np.median(builds) * 1e3:.1f} ms, "
+              f"one model evaluation {np.median(evals) * 1e3:.2f} ms); effects "
+              f"{list(d.effect_names)}, EI {d.EI_before / EI_TRUE - 1:+.2%} → "
+              f"{d.EI_after / EI_TRUE - 1:+.2%}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

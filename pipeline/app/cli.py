@@ -1,0 +1,290 @@
+"""The ``bridgeid`` command line: ``main(argv) -> int``; tests call it directly."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+from pipeline import __version__
+from pipeline.core.errors import BridgeidError
+
+
+def _add_config(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--config", required=required, metavar="SITE.toml",
+                   help="site configuration (TOML)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bridgeid",
+        description="Identify a bridge's flexural stiffness EI from truck passages by the static "
+                    "substitute (time-integrated equation of motion).")
+    parser.add_argument("--version", action="version", version=f"bridgeid {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("identify", help="identify EI from a recorded passage (CSV or MCAP)")
+    p.add_argument("data", metavar="DATA", help="CSV record or MCAP log")
+    _add_config(p, required=False)
+    p.add_argument("--json", metavar="OUT", help="write the JSON report here")
+    p.add_argument("--window", nargs=2, type=float, metavar=("START", "END"),
+                   help="integration window in s (default: onset to decay, found in the data)")
+    p.add_argument("--tail", type=float, default=0.0, metavar="S",
+                   help="with --window: average the running integral over its last S seconds")
+    p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
+                   help="close the loop: residuals, effect library, EI before/after (default on)")
+    p.add_argument("--report", metavar="DIR", help="write a Markdown report with figures here")
+
+    p = sub.add_parser("simulate", help="start simulated devices for a site's [[devices]] (pty "
+                       "paths and CAN channels printed) to rehearse `live`, or write a CSV")
+    _add_config(p)
+    p.add_argument("--csv", metavar="OUT", help="write a simulated record here instead")
+    p.add_argument("--seed", type=int, help="override [simulation].seed")
+    p.add_argument("--pace", type=float, default=1.0, help="× real time (default 1)")
+
+    p = sub.add_parser("replay", help="replay an MCAP log: re-identify in-process, or republish")
+    p.add_argument("log", metavar="LOG.mcap")
+    _add_config(p, required=False)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--speed", type=float, default=1.0, help="× real time when republishing")
+    g.add_argument("--max", action="store_true", help="as fast as possible")
+    p.add_argument("--to", metavar="ENDPOINT",
+                   help="republish over Zenoh to a pipeline listening here (default: feed the "
+                        "pipeline in-process)")
+    p.add_argument("--wait", type=float, default=10.0,
+                   help="with --to: s to wait for a subscriber before refusing (default 10)")
+    p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
+                   help="in-process: close the loop on each passage as the live pipeline did "
+                        "(default on; off compares the identifications only)")
+
+    p = sub.add_parser("recover", help="rebuild a readable MCAP from a log cut short (SIGKILL)")
+    p.add_argument("broken", metavar="BROKEN.mcap")
+    p.add_argument("fixed", metavar="FIXED.mcap")
+
+    p = sub.add_parser("demo", help="the embedded default: simulated serial and CAN devices on "
+                       "the seed's bridge, three truck passages through Zenoh, logged to MCAP")
+    p.add_argument("--log-dir", default="recordings", help="where the MCAP log goes")
+    p.add_argument("--offline", action="store_true",
+                   help="no devices or Zenoh: simulate one passage and identify it in-process")
+
+    p = sub.add_parser("live", help="acquire from the site's devices and identify every passage")
+    _add_config(p)
+    p.add_argument("--log-dir", default="recordings", help="where the MCAP logs go")
+    p.add_argument("--timeout", type=float, help="stop after this many s")
+
+    p = sub.add_parser("pipeline", help="the pipeline process alone: subscribe, log, identify")
+    _add_config(p)
+    p.add_argument("--listen", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--connect", metavar="ENDPOINT", help="e.g. tcp/10.0.0.2:7447 (a router)")
+    p.add_argument("--log-dir", help="where the MCAP logs go (default: no log)")
+    p.add_argument("--passages", type=int, help="stop after this many results (drained)")
+    p.add_argument("--timeout", type=float, help="stop after this many s")
+    p.add_argument("--json-lines", action="store_true", help="machine-readable output")
+    p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
+                   help="close the loop after each passage (default on)")
+    p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)  # stop when it is gone
+
+    p = sub.add_parser("example", help="worked examples (the seed's five-span bridge)")
+    p.add_argument("name", choices=["seed"], help="which example")
+
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    level = os.environ.get("BRIDGEID_LOG_LEVEL")  # e.g. INFO: what the stages do, on stderr
+    if level:
+        logging.basicConfig(level=level.upper(), stream=sys.stderr,
+                            format="%(asctime)s %(process)d %(name)s %(levelname)s %(message)s")
+    try:
+        return _COMMANDS[args.command](args)
+    except BridgeidError as exc:
+        print(f"bridgeid: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        # Ctrl-C where no stop handler is installed: every `finally` has run on the way here
+        # (logs closed, children stopped); one line, the shell's exit status for SIGINT.
+        print(f"bridgeid {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _cmd_identify(args) -> int:
+    from pipeline.app.summary import format_identification
+    from pipeline.core.config import load_site
+    from pipeline.core.csvdata import read_csv
+    from pipeline.core.errors import ConfigError
+    from pipeline.identify.integrals import Window
+    from pipeline.identify.record import identify_passage
+
+    if str(args.data).endswith(".mcap"):
+        return _identify_log(args)
+    if args.config is None:
+        raise ConfigError("identify needs --config SITE.toml for a CSV record")
+    site = load_site(args.config)
+    rec = read_csv(args.data)
+    window = Window(args.window[0], args.window[1], args.tail) if args.window else None
+    result = identify_passage(site, rec.t, rec.channels, window=window)
+    print(format_identification(site, result, source=args.data))
+    report = result.to_json()
+    if args.diagnose or args.report:
+        from pipeline.loop.diagnose import diagnose, format_diagnosis
+
+        diag = diagnose(site, rec.t, rec.channels, result)
+        print(format_diagnosis(diag))
+        report.update(diag.to_json())
+        if args.report:
+            from pipeline.loop.report import write_report
+
+            print(f"report: {write_report(diag, result, args.report, title=args.data)}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+def _identify_log(args) -> int:
+    from pipeline.app.summary import format_result_line
+    from pipeline.core.config import load_site
+    from pipeline.core.errors import ConfigError
+    from replay.reidentify import compare_results, reidentify
+
+    unused = [opt for opt, given in (("--window", args.window), ("--tail", args.tail),
+                                     ("--report", args.report)) if given]
+    if unused:
+        raise ConfigError(f"identify {args.data}: {', '.join(unused)} apply to a CSV record, "
+                          "not to a log (its passages are found and identified as when it was "
+                          "recorded)")
+    site = load_site(args.config) if args.config else None
+    re = reidentify(args.data, site, on_result=lambda r: print(format_result_line(r)),
+                    diagnose=args.diagnose)
+    diff = compare_results(re.results, re.logged)
+    if re.logged:
+        print(f"{len(re.results)} passage(s) re-identified from {re.messages} messages; logged "
+              f"results reproduced: {'yes' if diff == 0 else f'no (max rel. diff {diff:.3g})'}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(re.results, indent=2) + "\n")
+    return _reproduced_status(re.logged, diff)
+
+
+def _reproduced_status(logged: list, diff: float) -> int:
+    """Exit status of a re-identification: 1 when the log's own results are not reproduced
+    (a different software version, a damaged log, a site file that is not the recorded one)."""
+    if logged and diff != 0:
+        print("bridgeid: the logged results were not reproduced", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_replay(args) -> int:
+    from pipeline.app.summary import format_result_line
+    from pipeline.core.config import load_site
+    from replay.reidentify import compare_results, reidentify
+
+    site = load_site(args.config) if args.config else None
+    if args.to is None:
+        def progress(n, total):
+            print(f"\rreplay: {n}/{total} messages ({n / max(total, 1):.0%})", end="",
+                  file=sys.stderr, flush=True)
+
+        re = reidentify(args.log, site, on_result=lambda r: print(format_result_line(r)),
+                        progress=progress, diagnose=args.diagnose)
+        print(file=sys.stderr)
+        diff = compare_results(re.results, re.logged)
+        print(f"replayed {re.messages} messages in-process: {len(re.results)} passage(s); "
+              f"logged results reproduced: {'yes' if diff == 0 else f'no ({diff:.3g})'}")
+        return _reproduced_status(re.logged, diff)
+    from pipeline.app.live import command_line_settings
+    from pipeline.core.errors import DeviceError
+    from pipeline.core.transport import Publisher
+    from replay.player import Player
+    from replay.reader import open_log
+    from replay.reidentify import log_site
+
+    site = log_site(args.log, site)
+    with open_log(args.log) as log:
+        raw = sorted(t.channel for t in log.metadata.topics.values() if t.kind == "raw")
+    with Publisher(command_line_settings(site, None, args.to), site.name) as pub:
+        # A replay that reaches nobody did not do its job: wait for a subscriber, or refuse.
+        if raw and not pub.wait_for_subscribers("raw", raw[0], timeout=args.wait):
+            raise DeviceError(f"replay --to {args.to}: no pipeline subscribed to {raw[0]!r} "
+                              f"within {args.wait:g} s; nothing was sent")
+        speed = None if args.max else args.speed
+        report = Player(args.log, pub, speed, progress=lambda p: print(
+            f"\rreplay: {p.sent}/{p.total} messages, {p.elapsed_s:.1f} s", end="",
+            file=sys.stderr, flush=True)).run()
+    print(f"\nrepublished: {report}")
+    return 0
+
+
+def _cmd_recover(args) -> int:
+    from replay.recover import exit_status, recover
+
+    rep = recover(args.broken, args.fixed)
+    print(rep.line(args.fixed))
+    return exit_status(rep)
+
+
+def _cmd_simulate(args) -> int:
+    from dataclasses import replace
+
+    from pipeline.core.config import load_site
+    from pipeline.core.csvdata import write_csv
+    from pipeline.sim.scenario import parse_simulation, simulate_site
+
+    site = load_site(args.config)
+    opts = parse_simulation(site.simulation, site.path)
+    if args.seed is not None:
+        opts = replace(opts, seed=args.seed)
+    if args.csv is None:
+        from pipeline.app.rehearse import rehearse
+
+        return rehearse(site, opts, pace=args.pace)
+    rec = simulate_site(site, opts)
+    write_csv(args.csv, rec.t, rec.channels)
+    print(f"wrote {len(rec.t)} samples × {len(rec.channels)} channels to {args.csv} "
+          f"(true EI = {rec.EI:.6e} N m²)")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    if args.offline:
+        from pipeline.app.demo import run_offline_demo
+
+        return run_offline_demo()
+    from pipeline.app.live import run_demo
+
+    return run_demo(args.log_dir)
+
+
+def _cmd_live(args) -> int:
+    from pipeline.app.live import run_live
+
+    return run_live(args.config, args.log_dir, args.timeout)
+
+
+def _cmd_pipeline(args) -> int:
+    from pipeline.app.live import pipeline_settings, run_pipeline
+    from pipeline.core.config import load_site
+
+    site = load_site(args.config)
+    return run_pipeline(site, pipeline_settings(site, args.listen, args.connect),
+                        log_dir=args.log_dir, passages=args.passages, timeout=args.timeout,
+                        json_lines=args.json_lines, diagnose=args.diagnose,
+                        parent_pid=args.parent_pid)
+
+
+def _cmd_example(args) -> int:
+    from pipeline.app.examples.seed_bridge import main as seed_main
+
+    return seed_main([])
+
+
+_COMMANDS = {"identify": _cmd_identify, "simulate": _cmd_simulate, "demo": _cmd_demo,
+             "live": _cmd_live, "pipeline": _cmd_pipeline, "example": _cmd_example,
+             "replay": _cmd_replay, "recover": _cmd_recover}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

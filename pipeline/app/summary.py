@@ -1,0 +1,64 @@
+"""Readable summaries of identification results for the terminal."""
+
+from __future__ import annotations
+
+from pipeline.core.config import SiteConfig
+from pipeline.identify.record import Identification
+
+
+def format_identification(site: SiteConfig, res: Identification, source: str = "") -> str:
+    """A plain-text table: the combined EI, every parameter, and one row per sensor."""
+    lines = [f"bridgeid — site {site.name}" + (f", data {source}" if source else ""),
+             f"method: {res.method}",
+             f"window: {res.window.start:.3f} … {res.window.end:.3f} s "
+             f"(tail averaged over {res.window.tail:.2f} s; f1 = {res.f1_hz:.3f} Hz)"
+             + ("  TIMED OUT" if res.window.timed_out else "")]
+    design = site.structure.EI_design
+    rel = f"  ({res.EI / design - 1:+.2%} vs design)" if design else ""
+    lines.append(f"EI = {res.EI:.6e} ± {res.EI_std:.2e} N m²{rel}")
+    if len(res.params) > 1:
+        lines.append("parameters:")
+        for name, (v, sd, unit) in res.params.items():
+            lines.append(f"  {name:<14} {v:.6e} ± {sd:.2e} {unit}")
+    lines.append(f"chi2 = {res.chi2:.2f} on {res.dof} degrees of freedom")
+    lines.append("")
+    lines.append(f"{'sensor':<8} {'x [m]':>8} {'quantity':<12} {'W0':>13} {'± W0':>10} "
+                 f"{'EI [N m²]':>13} {'± EI':>10}")
+    for s in res.per_sensor:
+        lines.append(f"{s.id:<8} {s.x:8.3f} {s.quantity:<12} {s.W0:13.6e} {s.W0_std:10.2e} "
+                     f"{s.EI:13.6e} {s.EI_std:10.2e}")
+    if res.modal_series:
+        lines.append("")
+        lines.append("modal series (seed eq. 18), EI after N eigenfunctions:")
+        for n, v in res.modal_series.items():
+            lines.append(f"  N = {n:>3}: {v:.6e} N m²  ({v / res.EI - 1:+.2%} vs exact)")
+    for note in res.notes:
+        lines.append(f"note: {note}")
+    for f in res.findings:
+        lines.append(f"finding: {f.text}")
+    for ident, src in res.load_sources.items():
+        lines.append(f"load {ident}: {src}")
+    return "\n".join(lines)
+
+
+def format_result_line(r: dict, truth: float | None = None) -> str:
+    """One line per passage result, as the live pipeline prints it."""
+    head = f"passage {r.get('passage')}: {r.get('status')}"
+    if r.get("status") not in ("ok", "timed_out") or r.get("EI") is None:
+        return f"{head} — {r.get('reason', '')}"
+    if r.get("stage") == "diagnosis":
+        effects = ", ".join(e["name"] for e in r.get("effects", [])) or "none"
+        err = f"  (truth {r['EI_after'] / truth - 1:+.3%})" if truth else ""
+        tr = r.get("environmental_trend") or {}
+        trend = (f"; trend over the series: {tr['covariate']}, EI_ref = {tr['EI_ref']:.5e}"
+                 if tr.get("significant") else "")
+        return (f"passage {r.get('passage')}: loop closed — effects: {effects}; residual "
+                f"{r['residual_before']:.2f} → {r['residual_after']:.2f}; EI "
+                f"{r['EI_before']:.5e} → {r['EI_after']:.5e} ± {r['EI_std']:.2e}{err}"
+                + ("  UNEXPLAINED residual" if r.get("unexplained") else "") + trend)
+    vs = ", ".join(f"{v['id']} {v['speed'] * 3.6:.1f} km/h" for v in r.get("vehicles", []))
+    err = f"  (truth {r['EI'] / truth - 1:+.3%})" if truth else ""
+    lat = f"  latency {r['latency_ms']:.1f} ms" if r.get("latency_ms") is not None else ""
+    found = "".join(f"\n    finding: {f['text']}" for f in r.get("findings", []))
+    return (f"{head}  EI = {r['EI']:.5e} ± {r['EI_std']:.2e} N m²{err}  "
+            f"window {r['window']['end'] - r['window']['start']:.1f} s  {vs}{lat}{found}")

@@ -1,0 +1,465 @@
+"""Site configuration: one validated place (TOML read with tomllib).
+
+Unknown keys, missing keys, wrong types and impossible values are errors that name the file, the
+key path (``vehicles[0].axles[1].load``) and the reason. Units are SI throughout: m, N, kg/m, N m²,
+N/m, N m/rad, s, m/s.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.core.errors import ConfigError
+from pipeline.core.event_limits import MAX_SPEED_MS
+
+_NUM = (int, float)
+
+
+@dataclass(frozen=True)
+class Axle:
+    id: str
+    load: float  # N, static axle load
+    offset: float  # m behind the front axle
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    id: str
+    speed: float  # m/s, declared
+    entry_time: float  # s, front axle at x = 0
+    lateral_factor: float  # η, share of the load carried by the modelled girder
+    axles: tuple[Axle, ...]
+
+    @property
+    def total_load(self) -> float:
+        return sum(a.load for a in self.axles)
+
+    @property
+    def length(self) -> float:
+        return max(a.offset for a in self.axles)
+
+
+@dataclass(frozen=True)
+class Pulse:
+    id: str
+    x: float  # m
+    channel: str  # e.g. "F:hammer"
+
+
+@dataclass(frozen=True)
+class AxleDetector:
+    """An axle detector (pressure tube, piezo strip) at x (m; negative = before the bridge).
+
+    id: the detector number as the axle events carry it (``data["detector"]``)."""
+
+    id: str
+    x: float
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A segment with its own EI (haunch, repair, known damage): x_start..x_end (m), EI (N m²)."""
+
+    x_start: float
+    x_end: float
+    EI: float
+
+
+@dataclass(frozen=True)
+class Structure:
+    spans: tuple[float, ...]
+    mass_per_length: float
+    EI_design: float | None
+    supports: tuple[Support, ...]
+    damping_ratio: float = 0.02
+    elements_per_span: int = 20
+    segments: tuple[Segment, ...] = ()
+
+    @property
+    def length(self) -> float:
+        return float(sum(self.spans))
+
+    @property
+    def span_ends(self) -> list[float]:
+        out = [0.0]
+        for s in self.spans:
+            out.append(out[-1] + s)
+        return out
+
+
+@dataclass(frozen=True)
+class Support:
+    """A support at x (m).
+
+    k_v: vertical stiffness, N/m; ``None`` means rigid (deflection fixed to zero).
+    k_r: rotational stiffness, N m/rad; ``None`` means free to rotate (a pin).
+    """
+
+    x: float
+    k_v: float | None = None
+    k_r: float | None = None
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """A sensor on the structure.
+
+    quantity: ``"displacement"`` (m, positive downward) or ``"strain"`` (1, tension positive).
+    z: for strain, distance below the neutral axis, m (bottom-flange gauges have z > 0).
+    """
+
+    id: str
+    x: float
+    quantity: str = "displacement"
+    z: float = 0.0
+
+
+@dataclass(frozen=True)
+class IdentifyOptions:
+    """How to identify. parameters: ``EI`` (one EI), ``EI_span`` (one per span),
+    ``EI_segment`` (one per [[structure.segments]] plus the rest), ``k_v:<i>`` (support i's
+    vertical spring), ``k_r:<i>``, ``eta`` (lateral factor)."""
+
+    parameters: tuple[str, ...] = ("EI",)
+    pre_window: float = 4.0  # s of quiet data before onset used for the baseline
+    onset_k: float = 6.0  # onset when |y − baseline| > onset_k·σ
+    decay_k: float = 3.0  # decayed when the envelope < decay_k·σ ...
+    hold_periods: float = 5.0  # ... for this many fundamental periods
+    max_duration: float = 600.0  # s, a passage longer than this times out
+
+
+@dataclass(frozen=True)
+class SiteConfig:
+    path: str
+    name: str
+    structure: Structure
+    sensors: tuple[SensorSpec, ...]
+    vehicles: tuple[Vehicle, ...]
+    pulses: tuple[Pulse, ...]
+    identify: IdentifyOptions
+    # Tables owned by the acquisition, transport and logging layers, validated there.
+    devices: tuple[dict, ...] = ()
+    axle_detectors: tuple[AxleDetector, ...] = ()
+    zenoh: dict = field(default_factory=dict)
+    logging: dict = field(default_factory=dict)
+    simulation: dict = field(default_factory=dict)
+    text: str = ""
+
+    def sensor(self, sensor_id: str) -> SensorSpec:
+        for s in self.sensors:
+            if s.id == sensor_id:
+                return s
+        raise ConfigError(f"{self.path}: no sensor {sensor_id!r}")
+
+
+class _Table:
+    """Checks one TOML table: known keys only, types, ranges; errors name file and key path."""
+
+    def __init__(self, raw: Any, where: str, path: str):
+        self.where, self.path = where, path
+        if not isinstance(raw, dict):
+            self.fail(path, f"expected a table, got {type(raw).__name__}")
+        self.raw = raw
+        self.seen: set[str] = set()
+
+    def fail(self, key: str, why: str):
+        raise ConfigError(f"{self.where}: {key}: {why}")
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def get(self, name: str, kind, default=..., *, positive=False, nonneg=False):
+        self.seen.add(name)
+        if name not in self.raw:
+            if default is ...:
+                self.fail(self.key(name), "missing required key")
+            return default
+        value = self.raw[name]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if isinstance(value, bool) and bool not in kinds:
+            self.fail(self.key(name), f"expected {_kind_name(kinds)}, got a boolean")
+        if not isinstance(value, kinds):
+            self.fail(self.key(name), f"expected {_kind_name(kinds)}, got {type(value).__name__}"
+                      f" {value!r}")
+        if isinstance(value, _NUM) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                self.fail(self.key(name), f"must be finite, got {value}")
+            if positive and value <= 0:
+                self.fail(self.key(name), f"must be > 0, got {value}")
+            if nonneg and value < 0:
+                self.fail(self.key(name), f"must be ≥ 0, got {value}")
+            value = float(value) if float in kinds else value
+        return value
+
+    def list_of_tables(self, name: str, required=False) -> list[_Table]:
+        self.seen.add(name)
+        items = self.raw.get(name, ...)
+        if items is ...:
+            if required:
+                self.fail(self.key(name), "missing required array of tables")
+            return []
+        if not isinstance(items, list):
+            self.fail(self.key(name), "expected an array of tables ([[...]])")
+        return [_Table(item, self.where, f"{self.key(name)}[{i}]") for i, item in enumerate(items)]
+
+    def done(self):
+        unknown = sorted(set(self.raw) - self.seen)
+        if unknown:
+            self.fail(self.key(unknown[0]), "unknown key")
+
+
+def _kind_name(kinds) -> str:
+    names = {int: "an integer", float: "a number", str: "a string", list: "an array",
+             dict: "a table", bool: "a boolean"}
+    return " or ".join(names.get(k, k.__name__) for k in kinds)
+
+
+def _numbers(t: _Table, name: str, default=..., positive=False) -> tuple[float, ...]:
+    values = t.get(name, list, default)
+    if values is None:
+        return None
+    for i, v in enumerate(values):
+        if isinstance(v, bool) or not isinstance(v, _NUM) or not math.isfinite(v):
+            t.fail(f"{t.key(name)}[{i}]", f"expected a finite number, got {v!r}")
+        if positive and v <= 0:
+            t.fail(f"{t.key(name)}[{i}]", f"must be > 0, got {v}")
+    return tuple(float(v) for v in values)
+
+
+def load_site(path: str | Path) -> SiteConfig:
+    """Read and validate a site TOML file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
+    return parse_site(text, str(path))
+
+
+# Limits on a site file, checked before any work (a hostile or mistyped file must not take the
+# machine): its size, the dots in one key, and physical ranges (SI) of the structure.
+MAX_SITE_BYTES = 4 * 2**20
+MAX_KEY_PARTS = 64
+MAX_SPANS = 200
+SPAN_RANGE_M = (0.5, 2000.0)
+MAX_ELEMENTS_PER_SPAN = 500
+MAX_ELEMENTS = 5000
+MASS_RANGE = (1.0, 1.0e7)  # kg/m
+EI_RANGE = (1.0e3, 1.0e16)  # N m²
+AXLE_LOAD_RANGE = (1.0, 1.0e7)  # N: a hand cart to 1000 t on one axle
+SPEED_RANGE = (0.01, MAX_SPEED_MS)  # m/s; the upper bound is a measured vehicle event's
+TIME_RANGE_S = 1.0e6  # |entry_time| (s from the record start): 11 days
+LATERAL_RANGE = (1e-3, 10.0)  # η
+_KEY_PART = re.compile(r"^\s*\[{0,2}([A-Za-z0-9_.\s-]*)")
+
+
+def _check_text(text: str, where: str) -> None:
+    """Size and key-length limits, before the TOML parser (which would spend gigabytes on a
+    dotted key of 20 000 parts)."""
+    if len(text) > MAX_SITE_BYTES:
+        raise ConfigError(f"{where}: {len(text)} characters; a site file has at most "
+                          f"{MAX_SITE_BYTES} (is this the right file?)")
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if line.count(".") > MAX_KEY_PARTS:
+            m = _KEY_PART.match(line)
+            if m and m[1].count(".") >= MAX_KEY_PARTS:
+                raise ConfigError(f"{where}: line {lineno}: a key of more than "
+                                  f"{MAX_KEY_PARTS} dotted parts")
+
+
+def _in_range(t: _Table, key: str, value: float, bounds: tuple[float, float], unit: str) -> None:
+    lo, hi = bounds
+    if not lo <= value <= hi:
+        t.fail(key, f"{value:g} {unit} is outside the physical range [{lo:g}, {hi:g}] {unit}")
+
+
+def parse_site(text: str, where: str = "<site config>") -> SiteConfig:
+    """Validate a site TOML text; ``where`` names it in errors."""
+    _check_text(text, where)
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not valid TOML: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(f"{where}: not valid TOML: arrays or tables nested too deeply") from None
+    top = _Table(raw, where, "")
+    site = _Table(top.get("site", dict), where, "site")
+    name = site.get("name", str)
+    if not name or any(c in name for c in "/*$?# ") or not name.isprintable():
+        site.fail("site.name", f"must be a non-empty key-safe name (printable, no / * $ ? # or "
+                  f"spaces), got {name!r}")
+    site.done()
+
+    st = _Table(top.get("structure", dict), where, "structure")
+    spans = _numbers(st, "spans", positive=True)
+    if not spans:
+        st.fail("structure.spans", "needs at least one span")
+    if len(spans) > MAX_SPANS:
+        st.fail("structure.spans", f"{len(spans)} spans; at most {MAX_SPANS}")
+    for i, span in enumerate(spans):
+        _in_range(st, f"structure.spans[{i}]", span, SPAN_RANGE_M, "m")
+    mass = st.get("mass_per_length", _NUM, positive=True)
+    _in_range(st, "structure.mass_per_length", mass, MASS_RANGE, "kg/m")
+    EI_design = st.get("EI_design", _NUM, None, positive=True)
+    if EI_design is not None:
+        _in_range(st, "structure.EI_design", EI_design, EI_RANGE, "N m²")
+    damping = st.get("damping_ratio", _NUM, 0.02, nonneg=True)
+    if damping >= 1:
+        st.fail("structure.damping_ratio", f"must be < 1 (a fraction of critical), got {damping}")
+    eps = st.get("elements_per_span", int, 20, positive=True)
+    if eps > MAX_ELEMENTS_PER_SPAN or eps * len(spans) > MAX_ELEMENTS:
+        st.fail("structure.elements_per_span", f"{eps} per span × {len(spans)} spans; at most "
+                f"{MAX_ELEMENTS_PER_SPAN} per span and {MAX_ELEMENTS} in all")
+    ends = [0.0]
+    for s in spans:
+        ends.append(ends[-1] + s)
+    supports = []
+    sup_tables = st.list_of_tables("supports")
+    if sup_tables and len(sup_tables) != len(ends):
+        st.fail("structure.supports", f"{len(spans)} spans need {len(ends)} supports (one per "
+                f"span end), got {len(sup_tables)}")
+    for i, t in enumerate(sup_tables):
+        x = t.get("x", _NUM)
+        if abs(x - ends[i]) > 1e-6 * max(1.0, ends[-1]):
+            if any(abs(x - e) < 1e-9 for j, e in enumerate(ends) if j != i) or (
+                    i > 0 and abs(x - supports[-1].x) < 1e-9):
+                t.fail(t.key("x"), f"two supports at x = {x} m")
+            t.fail(t.key("x"), f"support {i} must sit at span end x = {ends[i]} m, got {x} m")
+        kind = t.get("kind", str, "pin")
+        if kind not in ("pin", "spring"):
+            t.fail(t.key("kind"), f"expected 'pin' or 'spring', got {kind!r}")
+        k_v = t.get("k_v", _NUM, None, positive=True)
+        if kind == "spring" and k_v is None:
+            t.fail(t.key("k_v"), "a 'spring' support needs k_v (N/m)")
+        if kind == "pin" and k_v is not None:
+            t.fail(t.key("k_v"), "a 'pin' support is rigid; use kind = 'spring' to give k_v")
+        k_r = t.get("k_r", _NUM, None, positive=True)
+        t.done()
+        supports.append(Support(float(ends[i]), k_v, k_r))
+    if not supports:
+        supports = [Support(float(x)) for x in ends]
+    segments = []
+    for t in st.list_of_tables("segments"):
+        a = t.get("x_start", _NUM)
+        b = t.get("x_end", _NUM)
+        if not (0 <= a < b <= ends[-1]):
+            t.fail(t.key("x_end"), f"segment must satisfy 0 ≤ x_start < x_end ≤ {ends[-1]} m, "
+                   f"got [{a}, {b}]")
+        seg_EI = t.get("EI", _NUM, positive=True)
+        _in_range(t, t.key("EI"), seg_EI, EI_RANGE, "N m²")
+        segments.append(Segment(a, b, seg_EI))
+        t.done()
+    st.done()
+    structure = Structure(spans, mass, EI_design, tuple(supports), damping, eps, tuple(segments))
+
+    ids: set[str] = set()
+
+    def unique(t: _Table, ident: str):
+        if ident in ids:
+            t.fail(t.key("id"), f"duplicate id {ident!r}")
+        if not ident or any(c in ident for c in ":/*$?# "):
+            t.fail(t.key("id"), f"must be non-empty without : / * $ ? # or spaces, got {ident!r}")
+        ids.add(ident)
+
+    sensors = []
+    for t in top.list_of_tables("sensors", required=True):
+        sid = t.get("id", str)
+        unique(t, sid)
+        x = t.get("x", _NUM)
+        if not 0 <= x <= ends[-1]:
+            t.fail(t.key("x"), f"sensor outside the structure [0, {ends[-1]}] m: x = {x} m")
+        q = t.get("quantity", str, "displacement")
+        if q not in ("displacement", "strain"):
+            t.fail(t.key("quantity"), f"expected 'displacement' or 'strain', got {q!r}")
+        z = t.get("z", _NUM, None)
+        if q == "strain" and (z is None or z == 0):
+            t.fail(t.key("z"), "a strain gauge needs z ≠ 0 (m below the neutral axis)")
+        t.done()
+        sensors.append(SensorSpec(sid, x, q, z or 0.0))
+
+    vehicles = []
+    for t in top.list_of_tables("vehicles"):
+        vid = t.get("id", str)
+        unique(t, vid)
+        speed = t.get("speed", _NUM, positive=True)
+        _in_range(t, t.key("speed"), speed, SPEED_RANGE, "m/s")
+        entry = t.get("entry_time", _NUM)
+        _in_range(t, t.key("entry_time"), entry, (-TIME_RANGE_S, TIME_RANGE_S), "s")
+        eta = t.get("lateral_factor", _NUM, 1.0, positive=True)
+        _in_range(t, t.key("lateral_factor"), eta, LATERAL_RANGE, "")
+        axles = []
+        for a in t.list_of_tables("axles", required=True):
+            aid = a.get("id", str)
+            unique(a, aid)
+            load = a.get("load", _NUM, positive=True)
+            _in_range(a, a.key("load"), load, AXLE_LOAD_RANGE, "N")
+            off = a.get("offset", _NUM, 0.0, nonneg=True)
+            _in_range(a, a.key("offset"), off, (0.0, SPAN_RANGE_M[1]), "m")
+            a.done()
+            axles.append(Axle(aid, load, off))
+        if not axles:
+            t.fail(t.key("axles"), "a vehicle needs at least one axle")
+        t.done()
+        vehicles.append(Vehicle(vid, speed, entry, eta, tuple(axles)))
+
+    pulses = []
+    for t in top.list_of_tables("pulses"):
+        pid = t.get("id", str)
+        unique(t, pid)
+        x = t.get("x", _NUM)
+        if not 0 <= x <= ends[-1]:
+            t.fail(t.key("x"), f"pulse outside the structure [0, {ends[-1]}] m: x = {x} m")
+        ch = t.get("channel", str, f"F:{pid}")
+        if not ch.startswith("F:"):
+            t.fail(t.key("channel"), f"a pulse's channel is a force channel 'F:<id>', got {ch!r}")
+        t.done()
+        pulses.append(Pulse(pid, x, ch))
+
+    ident = IdentifyOptions()
+    if "identify" in raw:
+        t = _Table(top.get("identify", dict), where, "identify")
+        params = t.get("parameters", list, ["EI"])
+        for i, p in enumerate(params):
+            if not isinstance(p, str) or not _valid_parameter(p, len(ends)):
+                t.fail(f"identify.parameters[{i}]", f"unknown parameter {p!r} (expected EI, "
+                       f"EI_span, EI_segment, eta, k_v:<support index>, k_r:<support index>)")
+        ident = IdentifyOptions(
+            tuple(params),
+            t.get("pre_window", _NUM, 4.0, positive=True),
+            t.get("onset_k", _NUM, 6.0, positive=True),
+            t.get("decay_k", _NUM, 3.0, positive=True),
+            t.get("hold_periods", _NUM, 5.0, positive=True),
+            t.get("max_duration", _NUM, 600.0, positive=True),
+        )
+        t.done()
+    top.seen.add("identify")
+
+    detectors = []
+    for t in top.list_of_tables("axle_detectors"):
+        det_id = t.get("id", (str, int))
+        x = t.get("x", _NUM)
+        if x > ends[-1]:
+            t.fail(t.key("x"), f"an axle detector must lie before the bridge end ({ends[-1]} m)")
+        t.done()
+        detectors.append(AxleDetector(str(det_id), x))
+    if len({d.id for d in detectors}) != len(detectors):
+        top.fail("axle_detectors", "duplicate detector id")
+    devices = tuple(top.get("devices", list, []))
+    zenoh = top.get("zenoh", dict, {})
+    logging = top.get("logging", dict, {})
+    simulation = top.get("simulation", dict, {})
+    top.done()
+    return SiteConfig(where, name, structure, tuple(sensors), tuple(vehicles), tuple(pulses),
+                      ident, devices, tuple(detectors), zenoh, logging, simulation, text)
+
+
+def _valid_parameter(p: str, n_supports: int) -> bool:
+    if p in ("EI", "EI_span", "EI_segment", "eta"):
+        return True
+    kind, _, idx = p.partition(":")
+    return kind in ("k_v", "k_r") and idx.isdigit() and int(idx) < n_supports

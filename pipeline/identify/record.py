@@ -1,0 +1,526 @@
+"""Identify EI (and further stiffness parameters) from one recorded passage or pulse test.
+
+This is the function behind ``bridgeid identify``, the live pipeline and replay: all three call
+:func:`identify_passage` on the same arrays, so their results agree exactly.
+
+Steps (method.md §1–4): choose the window (onset to decay, unless given); fit each channel's
+baseline on the quiet data before the event; integrate every response channel (W₀) and the load
+(R₀, measured or declared); solve the static substitute for the parameters with weighted least
+squares; propagate the noise measured in the quiet window into every estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.ndimage
+import scipy.signal
+
+from pipeline.core.config import SiteConfig
+from pipeline.core.errors import DataError, IdentifiabilityError
+from pipeline.identify.estimate import (
+    Parameter,
+    fit_parameters,
+    modal_series_ei,
+    single_ei,
+)
+from pipeline.identify.findings import Finding, findings
+from pipeline.identify.integrals import (
+    ChannelIntegral,
+    Window,
+    fit_baseline,
+    integrate_channel,
+    window_weights,
+)
+from pipeline.identify.loads import AxleHistory, LoadIntegral, load_integral, passage_histories
+from pipeline.structure.beam import StaticSolver, eigenmodes
+from pipeline.structure.influence import influence_lines, sensor_load_vectors
+from pipeline.structure.site_model import site_beam
+
+MODAL_TERMS = (1, 2, 4, 6, 10, 20, 50)
+
+
+@dataclass(frozen=True)
+class SensorResult:
+    id: str
+    x: float
+    quantity: str
+    channel: str
+    W0: float  # m s (displacement) or s (strain)
+    W0_std: float
+    A: float  # the same integral predicted for EI = 1 (N m² · m s)
+    A_std: float
+    EI: float
+    EI_std: float
+
+
+@dataclass(frozen=True)
+class Identification:
+    """The result of one identification (SI units). ``params`` holds every fitted parameter with
+    its standard uncertainty; ``EI`` is the reference EI (the design EI's scale factor applied
+    to the whole structure, or the first EI group)."""
+
+    EI: float
+    EI_std: float
+    method: str
+    window: Window
+    per_sensor: list[SensorResult]
+    modal_series: dict[int, float]
+    params: dict[str, tuple[float, float, str]] = field(default_factory=dict)
+    chi2: float = 0.0
+    dof: int = 0
+    notes: list[str] = field(default_factory=list)
+    load_sources: dict[str, str] = field(default_factory=dict)
+    f1_hz: float = 0.0
+    findings: list[Finding] = field(default_factory=list)  # declared vs measured
+
+    def to_json(self) -> dict:
+        """The JSON report (issue #2 §5): EI, EI_std, method, window, per_sensor, modal_series."""
+        return {
+            "EI": self.EI,
+            "EI_std": self.EI_std,
+            "EI_unit": "N m^2",
+            "method": self.method,
+            "window": {"start": self.window.start, "end": self.window.end,
+                       "tail": self.window.tail, "timed_out": self.window.timed_out},
+            "per_sensor": [{"id": s.id, "x": s.x, "quantity": s.quantity, "channel": s.channel,
+                            "W0": s.W0, "W0_std": s.W0_std, "EI": s.EI, "EI_std": s.EI_std}
+                           for s in self.per_sensor],
+            "modal_series": {str(n): v for n, v in self.modal_series.items()},
+            "params": {k: {"value": v, "std": sd, "unit": u}
+                       for k, (v, sd, u) in self.params.items()},
+            "chi2": self.chi2,
+            "dof": self.dof,
+            "f1_hz": self.f1_hz,
+            "load_sources": self.load_sources,
+            "notes": self.notes,
+            "findings": [f.to_json() for f in self.findings],
+        }
+
+
+def response_channels(site: SiteConfig, channels: dict[str, np.ndarray]) -> list[tuple]:
+    """(sensor, channel name) for every configured sensor that has a channel in the data."""
+    out = []
+    for s in site.sensors:
+        name = ("w:" if s.quantity == "displacement" else "e:") + s.id
+        if name in channels:
+            out.append((s, name))
+    if not out:
+        expected = ", ".join(("w:" if s.quantity == "displacement" else "e:") + s.id
+                             for s in site.sensors)
+        raise DataError(f"no response channel of a configured sensor in the data (expected one "
+                        f"of {expected}; got {', '.join(sorted(channels))})")
+    return out
+
+
+_MODES: dict[tuple[int, int], tuple] = {}
+
+
+def cached_modes(beam, n_modes: int):
+    """eigenmodes(beam, n_modes), remembered for the (cached, immutable) beams of a site: the
+    live pipeline identifies passage after passage on the same model."""
+    key = (id(beam), n_modes)
+    hit = _MODES.get(key)
+    if hit is None or hit[0] is not beam:
+        if len(_MODES) > 64:
+            _MODES.clear()
+        hit = (beam, eigenmodes(beam, n_modes))
+        _MODES[key] = hit
+    return hit[1]
+
+
+def fundamental_frequency(site: SiteConfig, EI: float) -> float:
+    """f₁ (Hz) of the FE model at the given EI."""
+    return float(cached_modes(site_beam(site, EI), 1).frequencies_hz[0])
+
+
+def load_times(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray]) -> tuple:
+    """(first time a load can be on the structure, time the last load has left), s."""
+    L = site.structure.length
+    first, last = np.inf, -np.inf
+    for v in site.vehicles:
+        pos = channels.get(f"x:{v.id}")
+        if pos is None:
+            t_in, t_out = v.entry_time, v.entry_time + (L + v.length) / v.speed
+        else:
+            on = (pos >= 0) & (pos - v.length <= L)
+            if not np.any(on):
+                raise DataError(f"channel x:{v.id}: the vehicle is never on the structure")
+            t_in, t_out = t[np.argmax(on)], t[len(on) - 1 - np.argmax(on[::-1])]
+        first, last = min(first, t_in), max(last, t_out)
+    for p in site.pulses:
+        F = channels.get(p.channel)
+        if F is None:
+            raise DataError(f"pulse {p.id}: its force channel {p.channel} is not in the data")
+        dev = np.abs(F - np.median(F[: max(20, len(F) // 20)]))
+        thr = 0.05 * dev.max()
+        hit = np.nonzero(dev > thr)[0]
+        first, last = min(first, t[hit[0]]), max(last, t[hit[-1]])
+    if not np.isfinite(first):
+        raise DataError("the site declares no vehicle and no pulse: nothing loads the structure")
+    if first >= t[-1] or last <= t[0]:
+        raise DataError(f"the loads are on the structure from {first:.6g} s to {last:.6g} s, "
+                        f"outside the record ({t[0]:.6g} … {t[-1]:.6g} s): check the vehicles' "
+                        "entry_time (s from the record's time origin) and speed")
+    return float(first), float(last)
+
+
+def find_window(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
+                f1_hz: float) -> Window:
+    """Batch window: from just before the first load to the end of a hold of ``hold_periods``
+    fundamental periods during which every response channel stays within decay_k·σ of its
+    baseline, searched from the time the last load left (method.md §4)."""
+    opts = site.identify
+    first, last = load_times(site, t, channels)
+    period = 1.0 / f1_hz
+    margin = min(0.5, 0.1 * opts.pre_window)
+    start = max(first - margin, t[0] + opts.pre_window * 0.5)
+    if start > first:
+        raise DataError(f"the record starts at {t[0]:.3f} s, too close to the first load at "
+                        f"{first:.3f} s: need ≥ {opts.pre_window * 0.5 + margin:.2f} s of quiet "
+                        "data before it for the baseline")
+    hold = opts.hold_periods * period
+    quiet = (t >= start - opts.pre_window) & (t < start)
+    envelope = np.zeros(len(t))
+    for _, name in response_channels(site, channels):
+        y = channels[name]
+        base = fit_baseline(t[quiet], y[quiet], start, channel=name)
+        dev = np.abs(y - base.offset)
+        # Noise-free records: a threshold relative to the peak instead of σ = 0.
+        scale = max(base.sigma * opts.decay_k, 1e-4 * dev.max(), 1e-300)
+        envelope = np.maximum(envelope, dev / scale)
+    dt = float(t[1] - t[0])
+    # Envelope: RMS over half a fundamental period (zero crossings do not count), as the
+    # streaming detector's. A running max would never settle on a noisy record: the largest of
+    # n Gaussian samples is ≈ σ·sqrt(2 ln n), 2.9 σ for the 64 samples of half a period at
+    # 500 Hz, so a decayed free vibration was reported timed out.
+    size = max(1, int(0.5 * period / dt))
+    env = np.sqrt(np.maximum(scipy.ndimage.uniform_filter1d(envelope**2, size=size,
+                                                            origin=(size - 1) // 2), 0.0))
+    below = env < 1.0
+    i_last = int(np.searchsorted(t, last))
+    n_hold = max(2, round(hold / dt))
+    run = 0
+    for i in range(i_last, len(t)):
+        run = run + 1 if below[i] else 0
+        if run >= n_hold:
+            end = t[i]
+            if end - start > opts.max_duration:
+                break
+            return Window(float(start), float(end), float(t[i] - t[i - n_hold + 1]))
+    end = min(t[-1], start + opts.max_duration)
+    return Window(float(start), float(end), float(min(hold, end - last)) if end > last else 0.0,
+                  timed_out=True)
+
+
+def _build_parameters(site: SiteConfig, beam) -> list[Parameter]:
+    """Parameters from identify.parameters, with initial values from the design."""
+    EI0 = site.structure.EI_design or 1.0
+    mid = 0.5 * (beam.nodes[:-1] + beam.nodes[1:])
+    out: list[Parameter] = []
+    for name in site.identify.parameters:
+        if name == "EI":
+            out.append(Parameter("EI", "EI_group", EI0, elements=tuple(range(len(mid)))))
+        elif name == "EI_span":
+            ends = site.structure.span_ends
+            for i in range(len(site.structure.spans)):
+                idx = np.nonzero((mid > ends[i]) & (mid < ends[i + 1]))[0]
+                out.append(Parameter(f"EI_span{i + 1}", "EI_group", EI0,
+                                     elements=tuple(int(j) for j in idx)))
+        elif name == "EI_segment":
+            taken = np.zeros(len(mid), bool)
+            for k, g in enumerate(site.structure.segments):
+                idx = np.nonzero((mid > g.x_start) & (mid < g.x_end))[0]
+                taken[idx] = True
+                out.append(Parameter(f"EI_segment{k + 1}", "EI_group", g.EI,
+                                     elements=tuple(int(j) for j in idx)))
+            rest = np.nonzero(~taken)[0]
+            out.insert(0, Parameter("EI", "EI_group", EI0, elements=tuple(int(j) for j in rest)))
+        elif name == "eta":
+            out.append(Parameter("eta", "eta", 1.0, unit="1"))
+        else:
+            kind, _, idx = name.partition(":")
+            s = site.structure.supports[int(idx)]
+            current = s.k_v if kind == "k_v" else s.k_r
+            guess = current or (1e9 if kind == "k_v" else 1e10)
+            out.append(Parameter(name, kind, guess, index=int(idx),
+                                 unit="N/m" if kind == "k_v" else "N m/rad"))
+    return out
+
+
+def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
+                     window: Window | None = None,
+                     modal_terms: tuple[int, ...] = MODAL_TERMS) -> Identification:
+    """Identify the site's parameters from one passage (or pulse test) recorded as (t, channels).
+
+    t: s, strictly increasing; channels: ``w:``/``e:`` responses, optional ``F:`` loads and
+    ``x:`` positions. window: integration window; default :func:`find_window`.
+    """
+    t = np.asarray(t, dtype=float)
+    notes: list[str] = []
+    responses = response_channels(site, channels)
+    check_physical_range(t, channels)
+    EI_guess = site.structure.EI_design
+    if EI_guess is None:
+        # Without a design EI the fundamental period is unknown: a first pass to the end of the
+        # record gives EI, hence f₁, hence the decay window of the second pass.
+        first = identify_passage(
+            site, t, channels, window=Window(float(load_times(site, t, channels)[0]) - min(
+                0.5, 0.1 * site.identify.pre_window), float(t[-1]), min(2.0, 0.1 * (
+                    t[-1] - t[0]))), modal_terms=()) if window is None else None
+        EI_guess = first.EI if first is not None else 1.0
+    f1 = fundamental_frequency(site, EI_guess)
+    if window is None:
+        window = find_window(site, t, channels, f1)
+    if window.timed_out:
+        notes.append("the response did not decay within the record or identify.max_duration: "
+                     "the window was cut and W0 carries a truncation error")
+    w = window_weights(t, window)
+    quiet = (t >= window.start - site.identify.pre_window) & (t < window.start)
+    if quiet.sum() < 20:
+        raise DataError(f"only {int(quiet.sum())} quiet samples before the window start "
+                        f"{window.start:.3f} s; need ≥ 20")
+
+    beam = site_beam(site, 1.0)  # relative stiffness: EI = 1 × design ratios
+    sensors = [s for s, _ in responses]
+    integrals: list[ChannelIntegral] = [
+        integrate_channel(t, channels[name], w, window, quiet, channel=name)
+        for _, name in responses]
+    lines = influence_lines(beam, sensors, StaticSolver.of(beam))
+
+    # Loads: pulses (force integral, baseline-corrected) and vehicles (measured or declared).
+    point_loads, pulse_std = [], {}
+    for p in site.pulses:
+        F = channels[p.channel]
+        fi = integrate_channel(t, F, w * pulse_support(t, F, quiet), window, quiet,
+                               channel=p.channel)
+        point_loads.append((p.x, fi.W))
+        pulse_std[p.id] = (p.x, fi.W_std)
+    histories = passage_histories(site, t, channels)
+    _check_coverage(site, window, histories, notes)
+    loads: LoadIntegral = load_integral(beam, histories, w, lines, point_loads=point_loads)
+    load_sources = {h.id: f"{h.load_source}, {h.position_source}" for h in histories}
+    load_sources.update({p.id: f"channel {p.channel}" for p in site.pulses})
+
+    W = np.array([ci.W for ci in integrals])
+    W_std = np.array([ci.W_std for ci in integrals])
+    A = np.array([ln.u @ loads.R0 + ln.corr_scale * loads.corr.get(ln.sensor.id, 0.0)
+                  for ln in lines])
+    A_std = _load_uncertainty(beam, lines, histories, pulse_std, w, t, quiet, channels)
+
+    check_load_is_seen([name for _, name in responses], W, W_std, A, site.structure.EI_design)
+
+    rigid = all(s.k_v is None and s.k_r is None for s in site.structure.supports)
+    params_spec = site.identify.parameters
+    if params_spec == ("EI",) and rigid:
+        est = single_ei(A, W, W_std, A_std)
+        EI, EI_std, chi2, dof = est.EI, est.EI_std, est.chi2, est.dof
+        method = "static substitute, influence lines" + (
+            " (point pulse)" if site.pulses and not site.vehicles else "")
+        params = {"EI": (EI, EI_std, "N m^2")}
+    else:
+        specs = _build_parameters(site, beam)
+        R0 = loads.R0[:, None]
+        corr = np.array([loads.corr.get(s.id, 0.0) for s in sensors])[:, None]
+        W_eff = np.sqrt(W_std**2 + (A_std * W / np.where(A != 0, A, 1.0)) ** 2)
+        fit = fit_parameters(beam_with_design_scale(beam, site), sensors, specs, R0, corr,
+                             W[:, None], W_eff[:, None])
+        params = {n: (float(v), float(sd), p.unit)
+                  for n, v, sd, p in zip(fit.names, fit.values, fit.stds, specs)}
+        first_ei = next((n for n in fit.names if n.startswith("EI")), None)
+        if first_ei is None:
+            raise IdentifiabilityError("identify.parameters must include an EI parameter")
+        EI, EI_std = params[first_ei][0], params[first_ei][1]
+        chi2, dof = fit.chi2, fit.dof
+        method = "static substitute, FE least squares (" + ", ".join(fit.names) + ")"
+        if not rigid and params_spec == ("EI",):
+            notes.append("elastic supports declared: EI fitted with the FE model, springs fixed")
+    per_sensor = []
+    for (sen, name), ci, a, a_sd in zip(responses, integrals, A, A_std):
+        ei_i = a / ci.W if ci.W != 0 else np.inf
+        rel = np.sqrt((ci.W_std / ci.W) ** 2 + (a_sd / a) ** 2) if ci.W and a else np.inf
+        per_sensor.append(SensorResult(sen.id, sen.x, sen.quantity, name, ci.W, ci.W_std, a,
+                                       a_sd, float(ei_i), float(abs(ei_i) * rel)))
+    modal = {}
+    if modal_terms and params_spec == ("EI",) and rigid:
+        modal = modal_series(beam, sensors, loads, W, W_std, A_std, modal_terms)
+    return Identification(EI, EI_std, method, window, per_sensor, modal, params, chi2, dof,
+                          notes, load_sources, f1, findings(site, t, channels))
+
+
+#: Largest magnitude a measured channel can have, by name prefix, in SI units: beyond it the
+#: values are not a measurement of a bridge (a unit or scale error, a corrupt file), and the
+#: integrals would overflow. Displacement 10 m; strain 0.1 (10 %); force 1e8 N (10 000 t);
+#: position 1e5 m.
+PHYSICAL_LIMITS = {"w:": (10.0, "m"), "e:": (0.1, ""), "F:": (1e8, "N"), "x:": (1e5, "m")}
+
+
+#: EI (N m²) of any structure this tool can be used on: a footbridge plank to the stiffest
+#: box girder, with orders of magnitude to spare either side.
+PLAUSIBLE_EI = (1e2, 1e20)
+#: How far the identified EI may lie from the design value: a factor 30 either way is beyond
+#: any repair, damage or modelling error; the unit slips (1e-3, 1e-6, 1e3) are far beyond it.
+DESIGN_FACTOR = 30.0
+
+
+def check_physical_range(t: np.ndarray, channels: dict[str, np.ndarray]) -> None:
+    """Refuse a channel with a value beyond :data:`PHYSICAL_LIMITS` (DataError naming the
+    channel, the sample and its time)."""
+    for name, y in channels.items():
+        limit = PHYSICAL_LIMITS.get(name[:2])
+        if limit is None:
+            continue
+        y = np.asarray(y, dtype=float)
+        bad = np.flatnonzero(~(np.abs(y) <= limit[0]))
+        if bad.size:
+            i = int(bad[0])
+            raise DataError(
+                f"channel {name!r}: sample {i} (t = {float(t[i]):.6g} s) is {float(y[i]):.6g}"
+                f"{' ' + limit[1] if limit[1] else ''}, beyond the physical limit "
+                f"±{limit[0]:g}{' ' + limit[1] if limit[1] else ''} ({bad.size} such samples): "
+                "a unit or scale error (scale/units in the site file, a units row in the CSV)?")
+
+
+def check_load_is_seen(names: list[str], W: np.ndarray, W_std: np.ndarray, A: np.ndarray,
+                       EI_design: float | None = None) -> None:
+    """The response integrals must show the load: Wᵢ = Aᵢ·c with the flexibility c = 1/EI
+    significantly > 0 (weighted least squares, σ_Wᵢ), and 1/c a stiffness a bridge can have
+    (:data:`PLAUSIBLE_EI`, within :data:`DESIGN_FACTOR` of the design value when one is given).
+    Raises IdentifiabilityError when the channels are flat, carry only noise, respond with the
+    opposite sign of the model's, or by orders of magnitude more or less than any bridge."""
+    listing = ", ".join(f"{n}: W0 = {w:.4g} ± {s:.2g}" for n, w, s in zip(names, W, W_std))
+    if not np.any(W):
+        raise IdentifiabilityError(f"every response channel is zero over the window ({listing}): "
+                                   "no sensor saw the load (a channel not connected?)")
+    # In units of the largest |W| (responses of 1e-300 or 1e+300 must not under/overflow).
+    scale = float(np.max(np.abs(W)))
+    var = np.maximum((W_std / scale) ** 2, 1e-30)
+    norm = float(np.sum(A * A / var))
+    if not (np.isfinite(norm) and norm > 0):
+        return  # a model with no response at the sensors is refused elsewhere
+    c = float(np.sum(A * (W / scale) / var)) / norm * scale
+    c_std = scale / np.sqrt(norm)
+    if abs(c) < 3.0 * c_std:
+        raise IdentifiabilityError(
+            f"the response integrals are not distinguishable from their noise ({listing}; "
+            f"1/EI = {c:.3g} ± {c_std:.2g}): the load is not seen in this window")
+    if c < 0:
+        raise IdentifiabilityError(
+            f"the measured response has the opposite sign of the model's for this load "
+            f"({listing}): displacement is positive downward (in the direction of the load) "
+            "and strain positive in tension; a reversed channel needs a negative scale in the "
+            "site file")
+    lo, hi = PLAUSIBLE_EI
+    with np.errstate(over="ignore", divide="ignore"):
+        EI = 1.0 / c
+    if not lo <= EI <= hi:
+        raise IdentifiabilityError(
+            f"the responses ({listing}) would make EI = {EI:.3g} N m², outside anything a "
+            f"bridge can be ({lo:g} … {hi:g} N m²): a unit or scale error in the channels, "
+            "or loads declared in the wrong unit?")
+    if EI_design and not 1.0 / DESIGN_FACTOR <= EI / EI_design <= DESIGN_FACTOR:
+        raise IdentifiabilityError(
+            f"the responses ({listing}) would make EI = {EI:.3g} N m², {EI / EI_design:.3g} × "
+            f"the design value {EI_design:.3g}: no repair or damage does that; a unit or scale "
+            "error (mm read as m gives 1e-3, µm 1e-6; set scale/units in the site file or a "
+            "units row in the CSV), or loads in the wrong unit. If the design value is only a "
+            "guess, leave EI_design out")
+
+
+def beam_with_design_scale(beam, site: SiteConfig):
+    """The relative beam rescaled to the design EI, so fitted EIs start at the design value."""
+    return beam.with_EI(beam.EI * (site.structure.EI_design or 1.0))
+
+
+def modal_series(beam, sensors, loads: LoadIntegral, W, W_std, A_std,
+                 modal_terms) -> dict[int, float]:
+    """EI from the seed's modal series (eq. 18) cut after N modes, combined over sensors as the
+    exact estimate is, for comparison with the exact influence-line result."""
+    n_max = max(modal_terms)
+    modes = cached_modes(beam, n_max)
+    Q, meta = sensor_load_vectors(beam, sensors)
+    per_n = {n: [] for n in modal_terms if n <= len(modes.omega)}
+    for j, sen in enumerate(sensors):
+        corr = meta[j][2] * loads.corr.get(sen.id, 0.0)
+        series = modal_series_ei(modes, Q[:, j], loads.R0, corr, 1.0, list(per_n))
+        for n, values in per_n.items():
+            values.append(series[n])
+    return {n: single_ei(np.array(a), W, W_std, A_std).EI for n, a in per_n.items()}
+
+
+def _check_coverage(site: SiteConfig, window: Window, histories: list[AxleHistory],
+                    notes: list[str]) -> None:
+    """A declared-speed axle must cross the whole structure inside the window (closed form)."""
+    L = site.structure.length
+    for v in site.vehicles:
+        if any(h.s is None for h in histories if h.id in {a.id for a in v.axles}):
+            t_in = v.entry_time
+            t_out = v.entry_time + (L + v.length) / v.speed
+            if t_in < window.start or t_out > window.end - window.tail:
+                raise DataError(
+                    f"vehicle {v.id}: declared on the structure from {t_in:.2f} s to "
+                    f"{t_out:.2f} s, outside the integration window [{window.start:.2f}, "
+                    f"{window.end:.2f}] s (check entry_time and speed, or the record length)")
+
+
+def _load_uncertainty(beam, lines, histories, pulse_std, w, t, quiet, channels) -> np.ndarray:
+    """σ of each sensor's load integral A from the noise of measured force channels.
+
+    Pulses: σ(F₀)·|g(x, x_p)|. Measured axle loads: Var = σ_n²·Σ(cⱼ η g(sⱼ))², σ_n the
+    measurement noise of the load channel. A load cell on a moving truck reads its static load,
+    the dynamic load (the road's excitation, tens of % at a few Hz, the whole time) and noise:
+    the dynamic load is measured, it is load, not uncertainty. σ_n is therefore the white noise
+    floor of the channel in the quiet window, from its spectrum above the dynamic load's band:
+    σ_n² = (fs/2)·mean(PSD(f)) over f in [0.6, 0.95]·fs/2 (Welch, one-sided density), not the
+    scatter around the static level, which counts the dynamic load as noise. (A dynamic load
+    reaching that band would be counted as noise: conservative.)
+    """
+    var = np.zeros(len(lines))
+    dt = float(np.median(np.diff(t)))
+    for x_p, sd in pulse_std.values():
+        for i, ln in enumerate(lines):
+            var[i] += (sd * ln(beam, np.array([x_p]))[0]) ** 2
+
+    for h in histories:
+        if h.s is None or not h.load_source.startswith("channel"):
+            continue
+        sigma_n = white_noise_floor(np.asarray(channels[h.load_source.split(" ", 1)[1]],
+                                               float)[quiet], 1.0 / dt)
+        for i, ln in enumerate(lines):
+            g = ln(beam, h.s) * w * h.eta
+            var[i] += sigma_n**2 * float(g @ g)
+    return np.sqrt(var)
+
+
+def pulse_support(t: np.ndarray, F: np.ndarray, quiet: np.ndarray) -> np.ndarray:
+    """0/1 mask of the samples where a pulse's force acts: |F − baseline| above 5 σ (baseline
+    and σ from the quiet window), each run widened by its own length either side (the rise and
+    fall below the threshold). A hammer's or drop weight's force is zero outside its pulse, so
+    it is integrated there only: over the whole window the baseline's error times the window
+    length alone was ≈ 7 % of ∫F dt for a 40 ms pulse in a 14 s window."""
+    base = fit_baseline(t[quiet], F[quiet], t[quiet][0], channel="pulse")
+    dev = np.abs(np.asarray(F, float) - base.offset)
+    on = dev > max(5.0 * base.sigma, 1e-3 * float(dev.max()))
+    mask = np.zeros(len(t))
+    idx = np.flatnonzero(on)
+    if idx.size == 0:
+        return mask
+    breaks = np.flatnonzero(np.diff(idx) > 1)
+    starts = np.concatenate(([idx[0]], idx[breaks + 1]))
+    ends = np.concatenate((idx[breaks], [idx[-1]]))
+    for a, b in zip(starts, ends):
+        pad = b - a + 1
+        mask[max(a - pad, 0):min(b + pad + 1, len(t))] = 1.0
+    return mask
+
+
+def white_noise_floor(y: np.ndarray, fs: float) -> float:
+    """σ of the white noise in ``y`` sampled at ``fs`` Hz, from the upper part of its spectrum:
+    sqrt((fs/2)·mean PSD) over [0.6, 0.95]·fs/2 (Welch, one-sided density, linear detrend)."""
+    nper = int(min(256, max(16, y.size // 4)))
+    f, psd = scipy.signal.welch(y, fs=fs, nperseg=nper, detrend="linear")
+    band = (f >= 0.6 * fs / 2) & (f <= 0.95 * fs / 2)
+    if not band.any():
+        return float(np.std(np.diff(y))) / np.sqrt(2.0)
+    return float(np.sqrt(fs / 2 * np.mean(psd[band])))

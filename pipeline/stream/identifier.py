@@ -1,0 +1,462 @@
+"""From sample blocks and events to identified passages: the pipeline's in-process core.
+
+Blocks of every channel are aligned on a common grid (:class:`ChannelAligner`), passages are
+cut by the onset/decay detector (:class:`PassageAssembler`), and every completed passage is handed
+to :func:`~pipeline.identify.record.identify_passage` together with the window the detector
+found. The live pipeline, replay and ``bridgeid identify LOG.mcap`` all run this class, so they
+give the same results on the same samples; the streaming stages themselves are chunk-invariant.
+
+After each identification the loop is closed (:func:`pipeline.loop.diagnose.diagnose`: residuals,
+effect library, EI before/after) and a second result with ``stage = "diagnosis"`` follows the
+first (``stage = "identify"``, published as soon as the passage has decayed). Over the series of
+passages the environmental trend of EI is fitted against the mean of a ``T:`` temperature
+channel when one is streamed, else against the time of day.
+
+Vehicle timing: a ``vehicle`` event (from axle detectors: entry time and measured speed) moves
+the site's declared vehicles to that entry time and speed; without one, the declared vehicles are
+placed at the detected onset with their declared speeds (only the time-domain shape depends on
+the entry time; W₀ and hence EI do not).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.config import SiteConfig
+from pipeline.core.errors import BridgeidError
+from pipeline.core.event_limits import event_problem
+from pipeline.identify.integrals import Window
+from pipeline.identify.record import fundamental_frequency, identify_passage
+from pipeline.stream.align import ChannelAligner, Gap
+from pipeline.stream.detect import AxleEvent, DetectParams
+from pipeline.stream.windows import CompletedPassage, PassageAssembler
+
+log = logging.getLogger(__name__)
+
+SERIES_MAX = 5000  # passages kept for the environmental trend
+RECENT_EVENTS = 64  # axle hits and vehicle events kept
+
+
+def detect_params(site: SiteConfig) -> DetectParams:
+    """Detection parameters from the site's [identify] options and the model's f₁."""
+    opts = site.identify
+    f1 = fundamental_frequency(site, site.structure.EI_design or 1.0)
+    lead = min(0.5, 0.1 * opts.pre_window)
+    if site.vehicles and not site.axle_detectors:
+        # Without an axle detector the onset is seen only once the vehicle is close enough to a
+        # sensor to move it above the noise, possibly after it has crossed several spans. The
+        # window must start before the vehicle entered: at most (sensor x)/(speed) before the
+        # onset, whatever the sensitivity.
+        slowest = min(v.speed for v in site.vehicles)
+        lead = max(lead, max(s.x for s in site.sensors) / slowest)
+    return DetectParams(
+        f1_hz=f1, n_periods=opts.hold_periods, k_on=opts.onset_k, k_off=opts.decay_k,
+        pre_s=opts.pre_window, max_duration_s=max(opts.max_duration, 2 * lead), lead_s=lead)
+
+
+def site_channels(site: SiteConfig) -> list[str]:
+    """Response channels of the configured sensors, in config order."""
+    return [("w:" if s.quantity == "displacement" else "e:") + s.id for s in site.sensors]
+
+
+@dataclass
+class PassageCounters:
+    """What the pipeline has seen: blocks and samples per channel, passages, rejects."""
+
+    blocks: dict[str, int] = field(default_factory=dict)
+    samples: dict[str, int] = field(default_factory=dict)
+    ignored_blocks: int = 0  # blocks of channels the site does not use (still logged)
+    passages: int = 0
+    aborted: int = 0
+    failed: int = 0
+    events: int = 0
+    rejected_events: int = 0  # events unfit to feed the detector (pipeline/core/event_limits.py)
+    errors: int = 0  # blocks the streaming stages refused (each restarts them, see feed_block)
+
+
+class PassagePipeline:
+    """Blocks and events in, result dicts out (via ``on_result``).
+
+    channels: the channels to align; default the site's response channels plus any ``F:``/``x:``
+    channel named by the site's vehicles. Blocks of other channels are counted and ignored.
+    keep_results: keep only the last this many result dicts in :attr:`results` (a live pipeline
+    runs for days; every result went to ``on_result`` already); None keeps all (replay).
+    """
+
+    def __init__(self, site: SiteConfig, *, on_result: Callable[[dict], None] | None = None,
+                 channels: list[str] | None = None, params: DetectParams | None = None,
+                 diagnose: bool = True, diagnose_async: bool = False,
+                 keep_results: int | None = None):
+        self.site = site
+        self.diagnose = diagnose
+        # The live pipeline closes the loop on a worker thread (a diagnosis takes seconds; the
+        # stream must go on); replay and tests do it in line, so results come in a fixed order.
+        self._jobs: queue.Queue | None = None
+        self._worker: threading.Thread | None = None
+        if diagnose and diagnose_async:
+            self._jobs = queue.Queue()
+            self._worker = threading.Thread(target=self._diagnose_loop, name="diagnosis",
+                                            daemon=True)
+            self._worker.start()
+        # Start of the data after the last gap (or of the stream: a pipeline restarted mid-
+        # passage sees its data resume): a passage that may have begun before it is incomplete.
+        self._resume_ns: int | None = None
+        self._resume_pending = True
+        # The recent axle hits and vehicle events are enough (a passage looks back one
+        # pre-window); bounded for days of operation.
+        self._axle_times: deque[int] = deque(maxlen=RECENT_EVENTS)
+        # EI, σ, hour, T of the passages diagnosed: the environmental trend's data (the last
+        # SERIES_MAX: weeks of passages; older ones are dropped)
+        self._series: deque[tuple[float, float, float, float | None]] = deque(maxlen=SERIES_MAX)
+        self._last_identification = None
+        self._temperature: dict[str, tuple[float, int]] = {}  # T: channel → (sum, n)
+        self.params = params or detect_params(site)
+        self.channels = channels or site_channels(site)
+        self.on_result = on_result or (lambda r: None)
+        self.counters = PassageCounters()
+        self._reported = 0  # passages reported so far, any outcome: their numbers
+        self._clock_ns: int | None = None  # end of the latest block: the data clock
+        self.results: list[dict] | deque[dict] = (
+            [] if keep_results is None else deque(maxlen=keep_results))
+        self._aligner: ChannelAligner | None = None
+        self._assembler = PassageAssembler(self.params)
+        self._vehicle_events: deque[Event] = deque(maxlen=RECENT_EVENTS)
+        self.last_error = ""
+
+    # -- inputs ------------------------------------------------------------------------------
+    def feed_block(self, block: SampleBlock) -> None:
+        """Feed one block. A block the streaming stages refuse (another rate, non-finite values)
+        or that trips them never stops the pipeline: the passage in progress is reported
+        aborted with the reason, the stages restart from the next block (``counters.errors``)."""
+        c = self.counters
+        if block.channel.startswith("T:") and block.n:
+            # Temperature: slow, not aligned; its mean since the last passage goes with the next.
+            total, n = self._temperature.get(block.channel, (0.0, 0))
+            self._temperature[block.channel] = (total + float(block.values.sum()), n + block.n)
+        if block.channel not in self.channels:
+            c.ignored_blocks += 1
+            return
+        c.blocks[block.channel] = c.blocks.get(block.channel, 0) + 1
+        c.samples[block.channel] = c.samples.get(block.channel, 0) + block.n
+        self._clock_ns = max(self._clock_ns or block.end_ns, block.end_ns)
+        try:
+            if self._aligner is None:
+                self._aligner = ChannelAligner(self.channels, block.rate_hz)
+            self._aligner.update(block)
+            for item in self._aligner.pop():
+                if isinstance(item, Gap):
+                    self._resume_pending = True
+                elif self._resume_pending and item.n:
+                    self._resume_ns, self._resume_pending = item.start_ns, False
+                self._assembler.update(item)
+        except (BridgeidError, ValueError, IndexError, ArithmeticError) as exc:
+            self._restart(f"block seq {block.seq} of {block.channel!r} refused: "
+                          f"{type(exc).__name__}: {exc}")
+        self._collect()
+
+    def _restart(self, reason: str) -> None:
+        # Report the passage in progress (if any) as aborted, then start the stages afresh:
+        # nothing is integrated across the block that could not be placed.
+        self.counters.errors += 1
+        self.last_error = reason
+        log.warning("pipeline restarts its streaming stages: %s", reason)
+        self._collect()
+        if self._assembler.active:
+            self.counters.aborted += 1
+            result = {"passage": self._next_number(),
+                      "status": "aborted", "reason": reason, "site": self.site.name}
+            self.results.append(result)
+            self.on_result(result)
+        self._aligner = None
+        self._assembler = PassageAssembler(self.params,
+                                           event_timing=self._assembler.event_timing)
+        for ev in self._vehicle_events:
+            self._assembler.add_axle(self._axle_of(ev))
+
+    def feed_event(self, event: Event) -> None:
+        """Axle hits start a passage (they come before the vehicle enters); a vehicle event
+        (speed, entry time) sets the vehicle's timing and the earliest possible end."""
+        self.counters.events += 1
+        problem = event_problem(event, self._clock_ns)
+        if problem is not None:
+            self.counters.rejected_events += 1
+            self.last_error = f"{event.kind} event from {event.source or '?'} rejected: {problem}"
+            log.warning("%s", self.last_error)
+            return
+        if event.kind == "axle":
+            self._axle_times.append(event.time_ns)
+            slowest = min((v.speed for v in self.site.vehicles), default=None)
+            if slowest:
+                first = min((d.x for d in self.site.axle_detectors), default=0.0)
+                span = self.site.structure.length - first + max(
+                    v.length for v in self.site.vehicles)
+                self._assembler.add_axle(AxleEvent(event.time_ns,
+                                                   event.time_ns + int(span / slowest * 1e9)))
+            return
+        if event.kind != "vehicle":
+            return
+        self._vehicle_events.append(event)
+        self._assembler.add_axle(self._axle_of(event))
+
+    def _axle_of(self, event: Event) -> AxleEvent:
+        entry = int(event.data["entry_time_ns"])
+        speed = float(event.data["speed"])
+        v = self._vehicle(event.data.get("vehicle"))
+        L = self.site.structure.length + (v.length if v else 0.0)
+        return AxleEvent(entry, entry + int(L / speed * 1e9))
+
+    # -- outputs -----------------------------------------------------------------------------
+    @property
+    def live_integrals(self) -> dict[str, float]:
+        return self._assembler.live_integrals()
+
+    @property
+    def active(self) -> bool:
+        return self._assembler.active
+
+    @property
+    def axle_event_timing(self) -> dict[str, int]:
+        """Late and ignored axle/vehicle events since the start, restarts included
+        (:attr:`PassageAssembler.event_timing`)."""
+        return self._assembler.event_timing
+
+    def _vehicle(self, vid):
+        return next((v for v in self.site.vehicles if v.id == vid), None)
+
+    def _collect(self) -> None:
+        for cp in self._assembler.pop_completed():
+            self.counters.passages += 1
+            number = self._next_number()
+            reason = self.incomplete_reason(cp)
+            if reason:
+                self.counters.aborted += 1
+                result = {"passage": number, "site": self.site.name,
+                          "stage": "identify", "status": "aborted", "reason": reason,
+                          "t0_ns": cp.t0_ns, "window_ns": window_json(cp)}
+                self.results.append(result)
+                self.on_result(result)
+                continue
+            result = self.identify(cp, number)
+            self.results.append(result)
+            self.on_result(result)
+            if self.diagnose and result.get("status") in ("ok", "timed_out"):
+                job = (cp, result, self._last_identification, self.passage_site(cp),
+                       self._take_temperature())
+                if self._jobs is not None:
+                    self._jobs.put(job)
+                else:
+                    self._run_diagnosis(job)
+        aborted = self._assembler.aborted
+        for a in aborted:
+            self.counters.aborted += 1
+            result = {"passage": self._next_number(),
+                      "status": "aborted", "reason": a.reason, "start_ns": a.start_ns,
+                      "onset_ns": a.onset_ns, "site": self.site.name}
+            self.results.append(result)
+            self.on_result(result)
+        aborted.clear()  # reported: the assembler's list must not grow for days
+
+    def _vehicle_events_of(self, cp: CompletedPassage) -> list[Event]:
+        """Vehicle events whose entry lies in the passage's window or one pre-window before."""
+        w = cp.window
+        return [e for e in self._vehicle_events
+                if w.start_ns - 1e9 * self.params.pre_s <= int(e.data["entry_time_ns"])
+                <= w.end_ns]
+
+    def passage_site(self, cp: CompletedPassage) -> SiteConfig:
+        """The site with its vehicles placed at this passage's entry time (s from cp.t0_ns)."""
+        if not self.site.vehicles:
+            return self.site
+        events = self._vehicle_events_of(cp)
+        # Vehicle events name vehicles by the tracker's count, not the site's ids: match them to
+        # the declared vehicles in order of arrival (by id where the ids agree).
+        declared = sorted(self.site.vehicles, key=lambda v: v.entry_time)
+        by_id = {e.data.get("vehicle"): e for e in events}
+        if not any(v.id in by_id for v in declared):
+            by_id = {v.id: e for v, e in zip(declared, sorted(
+                events, key=lambda e: int(e.data["entry_time_ns"])))}
+        first_declared = min(v.entry_time for v in self.site.vehicles)
+        anchor = (events[0].data["entry_time_ns"] if events else cp.window.onset_ns) - cp.t0_ns
+        vehicles = []
+        for v in self.site.vehicles:
+            ev = by_id.get(v.id)
+            if ev is not None:
+                vehicles.append(replace(v, speed=float(ev.data["speed"]), entry_time=(
+                    int(ev.data["entry_time_ns"]) - cp.t0_ns) / 1e9))
+            else:
+                vehicles.append(replace(v, entry_time=anchor / 1e9 + v.entry_time -
+                                        first_declared))
+        return replace(self.site, vehicles=tuple(vehicles))
+
+    def incomplete_reason(self, cp: CompletedPassage) -> str:
+        """Why a detected passage cannot be a whole passage, or "" when it can.
+
+        After a gap (or when the stream starts, e.g. a pipeline restarted mid-passage) a vehicle
+        may already be on the structure: a passage whose onset comes sooner after the data
+        resumed than the slowest declared vehicle takes to cross, with no axle hit after the
+        resumption to show where it began, may have been cut, and is never identified.
+        """
+        if self._resume_ns is None or not self.site.vehicles:
+            return ""
+        w = cp.window
+        crossing = (self.site.structure.length + max(v.length for v in self.site.vehicles)) / min(
+            v.speed for v in self.site.vehicles)
+        if w.onset_ns - self._resume_ns >= crossing * 1e9:
+            return ""
+        if any(self._resume_ns <= t <= w.onset_ns + 1e9 * self.params.lead_s
+               for t in self._axle_times):
+            return ""
+        return (f"incomplete: the data resumed {(w.onset_ns - self._resume_ns) / 1e9:.1f} s "
+                f"before the onset (after a gap or a restart), less than a vehicle takes to "
+                f"cross ({crossing:.1f} s), and no axle hit shows the vehicle entered after it")
+
+    def speed_uncertainty(self, cp: CompletedPassage) -> float:
+        """Relative standard uncertainty of a speed measured by the axle detectors: each hit is
+        timed to one sample (uniform error, σ_t = Δt/√12), so per axle σ_v/v = √2·σ_t·v/Δx over
+        the detector spacing Δx, averaged over the axles. 0 without detector events."""
+        dets = self.site.axle_detectors
+        if len(dets) < 2:
+            return 0.0
+        events = self._vehicle_events_of(cp)
+        if not events:
+            return 0.0
+        dx = max(d.x for d in dets) - min(d.x for d in dets)
+        sigma_t = 1.0 / (cp.rate_hz * np.sqrt(12.0))
+        rel = [np.sqrt(2.0) * sigma_t * float(e.data["speed"]) / dx
+               / np.sqrt(max(1, int(e.data.get("n_axles") or 1))) for e in events]
+        return float(np.sqrt(np.mean(np.square(rel))))
+
+    def _next_number(self) -> int:
+        """The number of the next passage reported, whatever its outcome (identified, failed,
+        aborted): one sequence, so no two passages share a number."""
+        self._reported += 1
+        return self._reported
+
+    def identify(self, cp: CompletedPassage, number: int | None = None) -> dict:
+        """Identify one completed passage; returns the result dict published on …/result.
+        ``number``: the passage's number (default: the next one)."""
+        t, channels, window = passage_arrays(cp)
+        w = cp.window
+        head = {"passage": self._next_number() if number is None else number, "site": self.site.name, "t0_ns": cp.t0_ns,
+                "window_ns": window_json(cp)}
+        try:
+            site = self.passage_site(cp)
+            res = identify_passage(site, t, channels, window=window)
+        except BridgeidError as exc:
+            self.counters.failed += 1
+            return {**head, "status": "failed", "reason": str(exc)}
+        speed_rel = self.speed_uncertainty(cp)
+        if speed_rel:
+            # W₀ ∝ 1/v for declared loads at a measured constant speed: the speed's relative
+            # uncertainty enters EI one to one, beside the noise (independent, so in quadrature).
+            res = replace(res, EI_std=float(np.hypot(res.EI_std, res.EI * speed_rel)),
+                          notes=[*res.notes, (f"EI_std includes the measured speed's relative "
+                                              f"uncertainty {speed_rel:.2e} (axle detectors)")])
+        self._last_identification = res
+        return {**head, "stage": "identify", "status": "timed_out" if w.timed_out else "ok",
+                **res.to_json(), "vehicles": [{"id": v.id, "speed": v.speed,
+                                               "entry_time": v.entry_time}
+                                              for v in site.vehicles]}
+
+    @property
+    def pending_diagnoses(self) -> int:
+        """Diagnoses queued or running on the worker (0 without one)."""
+        return self._jobs.unfinished_tasks if self._jobs is not None else 0
+
+    def close(self) -> None:
+        """Stop the worker (idempotent): the diagnosis in progress finishes; those still queued
+        are reported as skipped, not dropped silently."""
+        if self._worker is None:
+            return
+        while True:
+            try:
+                job = self._jobs.get_nowait()
+            except queue.Empty:
+                break
+            cp, result = job[0], job[1]
+            skipped = {"passage": result["passage"], "site": self.site.name, "stage": "diagnosis",
+                       "t0_ns": cp.t0_ns, "window_ns": result["window_ns"], "status": "skipped",
+                       "reason": "the pipeline stopped before the loop was closed on this "
+                                 "passage (re-run `bridgeid identify` on the log)"}
+            self.results.append(skipped)
+            self.on_result(skipped)
+            self._jobs.task_done()
+        self._jobs.put(None)
+        self._worker.join()
+        self._worker = None
+
+    def _diagnose_loop(self) -> None:
+        while True:
+            job = self._jobs.get()
+            try:
+                if job is None:
+                    return
+                self._run_diagnosis(job)
+            finally:
+                self._jobs.task_done()
+
+    def _run_diagnosis(self, job) -> None:
+        diag = self.diagnosis(*job)
+        self.results.append(diag)
+        self.on_result(diag)
+
+    def _take_temperature(self) -> float | None:
+        """Mean of the T: channels since the last passage (and start a new mean)."""
+        temps = {ch: total / n for ch, (total, n) in self._temperature.items() if n}
+        self._temperature = {}
+        return float(np.mean(list(temps.values()))) if temps else None
+
+    def diagnosis(self, cp: CompletedPassage, result: dict, ident, site: SiteConfig,
+                  temperature: float | None) -> dict:
+        """Close the loop on a passage identified (``ident``, on ``site`` with the vehicles
+        placed); add the series' environmental trend."""
+        from pipeline.loop.diagnose import diagnose
+        from pipeline.loop.trend import fit_environmental_trend
+
+        t, channels, _ = passage_arrays(cp)
+        head = {"passage": result["passage"], "site": self.site.name, "stage": "diagnosis",
+                "t0_ns": cp.t0_ns, "window_ns": result["window_ns"]}
+        try:
+            d = diagnose(site, t, channels, ident).to_json()
+        except BridgeidError as exc:
+            return {**head, "status": "failed", "reason": str(exc)}
+        hours = (cp.t0_ns / 3.6e12) % 24.0
+        self._series.append((d["EI_after"], d["EI_std"], hours, temperature))
+        trend = None
+        if len(self._series) >= 4:
+            EI, sd, h, T = (np.array(col, dtype=object) for col in zip(*self._series))
+            use_T = all(x is not None for x in T)
+            try:
+                fit = fit_environmental_trend(
+                    EI.astype(float), sd.astype(float),
+                    temperature=T.astype(float) if use_T else None,
+                    hours=None if use_T else h.astype(float))
+                trend = fit.to_json()
+            except ValueError as exc:
+                trend = {"name": "environmental_trend", "error": str(exc)}
+        return {**head, "status": "ok", "temperature": temperature, **d,
+                "environmental_trend": trend}
+
+
+def window_json(cp: CompletedPassage) -> dict[str, int]:
+    """The passage's window in a result: start, onset, decay and end, ns."""
+    w = cp.window
+    return {"start": w.start_ns, "onset": w.onset_ns, "decay": w.decay_ns, "end": w.end_ns}
+
+
+def passage_arrays(cp: CompletedPassage) -> tuple[np.ndarray, dict[str, np.ndarray], Window]:
+    """(t, channels, window) of a completed passage as :meth:`PassagePipeline.identify` uses
+    them, for offline re-identification of the very same samples."""
+    n = len(next(iter(cp.channels.values())))
+    w = cp.window
+    return (np.arange(n) / cp.rate_hz, dict(cp.channels),
+            Window((w.start_ns - cp.t0_ns) / 1e9, (w.end_ns - cp.t0_ns) / 1e9,
+                   (w.end_ns - w.decay_ns) / 1e9, w.timed_out))
