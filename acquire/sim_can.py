@@ -5,7 +5,8 @@ order) on its own python-can bus (``interface="virtual"`` in-process). ``SlcanPt
 itself as an slcan USB adapter on a pty: it acks every command with ``\\r``, starts sending after
 the host's ``O`` (open) command and sends frames as ``t<id:3><dlc><data hex>\\r``, so
 ``can.Bus(interface="slcan", channel=<pty path>, sleep_after_open=0)`` in another process reads
-them. ``python -m acquire.sim_can slcan --n N`` runs one in a process and prints its pty path.
+them. ``python -m tests.support.slcan_device --n N`` runs one in a process and prints its pty
+path (the tests do).
 
 Encoding: the physical value of a signal is ``(si - offset) / scale`` of the channel mapped to it
 (inverse of the adapter), clipped to the DBC signal's [min, max] (cantools refuses out-of-range
@@ -19,10 +20,8 @@ byte cut), ``"drop"`` (the frames of sample ``i`` are not sent).
 
 from __future__ import annotations
 
-import argparse
 import os
 import select
-import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -269,44 +268,11 @@ DEMO_CHANNELS = (
 )
 
 
-def demo_signals(n: int, rate_hz: float, seed: int) -> dict[str, np.ndarray]:
-    """Deterministic test signals for DEMO_CHANNELS (m): a sine plus seeded noise."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(n) / rate_hz
-    return {"w:s1": 0.004 * np.sin(2 * np.pi * 2.0 * t) + 1e-4 * rng.standard_normal(n),
-            "w:s2": -0.003 * np.sin(2 * np.pi * 3.0 * t) + 1e-4 * rng.standard_normal(n)}
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``slcan`` subcommand: run an SlcanPtyNode with demo signals; print its pty path; exit
-    when stdin closes."""
-    ap = argparse.ArgumentParser(prog="python -m acquire.sim_can")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("slcan", help="serve demo frames as an slcan adapter on a pty")
-    p.add_argument("--n", type=int, default=1000, help="samples")
-    p.add_argument("--rate", type=float, default=1000.0, help="sample rate, Hz")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--pace", type=float, default=None, help="× real time (default: unpaced)")
-    p.add_argument("--faults", default="", help="comma list i:kind, e.g. 10:unknown_id")
-    args = ap.parse_args(argv)
-    faults = {int(k): v for k, v in (f.split(":") for f in args.faults.split(",") if f)}
-    frames = encode_frames(demo_signals(args.n, args.rate, args.seed), DEMO_CHANNELS,
-                           faults=faults)
-    with SlcanPtyNode(frames, args.rate, args.pace) as node:
-        print(node.port_path, flush=True)
-        sys.stdin.read()  # the parent closes stdin to stop us
-    return 0
-
-
 __all__ = [
     "DEMO_CHANNELS",
     "SimCanAdapter",
     "SimulatedCanNode",
     "SlcanPtyNode",
-    "demo_signals",
     "encode_frames",
     "slcan_line",
 ]
-
-if __name__ == "__main__":
-    sys.exit(main())

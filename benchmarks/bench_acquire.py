@@ -16,13 +16,13 @@ import uuid
 
 import numpy as np
 
-from acquire._testing import collect
 from acquire.can_adapter import CanAdapter
 from acquire.serial_adapter import SerialAdapter
 from acquire.serial_protocols import Conversion, make_parser
 from acquire.sim_can import SimulatedCanNode
 from acquire.sim_serial import SimulatedSerialSensor, encode_samples
 from pipeline.core.devices import ChannelSpec, DeviceSpec
+from tests.support.adapters import collect
 
 
 def bench_parser(n: int) -> float:

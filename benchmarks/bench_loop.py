@@ -17,8 +17,8 @@ from pipeline.core.config import parse_site
 from pipeline.identify.record import identify_passage
 from pipeline.loop.diagnose import diagnose
 from pipeline.loop.forward import Passage
-from pipeline.loop.scenarios import EI_TRUE, _opts, site_toml
 from pipeline.sim.scenario import simulate_site
+from tests.support.scenarios import EI_TRUE, _opts, site_toml
 
 SPANS = (20.0, 24.0, 20.0)
 SENSORS = (5.0, 10.0, 15.0, 26.0, 32.0, 38.0, 49.0, 59.0)

@@ -16,7 +16,8 @@ from pipeline.core.block import SampleBlock
 from pipeline.stream.align import ChannelAligner
 from pipeline.stream.detect import DecayDetector, DetectParams
 from pipeline.stream.integrator import RunningIntegrator
-from pipeline.stream.synth import SynthPassage, synth_record
+from tests.support.oracles import FullScanAligner
+from tests.support.synth import SynthPassage, synth_record
 
 
 def _best(fn, repeat: int) -> float:
@@ -105,19 +106,6 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.seconds / (t_int + t_det2):.0f}x")
     bench_aligner(args.block, args.rate, args.repeat)
     return 0
-
-
-class FullScanAligner(ChannelAligner):
-    """The aligner without its waiting-channels shortcut: every block scans every channel (the
-    reference the shortcut is measured against here and tested against in the suite)."""
-
-    @property
-    def _waiting(self):
-        return None
-
-    @_waiting.setter
-    def _waiting(self, value) -> None:
-        pass
 
 
 def bench_aligner(block: int, rate: float, repeat: int) -> None:

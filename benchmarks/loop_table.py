@@ -1,7 +1,7 @@
 """The before/after table over the effect library: ``python -m benchmarks.loop_table``.
 
 For every effect, simulated passages carry the effect while the declared site does not mention
-it (:mod:`pipeline.loop.scenarios`); the loop runs on each. Printed as Markdown: how often the
+it (:mod:`tests.support.scenarios`); the loop runs on each. Printed as Markdown: how often the
 right effect was chosen, the mean |EI error| before (core identification) and after (closed
 loop), and the normalised RMS residual before and after. ``--seeds N`` (default 10).
 """
@@ -16,7 +16,7 @@ import numpy as np
 
 from pipeline.identify.record import identify_passage
 from pipeline.loop.diagnose import diagnose
-from pipeline.loop.scenarios import SCENARIOS, simulate
+from tests.support.scenarios import SCENARIOS, simulate
 
 
 @dataclass(frozen=True)

@@ -5,16 +5,14 @@ times and sequence), metadata and attachments; the truncated tail (typically the
 written, and Python's unflushed buffer) is lost and reported. Uses the mcap stream reader, which
 reads records front to back and stops at the cut with ``EndOfFile``.
 
-CLI: ``python -m replay.recover BROKEN.mcap FIXED.mcap``.
+CLI: ``bridgeid recover BROKEN.mcap FIXED.mcap``.
 """
 
 from __future__ import annotations
 
-import argparse
 import io
 import mmap
 import os
-import sys
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +24,7 @@ from mcap.writer import CompressionType, Writer
 
 from pipeline.core.errors import LogError
 
-__all__ = ["RecoverReport", "main", "recover"]
+__all__ = ["RecoverReport", "exit_status", "recover"]
 
 
 @dataclass(frozen=True)
@@ -228,27 +226,6 @@ class _Copy:
                              damaged=tuple(self.damaged))
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m replay.recover BROKEN FIXED``: prints the report. Exit 0 when the log was
-    whole or only its unfinished tail was missing (a killed writer), 1 when damaged records had
-    to be skipped, 2 when nothing could be recovered (as ``bridgeid recover``)."""
-    ap = argparse.ArgumentParser(prog="python -m replay.recover", description=__doc__.split("\n")[0])
-    ap.add_argument("broken")
-    ap.add_argument("fixed")
-    args = ap.parse_args(argv)
-    try:
-        r = recover(args.broken, args.fixed)
-    except LogError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(r.line(args.fixed))
-    return exit_status(r)
-
-
 def exit_status(report: RecoverReport) -> int:
     """1 when intact data could not be reached past a damaged record, else 0."""
     return 1 if report.damaged else 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -12,11 +12,12 @@ import can
 import numpy as np
 import pytest
 
-from acquire._testing import collect, no_leaks
 from acquire.can_adapter import CanAdapter, can_frame_bytes
-from acquire.sim_can import DEMO_CHANNELS, SimulatedCanNode, demo_signals, slcan_line
+from acquire.sim_can import DEMO_CHANNELS, SimulatedCanNode, slcan_line
 from pipeline.core.dbc import BRIDGEID_DBC, load_dbc
 from pipeline.core.devices import ChannelSpec, DeviceSpec
+from tests.support.adapters import collect, no_leaks
+from tests.support.slcan_device import demo_signals
 
 
 @pytest.fixture(autouse=True)
@@ -125,7 +126,7 @@ def test_can_frame_bytes_layout():
 def test_slcan_across_processes():
     n, rate, seed = 400, 1000.0, 11
     proc = subprocess.Popen(
-        [sys.executable, "-m", "acquire.sim_can", "slcan", "--n", str(n), "--rate", str(rate),
+        [sys.executable, "-m", "tests.support.slcan_device", "--n", str(n), "--rate", str(rate),
          "--seed", str(seed), "--faults", "100:unknown_id"],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:

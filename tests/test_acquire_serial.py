@@ -9,7 +9,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acquire._testing import collect, no_leaks
 from acquire.serial_adapter import SerialAdapter
 from acquire.serial_protocols import (
     Conversion,
@@ -20,6 +19,7 @@ from acquire.serial_protocols import (
 )
 from acquire.sim_serial import SimulatedSerialSensor, encode_samples
 from pipeline.core.devices import ChannelSpec, DeviceSpec
+from tests.support.adapters import collect, no_leaks
 
 
 @pytest.fixture(autouse=True)

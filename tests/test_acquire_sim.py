@@ -11,7 +11,6 @@ import uuid
 import numpy as np
 import pytest
 
-from acquire._testing import collect, no_leaks
 from acquire.axle_detector import AxleTracker, Detector
 from acquire.node import AcquisitionNode
 from acquire.registry import make_adapter
@@ -19,6 +18,7 @@ from acquire.serial_adapter import SerialAdapter
 from acquire.sim_serial import SimulatedSerialSensor
 from pipeline.core.block import Event, SampleBlock
 from pipeline.core.devices import ChannelSpec, DeviceSpec, parse_devices
+from tests.support.adapters import collect, no_leaks
 
 
 @pytest.fixture(autouse=True)

@@ -6,7 +6,7 @@ import json
 
 from pipeline.app.cli import main
 from pipeline.core.csvdata import write_csv
-from pipeline.loop.scenarios import EI_TRUE, simulate, site_toml
+from tests.support.scenarios import EI_TRUE, simulate, site_toml
 
 
 def test_identify_writes_the_loop_keys_and_a_report(tmp_path):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from benchmarks.loop_table import run
-from pipeline.loop.scenarios import SCENARIOS
+from tests.support.scenarios import SCENARIOS
 
 N_SEEDS = 20
 

@@ -11,8 +11,8 @@ from pipeline.identify.record import identify_passage
 from pipeline.loop.diagnose import diagnose
 from pipeline.loop.forward import Passage
 from pipeline.loop.residuals import residuals
-from pipeline.loop.scenarios import EI_TRUE, NOISE, _opts, site_toml
 from pipeline.sim.scenario import simulate_site
+from tests.support.scenarios import EI_TRUE, NOISE, _opts, site_toml
 
 
 def _noise_free():

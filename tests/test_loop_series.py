@@ -7,13 +7,13 @@ import numpy as np
 
 from pipeline.identify.record import identify_passage
 from pipeline.loop.diagnose import diagnose
-from pipeline.loop.scenarios import (
+from pipeline.loop.trend import fit_environmental_trend, linearity_check
+from tests.support.scenarios import (
     EI_TRUE,
     simulate_gain_step,
     simulate_temperature_series,
     simulate_weight_series,
 )
-from pipeline.loop.trend import fit_environmental_trend, linearity_check
 
 
 def test_temperature_trend_is_found_and_the_scatter_at_the_reference_shrinks():

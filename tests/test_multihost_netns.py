@@ -7,7 +7,7 @@ exist only inside them::
 
 IP forwarding is off in a new namespace, so the acquisition and pipeline namespaces cannot reach
 each other at the IP level: every message goes through the Zenoh router process. The router
-listens on its two veth addresses only; the acquisition (``python -m pipeline.app.run_sim``, client
+listens on its two veth addresses only; the acquisition (``bridgeid acquire``, client
 mode) and the pipeline (``bridgeid pipeline``, peer mode) connect to it. One simulated passage of
 the demo site is acquired, identified on the pipeline "host", and the result comes back to the
 acquisition "host"; the pipeline's MCAP log must hold every block the acquisition published.
@@ -176,7 +176,7 @@ def test_passage_through_router_across_namespaces(topology, tmp_path):
 
     log_dir = tmp_path / "log"
     router = topology.run("rtr", "router", [
-        "-m", "pipeline.app.router", "--listen", f"tcp/{RTR_A_IP}:{PORT}",
+        "-m", "pipeline.app.cli", "router", "--listen", f"tcp/{RTR_A_IP}:{PORT}",
         "--listen", f"tcp/{RTR_P_IP}:{PORT}"])
     router.wait_line("READY", 30)
     pipe = topology.run("pipe", "pipeline", [
@@ -188,7 +188,7 @@ def test_passage_through_router_across_namespaces(topology, tmp_path):
         "--no-diagnose"])
     pipe.wait_line("READY", 30)
     acq = topology.run("acq", "acquisition", [
-        "-m", "pipeline.app.run_sim", "--config", str(DEMO), "--connect", f"tcp/{RTR_A_IP}:{PORT}",
+        "-m", "pipeline.app.cli", "acquire", "--config", str(DEMO), "--connect", f"tcp/{RTR_A_IP}:{PORT}",
         "--mode", "client", "--passages", "1", "--pace", "50", "--timeout", "60"])
     assert acq.wait(75) == 0, (acq.lines[-5:], acq.stderr[-2000:])
     assert pipe.wait(30) == 0, (pipe.lines[-5:], pipe.stderr[-2000:])

@@ -175,8 +175,8 @@ def test_every_fault_kind_counted_logged_with_raw_bytes_and_survived(tmp_path: P
 def test_time_jumps_are_gaps_never_bridged(protocol: str) -> None:
     """A device clock glitch ahead or back starts a new run with a gap event; no block spans it
     and no block overlaps the one before."""
-    from acquire._testing import collect
     from pipeline.core.devices import ChannelSpec, DeviceSpec
+    from tests.support.adapters import collect
 
     n = 1000
     vals = np.linspace(0.0, 0.01, n)

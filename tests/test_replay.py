@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from pipeline.app.cli import main as cli_main
 from pipeline.core import transport as tr
 from pipeline.core import wire
 from pipeline.core.block import Event, SampleBlock
@@ -22,7 +23,6 @@ from pipeline.core.errors import DataError, LogError
 from pipeline.service.recorder import LoggingSettings, McapRecorder
 from replay.player import Player, Progress
 from replay.reader import load_passage_arrays, open_log
-from replay.recover import main as recover_main
 from replay.recover import recover
 
 CONFIG = '[site]\nname = "a9"\n'
@@ -270,10 +270,10 @@ def test_recover_complete_file_and_cli(tmp_path, capsys) -> None:
     cut = tmp_path / "cut.mcap"
     data = path.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
-    assert recover_main([str(cut), str(tmp_path / "fixed.mcap")]) == 0
+    assert cli_main(["recover", str(cut), str(tmp_path / "fixed.mcap")]) == 0
     assert "messages on" in capsys.readouterr().out
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
-    assert recover_main([str(tmp_path / "junk.mcap"), str(tmp_path / "j2.mcap")]) == 2
+    assert cli_main(["recover", str(tmp_path / "junk.mcap"), str(tmp_path / "j2.mcap")]) == 2
     assert not (tmp_path / "j2.mcap").exists()
 
 
@@ -318,7 +318,8 @@ def test_recover_skips_a_damaged_chunk_and_keeps_every_intact_one_after_it(tmp_p
     lost = sorted(set(range(400)) - set(kept))
     assert lost == list(range(lost[0], lost[-1] + 1))  # one chunk's run of blocks, nothing else
     assert kept[-1] == 399  # every chunk after the damaged one is there
-    assert recover_main([str(broken), str(tmp_path / "again.mcap")]) == 1  # something was lost
+    # something was lost
+    assert cli_main(["recover", str(broken), str(tmp_path / "again.mcap")]) == 1
 
 
 def test_recover_never_writes_over_a_file_or_its_input(tmp_path) -> None:
@@ -333,7 +334,7 @@ def test_recover_never_writes_over_a_file_or_its_input(tmp_path) -> None:
         with pytest.raises(LogError, match="never writes over"):
             recover(path, target)
     assert other.read_bytes() == b"precious" and path.read_bytes() == original
-    assert recover_main([str(path), str(other)]) == 2
+    assert cli_main(["recover", str(path), str(other)]) == 2
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
 
 

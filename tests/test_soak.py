@@ -1,7 +1,7 @@
 """Soak, short version (issue #5 item 7): simulated passages at 10× real time through the whole
 product (simulated devices → acquisition → Zenoh → pipeline process → MCAP): every passage
 identified, every published block logged, the pipeline's memory bounded. The long version is
-``python -m pipeline.app.soak --minutes 30``."""
+``bridgeid soak --minutes 30``."""
 
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ from pipeline.stream.detect import (
     detect_passages,
     detect_passages_reference,
 )
-from pipeline.stream.synth import SynthPassage, synth_record
+from tests.support.synth import SynthPassage, synth_record
 
 F1, ZETA, SIGMA = 3.0, 0.02, 1e-4
 PARAMS = DetectParams(f1_hz=F1, n_periods=5.0, k_on=5.0, k_off=2.0)

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.bench_stream import FullScanAligner
 from pipeline.core.block import SampleBlock
 from pipeline.core.errors import DataError
 from pipeline.stream.align import AlignedFrame, ChannelAligner, Gap
 from pipeline.stream.detect import AxleEvent, DetectParams, SampleCounts, detect_passages
 from pipeline.stream.integrator import integrate
-from pipeline.stream.synth import SynthPassage, synth_record
 from pipeline.stream.windows import PassageAssembler, assemble_passages
+from tests.support.oracles import FullScanAligner
+from tests.support.synth import SynthPassage, synth_record
 
 RATE = 1000.0
 NS = 1_000_000  # ns per sample at 1 kHz

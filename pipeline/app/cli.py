@@ -18,6 +18,19 @@ def _add_config(p: argparse.ArgumentParser, required: bool = True) -> None:
                    help="site configuration (TOML)")
 
 
+def _add_endpoints(p: argparse.ArgumentParser, *, listen_required: bool = False,
+                   listen_help: str = "endpoint to listen on, e.g. tcp/127.0.0.1:7447",
+                   connect_help: str = "endpoint to connect to, e.g. tcp/10.0.0.2:7447 (a router)"
+                   ) -> None:
+    """``--listen`` and ``--connect``, each repeatable: explicit Zenoh endpoints
+    ``<proto>/<host>:<port>``, validated by the rules of the site file's ``[zenoh]`` table (no
+    wildcard address), never a default configuration."""
+    p.add_argument("--listen", action="append", required=listen_required, metavar="ENDPOINT",
+                   help=listen_help + " (repeatable)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=connect_help + " (repeatable)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="bridgeid",
@@ -77,8 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("pipeline", help="the pipeline process alone: subscribe, log, identify")
     _add_config(p)
-    p.add_argument("--listen", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--connect", metavar="ENDPOINT", help="e.g. tcp/10.0.0.2:7447 (a router)")
+    _add_endpoints(p)
     p.add_argument("--log-dir", help="where the MCAP logs go (default: no log)")
     p.add_argument("--passages", type=int, help="stop after this many results (drained)")
     p.add_argument("--timeout", type=float, help="stop after this many s")
@@ -86,6 +98,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
                    help="close the loop after each passage (default on)")
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)  # stop when it is gone
+
+    p = sub.add_parser("acquire", help="the acquisition process alone: the site's devices "
+                       "(simulated ones fed with simulated passages) published over Zenoh to a "
+                       "pipeline or router elsewhere")
+    _add_config(p)
+    _add_endpoints(p, listen_help="endpoint to listen on (peer mode)",
+                   connect_help="router or pipeline endpoint, e.g. tcp/10.77.0.1:7447")
+    p.add_argument("--mode", choices=["client", "peer"], default="client")
+    p.add_argument("--passages", type=int, help="override [simulation].passages")
+    p.add_argument("--pace", type=float, help="simulated devices: × real time")
+    p.add_argument("--results", type=int, help="results to wait for (default: passages)")
+    p.add_argument("--timeout", type=float, default=120.0, help="give up after this many s")
+    p.add_argument("--wait-subscriber", type=float, default=20.0,
+                   help="s to wait for a subscriber before publishing")
+
+    p = sub.add_parser("router", help="a Zenoh router between acquisition and pipeline hosts")
+    _add_endpoints(p, listen_required=True,
+                   listen_help="endpoint to listen on, e.g. tcp/10.77.0.1:7447",
+                   connect_help="another router to connect to")
+
+    p = sub.add_parser("soak", help="simulated passages at 10× real time through the whole "
+                       "product, the pipeline's memory watched")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--minutes", type=float, help="wall-clock duration (passages derived)")
+    g.add_argument("--passages", type=int, default=6)
+    p.add_argument("--pace", type=float, help="× real time (default 10)")
+    p.add_argument("--diagnose", action="store_true",
+                   help="close the loop on every passage too (a diagnosis takes seconds: at 10× "
+                        "real time it falls behind a passage every 7 s)")
 
     p = sub.add_parser("example", help="worked examples (the seed's five-span bridge)")
     p.add_argument("name", choices=["seed"], help="which example")
@@ -205,7 +246,7 @@ def _cmd_replay(args) -> int:
     site = log_site(args.log, site)
     with open_log(args.log) as log:
         raw = sorted(t.channel for t in log.metadata.topics.values() if t.kind == "raw")
-    with Publisher(command_line_settings(site, None, args.to), site.name) as pub:
+    with Publisher(command_line_settings(site, [], [args.to]), site.name) as pub:
         # A replay that reaches nobody did not do its job: wait for a subscriber, or refuse.
         if raw and not pub.wait_for_subscribers("raw", raw[0], timeout=args.wait):
             raise DeviceError(f"replay --to {args.to}: no pipeline subscribed to {raw[0]!r} "
@@ -275,6 +316,30 @@ def _cmd_pipeline(args) -> int:
                         parent_pid=args.parent_pid)
 
 
+def _cmd_acquire(args) -> int:
+    import signal
+    import threading
+
+    from pipeline.app.run_sim import run
+
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    return run(args, stop)
+
+
+def _cmd_router(args) -> int:
+    from pipeline.app.router import router_settings, run_router
+
+    return run_router(router_settings(args.listen, args.connect))
+
+
+def _cmd_soak(args) -> int:
+    from pipeline.app.soak import run_soak
+
+    return run_soak(args.minutes, args.passages, args.pace, args.diagnose)
+
+
 def _cmd_example(args) -> int:
     from pipeline.app.examples.seed_bridge import main as seed_main
 
@@ -283,7 +348,8 @@ def _cmd_example(args) -> int:
 
 _COMMANDS = {"identify": _cmd_identify, "simulate": _cmd_simulate, "demo": _cmd_demo,
              "live": _cmd_live, "pipeline": _cmd_pipeline, "example": _cmd_example,
-             "replay": _cmd_replay, "recover": _cmd_recover}
+             "replay": _cmd_replay, "recover": _cmd_recover, "acquire": _cmd_acquire,
+             "router": _cmd_router, "soak": _cmd_soak}
 
 
 if __name__ == "__main__":

@@ -32,17 +32,18 @@ from pipeline.core.errors import BridgeidError, DeviceError
 from pipeline.core.transport import ZenohSettings, free_port, parse_history, parse_zenoh
 
 
-def command_line_settings(site: SiteConfig, listen: str | None,
-                          connect: str | None) -> ZenohSettings:
+def command_line_settings(site: SiteConfig, listen: list[str] | None,
+                          connect: list[str] | None) -> ZenohSettings:
     """Peer settings from ``--listen``/``--connect``, validated by the rules of the site file's
     ``[zenoh]`` table (no wildcard address, ``<proto>/<host>:<port>``), keeping its
     ``history_s``."""
-    table = {"listen": [listen] if listen else [], "connect": [connect] if connect else [],
+    table = {"listen": list(listen or []), "connect": list(connect or []),
              "history_s": parse_history(dict(site.zenoh or {}), site.path)}
     return parse_zenoh(table, "command line (--listen/--connect/--to)")
 
 
-def pipeline_settings(site: SiteConfig, listen: str | None, connect: str | None) -> ZenohSettings:
+def pipeline_settings(site: SiteConfig, listen: list[str] | None,
+                      connect: list[str] | None) -> ZenohSettings:
     """Zenoh settings of the pipeline process: the command line wins, then [zenoh], then the
     loopback default tcp/127.0.0.1:7447 (listening). Endpoints given on the command line obey
     the site file's rules and keep its ``[zenoh] history_s``."""

@@ -1,4 +1,4 @@
-"""A Zenoh router process: ``python -m pipeline.app.router --listen EP [--listen EP2 ...]``.
+"""A Zenoh router process: ``bridgeid router --listen EP [--listen EP2 ...]``.
 
 On a long bridge (or several bridges) acquisition nodes and the pipeline run on different hosts;
 they connect (as clients or peers) to a router in between, which forwards every message. The
@@ -10,19 +10,16 @@ or SIGINT, then closes the session and exits 0.
 
 from __future__ import annotations
 
-import argparse
 import signal
-import sys
 import threading
 
-from pipeline.core.errors import BridgeidError
 from pipeline.core.transport import ZenohSettings, open_session, parse_zenoh
 
 
 def router_settings(listen: list[str], connect: list[str] | None = None) -> ZenohSettings:
     """Validated router settings (ConfigError on a bad or wildcard endpoint)."""
     return parse_zenoh({"mode": "router", "listen": list(listen),
-                        "connect": list(connect or [])}, "pipeline.app.router command line")
+                        "connect": list(connect or [])}, "bridgeid router command line")
 
 
 def run_router(settings: ZenohSettings, stop: threading.Event | None = None) -> int:
@@ -40,22 +37,3 @@ def run_router(settings: ZenohSettings, stop: threading.Event | None = None) -> 
     finally:
         session.close()
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m pipeline.app.router", description=__doc__.split("\n")[0])
-    ap.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
-                    help="endpoint to listen on, e.g. tcp/10.77.0.1:7447 (repeatable)")
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="another router to connect to (repeatable)")
-    args = ap.parse_args(argv)
-    try:
-        settings = router_settings(args.listen, args.connect)
-    except BridgeidError as exc:
-        print(f"pipeline.app.router: error: {exc}", file=sys.stderr)
-        return 2
-    return run_router(settings)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,5 +1,5 @@
 """An acquisition process with the site's simulated devices:
-``python -m pipeline.app.run_sim --config SITE --connect EP [--mode client] [--passages N] [--pace X]``.
+``bridgeid acquire --config SITE --connect EP [--mode client] [--passages N] [--pace X]``.
 
 It is the acquisition half of a multi-host deployment (acquisition node → Zenoh router →
 pipeline host) with simulated devices: the site's ``sim_*`` devices are fed with
@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 import time
@@ -35,7 +34,6 @@ from dataclasses import replace
 from acquire.service import AcquisitionService
 from pipeline.core.config import load_site
 from pipeline.core.devices import parse_devices
-from pipeline.core.errors import BridgeidError
 from pipeline.core.transport import Subscriber, open_session, parse_zenoh
 from pipeline.sim.scenario import parse_simulation
 from pipeline.sim.streams import passage_series
@@ -71,7 +69,7 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.pace is not None:
         specs = [replace(s, pace=args.pace) if s.kind.startswith("sim_") else s for s in specs]
     settings = parse_zenoh({"mode": args.mode, "listen": args.listen or [],
-                            "connect": args.connect or []}, "pipeline.app.run_sim command line")
+                            "connect": args.connect or []}, "bridgeid acquire command line")
     want = args.results if args.results is not None else opts.passages
     results: list[dict] = []
     got_all = threading.Event()
@@ -132,37 +130,3 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         session.close()
     print("SUMMARY " + json.dumps(summary), flush=True)
     return 0 if len(results) >= want else 1
-
-
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m pipeline.app.run_sim",
-                                 description="acquisition with the site's simulated devices")
-    ap.add_argument("--config", required=True, metavar="SITE.toml")
-    ap.add_argument("--connect", action="append", metavar="ENDPOINT",
-                    help="router or pipeline endpoint, e.g. tcp/10.77.0.1:7447 (repeatable)")
-    ap.add_argument("--listen", action="append", metavar="ENDPOINT",
-                    help="endpoint to listen on (peer mode)")
-    ap.add_argument("--mode", choices=["client", "peer"], default="client")
-    ap.add_argument("--passages", type=int, help="override [simulation].passages")
-    ap.add_argument("--pace", type=float, help="simulated devices: × real time")
-    ap.add_argument("--results", type=int, help="results to wait for (default: passages)")
-    ap.add_argument("--timeout", type=float, default=120.0, help="give up after this many s")
-    ap.add_argument("--wait-subscriber", type=float, default=20.0,
-                    help="s to wait for a subscriber before publishing")
-    return ap
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        return run(args, stop)
-    except BridgeidError as exc:
-        print(f"pipeline.app.run_sim: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -10,13 +10,12 @@ The loop (diagnosis) is off by default: at 10× real time a passage comes every 
 time and a diagnosis of one takes about as long, so its queue would only grow (``--diagnose``
 keeps it on).
 
-    python -m pipeline.app.soak --minutes 30      # the long version (README)
-    python -m pipeline.app.soak --passages 6      # what tests/test_soak.py runs
+    bridgeid soak --minutes 30      # the long version (README)
+    bridgeid soak --passages 6      # what tests/test_soak.py runs
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import tempfile
 import threading
@@ -138,21 +137,15 @@ def soak(passages: int, *, pace: float = PACE, log_dir: str | None = None,
     return report
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m pipeline.app.soak", description=__doc__.split("\n")[0])
-    g = ap.add_mutually_exclusive_group()
-    g.add_argument("--minutes", type=float, help="wall-clock duration (passages derived)")
-    g.add_argument("--passages", type=int, default=6)
-    ap.add_argument("--pace", type=float, default=PACE)
-    ap.add_argument("--diagnose", action="store_true",
-                    help="close the loop on every passage too (a diagnosis takes seconds: at 10× "
-                         "real time it falls behind a passage every 7 s)")
-    args = ap.parse_args(argv)
+def run_soak(minutes: float | None, passages: int, pace: float | None, diagnose: bool) -> int:
+    """``bridgeid soak``: run :func:`soak` and print its report. Exit 0 when every passage was
+    identified and every published block was logged, else 1."""
+    pace = PACE if pace is None else pace
     interval = 70.0
-    passages = args.passages if args.minutes is None else max(
-        1, math.floor(args.minutes * 60 * args.pace / interval))
-    r = soak(passages, pace=args.pace, diagnose=args.diagnose)
-    print(f"soak: {r.passages} passages at {args.pace:g}× real time in {r.wall_s:.0f} s: "
+    if minutes is not None:
+        passages = max(1, math.floor(minutes * 60 * pace / interval))
+    r = soak(passages, pace=pace, diagnose=diagnose)
+    print(f"soak: {r.passages} passages at {pace:g}× real time in {r.wall_s:.0f} s: "
           f"{r.identified} identified; blocks published {r.blocks_published}, logged "
           f"{r.blocks_logged}, sequence numbers complete: {r.seq_complete}")
     if r.identified != r.passages:
@@ -162,7 +155,3 @@ def main(argv: list[str] | None = None) -> int:
               f"{r.rss_mb[-1]:.1f} MB over {len(r.rss_mb)} samples; growth (last quarter − "
               f"second quarter, medians) {r.rss_growth_mb:+.1f} MB")
     return 0 if r.identified == r.passages and r.seq_complete else 1
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -5,8 +5,9 @@ says so and it is identifiable, and report EI before and after — or say that t
 unexplained and EI unreliable.
 
 Modules: forward (the passage's forward model), residuals, effects (the library), diagnose (model
-selection), trend (across passages: environmental trend, linearity), report (Markdown + PNG),
-table (before/after table), bench_loop (timing), scenarios (simulated undeclared effects).
+selection), trend (across passages: environmental trend, linearity), report (Markdown + PNG).
+The before/after table and the timing are in ``benchmarks/``; the simulated scenarios with
+undeclared effects that they and the tests use are in ``tests/support/scenarios.py``.
 """
 
 from pipeline.loop.diagnose import Diagnosis, diagnose

@@ -61,7 +61,3 @@ def main(argv: list[str] | None = None) -> int:
     print("Modal-series columns: error of EI from eq. (18) cut after N eigenfunctions.\n")
     print(markdown(rows))
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
