@@ -27,6 +27,7 @@ from pipeline.core import wire
 from pipeline.core.block import SampleBlock
 from pipeline.service.recorder import LoggingSettings, McapRecorder
 from replay.reader import open_log
+from tests.support.oracles import encode_block_reference
 
 CHANNELS = [f"w:s{i}" for i in range(16)]
 
@@ -73,7 +74,7 @@ def _codec_rows(b: SampleBlock, alt) -> list:
 
     return [
         ("encode_block (spliced packed)", lambda: wire.encode_block(b)),
-        ("encode protobuf tolist()", lambda: wire.encode_block_reference(b)),
+        ("encode protobuf tolist()", lambda: encode_block_reference(b)),
         ("encode alt bytes field", alt_enc),
         ("decode_block (np.array)", lambda: wire.decode_block(data)),
         ("decode alt bytes field", alt_dec),
@@ -220,7 +221,7 @@ def bench_history(n: int = 20_000) -> None:
                         decode=False, callback=lambda m: None)
     try:
         assert tr.wait_connected(session, 10.0)
-        plain = session.declare_publisher(tr.raw_key("bench", "w:s1"),
+        plain = session.declare_publisher(tr.key_for("bench", "raw", "w:s1"),
                                           congestion_control=zenoh.CongestionControl.BLOCK)
         rows = [("plain zenoh publisher", lambda: plain.put(payload))]
         for pub in pubs:

@@ -14,7 +14,8 @@ import numpy as np
 
 from pipeline.core.block import SampleBlock
 from pipeline.stream.align import ChannelAligner
-from pipeline.stream.detect import DecayDetector, DetectParams
+from pipeline.stream.detect import DecayDetector
+from pipeline.stream.detect_types import DetectParams
 from pipeline.stream.integrator import RunningIntegrator
 from tests.support.oracles import FullScanAligner
 from tests.support.synth import SynthPassage, synth_record
@@ -78,14 +79,6 @@ def main(argv: list[str] | None = None) -> int:
 
     t_det2 = _best(run_detector_stacked, args.repeat)
 
-    def run_detector_coalesced():
-        det = DecayDetector(args.rate, rec.t0_ns, names, params, coalesce=1000)
-        for b in blocks:
-            det.update_stacked(b)
-        det.flush()
-
-    t_det3 = _best(run_detector_coalesced, args.repeat)
-
     print(f"data: {nch} channels x {args.rate:g} Hz x {args.seconds:g} s = {total / 1e6:.1f} M "
           f"samples, {len(blocks)} blocks of {args.block} samples")
     print(f"numpy.cumsum (one call)      : {t_cumsum * 1e3:8.1f} ms  "
@@ -99,9 +92,6 @@ def main(argv: list[str] | None = None) -> int:
           f"  ({fired[-1]} passages of {len(passages)} simulated)")
     print(f"DecayDetector (stacked)      : {t_det2 * 1e3:8.1f} ms  "
           f"{total / t_det2 / 1e6:8.1f} M samples/s  ratio to cumsum {t_det2 / t_cumsum:5.2f}x")
-    print(f"DecayDetector (coalesce 1000): {t_det3 * 1e3:8.1f} ms  "
-          f"{total / t_det3 / 1e6:8.1f} M samples/s  ratio to cumsum {t_det3 / t_cumsum:5.2f}x"
-          "  (<= 1 s extra latency)")
     print(f"real-time factor (integrator + detector): "
           f"{args.seconds / (t_int + t_det2):.0f}x")
     bench_aligner(args.block, args.rate, args.repeat)

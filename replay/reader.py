@@ -26,9 +26,10 @@ from mcap.exceptions import McapError
 from mcap.reader import SeekingReader, make_reader
 from mcap.records import Channel, Schema
 
-from pipeline.core import wire
 from pipeline.core.block import SampleBlock
 from pipeline.core.errors import DataError, LogError
+from pipeline.core.topics import TOPICS, parse_mcap_topic
+from pipeline.core.topics import decode as decode_message
 from pipeline.service.recorder import CONFIG_ATTACHMENT, METADATA_NAME
 
 __all__ = [
@@ -93,10 +94,10 @@ class LogMessage(NamedTuple):
 def _kind_of(channel: Channel, schema: Schema | None) -> tuple[str, str]:
     """(kind, channel name) of an MCAP channel when it is a bridgeid topic, else ("", "")."""
     try:
-        kind, name = wire.parse_mcap_topic(channel.topic)
+        kind, name = parse_mcap_topic(channel.topic)
     except DataError:
         return "", ""
-    spec = wire.TOPICS[kind]
+    spec = TOPICS[kind]
     if (schema is None or schema.name != spec.schema_name
             or channel.message_encoding != spec.message_encoding):
         return "", ""
@@ -223,7 +224,7 @@ class LogFile:
                 decoded = None
                 if decode and kind:
                     try:
-                        decoded = wire.decode(kind, message.data)
+                        decoded = decode_message(kind, message.data)
                     except DataError as exc:
                         raise DataError(f"{self.path}: topic {channel.topic!r} message at "
                                         f"log time {message.log_time} ns: {exc}") from exc

@@ -162,7 +162,7 @@ def test_replay_and_identify_never_unpickle_a_log(tmp_path: Path) -> None:
     from importlib import resources
 
     from pipeline.app.cli import main
-    from pipeline.core import wire
+    from pipeline.core import topics, wire
     from pipeline.service.recorder import CONFIG_ATTACHMENT, METADATA_NAME
     from replay.reader import open_log
     from replay.reidentify import reidentify
@@ -178,12 +178,12 @@ def test_replay_and_identify_never_unpickle_a_log(tmp_path: Path) -> None:
                                        "pickle": payload.hex()})
         w.add_attachment(0, 0, CONFIG_ATTACHMENT, "application/toml", site_text.encode())
         w.add_attachment(0, 0, "state.pkl", "application/python-pickle", payload)
-        spec = wire.TOPICS["raw"]
+        spec = topics.TOPICS["raw"]
         sid = w.register_schema(spec.schema_name, spec.schema_encoding, spec.schema_data)
         cid = w.register_channel("/raw/w:s4", spec.message_encoding, sid)
         pk = w.register_schema("python.pickle", "pickle", b"")
         pcid = w.register_channel("/state", "pickle", pk)
-        ev = wire.TOPICS["event"]
+        ev = topics.TOPICS["event"]
         esid = w.register_schema(ev.schema_name, ev.schema_encoding, ev.schema_data)
         ecid = w.register_channel("/event", ev.message_encoding, esid)
         for i in range(5):

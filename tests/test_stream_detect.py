@@ -8,14 +8,9 @@ import numpy as np
 import pytest
 
 from pipeline.core.errors import ConfigError, DataError
-from pipeline.stream.detect import (
-    AxleEvent,
-    DecayDetector,
-    DetectParams,
-    _runs,
-    detect_passages,
-    detect_passages_reference,
-)
+from pipeline.stream.detect import DecayDetector, _runs, detect_passages
+from pipeline.stream.detect_types import AxleEvent, DetectParams
+from tests.support.oracles import detect_passages_reference
 from tests.support.synth import SynthPassage, synth_record
 
 F1, ZETA, SIGMA = 3.0, 0.02, 1e-4
@@ -106,17 +101,6 @@ def test_random_chunking_gives_batch_windows(seed):
     batch = detect_passages(rec.t0_ns, rec.rate_hz, rec.channels, params, axles=axles)
     _, windows, _ = stream(rec, params, sizes_seed=seed + 10, axles=axles)
     assert len(batch) == 3 and windows == batch
-
-
-def test_coalescing_small_blocks_gives_the_same_windows():
-    rec = three_passages(seed=8)
-    batch = detect_passages(rec.t0_ns, rec.rate_hz, rec.channels, PARAMS)
-    names = list(rec.channels)
-    y = np.stack([rec.channels[c] for c in names])
-    det = DecayDetector(rec.rate_hz, rec.t0_ns, names, PARAMS, coalesce=700)
-    for p in range(0, y.shape[1], 100):
-        det.update_stacked(y[:, p:p + 100], start_ns=rec.t0_ns + p * 1_000_000)
-    assert det.flush().pop_completed() == batch and len(batch) == 3
 
 
 def test_time_out_when_response_never_decays():

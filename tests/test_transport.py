@@ -15,8 +15,8 @@ import zenoh
 from hypothesis import given
 from hypothesis import strategies as st
 
+from pipeline.core import topics
 from pipeline.core import transport as tr
-from pipeline.core import wire
 from pipeline.core.block import Event, SampleBlock
 from pipeline.core.errors import ConfigError, DataError
 
@@ -74,11 +74,11 @@ def test_make_config_is_loopback_only_without_multicast() -> None:
 
 
 def test_key_helpers() -> None:
-    assert tr.raw_key("a9", "w:s4") == "bridgeid/a9/raw/w%3As4"
-    assert tr.preview_key("a9", "w:s4") == "bridgeid/a9/preview/w%3As4"
-    assert tr.event_key("a9") == "bridgeid/a9/event"
-    assert tr.result_key("a9") == "bridgeid/a9/result"
-    assert tr.status_key("a9") == "bridgeid/a9/status"
+    assert tr.key_for("a9", "raw", "w:s4") == "bridgeid/a9/raw/w%3As4"
+    assert tr.key_for("a9", "preview", "w:s4") == "bridgeid/a9/preview/w%3As4"
+    assert tr.key_for("a9", "event") == "bridgeid/a9/event"
+    assert tr.key_for("a9", "result") == "bridgeid/a9/result"
+    assert tr.key_for("a9", "status") == "bridgeid/a9/status"
     assert tr.parse_key("bridgeid/a9/raw/w%3As4") == ("a9", "raw", "w:s4")
     assert tr.parse_key("bridgeid/a9/event") == ("a9", "event", "")
     for bad in ["other/a9/event", "bridgeid/a9/raw", "bridgeid/a9/event/x", "bridgeid/a9/zz",
@@ -92,7 +92,7 @@ def test_name_chunk_mapping_is_reversible_and_legal(name: str) -> None:
     chunk = tr.name_to_chunk(name)
     assert tr.chunk_to_name(chunk) == name
     assert "/" not in chunk and ":" not in chunk
-    key = tr.raw_key(name, name)
+    key = tr.key_for(name, "raw", name)
     zenoh.KeyExpr(key)  # raises on an illegal key
     assert tr.parse_key(key) == (name, "raw", name)
 
@@ -288,7 +288,7 @@ def test_subscriber_counts_messages_it_missed(peers) -> None:
 
     assert tr.wait_connected(sa, 10.0)
     with tr.Subscriber(sa, "a9", callback=on_msg, decode=False) as sub:
-        pub = sb.declare_publisher(tr.status_key("a9"),
+        pub = sb.declare_publisher(tr.key_for("a9", "status"),
                                    congestion_control=zenoh.CongestionControl.DROP)
         matched = threading.Event()
         listener = pub.declare_matching_listener(lambda st: matched.set() if st.matching else None)
@@ -399,7 +399,7 @@ def test_two_processes_10000_blocks_in_order_none_lost() -> None:
 
 
 def test_topics_registry_covers_every_key_kind() -> None:
-    for kind, spec in wire.TOPICS.items():
+    for kind, spec in topics.TOPICS.items():
         key = tr.key_for("a9", kind, "w:s4" if spec.per_channel else "")
         assert tr.parse_key(key)[1] == kind
 

@@ -10,9 +10,10 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.core import wire
+from pipeline.core import topics, wire
 from pipeline.core.block import Event, SampleBlock
 from pipeline.core.errors import DataError
+from tests.support.oracles import encode_block_reference
 
 
 def _block(rng: np.random.Generator, n: int, **kw) -> SampleBlock:
@@ -27,7 +28,7 @@ def _block(rng: np.random.Generator, n: int, **kw) -> SampleBlock:
 def test_fast_encoder_is_byte_identical_to_protobuf(n: int) -> None:
     rng = np.random.default_rng(n)
     b = _block(rng, n)
-    assert wire.encode_block(b) == wire.encode_block_reference(b)
+    assert wire.encode_block(b) == encode_block_reference(b)
 
 
 @settings(max_examples=200, deadline=None)
@@ -43,7 +44,7 @@ def test_encode_matches_reference_and_round_trips(values, start_ns, seq, rate, c
     b = SampleBlock(channel=channel, start_ns=start_ns, rate_hz=rate,
                     values=np.array(values, dtype=np.float64), seq=seq, units=units)
     data = wire.encode_block(b)
-    assert data == wire.encode_block_reference(b)
+    assert data == encode_block_reference(b)
     d = wire.decode_block(data)
     assert (d.channel, d.start_ns, d.rate_hz, d.seq, d.units) == (channel, start_ns, rate, seq,
                                                                   units)
@@ -61,7 +62,7 @@ def test_decode_block_keeps_every_field() -> None:
 
 def test_schema_in_registry_decodes_with_a_fresh_protobuf_pool() -> None:
     """What a standard tool does: build the type from the stored FileDescriptorSet alone."""
-    spec = wire.topic_spec("raw")
+    spec = topics.topic_spec("raw")
     assert (spec.schema_name, spec.schema_encoding, spec.message_encoding) == (
         "bridgeid.SampleBlock", "protobuf", "protobuf")
     fds = descriptor_pb2.FileDescriptorSet.FromString(spec.schema_data)
@@ -151,18 +152,18 @@ def test_preview_ignores_nan_and_gives_null_for_empty_bins() -> None:
 
 
 def test_topic_registry_and_mcap_topics() -> None:
-    assert set(wire.TOPICS) == {"raw", "event", "result", "status", "preview"}
-    assert wire.mcap_topic("raw", "w:s4") == "/raw/w:s4"
-    assert wire.mcap_topic("event") == "/event"
+    assert set(topics.TOPICS) == {"raw", "event", "result", "status", "preview"}
+    assert topics.mcap_topic("raw", "w:s4") == "/raw/w:s4"
+    assert topics.mcap_topic("event") == "/event"
     for kind, ch in [("raw", "w:s4"), ("preview", "e:g1/x"), ("result", ""), ("status", "")]:
-        assert wire.parse_mcap_topic(wire.mcap_topic(kind, ch)) == (kind, ch)
-    for spec in wire.TOPICS.values():
+        assert topics.parse_mcap_topic(topics.mcap_topic(kind, ch)) == (kind, ch)
+    for spec in topics.TOPICS.values():
         if spec.message_encoding == "json":
             assert spec.schema_encoding == "jsonschema"
             assert json.loads(spec.schema_data)["title"] == spec.schema_name
     with pytest.raises(DataError, match="needs a channel"):
-        wire.mcap_topic("raw")
+        topics.mcap_topic("raw")
     with pytest.raises(DataError, match="unknown topic kind"):
-        wire.parse_mcap_topic("/bogus")
+        topics.parse_mcap_topic("/bogus")
     with pytest.raises(DataError, match="takes no channel"):
-        wire.parse_mcap_topic("/event/x")
+        topics.parse_mcap_topic("/event/x")

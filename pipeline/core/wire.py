@@ -1,6 +1,6 @@
 """The one wire format of bridgeid: the bytes published on Zenoh are the bytes written to MCAP.
 
-Topic kinds and their encodings (see :data:`TOPICS`):
+Topic kinds and their encodings (the registry is :data:`pipeline.core.topics.TOPICS`):
 
 ``raw``      SampleBlock as protobuf ``bridgeid.SampleBlock`` (schema below, stored in every MCAP
              file as a ``FileDescriptorSet``, so ``mcap cat``, Foxglove and the
@@ -36,7 +36,7 @@ The *spliced* encoder: the header fields (1..7) are serialised by protobuf and t
 is appended by hand (tag ``0x42``, varint length, the little-endian float64 bytes). That is
 exactly the bytes protobuf itself produces (fields are serialised in field-number order and a
 packed double is its raw little-endian IEEE-754 bytes); ``tests/test_wire.py`` checks byte
-equality against :func:`encode_block_reference` on random blocks. Same schema, 2-13x cheaper.
+equality against the protobuf reference encoder (``tests/support/oracles.py``) on random blocks. Same schema, 2-13x cheaper.
 
 Times are integer nanoseconds. JSON numbers: ``time_ns`` exceeds 2**53, so JavaScript viewers lose
 the last digits of it; MCAP's own log/publish times carry the exact value.
@@ -48,8 +48,6 @@ import base64
 import json
 import math
 import sys
-from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -61,21 +59,14 @@ from pipeline.core.errors import DataError
 
 __all__ = [
     "BLOCK_SCHEMA_NAME",
-    "TOPICS",
-    "TopicSpec",
-    "decode",
     "decode_block",
     "decode_event",
     "decode_json",
     "encode_block",
-    "encode_block_reference",
     "encode_event",
     "encode_json",
     "encode_preview",
-    "mcap_topic",
-    "parse_mcap_topic",
     "preview_block",
-    "topic_spec",
 ]
 
 BLOCK_SCHEMA_NAME = "bridgeid.SampleBlock"
@@ -156,7 +147,7 @@ _LITTLE = sys.byteorder == "little"
 def encode_block(b: SampleBlock) -> bytes:
     """Encode a block as protobuf ``bridgeid.SampleBlock`` bytes (fast path, see module doc).
 
-    Byte-identical to :func:`encode_block_reference`.
+    Byte-identical to protobuf's own serialisation (tests/support/oracles.py).
     """
     head = _header(b)
     if b.values.shape[0] == 0:
@@ -164,18 +155,6 @@ def encode_block(b: SampleBlock) -> bytes:
     values = b.values if _LITTLE else b.values.astype("<f8")
     payload = values.tobytes()
     return b"".join((head, _VALUES_TAG, _varint(len(payload)), payload))
-
-
-def encode_block_reference(b: SampleBlock) -> bytes:
-    """Encode a block with protobuf alone (``values.tolist()``); the oracle for encode_block."""
-    try:
-        msg = BlockMessage(
-            channel=b.channel, start_ns=b.start_ns, rate_hz=b.rate_hz, seq=b.seq,
-            units=b.units, source=b.source, time_source=b.time_source, values=b.values.tolist(),
-        )
-    except (ValueError, TypeError) as exc:
-        raise DataError(f"cannot encode block of channel {b.channel!r} seq {b.seq}: {exc}") from exc
-    return msg.SerializeToString()
 
 
 def decode_block(data: bytes) -> SampleBlock:
@@ -372,91 +351,3 @@ def preview_block(b: SampleBlock, factor: int) -> dict:
 def encode_preview(b: SampleBlock, factor: int) -> bytes:
     """``encode_json(preview_block(b, factor), "bridgeid.Preview")``."""
     return encode_json(preview_block(b, factor), "bridgeid.Preview")
-
-
-# --------------------------------------------------------------------------------------------
-# Topic registry: what each kind looks like on Zenoh and in MCAP.
-
-
-@dataclass(frozen=True)
-class TopicSpec:
-    """How one topic kind is encoded.
-
-    kind: ``raw`` | ``event`` | ``result`` | ``status`` | ``preview``.
-    per_channel: True when the topic carries one channel (``/raw/<channel>``).
-    schema_name / schema_encoding / schema_data: the MCAP Schema record.
-    message_encoding: MCAP channel message encoding (``protobuf`` | ``json``).
-    zenoh_encoding: the Zenoh encoding string set on publication.
-    decoder: bytes -> decoded object (SampleBlock, Event or dict).
-    """
-
-    kind: str
-    per_channel: bool
-    schema_name: str
-    schema_encoding: str
-    schema_data: bytes
-    message_encoding: str
-    zenoh_encoding: str
-    decoder: Callable[[bytes], Any]
-
-
-def _json_spec(kind: str, schema_name: str, per_channel: bool,
-               decoder: Callable[[bytes], Any]) -> TopicSpec:
-    return TopicSpec(
-        kind=kind, per_channel=per_channel, schema_name=schema_name,
-        schema_encoding="jsonschema",
-        schema_data=json.dumps(JSON_SCHEMAS[schema_name], sort_keys=True).encode("utf-8"),
-        message_encoding="json", zenoh_encoding=f"application/json;{schema_name}",
-        decoder=decoder,
-    )
-
-
-TOPICS: dict[str, TopicSpec] = {
-    "raw": TopicSpec(
-        kind="raw", per_channel=True, schema_name=BLOCK_SCHEMA_NAME, schema_encoding="protobuf",
-        schema_data=_block_schema_data(), message_encoding="protobuf",
-        zenoh_encoding=f"application/protobuf;{BLOCK_SCHEMA_NAME}", decoder=decode_block,
-    ),
-    "event": _json_spec("event", "bridgeid.Event", False, decode_event),
-    "result": _json_spec("result", "bridgeid.Result", False, decode_json),
-    "status": _json_spec("status", "bridgeid.Status", False, decode_json),
-    "preview": _json_spec("preview", "bridgeid.Preview", True, decode_json),
-}
-
-
-def topic_spec(kind: str) -> TopicSpec:
-    """The TopicSpec of a kind; DataError naming the kind when it is unknown."""
-    try:
-        return TOPICS[kind]
-    except KeyError:
-        raise DataError(f"unknown topic kind {kind!r}; expected one of {sorted(TOPICS)}") from None
-
-
-def decode(kind: str, data: bytes) -> Any:
-    """Decode message bytes of a topic kind (SampleBlock, Event or dict)."""
-    return topic_spec(kind).decoder(data)
-
-
-def mcap_topic(kind: str, channel: str = "") -> str:
-    """MCAP topic of a kind: ``/raw/w:s4``, ``/preview/w:s4``, ``/event``, ``/result``, ``/status``.
-
-    Channel names are kept as they are (MCAP topics are free strings).
-    """
-    spec = topic_spec(kind)
-    if spec.per_channel:
-        if not channel:
-            raise DataError(f"topic kind {kind!r} needs a channel name")
-        return f"/{kind}/{channel}"
-    return f"/{kind}"
-
-
-def parse_mcap_topic(topic: str) -> tuple[str, str]:
-    """Inverse of :func:`mcap_topic`: ``"/raw/w:s4"`` -> ``("raw", "w:s4")``."""
-    if not topic.startswith("/"):
-        raise DataError(f"MCAP topic {topic!r}: expected '/<kind>[/<channel>]'")
-    kind, _, channel = topic[1:].partition("/")
-    spec = topic_spec(kind)
-    if spec.per_channel != bool(channel):
-        raise DataError(f"MCAP topic {topic!r}: kind {kind!r} "
-                        f"{'needs' if spec.per_channel else 'takes no'} channel")
-    return kind, channel

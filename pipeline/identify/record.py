@@ -33,7 +33,9 @@ from pipeline.identify.integrals import (
     integrate_channel,
     window_weights,
 )
+from pipeline.identify.load_noise import load_uncertainty, pulse_support
 from pipeline.identify.loads import AxleHistory, LoadIntegral, load_integral, passage_histories
+from pipeline.identify.plausibility import check_load_is_seen, check_physical_range
 from pipeline.structure.beam import StaticSolver, eigenmodes
 from pipeline.structure.influence import influence_lines, sensor_load_vectors
 from pipeline.structure.site_model import site_beam
@@ -307,7 +309,7 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     W_std = np.array([ci.W_std for ci in integrals])
     A = np.array([ln.u @ loads.R0 + ln.corr_scale * loads.corr.get(ln.sensor.id, 0.0)
                   for ln in lines])
-    A_std = _load_uncertainty(beam, lines, histories, pulse_std, w, t, quiet, channels)
+    A_std = load_uncertainty(beam, lines, histories, pulse_std, w, t, quiet, channels)
 
     check_load_is_seen([name for _, name in responses], W, W_std, A, site.structure.EI_design)
 
@@ -349,85 +351,6 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
                           notes, load_sources, f1, findings(site, t, channels))
 
 
-#: Largest magnitude a measured channel can have, by name prefix, in SI units: beyond it the
-#: values are not a measurement of a bridge (a unit or scale error, a corrupt file), and the
-#: integrals would overflow. Displacement 10 m; strain 0.1 (10 %); force 1e8 N (10 000 t);
-#: position 1e5 m.
-PHYSICAL_LIMITS = {"w:": (10.0, "m"), "e:": (0.1, ""), "F:": (1e8, "N"), "x:": (1e5, "m")}
-
-
-#: EI (N m²) of any structure this tool can be used on: a footbridge plank to the stiffest
-#: box girder, with orders of magnitude to spare either side.
-PLAUSIBLE_EI = (1e2, 1e20)
-#: How far the identified EI may lie from the design value: a factor 30 either way is beyond
-#: any repair, damage or modelling error; the unit slips (1e-3, 1e-6, 1e3) are far beyond it.
-DESIGN_FACTOR = 30.0
-
-
-def check_physical_range(t: np.ndarray, channels: dict[str, np.ndarray]) -> None:
-    """Refuse a channel with a value beyond :data:`PHYSICAL_LIMITS` (DataError naming the
-    channel, the sample and its time)."""
-    for name, y in channels.items():
-        limit = PHYSICAL_LIMITS.get(name[:2])
-        if limit is None:
-            continue
-        y = np.asarray(y, dtype=float)
-        bad = np.flatnonzero(~(np.abs(y) <= limit[0]))
-        if bad.size:
-            i = int(bad[0])
-            raise DataError(
-                f"channel {name!r}: sample {i} (t = {float(t[i]):.6g} s) is {float(y[i]):.6g}"
-                f"{' ' + limit[1] if limit[1] else ''}, beyond the physical limit "
-                f"±{limit[0]:g}{' ' + limit[1] if limit[1] else ''} ({bad.size} such samples): "
-                "a unit or scale error (scale/units in the site file, a units row in the CSV)?")
-
-
-def check_load_is_seen(names: list[str], W: np.ndarray, W_std: np.ndarray, A: np.ndarray,
-                       EI_design: float | None = None) -> None:
-    """The response integrals must show the load: Wᵢ = Aᵢ·c with the flexibility c = 1/EI
-    significantly > 0 (weighted least squares, σ_Wᵢ), and 1/c a stiffness a bridge can have
-    (:data:`PLAUSIBLE_EI`, within :data:`DESIGN_FACTOR` of the design value when one is given).
-    Raises IdentifiabilityError when the channels are flat, carry only noise, respond with the
-    opposite sign of the model's, or by orders of magnitude more or less than any bridge."""
-    listing = ", ".join(f"{n}: W0 = {w:.4g} ± {s:.2g}" for n, w, s in zip(names, W, W_std))
-    if not np.any(W):
-        raise IdentifiabilityError(f"every response channel is zero over the window ({listing}): "
-                                   "no sensor saw the load (a channel not connected?)")
-    # In units of the largest |W| (responses of 1e-300 or 1e+300 must not under/overflow).
-    scale = float(np.max(np.abs(W)))
-    var = np.maximum((W_std / scale) ** 2, 1e-30)
-    norm = float(np.sum(A * A / var))
-    if not (np.isfinite(norm) and norm > 0):
-        return  # a model with no response at the sensors is refused elsewhere
-    c = float(np.sum(A * (W / scale) / var)) / norm * scale
-    c_std = scale / np.sqrt(norm)
-    if abs(c) < 3.0 * c_std:
-        raise IdentifiabilityError(
-            f"the response integrals are not distinguishable from their noise ({listing}; "
-            f"1/EI = {c:.3g} ± {c_std:.2g}): the load is not seen in this window")
-    if c < 0:
-        raise IdentifiabilityError(
-            f"the measured response has the opposite sign of the model's for this load "
-            f"({listing}): displacement is positive downward (in the direction of the load) "
-            "and strain positive in tension; a reversed channel needs a negative scale in the "
-            "site file")
-    lo, hi = PLAUSIBLE_EI
-    with np.errstate(over="ignore", divide="ignore"):
-        EI = 1.0 / c
-    if not lo <= EI <= hi:
-        raise IdentifiabilityError(
-            f"the responses ({listing}) would make EI = {EI:.3g} N m², outside anything a "
-            f"bridge can be ({lo:g} … {hi:g} N m²): a unit or scale error in the channels, "
-            "or loads declared in the wrong unit?")
-    if EI_design and not 1.0 / DESIGN_FACTOR <= EI / EI_design <= DESIGN_FACTOR:
-        raise IdentifiabilityError(
-            f"the responses ({listing}) would make EI = {EI:.3g} N m², {EI / EI_design:.3g} × "
-            f"the design value {EI_design:.3g}: no repair or damage does that; a unit or scale "
-            "error (mm read as m gives 1e-3, µm 1e-6; set scale/units in the site file or a "
-            "units row in the CSV), or loads in the wrong unit. If the design value is only a "
-            "guess, leave EI_design out")
-
-
 def beam_with_design_scale(beam, site: SiteConfig):
     """The relative beam rescaled to the design EI, so fitted EIs start at the design value."""
     return beam.with_EI(beam.EI * (site.structure.EI_design or 1.0))
@@ -462,65 +385,3 @@ def _check_coverage(site: SiteConfig, window: Window, histories: list[AxleHistor
                     f"vehicle {v.id}: declared on the structure from {t_in:.2f} s to "
                     f"{t_out:.2f} s, outside the integration window [{window.start:.2f}, "
                     f"{window.end:.2f}] s (check entry_time and speed, or the record length)")
-
-
-def _load_uncertainty(beam, lines, histories, pulse_std, w, t, quiet, channels) -> np.ndarray:
-    """σ of each sensor's load integral A from the noise of measured force channels.
-
-    Pulses: σ(F₀)·|g(x, x_p)|. Measured axle loads: Var = σ_n²·Σ(cⱼ η g(sⱼ))², σ_n the
-    measurement noise of the load channel. A load cell on a moving truck reads its static load,
-    the dynamic load (the road's excitation, tens of % at a few Hz, the whole time) and noise:
-    the dynamic load is measured, it is load, not uncertainty. σ_n is therefore the white noise
-    floor of the channel in the quiet window, from its spectrum above the dynamic load's band:
-    σ_n² = (fs/2)·mean(PSD(f)) over f in [0.6, 0.95]·fs/2 (Welch, one-sided density), not the
-    scatter around the static level, which counts the dynamic load as noise. (A dynamic load
-    reaching that band would be counted as noise: conservative.)
-    """
-    var = np.zeros(len(lines))
-    dt = float(np.median(np.diff(t)))
-    for x_p, sd in pulse_std.values():
-        for i, ln in enumerate(lines):
-            var[i] += (sd * ln(beam, np.array([x_p]))[0]) ** 2
-
-    for h in histories:
-        if h.s is None or not h.load_source.startswith("channel"):
-            continue
-        sigma_n = white_noise_floor(np.asarray(channels[h.load_source.split(" ", 1)[1]],
-                                               float)[quiet], 1.0 / dt)
-        for i, ln in enumerate(lines):
-            g = ln(beam, h.s) * w * h.eta
-            var[i] += sigma_n**2 * float(g @ g)
-    return np.sqrt(var)
-
-
-def pulse_support(t: np.ndarray, F: np.ndarray, quiet: np.ndarray) -> np.ndarray:
-    """0/1 mask of the samples where a pulse's force acts: |F − baseline| above 5 σ (baseline
-    and σ from the quiet window), each run widened by its own length either side (the rise and
-    fall below the threshold). A hammer's or drop weight's force is zero outside its pulse, so
-    it is integrated there only: over the whole window the baseline's error times the window
-    length alone was ≈ 7 % of ∫F dt for a 40 ms pulse in a 14 s window."""
-    base = fit_baseline(t[quiet], F[quiet], t[quiet][0], channel="pulse")
-    dev = np.abs(np.asarray(F, float) - base.offset)
-    on = dev > max(5.0 * base.sigma, 1e-3 * float(dev.max()))
-    mask = np.zeros(len(t))
-    idx = np.flatnonzero(on)
-    if idx.size == 0:
-        return mask
-    breaks = np.flatnonzero(np.diff(idx) > 1)
-    starts = np.concatenate(([idx[0]], idx[breaks + 1]))
-    ends = np.concatenate((idx[breaks], [idx[-1]]))
-    for a, b in zip(starts, ends):
-        pad = b - a + 1
-        mask[max(a - pad, 0):min(b + pad + 1, len(t))] = 1.0
-    return mask
-
-
-def white_noise_floor(y: np.ndarray, fs: float) -> float:
-    """σ of the white noise in ``y`` sampled at ``fs`` Hz, from the upper part of its spectrum:
-    sqrt((fs/2)·mean PSD) over [0.6, 0.95]·fs/2 (Welch, one-sided density, linear detrend)."""
-    nper = int(min(256, max(16, y.size // 4)))
-    f, psd = scipy.signal.welch(y, fs=fs, nperseg=nper, detrend="linear")
-    band = (f >= 0.6 * fs / 2) & (f <= 0.95 * fs / 2)
-    if not band.any():
-        return float(np.std(np.diff(y))) / np.sqrt(2.0)
-    return float(np.sqrt(fs / 2 * np.mean(psd[band])))

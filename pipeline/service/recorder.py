@@ -37,7 +37,7 @@ from typing import IO, Any, Self
 
 from mcap.writer import CompressionType, Writer
 
-from pipeline.core import wire
+from pipeline.core import topics, wire
 from pipeline.core.block import Event, SampleBlock
 from pipeline.core.errors import ConfigError, LogError
 
@@ -332,7 +332,7 @@ class McapRecorder:
         cid = self._channel_ids.get(topic)
         if cid is None:
             assert self._writer is not None
-            spec = wire.topic_spec(kind)
+            spec = topics.topic_spec(kind)
             sid = self._schema_ids.get(kind)
             if sid is None:
                 sid = self._writer.register_schema(spec.schema_name, spec.schema_encoding,
@@ -357,7 +357,7 @@ class McapRecorder:
             channel = channel or b.channel
             publish_time_ns = b.start_ns if publish_time_ns is None else publish_time_ns
             sequence = sequence or b.seq
-        topic = wire.mcap_topic(kind, channel)
+        topic = topics.mcap_topic(kind, channel)
         log_time = self._clock_ns() if log_time_ns is None else int(log_time_ns)
         publish_time = log_time if publish_time_ns is None else int(publish_time_ns)
         with self._lock:

@@ -33,7 +33,8 @@ What is implemented (per sample i of the stream, in this order)
    hold, end = its last sample), or as ``timed_out`` ``max_duration_s`` after the onset.
 
 :class:`DecayDetector` is the streaming stage (vectorised over blocks), :func:`detect_passages`
-its batch twin, :func:`detect_passages_reference` a plain-Python per-sample twin used to test it.
+its batch twin; ``tests/support/oracles.py`` has a plain-Python per-sample twin that tests it.
+Parameters, events and windows are in :mod:`pipeline.stream.detect_types`.
 """
 
 from __future__ import annotations
@@ -42,149 +43,23 @@ import bisect
 import math
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
 from pipeline.core.errors import ConfigError, DataError
-from pipeline.stream._grid import index_at_or_after, n_samples, sample_time_ns
+from pipeline.stream._grid import index_at_or_after, sample_time_ns
+from pipeline.stream.detect_types import (
+    CLIP,
+    NOISE_RATIO,
+    QMAX,
+    SCALE,
+    ActivePassage,
+    AxleEvent,
+    DetectParams,
+    PassageWindow,
+    SampleCounts,
+)
 from pipeline.stream.ring import RingBuffer
-
-SCALE = float(2**20)
-"""Quantum of the squared normalised deviation d² in the envelope sums: 2⁻²⁰."""
-CLIP = float(2**20)
-"""d² is clipped here before quantising (far above any k_off², so decisions are unchanged)."""
-QMAX = int(CLIP * SCALE)
-"""Quantised d² of a sample with no reference yet (counts as 'not quiet')."""
-NOISE_RATIO = 4.0
-"""A first reference after a gap whose σ exceeds this many times the noise before it is refused."""
-
-
-@dataclass(frozen=True)
-class DetectParams:
-    """Validated detection parameters; durations in s, thresholds in σ of the reference noise.
-
-    f1_hz: fundamental frequency of the structure, Hz (sets the hold). n_periods: hold length in
-    fundamental periods. k_on / min_on_s: onset threshold and minimum duration. k_off / env_s:
-    decay threshold on the RMS envelope and the envelope window. pre_s: reference (quiet) window;
-    also the pre-window a completed passage carries for the baseline fit. ref_every_s: reference
-    refresh interval while idle. lead_s: how far before the onset the integration window starts.
-    max_duration_s: time-out after the onset. late_s: how late (in data time) an axle event may
-    arrive and still act at its own sample. force_threshold: N, or None to ignore force channels.
-    response_prefixes / force_prefixes: channel-name prefixes of each role. sigma_floor: lower bound
-    of a reference σ (units of the channel), for noise-free simulated channels.
-    """
-
-    f1_hz: float
-    n_periods: float = 5.0
-    k_on: float = 5.0
-    min_on_s: float = 0.02
-    k_off: float = 2.0
-    env_s: float = 0.05
-    pre_s: float = 5.0
-    ref_every_s: float = 1.0
-    lead_s: float = 0.5
-    max_duration_s: float = 120.0
-    late_s: float = 5.0
-    force_threshold: float | None = None
-    response_prefixes: tuple[str, ...] = ("w:", "e:")
-    force_prefixes: tuple[str, ...] = ("F:",)
-    sigma_floor: float = 0.0
-
-    def __post_init__(self) -> None:
-        positive = ("f1_hz", "n_periods", "k_on", "min_on_s", "k_off", "env_s", "pre_s",
-                    "ref_every_s", "max_duration_s")
-        for key in positive:
-            value = getattr(self, key)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ConfigError(f"detection parameter {key!r}: expected a finite number > 0, "
-                                  f"got {value!r}")
-        for key in ("lead_s", "sigma_floor", "late_s"):
-            value = getattr(self, key)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ConfigError(f"detection parameter {key!r}: expected a finite number >= 0, "
-                                  f"got {value!r}")
-        if self.force_threshold is not None and not math.isfinite(self.force_threshold):
-            raise ConfigError(f"detection parameter 'force_threshold': expected a finite number "
-                              f"or None, got {self.force_threshold!r}")
-        if self.max_duration_s <= self.hold_s + self.min_on_s:
-            raise ConfigError(f"detection parameter 'max_duration_s' = {self.max_duration_s} s must "
-                              f"exceed hold ({self.hold_s} s) + min_on_s")
-        if self.pre_s < self.env_s:
-            raise ConfigError(f"detection parameter 'pre_s' = {self.pre_s} s must be >= env_s")
-
-    @property
-    def hold_s(self) -> float:
-        """Hold time of the decay trigger, s: n_periods / f1_hz."""
-        return self.n_periods / self.f1_hz
-
-
-@dataclass(frozen=True)
-class AxleEvent:
-    """An axle detector hit at ``time_ns``; the structure is not clear of the vehicle before
-    ``earliest_end_ns`` (default: no constraint beyond the hit itself). Integer ns."""
-
-    time_ns: int
-    earliest_end_ns: int | None = None
-
-
-@dataclass(frozen=True)
-class PassageWindow:
-    """One detected passage, integer ns on the sample grid.
-
-    start_ns: first sample of the integration window (onset − lead, not before the previous
-    passage's end). onset_ns: first sample of the onset evidence. decay_ns: first sample of the
-    quiet hold (== end_ns when timed out). end_ns: last sample of the hold (or of the time-out).
-    """
-
-    start_ns: int
-    onset_ns: int
-    end_ns: int
-    decay_ns: int
-    timed_out: bool
-
-
-@dataclass(frozen=True)
-class ActivePassage:
-    """The passage in progress: its integration-window start and onset, integer ns."""
-
-    start_ns: int
-    onset_ns: int
-
-
-@dataclass(frozen=True)
-class SampleCounts:
-    """Detection parameters turned into sample counts at one rate."""
-
-    pre: int
-    ref: int
-    lead: int
-    min_on: int
-    env: int
-    hold: int
-    max_len: int
-    late: int
-
-    @classmethod
-    def of(cls, params: DetectParams, rate_hz: float) -> SampleCounts:
-        counts = cls(
-            pre=n_samples(params.pre_s, rate_hz),
-            ref=n_samples(params.ref_every_s, rate_hz),
-            lead=n_samples(params.lead_s, rate_hz, minimum=0),
-            min_on=n_samples(params.min_on_s, rate_hz),
-            env=n_samples(params.env_s, rate_hz),
-            hold=n_samples(params.hold_s, rate_hz),
-            max_len=n_samples(params.max_duration_s, rate_hz),
-            late=n_samples(params.late_s, rate_hz, minimum=0),
-        )
-        # Bounds that keep the int64 moving sums exact (see SCALE/CLIP) and the clip harmless.
-        if counts.env > 2**20 or counts.ref > 2**21:
-            raise ConfigError(f"env_s/ref_every_s too long at {rate_hz} Hz "
-                              f"({counts.env}/{counts.ref} samples; limits 2^20/2^21)")
-        if params.k_off**2 * counts.env >= CLIP:
-            raise ConfigError(f"k_off² · env samples = {params.k_off**2 * counts.env} must stay "
-                              f"below {CLIP}")
-        return counts
 
 
 def split_channels(names: Sequence[str], params: DetectParams) -> tuple[list[str], list[str]]:
@@ -244,9 +119,7 @@ class DecayDetector:
     passages that ended since the last call, each exactly once. ``add_axle`` schedules an axle
     event; one that arrives after the samples at its time is counted in ``late_events`` and
     handled as the module docstring says (step 3). noise_hint: σ per response channel of the
-    data before a gap, or None (step 1). coalesce: process input only once this many samples
-    are pending (0: at once); trades up to that much latency for throughput on small blocks,
-    never changes the windows; ``flush()`` processes what is pending.
+    data before a gap, or None (step 1).
     """
 
     def __init__(
@@ -255,7 +128,6 @@ class DecayDetector:
         t0_ns: int,
         channels: Sequence[str],
         params: DetectParams,
-        coalesce: int = 0,
         noise_hint: np.ndarray | None = None,
     ) -> None:
         if not rate_hz > 0:
@@ -296,11 +168,6 @@ class DecayDetector:
         # The references of the last late_s (start index, μ, σ): a late event starts its passage
         # with the one that was in effect at its sample.
         self._refs: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
-        if coalesce < 0:
-            raise ConfigError(f"coalesce must be >= 0 samples, got {coalesce}")
-        self.coalesce = coalesce
-        self._pend: list[tuple[np.ndarray, np.ndarray]] = []
-        self._pend_n = 0
 
     # -- inputs ------------------------------------------------------------------------------
     def add_axle(self, event: AxleEvent) -> DecayDetector:
@@ -355,7 +222,7 @@ class DecayDetector:
             self._check_start(start_ns)
         y = _stack(channels, self.response, None)
         f = _stack(channels, self.force, y.shape[1])
-        return self._process(y, f)
+        return self._run(y, f)
 
     def update_stacked(self, arr: np.ndarray, start_ns: int | None = None) -> DecayDetector:
         """Like :meth:`update` for an array of shape (len(channels), n) whose rows follow the
@@ -371,33 +238,13 @@ class DecayDetector:
         if not np.all(np.isfinite(y)) or not np.all(np.isfinite(f)):
             bad = [c for c, r in zip(self._names, arr) if not np.all(np.isfinite(r))]
             raise DataError(f"non-finite samples in channel(s) {bad}")
-        return self._process(y, f)
+        return self._run(y, f)
 
     def _check_start(self, start_ns: int) -> None:
-        expect = sample_time_ns(self.t0_ns, self.rate_hz, self._i + self._pend_n)
+        expect = sample_time_ns(self.t0_ns, self.rate_hz, self._i)
         if abs(int(start_ns) - expect) * self.rate_hz > 0.5e9:
             raise DataError(f"frame starts at {start_ns} ns, detector expects {expect} ns "
                             "(gap: start a new detector)")
-
-    def flush(self) -> DecayDetector:
-        """Process samples held back by ``coalesce``."""
-        if self._pend:
-            ys = np.concatenate([p[0] for p in self._pend], axis=1)
-            fs = np.concatenate([p[1] for p in self._pend], axis=1)
-            self._pend, self._pend_n = [], 0
-            self._run(ys, fs)
-        return self
-
-    def _process(self, y: np.ndarray, f: np.ndarray) -> DecayDetector:
-        if self.coalesce:
-            # Small blocks are gathered to amortise per-call overhead: same windows (the
-            # detector is chunk-invariant), up to ``coalesce`` samples later.
-            self._pend.append((y, f))
-            self._pend_n += y.shape[1]
-            if self._pend_n >= self.coalesce:
-                self.flush()
-            return self
-        return self._run(y, f)
 
     def _run(self, y: np.ndarray, f: np.ndarray) -> DecayDetector:
         n = y.shape[1]
@@ -574,90 +421,3 @@ def detect_passages(
     for ev in axles:
         det.add_axle(ev)
     return det.update(channels).pop_completed()
-
-
-def detect_passages_reference(
-    t0_ns: int,
-    rate_hz: float,
-    channels: Mapping[str, np.ndarray],
-    params: DetectParams,
-    *,
-    axles: Sequence[AxleEvent] = (),
-) -> list[PassageWindow]:
-    """Plain-Python, sample-by-sample twin of :func:`detect_passages` (slow; for tests).
-
-    Follows the module docstring literally, with exact Python integers for the envelope sums.
-    """
-    response, force = split_channels(list(channels), params)
-    n_ = SampleCounts.of(params, rate_hz)
-    y = np.stack([np.asarray(channels[c], dtype=np.float64) for c in response])
-    rows = y.tolist()
-    frows = [np.asarray(channels[c], dtype=np.float64).tolist() for c in force]
-    total = y.shape[1]
-    time = [sample_time_ns(t0_ns, rate_hz, i) for i in range(total)]
-    thr = math.ceil(params.k_off**2 * n_.env * SCALE)
-    k_on2 = params.k_on * params.k_on
-    events = sorted(
-        (index_at_or_after(t0_ns, rate_hz, ev.time_ns), k,
-         None if ev.earliest_end_ns is None else index_at_or_after(t0_ns, rate_hz,
-                                                                   ev.earliest_end_ns))
-        for k, ev in enumerate(axles))
-    events = [(max(i, 0), k, max(i, 0) if e is None else max(i, 0, e)) for i, k, e in events]
-    qwin = [deque([QMAX] * (n_.env - 1)) for _ in response]
-    qsum = [QMAX * (n_.env - 1) for _ in response]
-    mu = sig = None
-    active = False
-    run_on = run_q = onset = start = ee = 0
-    prev_end, ref_ok_from = -1, 0
-    out: list[PassageWindow] = []
-    for i in range(total):
-        if i % n_.ref == 0 and not active and i >= n_.pre and i >= ref_ok_from:
-            m, s_ = reference_stats(y[:, i - n_.pre:i].copy(), params.sigma_floor)
-            mu, sig = m.tolist(), s_.tolist()
-        exceed = False
-        menv = 0
-        for c, row in enumerate(rows):
-            if mu is not None:
-                d = (row[i] - mu[c]) / sig[c]
-                sq = d * d
-                exceed = exceed or sq > k_on2
-                q = round(min(sq, CLIP) * SCALE)
-            else:
-                q = QMAX
-            qwin[c].append(q)
-            qsum[c] += q
-            if len(qwin[c]) > n_.env:
-                qsum[c] -= qwin[c].popleft()
-            menv = max(menv, qsum[c])
-        forced = any(fr[i] > params.force_threshold for fr in frows)
-        skip = False
-        while events and events[0][0] <= i:
-            _, _, e_end = events.pop(0)
-            if active:
-                ee = max(ee, e_end)
-            elif mu is not None:
-                active, onset, ee, run_q, run_on, skip = True, i, e_end, 0, 0, True
-                start = max(onset - n_.lead, prev_end + 1, 0)
-        if skip:
-            continue
-        if not active:
-            if mu is None:
-                continue
-            run_on = run_on + 1 if exceed else 0
-            if forced or run_on >= n_.min_on:
-                active, ee, run_q = True, i, 0
-                onset = i - max(run_on, 1) + 1
-                start = max(onset - n_.lead, prev_end + 1, 0)
-                run_on = 0
-            continue
-        quiet = menv < thr and not forced and i >= ee
-        run_q = run_q + 1 if quiet else 0
-        if run_q >= n_.hold:
-            decay, timed_out = i - n_.hold + 1, False
-        elif i - onset >= n_.max_len:
-            decay, timed_out = i, True
-        else:
-            continue
-        out.append(PassageWindow(time[start], time[onset], time[i], time[decay], timed_out))
-        active, run_on, prev_end, ref_ok_from = False, 0, i, decay + n_.pre
-    return out

@@ -36,7 +36,7 @@ from pipeline.core.event_limits import event_problem
 from pipeline.identify.integrals import Window
 from pipeline.identify.record import fundamental_frequency, identify_passage
 from pipeline.stream.align import ChannelAligner, Gap
-from pipeline.stream.detect import AxleEvent, DetectParams
+from pipeline.stream.detect_types import AxleEvent, DetectParams
 from pipeline.stream.windows import CompletedPassage, PassageAssembler
 
 log = logging.getLogger(__name__)

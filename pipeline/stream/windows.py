@@ -29,14 +29,8 @@ import numpy as np
 from pipeline.core.errors import DataError
 from pipeline.stream._grid import index_at_or_after, sample_time_ns
 from pipeline.stream.align import AlignedFrame, Gap
-from pipeline.stream.detect import (
-    AxleEvent,
-    DecayDetector,
-    DetectParams,
-    PassageWindow,
-    SampleCounts,
-    detect_passages,
-)
+from pipeline.stream.detect import DecayDetector, detect_passages
+from pipeline.stream.detect_types import AxleEvent, DetectParams, PassageWindow, SampleCounts
 from pipeline.stream.integrator import IntegralResult, RunningIntegrator, integrate
 
 
