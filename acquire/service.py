@@ -23,7 +23,7 @@ from acquire.node import AcquisitionNode
 from acquire.registry import make_adapter
 from pipeline.core.block import Event, SampleBlock
 from pipeline.core.config import SiteConfig
-from pipeline.core.devices import DeviceSpec, parse_devices
+from pipeline.core.devices import DeviceSpec
 from pipeline.core.errors import ConfigError
 from pipeline.core.transport import Publisher
 
@@ -54,7 +54,7 @@ class AcquisitionService:
         self.site = site
         if adapters is not None:
             specs = [ad.spec for ad in adapters]
-        self.specs = specs if specs is not None else parse_devices(list(site.devices), site.path)
+        self.specs = specs if specs is not None else list(site.devices)
         if not self.specs:
             raise ConfigError(f"{site.path}: devices: no [[devices]] to acquire from")
         self.adapters = list(adapters or [])

@@ -341,11 +341,10 @@ def latency_publisher_main(args: argparse.Namespace) -> int:
     """Latency publisher (child): the demo site's simulated passages as blocks and vehicle
     events, paced; records when each block was sent and when each result arrived."""
     from pipeline.core.config import load_site
-    from pipeline.sim.scenario import parse_simulation
     from pipeline.sim.streams import passage_series
 
     site = load_site(args.config)
-    opts = replace(parse_simulation(site.simulation, site.path), passages=args.passages,
+    opts = replace(site.simulation, passages=args.passages,
                    interval=args.interval)
     series = passage_series(site, opts)
     names = [n for n in series.signals if n.startswith("w:")]
@@ -599,13 +598,13 @@ def _replay_run(path: Path, tracemalloc: bool, diagnose: bool) -> dict:
 
 def bench_replay(args: argparse.Namespace) -> None:
     from pipeline.core.config import parse_site
-    from pipeline.sim.scenario import parse_simulation, simulate_site
+    from pipeline.sim.scenario import simulate_site
 
     print(f"== c. replay: {REPLAY_CHANNELS} channels x {REPLAY_RATE:.0f} Hz logs (1000-sample "
           f"blocks, zstd), a passage every {PASSAGE_EVERY_S // 60} min, in-process "
           f"PassagePipeline, as fast as possible, one child process per run")
     site = parse_site(bench_site_text("replay", REPLAY_CHANNELS, REPLAY_RATE))
-    rec = simulate_site(site, parse_simulation(site.simulation, site.path))
+    rec = simulate_site(site, site.simulation)
     passage = dict(rec.channels)
     truth = rec.EI
     with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:

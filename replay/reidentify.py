@@ -38,7 +38,7 @@ def log_site(path: str, site: SiteConfig | None = None) -> SiteConfig:
         text = log.metadata.site_config_text
     if not text:
         raise LogError(f"{path}: the log stores no site configuration; pass --config SITE.toml")
-    return parse_site(text, f"{path} (stored site configuration)")
+    return parse_site(text, f"{path} (stored site configuration)", check_files=False)
 
 
 def reidentify(path: str, site: SiteConfig | None = None, *,

@@ -21,7 +21,6 @@ from acquire.service import AcquisitionService
 from pipeline.app.live import PipelineChild
 from pipeline.core import wire
 from pipeline.core.config import SiteConfig, parse_site
-from pipeline.core.devices import parse_devices
 from pipeline.core.transport import ZenohSettings, free_port
 from pipeline.service.recorder import LoggingSettings, McapRecorder
 
@@ -99,7 +98,7 @@ def site_text(*, passages: int = 3, pace: float = 50.0, pre: float = 14.0,
 
 
 def specs_of(site: SiteConfig):
-    return {s.id: s for s in parse_devices(list(site.devices), site.path)}
+    return {s.id: s for s in list(site.devices)}
 
 
 class Run:

@@ -32,10 +32,8 @@ from pipeline.core import wire
 from pipeline.core.block import Event, SampleBlock
 from pipeline.core.config import parse_site
 from pipeline.core.csvdata import read_csv
-from pipeline.core.devices import ChannelSpec, DeviceSpec, parse_devices
+from pipeline.core.devices import ChannelSpec, DeviceSpec
 from pipeline.core.errors import ConfigError, DataError
-from pipeline.core.transport import parse_zenoh
-from pipeline.service.recorder import parse_logging
 
 MIN_INPUTS = 10_000
 FUZZ = settings(max_examples=1_000, derandomize=True, database=None, deadline=None,
@@ -346,11 +344,7 @@ def _mutated_site() -> st.SearchStrategy[str]:
 
 
 def _validate_site(text: str) -> None:
-    site = parse_site(text, "fuzz.toml")
-    parse_devices(list(site.devices), "fuzz.toml")
-    if site.zenoh:
-        parse_zenoh(dict(site.zenoh), "fuzz.toml")
-    parse_logging(dict(site.logging), "fuzz.toml")
+    parse_site(text, "fuzz.toml")  # every section, devices, zenoh and logging included
 
 
 def test_fuzz_site_toml() -> None:

@@ -272,10 +272,10 @@ def _cmd_simulate(args) -> int:
 
     from pipeline.core.config import load_site
     from pipeline.core.csvdata import write_csv
-    from pipeline.sim.scenario import parse_simulation, simulate_site
+    from pipeline.sim.scenario import simulate_site
 
     site = load_site(args.config)
-    opts = parse_simulation(site.simulation, site.path)
+    opts = site.simulation
     if args.seed is not None:
         opts = replace(opts, seed=args.seed)
     if args.csv is None:

@@ -8,7 +8,7 @@ from importlib import resources
 from pipeline.app.summary import format_identification
 from pipeline.core.config import parse_site
 from pipeline.identify.record import identify_passage
-from pipeline.sim.scenario import parse_simulation, simulate_site
+from pipeline.sim.scenario import simulate_site
 
 
 def seed_site_text() -> str:
@@ -18,7 +18,7 @@ def seed_site_text() -> str:
 
 def run_offline_demo() -> int:
     site = parse_site(seed_site_text(), "<embedded a2_span4.toml>")
-    opts = parse_simulation(site.simulation, site.path)
+    opts = site.simulation
     rec = simulate_site(site, opts)
     print(f"simulated {rec.t[-1] - rec.t[0]:.1f} s at {rec.rate_hz:.0f} Hz, true EI = "
           f"{rec.EI:.6e} N m², noise σ = {opts.noise_std:.1e} m")

@@ -29,7 +29,8 @@ from typing import Self
 
 from pipeline.core.config import SiteConfig, load_site, parse_site
 from pipeline.core.errors import BridgeidError, DeviceError
-from pipeline.core.transport import ZenohSettings, free_port, parse_history, parse_zenoh
+from pipeline.core.transport import DEFAULT_HISTORY_S, ZenohSettings, free_port, parse_zenoh
+from pipeline.core.transport.settings import check_endpoints
 
 
 def command_line_settings(site: SiteConfig, listen: list[str] | None,
@@ -38,7 +39,7 @@ def command_line_settings(site: SiteConfig, listen: list[str] | None,
     ``[zenoh]`` table (no wildcard address, ``<proto>/<host>:<port>``), keeping its
     ``history_s``."""
     table = {"listen": list(listen or []), "connect": list(connect or []),
-             "history_s": parse_history(dict(site.zenoh or {}), site.path)}
+             "history_s": site.zenoh.history_s if site.zenoh else DEFAULT_HISTORY_S}
     return parse_zenoh(table, "command line (--listen/--connect/--to)")
 
 
@@ -49,8 +50,9 @@ def pipeline_settings(site: SiteConfig, listen: list[str] | None,
     the site file's rules and keep its ``[zenoh] history_s``."""
     if listen or connect:
         return command_line_settings(site, listen, connect)
-    if site.zenoh:
-        return parse_zenoh(dict(site.zenoh), site.path)
+    if site.zenoh is not None:
+        check_endpoints(site.zenoh.mode, site.zenoh.listen, site.zenoh.connect, site.path)
+        return site.zenoh
     return ZenohSettings("peer", ("tcp/127.0.0.1:7447",), ())
 
 
@@ -304,7 +306,7 @@ def run_demo(log_dir: str = "recordings", timeout: float = 180.0) -> int:
     print(f"bridgeid demo: site {site.name}, {n} passages of {site.vehicles[0].id} "
           f"({site.vehicles[0].total_load / 1e3:.0f} kN) at {site.vehicles[0].speed * 3.6:.0f} "
           f"km/h, true EI = {series.recording.EI:.6e} N m²")
-    print("devices: " + ", ".join(f"{d['id']} ({d['kind']})" for d in site.devices)
+    print("devices: " + ", ".join(f"{d.id} ({d.kind})" for d in site.devices)
           + "; pipeline in a child process over Zenoh on 127.0.0.1; results as they arrive:")
     os.makedirs(log_dir, exist_ok=True)
     with StopSignals() as stop:
@@ -328,7 +330,7 @@ def run_demo(log_dir: str = "recordings", timeout: float = 180.0) -> int:
 def run_live(config: str, log_dir: str, timeout: float | None) -> int:
     """``bridgeid live``: the site's real devices, the pipeline in a child process."""
     site = load_site(config)
-    if any(str(d.get("kind", "")).startswith("sim_") for d in site.devices):
+    if any(d.kind.startswith("sim_") for d in site.devices):
         raise BridgeidError(f"{config}: devices: live runs real devices; this file has "
                             "simulated ones (use `bridgeid demo` or `bridgeid simulate`)")
     with StopSignals() as stop:

@@ -18,7 +18,6 @@ import numpy as np
 from acquire.sim_can import SlcanPtyNode, encode_frames
 from acquire.sim_serial import SimulatedSerialSensor
 from pipeline.core.config import SiteConfig
-from pipeline.core.devices import parse_devices
 from pipeline.core.errors import ConfigError
 from pipeline.sim.scenario import SimulationOptions
 from pipeline.sim.streams import passage_series
@@ -27,7 +26,7 @@ from pipeline.sim.streams import passage_series
 def rehearse(site: SiteConfig, opts: SimulationOptions, *, pace: float = 1.0,
              stop: threading.Event | None = None) -> int:
     """Start the devices, print where they are, run until every sample is sent or stopped."""
-    specs = parse_devices(list(site.devices), site.path)
+    specs = list(site.devices)
     if not specs:
         raise ConfigError(f"{site.path}: devices: nothing to simulate (no [[devices]])")
     rates = {s.rate_hz for s in specs}

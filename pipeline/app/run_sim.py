@@ -33,9 +33,7 @@ from dataclasses import replace
 
 from acquire.service import AcquisitionService
 from pipeline.core.config import load_site
-from pipeline.core.devices import parse_devices
 from pipeline.core.transport import Subscriber, open_session, parse_zenoh
-from pipeline.sim.scenario import parse_simulation
 from pipeline.sim.streams import passage_series
 
 
@@ -61,11 +59,11 @@ def _sources_done(service: AcquisitionService) -> bool:
 
 def run(args: argparse.Namespace, stop: threading.Event) -> int:
     site = load_site(args.config)
-    opts = parse_simulation(site.simulation, site.path)
+    opts = site.simulation
     if args.passages is not None:
         opts = replace(opts, passages=args.passages)
     series = passage_series(site, opts)
-    specs = parse_devices(list(site.devices), site.path)
+    specs = list(site.devices)
     if args.pace is not None:
         specs = [replace(s, pace=args.pace) if s.kind.startswith("sim_") else s for s in specs]
     settings = parse_zenoh({"mode": args.mode, "listen": args.listen or [],

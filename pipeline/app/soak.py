@@ -28,7 +28,6 @@ import numpy as np
 
 from pipeline.app.live import run_with_child_pipeline
 from pipeline.core.config import parse_site
-from pipeline.sim.scenario import parse_simulation
 from pipeline.sim.streams import passage_series
 from replay.reader import open_log
 
@@ -75,7 +74,7 @@ def soak(passages: int, *, pace: float = PACE, log_dir: str | None = None,
     text = resources.files("pipeline.sites").joinpath("demo.toml").read_text("utf-8")
     text = text.replace("pace = 20.0", f"pace = {pace}")
     site = parse_site(text, "<soak: demo.toml>")
-    opts = parse_simulation(site.simulation, site.path)
+    opts = site.simulation
     # One clean cycle of `interval` s (quiet lead-in, the passage, its decay), tiled; each copy
     # gets fresh noise, the axle hits repeat.
     one = passage_series(site, replace(opts, passages=1, noise_std=0.0, tail=opts.interval))

@@ -7,17 +7,19 @@ N/m, N m/rad, s, m/s.
 
 from __future__ import annotations
 
-import math
 import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
+from pipeline.core.devices import DeviceSpec, parse_devices
 from pipeline.core.errors import ConfigError
 from pipeline.core.event_limits import MAX_SPEED_MS
-
-_NUM = (int, float)
+from pipeline.core.logging_settings import LoggingSettings, parse_logging
+from pipeline.core.simulation_settings import SimulationOptions, parse_simulation
+from pipeline.core.toml_table import NUM as _NUM
+from pipeline.core.toml_table import Table, in_range, numbers
+from pipeline.core.transport.settings import ZenohSettings, parse_zenoh
 
 
 @dataclass(frozen=True)
@@ -142,12 +144,11 @@ class SiteConfig:
     vehicles: tuple[Vehicle, ...]
     pulses: tuple[Pulse, ...]
     identify: IdentifyOptions
-    # Tables owned by the acquisition, transport and logging layers, validated there.
-    devices: tuple[dict, ...] = ()
+    devices: tuple[DeviceSpec, ...] = ()
     axle_detectors: tuple[AxleDetector, ...] = ()
-    zenoh: dict = field(default_factory=dict)
-    logging: dict = field(default_factory=dict)
-    simulation: dict = field(default_factory=dict)
+    zenoh: ZenohSettings | None = None  # None: no [zenoh] table (each command has its default)
+    logging: LoggingSettings = field(default_factory=LoggingSettings)
+    simulation: SimulationOptions = field(default_factory=SimulationOptions)
     text: str = ""
 
     def sensor(self, sensor_id: str) -> SensorSpec:
@@ -155,80 +156,6 @@ class SiteConfig:
             if s.id == sensor_id:
                 return s
         raise ConfigError(f"{self.path}: no sensor {sensor_id!r}")
-
-
-class _Table:
-    """Checks one TOML table: known keys only, types, ranges; errors name file and key path."""
-
-    def __init__(self, raw: Any, where: str, path: str):
-        self.where, self.path = where, path
-        if not isinstance(raw, dict):
-            self.fail(path, f"expected a table, got {type(raw).__name__}")
-        self.raw = raw
-        self.seen: set[str] = set()
-
-    def fail(self, key: str, why: str):
-        raise ConfigError(f"{self.where}: {key}: {why}")
-
-    def key(self, name: str) -> str:
-        return f"{self.path}.{name}" if self.path else name
-
-    def get(self, name: str, kind, default=..., *, positive=False, nonneg=False):
-        self.seen.add(name)
-        if name not in self.raw:
-            if default is ...:
-                self.fail(self.key(name), "missing required key")
-            return default
-        value = self.raw[name]
-        kinds = kind if isinstance(kind, tuple) else (kind,)
-        if isinstance(value, bool) and bool not in kinds:
-            self.fail(self.key(name), f"expected {_kind_name(kinds)}, got a boolean")
-        if not isinstance(value, kinds):
-            self.fail(self.key(name), f"expected {_kind_name(kinds)}, got {type(value).__name__}"
-                      f" {value!r}")
-        if isinstance(value, _NUM) and not isinstance(value, bool):
-            if not math.isfinite(value):
-                self.fail(self.key(name), f"must be finite, got {value}")
-            if positive and value <= 0:
-                self.fail(self.key(name), f"must be > 0, got {value}")
-            if nonneg and value < 0:
-                self.fail(self.key(name), f"must be ≥ 0, got {value}")
-            value = float(value) if float in kinds else value
-        return value
-
-    def list_of_tables(self, name: str, required=False) -> list[_Table]:
-        self.seen.add(name)
-        items = self.raw.get(name, ...)
-        if items is ...:
-            if required:
-                self.fail(self.key(name), "missing required array of tables")
-            return []
-        if not isinstance(items, list):
-            self.fail(self.key(name), "expected an array of tables ([[...]])")
-        return [_Table(item, self.where, f"{self.key(name)}[{i}]") for i, item in enumerate(items)]
-
-    def done(self):
-        unknown = sorted(set(self.raw) - self.seen)
-        if unknown:
-            self.fail(self.key(unknown[0]), "unknown key")
-
-
-def _kind_name(kinds) -> str:
-    names = {int: "an integer", float: "a number", str: "a string", list: "an array",
-             dict: "a table", bool: "a boolean"}
-    return " or ".join(names.get(k, k.__name__) for k in kinds)
-
-
-def _numbers(t: _Table, name: str, default=..., positive=False) -> tuple[float, ...]:
-    values = t.get(name, list, default)
-    if values is None:
-        return None
-    for i, v in enumerate(values):
-        if isinstance(v, bool) or not isinstance(v, _NUM) or not math.isfinite(v):
-            t.fail(f"{t.key(name)}[{i}]", f"expected a finite number, got {v!r}")
-        if positive and v <= 0:
-            t.fail(f"{t.key(name)}[{i}]", f"must be > 0, got {v}")
-    return tuple(float(v) for v in values)
 
 
 def load_site(path: str | Path) -> SiteConfig:
@@ -272,14 +199,10 @@ def _check_text(text: str, where: str) -> None:
                                   f"{MAX_KEY_PARTS} dotted parts")
 
 
-def _in_range(t: _Table, key: str, value: float, bounds: tuple[float, float], unit: str) -> None:
-    lo, hi = bounds
-    if not lo <= value <= hi:
-        t.fail(key, f"{value:g} {unit} is outside the physical range [{lo:g}, {hi:g}] {unit}")
-
-
-def parse_site(text: str, where: str = "<site config>") -> SiteConfig:
-    """Validate a site TOML text; ``where`` names it in errors."""
+def parse_site(text: str, where: str = "<site config>", *, check_files: bool = True) -> SiteConfig:
+    """Validate a site TOML text, every section of it; ``where`` names it in errors.
+    check_files: files the site names (DBC, TLS, passwords) must exist; off for a site file
+    stored in a log, which is read back on machines that do not hold them."""
     _check_text(text, where)
     try:
         raw = tomllib.loads(text)
@@ -287,27 +210,27 @@ def parse_site(text: str, where: str = "<site config>") -> SiteConfig:
         raise ConfigError(f"{where}: not valid TOML: {exc}") from exc
     except RecursionError:
         raise ConfigError(f"{where}: not valid TOML: arrays or tables nested too deeply") from None
-    top = _Table(raw, where, "")
-    site = _Table(top.get("site", dict), where, "site")
+    top = Table(raw, where, "")
+    site = Table(top.get("site", dict), where, "site")
     name = site.get("name", str)
     if not name or any(c in name for c in "/*$?# ") or not name.isprintable():
         site.fail("site.name", f"must be a non-empty key-safe name (printable, no / * $ ? # or "
                   f"spaces), got {name!r}")
     site.done()
 
-    st = _Table(top.get("structure", dict), where, "structure")
-    spans = _numbers(st, "spans", positive=True)
+    st = Table(top.get("structure", dict), where, "structure")
+    spans = numbers(st, "spans", positive=True)
     if not spans:
         st.fail("structure.spans", "needs at least one span")
     if len(spans) > MAX_SPANS:
         st.fail("structure.spans", f"{len(spans)} spans; at most {MAX_SPANS}")
     for i, span in enumerate(spans):
-        _in_range(st, f"structure.spans[{i}]", span, SPAN_RANGE_M, "m")
+        in_range(st, f"structure.spans[{i}]", span, SPAN_RANGE_M, "m")
     mass = st.get("mass_per_length", _NUM, positive=True)
-    _in_range(st, "structure.mass_per_length", mass, MASS_RANGE, "kg/m")
+    in_range(st, "structure.mass_per_length", mass, MASS_RANGE, "kg/m")
     EI_design = st.get("EI_design", _NUM, None, positive=True)
     if EI_design is not None:
-        _in_range(st, "structure.EI_design", EI_design, EI_RANGE, "N m²")
+        in_range(st, "structure.EI_design", EI_design, EI_RANGE, "N m²")
     damping = st.get("damping_ratio", _NUM, 0.02, nonneg=True)
     if damping >= 1:
         st.fail("structure.damping_ratio", f"must be < 1 (a fraction of critical), got {damping}")
@@ -351,7 +274,7 @@ def parse_site(text: str, where: str = "<site config>") -> SiteConfig:
             t.fail(t.key("x_end"), f"segment must satisfy 0 ≤ x_start < x_end ≤ {ends[-1]} m, "
                    f"got [{a}, {b}]")
         seg_EI = t.get("EI", _NUM, positive=True)
-        _in_range(t, t.key("EI"), seg_EI, EI_RANGE, "N m²")
+        in_range(t, t.key("EI"), seg_EI, EI_RANGE, "N m²")
         segments.append(Segment(a, b, seg_EI))
         t.done()
     st.done()
@@ -359,7 +282,7 @@ def parse_site(text: str, where: str = "<site config>") -> SiteConfig:
 
     ids: set[str] = set()
 
-    def unique(t: _Table, ident: str):
+    def unique(t: Table, ident: str):
         if ident in ids:
             t.fail(t.key("id"), f"duplicate id {ident!r}")
         if not ident or any(c in ident for c in ":/*$?# "):
@@ -387,19 +310,19 @@ def parse_site(text: str, where: str = "<site config>") -> SiteConfig:
         vid = t.get("id", str)
         unique(t, vid)
         speed = t.get("speed", _NUM, positive=True)
-        _in_range(t, t.key("speed"), speed, SPEED_RANGE, "m/s")
+        in_range(t, t.key("speed"), speed, SPEED_RANGE, "m/s")
         entry = t.get("entry_time", _NUM)
-        _in_range(t, t.key("entry_time"), entry, (-TIME_RANGE_S, TIME_RANGE_S), "s")
+        in_range(t, t.key("entry_time"), entry, (-TIME_RANGE_S, TIME_RANGE_S), "s")
         eta = t.get("lateral_factor", _NUM, 1.0, positive=True)
-        _in_range(t, t.key("lateral_factor"), eta, LATERAL_RANGE, "")
+        in_range(t, t.key("lateral_factor"), eta, LATERAL_RANGE, "")
         axles = []
         for a in t.list_of_tables("axles", required=True):
             aid = a.get("id", str)
             unique(a, aid)
             load = a.get("load", _NUM, positive=True)
-            _in_range(a, a.key("load"), load, AXLE_LOAD_RANGE, "N")
+            in_range(a, a.key("load"), load, AXLE_LOAD_RANGE, "N")
             off = a.get("offset", _NUM, 0.0, nonneg=True)
-            _in_range(a, a.key("offset"), off, (0.0, SPAN_RANGE_M[1]), "m")
+            in_range(a, a.key("offset"), off, (0.0, SPAN_RANGE_M[1]), "m")
             a.done()
             axles.append(Axle(aid, load, off))
         if not axles:
@@ -422,7 +345,7 @@ def parse_site(text: str, where: str = "<site config>") -> SiteConfig:
 
     ident = IdentifyOptions()
     if "identify" in raw:
-        t = _Table(top.get("identify", dict), where, "identify")
+        t = Table(top.get("identify", dict), where, "identify")
         params = t.get("parameters", list, ["EI"])
         for i, p in enumerate(params):
             if not isinstance(p, str) or not _valid_parameter(p, len(ends)):
@@ -449,10 +372,13 @@ def parse_site(text: str, where: str = "<site config>") -> SiteConfig:
         detectors.append(AxleDetector(str(det_id), x))
     if len({d.id for d in detectors}) != len(detectors):
         top.fail("axle_detectors", "duplicate detector id")
-    devices = tuple(top.get("devices", list, []))
-    zenoh = top.get("zenoh", dict, {})
-    logging = top.get("logging", dict, {})
-    simulation = top.get("simulation", dict, {})
+    # Every other section, validated now whichever command reads the file (a typo in [zenoh]
+    # is reported by `identify` too), into typed settings.
+    devices = tuple(parse_devices(top.get("devices", list, []), where, check_files=check_files))
+    zenoh = (parse_zenoh(top.get("zenoh", dict), where, check_files=check_files,
+                         endpoints_required=False) if "zenoh" in raw else None)
+    logging = parse_logging(top.get("logging", dict, {}), where)
+    simulation = parse_simulation(top.get("simulation", dict, {}), where)
     top.done()
     return SiteConfig(where, name, structure, tuple(sensors), tuple(vehicles), tuple(pulses),
                       ident, devices, tuple(detectors), zenoh, logging, simulation, text)

@@ -196,8 +196,11 @@ class _Ctx:
             raise self.fail(f"{path}.{extra[0]}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
 
 
-def parse_devices(items: Sequence[Mapping[str, Any]], where: str) -> list[DeviceSpec]:
-    """Validate a parsed TOML ``[[devices]]`` list; ``where`` (the file) prefixes every error."""
+def parse_devices(items: Sequence[Mapping[str, Any]], where: str, *,
+                  check_files: bool = True) -> list[DeviceSpec]:
+    """Validate a parsed TOML ``[[devices]]`` list; ``where`` (the file) prefixes every error.
+    check_files: a CAN device's DBC must exist and hold its messages and signals (off for a
+    site file stored in a log, read on another machine)."""
     ctx = _Ctx(where)
     if not isinstance(items, Sequence) or isinstance(items, (str, bytes)):
         raise ctx.fail("devices", f"expected an array of tables, got {type(items).__name__}")
@@ -208,7 +211,7 @@ def parse_devices(items: Sequence[Mapping[str, Any]], where: str) -> list[Device
         path = f"devices[{i}]"
         if not isinstance(item, Mapping):
             raise ctx.fail(path, f"expected a table, got {type(item).__name__}")
-        spec = _parse_device(ctx, item, path, where)
+        spec = _parse_device(ctx, item, path, where, check_files)
         if spec.id in seen_ids:
             raise ctx.fail(f"{path}.id", f"duplicate device id {spec.id!r} "
                                          f"(also devices[{seen_ids[spec.id]}])")
@@ -222,7 +225,8 @@ def parse_devices(items: Sequence[Mapping[str, Any]], where: str) -> list[Device
     return specs
 
 
-def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str) -> DeviceSpec:
+def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
+                  check_files: bool = True) -> DeviceSpec:
     kind = ctx.get(item, "kind", path, str)
     if kind not in KINDS:
         raise ctx.fail(f"{path}.kind", f"unknown kind {kind!r} (expected one of {', '.join(KINDS)})")
@@ -263,7 +267,7 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str) -> 
         dbc_path = Path(dbc)
         if not dbc_path.is_absolute():
             dbc_path = Path(where).parent / dbc_path
-        if not dbc_path.is_file():
+        if check_files and not dbc_path.is_file():
             raise ctx.fail(f"{path}.dbc", f"DBC file {str(dbc_path)!r} not found")
         kw["dbc"] = str(dbc_path)
         opts = ctx.get(item, "bus_options", path, dict, {})
@@ -277,7 +281,8 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str) -> 
         raise ctx.fail(f"{path}.channels", "needs at least one channel")
     channels = tuple(_parse_channel(ctx, c, f"{path}.channels[{j}]", family)
                      for j, c in enumerate(raw_channels))
-    _check_channels(ctx, channels, path, family, kw.get("protocol", ""), kw.get("dbc", ""))
+    _check_channels(ctx, channels, path, family, kw.get("protocol", ""),
+                    kw.get("dbc", "") if check_files else "")
     return DeviceSpec(id=dev_id, kind=kind, rate_hz=rate, block_size=block_size,
                       channels=channels, **kw)
 
@@ -338,6 +343,8 @@ def _check_channels(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str, fam
             raise ctx.fail(f"{path}.channels", f"protocol {protocol!r} carries one channel, "
                                                f"got {len(channels)}")
         return
+    if not dbc:
+        return  # DBC not checked (check_files off)
     from pipeline.core.dbc import load_dbc  # cantools is imported only for CAN devices
 
     try:

@@ -42,7 +42,7 @@ from pipeline.core.transport import (
     connected,
     open_session,
 )
-from pipeline.service.recorder import LoggingSettings, McapRecorder, parse_logging
+from pipeline.service.recorder import LoggingSettings, McapRecorder
 from pipeline.stream.identifier import PassagePipeline
 
 log = logging.getLogger(__name__)
@@ -89,7 +89,7 @@ class PipelineService:
         self._sender.start()
         self.recorder = None
         if log_dir is not None:
-            settings = logging or parse_logging(dict(site.logging), site.path)
+            settings = logging or site.logging
             self.recorder = McapRecorder(log_dir, site.name, site.text, __version__, settings,
                                          on_new_file=self._announce_file)
         self._on_result = on_result or (lambda r: None)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from pipeline.core.config import SiteConfig, Vehicle
-from pipeline.sim.scenario import Recording, SimulationOptions, parse_simulation, simulate_site
+from pipeline.sim.scenario import Recording, SimulationOptions, simulate_site
 
 
 @dataclass(frozen=True)
@@ -39,12 +39,12 @@ def repeated_vehicles(site: SiteConfig, passages: int, interval: float) -> list[
 
 def passage_series(site: SiteConfig, opts: SimulationOptions | None = None) -> PassageSeries:
     """Simulate the series and build every device channel the site's devices ask for."""
-    opts = opts or parse_simulation(site.simulation, site.path)
+    opts = opts or site.simulation
     vehicles = repeated_vehicles(site, opts.passages, opts.interval)
     rec = simulate_site(site, opts, vehicles=vehicles)
     signals = dict(rec.channels)
-    detector_channels = [ch.get("name") for dev in site.devices for ch in dev.get("channels", [])
-                         if str(ch.get("name", "")).startswith("axle:")]
+    detector_channels = [ch.name for dev in site.devices for ch in dev.channels
+                         if ch.name.startswith("axle:")]
     for name in detector_channels:
         hits = np.full(len(rec.t), -1.0)
         for v in vehicles:

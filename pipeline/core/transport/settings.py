@@ -95,11 +95,14 @@ def _check_endpoint(ep: Any, where: str, key: str) -> str:
     return ep
 
 
-def parse_zenoh(table: dict, where: str) -> ZenohSettings:
+def parse_zenoh(table: dict, where: str, *, check_files: bool = True,
+                endpoints_required: bool = True) -> ZenohSettings:
     """Validate a TOML ``[zenoh]`` table: keys ``mode``, ``listen``, ``connect``, ``history_s``,
     and the ``tls`` / ``auth`` sub-tables.
 
-    ``where`` names the file (for error messages). Unknown keys, bad modes and endpoints raise
+    ``where`` names the file (for error messages). endpoints_required: off when the command
+    line may give the endpoints (a site file's ``[zenoh]`` with only ``history_s``). check_files: the TLS and password files
+    must exist (off for a site file stored in a log, read on another machine). Unknown keys, bad modes and endpoints raise
     ConfigError naming ``where`` and the key. A client needs ``connect``; a router needs
     ``listen``; a peer needs at least one of them.
     """
@@ -120,14 +123,10 @@ def parse_zenoh(table: dict, where: str) -> ZenohSettings:
             raise ConfigError(f"{where}: [zenoh] {key}: expected a list of endpoints, "
                               f"got {value!r}")
         lists[key] = tuple(_check_endpoint(ep, where, key) for ep in value)
-    if mode == "client" and not lists["connect"]:
-        raise ConfigError(f"{where}: [zenoh] connect: a client needs at least one endpoint")
-    if mode == "router" and not lists["listen"]:
-        raise ConfigError(f"{where}: [zenoh] listen: a router needs at least one endpoint")
-    if mode == "peer" and not (lists["listen"] or lists["connect"]):
-        raise ConfigError(f"{where}: [zenoh] a peer needs 'listen' or 'connect' endpoints")
-    tls = _parse_tls(table["tls"], where) if "tls" in table else None
-    auth = _parse_auth(table["auth"], where) if "auth" in table else None
+    if endpoints_required:
+        check_endpoints(mode, lists["listen"], lists["connect"], where)
+    tls = _parse_tls(table["tls"], where, check_files) if "tls" in table else None
+    auth = _parse_auth(table["auth"], where, check_files) if "auth" in table else None
     uses_tls = [ep for ep in lists["listen"] + lists["connect"] if ep.startswith(("tls/", "quic/"))]
     if uses_tls and tls is None:
         raise ConfigError(f"{where}: [zenoh] endpoint {uses_tls[0]!r} needs a [zenoh.tls] table "
@@ -155,7 +154,19 @@ def parse_history(table: dict, where: str) -> float:
     return float(value)
 
 
-def _file_key(table: dict, key: str, where: str, section: str, required: bool) -> str:
+def check_endpoints(mode: str, listen: tuple[str, ...], connect: tuple[str, ...],
+                    where: str) -> None:
+    """A client needs ``connect``, a router ``listen``, a peer one of them (ConfigError)."""
+    if mode == "client" and not connect:
+        raise ConfigError(f"{where}: [zenoh] connect: a client needs at least one endpoint")
+    if mode == "router" and not listen:
+        raise ConfigError(f"{where}: [zenoh] listen: a router needs at least one endpoint")
+    if mode == "peer" and not (listen or connect):
+        raise ConfigError(f"{where}: [zenoh] a peer needs 'listen' or 'connect' endpoints")
+
+
+def _file_key(table: dict, key: str, where: str, section: str, required: bool,
+              check_files: bool = True) -> str:
     value = table.get(key, "")
     if not isinstance(value, str):
         raise ConfigError(f"{where}: [{section}] {key}: expected a file path, got {value!r}")
@@ -165,12 +176,12 @@ def _file_key(table: dict, key: str, where: str, section: str, required: bool) -
         return ""
     path = value if os.path.isabs(value) or where.startswith("<") else \
         os.path.join(os.path.dirname(os.path.abspath(where)), value)
-    if not os.path.isfile(path):
+    if check_files and not os.path.isfile(path):
         raise ConfigError(f"{where}: [{section}] {key}: no such file {value!r}")
     return path
 
 
-def _parse_tls(table: Any, where: str) -> TlsSettings:
+def _parse_tls(table: Any, where: str, check_files: bool = True) -> TlsSettings:
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: [zenoh.tls] must be a table, got {type(table).__name__}")
     allowed = {"root_ca", "certificate", "private_key", "mutual"}
@@ -181,15 +192,15 @@ def _parse_tls(table: Any, where: str) -> TlsSettings:
     mutual = table.get("mutual", False)
     if not isinstance(mutual, bool):
         raise ConfigError(f"{where}: [zenoh.tls] mutual: expected true or false, got {mutual!r}")
-    cert = _file_key(table, "certificate", where, "zenoh.tls", mutual)
-    key = _file_key(table, "private_key", where, "zenoh.tls", mutual or bool(cert))
+    cert = _file_key(table, "certificate", where, "zenoh.tls", mutual, check_files)
+    key = _file_key(table, "private_key", where, "zenoh.tls", mutual or bool(cert), check_files)
     if key and not cert:
         raise ConfigError(f"{where}: [zenoh.tls] certificate: required with private_key")
-    return TlsSettings(root_ca=_file_key(table, "root_ca", where, "zenoh.tls", True),
+    return TlsSettings(root_ca=_file_key(table, "root_ca", where, "zenoh.tls", True, check_files),
                        certificate=cert, private_key=key, mutual=mutual)
 
 
-def _parse_auth(table: Any, where: str) -> AuthSettings:
+def _parse_auth(table: Any, where: str, check_files: bool = True) -> AuthSettings:
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: [zenoh.auth] must be a table, got {type(table).__name__}")
     allowed = {"user", "password_file", "dictionary_file"}
@@ -202,9 +213,10 @@ def _parse_auth(table: Any, where: str) -> AuthSettings:
         raise ConfigError(f"{where}: [zenoh.auth] user: expected a non-empty name without ':', "
                           f"got {user!r}")
     return AuthSettings(user=user,
-                        password_file=_file_key(table, "password_file", where, "zenoh.auth", True),
+                        password_file=_file_key(table, "password_file", where, "zenoh.auth", True,
+                                                      check_files),
                         dictionary_file=_file_key(table, "dictionary_file", where, "zenoh.auth",
-                                                  False))
+                                                  False, check_files))
 
 
 def _read_password(path: str) -> str:
