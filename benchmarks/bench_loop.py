@@ -1,4 +1,4 @@
-"""Benchmark: closed-loop diagnosis time for one passage with 8 sensors (issue #4: aim ≤ 2 s).
+"""Benchmark: closed-loop diagnosis time for one passage with 8 sensors (aim ≤ 2 s).
 
 ``python -m benchmarks.bench_loop`` prints the figures: a three-span bridge (20 + 24 + 20 m),
 eight displacement sensors, one two-axle truck at 15 m/s, 100 Hz, clean data (the full first
@@ -16,7 +16,7 @@ import numpy as np
 from pipeline.core.config import parse_site
 from pipeline.identify.record import identify_passage
 from pipeline.loop.diagnose import diagnose
-from pipeline.loop.forward import Passage
+from pipeline.loop.forward import ForwardModel
 from pipeline.sim.scenario import simulate_site
 from tests.support.scenarios import EI_TRUE, _opts, site_toml
 
@@ -44,7 +44,7 @@ def main(repeats: int = 3) -> int:
         times, builds, evals = [], [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            p = Passage.build(declared, rec.t, rec.channels, ident)
+            p = ForwardModel.build(declared, rec.t, rec.channels, ident)
             t1 = time.perf_counter()
             st = p.base_state(ident.EI)
             for _ in range(20):

@@ -1,4 +1,4 @@
-"""Bad input through the command line (issue #2, must show 9): ``bridgeid identify`` exits with 2
+"""Bad input through the command line: ``bridgeid identify`` exits with 2
 and prints one message on stderr naming the file and the row and column (CSV) or the key (TOML).
 A valid pair of files identifies (exit 0), so each failure is the defect's, not the setup's.
 """

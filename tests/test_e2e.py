@@ -1,4 +1,4 @@
-"""End to end (issue #3): simulated serial sensor on a real pty and a simulated CAN node on
+"""End to end: simulated serial sensor on a real pty and a simulated CAN node on
 python-can's virtual bus → acquisition adapters → Zenoh → the pipeline in another process →
 MCAP; then the log is re-identified, and the streaming result is checked against offline
 identification of the same samples."""

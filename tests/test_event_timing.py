@@ -1,4 +1,4 @@
-"""The pipeline's results do not depend on when the events reach it (issue #15).
+"""The pipeline's results do not depend on when the events reach it.
 
 Axle hits and vehicle events travel apart from the sample blocks (other keys, another thread on
 the acquisition side, and a vehicle event is complete only once the tracker has seen no hit for

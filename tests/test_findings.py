@@ -1,4 +1,4 @@
-"""Declared against measured (issue #12): a braking truck, a wrong entry time, a lorry heavier
+"""Declared against measured: a braking truck, a wrong entry time, a lorry heavier
 than declared are findings with their size and σ; a passage as declared has none."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The committed demo recording replays to its expected results (issue #3, recordings/)."""
+"""The committed demo recording replays to its expected results."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Damaged and hostile MCAP logs (issue #11): a clear error naming the file and the damage,
+"""Damaged and hostile MCAP logs: a clear error naming the file and the damage,
 never a traceback or an allocation of what a damaged length says, and ``recover`` still copies
 every intact chunk.
 

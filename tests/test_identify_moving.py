@@ -1,4 +1,4 @@
-"""The static substitute on dynamic simulations, noise-free (issue #2, must show 4).
+"""The static substitute on dynamic simulations, noise-free.
 
 A covering design instead of the full product: the first nine cases are an L9(3⁴) orthogonal
 array over damping {0, 2 %, 5 %} × speed {1, 10, 30 m/s} × axles {1, 2, 3} × spans {1, 3, 5}

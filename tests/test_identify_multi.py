@@ -1,4 +1,4 @@
-"""FE multi-parameter identification (seed §5, eq. 29; issue #2, must show 8).
+"""FE multi-parameter identification (seed §5, eq. 29).
 
 The truth is simulated on a site whose spans carry different EI ([[structure.segments]], one per
 span); the identification runs on the design site (uniform EI, no segments) asking for

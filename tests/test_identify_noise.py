@@ -1,4 +1,4 @@
-"""Reported uncertainty is honest (issue #2, must show 5): over many seeds the true EI lies within
+"""Reported uncertainty is honest: over many seeds the true EI lies within
 ±2 reported σ in ≥ 90 % of them, and the reported σ is within a factor 1.5 of the observed spread.
 
 White displacement noise, and AR(1) coloured noise with correlation times 0.05 s and 0.2 s (the

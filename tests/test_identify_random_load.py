@@ -1,4 +1,4 @@
-"""Random axle loads and varying speed (issue #2, must show 6 and 7).
+"""Random axle loads and varying speed.
 
 - Measured axle loads (``F:`` channels) and measured positions (``x:`` channel) of a braking truck
   are used automatically and give EI within 0.1 % noise-free; the declared constant speed on the

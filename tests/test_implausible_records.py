@@ -1,4 +1,4 @@
-"""Records no bridge can have (issue #11): flat, reversed, absurdly large or small channels are a
+"""Records no bridge can have: flat, reversed, absurdly large or small channels are a
 clear refusal naming the channel, never a traceback, an overflow or an EI of ±inf.
 
 One clean simulated passage (20 m span, 200 Hz, 10 µm noise) is identified; then its

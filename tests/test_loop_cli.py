@@ -1,4 +1,4 @@
-"""`bridgeid identify --diagnose --report DIR`: the JSON keys of issue #4 and the report."""
+"""`bridgeid identify --diagnose --report DIR`: the closed-loop JSON keys and the report."""
 
 from __future__ import annotations
 

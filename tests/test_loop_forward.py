@@ -1,4 +1,4 @@
-"""Forward model and residuals of the closed loop (issue #4 §1) against the simulator."""
+"""Forward model and residuals of the closed loop against the simulator."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 from pipeline.core.config import parse_site
 from pipeline.identify.record import identify_passage
 from pipeline.loop.diagnose import diagnose
-from pipeline.loop.forward import Passage
+from pipeline.loop.forward import ForwardModel
 from pipeline.loop.residuals import residuals
 from pipeline.sim.scenario import simulate_site
 from tests.support.scenarios import EI_TRUE, NOISE, _opts, site_toml
@@ -19,12 +19,12 @@ def _noise_free():
     site = parse_site(site_toml(), "<fwd>")
     rec = simulate_site(site, _opts(3, noise_std=0.0))
     ident = identify_passage(site, rec.t, rec.channels)
-    return site, rec, ident, Passage.build(site, rec.t, rec.channels, ident)
+    return site, rec, ident, ForwardModel.build(site, rec.t, rec.channels, ident)
 
 
 def test_quasi_static_prediction_is_the_simulators_influence_line_response():
     _, rec, _, p = _noise_free()
-    parts = p.predict(p.base_state(EI_TRUE), parts=True)
+    parts = p.predict_parts(p.base_state(EI_TRUE))._asdict()
     for i, s in enumerate(p.sensors):
         qs = rec.response.quasi_static[s.id]
         assert np.max(np.abs(parts["quasi_static"][:, i] - qs)) < 1e-9 * np.abs(qs).max()
@@ -39,7 +39,7 @@ def test_predicted_W0_matches_the_measured_integral_at_the_true_EI():
 
 def test_inertia_correction_sharpens_the_low_passed_prediction():
     *_, p = _noise_free()
-    parts = p.predict(p.base_state(EI_TRUE), parts=True)
+    parts = p.predict_parts(p.base_state(EI_TRUE))._asdict()
     y = p.y_lp[p.td_index]
     qs = p.lowpass_columns(parts["quasi_static"])[p.td_index]
     full = p.lowpass_columns(parts["total"])[p.td_index]
@@ -54,7 +54,7 @@ def test_residuals_are_noise_sized_on_clean_data_and_flag_a_wrong_EI():
     site = parse_site(site_toml(), "<res>")
     rec = simulate_site(site, _opts(5))
     ident = identify_passage(site, rec.t, rec.channels)
-    p = Passage.build(site, rec.t, rec.channels, ident)
+    p = ForwardModel.build(site, rec.t, rec.channels, ident)
     good = residuals(p, p.base_state(ident.EI))
     bad = residuals(p, p.base_state(1.05 * ident.EI))
     assert 0.7 < good.nrms < 1.3 and not good.significant

@@ -1,4 +1,4 @@
-"""Across passages (issue #4): the environmental trend of EI over a daily temperature cycle,
+"""Across passages: the environmental trend of EI over a daily temperature cycle,
 the linearity check, and an out-of-library effect that must stay unexplained."""
 
 from __future__ import annotations

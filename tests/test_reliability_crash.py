@@ -1,4 +1,4 @@
-"""Crash safety and Zenoh faults (issue #5 items 3 and 4), through a real ``bridgeid pipeline``
+"""Crash safety and Zenoh faults, through a real ``bridgeid pipeline``
 child process.
 
 The pipeline child is SIGKILLed in the middle of a passage while the acquisition (this process,

@@ -1,4 +1,4 @@
-"""Bad input through the whole product (issue #5 items 1 and 2).
+"""Bad input through the whole product.
 
 Simulated devices inject every fault kind during a real run -- a serial laser (``plain_ts``, real
 pty), a binary rangefinder (real pty) and a CAN node (python-can virtual bus) -- with the
@@ -197,7 +197,7 @@ def test_time_jumps_are_gaps_never_bridged(protocol: str) -> None:
     assert len(singles) == 2
 
 
-# ---- unplug and replug, end to end (issue #5 item 2) ------------------------------------
+# ---- unplug and replug, end to end -----------------------------------------------------
 
 def _repoint(link: Path, target: str) -> None:
     tmp = link.with_suffix(".new")

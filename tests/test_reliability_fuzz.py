@@ -1,4 +1,4 @@
-"""Property-based fuzzing of every parser (issue #5 item 1): ≥ 10 000 inputs each.
+"""Property-based fuzzing of every parser: ≥ 10 000 inputs each.
 
 Parsers fuzzed: the serial line protocols (``keyence``, ``plain``, ``plain_ts``), the binary
 framed protocol, the CAN frame decode path (frames on a python-can virtual bus into the real

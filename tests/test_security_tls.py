@@ -1,4 +1,4 @@
-"""Security (issue #5 item 6): a locked-down field network and logs that are only data.
+"""Security: a locked-down field network and logs that are only data.
 
 * ``[zenoh.tls]`` / ``[zenoh.auth]`` are validated (file, key and reason in every error);
 * on loopback, with certificates generated here by the ``openssl`` CLI: an authenticated TLS peer

@@ -4,7 +4,7 @@ it is checked on its own first.
 - A slowly moving load gives the static influence-line response (quasi-static limit), with the
   dynamic deviation vanishing linearly in the speed.
 - Natural frequencies of a simply supported FE beam equal (nπ/L)²√(EI/m) to 1e-4.
-- The integral identity (method.md §1): once the response has decayed, Σ cⱼ w(tⱼ) is the static
+- The integral identity (docs/method.md §1.6): once the response has decayed, Σ cⱼ w(tⱼ) is the static
   response to the time-integrated load Σ cⱼ η P(tⱼ) N(s(tⱼ)), whatever the dynamics.
 """
 

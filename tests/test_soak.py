@@ -1,4 +1,4 @@
-"""Soak, short version (issue #5 item 7): simulated passages at 10× real time through the whole
+"""Soak, short version: simulated passages at 10× real time through the whole
 product (simulated devices → acquisition → Zenoh → pipeline process → MCAP): every passage
 identified, every published block logged, the pipeline's memory bounded. The long version is
 ``bridgeid soak --minutes 30``."""

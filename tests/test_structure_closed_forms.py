@@ -1,4 +1,4 @@
-"""Closed forms of a simply supported span (seed §2–3, method.md §2) against the FE model, the
+"""Closed forms of a simply supported span (seed §2–3, docs/method.md §3.3) against the FE model, the
 simulator and the identification.
 
 - The FE influence line and its area ∫g ds equal the closed forms to 1e-9 (Hermite elements are

@@ -39,6 +39,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"bridgeid {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
+    _add_offline_commands(sub)
+    _add_run_commands(sub)
+    _add_host_commands(sub)
+    return parser
+
+
+def _add_offline_commands(sub) -> None:
+    """Commands on records and logs: identify, simulate, replay, recover."""
     p = sub.add_parser("identify", help="identify EI from a recorded passage (CSV or MCAP)")
     p.add_argument("data", metavar="DATA", help="CSV record or MCAP log")
     _add_config(p, required=False)
@@ -77,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("broken", metavar="BROKEN.mcap")
     p.add_argument("fixed", metavar="FIXED.mcap")
 
+
+def _add_run_commands(sub) -> None:
+    """Runs on one machine: demo, live, the pipeline process alone."""
     p = sub.add_parser("demo", help="the embedded default: simulated serial and CAN devices on "
                        "the seed's bridge, three truck passages through Zenoh, logged to MCAP")
     p.add_argument("--log-dir", default="recordings", help="where the MCAP log goes")
@@ -99,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="close the loop after each passage (default on)")
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)  # stop when it is gone
 
+
+def _add_host_commands(sub) -> None:
+    """Processes of a multi-host deployment and long runs: acquire, router, soak, example."""
     p = sub.add_parser("acquire", help="the acquisition process alone: the site's devices "
                        "(simulated ones fed with simulated passages) published over Zenoh to a "
                        "pipeline or router elsewhere")
@@ -130,8 +144,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("example", help="worked examples (the seed's five-span bridge)")
     p.add_argument("name", choices=["seed"], help="which example")
-
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

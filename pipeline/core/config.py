@@ -211,13 +211,52 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
     except RecursionError:
         raise ConfigError(f"{where}: not valid TOML: arrays or tables nested too deeply") from None
     top = Table(raw, where, "")
+    name = _site_name(top, where)
+    structure = _structure(top, where)
+    ends = structure.span_ends
+    ids = _Ids()
+    sensors = _sensors(top, ends, ids)
+    vehicles = _vehicles(top, ids)
+    pulses = _pulses(top, ends, ids)
+    ident = _identify(raw, top, where, len(ends))
+    detectors = _axle_detectors(top, ends)
+    # Every other section, validated now whichever command reads the file (a typo in [zenoh]
+    # is reported by `identify` too), into typed settings.
+    devices = tuple(parse_devices(top.get("devices", list, []), where, check_files=check_files))
+    zenoh = (parse_zenoh(top.get("zenoh", dict), where, check_files=check_files,
+                         endpoints_required=False) if "zenoh" in raw else None)
+    logging = parse_logging(top.get("logging", dict, {}), where)
+    simulation = parse_simulation(top.get("simulation", dict, {}), where)
+    top.done()
+    return SiteConfig(where, name, structure, sensors, vehicles, pulses, ident, devices,
+                      detectors, zenoh, logging, simulation, text)
+
+
+class _Ids:
+    """Ids of sensors, vehicles, axles and pulses share one name space: each is unique and key-safe."""
+
+    def __init__(self) -> None:
+        self.seen: set[str] = set()
+
+    def claim(self, t: Table, ident: str) -> None:
+        if ident in self.seen:
+            t.fail(t.key("id"), f"duplicate id {ident!r}")
+        if not ident or any(c in ident for c in ":/*$?# "):
+            t.fail(t.key("id"), f"must be non-empty without : / * $ ? # or spaces, got {ident!r}")
+        self.seen.add(ident)
+
+
+def _site_name(top: Table, where: str) -> str:
     site = Table(top.get("site", dict), where, "site")
     name = site.get("name", str)
     if not name or any(c in name for c in "/*$?# ") or not name.isprintable():
         site.fail("site.name", f"must be a non-empty key-safe name (printable, no / * $ ? # or "
                   f"spaces), got {name!r}")
     site.done()
+    return name
 
+
+def _structure(top: Table, where: str) -> Structure:
     st = Table(top.get("structure", dict), where, "structure")
     spans = numbers(st, "spans", positive=True)
     if not spans:
@@ -278,21 +317,14 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
         segments.append(Segment(a, b, seg_EI))
         t.done()
     st.done()
-    structure = Structure(spans, mass, EI_design, tuple(supports), damping, eps, tuple(segments))
+    return Structure(spans, mass, EI_design, tuple(supports), damping, eps, tuple(segments))
 
-    ids: set[str] = set()
 
-    def unique(t: Table, ident: str):
-        if ident in ids:
-            t.fail(t.key("id"), f"duplicate id {ident!r}")
-        if not ident or any(c in ident for c in ":/*$?# "):
-            t.fail(t.key("id"), f"must be non-empty without : / * $ ? # or spaces, got {ident!r}")
-        ids.add(ident)
-
+def _sensors(top: Table, ends: list[float], ids: _Ids) -> tuple[SensorSpec, ...]:
     sensors = []
     for t in top.list_of_tables("sensors", required=True):
         sid = t.get("id", str)
-        unique(t, sid)
+        ids.claim(t, sid)
         x = t.get("x", _NUM)
         if not 0 <= x <= ends[-1]:
             t.fail(t.key("x"), f"sensor outside the structure [0, {ends[-1]}] m: x = {x} m")
@@ -304,11 +336,14 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
             t.fail(t.key("z"), "a strain gauge needs z ≠ 0 (m below the neutral axis)")
         t.done()
         sensors.append(SensorSpec(sid, x, q, z or 0.0))
+    return tuple(sensors)
 
+
+def _vehicles(top: Table, ids: _Ids) -> tuple[Vehicle, ...]:
     vehicles = []
     for t in top.list_of_tables("vehicles"):
         vid = t.get("id", str)
-        unique(t, vid)
+        ids.claim(t, vid)
         speed = t.get("speed", _NUM, positive=True)
         in_range(t, t.key("speed"), speed, SPEED_RANGE, "m/s")
         entry = t.get("entry_time", _NUM)
@@ -318,7 +353,7 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
         axles = []
         for a in t.list_of_tables("axles", required=True):
             aid = a.get("id", str)
-            unique(a, aid)
+            ids.claim(a, aid)
             load = a.get("load", _NUM, positive=True)
             in_range(a, a.key("load"), load, AXLE_LOAD_RANGE, "N")
             off = a.get("offset", _NUM, 0.0, nonneg=True)
@@ -329,11 +364,14 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
             t.fail(t.key("axles"), "a vehicle needs at least one axle")
         t.done()
         vehicles.append(Vehicle(vid, speed, entry, eta, tuple(axles)))
+    return tuple(vehicles)
 
+
+def _pulses(top: Table, ends: list[float], ids: _Ids) -> tuple[Pulse, ...]:
     pulses = []
     for t in top.list_of_tables("pulses"):
         pid = t.get("id", str)
-        unique(t, pid)
+        ids.claim(t, pid)
         x = t.get("x", _NUM)
         if not 0 <= x <= ends[-1]:
             t.fail(t.key("x"), f"pulse outside the structure [0, {ends[-1]}] m: x = {x} m")
@@ -342,13 +380,16 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
             t.fail(t.key("channel"), f"a pulse's channel is a force channel 'F:<id>', got {ch!r}")
         t.done()
         pulses.append(Pulse(pid, x, ch))
+    return tuple(pulses)
 
+
+def _identify(raw: dict, top: Table, where: str, n_supports: int) -> IdentifyOptions:
     ident = IdentifyOptions()
     if "identify" in raw:
         t = Table(top.get("identify", dict), where, "identify")
         params = t.get("parameters", list, ["EI"])
         for i, p in enumerate(params):
-            if not isinstance(p, str) or not _valid_parameter(p, len(ends)):
+            if not isinstance(p, str) or not _valid_parameter(p, n_supports):
                 t.fail(f"identify.parameters[{i}]", f"unknown parameter {p!r} (expected EI, "
                        f"EI_span, EI_segment, eta, k_v:<support index>, k_r:<support index>)")
         ident = IdentifyOptions(
@@ -361,7 +402,10 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
         )
         t.done()
     top.seen.add("identify")
+    return ident
 
+
+def _axle_detectors(top: Table, ends: list[float]) -> tuple[AxleDetector, ...]:
     detectors = []
     for t in top.list_of_tables("axle_detectors"):
         det_id = t.get("id", (str, int))
@@ -372,16 +416,7 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
         detectors.append(AxleDetector(str(det_id), x))
     if len({d.id for d in detectors}) != len(detectors):
         top.fail("axle_detectors", "duplicate detector id")
-    # Every other section, validated now whichever command reads the file (a typo in [zenoh]
-    # is reported by `identify` too), into typed settings.
-    devices = tuple(parse_devices(top.get("devices", list, []), where, check_files=check_files))
-    zenoh = (parse_zenoh(top.get("zenoh", dict), where, check_files=check_files,
-                         endpoints_required=False) if "zenoh" in raw else None)
-    logging = parse_logging(top.get("logging", dict, {}), where)
-    simulation = parse_simulation(top.get("simulation", dict, {}), where)
-    top.done()
-    return SiteConfig(where, name, structure, tuple(sensors), tuple(vehicles), tuple(pulses),
-                      ident, devices, tuple(detectors), zenoh, logging, simulation, text)
+    return tuple(detectors)
 
 
 def _valid_parameter(p: str, n_supports: int) -> bool:

@@ -1,6 +1,6 @@
 """Time integrals of measured channels over a passage, with baseline and uncertainty.
 
-method.md §4: the passage integral of a channel is
+docs/method.md §5.1: the passage integral of a channel is
 
     W = Σⱼ cⱼ (yⱼ − a − b (tⱼ − t_ref))
 

@@ -1,4 +1,4 @@
-"""The time-integrated load R₀ of a passage (seed eqs. 5, 14, 27–28; method.md §2).
+"""The time-integrated load R₀ of a passage (seed eqs. 5, 14, 27–28; docs/method.md §2).
 
 R₀ is the consistent nodal load vector of Σ_k ∫ η P_k(t) δ(x − s_k(t)) dt. It does not depend on
 the stiffness parameters, so it is computed once per passage and every model evaluation is then one

@@ -3,7 +3,7 @@
 This is the function behind ``bridgeid identify``, the live pipeline and replay: all three call
 :func:`identify_passage` on the same arrays, so their results agree exactly.
 
-Steps (method.md §1–4): choose the window (onset to decay, unless given); fit each channel's
+Steps (docs/method.md §1–6): choose the window (onset to decay, unless given); fit each channel's
 baseline on the quiet data before the event; integrate every response channel (W₀) and the load
 (R₀, measured or declared); solve the static substitute for the parameters with weighted least
 squares; propagate the noise measured in the quiet window into every estimate.
@@ -78,7 +78,7 @@ class Identification:
     findings: list[Finding] = field(default_factory=list)  # declared vs measured
 
     def to_json(self) -> dict:
-        """The JSON report (issue #2 §5): EI, EI_std, method, window, per_sensor, modal_series."""
+        """The JSON report: EI, EI_std, method, window, per_sensor, modal_series."""
         return {
             "EI": self.EI,
             "EI_std": self.EI_std,
@@ -172,7 +172,7 @@ def find_window(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray]
                 f1_hz: float) -> Window:
     """Batch window: from just before the first load to the end of a hold of ``hold_periods``
     fundamental periods during which every response channel stays within decay_k·σ of its
-    baseline, searched from the time the last load left (method.md §4)."""
+    baseline, searched from the time the last load left (docs/method.md §6.1)."""
     opts = site.identify
     first, last = load_times(site, t, channels)
     period = 1.0 / f1_hz

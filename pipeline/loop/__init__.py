@@ -1,4 +1,4 @@
-"""Closing the loop (issue #4; method.md §5): after an identification, compare the model with the
+"""Closing the loop (docs/method.md §7, §8): after an identification, compare the model with the
 measurement in every form (W₀, the low-passed time history, the quiet windows), trace a
 significant residual to an effect the declared model lacks, add it only when the evidence (BIC)
 says so and it is identifiable, and report EI before and after — or say that the residual is

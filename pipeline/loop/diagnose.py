@@ -1,5 +1,5 @@
 """Diagnosis: trace the residual of an identification to the effect the model lacks
-(issue #4 §3; method.md §5).
+(docs/method.md §7.4).
 
 Procedure, on the stacked residual vector of :mod:`pipeline.loop.residuals`:
 
@@ -48,7 +48,7 @@ import scipy.optimize
 from pipeline.core.config import SiteConfig
 from pipeline.identify.record import Identification
 from pipeline.loop.effects import GAIN_NOTE, Effect, Param, library
-from pipeline.loop.forward import ModelState, Passage
+from pipeline.loop.forward import ForwardModel, ModelState
 from pipeline.loop.residuals import Residuals, shape_of, summarize
 
 DELTA_BIC = 10.0
@@ -92,7 +92,7 @@ class ModelFit:
 class _Model:
     """Maps internal coordinates to a model state: u[0] = ln(EI/EI0), then each effect's."""
 
-    def __init__(self, p: Passage, effects: tuple[Effect, ...]):
+    def __init__(self, p: ForwardModel, effects: tuple[Effect, ...]):
         self.p = p
         self.effects = effects
         self.params: list[list[Param]] = [e.params(p) for e in effects]
@@ -141,7 +141,7 @@ class _Model:
         return np.array(out)
 
 
-def fit_model(p: Passage, effects: tuple[Effect, ...], *, warm: ModelFit | None = None,
+def fit_model(p: ForwardModel, effects: tuple[Effect, ...], *, warm: ModelFit | None = None,
               max_nfev: int = 60) -> ModelFit:
     """Weighted least squares of EI and the effects' parameters; the last effect's starts are
     screened by cost and the ``N_REFINE`` best refined. ``warm``: a fit of the same effects
@@ -210,7 +210,7 @@ def fit_model(p: Passage, effects: tuple[Effect, ...], *, warm: ModelFit | None 
                     identifiable, m.state(best.x), note)
 
 
-def _ei_start(p: Passage) -> float:
+def _ei_start(p: ForwardModel) -> float:
     return p.EI0
 
 
@@ -227,7 +227,7 @@ class Candidate:
 
 @dataclass
 class Diagnosis:
-    """The closed-loop result of one passage (issue #4 §4)."""
+    """The closed-loop result of one passage."""
 
     EI_before: float
     EI_before_std: float
@@ -241,19 +241,19 @@ class Diagnosis:
     unexplained: bool
     unexplained_shape: dict | None
     notes: list[str] = field(default_factory=list)
-    passage: Passage | None = None
+    passage: ForwardModel | None = None
 
     @property
     def effect_names(self) -> tuple[str, ...]:
         return self.final.names
 
     def to_json(self) -> dict:
-        """The keys issue #4 asks for, to merge into Identification.to_json()."""
+        """The closed-loop keys of the JSON report, to merge into Identification.to_json()."""
         p = self.passage
         effects = []
         off = 1
-        _, coef, coef_std = p.residual_from_prediction(
-            p.predict(self.final.state), self.final.state.drift_free, coefficients=True)
+        _, coef, coef_std = p.residual_and_coefficients(
+            p.predict(self.final.state), self.final.state.drift_free)
         for e in self.final.effects:
             n = len(e.params(p))
             vals, stds = e.describe(p, self.final.values[off:off + n],
@@ -286,9 +286,9 @@ class Diagnosis:
 
 def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
              ident: Identification, *, effects: list[Effect] | None = None,
-             passage: Passage | None = None) -> Diagnosis:
+             passage: ForwardModel | None = None) -> Diagnosis:
     """Run the loop of the module docstring on one passage and its core identification."""
-    p = passage or Passage.build(site, t, channels, ident)
+    p = passage or ForwardModel.build(site, t, channels, ident)
     lib = library() if effects is None else list(effects)
     base = fit_model(p, ())
     if site.pulses and not site.vehicles:
@@ -376,7 +376,7 @@ def explains(current: ModelFit, fit: ModelFit) -> bool:
     return not fit.residuals.significant or excess_share(current, fit) >= MIN_SHARE
 
 
-def _best_pair(p: Passage, current: ModelFit, top: list[Candidate]):
+def _best_pair(p: ForwardModel, current: ModelFit, top: list[Candidate]):
     best = None
     for i in range(len(top)):
         for j in range(i + 1, len(top)):
@@ -399,7 +399,7 @@ def format_diagnosis(d: Diagnosis) -> str:
     """Plain-text summary for the terminal."""
     js = d.to_json()
     rel = d.EI_after / d.EI_before - 1 if d.EI_before else float("nan")
-    lines = ["closed loop (issue #4):",
+    lines = ["closed loop:",
              (f"  residual (normalised RMS): before {js['residual_before']:.3f}, after "
               f"{js['residual_after']:.3f}"),
              f"  EI before {d.EI_before:.6e}, after {d.EI_after:.6e} ± {d.EI_std:.2e} N m² "

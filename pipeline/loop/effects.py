@@ -1,4 +1,4 @@
-"""The effect library: what a real passage has that the declared model lacks (issue #4 §2).
+"""The effect library: what a real passage has that the declared model lacks (docs/method.md §7.3).
 
 Each effect is a small object with its name, its parameters (initial values and bounds), how it
 changes the forward model (:meth:`Effect.apply` on a :class:`~pipeline.loop.forward.ModelState`),
@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.loop.forward import ModelState, Passage, Track
+from pipeline.loop.forward import ForwardModel, ModelState
+from pipeline.sim.tracks import AxleTrack
 
 GAIN_NOTE = ("sensor gain is not identifiable against EI within one passage (both enter as "
              "gain/EI); it is not fitted: calibrate the sensors or compare passages")
@@ -54,25 +55,25 @@ class Effect:
 
     name = ""
 
-    def params(self, p: Passage) -> list[Param]:
+    def params(self, p: ForwardModel) -> list[Param]:
         raise NotImplementedError
 
-    def identifiable(self, p: Passage) -> tuple[bool, str]:
+    def identifiable(self, p: ForwardModel) -> tuple[bool, str]:
         return True, ""
 
-    def apply(self, p: Passage, state: ModelState, values: np.ndarray) -> None:
+    def apply(self, p: ForwardModel, state: ModelState, values: np.ndarray) -> None:
         raise NotImplementedError
 
-    def starts(self, p: Passage, state: ModelState, residual: np.ndarray) -> list[np.ndarray]:
+    def starts(self, p: ForwardModel, state: ModelState, residual: np.ndarray) -> list[np.ndarray]:
         """Starting values (parameter values, not internal) to screen; default the inits.
         state/residual: the current model (without this effect) at its fit."""
         return [np.array([q.init for q in self.params(p)])]
 
-    def n_linear(self, p: Passage) -> int:
+    def n_linear(self, p: ForwardModel) -> int:
         """Parameters fitted by linear least squares inside the residual (counted in BIC)."""
         return 0
 
-    def describe(self, p: Passage, values: np.ndarray, stds: np.ndarray,
+    def describe(self, p: ForwardModel, values: np.ndarray, stds: np.ndarray,
                  linear=None) -> tuple[dict, dict]:
         """Public parameters (name -> value) and their standard uncertainties; linear: the
         (coef, coef_std) of the per-sensor offsets and drifts, (n_s, 2) each."""
@@ -84,7 +85,7 @@ class BaselineDrift(Effect):
     """A linear drift b_i (unit/s) per sensor during the passage: reading += b (t − t₀). The
     offset a_i of every sensor is fitted in every model (by linear least squares, the core does
     the same from its quiet window); this effect frees the drift too, also linearly. A drift
-    that a baseline from pre-event data misses adds b T²/2 to W₀ (method.md §4)."""
+    that a baseline from pre-event data misses adds b T²/2 to W₀ (docs/method.md §5.1)."""
 
     name = "baseline_drift"
 
@@ -230,7 +231,7 @@ class SpeedProfile(Effect):
             acc = values[2 * k + 1]
             tau = p.t - v.entry_time
             s = _accelerated(tau, v0, acc, self.v_min)
-            state.tracks = [Track(tr.id, tr.vehicle, s - tr.offset, tr.P, tr.eta, tr.offset)
+            state.tracks = [AxleTrack(tr.id, tr.vehicle, s - tr.offset, tr.P, tr.eta, tr.offset)
                             if tr.vehicle == v.id else tr for tr in state.tracks]
 
     def starts(self, p, state, residual):
@@ -271,7 +272,7 @@ class LateralFactor(Effect):
 
     def apply(self, p, state, values):
         ratio = {v.id: r for v, r in zip(p.site.vehicles[1:], values)}
-        state.tracks = [Track(tr.id, tr.vehicle, tr.s, tr.P, tr.eta * ratio[tr.vehicle],
+        state.tracks = [AxleTrack(tr.id, tr.vehicle, tr.s, tr.P, tr.eta * ratio[tr.vehicle],
                               tr.offset) if tr.vehicle in ratio else tr for tr in state.tracks]
 
     def starts(self, p, state, residual):
@@ -317,7 +318,7 @@ class OtherTraffic(Effect):
     def apply(self, p, state, values):
         te, v, P = values
         s = v * (p.t - te)
-        state.tracks = state.tracks + [Track("other", "other", s, np.full(len(p.t), P), 1.0)]
+        state.tracks = state.tracks + [AxleTrack("other", "other", s, np.full(len(p.t), P), 1.0)]
 
     def starts(self, p, state, residual):
         L = p.site.structure.length
@@ -334,7 +335,7 @@ class OtherTraffic(Effect):
         ones = np.ones(len(p.t))
         blocks = []
         for k in range(0, len(nodes), 32):
-            R = np.stack([p.track_response(U, Track("other", "other", v * (p.t - te), ones, 1.0))
+            R = np.stack([p.track_response(U, AxleTrack("other", "other", v * (p.t - te), ones, 1.0))
                           for te, v in nodes[k:k + 32]], axis=2)  # (n_t, n_s, chunk)
             blocks.append(np.concatenate([
                 -np.einsum("t,tsg->sg", p.weights, R) / p.W_std[:, None],

@@ -1,4 +1,4 @@
-"""Forward model of one passage for closing the loop (method.md §5).
+"""Forward model of one passage for closing the loop (docs/method.md §7.1).
 
 Given parameters (EI and the parameters of the effects in the model) the model predicts, at every
 response sensor i and every sample t, the reading
@@ -27,6 +27,7 @@ Units: SI (m, N, s, N m²); strain sensors read strain (1).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -37,6 +38,7 @@ from pipeline.core.config import SiteConfig
 from pipeline.core.errors import DataError
 from pipeline.identify.integrals import Window, fit_baseline, window_weights
 from pipeline.identify.record import Identification, load_times, response_channels
+from pipeline.sim.tracks import AxleTrack
 from pipeline.structure.beam import Beam, eigenmodes, hermite_shape, mass_matrix
 from pipeline.structure.influence import SensorSpec, clamped_end_moment, sensor_load_vectors
 from pipeline.structure.site_model import site_beam
@@ -59,18 +61,6 @@ N_DAMPING_MODES = 3
 
 
 @dataclass
-class Track:
-    """One load path: position s (m) and load P (N) on the samples, lateral factor eta."""
-
-    id: str
-    vehicle: str
-    s: np.ndarray
-    P: np.ndarray
-    eta: float = 1.0
-    offset: float = 0.0  # m behind the vehicle's front axle
-
-
-@dataclass
 class ModelState:
     """Everything an effect may change, built fresh from the passage for each evaluation.
 
@@ -84,7 +74,7 @@ class ModelState:
     el_factor: np.ndarray
     k_v: list
     k_r: list
-    tracks: list[Track]
+    tracks: list[AxleTrack]
     lag: np.ndarray
     drift_free: bool = False
 
@@ -159,11 +149,20 @@ def noise_gain(sos: np.ndarray, n: int = 4096) -> float:
     return float(h @ h)
 
 
+class PredictionParts(NamedTuple):
+    """A prediction (n_t, n_s) and its terms: total = quasi_static + inertia + damping."""
+
+    total: np.ndarray
+    quasi_static: np.ndarray
+    inertia: np.ndarray
+    damping: np.ndarray
+
+
 @dataclass
-class Passage:
+class ForwardModel:
     """The θ-independent data of one passage and the forward model on it.
 
-    Build with :meth:`Passage.build`. Arrays are (n_t, n_s) with sensors in the order of
+    Build with :meth:`ForwardModel.build`. Arrays are (n_t, n_s) with sensors in the order of
     ``sensors``; ``y`` is the measurement minus its pre-event offset (the core's baseline).
     """
 
@@ -196,7 +195,7 @@ class Passage:
     modes_shapes: np.ndarray
     modes_omega: np.ndarray  # at EI0
     zeta: float
-    tracks: list[Track]
+    tracks: list[AxleTrack]
     positions_measured: dict[str, bool]
     base_k_v: list
     base_k_r: list
@@ -208,7 +207,7 @@ class Passage:
     # --- construction ------------------------------------------------------------------------
     @classmethod
     def build(cls, site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
-              ident: Identification) -> Passage:
+              ident: Identification) -> ForwardModel:
         """Precompute everything θ-independent from the record and its core identification."""
         t = np.asarray(t, float)
         dt = float(t[1] - t[0])
@@ -262,11 +261,14 @@ class Passage:
         modes = eigenmodes(beam.with_EI(beam.EI * EI0), n_modes)
         tracks, measured = _tracks(site, t, channels, quiet)
         st = site.structure
-        p = cls(site, t, sensors, names, y, y_lp, w, window, W_meas, W_std, sigma, sigma_lp,
-                sigma_lp.copy(), td_index, t_td < window.start, t_td > window.end, sos, f1, f_c,
-                EI0, beam, BandedStiffness(beam), Q, corr_z, corr_el, mass_matrix(beam),
-                modes.shapes, modes.omega, st.damping_ratio, tracks, measured,
-                [s.k_v for s in st.supports], [s.k_r for s in st.supports])
+        p = cls(site=site, t=t, sensors=sensors, channel_names=names, y=y, y_lp=y_lp, weights=w,
+                window=window, W_meas=W_meas, W_std=W_std, sigma=sigma, sigma_lp=sigma_lp,
+                sigma_td=sigma_lp.copy(), td_index=td_index, quiet_pre=t_td < window.start,
+                quiet_post=t_td > window.end, sos=sos, f1_hz=f1, f_c=f_c, EI0=EI0, beam=beam,
+                stiff=BandedStiffness(beam), Q=Q, corr_z=corr_z, corr_el=corr_el,
+                M=mass_matrix(beam), modes_shapes=modes.shapes, modes_omega=modes.omega,
+                zeta=st.damping_ratio, tracks=tracks, positions_measured=measured,
+                base_k_v=[s.k_v for s in st.supports], base_k_r=[s.k_r for s in st.supports])
         p.meta["f1_measured_hz"] = f1_meas
         p._psi = Q.T @ modes.shapes
         tt = t - window.start
@@ -286,7 +288,7 @@ class Passage:
         n_s = len(self.sensors)
         return ModelState(EI, np.ones(len(self.beam.EI)), list(self.base_k_v),
                           list(self.base_k_r),
-                          [Track(k.id, k.vehicle, k.s, k.P, k.eta, k.offset) for k in self.tracks],
+                          list(self.tracks),
                           np.zeros(n_s))
 
     @property
@@ -306,7 +308,7 @@ class Passage:
         V = self.stiff.solve(fac, self.M @ U)
         return U, V, EI_el
 
-    def operator(self, track: Track) -> scipy.sparse.csr_matrix:
+    def operator(self, track: AxleTrack) -> scipy.sparse.csr_matrix:
         """Sparse (n_t, n_dof) operator: row t holds η P(t) N(s(t)), so operator @ X gives
         Σ η P N·X along the track. Cached for the θ-independent tracks."""
         key = (id(track.s), id(track.P), track.eta)
@@ -323,13 +325,17 @@ class Passage:
             self._ops[key] = (track.s, track.P, op)
         return op
 
-    def track_response(self, X: np.ndarray, track: Track) -> np.ndarray:
+    def track_response(self, X: np.ndarray, track: AxleTrack) -> np.ndarray:
         """Σ η P(t) N(s(t))·X over one track, (n_t, n_cols)."""
         return self.operator(track) @ X
 
-    def predict(self, state: ModelState, *, parts: bool = False):
+    def predict(self, state: ModelState) -> np.ndarray:
         """Predicted readings (n_t, n_s) without the per-sensor offsets and drifts (those are
-        fitted linearly, see :meth:`residual_vector`); with parts=True a dict of the terms."""
+        fitted linearly, see :meth:`residual_vector`)."""
+        return self.predict_parts(state).total
+
+    def predict_parts(self, state: ModelState) -> PredictionParts:
+        """The prediction and its terms: quasi-static, inertia, damping (each (n_t, n_s))."""
         U, V, EI_el = self.fields(state)
         omega = self.modes_omega * np.sqrt(state.EI / self.EI0)
         n_s = self.n_sensors
@@ -356,9 +362,7 @@ class Passage:
             for i, lag in enumerate(state.lag):
                 if lag:
                     r[:, i] = np.interp(self.t - lag, self.t, r[:, i], left=0.0, right=0.0)
-        if parts:
-            return {"total": r, "quasi_static": qs, "inertia": -acc, "damping": -damp}
-        return r
+        return PredictionParts(r, qs, -acc, -damp)
 
     def residual_vector(self, state: ModelState) -> np.ndarray:
         """Stacked weighted residual: W₀ per sensor in σ units, then the low-passed time-domain
@@ -366,10 +370,17 @@ class Passage:
         offset (and drift, when ``state.drift_free``) eliminated by linear least squares."""
         return self.residual_from_prediction(self.predict(state), state.drift_free)
 
-    def residual_from_prediction(self, r: np.ndarray, drift_free: bool = False,
-                                 coefficients: bool = False):
-        """See :meth:`residual_vector`; coefficients=True also returns (coef, coef_std), each
-        (n_s, 2) with offset (unit) and drift (unit/s)."""
+    def residual_from_prediction(self, r: np.ndarray, drift_free: bool = False) -> np.ndarray:
+        """The residual vector of a prediction (see :meth:`residual_vector`)."""
+        return self._residual(r, drift_free, False)[0]
+
+    def residual_and_coefficients(self, r: np.ndarray, drift_free: bool = False
+                                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(residual vector, coef, coef_std) of a prediction: coef and coef_std (n_s, 2) hold
+        each sensor's fitted offset (unit) and drift (unit/s) and their standard deviations."""
+        return self._residual(r, drift_free, True)
+
+    def _residual(self, r: np.ndarray, drift_free: bool, with_std: bool):
         W_res = (self.W_meas - self.weights @ r) / self.W_std  # (n_s,)
         td = (self.y_lp[self.td_index] - lowpass(self.sos, r)[self.td_index]) / self.sigma_td
         res = np.concatenate([W_res[None, :], td], axis=0)  # (1 + n_td, n_s)
@@ -387,10 +398,9 @@ class Passage:
         coef_std = np.zeros((self.n_sensors, 2))
         nb = B.shape[1]
         coef[:, :nb] = sol
-        if coefficients:
+        if with_std:
             coef_std[:, :nb] = np.sqrt(np.diagonal(np.linalg.inv(N), axis1=1, axis2=2))
-        vec = res.T.ravel()
-        return (vec, coef, coef_std) if coefficients else vec
+        return res.T.ravel(), coef, coef_std
 
     def lowpass_columns(self, x: np.ndarray) -> np.ndarray:
         """The passage's low-pass along time (axis 0) of any array (n_t, ...)."""
@@ -422,7 +432,7 @@ def measured_f1(t: np.ndarray, y: np.ndarray, t_left: float, t_end: float,
 
 def _tracks(site: SiteConfig, t: np.ndarray, channels: dict, quiet: np.ndarray):
     """Load paths from the site and the record: measured x:/F: channels where present."""
-    out: list[Track] = []
+    out: list[AxleTrack] = []
     measured: dict[str, bool] = {}
     for v in site.vehicles:
         pos = channels.get(f"x:{v.id}")
@@ -431,9 +441,10 @@ def _tracks(site: SiteConfig, t: np.ndarray, channels: dict, quiet: np.ndarray):
             s = (pos - a.offset) if pos is not None else v.speed * (t - v.entry_time) - a.offset
             F = channels.get(f"F:{a.id}")
             P = np.asarray(F, float) if F is not None else np.full(len(t), a.load)
-            out.append(Track(a.id, v.id, np.asarray(s, float), P, v.lateral_factor, a.offset))
+            out.append(AxleTrack(a.id, v.id, np.asarray(s, float), P, v.lateral_factor,
+                                 a.offset))
     for p in site.pulses:
         F = channels[p.channel]
         F = F - float(np.mean(F[quiet]))
-        out.append(Track(p.id, "", np.full(len(t), p.x), F, 1.0))
+        out.append(AxleTrack(p.id, "", np.full(len(t), p.x), F, 1.0))
     return out, measured

@@ -1,4 +1,4 @@
-"""A report a person reads: Markdown with PNG figures (issue #4 §4).
+"""A report a person reads: Markdown with PNG figures (docs/method.md §7.4).
 
 ``write_report(diagnosis, ident, directory)`` writes ``report.md`` and four figures:
 
@@ -29,7 +29,7 @@ from pipeline.loop.diagnose import DELTA_BIC, Diagnosis
 def _lp_prediction(d: Diagnosis, fit) -> np.ndarray:
     p = d.passage
     r = p.predict(fit.state)
-    _, coef, _ = p.residual_from_prediction(r, fit.state.drift_free, coefficients=True)
+    _, coef, _ = p.residual_and_coefficients(r, fit.state.drift_free)
     tt = p.t - p.window.start
     r = r + coef[:, 0][None, :] + coef[:, 1][None, :] * tt[:, None]
     return p.lowpass_columns(r)
@@ -40,28 +40,50 @@ def write_report(d: Diagnosis, ident: Identification, directory: str | Path,
     """Write report.md and the figures into directory (created); returns the Markdown path."""
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
-    p = d.passage
-    t = p.t
+    _plot_fit(d, out / "fit.png")
+    _plot_residuals(d, out / "residuals.png")
+    _plot_integrals(d, out / "integrals.png")
+    _plot_effects(d, out / "effects.png")
+    md = out / "report.md"
+    md.write_text("\n".join(_markdown(d, title)), encoding="utf-8")
+    return md
+
+
+def _sensor_axes(n_s: int, height: float):
+    """One row of axes per sensor, sharing the time axis."""
+    return plt.subplots(n_s, 1, figsize=(9, height * n_s), sharex=True, squeeze=False)
+
+
+def _finish(fig, axes, title: str, path: Path, legend: str = "upper right",
+            fontsize: int = 8) -> None:
+    """Legend on the first row, time label on the last, title; write the PNG and close."""
+    axes[0, 0].legend(loc=legend, fontsize=fontsize)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _plot_fit(d: Diagnosis, path: Path) -> None:
+    """The low-passed measurement against the model before and after the effects."""
+    p, t, w = d.passage, d.passage.t, d.passage.window
     before = _lp_prediction(d, d.base)
     after = _lp_prediction(d, d.final)
-    n_s = p.n_sensors
-    w = p.window
-
-    fig, axes = plt.subplots(n_s, 1, figsize=(9, 2.2 * n_s), sharex=True, squeeze=False)
+    fig, axes = _sensor_axes(p.n_sensors, 2.2)
     for i, ax in enumerate(axes[:, 0]):
         ax.plot(t, p.y_lp[:, i], "k", lw=1.2, label="measured (low-passed)")
         ax.plot(t, before[:, i], "C3--", lw=1, label="model before")
         ax.plot(t, after[:, i], "C0", lw=1, label="model after")
         ax.axvspan(w.start, w.end, color="0.93", zorder=0)
         ax.set_ylabel(p.sensors[i].id)
-    axes[0, 0].legend(loc="upper right", fontsize=8)
-    axes[-1, 0].set_xlabel("t [s]")
-    fig.suptitle(f"measured vs model (low-pass {p.f_c:.2f} Hz)")
-    fig.tight_layout()
-    fig.savefig(out / "fit.png", dpi=90)
-    plt.close(fig)
+    _finish(fig, axes, f"measured vs model (low-pass {p.f_c:.2f} Hz)", path)
 
-    fig, axes = plt.subplots(n_s, 1, figsize=(9, 2.0 * n_s), sharex=True, squeeze=False)
+
+def _plot_residuals(d: Diagnosis, path: Path) -> None:
+    """The time-domain residual before and after, in σ units."""
+    p, t, w, n_s = d.passage, d.passage.t, d.passage.window, d.passage.n_sensors
+    fig, axes = _sensor_axes(n_s, 2.0)
     t_td = t[p.td_index]
     for i, ax in enumerate(axes[:, 0]):
         for fit, style, lab in ((d.base, "C3.", "before"), (d.final, "C0.", "after")):
@@ -70,14 +92,13 @@ def write_report(d: Diagnosis, ident: Identification, directory: str | Path,
         ax.axhline(0, color="k", lw=0.5)
         ax.axvspan(w.start, w.end, color="0.93", zorder=0)
         ax.set_ylabel(f"{p.sensors[i].id} [σ]")
-    axes[0, 0].legend(loc="upper right", fontsize=8)
-    axes[-1, 0].set_xlabel("t [s]")
-    fig.suptitle("time-domain residual in σ units (grey: integration window)")
-    fig.tight_layout()
-    fig.savefig(out / "residuals.png", dpi=90)
-    plt.close(fig)
+    _finish(fig, axes, "time-domain residual in σ units (grey: integration window)", path)
 
-    fig, axes = plt.subplots(n_s, 1, figsize=(9, 2.0 * n_s), sharex=True, squeeze=False)
+
+def _plot_integrals(d: Diagnosis, path: Path) -> None:
+    """Running integrals with W₀ measured, before and after, and the averaged tail."""
+    p, t, w = d.passage, d.passage.t, d.passage.window
+    fig, axes = _sensor_axes(p.n_sensors, 2.0)
     for i, ax in enumerate(axes[:, 0]):
         run = np.concatenate([[0.0], np.cumsum(0.5 * (p.y[1:, i] + p.y[:-1, i]) * np.diff(t))])
         sel = t >= w.start
@@ -88,13 +109,11 @@ def write_report(d: Diagnosis, ident: Identification, directory: str | Path,
             ax.axhline(Wp, color=c, ls="--", lw=1, label=lab)
         ax.axvspan(w.end - w.tail, w.end, color="C2", alpha=0.2, label="averaged tail")
         ax.set_ylabel(f"{p.sensors[i].id} [unit·s]")
-    axes[0, 0].legend(loc="lower right", fontsize=7)
-    axes[-1, 0].set_xlabel("t [s]")
-    fig.suptitle("running integrals and the decay window")
-    fig.tight_layout()
-    fig.savefig(out / "integrals.png", dpi=90)
-    plt.close(fig)
+    _finish(fig, axes, "running integrals and the decay window", path, "lower right", 7)
 
+
+def _plot_effects(d: Diagnosis, path: Path) -> None:
+    """ΔBIC of every candidate tried, round by round, against the threshold."""
     fig, ax = plt.subplots(figsize=(9, 3))
     labels, values, colors = [], [], []
     for k, rnd in enumerate(d.rounds):
@@ -110,9 +129,12 @@ def write_report(d: Diagnosis, ident: Identification, directory: str | Path,
     ax.set_ylabel("sign·log10(1 + |ΔBIC|)")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out / "effects.png", dpi=90)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
 
+
+def _markdown(d: Diagnosis, title: str) -> list[str]:
+    """The report's lines: EI before and after, effects, candidates, notes, figures."""
     js = d.to_json()
     lines = [f"# Closed-loop identification{': ' + title if title else ''}", "",
              f"- EI before (core): {d.EI_before:.6e} ± {d.EI_before_std:.2e} N m²",
@@ -143,6 +165,6 @@ def write_report(d: Diagnosis, ident: Identification, directory: str | Path,
     lines += ["", "## Figures", "", "![measured vs model](fit.png)", "",
               "![residuals](residuals.png)", "", "![running integrals](integrals.png)", "",
               "![candidates](effects.png)", ""]
-    md = out / "report.md"
-    md.write_text("\n".join(lines), encoding="utf-8")
-    return md
+    return lines
+
+

@@ -1,4 +1,4 @@
-"""Residuals of a model against one passage (issue #4 §1; method.md §5).
+"""Residuals of a model against one passage (docs/method.md §7.2).
 
 Three forms, all in units of their noise σ so they can be stacked and compared:
 
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.stats
 
-from pipeline.loop.forward import ModelState, Passage
+from pipeline.loop.forward import ForwardModel, ModelState
 
 #: One-sided level of the χ² test for a significant residual.
 SIGNIFICANCE = 1e-3
@@ -71,8 +71,8 @@ class Residuals:
                                for s in self.per_sensor]}
 
 
-def summarize(p: Passage, vector: np.ndarray, n_params: int) -> Residuals:
-    """Statistics of a stacked residual vector from :meth:`Passage.residual_vector`."""
+def summarize(p: ForwardModel, vector: np.ndarray, n_params: int) -> Residuals:
+    """Statistics of a stacked residual vector from :meth:`ForwardModel.residual_vector`."""
     n_s = p.n_sensors
     W = vector[:n_s]
     td = vector[n_s:].reshape(n_s, p.n_td)
@@ -92,12 +92,12 @@ def summarize(p: Passage, vector: np.ndarray, n_params: int) -> Residuals:
                      vector)
 
 
-def residuals(p: Passage, state: ModelState, n_params: int = 1) -> Residuals:
+def residuals(p: ForwardModel, state: ModelState, n_params: int = 1) -> Residuals:
     """Residuals of the model state on the passage."""
     return summarize(p, p.residual_vector(state), n_params)
 
 
-def shape_of(p: Passage, state: ModelState, res: Residuals) -> dict:
+def shape_of(p: ForwardModel, state: ModelState, res: Residuals) -> dict:
     """Describe an unexplained residual: where it is largest and what it looks like.
 
     Projects each sensor's low-passed residual on three shapes — the prediction itself (a

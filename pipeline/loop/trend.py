@@ -1,5 +1,5 @@
 """Effects across passages: the environmental trend of EI and the linearity check
-(issue #4 §2–3; method.md §5).
+(docs/method.md §8).
 
 ``environmental_trend``: over a series of passages EI moves with temperature (asphalt, bearings,
 composite action). With a temperature per passage (°C, e.g. the mean of a ``T:<id>`` channel)

@@ -10,7 +10,7 @@ modal part ("mode acceleration" correction):
     r_i(t) = Σₙ ψᵢₙ yₙ(t) + [ r_i,static(t) − Σₙ ψᵢₙ pₙ(t)/ωₙ² ]
 
 with ψᵢₙ the sensor's reading of mode n and r_i,static the influence-line response. The time
-integral of r_i is then exactly the static response to the time-integrated load (method.md §1),
+integral of r_i is then exactly the static response to the time-integrated load (docs/method.md §1.6),
 whatever the number of modes kept, which is what makes the simulator a fair ground truth.
 """
 

@@ -12,7 +12,8 @@ from pipeline.core.config import Vehicle
 
 @dataclass(frozen=True)
 class AxleTrack:
-    """One axle: position s (m) and load P (N) at the sample times t (s) of the simulation.
+    """One load path: position s (m) and load P (N) at the sample times t (s), simulated or
+    reconstructed from a record (the loop's forward model; a pulse is a track at rest).
 
     eta: lateral factor, the share of P carried by the modelled girder (the beam sees η·P; a load
     cell or WIM channel measures P).
@@ -23,6 +24,7 @@ class AxleTrack:
     s: np.ndarray
     P: np.ndarray
     eta: float = 1.0
+    offset: float = 0.0  # m behind the vehicle's front axle
 
 
 def constant_speed_position(t: np.ndarray, vehicle: Vehicle) -> np.ndarray:

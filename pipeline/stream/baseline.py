@@ -1,4 +1,4 @@
-"""Baseline (offset, drift) and noise model from quiet data, for the integral W (method.md §4).
+"""Baseline (offset, drift) and noise model from quiet data, for the integral W (docs/method.md §5.1).
 
 What is implemented
 -------------------
@@ -9,7 +9,7 @@ What is implemented
   into non-overlapping sub-windows of τ = m·Δt, each is integrated (rectangle rule), and
   ``S = Σ I_j² / ((n_b − p) τ)``. The integral of noise over a window T then has
   ``std ≈ sqrt(S·T)`` whatever the noise colour, as long as τ exceeds its correlation time; for white
-  noise S = σ²Δt, so this reduces to ``σ·sqrt(T·Δt)`` (method.md §4 "Noise").
+  noise S = σ²Δt, so this reduces to ``σ·sqrt(T·Δt)`` (docs/method.md §5.2).
 - Covariance of (a, b): ``(XᵀX)⁻¹ · S/Δt``. For white noise S/Δt = σ², the ordinary LS covariance;
   for coloured noise it is the long-run (HAC-style) covariance, exact for the offset of a flat
   low-frequency spectrum and a fair approximation for the drift.

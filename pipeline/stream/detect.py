@@ -1,7 +1,7 @@
 """Passage detection: onset and decay triggers with on/off thresholds (ObsPy-trigger style).
 
 A passage is the stretch from an onset to the decay of the response, the window over which the
-static substitute integrates (method.md §1, §4 "Truncation": stop after decay).
+static substitute integrates (docs/method.md §1.3, §6.2: stop after decay).
 
 What is implemented (per sample i of the stream, in this order)
 ---------------------------------------------------------------

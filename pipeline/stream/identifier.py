@@ -37,6 +37,7 @@ from pipeline.identify.integrals import Window
 from pipeline.identify.record import fundamental_frequency, identify_passage
 from pipeline.stream.align import ChannelAligner, Gap
 from pipeline.stream.detect_types import AxleEvent, DetectParams
+from pipeline.stream.results import PassageResult, of_window
 from pipeline.stream.windows import CompletedPassage, PassageAssembler
 
 log = logging.getLogger(__name__)
@@ -171,10 +172,8 @@ class PassagePipeline:
         self._collect()
         if self._assembler.active:
             self.counters.aborted += 1
-            result = {"passage": self._next_number(),
-                      "status": "aborted", "reason": reason, "site": self.site.name}
-            self.results.append(result)
-            self.on_result(result)
+            self._publish(PassageResult(self._next_number(), self.site.name, "aborted",
+                                        reason=reason))
         self._aligner = None
         self._assembler = PassageAssembler(self.params,
                                            event_timing=self._assembler.event_timing)
@@ -238,16 +237,12 @@ class PassagePipeline:
             reason = self.incomplete_reason(cp)
             if reason:
                 self.counters.aborted += 1
-                result = {"passage": number, "site": self.site.name,
-                          "stage": "identify", "status": "aborted", "reason": reason,
-                          "t0_ns": cp.t0_ns, "window_ns": window_json(cp)}
-                self.results.append(result)
-                self.on_result(result)
+                self._publish(of_window(cp, number, self.site.name, "identify", "aborted",
+                                        reason=reason))
                 continue
             result = self.identify(cp, number)
-            self.results.append(result)
-            self.on_result(result)
-            if self.diagnose and result.get("status") in ("ok", "timed_out"):
+            self._publish(result)
+            if self.diagnose and result.identified:
                 job = (cp, result, self._last_identification, self.passage_site(cp),
                        self._take_temperature())
                 if self._jobs is not None:
@@ -257,11 +252,9 @@ class PassagePipeline:
         aborted = self._assembler.aborted
         for a in aborted:
             self.counters.aborted += 1
-            result = {"passage": self._next_number(),
-                      "status": "aborted", "reason": a.reason, "start_ns": a.start_ns,
-                      "onset_ns": a.onset_ns, "site": self.site.name}
-            self.results.append(result)
-            self.on_result(result)
+            self._publish(PassageResult(self._next_number(), self.site.name, "aborted",
+                                        reason=a.reason,
+                                        body={"start_ns": a.start_ns, "onset_ns": a.onset_ns}))
         aborted.clear()  # reported: the assembler's list must not grow for days
 
     def _vehicle_events_of(self, cp: CompletedPassage) -> list[Event]:
@@ -340,19 +333,22 @@ class PassagePipeline:
         self._reported += 1
         return self._reported
 
-    def identify(self, cp: CompletedPassage, number: int | None = None) -> dict:
-        """Identify one completed passage; returns the result dict published on …/result.
+    def _publish(self, result: PassageResult) -> None:
+        message = result.to_json()
+        self.results.append(message)
+        self.on_result(message)
+
+    def identify(self, cp: CompletedPassage, number: int | None = None) -> PassageResult:
+        """Identify one completed passage (the result published on …/result).
         ``number``: the passage's number (default: the next one)."""
         t, channels, window = passage_arrays(cp)
-        w = cp.window
-        head = {"passage": self._next_number() if number is None else number, "site": self.site.name, "t0_ns": cp.t0_ns,
-                "window_ns": window_json(cp)}
+        number = self._next_number() if number is None else number
         try:
             site = self.passage_site(cp)
             res = identify_passage(site, t, channels, window=window)
         except BridgeidError as exc:
             self.counters.failed += 1
-            return {**head, "status": "failed", "reason": str(exc)}
+            return of_window(cp, number, self.site.name, "identify", "failed", reason=str(exc))
         speed_rel = self.speed_uncertainty(cp)
         if speed_rel:
             # W₀ ∝ 1/v for declared loads at a measured constant speed: the speed's relative
@@ -361,10 +357,11 @@ class PassagePipeline:
                           notes=[*res.notes, (f"EI_std includes the measured speed's relative "
                                               f"uncertainty {speed_rel:.2e} (axle detectors)")])
         self._last_identification = res
-        return {**head, "stage": "identify", "status": "timed_out" if w.timed_out else "ok",
-                **res.to_json(), "vehicles": [{"id": v.id, "speed": v.speed,
-                                               "entry_time": v.entry_time}
-                                              for v in site.vehicles]}
+        vehicles = [{"id": v.id, "speed": v.speed, "entry_time": v.entry_time}
+                    for v in site.vehicles]
+        return of_window(cp, number, self.site.name, "identify",
+                         "timed_out" if cp.window.timed_out else "ok",
+                         body={**res.to_json(), "vehicles": vehicles})
 
     @property
     def pending_diagnoses(self) -> int:
@@ -382,12 +379,10 @@ class PassagePipeline:
             except queue.Empty:
                 break
             cp, result = job[0], job[1]
-            skipped = {"passage": result["passage"], "site": self.site.name, "stage": "diagnosis",
-                       "t0_ns": cp.t0_ns, "window_ns": result["window_ns"], "status": "skipped",
-                       "reason": "the pipeline stopped before the loop was closed on this "
-                                 "passage (re-run `bridgeid identify` on the log)"}
-            self.results.append(skipped)
-            self.on_result(skipped)
+            self._publish(of_window(
+                cp, result.passage, self.site.name, "diagnosis", "skipped",
+                reason="the pipeline stopped before the loop was closed on this passage "
+                       "(re-run `bridgeid identify` on the log)"))
             self._jobs.task_done()
         self._jobs.put(None)
         self._worker.join()
@@ -404,9 +399,7 @@ class PassagePipeline:
                 self._jobs.task_done()
 
     def _run_diagnosis(self, job) -> None:
-        diag = self.diagnosis(*job)
-        self.results.append(diag)
-        self.on_result(diag)
+        self._publish(self.diagnosis(*job))
 
     def _take_temperature(self) -> float | None:
         """Mean of the T: channels since the last passage (and start a new mean)."""
@@ -414,20 +407,19 @@ class PassagePipeline:
         self._temperature = {}
         return float(np.mean(list(temps.values()))) if temps else None
 
-    def diagnosis(self, cp: CompletedPassage, result: dict, ident, site: SiteConfig,
-                  temperature: float | None) -> dict:
+    def diagnosis(self, cp: CompletedPassage, result: PassageResult, ident, site: SiteConfig,
+                  temperature: float | None) -> PassageResult:
         """Close the loop on a passage identified (``ident``, on ``site`` with the vehicles
         placed); add the series' environmental trend."""
         from pipeline.loop.diagnose import diagnose
         from pipeline.loop.trend import fit_environmental_trend
 
         t, channels, _ = passage_arrays(cp)
-        head = {"passage": result["passage"], "site": self.site.name, "stage": "diagnosis",
-                "t0_ns": cp.t0_ns, "window_ns": result["window_ns"]}
         try:
             d = diagnose(site, t, channels, ident).to_json()
         except BridgeidError as exc:
-            return {**head, "status": "failed", "reason": str(exc)}
+            return of_window(cp, result.passage, self.site.name, "diagnosis", "failed",
+                             reason=str(exc))
         hours = (cp.t0_ns / 3.6e12) % 24.0
         self._series.append((d["EI_after"], d["EI_std"], hours, temperature))
         trend = None
@@ -442,14 +434,8 @@ class PassagePipeline:
                 trend = fit.to_json()
             except ValueError as exc:
                 trend = {"name": "environmental_trend", "error": str(exc)}
-        return {**head, "status": "ok", "temperature": temperature, **d,
-                "environmental_trend": trend}
-
-
-def window_json(cp: CompletedPassage) -> dict[str, int]:
-    """The passage's window in a result: start, onset, decay and end, ns."""
-    w = cp.window
-    return {"start": w.start_ns, "onset": w.onset_ns, "decay": w.decay_ns, "end": w.end_ns}
+        return of_window(cp, result.passage, self.site.name, "diagnosis", "ok",
+                         body={"temperature": temperature, **d, "environmental_trend": trend})
 
 
 def passage_arrays(cp: CompletedPassage) -> tuple[np.ndarray, dict[str, np.ndarray], Window]:

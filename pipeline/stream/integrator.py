@@ -1,4 +1,4 @@
-"""Running time integral ∫y dt of uniformly sampled channels (method.md §4), chunk-invariant.
+"""Running time integral ∫y dt of uniformly sampled channels (docs/method.md §6.3), chunk-invariant.
 
 What is implemented
 -------------------
@@ -10,7 +10,7 @@ tiles of ``TILE`` consecutive samples counted from the window start, each tile i
 pairwise summation over a contiguous row, and the tile sums are added in order with Neumaier
 (compensated) summation. A block boundary therefore never changes which additions are done.
 
-For the baseline a + b(t − t_ref) to be subtracted analytically afterwards (method.md §4 "Offset
+For the baseline a + b(t − t_ref) to be subtracted analytically afterwards (docs/method.md §5.1 "Offset
 and drift"), the result also carries ``T = ∫1 dt = (N−1)Δt`` and ``∫(t − t_ref) dt``; on a uniform
 grid the trapezoidal rule is exact for linear functions, so both are closed forms of N and the
 first/last sample times: no extra running sums are needed. ``W = ∫y dt − a·T − b·∫(t−t_ref)dt``,

@@ -4,7 +4,7 @@ Degrees of freedom per node: deflection w (m, positive downward) and slope θ = 
 Hermite cubic elements give exact nodal values for loads at nodes (or consistent loads) on
 prismatic elements, and since the static field between loaded points is exactly cubic, their
 interpolation is exact too: influence lines computed here carry no discretisation error when
-the sensor positions are nodes (method.md §3).
+the sensor positions are nodes (docs/method.md §1.5).
 
 The stiffness is kept banded (half-bandwidth 3 in the natural node order) and solved with
 ``scipy.linalg.solveh_banded``; a dense matrix is never formed for static solves.

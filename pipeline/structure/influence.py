@@ -1,7 +1,7 @@
 """Sensor influence lines on an FE beam, by one static solve per sensor (Maxwell–Betti).
 
 For a displacement sensor at node x₀, the deflection at x₀ under a unit load at s equals the
-deflection at s under a unit load at x₀ (method.md §2): one solve ``u = K⁻¹ e(x₀)`` gives the whole
+deflection at s under a unit load at x₀ (docs/method.md §3.1): one solve ``u = K⁻¹ e(x₀)`` gives the whole
 influence line as the Hermite interpolation of u, exact because the field is cubic between nodes.
 
 For a strain gauge at node x₀, z (m) below the neutral axis, ε = z·M/EI with M the sagging moment

@@ -1,4 +1,4 @@
-"""Closed forms for a simply supported prismatic span of length L (seed §2, §3; method.md §2).
+"""Closed forms for a simply supported prismatic span of length L (seed §2, §3; docs/method.md §3.3).
 
 Sign convention: deflection w and load positive downward; sagging moment positive.
 Every influence function is for EI = 1; divide by the real EI.
@@ -23,7 +23,7 @@ def influence_line(L: float, x: float, s) -> np.ndarray:
 
 
 def influence_area(L: float, x: float) -> float:
-    """G(x) = ∫₀ᴸ g(x, s) ds, m⁴ (method.md §2): x (L³ − 2 L x² + x³) / 24; 5 L⁴/384 at midspan."""
+    """G(x) = ∫₀ᴸ g(x, s) ds, m⁴ (docs/method.md §3.3): x (L³ − 2 L x² + x³) / 24; 5 L⁴/384 at midspan."""
     return x * (L**3 - 2.0 * L * x**2 + x**3) / 24.0
 
 
@@ -36,7 +36,7 @@ def moment_influence_line(L: float, x: float, s) -> np.ndarray:
 
 
 def moment_influence_area(L: float, x: float) -> float:
-    """∫₀ᴸ M₁(x, s) ds = x (L − x) / 2, m² (method.md §2, strain gauges)."""
+    """∫₀ᴸ M₁(x, s) ds = x (L − x) / 2, m² (docs/method.md §1.4, §3.3)."""
     return x * (L - x) / 2.0
 
 

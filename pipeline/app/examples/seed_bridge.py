@@ -1,4 +1,4 @@
-"""The seed's bridge as a worked example (seed §6; issue #2 §6).
+"""The seed's bridge as a worked example (the seed paper's §6).
 
 Five spans 39 + 3 × 46.8 + 39 m, m = 4300 kg/m, design EI = 20 214 328 317 N m², sensor at the
 middle of span 4 (x = 156 m). Two 409 kN trucks (152 kN front, 257 kN rear axle, 4.5 m apart) at
