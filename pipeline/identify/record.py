@@ -263,18 +263,7 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     notes: list[str] = []
     responses = response_channels(site, channels)
     check_physical_range(t, channels)
-    EI_guess = site.structure.EI_design
-    if EI_guess is None:
-        # Without a design EI the fundamental period is unknown: a first pass to the end of the
-        # record gives EI, hence f₁, hence the decay window of the second pass.
-        first = identify_passage(
-            site, t, channels, window=Window(float(load_times(site, t, channels)[0]) - min(
-                0.5, 0.1 * site.identify.pre_window), float(t[-1]), min(2.0, 0.1 * (
-                    t[-1] - t[0]))), modal_terms=()) if window is None else None
-        EI_guess = first.EI if first is not None else 1.0
-    f1 = fundamental_frequency(site, EI_guess)
-    if window is None:
-        window = find_window(site, t, channels, f1)
+    window, f1 = _window_and_f1(site, t, channels, window)
     if window.timed_out:
         notes.append("the response did not decay within the record or identify.max_duration: "
                      "the window was cut and W0 carries a truncation error")
@@ -314,6 +303,38 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     check_load_is_seen([name for _, name in responses], W, W_std, A, site.structure.EI_design)
 
     rigid = all(s.k_v is None and s.k_r is None for s in site.structure.supports)
+    EI, EI_std, chi2, dof, method, params = _estimate(site, beam, sensors, loads, A, A_std, W,
+                                                      W_std, rigid, notes)
+    per_sensor = [_sensor_result(sen, name, ci, a, a_sd)
+                  for (sen, name), ci, a, a_sd in zip(responses, integrals, A, A_std)]
+    modal = {}
+    if modal_terms and site.identify.parameters == ("EI",) and rigid:
+        modal = modal_series(beam, sensors, loads, W, W_std, A_std, modal_terms)
+    return Identification(EI, EI_std, method, window, per_sensor, modal, params, chi2, dof,
+                          notes, load_sources, f1, findings(site, t, channels))
+
+
+def _window_and_f1(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
+                   window: Window | None) -> tuple[Window, float]:
+    """The integration window (given, or found in the data) and the fundamental frequency, Hz,
+    at the design EI (without one: at the EI of a first pass to the end of the record)."""
+    EI_guess = site.structure.EI_design
+    if EI_guess is None:
+        # Without a design EI the fundamental period is unknown: a first pass to the end of the
+        # record gives EI, hence f₁, hence the decay window of the second pass.
+        first = identify_passage(
+            site, t, channels, window=Window(float(load_times(site, t, channels)[0]) - min(
+                0.5, 0.1 * site.identify.pre_window), float(t[-1]), min(2.0, 0.1 * (
+                    t[-1] - t[0]))), modal_terms=()) if window is None else None
+        EI_guess = first.EI if first is not None else 1.0
+    f1 = fundamental_frequency(site, EI_guess)
+    return (window if window is not None else find_window(site, t, channels, f1)), f1
+
+
+def _estimate(site: SiteConfig, beam, sensors, loads: LoadIntegral, A, A_std, W, W_std,
+              rigid: bool, notes: list[str]):
+    """(EI, EI_std, chi2, dof, method, params): one EI in closed form (docs/method.md §3.2), or
+    the FE least squares over the declared parameters (§4)."""
     params_spec = site.identify.parameters
     if params_spec == ("EI",) and rigid:
         est = single_ei(A, W, W_std, A_std)
@@ -338,17 +359,15 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
         method = "static substitute, FE least squares (" + ", ".join(fit.names) + ")"
         if not rigid and params_spec == ("EI",):
             notes.append("elastic supports declared: EI fitted with the FE model, springs fixed")
-    per_sensor = []
-    for (sen, name), ci, a, a_sd in zip(responses, integrals, A, A_std):
-        ei_i = a / ci.W if ci.W != 0 else np.inf
-        rel = np.sqrt((ci.W_std / ci.W) ** 2 + (a_sd / a) ** 2) if ci.W and a else np.inf
-        per_sensor.append(SensorResult(sen.id, sen.x, sen.quantity, name, ci.W, ci.W_std, a,
-                                       a_sd, float(ei_i), float(abs(ei_i) * rel)))
-    modal = {}
-    if modal_terms and params_spec == ("EI",) and rigid:
-        modal = modal_series(beam, sensors, loads, W, W_std, A_std, modal_terms)
-    return Identification(EI, EI_std, method, window, per_sensor, modal, params, chi2, dof,
-                          notes, load_sources, f1, findings(site, t, channels))
+    return EI, EI_std, chi2, dof, method, params
+
+
+def _sensor_result(sen, name: str, ci: ChannelIntegral, a: float, a_sd: float) -> SensorResult:
+    """One sensor's own EI = A / W₀ and its σ (W₀ and A independent)."""
+    ei_i = a / ci.W if ci.W != 0 else np.inf
+    rel = np.sqrt((ci.W_std / ci.W) ** 2 + (a_sd / a) ** 2) if ci.W and a else np.inf
+    return SensorResult(sen.id, sen.x, sen.quantity, name, ci.W, ci.W_std, a, a_sd,
+                        float(ei_i), float(abs(ei_i) * rel))
 
 
 def beam_with_design_scale(beam, site: SiteConfig):

@@ -249,13 +249,11 @@ class PassagePipeline:
                     self._jobs.put(job)
                 else:
                     self._run_diagnosis(job)
-        aborted = self._assembler.aborted
-        for a in aborted:
+        for a in self._assembler.pop_aborted():
             self.counters.aborted += 1
             self._publish(PassageResult(self._next_number(), self.site.name, "aborted",
                                         reason=a.reason,
                                         body={"start_ns": a.start_ns, "onset_ns": a.onset_ns}))
-        aborted.clear()  # reported: the assembler's list must not grow for days
 
     def _vehicle_events_of(self, cp: CompletedPassage) -> list[Event]:
         """Vehicle events whose entry lies in the passage's window or one pre-window before."""

@@ -184,6 +184,12 @@ class PassageAssembler:
         done, self._done = self._done, []
         return done
 
+    def pop_aborted(self) -> list[AbortedPassage]:
+        """Passages aborted since the last call (each reported once; the list does not grow
+        over days of operation)."""
+        aborted, self.aborted = self.aborted, []
+        return aborted
+
     def live_integrals(self) -> dict[str, float]:
         """Running ∫y dt per channel of the passage in progress ((unit)·s); empty when idle."""
         if self._live is None or self._names is None:
