@@ -52,7 +52,7 @@ def test_parse_logging_defaults_and_values() -> None:
 
 
 @pytest.mark.parametrize("table,needle", [
-    ({"dir": "x"}, "unknown key 'dir'"),
+    ({"dir": "x"}, "logging.dir: unknown key"),
     ({"compression": "gzip"}, "compression"),
     ({"rotate_bytes": -1}, "rotate_bytes"),
     ({"rotate_bytes": 1.5}, "rotate_bytes"),

@@ -88,11 +88,11 @@ def test_tls_and_auth_settings_validated(pki: Path) -> None:
     assert str(pki / "pipeline.pem") in conf.get_json("transport/link/tls/listen_certificate")
     assert "pipe-secret" in conf.get_json("transport/auth/usrpwd/password")
     bad = [
-        ({"mode": "peer", "listen": ["tls/127.0.0.1:1"]}, "[zenoh] endpoint"),
+        ({"mode": "peer", "listen": ["tls/127.0.0.1:1"]}, "zenoh.tls: endpoint"),
         ({"mode": "peer", "connect": ["tcp/127.0.0.1:1"], "tls": {"root_ca": "nope.pem"}},
-         "[zenoh.tls] root_ca: no such file"),
+         "zenoh.tls.root_ca: no such file"),
         ({"mode": "peer", "connect": ["tcp/127.0.0.1:1"], "tls": {"root_ca": str(pki / "ca.pem"),
-                                                               "ca": 1}}, "unknown key 'ca'"),
+                                                               "ca": 1}}, "zenoh.tls.ca: unknown key"),
         ({"mode": "peer", "listen": ["tls/127.0.0.1:1"], "tls": {"root_ca": str(pki / "ca.pem")}},
          "certificate, private_key"),
         ({"mode": "peer", "connect": ["tcp/127.0.0.1:1"],

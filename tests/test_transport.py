@@ -36,7 +36,7 @@ def test_parse_zenoh_valid() -> None:
 
 
 @pytest.mark.parametrize("table,needle", [
-    ({"listen": ["tcp/127.0.0.1:1"], "scouting": True}, "unknown key 'scouting'"),
+    ({"listen": ["tcp/127.0.0.1:1"], "scouting": True}, "zenoh.scouting: unknown key"),
     ({"mode": "mesh", "listen": ["tcp/127.0.0.1:1"]}, "mode"),
     ({"listen": "tcp/127.0.0.1:1"}, "listen: expected a list"),
     ({"listen": ["tcp/0.0.0.0:7447"]}, "wildcard"),

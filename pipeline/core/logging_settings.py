@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
-from pipeline.core.errors import ConfigError
+from pipeline.core.toml_table import Table
 
 #: MCAP chunk compressions the recorder offers
 COMPRESSIONS = ("lz4", "none", "zstd")
@@ -35,41 +34,22 @@ class LoggingSettings:
 
 def parse_logging(table: dict, where: str) -> LoggingSettings:
     """Validate a TOML ``[logging]`` table; ConfigError names ``where`` and the key."""
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: [logging] must be a table, got {type(table).__name__}")
-    defaults = LoggingSettings()
-    allowed = set(LoggingSettings.__dataclass_fields__)
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ConfigError(f"{where}: [logging] unknown key {unknown[0]!r} "
-                          f"(allowed: {sorted(allowed)})")
-
-    def number(key: str, integer: bool) -> Any:
-        value = table.get(key, getattr(defaults, key))
-        ok_types = (int,) if integer else (int, float)
-        if isinstance(value, bool) or not isinstance(value, ok_types) or value < 0:
-            kind = "a non-negative integer" if integer else "a non-negative number"
-            raise ConfigError(f"{where}: [logging] {key}: expected {kind}, got {value!r}")
-        return value
-
-    directory = table.get("directory", defaults.directory)
-    if not isinstance(directory, str) or not directory:
-        raise ConfigError(f"{where}: [logging] directory: expected a path string, got "
-                          f"{directory!r}")
-    compression = table.get("compression", defaults.compression)
+    t = Table(table, where, "logging")
+    d = LoggingSettings()
+    directory = t.get("directory", str, d.directory)
+    if not directory:
+        t.fail("logging.directory", "expected a path string, got ''")
+    compression = t.get("compression", str, d.compression)
     if compression not in COMPRESSIONS:
-        raise ConfigError(f"{where}: [logging] compression: expected one of "
-                          f"{sorted(COMPRESSIONS)}, got {compression!r}")
-    chunk_size = number("chunk_size", True)
+        t.fail("logging.compression", f"expected one of {list(COMPRESSIONS)}, got {compression!r}")
+    chunk_size = t.get("chunk_size", int, d.chunk_size, nonneg=True)
     if chunk_size < 1024:
-        raise ConfigError(f"{where}: [logging] chunk_size: expected >= 1024 bytes, "
-                          f"got {chunk_size}")
-    fsync = table.get("fsync", defaults.fsync)
-    if not isinstance(fsync, bool):
-        raise ConfigError(f"{where}: [logging] fsync: expected true or false, got {fsync!r}")
-    return LoggingSettings(
-        directory=directory, rotate_bytes=number("rotate_bytes", True),
-        rotate_seconds=float(number("rotate_seconds", False)),
-        flush_interval_s=float(number("flush_interval_s", False)),
-        compression=compression, chunk_size=chunk_size, fsync=fsync,
-    )
+        t.fail("logging.chunk_size", f"expected >= 1024 bytes, got {chunk_size}")
+    settings = LoggingSettings(
+        directory=directory, rotate_bytes=t.get("rotate_bytes", int, d.rotate_bytes, nonneg=True),
+        rotate_seconds=t.get("rotate_seconds", (int, float), d.rotate_seconds, nonneg=True),
+        flush_interval_s=t.get("flush_interval_s", (int, float), d.flush_interval_s,
+                               nonneg=True),
+        compression=compression, chunk_size=chunk_size, fsync=t.get("fsync", bool, d.fsync))
+    t.done()
+    return settings

@@ -78,20 +78,20 @@ class ZenohSettings:
 
 def _check_endpoint(ep: Any, where: str, key: str) -> str:
     if not isinstance(ep, str):
-        raise ConfigError(f"{where}: [zenoh] {key}: endpoint must be a string, got {ep!r}")
+        raise ConfigError(f"{where}: zenoh.{key}: endpoint must be a string, got {ep!r}")
     m = _ENDPOINT_RE.match(ep)
     if m is None:
-        raise ConfigError(f"{where}: [zenoh] {key}: endpoint {ep!r} is not "
+        raise ConfigError(f"{where}: zenoh.{key}: endpoint {ep!r} is not "
                           f"'<proto>/<host>:<port>' (e.g. 'tcp/127.0.0.1:7447')")
     if m["proto"] not in _PROTOCOLS:
-        raise ConfigError(f"{where}: [zenoh] {key}: endpoint {ep!r}: protocol must be one of "
+        raise ConfigError(f"{where}: zenoh.{key}: endpoint {ep!r}: protocol must be one of "
                           f"{list(_PROTOCOLS)}")
     if m["host"] in _WILDCARD_HOSTS:
-        raise ConfigError(f"{where}: [zenoh] {key}: endpoint {ep!r}: give an explicit interface "
+        raise ConfigError(f"{where}: zenoh.{key}: endpoint {ep!r}: give an explicit interface "
                           f"address, not a wildcard")
     port = int(m["port"])
     if not 1 <= port <= 65535:
-        raise ConfigError(f"{where}: [zenoh] {key}: endpoint {ep!r}: port must be 1..65535")
+        raise ConfigError(f"{where}: zenoh.{key}: endpoint {ep!r}: port must be 1..65535")
     return ep
 
 
@@ -107,20 +107,20 @@ def parse_zenoh(table: dict, where: str, *, check_files: bool = True,
     ``listen``; a peer needs at least one of them.
     """
     if not isinstance(table, dict):
-        raise ConfigError(f"{where}: [zenoh] must be a table, got {type(table).__name__}")
+        raise ConfigError(f"{where}: zenoh: must be a table, got {type(table).__name__}")
     allowed = {"mode", "listen", "connect", "tls", "auth", "history_s"}
     unknown = sorted(set(table) - allowed)
     if unknown:
-        raise ConfigError(f"{where}: [zenoh] unknown key {unknown[0]!r} "
+        raise ConfigError(f"{where}: zenoh.{unknown[0]}: unknown key "
                           f"(allowed: {sorted(allowed)})")
     mode = table.get("mode", "peer")
     if mode not in _MODES:
-        raise ConfigError(f"{where}: [zenoh] mode: expected one of {list(_MODES)}, got {mode!r}")
+        raise ConfigError(f"{where}: zenoh.mode: expected one of {list(_MODES)}, got {mode!r}")
     lists: dict[str, tuple[str, ...]] = {}
     for key in ("listen", "connect"):
         value = table.get(key, [])
         if not isinstance(value, list):
-            raise ConfigError(f"{where}: [zenoh] {key}: expected a list of endpoints, "
+            raise ConfigError(f"{where}: zenoh.{key}: expected a list of endpoints, "
                               f"got {value!r}")
         lists[key] = tuple(_check_endpoint(ep, where, key) for ep in value)
     if endpoints_required:
@@ -129,14 +129,14 @@ def parse_zenoh(table: dict, where: str, *, check_files: bool = True,
     auth = _parse_auth(table["auth"], where, check_files) if "auth" in table else None
     uses_tls = [ep for ep in lists["listen"] + lists["connect"] if ep.startswith(("tls/", "quic/"))]
     if uses_tls and tls is None:
-        raise ConfigError(f"{where}: [zenoh] endpoint {uses_tls[0]!r} needs a [zenoh.tls] table "
+        raise ConfigError(f"{where}: zenoh.tls: endpoint {uses_tls[0]!r} needs a [zenoh.tls] table "
                           "(root_ca, and certificate/private_key to listen)")
     if tls is not None and any(ep.startswith(("tls/", "quic/")) for ep in lists["listen"]) and \
             not (tls.certificate and tls.private_key):
-        raise ConfigError(f"{where}: [zenoh.tls] certificate, private_key: a node listening on "
+        raise ConfigError(f"{where}: zenoh.tls.certificate, private_key: a node listening on "
                           "tls/ endpoints needs its certificate and private key")
     if auth is not None and lists["listen"] and not auth.dictionary_file:
-        raise ConfigError(f"{where}: [zenoh.auth] dictionary_file: a listening node needs the "
+        raise ConfigError(f"{where}: zenoh.auth.dictionary_file: a listening node needs the "
                           "file of accepted 'user:password' lines")
     return ZenohSettings(mode=mode, listen=lists["listen"], connect=lists["connect"], tls=tls,
                          auth=auth, history_s=parse_history(table, where))
@@ -146,10 +146,10 @@ def parse_history(table: dict, where: str) -> float:
     """``history_s`` of a ``[zenoh]`` table (seconds, 0 ≤ h ≤ 3600; default 60)."""
     value = table.get("history_s", DEFAULT_HISTORY_S)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{where}: [zenoh] history_s: expected a number of seconds, "
+        raise ConfigError(f"{where}: zenoh.history_s: expected a number of seconds, "
                           f"got {value!r}")
     if not 0.0 <= float(value) <= MAX_HISTORY_S:
-        raise ConfigError(f"{where}: [zenoh] history_s: must be between 0 and "
+        raise ConfigError(f"{where}: zenoh.history_s: must be between 0 and "
                           f"{MAX_HISTORY_S:g} s, got {value!r}")
     return float(value)
 
@@ -158,59 +158,59 @@ def check_endpoints(mode: str, listen: tuple[str, ...], connect: tuple[str, ...]
                     where: str) -> None:
     """A client needs ``connect``, a router ``listen``, a peer one of them (ConfigError)."""
     if mode == "client" and not connect:
-        raise ConfigError(f"{where}: [zenoh] connect: a client needs at least one endpoint")
+        raise ConfigError(f"{where}: zenoh.connect: a client needs at least one endpoint")
     if mode == "router" and not listen:
-        raise ConfigError(f"{where}: [zenoh] listen: a router needs at least one endpoint")
+        raise ConfigError(f"{where}: zenoh.listen: a router needs at least one endpoint")
     if mode == "peer" and not (listen or connect):
-        raise ConfigError(f"{where}: [zenoh] a peer needs 'listen' or 'connect' endpoints")
+        raise ConfigError(f"{where}: zenoh.listen, zenoh.connect: a peer needs 'listen' or 'connect' endpoints")
 
 
 def _file_key(table: dict, key: str, where: str, section: str, required: bool,
               check_files: bool = True) -> str:
     value = table.get(key, "")
     if not isinstance(value, str):
-        raise ConfigError(f"{where}: [{section}] {key}: expected a file path, got {value!r}")
+        raise ConfigError(f"{where}: {section}.{key}: expected a file path, got {value!r}")
     if not value:
         if required:
-            raise ConfigError(f"{where}: [{section}] {key}: required")
+            raise ConfigError(f"{where}: {section}.{key}: required")
         return ""
     path = value if os.path.isabs(value) or where.startswith("<") else \
         os.path.join(os.path.dirname(os.path.abspath(where)), value)
     if check_files and not os.path.isfile(path):
-        raise ConfigError(f"{where}: [{section}] {key}: no such file {value!r}")
+        raise ConfigError(f"{where}: {section}.{key}: no such file {value!r}")
     return path
 
 
 def _parse_tls(table: Any, where: str, check_files: bool = True) -> TlsSettings:
     if not isinstance(table, dict):
-        raise ConfigError(f"{where}: [zenoh.tls] must be a table, got {type(table).__name__}")
+        raise ConfigError(f"{where}: zenoh.tls: must be a table, got {type(table).__name__}")
     allowed = {"root_ca", "certificate", "private_key", "mutual"}
     unknown = sorted(set(table) - allowed)
     if unknown:
-        raise ConfigError(f"{where}: [zenoh.tls] unknown key {unknown[0]!r} "
+        raise ConfigError(f"{where}: zenoh.tls.{unknown[0]}: unknown key "
                           f"(allowed: {sorted(allowed)})")
     mutual = table.get("mutual", False)
     if not isinstance(mutual, bool):
-        raise ConfigError(f"{where}: [zenoh.tls] mutual: expected true or false, got {mutual!r}")
+        raise ConfigError(f"{where}: zenoh.tls.mutual: expected true or false, got {mutual!r}")
     cert = _file_key(table, "certificate", where, "zenoh.tls", mutual, check_files)
     key = _file_key(table, "private_key", where, "zenoh.tls", mutual or bool(cert), check_files)
     if key and not cert:
-        raise ConfigError(f"{where}: [zenoh.tls] certificate: required with private_key")
+        raise ConfigError(f"{where}: zenoh.tls.certificate: required with private_key")
     return TlsSettings(root_ca=_file_key(table, "root_ca", where, "zenoh.tls", True, check_files),
                        certificate=cert, private_key=key, mutual=mutual)
 
 
 def _parse_auth(table: Any, where: str, check_files: bool = True) -> AuthSettings:
     if not isinstance(table, dict):
-        raise ConfigError(f"{where}: [zenoh.auth] must be a table, got {type(table).__name__}")
+        raise ConfigError(f"{where}: zenoh.auth: must be a table, got {type(table).__name__}")
     allowed = {"user", "password_file", "dictionary_file"}
     unknown = sorted(set(table) - allowed)
     if unknown:
-        raise ConfigError(f"{where}: [zenoh.auth] unknown key {unknown[0]!r} "
+        raise ConfigError(f"{where}: zenoh.auth.{unknown[0]}: unknown key "
                           f"(allowed: {sorted(allowed)})")
     user = table.get("user", "")
     if not isinstance(user, str) or not user or ":" in user:
-        raise ConfigError(f"{where}: [zenoh.auth] user: expected a non-empty name without ':', "
+        raise ConfigError(f"{where}: zenoh.auth.user: expected a non-empty name without ':', "
                           f"got {user!r}")
     return AuthSettings(user=user,
                         password_file=_file_key(table, "password_file", where, "zenoh.auth", True,
@@ -224,9 +224,9 @@ def _read_password(path: str) -> str:
         with open(path, encoding="utf-8") as f:
             password = f.readline().rstrip("\r\n")
     except OSError as exc:
-        raise ConfigError(f"[zenoh.auth] password_file: cannot read {path}: {exc}") from exc
+        raise ConfigError(f"zenoh.auth.password_file: cannot read {path}: {exc}") from exc
     if not password:
-        raise ConfigError(f"[zenoh.auth] password_file: {path} holds no password")
+        raise ConfigError(f"zenoh.auth.password_file: {path} holds no password")
     return password
 
 
