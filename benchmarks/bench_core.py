@@ -1,4 +1,5 @@
-"""``bridgeid bench core``: figures for the science core (printed, never asserted).
+"""Figures for the science core, printed, never asserted: ``make bench BENCH=core``
+(``python -m benchmarks.bench_core``).
 
 1. Influence lines of 8 sensors on a 5-span, 2000-element beam (one banded solve per sensor).
 2. One passage of 8 sensors × 60 s × 1 kHz identified end to end (window search, baselines,
