@@ -31,7 +31,7 @@ def main(argv: list[str]) -> int:
     for name in names:
         print(f"== {name} ({BENCHMARKS[name]})", flush=True)
         module = importlib.import_module(BENCHMARKS[name])
-        status = module.main([]) if name not in ("core", "loop") else module.main()
+        status = module.main([])
         if status:
             return status
     return 0

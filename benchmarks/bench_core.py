@@ -104,7 +104,8 @@ def bench_identify() -> None:
           f"{duration / dt2:.0f}×")
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    """Both benchmarks at their fixed sizes (no options; ``argv`` for the runner)."""
     bench_influence()
     bench_identify()
     return 0

@@ -8,6 +8,7 @@ round over the library runs, nothing is added) and data with an undeclared rotat
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 
@@ -36,7 +37,10 @@ def _case(restrained: bool, seed: int):
     return declared, rec
 
 
-def main(repeats: int = 3) -> int:
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_loop", description=__doc__)
+    ap.add_argument("--repeats", type=int, default=3, help="timed repeats per case (median)")
+    repeats = ap.parse_args(argv).repeats
     print("closed-loop diagnosis, one passage, 8 displacement sensors, 3 spans, 100 Hz")
     for restrained in (False, True):
         declared, rec = _case(restrained, 1)

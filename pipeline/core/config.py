@@ -17,8 +17,7 @@ from pipeline.core.errors import ConfigError
 from pipeline.core.event_limits import MAX_SPEED_MS
 from pipeline.core.logging_settings import LoggingSettings, parse_logging
 from pipeline.core.simulation_settings import SimulationOptions, parse_simulation
-from pipeline.core.toml_table import NUM as _NUM
-from pipeline.core.toml_table import Table, in_range, numbers
+from pipeline.core.toml_table import NUM, Table, in_range, numbers
 from pipeline.core.transport.settings import ZenohSettings, parse_zenoh
 
 
@@ -265,12 +264,12 @@ def _structure(top: Table, where: str) -> Structure:
         st.fail("structure.spans", f"{len(spans)} spans; at most {MAX_SPANS}")
     for i, span in enumerate(spans):
         in_range(st, f"structure.spans[{i}]", span, SPAN_RANGE_M, "m")
-    mass = st.get("mass_per_length", _NUM, positive=True)
+    mass = st.get("mass_per_length", NUM, positive=True)
     in_range(st, "structure.mass_per_length", mass, MASS_RANGE, "kg/m")
-    EI_design = st.get("EI_design", _NUM, None, positive=True)
+    EI_design = st.get("EI_design", NUM, None, positive=True)
     if EI_design is not None:
         in_range(st, "structure.EI_design", EI_design, EI_RANGE, "N m²")
-    damping = st.get("damping_ratio", _NUM, 0.02, nonneg=True)
+    damping = st.get("damping_ratio", NUM, 0.02, nonneg=True)
     if damping >= 1:
         st.fail("structure.damping_ratio", f"must be < 1 (a fraction of critical), got {damping}")
     eps = st.get("elements_per_span", int, 20, positive=True)
@@ -286,7 +285,7 @@ def _structure(top: Table, where: str) -> Structure:
         st.fail("structure.supports", f"{len(spans)} spans need {len(ends)} supports (one per "
                 f"span end), got {len(sup_tables)}")
     for i, t in enumerate(sup_tables):
-        x = t.get("x", _NUM)
+        x = t.get("x", NUM)
         if abs(x - ends[i]) > 1e-6 * max(1.0, ends[-1]):
             if any(abs(x - e) < 1e-9 for j, e in enumerate(ends) if j != i) or (
                     i > 0 and abs(x - supports[-1].x) < 1e-9):
@@ -295,24 +294,24 @@ def _structure(top: Table, where: str) -> Structure:
         kind = t.get("kind", str, "pin")
         if kind not in ("pin", "spring"):
             t.fail(t.key("kind"), f"expected 'pin' or 'spring', got {kind!r}")
-        k_v = t.get("k_v", _NUM, None, positive=True)
+        k_v = t.get("k_v", NUM, None, positive=True)
         if kind == "spring" and k_v is None:
             t.fail(t.key("k_v"), "a 'spring' support needs k_v (N/m)")
         if kind == "pin" and k_v is not None:
             t.fail(t.key("k_v"), "a 'pin' support is rigid; use kind = 'spring' to give k_v")
-        k_r = t.get("k_r", _NUM, None, positive=True)
+        k_r = t.get("k_r", NUM, None, positive=True)
         t.done()
         supports.append(Support(float(ends[i]), k_v, k_r))
     if not supports:
         supports = [Support(float(x)) for x in ends]
     segments = []
     for t in st.list_of_tables("segments"):
-        a = t.get("x_start", _NUM)
-        b = t.get("x_end", _NUM)
+        a = t.get("x_start", NUM)
+        b = t.get("x_end", NUM)
         if not (0 <= a < b <= ends[-1]):
             t.fail(t.key("x_end"), f"segment must satisfy 0 ≤ x_start < x_end ≤ {ends[-1]} m, "
                    f"got [{a}, {b}]")
-        seg_EI = t.get("EI", _NUM, positive=True)
+        seg_EI = t.get("EI", NUM, positive=True)
         in_range(t, t.key("EI"), seg_EI, EI_RANGE, "N m²")
         segments.append(Segment(a, b, seg_EI))
         t.done()
@@ -325,13 +324,13 @@ def _sensors(top: Table, ends: list[float], ids: _Ids) -> tuple[SensorSpec, ...]
     for t in top.list_of_tables("sensors", required=True):
         sid = t.get("id", str)
         ids.claim(t, sid)
-        x = t.get("x", _NUM)
+        x = t.get("x", NUM)
         if not 0 <= x <= ends[-1]:
             t.fail(t.key("x"), f"sensor outside the structure [0, {ends[-1]}] m: x = {x} m")
         q = t.get("quantity", str, "displacement")
         if q not in ("displacement", "strain"):
             t.fail(t.key("quantity"), f"expected 'displacement' or 'strain', got {q!r}")
-        z = t.get("z", _NUM, None)
+        z = t.get("z", NUM, None)
         if q == "strain" and (z is None or z == 0):
             t.fail(t.key("z"), "a strain gauge needs z ≠ 0 (m below the neutral axis)")
         t.done()
@@ -344,19 +343,19 @@ def _vehicles(top: Table, ids: _Ids) -> tuple[Vehicle, ...]:
     for t in top.list_of_tables("vehicles"):
         vid = t.get("id", str)
         ids.claim(t, vid)
-        speed = t.get("speed", _NUM, positive=True)
+        speed = t.get("speed", NUM, positive=True)
         in_range(t, t.key("speed"), speed, SPEED_RANGE, "m/s")
-        entry = t.get("entry_time", _NUM)
+        entry = t.get("entry_time", NUM)
         in_range(t, t.key("entry_time"), entry, (-TIME_RANGE_S, TIME_RANGE_S), "s")
-        eta = t.get("lateral_factor", _NUM, 1.0, positive=True)
+        eta = t.get("lateral_factor", NUM, 1.0, positive=True)
         in_range(t, t.key("lateral_factor"), eta, LATERAL_RANGE, "")
         axles = []
         for a in t.list_of_tables("axles", required=True):
             aid = a.get("id", str)
             ids.claim(a, aid)
-            load = a.get("load", _NUM, positive=True)
+            load = a.get("load", NUM, positive=True)
             in_range(a, a.key("load"), load, AXLE_LOAD_RANGE, "N")
-            off = a.get("offset", _NUM, 0.0, nonneg=True)
+            off = a.get("offset", NUM, 0.0, nonneg=True)
             in_range(a, a.key("offset"), off, (0.0, SPAN_RANGE_M[1]), "m")
             a.done()
             axles.append(Axle(aid, load, off))
@@ -372,7 +371,7 @@ def _pulses(top: Table, ends: list[float], ids: _Ids) -> tuple[Pulse, ...]:
     for t in top.list_of_tables("pulses"):
         pid = t.get("id", str)
         ids.claim(t, pid)
-        x = t.get("x", _NUM)
+        x = t.get("x", NUM)
         if not 0 <= x <= ends[-1]:
             t.fail(t.key("x"), f"pulse outside the structure [0, {ends[-1]}] m: x = {x} m")
         ch = t.get("channel", str, f"F:{pid}")
@@ -394,11 +393,11 @@ def _identify(raw: dict, top: Table, where: str, n_supports: int) -> IdentifyOpt
                        f"EI_span, EI_segment, eta, k_v:<support index>, k_r:<support index>)")
         ident = IdentifyOptions(
             tuple(params),
-            t.get("pre_window", _NUM, 4.0, positive=True),
-            t.get("onset_k", _NUM, 6.0, positive=True),
-            t.get("decay_k", _NUM, 3.0, positive=True),
-            t.get("hold_periods", _NUM, 5.0, positive=True),
-            t.get("max_duration", _NUM, 600.0, positive=True),
+            t.get("pre_window", NUM, 4.0, positive=True),
+            t.get("onset_k", NUM, 6.0, positive=True),
+            t.get("decay_k", NUM, 3.0, positive=True),
+            t.get("hold_periods", NUM, 5.0, positive=True),
+            t.get("max_duration", NUM, 600.0, positive=True),
         )
         t.done()
     top.seen.add("identify")
@@ -409,7 +408,7 @@ def _axle_detectors(top: Table, ends: list[float]) -> tuple[AxleDetector, ...]:
     detectors = []
     for t in top.list_of_tables("axle_detectors"):
         det_id = t.get("id", (str, int))
-        x = t.get("x", _NUM)
+        x = t.get("x", NUM)
         if x > ends[-1]:
             t.fail(t.key("x"), f"an axle detector must lie before the bridge end ({ends[-1]} m)")
         t.done()

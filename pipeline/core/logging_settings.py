@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pipeline.core.toml_table import Table
+from pipeline.core.toml_table import NUM, Table
 
 #: MCAP chunk compressions the recorder offers
 COMPRESSIONS = ("lz4", "none", "zstd")
@@ -47,8 +47,8 @@ def parse_logging(table: dict, where: str) -> LoggingSettings:
         t.fail("logging.chunk_size", f"expected >= 1024 bytes, got {chunk_size}")
     settings = LoggingSettings(
         directory=directory, rotate_bytes=t.get("rotate_bytes", int, d.rotate_bytes, nonneg=True),
-        rotate_seconds=t.get("rotate_seconds", (int, float), d.rotate_seconds, nonneg=True),
-        flush_interval_s=t.get("flush_interval_s", (int, float), d.flush_interval_s,
+        rotate_seconds=t.get("rotate_seconds", NUM, d.rotate_seconds, nonneg=True),
+        flush_interval_s=t.get("flush_interval_s", NUM, d.flush_interval_s,
                                nonneg=True),
         compression=compression, chunk_size=chunk_size, fsync=t.get("fsync", bool, d.fsync))
     t.done()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from pipeline.core.toml_table import Table
+from pipeline.core.toml_table import NUM, Table
 
 
 @dataclass(frozen=True)
@@ -51,26 +51,25 @@ class SimulationOptions:
 def parse_simulation(table: dict, where: str) -> SimulationOptions:
     """Validate a ``[simulation]`` table."""
     t = Table(table, where, "simulation")
-    num = (int, float)
     opts = SimulationOptions(
-        EI=t.get("EI", num, None, positive=True),
-        rate_hz=t.get("rate_hz", num, 200.0, positive=True),
-        pre=t.get("pre", num, 5.0, positive=True),
-        tail=t.get("tail", num, None, positive=True),
-        damping_ratio=t.get("damping_ratio", num, None, nonneg=True),
-        noise_std=t.get("noise_std", num, 0.0, nonneg=True),
-        strain_noise_std=t.get("strain_noise_std", num, 0.0, nonneg=True),
-        force_noise_std=t.get("force_noise_std", num, 0.0, nonneg=True),
-        load_rel_std=t.get("load_rel_std", num, 0.0, nonneg=True),
+        EI=t.get("EI", NUM, None, positive=True),
+        rate_hz=t.get("rate_hz", NUM, 200.0, positive=True),
+        pre=t.get("pre", NUM, 5.0, positive=True),
+        tail=t.get("tail", NUM, None, positive=True),
+        damping_ratio=t.get("damping_ratio", NUM, None, nonneg=True),
+        noise_std=t.get("noise_std", NUM, 0.0, nonneg=True),
+        strain_noise_std=t.get("strain_noise_std", NUM, 0.0, nonneg=True),
+        force_noise_std=t.get("force_noise_std", NUM, 0.0, nonneg=True),
+        load_rel_std=t.get("load_rel_std", NUM, 0.0, nonneg=True),
         measure_axle_loads=t.get("measure_axle_loads", bool, False),
         measure_positions=t.get("measure_positions", bool, False),
-        pulse_peak=t.get("pulse_peak", num, 20000.0, positive=True),
-        pulse_duration=t.get("pulse_duration", num, 0.02, positive=True),
-        pulse_time=t.get("pulse_time", num, 1.0, nonneg=True),
+        pulse_peak=t.get("pulse_peak", NUM, 20000.0, positive=True),
+        pulse_duration=t.get("pulse_duration", NUM, 0.02, positive=True),
+        pulse_time=t.get("pulse_time", NUM, 1.0, nonneg=True),
         seed=t.get("seed", int, 0),
         passages=t.get("passages", int, 1, positive=True),
-        interval=t.get("interval", num, 60.0, positive=True),
-        pace=t.get("pace", num, None, positive=True),
+        interval=t.get("interval", NUM, 60.0, positive=True),
+        pace=t.get("pace", NUM, None, positive=True),
     )
     t.done()
     return opts

@@ -9,8 +9,7 @@ from typing import Any
 
 from pipeline.core.errors import ConfigError
 
-NUM = (int, float)
-_NUM = NUM
+NUM = (int, float)  # a TOML number: integer or float (booleans are refused separately)
 
 
 class Table:
@@ -42,7 +41,7 @@ class Table:
         if not isinstance(value, kinds):
             self.fail(self.key(name), f"expected {_kind_name(kinds)}, got {type(value).__name__}"
                       f" {value!r}")
-        if isinstance(value, _NUM) and not isinstance(value, bool):
+        if isinstance(value, NUM) and not isinstance(value, bool):
             if not math.isfinite(value):
                 self.fail(self.key(name), f"must be finite, got {value}")
             if positive and value <= 0:
@@ -80,7 +79,7 @@ def numbers(t: Table, name: str, default=..., positive=False) -> tuple[float, ..
     if values is None:
         return None
     for i, v in enumerate(values):
-        if isinstance(v, bool) or not isinstance(v, _NUM) or not math.isfinite(v):
+        if isinstance(v, bool) or not isinstance(v, NUM) or not math.isfinite(v):
             t.fail(f"{t.key(name)}[{i}]", f"expected a finite number, got {v!r}")
         if positive and v <= 0:
             t.fail(f"{t.key(name)}[{i}]", f"must be > 0, got {v}")
