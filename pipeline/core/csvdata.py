@@ -3,7 +3,8 @@
 Format: a header row; ``t`` in s, strictly increasing and uniformly sampled; ``w:<sensor>``
 displacement in m (positive downward); ``e:<sensor>`` strain; ``F:<axle or pulse>`` force in N;
 ``x:<vehicle>`` front-axle position in m; ``T:<sensor>`` temperature in °C (for the
-environmental trend over a series of passages). Every value must be a finite number written
+environmental trend over a series of passages); ``h:<detector>`` an axle detector's hit flag
+(an ``[[axle_detectors]]`` id; a run of non-zero samples is one axle on it). Every value must be a finite number written
 as a plain decimal (``-1.5``, ``2e-3``; not Python's ``1_0`` or hex floats, which ``float()``
 would take): a NaN, an empty cell or text is an error naming the file, the row (line number in
 the file) and the column. So is a file that is not UTF-8 (naming the line and the byte) and a
@@ -25,7 +26,7 @@ from pipeline.core.errors import DataError
 
 _DECIMAL = re.compile(r"\s*[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?\s*")
 PREFIXES = {"w": "displacement (m)", "e": "strain (1)", "F": "force (N)", "x": "position (m)",
-            "T": "temperature (°C)"}
+            "T": "temperature (°C)", "h": "axle hit flag (non-zero while an axle is on the detector)"}
 
 
 @dataclass(frozen=True)
