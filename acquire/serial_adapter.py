@@ -8,13 +8,15 @@ byte by byte and caps a port near 14 k lines/s.
 
 Time base (see ``acquire/adapter.py``):
 
-* ``plain_ts`` and ``binary`` carry a device µs counter: ``time_source="device"``. The last sample
+* ``plain_ts``, ``binary`` and ``ascii`` with a ``timestamp_group`` carry a device clock: ``time_source="device"``. The last sample
   of the first read after ``open()`` is mapped onto the host arrival time of that read.
-* ``keyence`` and ``plain`` do not: ``time_source="host"``; sample slot ``i`` of a head is at
+* ``keyence``, ``plain``, ``frame`` and ``optoncdt`` do not: ``time_source="host"``; sample slot ``i`` of a head is at
   ``t0 + i / rate_hz`` with ``t0`` the arrival time of the first read. A rejected line whose head
   is known (saturated, alarm, non-finite) still occupies its head's slot, so the time base does not
   slip; on a one-channel device so does a malformed line. On a multi-head device a malformed line
-  cannot be given a head and occupies no slot (the rejected event records it).
+  cannot be given a head and occupies no slot (the rejected event records it). A frame
+  protocol's ``sync``/``checksum`` reject occupies ceil(bytes / frame length) slots: the time
+  base assumes the junk replaced frames (a dropped byte costs exactly one).
 """
 
 from __future__ import annotations
@@ -26,9 +28,12 @@ import time
 import numpy as np
 
 from acquire.adapter import Adapter, DeviceClock
-from acquire.serial_protocols import Conversion, ParseResult, make_parser
+from acquire.serial_ascii import AsciiParser
+from acquire.serial_frames import FrameParser
+from acquire.serial_protocols import Conversion, Parser, ParseResult, make_parser
 from pipeline.core.block import Event
 from pipeline.core.devices import DeviceSpec
+from pipeline.core.serial_formats import AsciiFormat, FrameFormat
 
 try:
     import serial
@@ -40,6 +45,18 @@ except ImportError as exc:  # pragma: no cover - pyserial is a declared dependen
 MAX_BYTES_PER_POLL = 1 << 20
 # Line rejects that say nothing about the head (a one-channel device loses one slot on them).
 _HEADLESS = {"malformed", "overlong"}
+# Frame rejects that stand for lost frames: one sample slot per frame length of raw bytes.
+_LOST_FRAMES = {"sync", "checksum"}
+
+
+def device_parser(spec: DeviceSpec, conversions: dict[int, Conversion]) -> Parser:
+    """The parser of a serial device: a built-in protocol, an ascii or a frame description."""
+    fmt = spec.serial_format
+    if isinstance(fmt, AsciiFormat):
+        return AsciiParser(fmt, conversions, spec.max_line)
+    if isinstance(fmt, FrameFormat):
+        return FrameParser(fmt, conversions, spec.max_line)
+    return make_parser(spec.protocol, conversions, spec.max_line)
 
 
 class SerialAdapter(Adapter):
@@ -48,13 +65,13 @@ class SerialAdapter(Adapter):
     kind = "serial"
 
     def __init__(self, spec: DeviceSpec) -> None:
-        super().__init__(spec)
-        self._head_channel = {ch.head: ch.name for ch in spec.channels}
         convs = {}
         for ch in spec.channels:
             lo, hi = ch.range if ch.range is not None else (-np.inf, np.inf)
             convs[ch.head] = Conversion(ch.scale, ch.offset, lo, hi)
-        self._parser = make_parser(spec.protocol, convs, spec.max_line)
+        self._parser = device_parser(spec, convs)  # before the base class asks _time_source
+        super().__init__(spec)
+        self._head_channel = {ch.head: ch.name for ch in spec.channels}
         self._ser: serial.Serial | None = None
         self._clock = DeviceClock()
         self._t0: int | None = None  # host-time anchor, ns
@@ -62,7 +79,7 @@ class SerialAdapter(Adapter):
         self.port_opened = ""  # device actually opened last (symlinks resolved)
 
     def _time_source(self) -> str:
-        return "device" if self.spec.protocol in ("plain_ts", "binary") else "host"
+        return "device" if self._parser.has_device_time else "host"
 
     # ---- hooks --------------------------------------------------------------------------
 
@@ -159,6 +176,12 @@ class SerialAdapter(Adapter):
                 name = self._head_channel[rej.head]
             elif rej.head is None and one_channel and rej.reason in _HEADLESS:
                 name = one_channel
+            elif rej.head is None and one_channel and rej.reason in _LOST_FRAMES and isinstance(
+                    self._parser, FrameParser):
+                # junk or a bad frame stands for the frames it replaced (a lost byte: one)
+                lost = -(-len(rej.raw) // self._parser.fmt.length)
+                slot_rejects.setdefault(one_channel, []).extend([rej.index] * lost)
+                continue
             else:
                 continue
             slot_rejects.setdefault(name, []).append(rej.index)

@@ -19,7 +19,9 @@ Device time (``plain_ts``, ``binary``): sample ``i`` carries ``(start_us + round
 rate_hz)) mod 2**32`` µs.
 
 Faults, replacing sample ``i`` (row ``i``, first column, for multi-head sensors) -- ``faults={i:
-kind}``: ``"malformed"`` (text: a garbled line; binary: three junk bytes instead of the frame),
+kind}``: ``"malformed"`` (text: a garbled line -- for ``ascii`` its first digit becomes ``#``;
+binary and frames: three junk bytes instead of the frame), ``"drop_byte"`` (frames: the frame's
+middle byte is lost),
 ``"checksum"`` (binary: wrong CRC), ``"drop"`` (the sample is not sent), ``"time_ahead"`` /
 ``"time_back"`` (protocols with device time: sample ``i`` carries a device time
 ``TIME_JUMP_US`` later / earlier than it should, a glitching device clock; the rows of a
@@ -37,6 +39,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from acquire.serial_adapter import SerialAdapter
+from acquire.serial_frames import encode_frames
 from acquire.serial_protocols import (
     CRC8_TABLE,
     FRAME_LEN,
@@ -47,8 +50,9 @@ from acquire.serial_protocols import (
 )
 from acquire.sim_device import SimulatedDevice, close_fds, open_raw_pty, require_signals
 from pipeline.core.errors import ConfigError
+from pipeline.core.serial_formats import AsciiFormat, FrameFormat, number_text, sim_record
 
-_FAULTS = ("malformed", "checksum", "drop", "time_ahead", "time_back")
+_FAULTS = ("malformed", "checksum", "drop", "drop_byte", "time_ahead", "time_back")
 #: size of a simulated device-clock glitch (``time_ahead`` / ``time_back``), µs
 TIME_JUMP_US = 1_000_000
 
@@ -65,18 +69,25 @@ def _per_column(x: float | Sequence[float], k: int, what: str) -> list[float]:
 def encode_samples(values: np.ndarray, rate_hz: float, protocol: str,
                    heads: Sequence[int], scale: Sequence[float], offset: Sequence[float],
                    decimals: int = 4, start_us: int = 0,
-                   faults: Mapping[int, str] | None = None) -> tuple[bytes, np.ndarray]:
-    """Encode ``values`` (n × k, SI) -> (stream bytes, byte offset where each row ends)."""
+                   faults: Mapping[int, str] | None = None,
+                   fmt: AsciiFormat | FrameFormat | None = None) -> tuple[bytes, np.ndarray]:
+    """Encode ``values`` (n × k, SI) -> (stream bytes, byte offset where each row ends);
+    ``fmt``: the description of an ``ascii``/``frame``/``optoncdt`` device."""
     n, k = values.shape
     faults = dict(faults or {})
     raw = (values - np.asarray(offset)) / np.asarray(scale)
     t_us = start_us + np.round(np.arange(n) * 1e6 / rate_hz).astype(np.int64)
     for i, kind in list(faults.items()):
         if kind in ("time_ahead", "time_back"):
-            if protocol not in ("plain_ts", "binary"):
+            if protocol not in ("plain_ts", "binary") and not (
+                    isinstance(fmt, AsciiFormat) and fmt.timestamp_group is not None):
                 raise ValueError(f"fault {kind!r} needs a protocol with device time")
             t_us[i] += TIME_JUMP_US if kind == "time_ahead" else -TIME_JUMP_US
             del faults[i]  # the sample itself is sent intact
+    if isinstance(fmt, AsciiFormat):
+        return _encode_ascii(fmt, raw, t_us, heads, decimals, faults)
+    if isinstance(fmt, FrameFormat):
+        return _encode_frame(fmt, raw, heads, faults)
     t_us %= 2**32
     if protocol == "binary":
         return _encode_binary(raw, t_us, heads, faults)
@@ -117,6 +128,73 @@ def encode_samples(values: np.ndarray, rate_hz: float, protocol: str,
         total += len(rb)
         ends[i] = total
     return b"".join(pieces), ends
+
+
+def _join(rows: list[bytes]) -> tuple[bytes, np.ndarray]:
+    ends = np.cumsum([len(r) for r in rows], dtype=np.int64) if rows else np.zeros(0, np.int64)
+    return b"".join(rows), ends
+
+
+def _encode_ascii(fmt: AsciiFormat, raw: np.ndarray, t_us: np.ndarray, heads: Sequence[int],
+                  decimals: int, faults: Mapping[int, str]) -> tuple[bytes, np.ndarray]:
+    """One ``sim_format`` record per row; ``{k}`` = head k's raw value, ``{t}`` = device s."""
+    rows: list[bytes] = []
+    for i in range(raw.shape[0]):
+        texts = [""] * raw.shape[1]
+        for j, h in enumerate(heads):
+            texts[h] = number_text(float(raw[i, j]), decimals, fmt.decimal)
+        b = sim_record(fmt, texts, number_text(t_us[i] / 1e6, 6, fmt.decimal)).encode("utf-8")
+        kind = faults.get(i)
+        if kind == "drop":
+            b = b""
+        elif kind == "malformed":
+            d = next(k for k, c in enumerate(b) if 0x30 <= c <= 0x39)
+            b = b[:d] + b"#" + b[d + 1:]  # garble the first digit, keep the terminator
+        elif kind is not None:
+            raise ValueError(f"fault {kind!r} is not one of an ascii device")
+        rows.append(b)
+    return _join(rows)
+
+
+def _frame_counts(fmt: FrameFormat, raw: np.ndarray) -> np.ndarray:
+    """Device-unit values -> the integer fields that carry them (NaN/inf -> an error code
+    above ``error_above`` where the field has one, else clipped to the field's range)."""
+    out = np.empty(raw.shape, dtype=np.int64)
+    for k, f in enumerate(fmt.fields):
+        total = fmt.data_bits * f.width
+        lo, hi = (-(1 << (total - 1)), (1 << (total - 1)) - 1) if f.signed else (0, (1 << total) - 1)
+        top = hi if f.error_above is None else min(hi, f.error_above)
+        with np.errstate(invalid="ignore"):
+            x = np.round((raw[:, k] - f.zero) / f.factor)
+        bad = ~np.isfinite(x)
+        x = np.clip(np.nan_to_num(x, nan=0.0, posinf=top, neginf=lo), lo, top)
+        if f.error_above is not None:
+            x = np.where(bad, min(hi, f.error_above + 1), x)
+        out[:, k] = x.astype(np.int64)
+    return out
+
+
+def _encode_frame(fmt: FrameFormat, raw: np.ndarray, heads: Sequence[int],
+                  faults: Mapping[int, str]) -> tuple[bytes, np.ndarray]:
+    by_field = np.zeros((raw.shape[0], len(fmt.fields)))
+    for j, h in enumerate(heads):
+        by_field[:, h] = raw[:, j]
+    frames = encode_frames(fmt, _frame_counts(fmt, by_field))
+    rows = [f.tobytes() for f in frames]
+    for i, kind in faults.items():
+        b = rows[i]
+        if kind == "drop":
+            b = b""
+        elif kind == "drop_byte":
+            b = b[:fmt.length // 2] + b[fmt.length // 2 + 1:]  # one byte lost on the line
+        elif kind == "malformed":
+            b = b"\x55\x13\x37"
+        elif kind == "checksum" and fmt.checksum_width:
+            b = b[:-1] + bytes([b[-1] ^ 0x5A])
+        else:
+            raise ValueError(f"fault {kind!r} is not one of this frame device")
+        rows[i] = b
+    return _join(rows)
 
 
 def _encode_binary(raw: np.ndarray, t_us: np.ndarray, heads: Sequence[int],
@@ -169,7 +247,8 @@ class SimulatedSerialSensor(SimulatedDevice):
 
     values: (n,) or (n, k) SI samples, column j from head ``heads[j]`` (default 0..k-1);
     rate_hz: sample rate, Hz (device time and pacing); protocol: ``keyence`` | ``plain`` |
-    ``plain_ts`` | ``binary``; pace: None = as fast as possible, else × real time; scale, offset:
+    ``plain_ts`` | ``binary`` | ``ascii`` | ``frame`` | ``optoncdt`` (the last three with ``fmt``,
+the device's description); pace: None = as fast as possible, else × real time; scale, offset:
     raw -> SI of the device (per column or one for all); decimals: decimals sent (text);
     start_us: device counter of sample 0; faults: ``{row: kind}``, kinds in the module docstring.
     """
@@ -178,7 +257,8 @@ class SimulatedSerialSensor(SimulatedDevice):
                  pace: float | None = None, *, heads: Sequence[int] | None = None,
                  scale: float | Sequence[float] = 1e-3, offset: float | Sequence[float] = 0.0,
                  decimals: int = 4, start_us: int = 0,
-                 faults: Mapping[int, str] | None = None) -> None:
+                 faults: Mapping[int, str] | None = None,
+                 fmt: AsciiFormat | FrameFormat | None = None) -> None:
         v = np.asarray(values, dtype=np.float64)
         if v.ndim == 1:
             v = v[:, None]
@@ -197,7 +277,7 @@ class SimulatedSerialSensor(SimulatedDevice):
             raise ValueError(f"heads: expected {k}, got {len(self.heads)}")
         self._data, self._ends = encode_samples(
             v, rate_hz, protocol, self.heads, _per_column(scale, k, "scale"),
-            _per_column(offset, k, "offset"), decimals, start_us, faults)
+            _per_column(offset, k, "offset"), decimals, start_us, faults, fmt)
         self.n_samples = v.shape[0]
         self._master, self._slave, self.port_path = open_raw_pty()
         self.thread_name = f"sim-serial {self.port_path}"
@@ -268,7 +348,8 @@ class SimSerialAdapter(SerialAdapter):
         self.sensor = SimulatedSerialSensor(
             self._values, spec.rate_hz, spec.protocol, spec.pace,
             heads=[ch.head for ch in spec.channels], scale=[ch.scale for ch in spec.channels],
-            offset=[ch.offset for ch in spec.channels], decimals=9, faults=self.faults)
+            offset=[ch.offset for ch in spec.channels], decimals=9, faults=self.faults,
+            fmt=spec.serial_format)
         import serial
 
         try:

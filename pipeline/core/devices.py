@@ -8,12 +8,13 @@ Example (serial laser, Keyence-style ASCII)::
     port = "/dev/serial/by-id/usb-KEYENCE-if00"   # opened by path at every (re)open
     baudrate = 115200
     protocol = "keyence"       # keyence | plain | plain_ts | binary  (acquire/serial_protocols.py)
+                               # | ascii | frame | optoncdt  (pipeline/core/serial_formats.py)
     rate_hz = 1000.0           # declared stream rate, Hz
     block_size = 100           # samples per block
     [[devices.channels]]
     name = "w:s4"              # channel this device feeds
-    scale = 0.001              # raw -> SI: si = raw * scale + offset (mm -> m)
-    offset = 0.0
+    unit = "mm"                # the device's unit: converted to SI (m) by pipeline.core.units
+    offset = 0.0               # SI, added after the conversion
     range = [-0.5, 0.5]        # SI; outside = saturated -> rejected
     head = 0                   # keyence head / binary channel byte (default 0)
 
@@ -33,6 +34,14 @@ is resolved against the directory of the configuration file)::
     signal = "Disp1"           # DBC physical unit (mm) ...
     name = "w:s4"
     scale = 0.001              # ... times scale -> SI (m)
+
+Channel units: ``unit`` (e.g. ``"mm"``, ``"µm/m"``, ``"kN"``) is the unit the device sends; it is
+converted to the family's SI unit (``pipeline.core.units.convert``, family from the name's
+prefix) and a ``scale`` given beside it must agree (else an error); a unit of another dimension
+(``"V"``) takes ``scale`` as its calibration. Without ``unit``, ``scale`` is raw -> SI as before.
+The older key ``units`` is either the family's SI unit (a label: ``scale`` stays raw -> SI) or
+read as ``unit``; never both keys. Defaults: a preset's output unit (``optoncdt``: mm), a CAN
+signal's DBC unit (when the DBC is read: ``check_files``).
 
 A channel whose name starts with ``axle:`` is an event channel: each frame of its message
 becomes ``Event(kind="axle", data={"detector": <signal value>})`` (see ``acquire/axle_detector``).
@@ -54,10 +63,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.core import serial_formats, units
 from pipeline.core.errors import ConfigError
 
 KINDS = ("serial", "can", "sim_serial", "sim_can")
-PROTOCOLS = ("keyence", "plain", "plain_ts", "binary")
+PROTOCOLS = ("keyence", "plain", "plain_ts", "binary", "ascii", "frame", "optoncdt")
+#: device keys of one serial protocol only
+_PROTOCOL_KEYS = {"pattern": "ascii", "decimal": "ascii", "timestamp_group": "ascii",
+                  "terminator": "ascii", "sim_format": "ascii", "frame": "frame",
+                  "measuring_range_mm": "optoncdt"}
 DEFAULT_DBC = str(Path(__file__).with_name("dbc") / "bridgeid.dbc")
 
 #: SI unit by channel quantity prefix (the part before ":").
@@ -75,7 +89,8 @@ class ChannelSpec:
     scale, offset: raw (or DBC physical) -> SI: ``si = raw * scale + offset``.
     range: SI (lo, hi) limits; a value outside is rejected as ``"saturated"``. None = no limit.
     units: SI unit string (default from the name's prefix, see ``UNITS_BY_PREFIX``).
-    head: serial head index / binary channel byte.
+    unit: the unit the device sends, already folded into scale/offset ("" = none declared).
+    head: serial head index / binary channel byte / ascii value group / frame field.
     message, signal: CAN DBC message and signal names.
     """
 
@@ -87,6 +102,7 @@ class ChannelSpec:
     head: int = 0
     message: str = ""
     signal: str = ""
+    unit: str = ""
 
     def __post_init__(self) -> None:
         if not self.units:
@@ -124,6 +140,7 @@ class DeviceSpec:
     dbc: str = DEFAULT_DBC
     bus_options: Mapping[str, Any] = field(default_factory=dict)
     pace: float | None = None
+    serial_format: serial_formats.AsciiFormat | serial_formats.FrameFormat | None = None
 
     def resolve_port(self) -> str:
         """The port path to open now (calls ``port`` if it is a callable)."""
@@ -143,14 +160,14 @@ class DeviceSpec:
 
 _COMMON = {"id", "kind", "rate_hz", "block_size", "channels"}
 _DEVICE_KEYS = {
-    "serial": _COMMON | {"port", "baudrate", "protocol", "max_line"},
-    "sim_serial": _COMMON | {"baudrate", "protocol", "max_line", "pace"},
+    "serial": _COMMON | {"port", "baudrate", "protocol", "max_line"} | set(_PROTOCOL_KEYS),
+    "sim_serial": _COMMON | {"baudrate", "protocol", "max_line", "pace"} | set(_PROTOCOL_KEYS),
     "can": _COMMON | {"interface", "channel", "bitrate", "dbc", "bus_options"},
     "sim_can": _COMMON | {"interface", "channel", "bitrate", "dbc", "bus_options", "pace"},
 }
 _CHANNEL_KEYS = {
-    "serial": {"name", "scale", "offset", "range", "units", "head"},
-    "can": {"name", "scale", "offset", "range", "units", "message", "signal"},
+    "serial": {"name", "scale", "offset", "range", "units", "unit", "head"},
+    "can": {"name", "scale", "offset", "range", "units", "unit", "message", "signal"},
 }
 
 
@@ -254,6 +271,11 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
             raise ctx.fail(f"{path}.protocol", f"unknown protocol {protocol!r} "
                                                f"(expected one of {', '.join(PROTOCOLS)})")
         kw["protocol"] = protocol
+        for key, proto in _PROTOCOL_KEYS.items():
+            if key in item and (proto != protocol or key == "sim_format" and kind != "sim_serial"):
+                raise ctx.fail(f"{path}.{key}", f"only for protocol {proto!r}"
+                               + (" on kind 'sim_serial'" if key == "sim_format" else "")
+                               + f" (this device: {kind} {protocol!r})")
         kw["max_line"] = ctx.get(item, "max_line", path, int, 256)
         if kw["max_line"] < 8:
             raise ctx.fail(f"{path}.max_line", f"must be >= 8, got {kw['max_line']}")
@@ -279,15 +301,98 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
     raw_channels = ctx.get(item, "channels", path, list, what="array of tables")
     if not raw_channels:
         raise ctx.fail(f"{path}.channels", "needs at least one channel")
-    channels = tuple(_parse_channel(ctx, c, f"{path}.channels[{j}]", family)
+    default_unit = _default_unit(ctx, family, kw, check_files)
+    channels = tuple(_parse_channel(ctx, c, f"{path}.channels[{j}]", family, default_unit)
                      for j, c in enumerate(raw_channels))
+    if family == "serial":
+        kw["serial_format"] = _serial_format(ctx, item, path, kind, kw["protocol"], channels)
     _check_channels(ctx, channels, path, family, kw.get("protocol", ""),
                     kw.get("dbc", "") if check_files else "")
     return DeviceSpec(id=dev_id, kind=kind, rate_hz=rate, block_size=block_size,
                       channels=channels, **kw)
 
 
-def _parse_channel(ctx: _Ctx, item: Any, path: str, family: str) -> ChannelSpec:
+def _serial_format(ctx: _Ctx, item: Mapping[str, Any], path: str, kind: str, protocol: str,
+                   channels: tuple[ChannelSpec, ...]) -> Any:
+    """The ascii/frame description of a serial device (None for the built-in protocols)."""
+    if protocol == "ascii":
+        fmt: Any = serial_formats.parse_ascii(dict(item), ctx.where, path, len(channels),
+                                              kind == "sim_serial")
+        n, what = len(fmt.value_groups), "value groups of pattern"
+    elif protocol == "frame":
+        fmt = serial_formats.parse_frame(ctx.get(item, "frame", path, dict, what="table"),
+                                         ctx.where, f"{path}.frame")
+        n, what = len(fmt.fields), "frame.fields"
+        if n != len(channels):
+            raise ctx.fail(f"{path}.frame.fields", f"{n} field(s) for {len(channels)} channel(s); "
+                                                   "field k feeds the channel with head k")
+    elif protocol == "optoncdt":
+        fmt = serial_formats.optoncdt(ctx.number(item, "measuring_range_mm", path, positive=True))
+        n, what = 1, "the optoNCDT distance"
+    else:
+        return None
+    for j, ch in enumerate(channels):
+        if not ch.head < n:
+            raise ctx.fail(f"{path}.channels[{j}].head", f"must be 0..{n - 1} (index into the {n} "
+                                                         f"{what}), got {ch.head}")
+    return fmt
+
+
+def _default_unit(ctx: _Ctx, family: str, kw: Mapping[str, Any],
+                  check_files: bool) -> Callable[[Mapping[str, Any]], tuple[str, str]]:
+    """channel table -> (unit its values come in, where that is said) when it declares none:
+    a preset's output unit, or the DBC signal's unit (only when the DBC is read)."""
+    if family == "serial":
+        fmt_unit = "mm" if kw.get("protocol") == "optoncdt" else ""
+        return lambda ch: (fmt_unit, f"protocol {kw['protocol']!r} sends mm")
+    if not check_files:
+        return lambda ch: ("", "")
+    from pipeline.core.dbc import load_dbc  # cantools is imported only for CAN devices
+
+    try:
+        db = load_dbc(kw["dbc"])
+    except Exception:  # noqa: BLE001 - reported with its reason by _check_channels
+        return lambda ch: ("", "")
+
+    def dbc_unit(ch: Mapping[str, Any]) -> tuple[str, str]:
+        try:
+            sig = db.get_message_by_name(ch.get("message")).get_signal_by_name(ch.get("signal"))
+        except (KeyError, TypeError):
+            return "", ""  # a missing message/signal is reported by _check_channels
+        return sig.unit or "", f"DBC signal {ch.get('signal')!r} is in {sig.unit!r}"
+    return dbc_unit
+
+
+def _channel_unit(ctx: _Ctx, item: Mapping[str, Any], path: str, name: str,
+                  scale: float | None, offset: float,
+                  default: tuple[str, str]) -> tuple[float, float, str, str]:
+    """(scale, offset, SI label, unit) of a channel: its declared unit converted to SI with
+    pipeline.core.units (a contradicting scale is an error). ``scale`` None = not given."""
+    si_label = UNITS_BY_PREFIX.get(name.split(":", 1)[0], "")
+    unit = ctx.get(item, "unit", path, str, "")
+    legacy = ctx.get(item, "units", path, str, "")
+    key = "unit"
+    if unit and legacy:
+        raise ctx.fail(f"{path}.units", "give 'unit' only ('units' is its older spelling)")
+    if legacy:
+        if legacy == si_label:  # the SI label of old: scale stays raw -> SI
+            return (1.0 if scale is None else scale), offset, legacy, ""
+        unit, key = legacy, "units"
+    if not unit and default[0]:
+        unit, key = default[0], f"unit ({default[1]})"
+    if not unit:
+        return (1.0 if scale is None else scale), offset, "", ""
+    kind = units.kind_of(name)
+    if kind is None:
+        raise ctx.fail(f"{path}.{key}", f"no unit conversion for channel {name!r} (its prefix "
+                                        f"names no quantity family); give scale (raw -> "
+                                        f"{si_label or 'SI'}) instead")
+    conv = units.convert(unit, kind, what=f"{ctx.where}: {path}.{key}", scale=scale)
+    return conv.scale, conv.offset + offset, "", unit
+
+
+def _parse_channel(ctx: _Ctx, item: Any, path: str, family: str,
+                   default_unit: Callable[[Mapping[str, Any]], tuple[str, str]]) -> ChannelSpec:
     if not isinstance(item, Mapping):
         raise ctx.fail(path, f"expected a table, got {type(item).__name__}")
     ctx.unknown(item, _CHANNEL_KEYS[family], path)
@@ -309,7 +414,11 @@ def _parse_channel(ctx: _Ctx, item: Any, path: str, family: str) -> ChannelSpec:
         if not lo < hi:
             raise ctx.fail(f"{path}.range", f"needs lo < hi, got {r!r}")
         rng = (lo, hi)
-    units = ctx.get(item, "units", path, str, "")
+    if not name.startswith("axle:"):
+        scale, offset, label, unit = _channel_unit(
+            ctx, item, path, name, scale if "scale" in item else None, offset, default_unit(item))
+    else:
+        label, unit = ctx.get(item, "units", path, str, ""), ""
     kw: dict[str, Any] = {}
     if family == "serial":
         head = ctx.get(item, "head", path, int, 0)
@@ -319,7 +428,8 @@ def _parse_channel(ctx: _Ctx, item: Any, path: str, family: str) -> ChannelSpec:
     else:
         kw["message"] = ctx.get(item, "message", path, str)
         kw["signal"] = ctx.get(item, "signal", path, str)
-    return ChannelSpec(name=name, scale=scale, offset=offset, range=rng, units=units, **kw)
+    return ChannelSpec(name=name, scale=scale, offset=offset, range=rng, units=label, unit=unit,
+                       **kw)
 
 
 def _check_channels(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str, family: str,
