@@ -378,6 +378,7 @@ def _channel_unit(ctx: _Ctx, item: Mapping[str, Any], path: str, name: str,
         if legacy == si_label:  # the SI label of old: scale stays raw -> SI
             return (1.0 if scale is None else scale), offset, legacy, ""
         unit, key = legacy, "units"
+    declared = unit
     if not unit and default[0]:
         unit, key = default[0], f"unit ({default[1]})"
     if not unit:
@@ -388,6 +389,11 @@ def _channel_unit(ctx: _Ctx, item: Mapping[str, Any], path: str, name: str,
                                         f"names no quantity family); give scale (raw -> "
                                         f"{si_label or 'SI'}) instead")
     conv = units.convert(unit, kind, what=f"{ctx.where}: {path}.{key}", scale=scale)
+    if declared and default[0]:  # the device says which unit it sends: they must agree
+        sent = units.convert(default[0], kind, what=f"{ctx.where}: {path}")
+        if (sent.scale, sent.offset) != (conv.scale, conv.offset):
+            raise ctx.fail(f"{path}.{key}", f"{declared!r} contradicts the device: "
+                                            f"{default[1]}")
     return conv.scale, conv.offset + offset, "", unit
 
 
