@@ -39,6 +39,28 @@ def _crc16_table() -> np.ndarray:
 
 
 CRC16_TABLE = _crc16_table()
+_CRC8 = CRC8_TABLE.tolist()
+_CRC16 = CRC16_TABLE.tolist()
+
+
+def _checksum_scalar(kind: str, body: bytes) -> int:
+    """:func:`checksum_of` for one frame's covered bytes."""
+    if kind == "xor":
+        c = 0
+        for b in body:
+            c ^= b
+        return c
+    if kind == "sum8":
+        return sum(body) % 256
+    if kind == "crc8":
+        c = 0
+        for b in body:
+            c = _CRC8[c ^ b]
+        return c
+    c = 0xFFFF
+    for b in body:
+        c = (c >> 8) ^ _CRC16[(c ^ b) & 0xFF]
+    return c
 
 
 def checksum_of(kind: str, rows: np.ndarray) -> np.ndarray:
@@ -100,6 +122,8 @@ class FrameParser(Parser):
             self._mask[len(fmt.sync):] |= fmt.flag_mask
             self._want |= np.asarray(fmt.flags, dtype=np.uint8) & self._mask
         self._anchored = bool(self._mask.any())  # a frame's start can be told by its bytes
+        self._mask_want = [(int(m), int(w)) for m, w in zip(self._mask, self._want, strict=True)
+                           if m]
         self._buf = b""
         self._junk = bytearray()
 
@@ -117,6 +141,18 @@ class FrameParser(Parser):
         starts = self._starts(buf)
         window = end  # frames checked at once; 1 after a failure, growing again on success
         while end - pos >= n_len:
+            if window == 1 and not self._one_ok(buf, pos):
+                # after a failure, look byte by byte without numpy's per-call cost
+                if self._anchored and self._shape_ok(buf, pos):
+                    self._flush_junk(pre, nframes)
+                    pre.append((nframes, Reject("checksum", buf[pos:pos + n_len], None)))
+                    pos += n_len
+                    continue
+                nxt = pos + 1 if starts is None else int(starts[np.searchsorted(starts, pos,
+                                                                                 "right")])
+                self._add_junk(buf[pos:nxt], pre, nframes)
+                pos = nxt
+                continue
             n = min((end - pos) // n_len, window)
             arr = np.frombuffer(buf, dtype=np.uint8, count=n * n_len, offset=pos).reshape(n, n_len)
             shape_ok = ((arr & self._mask) == self._want).all(axis=1)
@@ -166,6 +202,21 @@ class FrameParser(Parser):
         b = np.frombuffer(head, dtype=np.uint8)
         return bool(((b & self._mask[:b.size]) == self._want[:b.size]).all())
 
+    def _shape_ok(self, buf: bytes, pos: int) -> bool:
+        return all((buf[pos + i] & m) == w for i, (m, w) in enumerate(self._mask_want))
+
+    def _one_ok(self, buf: bytes, pos: int) -> bool:
+        """The frame at ``pos`` is valid (the scalar form of the checks in ``feed``)."""
+        if not self._shape_ok(buf, pos):
+            return False
+        fmt = self.fmt
+        w = fmt.checksum_width
+        if not w:
+            return True
+        body = buf[pos + fmt.checksum_start:pos + fmt.length - w]
+        stored = int.from_bytes(buf[pos + fmt.length - w:pos + fmt.length], "little")
+        return _checksum_scalar(fmt.checksum, body) == stored
+
     def _checksum_ok(self, arr: np.ndarray) -> np.ndarray:
         fmt = self.fmt
         w = fmt.checksum_width
@@ -180,6 +231,8 @@ class FrameParser(Parser):
     def _decode(self, frames: list[np.ndarray], pre: list[tuple[int, Reject]]) -> ParseResult:
         fmt = self.fmt
         nf = len(fmt.fields)
+        if not frames and not pre:
+            return ParseResult(np.zeros(0, np.int64), np.zeros(0), None, [])
         rows = np.concatenate(frames) if frames else np.zeros((0, fmt.length), np.uint8)
         bits = fmt.data_bits
         data = (rows & (0xFF >> (8 - bits))).astype(np.int64)
