@@ -138,6 +138,9 @@ def _join(rows: list[bytes]) -> tuple[bytes, np.ndarray]:
 def _encode_ascii(fmt: AsciiFormat, raw: np.ndarray, t_us: np.ndarray, heads: Sequence[int],
                   decimals: int, faults: Mapping[int, str]) -> tuple[bytes, np.ndarray]:
     """One ``sim_format`` record per row; ``{k}`` = head k's raw value, ``{t}`` = device s."""
+    if not fmt.sim_format:
+        raise ConfigError("an ascii device is simulated by its sim_format, which this one lacks "
+                          "(e.g. sim_format = \"{0} mm\\r\\n\")")
     rows: list[bytes] = []
     for i in range(raw.shape[0]):
         texts = [""] * raw.shape[1]

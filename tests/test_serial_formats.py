@@ -245,7 +245,7 @@ def test_unit_converts_to_si_and_units_mm_is_no_longer_1000x_wrong():
     (ASCII + "\ntimestamp_group = 2", "", "timestamp_group", "1..1"),
     (ASCII + '\ndecimal = ";"', "", "decimal", "must be"),
     (ASCII + '\nterminator = "ab"', "", "terminator", "one punctuation"),
-    (ASCII + '\nsim_format = "{0}"', "", "sim_format", "sim_serial"),
+    (ASCII + '\nsim_format = "{0}"', "", "sim_format", "not one record"),
     ('protocol = "keyence"\npattern = "x"', "", "pattern", "only for protocol 'ascii'"),
     (ASCII, "head = 1", "channels[0].head", "must be 0..0"),
     ('protocol = "frame"', "", "frame", "missing"),

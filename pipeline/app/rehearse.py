@@ -47,7 +47,8 @@ def rehearse(site: SiteConfig, opts: SimulationOptions, *, pace: float = 1.0,
                     values, spec.rate_hz, spec.protocol, pace,
                     heads=[ch.head for ch in spec.channels],
                     scale=[ch.scale for ch in spec.channels],
-                    offset=[ch.offset for ch in spec.channels], decimals=9).start()
+                    offset=[ch.offset for ch in spec.channels], decimals=9,
+                    fmt=spec.serial_format).start()
                 print(f"{spec.id}: serial {spec.protocol} at {spec.rate_hz:g} Hz on "
                       f"{dev.port_path}  (set port = \"{dev.port_path}\")", flush=True)
             else:

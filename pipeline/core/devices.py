@@ -272,10 +272,9 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
                                                f"(expected one of {', '.join(PROTOCOLS)})")
         kw["protocol"] = protocol
         for key, proto in _PROTOCOL_KEYS.items():
-            if key in item and (proto != protocol or key == "sim_format" and kind != "sim_serial"):
-                raise ctx.fail(f"{path}.{key}", f"only for protocol {proto!r}"
-                               + (" on kind 'sim_serial'" if key == "sim_format" else "")
-                               + f" (this device: {kind} {protocol!r})")
+            if key in item and proto != protocol:
+                raise ctx.fail(f"{path}.{key}", f"only for protocol {proto!r} (this device: "
+                                                f"{protocol!r})")
         kw["max_line"] = ctx.get(item, "max_line", path, int, 256)
         if kw["max_line"] < 8:
             raise ctx.fail(f"{path}.max_line", f"must be >= 8, got {kw['max_line']}")

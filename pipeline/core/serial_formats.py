@@ -10,7 +10,8 @@ Two descriptions cover instruments without code of their own (the parsers are in
     decimal = ","                              # optional, "." (default) or ","
     timestamp_group = 2                        # optional: a device time field, in s
     terminator = ";"                           # optional: a record end besides CR / LF
-    sim_format = "{0} mm\\r\\n"                  # sim_serial only: what the simulator prints
+    sim_format = "{0} mm\\r\\n"                  # what a simulated device prints (sim_serial:
+                                               # required; serial: for `bridgeid rehearse`)
 
   Records end at CR, LF or ``terminator``; spaces and tabs around a record are stripped and the
   pattern must match the whole record (``re.fullmatch``). The value groups are the capturing
@@ -179,12 +180,12 @@ def parse_ascii(item: dict[str, Any], where: str, path: str, n_channels: int,
     term = t.get("terminator", str, "")
     if term and (len(term.encode("utf-8")) > 1 or term.isalnum() or term in ".,+-"):
         t.fail(t.key("terminator"), f"must be one punctuation byte such as ';', got {term!r}")
-    sim_format = t.get("sim_format", str, "") if simulated else ""
+    sim_format = t.get("sim_format", str, "")
     fmt = AsciiFormat(pattern, decimal, ts, term, sim_format, n)
-    if simulated:
-        if not sim_format:
-            t.fail(t.key("sim_format"), "missing required key (what the simulated device "
-                                        "prints, e.g. '{0} mm\\r\\n')")
+    if simulated and not sim_format:
+        t.fail(t.key("sim_format"), "missing required key (what the simulated device prints, "
+                                    "e.g. '{0} mm\\r\\n')")
+    if sim_format:
         _check_sim_format(t, fmt, rx)
     return fmt
 
