@@ -31,8 +31,11 @@ multi-head sensor share the jump).
 from __future__ import annotations
 
 import errno
+import fcntl
 import os
 import select
+import struct
+import termios
 import time
 from collections.abc import Mapping, Sequence
 
@@ -52,6 +55,9 @@ from acquire.sim_device import SimulatedDevice, close_fds, open_raw_pty, require
 from pipeline.core.errors import ConfigError
 from pipeline.core.serial_formats import AsciiFormat, FrameFormat, number_text, sim_record
 
+#: pty packet mode (Linux): the master reads a status byte when the slave flushes its input
+_TIOCPKT = getattr(termios, "TIOCPKT", 0x5420)
+_TIOCPKT_FLUSHREAD = getattr(termios, "TIOCPKT_FLUSHREAD", 0x01)
 _FAULTS = ("malformed", "checksum", "drop", "drop_byte", "time_ahead", "time_back")
 #: size of a simulated device-clock glitch (``time_ahead`` / ``time_back``), µs
 TIME_JUMP_US = 1_000_000
@@ -253,7 +259,10 @@ class SimulatedSerialSensor(SimulatedDevice):
     ``plain_ts`` | ``binary`` | ``ascii`` | ``frame`` | ``optoncdt`` (the last three with ``fmt``,
 the device's description); pace: None = as fast as possible, else × real time; scale, offset:
     raw -> SI of the device (per column or one for all); decimals: decimals sent (text);
-    start_us: device counter of sample 0; faults: ``{row: kind}``, kinds in the module docstring.
+    start_us: device counter of sample 0; faults: ``{row: kind}``, kinds in the module docstring;
+    wait_for_open: once started, send nothing until a reader has opened the port (for a
+    process that opens it by path, e.g. ``bridgeid live``, whose open would flush what came
+    before).
     """
 
     def __init__(self, values: np.ndarray, rate_hz: float, protocol: str = "keyence",
@@ -261,7 +270,8 @@ the device's description); pace: None = as fast as possible, else × real time; 
                  scale: float | Sequence[float] = 1e-3, offset: float | Sequence[float] = 0.0,
                  decimals: int = 4, start_us: int = 0,
                  faults: Mapping[int, str] | None = None,
-                 fmt: AsciiFormat | FrameFormat | None = None) -> None:
+                 fmt: AsciiFormat | FrameFormat | None = None,
+                 wait_for_open: bool = False) -> None:
         v = np.asarray(values, dtype=np.float64)
         if v.ndim == 1:
             v = v[:, None]
@@ -283,6 +293,9 @@ the device's description); pace: None = as fast as possible, else × real time; 
             _per_column(offset, k, "offset"), decimals, start_us, faults, fmt)
         self.n_samples = v.shape[0]
         self._master, self._slave, self.port_path = open_raw_pty()
+        self.wait_for_open = wait_for_open
+        if wait_for_open:
+            fcntl.ioctl(self._master, _TIOCPKT, struct.pack("i", 1))
         self.thread_name = f"sim-serial {self.port_path}"
         self.bytes_written = 0
         self._init_device()
@@ -290,10 +303,27 @@ the device's description); pace: None = as fast as possible, else × real time; 
     def _release(self) -> None:
         close_fds(self._master, self._slave)  # the adapter sees an unplugged device
 
+    def _wait_opened(self) -> bool:
+        """Wait until a reader opens the port: pyserial flushes the port's input when it opens
+        it, which packet mode reports to the master as TIOCPKT_FLUSHREAD. False if closed."""
+        while not self._stop.is_set():
+            readable, _, _ = select.select([self._master], [], [], 0.05)
+            if not readable:
+                continue
+            try:
+                packet = os.read(self._master, 4096)
+            except BlockingIOError:
+                continue
+            if packet and packet[0] & _TIOCPKT_FLUSHREAD:
+                return True
+        return False
+
     def _run(self) -> None:
         data = memoryview(self._data)
         total = len(data)
         try:
+            if self.wait_for_open and not self._wait_opened():
+                return
             t_start = self._wait_for_start()
             if t_start is None:
                 return

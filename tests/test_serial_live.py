@@ -7,13 +7,18 @@ sample sent is in the log or counted as rejected, exactly, each reject with its 
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
+import threading
+import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 from reliability_harness import SHORT_SPAN, Run, logged_blocks, logged_events
 
-from acquire.sim_serial import SimSerialAdapter
+from acquire.sim_serial import SimSerialAdapter, SimulatedSerialSensor
 from pipeline.core.config import parse_site
 
 N = 1500
@@ -126,3 +131,78 @@ def test_described_instruments_stream_into_mcap_every_sample_accounted(tmp_path:
     assert raws[("ild", "alarm")] == bytes([65521 & 63, 0x40 | 65521 >> 6 & 63, 0x80 | 65521 >> 12])
     assert raws[("laser-mm", "malformed")].startswith(b"  ")
     print(f"\nSERIAL LIVE: {N} samples per device; logged, rejected: {report}")
+
+
+def _logged(log_dir: Path) -> tuple[list, list]:
+    logs = sorted(log_dir.glob("*.mcap"))
+    events = [e for e in logged_events(logs) if e.kind == "rejected" and e.source in FAULTS]
+    return logged_blocks(logs), events
+
+
+def test_bridgeid_live_reads_real_serial_ports_of_described_instruments(tmp_path: Path) -> None:
+    """`bridgeid live` (its own process, with its pipeline child) opens the ptys by path as
+    kind "serial" devices; the simulated sensors start sending once it has opened them."""
+    text = _site()[0].replace('kind = "sim_serial"', 'kind = "serial"\nport = "@PORT@"')
+    text += "\n[logging]\nflush_interval_s = 0.2\nfsync = false\n"
+    parts = text.split("@PORT@")
+    site = parse_site("/dev/null".join(parts), "<serial-live>")
+    t = np.arange(N) / 500.0
+    values = {dev: 2e-3 * np.sin(2 * np.pi * 0.7 * t) for dev in FAULTS}
+    for dev, (_, changes, _) in FAULTS.items():
+        for i, x in changes.items():
+            values[dev][i] = x
+    sensors = []
+    proc = None
+    try:
+        for spec in site.devices:
+            ch = spec.channels[0]
+            sensors.append(SimulatedSerialSensor(
+                values[spec.id], spec.rate_hz, spec.protocol, heads=[0], scale=ch.scale,
+                offset=ch.offset, decimals=9, faults=FAULTS[spec.id][0],
+                fmt=spec.serial_format, wait_for_open=True).start())
+        cfg = tmp_path / "site.toml"
+        cfg.write_text(parts[0] + "".join(s.port_path + p for s, p in zip(sensors, parts[1:],
+                                                                            strict=True)))
+        log_dir = tmp_path / "log"
+        proc = subprocess.Popen([sys.executable, "-m", "pipeline.app.cli", "live", "--config",
+                                 str(cfg), "--log-dir", str(log_dir), "--timeout", "120"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        for s in sensors:
+            assert s.wait_done(60.0) and s.error is None
+        accounted = {}
+
+        def all_in() -> bool:  # every sample logged or rejected, but a last block in the making
+            blocks, events = _logged(log_dir)
+            for spec in site.devices:
+                dev, ch = spec.id, spec.channels[0].name
+                accounted[dev] = (sum(b.n for b in blocks if b.channel == ch)
+                                  + sum(1 for e in events if e.source == dev))
+            return all(n > N - 25 for n in accounted.values())
+
+        deadline = time.monotonic() + 60.0
+        while not all_in() and time.monotonic() < deadline and proc.poll() is None:
+            threading.Event().wait(0.2)  # polling the log files another process writes
+        assert all_in(), accounted
+        proc.send_signal(signal.SIGTERM)  # a clean stop: the last block is logged too
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 128 + signal.SIGTERM, err
+        assert "stopped by SIGTERM" in err
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for s in sensors:
+            s.close()
+    blocks, events = _logged(log_dir)
+    for spec in site.devices:
+        ch = spec.channels[0].name
+        faults, changes, expect = FAULTS[spec.id]
+        mine = sorted((b for b in blocks if b.channel == ch), key=lambda b: b.seq)
+        assert [b.seq for b in mine] == list(range(len(mine)))
+        logged = np.concatenate([b.values for b in mine])
+        rejected = Counter(e.data["reason"] for e in events if e.source == spec.id)
+        assert dict(rejected) == expect
+        assert logged.size + sum(rejected.values()) == N
+        np.testing.assert_allclose(logged, np.delete(values[spec.id],
+                                                     sorted(set(faults) | set(changes))),
+                                   rtol=0, atol=RESOLUTION[spec.id])
