@@ -63,7 +63,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.core import serial_formats, units
+from pipeline.core import serial_formats
+from pipeline.core.channel_units import DeviceUnit, channel_unit, dbc_units, no_device_unit
 from pipeline.core.errors import ConfigError
 
 KINDS = ("serial", "can", "sim_serial", "sim_can")
@@ -300,104 +301,27 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
     raw_channels = ctx.get(item, "channels", path, list, what="array of tables")
     if not raw_channels:
         raise ctx.fail(f"{path}.channels", "needs at least one channel")
-    default_unit = _default_unit(ctx, family, kw, check_files)
+    default_unit = _default_unit(family, kw, check_files)
     channels = tuple(_parse_channel(ctx, c, f"{path}.channels[{j}]", family, default_unit)
                      for j, c in enumerate(raw_channels))
     if family == "serial":
-        kw["serial_format"] = _serial_format(ctx, item, path, kind, kw["protocol"], channels)
+        kw["serial_format"] = serial_formats.device_format(
+            item, where, path, kw["protocol"], [ch.head for ch in channels], kind == "sim_serial")
     _check_channels(ctx, channels, path, family, kw.get("protocol", ""),
                     kw.get("dbc", "") if check_files else "")
     return DeviceSpec(id=dev_id, kind=kind, rate_hz=rate, block_size=block_size,
                       channels=channels, **kw)
 
 
-def _serial_format(ctx: _Ctx, item: Mapping[str, Any], path: str, kind: str, protocol: str,
-                   channels: tuple[ChannelSpec, ...]) -> Any:
-    """The ascii/frame description of a serial device (None for the built-in protocols)."""
-    if protocol == "ascii":
-        fmt: Any = serial_formats.parse_ascii(dict(item), ctx.where, path, len(channels),
-                                              kind == "sim_serial")
-        n, what = len(fmt.value_groups), "value groups of pattern"
-    elif protocol == "frame":
-        fmt = serial_formats.parse_frame(ctx.get(item, "frame", path, dict, what="table"),
-                                         ctx.where, f"{path}.frame")
-        n, what = len(fmt.fields), "frame.fields"
-        if n != len(channels):
-            raise ctx.fail(f"{path}.frame.fields", f"{n} field(s) for {len(channels)} channel(s); "
-                                                   "field k feeds the channel with head k")
-    elif protocol == "optoncdt":
-        fmt = serial_formats.optoncdt(ctx.number(item, "measuring_range_mm", path, positive=True))
-        n, what = 1, "the optoNCDT distance"
-    else:
-        return None
-    for j, ch in enumerate(channels):
-        if not ch.head < n:
-            raise ctx.fail(f"{path}.channels[{j}].head", f"must be 0..{n - 1} (index into the {n} "
-                                                         f"{what}), got {ch.head}")
-    return fmt
-
-
-def _default_unit(ctx: _Ctx, family: str, kw: Mapping[str, Any],
-                  check_files: bool) -> Callable[[Mapping[str, Any]], tuple[str, str]]:
-    """channel table -> (unit its values come in, where that is said) when it declares none:
-    a preset's output unit, or the DBC signal's unit (only when the DBC is read)."""
+def _default_unit(family: str, kw: Mapping[str, Any], check_files: bool) -> DeviceUnit:
+    """The unit a device sends when a channel declares none: a preset's, a DBC signal's."""
     if family == "serial":
-        fmt_unit = "mm" if kw.get("protocol") == "optoncdt" else ""
-        return lambda ch: (fmt_unit, f"protocol {kw['protocol']!r} sends mm")
-    if not check_files:
-        return lambda ch: ("", "")
-    from pipeline.core.dbc import load_dbc  # cantools is imported only for CAN devices
-
-    try:
-        db = load_dbc(kw["dbc"])
-    except Exception:  # noqa: BLE001 - reported with its reason by _check_channels
-        return lambda ch: ("", "")
-
-    def dbc_unit(ch: Mapping[str, Any]) -> tuple[str, str]:
-        try:
-            sig = db.get_message_by_name(ch.get("message")).get_signal_by_name(ch.get("signal"))
-        except (KeyError, TypeError):
-            return "", ""  # a missing message/signal is reported by _check_channels
-        return sig.unit or "", f"DBC signal {ch.get('signal')!r} is in {sig.unit!r}"
-    return dbc_unit
-
-
-def _channel_unit(ctx: _Ctx, item: Mapping[str, Any], path: str, name: str,
-                  scale: float | None, offset: float,
-                  default: tuple[str, str]) -> tuple[float, float, str, str]:
-    """(scale, offset, SI label, unit) of a channel: its declared unit converted to SI with
-    pipeline.core.units (a contradicting scale is an error). ``scale`` None = not given."""
-    si_label = UNITS_BY_PREFIX.get(name.split(":", 1)[0], "")
-    unit = ctx.get(item, "unit", path, str, "")
-    legacy = ctx.get(item, "units", path, str, "")
-    key = "unit"
-    if unit and legacy:
-        raise ctx.fail(f"{path}.units", "give 'unit' only ('units' is its older spelling)")
-    if legacy:
-        if legacy == si_label:  # the SI label of old: scale stays raw -> SI
-            return (1.0 if scale is None else scale), offset, legacy, ""
-        unit, key = legacy, "units"
-    declared = unit
-    if not unit and default[0]:
-        unit, key = default[0], f"unit ({default[1]})"
-    if not unit:
-        return (1.0 if scale is None else scale), offset, "", ""
-    kind = units.kind_of(name)
-    if kind is None:
-        raise ctx.fail(f"{path}.{key}", f"no unit conversion for channel {name!r} (its prefix "
-                                        f"names no quantity family); give scale (raw -> "
-                                        f"{si_label or 'SI'}) instead")
-    conv = units.convert(unit, kind, what=f"{ctx.where}: {path}.{key}", scale=scale)
-    if declared and default[0]:  # the device says which unit it sends: they must agree
-        sent = units.convert(default[0], kind, what=f"{ctx.where}: {path}")
-        if (sent.scale, sent.offset) != (conv.scale, conv.offset):
-            raise ctx.fail(f"{path}.{key}", f"{declared!r} contradicts the device: "
-                                            f"{default[1]}")
-    return conv.scale, conv.offset + offset, "", unit
+        return serial_formats.preset_unit(kw["protocol"])
+    return dbc_units(kw["dbc"]) if check_files else no_device_unit
 
 
 def _parse_channel(ctx: _Ctx, item: Any, path: str, family: str,
-                   default_unit: Callable[[Mapping[str, Any]], tuple[str, str]]) -> ChannelSpec:
+                   default_unit: DeviceUnit) -> ChannelSpec:
     if not isinstance(item, Mapping):
         raise ctx.fail(path, f"expected a table, got {type(item).__name__}")
     ctx.unknown(item, _CHANNEL_KEYS[family], path)
@@ -420,8 +344,9 @@ def _parse_channel(ctx: _Ctx, item: Any, path: str, family: str,
             raise ctx.fail(f"{path}.range", f"needs lo < hi, got {r!r}")
         rng = (lo, hi)
     if not name.startswith("axle:"):
-        scale, offset, label, unit = _channel_unit(
-            ctx, item, path, name, scale if "scale" in item else None, offset, default_unit(item))
+        cu = channel_unit(item, ctx.where, path, name, UNITS_BY_PREFIX.get(name.split(":")[0], ""),
+                          scale if "scale" in item else None, offset, default_unit)
+        scale, offset, label, unit = cu.scale, cu.offset, cu.label, cu.unit
     else:
         label, unit = ctx.get(item, "units", path, str, ""), ""
     kw: dict[str, Any] = {}

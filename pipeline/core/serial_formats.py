@@ -136,6 +136,40 @@ def optoncdt(measuring_range_mm: float) -> FrameFormat:
                        unit="mm")
 
 
+def preset_unit(protocol: str):  # -> channel_units.DeviceUnit
+    """The unit a protocol's values come in, for channels that declare none."""
+    sent = {"optoncdt": "mm"}.get(protocol, "")
+    return lambda _ch: (sent, f"protocol {protocol!r} sends {sent}")
+
+
+def device_format(item: dict[str, Any], where: str, path: str, protocol: str,
+                  heads: list[int], simulated: bool) -> AsciiFormat | FrameFormat | None:
+    """The description of a serial device's ``protocol`` (None for the built-in ones), its
+    heads checked against it: value group / field k feeds the channel with head k."""
+    t = Table(item, where, path)
+    if protocol == "ascii":
+        fmt: AsciiFormat | FrameFormat = parse_ascii(item, where, path, len(heads), simulated)
+        n, what = len(fmt.value_groups), "value groups of pattern"
+    elif protocol == "frame":
+        fmt = parse_frame(t.get("frame", dict), where, t.key("frame"))
+        n, what = len(fmt.fields), "frame.fields"
+        if n != len(heads):
+            t.fail(t.key("frame.fields"), f"{n} field(s) for {len(heads)} channel(s); field k "
+                                          "feeds the channel with head k")
+    elif protocol == "optoncdt":
+        fmt = optoncdt(t.get("measuring_range_mm", NUM, positive=True))
+        n, what = 1, "the optoNCDT distance"
+        if len(heads) != 1:
+            t.fail(t.key("channels"), f"protocol 'optoncdt' carries one channel, got {len(heads)}")
+    else:
+        return None
+    for j, head in enumerate(heads):
+        if not head < n:
+            t.fail(f"{path}.channels[{j}].head", f"must be 0..{n - 1} (index into the {n} {what}),"
+                                                 f" got {head}")
+    return fmt
+
+
 def number_text(value: float, decimals: int, decimal: str = ".") -> str:
     """A number as an instrument prints it: fixed ``decimals``, ``decimal`` separator."""
     if math.isnan(value):
