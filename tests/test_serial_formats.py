@@ -301,3 +301,36 @@ def test_can_channel_unit_from_the_dbc_signal():
     with pytest.raises(ConfigError, match=r"site.toml: devices\[0\].channels\[0\].unit \(DBC "
                                           r"signal 'Disp1' is in 'mm'\).*says otherwise"):
         parse_devices(tomllib.loads(base + "scale = 1.0")["devices"], "site.toml")
+
+
+def test_pty_ascii_with_device_time_is_device_timed():
+    """An ascii device with a timestamp group runs on its own clock (s → µs), like plain_ts."""
+    from acquire.serial_adapter import SerialAdapter
+    from acquire.sim_serial import SimulatedSerialSensor
+    from pipeline.core.devices import ChannelSpec, DeviceSpec
+    from tests.support.adapters import collect, no_leaks
+
+    fmt = parse_ascii({"pattern": r"(\S+)\s+t=(\S+)", "timestamp_group": 2,
+                       "sim_format": "{0} t={t}\n"}, "t.toml", "devices[0]", 1, True)
+    vals = np.linspace(-0.01, 0.01, 400)
+    with no_leaks():
+        sim = SimulatedSerialSensor(vals, 200.0, "ascii", scale=1e-3, fmt=fmt, decimals=9,
+                                    faults={100: "malformed"})
+        spec = DeviceSpec(id="d", kind="serial", rate_hz=200.0, block_size=50, port=sim.port_path,
+                          protocol="ascii", serial_format=fmt,
+                          channels=(ChannelSpec("w:s1", scale=1e-3),))
+        try:
+            ad = SerialAdapter(spec)
+            ad.open()
+            sim.start()
+            got = collect(ad, 400)
+        finally:
+            sim.close()
+    blocks = got.channel("w:s1")
+    assert {b.time_source for b in blocks} == {"device"}
+    assert ad.stats.lines_or_frames_rejected == {"malformed": 1}
+    np.testing.assert_allclose(got.values("w:s1"), np.delete(vals, 100), atol=1e-12)
+    # the device clock puts the lost sample's gap exactly at 100 / 200 Hz after sample 0
+    gaps = got.kind("gap")
+    assert [g.data["missing"] for g in gaps] == [1]
+    assert round((gaps[0].data["end_ns"] - blocks[0].start_ns) / 1e6) == 505
