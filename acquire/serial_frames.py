@@ -18,6 +18,7 @@ code: ``"alarm"``. At the end of the stream, bytes that could still begin a fram
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Mapping
 
 import numpy as np
@@ -148,8 +149,7 @@ class FrameParser(Parser):
                     pre.append((nframes, Reject("checksum", buf[pos:pos + n_len], None)))
                     pos += n_len
                     continue
-                nxt = pos + 1 if starts is None else int(starts[np.searchsorted(starts, pos,
-                                                                                 "right")])
+                nxt = pos + 1 if starts is None else starts[bisect.bisect_right(starts, pos)]
                 self._add_junk(buf[pos:nxt], pre, nframes)
                 pos = nxt
                 continue
@@ -172,7 +172,7 @@ class FrameParser(Parser):
                 pos += n_len
                 continue
             # no frame here: skip to the next byte that could start one
-            nxt = pos + 1 if starts is None else int(starts[np.searchsorted(starts, pos, "right")])
+            nxt = pos + 1 if starts is None else starts[bisect.bisect_right(starts, pos)]
             self._add_junk(buf[pos:nxt], pre, nframes)
             pos = nxt
         self._buf = buf[pos:]
@@ -189,14 +189,15 @@ class FrameParser(Parser):
             pre.append((0, Reject("truncated", buf, None)))
         return self._decode([], pre)
 
-    def _starts(self, buf: bytes) -> np.ndarray | None:
+    def _starts(self, buf: bytes) -> list[int] | None:
         """Offsets where the first byte fits a frame's first byte, then ``len(buf)`` (None
         when any byte may start one)."""
         if not self._mask[0]:
             return None
         b = np.frombuffer(buf, dtype=np.uint8)
-        idx = np.flatnonzero((b & self._mask[0]) == self._want[0])
-        return np.append(idx, len(buf))
+        idx = np.flatnonzero((b & self._mask[0]) == self._want[0]).tolist()
+        idx.append(len(buf))
+        return idx
 
     def _could_start(self, head: bytes) -> bool:
         b = np.frombuffer(head, dtype=np.uint8)
@@ -233,7 +234,10 @@ class FrameParser(Parser):
         nf = len(fmt.fields)
         if not frames and not pre:
             return ParseResult(np.zeros(0, np.int64), np.zeros(0), None, [])
-        rows = np.concatenate(frames) if frames else np.zeros((0, fmt.length), np.uint8)
+        if not frames:  # rejects only
+            return self._finish(np.zeros(0, np.int64), np.zeros(0), None, None,
+                                [(pos * nf, rej) for pos, rej in pre], raw_of=None)
+        rows = np.concatenate(frames)
         bits = fmt.data_bits
         data = (rows & (0xFF >> (8 - bits))).astype(np.int64)
         raw = np.empty((len(rows), nf))
