@@ -59,6 +59,24 @@ def _add_offline_commands(sub) -> None:
                    help="close the loop: residuals, effect library, EI before/after (default on)")
     p.add_argument("--report", metavar="DIR", help="write a Markdown report with figures here")
 
+    p = sub.add_parser("series", help="identify every passage of a campaign (CSV records "
+                       "and MCAP logs listed in a manifest) and fit the environmental trend")
+    p.add_argument("manifest", metavar="PASSAGES.csv",
+                   help="one row per passage: file, start, vehicle[, T]")
+    _add_config(p)
+    p.add_argument("--json", metavar="OUT", help="write the JSON report here")
+    p.add_argument("--report", metavar="DIR", help="write a Markdown report with figures here")
+    p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
+                   help="close the loop on every passage (default on)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, metavar="N",
+                   help="local worker processes (default: one per core; 1: in this process)")
+    g.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the passages on this Dask distributed scheduler, e.g. "
+                        "tcp://10.0.0.5:8786")
+    p.add_argument("--T-ref", dest="T_ref", type=float, default=20.0, metavar="°C",
+                   help="reference temperature of the trend (default 20)")
+
     p = sub.add_parser("simulate", help="start simulated devices for a site's [[devices]] (pty "
                        "paths and CAN channels printed) to rehearse `live`, or write a CSV")
     _add_config(p)
@@ -165,12 +183,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _cmd_identify(args) -> int:
-    from pipeline.app.summary import format_identification
+    from pipeline.app.passage import analyse
     from pipeline.core.config import load_site
     from pipeline.core.csvdata import read_csv
     from pipeline.core.errors import ConfigError
     from pipeline.identify.integrals import Window
-    from pipeline.identify.record import identify_passage
 
     if str(args.data).endswith(".mcap"):
         return _identify_log(args)
@@ -179,19 +196,16 @@ def _cmd_identify(args) -> int:
     site = load_site(args.config)
     rec = read_csv(args.data)
     window = Window(args.window[0], args.window[1], args.tail) if args.window else None
-    result = identify_passage(site, rec.t, rec.channels, window=window)
-    print(format_identification(site, result, source=args.data))
-    report = result.to_json()
-    if args.diagnose or args.report:
-        from pipeline.loop.diagnose import diagnose, format_diagnosis
+    # Axle hits (h: columns) give the vehicles' speeds and entry times, for the identification
+    # and the loop alike.
+    done = analyse(site, rec.t, rec.channels, window=window,
+                   diagnose=bool(args.diagnose or args.report))
+    print(done.text(source=args.data))
+    report = done.to_json()
+    if args.report:
+        from pipeline.loop.report import write_report
 
-        diag = diagnose(site, rec.t, rec.channels, result)
-        print(format_diagnosis(diag))
-        report.update(diag.to_json())
-        if args.report:
-            from pipeline.loop.report import write_report
-
-            print(f"report: {write_report(diag, result, args.report, title=args.data)}")
+        print(f"report: {write_report(done.diag, done.ident, args.report, title=args.data)}")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
     return 0
@@ -279,6 +293,14 @@ def _cmd_recover(args) -> int:
     return exit_status(rep)
 
 
+def _cmd_series(args) -> int:
+    from pipeline.app.series import run_series
+
+    return run_series(args.manifest, args.config, json_out=args.json, report=args.report,
+                      diagnose=args.diagnose, workers=args.workers, scheduler=args.scheduler,
+                      T_ref=args.T_ref)
+
+
 def _cmd_simulate(args) -> int:
     from dataclasses import replace
 
@@ -361,7 +383,7 @@ def _cmd_example(args) -> int:
 _COMMANDS = {"identify": _cmd_identify, "simulate": _cmd_simulate, "demo": _cmd_demo,
              "live": _cmd_live, "pipeline": _cmd_pipeline, "example": _cmd_example,
              "replay": _cmd_replay, "recover": _cmd_recover, "acquire": _cmd_acquire,
-             "router": _cmd_router, "soak": _cmd_soak}
+             "router": _cmd_router, "soak": _cmd_soak, "series": _cmd_series}
 
 
 if __name__ == "__main__":

@@ -12,8 +12,16 @@ when the scatter exceeds them) and reported as EI at the stated reference temper
 
     EI_i = EI_0 + a cos(2π h_i/24) + b sin(2π h_i/24),   EI reported as the daily mean EI_0.
 
-The trend is kept when ΔBIC against a constant EI exceeds ``DELTA_BIC`` (the single-passage
-criterion). The scatter of EI corrected to the reference is reported beside the raw scatter.
+The trend is kept when an F-test on the weighted fit rejects a constant EI at level
+``TREND_LEVEL``: F = ((χ²₀ − χ²₁)/(k₁ − 1)) / (χ²₁/(n − k₁)) against F(k₁ − 1, n − k₁). The test
+is scale-free, so σ_i that are too small (the usual case: they omit what varies between
+passages) cannot make a trend out of noise, as a ΔBIC on χ² with those σ_i did (it reported a
+trend whose corrected scatter was larger than the raw one). ΔBIC is still reported.
+
+The scatter before and after is the weighted residual standard deviation of each model,
+s = √(χ²/(n − k) · n/Σwᵢ) (wᵢ = 1/σᵢ²; the sample standard deviation for equal σ), relative to
+|EI_ref|: never negative, and F > 1 exactly when the corrected scatter is the smaller, so a kept
+trend always reduces it.
 
 ``linearity_check``: W₀ must scale with the load across passages of different weights; a
 quadratic term significant at level 10⁻³ (χ² test on Δχ², one degree of freedom) exposes an
@@ -32,6 +40,7 @@ from pipeline.loop.diagnose import DELTA_BIC
 
 T_REF_DEFAULT = 20.0  # °C
 LINEARITY_LEVEL = 1e-3
+TREND_LEVEL = 1e-3  # F-test level at which a trend is kept
 
 
 @dataclass(frozen=True)
@@ -46,19 +55,26 @@ class TrendFit:
     coefficients_std: dict[str, float]
     delta_bic: float
     significant: bool
-    scatter_raw: float  # relative std of the EIs
-    scatter_corrected: float  # relative std of the EIs corrected to the reference
+    scatter_raw: float  # relative weighted std of the EIs about a constant (≥ 0)
+    scatter_corrected: float  # ... of the EIs corrected to the reference (≥ 0)
     corrected: np.ndarray  # EI_i corrected to the reference (raw when not significant)
+    f_stat: float = float("nan")
+    p_value: float = float("nan")
 
     def to_json(self) -> dict:
         return {"name": "environmental_trend", "covariate": self.covariate,
                 "reference": None if math.isnan(self.reference) else self.reference,
                 "EI_ref": self.EI_ref, "EI_ref_std": self.EI_ref_std,
                 "params": self.coefficients, "params_std": self.coefficients_std,
-                "criterion": {"name": "BIC", "delta_bic": self.delta_bic,
-                              "threshold": DELTA_BIC},
+                "criterion": {"name": "F", "F": _finite(self.f_stat),
+                              "p_value": self.p_value, "level": TREND_LEVEL,
+                              "delta_bic": self.delta_bic, "bic_threshold": DELTA_BIC},
                 "significant": self.significant, "scatter_raw": self.scatter_raw,
                 "scatter_corrected": self.scatter_corrected}
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
 
 
 def _wls(X: np.ndarray, y: np.ndarray, s: np.ndarray):
@@ -95,20 +111,36 @@ def fit_environmental_trend(EI, EI_std, *, temperature=None, hours=None,
     else:
         raise ValueError("give temperature (°C) or hours (time of day) per passage")
     coef, cov, chi2 = _wls(X, EI, s)
-    dbic = (chi2_0 + 1 * math.log(n)) - (chi2 + X.shape[1] * math.log(n))
-    significant = dbic > DELTA_BIC
+    k = X.shape[1]
+    dbic = (chi2_0 + 1 * math.log(n)) - (chi2 + k * math.log(n))
+    f_stat, p_value = _f_test(chi2_0, chi2, k, n)
+    significant = p_value < TREND_LEVEL
     corrected = EI - X[:, 1:] @ coef[1:] if significant else EI.copy()
+    c0, cov0, _ = _wls(X0, EI, s)
     if not significant:
-        c0, cov0, _ = _wls(X0, EI, s)
         EI_ref, EI_ref_std = float(c0[0]), float(math.sqrt(cov0[0, 0]))
     else:
         EI_ref, EI_ref_std = float(coef[0]), float(math.sqrt(cov[0, 0]))
     sd = np.sqrt(np.diag(cov))
+    sum_w = float(np.sum(1.0 / s**2))
+    raw = math.sqrt(chi2_0 / (n - 1) * n / sum_w)
+    after = math.sqrt(chi2 / (n - k) * n / sum_w) if significant else raw
+    scale = abs(EI_ref) if EI_ref else 1.0
     return TrendFit(cov_name, ref, EI_ref, EI_ref_std,
                     {k: float(v) for k, v in zip(names, coef[1:])},
                     {k: float(v) for k, v in zip(names, sd[1:])}, float(dbic), bool(significant),
-                    float(np.std(EI, ddof=1) / np.mean(EI)),
-                    float(np.std(corrected, ddof=1) / np.mean(corrected)), corrected)
+                    raw / scale, after / scale, corrected, f_stat, p_value)
+
+
+def _f_test(chi2_0: float, chi2_1: float, k: int, n: int) -> tuple[float, float]:
+    """(F, p) of the weighted fit with k parameters against a constant (module docstring)."""
+    d1, d2 = k - 1, n - k
+    if d2 <= 0:
+        return float("nan"), 1.0
+    if chi2_1 <= 0:
+        return (float("inf"), 0.0) if chi2_0 > 0 else (float("nan"), 1.0)
+    f = max(chi2_0 - chi2_1, 0.0) / d1 / (chi2_1 / d2)
+    return float(f), float(scipy.stats.f.sf(f, d1, d2))
 
 
 @dataclass(frozen=True)

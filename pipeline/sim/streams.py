@@ -14,6 +14,7 @@ import numpy as np
 
 from pipeline.core.config import SiteConfig, Vehicle
 from pipeline.sim.scenario import Recording, SimulationOptions, simulate_site
+from pipeline.sim.tracks import AxleTrack
 
 
 @dataclass(frozen=True)
@@ -56,3 +57,23 @@ def passage_series(site: SiteConfig, opts: SimulationOptions | None = None) -> P
                         hits[i] = float(d.id)
         signals[name] = hits
     return PassageSeries(signals, rec.rate_hz, vehicles, rec)
+
+
+def axle_hit_flags(t: np.ndarray, tracks: list[AxleTrack], detector_x: float,
+                   contact: float = 0.3) -> np.ndarray:
+    """A detector's ``h:`` column on the grid t (s): 1 from the first sample at or after an
+    axle reaches ``detector_x`` (m) while the axle is within ``contact`` m past it (at least
+    that one sample: the trigger), 0 elsewhere; the same leading edge as the simulated CAN
+    node's hits (:func:`passage_series`). tracks: the axles' simulated positions s(t), m."""
+    flags = np.zeros(len(t))
+    for tr in tracks:
+        if not tr.vehicle:
+            continue  # a pulse, not an axle
+        reached = np.flatnonzero(tr.s >= detector_x)
+        if reached.size == 0:
+            continue
+        i0 = int(reached[0])
+        past = np.flatnonzero(tr.s >= detector_x + contact)
+        i1 = max(i0 + 1, int(past[0]) if past.size else len(t))
+        flags[i0:i1] = 1.0
+    return flags

@@ -1,0 +1,77 @@
+"""One recorded passage, analysed as ``bridgeid identify`` does it: axle hits (measured speed and
+entry time, when the record has ``h:`` columns), the identification, and the closed loop.
+
+``bridgeid identify`` and every passage of ``bridgeid series`` go through :func:`analyse`, so a
+campaign's passages are identified exactly as one would be alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.core.config import SiteConfig
+from pipeline.identify.axle_hits import AxleHitMeasurement, measure_vehicles
+from pipeline.identify.integrals import Window
+from pipeline.identify.record import Identification, identify_passage
+from pipeline.loop.diagnose import Diagnosis
+
+
+@dataclass(frozen=True)
+class PassageAnalysis:
+    """The analysis of one record: ``site`` with the vehicles as measured (the declared site
+    without ``h:`` columns), the hit measurement, the identification and the diagnosis (None
+    when the loop was not closed)."""
+
+    site: SiteConfig
+    hits: AxleHitMeasurement | None
+    ident: Identification
+    diag: Diagnosis | None
+
+    @property
+    def EI(self) -> float:
+        """The passage's EI: after the loop when it was closed, else identified."""
+        return self.diag.EI_after if self.diag is not None else self.ident.EI
+
+    @property
+    def EI_std(self) -> float:
+        return self.diag.EI_std if self.diag is not None else self.ident.EI_std
+
+    def to_json(self) -> dict:
+        """The identification's keys, the diagnosis's, and ``axle_hits`` (list or null)."""
+        out = self.ident.to_json()
+        if self.diag is not None:
+            out.update(self.diag.to_json())
+        out["axle_hits"] = self.hits.to_json() if self.hits is not None else None
+        if self.hits is not None:
+            out["findings"] = out["findings"] + [f.to_json() for f in self.hits.findings()]
+        return out
+
+    def text(self, source: str = "") -> str:
+        """What ``bridgeid identify`` prints."""
+        from pipeline.app.summary import format_identification
+        from pipeline.loop.diagnose import format_diagnosis
+
+        lines = [format_identification(self.site, self.ident, source=source)]
+        if self.hits is not None:
+            lines += self.hits.lines()
+            lines += [f"finding: {f.text}" for f in self.hits.findings()]
+        if self.diag is not None:
+            lines.append(format_diagnosis(self.diag))
+        return "\n".join(lines)
+
+
+def analyse(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
+            window: Window | None = None, diagnose: bool = True) -> PassageAnalysis:
+    """Measure the vehicles from axle hits (if any), identify, and close the loop."""
+    hits = measure_vehicles(site, t, channels)
+    if hits is not None:
+        site = hits.site
+    ident = identify_passage(site, t, channels, window=window)
+    diag = None
+    if diagnose:
+        from pipeline.loop.diagnose import diagnose as close_loop
+
+        diag = close_loop(site, t, channels, ident)
+    return PassageAnalysis(site, hits, ident, diag)
