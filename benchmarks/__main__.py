@@ -16,6 +16,7 @@ BENCHMARKS = {
     "stream": "benchmarks.bench_stream",
     "acquire": "benchmarks.bench_acquire",
     "loop": "benchmarks.bench_loop",
+    "series": "benchmarks.bench_series",
     "io": "benchmarks.bench_io",
     "e2e": "benchmarks.bench_e2e",
 }

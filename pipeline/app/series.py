@@ -62,7 +62,7 @@ def _dask(jobs: list[SeriesJob], address: str) -> Iterator[tuple[int, list[dict]
         raise ConfigError(f"--scheduler needs dask.distributed: {exc}") from None
     try:
         client = Client(address, timeout=10)
-    except (OSError, TimeoutError) as exc:
+    except (OSError, TimeoutError, ValueError) as exc:  # ValueError: not an address
         raise ConfigError(f"--scheduler {address}: cannot reach the Dask scheduler: {exc}") \
             from None
     with client:
@@ -117,7 +117,7 @@ def format_series(passages: list[dict], fit: SeriesFit) -> str:
     lines = [(f"{'row':>4} {'file':<18} {'time (UTC)':<20} {'veh':<5} {'v [m/s]':>8} "
              f"{'T [°C]':>7} {'EI [N m²]':>12} {'± EI':>9}  status")]
     for p in passages:
-        head = f"{p['line']:>4} {p['file'][-18:]:<18} "
+        head = f"{p['line']:>4} {Path(p['file']).name[-18:]:<18} "
         if p.get("status") not in IDENTIFIED:
             lines.append(head + f"{'':<20} {p.get('vehicle') or '':<5} {'':>8} {'':>7} "
                          f"{'':>12} {'':>9}  FAILED: {p.get('reason')}")
