@@ -152,3 +152,46 @@ def test_a_bad_manifest_row_is_one_line_naming_manifest_row_and_column(tmp_path,
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"bridgeid: error: {manifest}: ") and where in err
     assert len(err.splitlines()) == 1
+
+
+def test_too_small_sigmas_do_not_make_a_trend_out_of_noise():
+    """EI scattering 1 % with no trend, σ given 100× too small: the ΔBIC criterion before
+    called a trend; the scale-free F-test does not."""
+    import numpy as np
+
+    from pipeline.loop.trend import fit_environmental_trend
+
+    rng = np.random.default_rng(11)
+    called = []
+    for _ in range(20):
+        EI = EI_TRUE * (1 + 0.01 * rng.standard_normal(24))
+        fit = fit_environmental_trend(EI, np.full(24, 1e-4 * EI_TRUE),
+                                      temperature=rng.uniform(5, 25, 24))
+        called.append((fit.delta_bic > 10, fit.significant))
+    print(f"\nnoise with σ 100× too small, 20 series: ΔBIC > 10 in {sum(b for b, _ in called)}, "
+          f"F-test significant in {sum(f for _, f in called)}")
+    assert sum(b for b, _ in called) >= 15
+    assert sum(f for _, f in called) <= 1
+
+
+def test_a_kept_trend_always_reduces_a_scatter_that_is_never_negative():
+    import numpy as np
+
+    from pipeline.loop.trend import fit_environmental_trend
+
+    rng = np.random.default_rng(12)
+    kept = 0
+    for _ in range(200):
+        n = int(rng.integers(4, 30))
+        T = rng.uniform(-10, 35, n)
+        sd = EI_TRUE * 10 ** rng.uniform(-4, -1.5, n)  # σ spread over 2.5 decades
+        EI = EI_TRUE * (1 + rng.uniform(-0.01, 0.01) * (T - 20)) + sd * rng.standard_normal(n)
+        for kw in ({"temperature": T}, {"hours": rng.uniform(0, 24, n)}):
+            fit = fit_environmental_trend(EI, sd, **kw)
+            assert fit.scatter_raw >= 0 and fit.scatter_corrected >= 0
+            if fit.significant:
+                kept += 1
+                assert fit.scatter_corrected < fit.scatter_raw
+            else:
+                assert fit.scatter_corrected == fit.scatter_raw
+    assert kept > 50
