@@ -46,6 +46,9 @@ def local_run(campaign):
         rc = main(["series", str(manifest), "--config", str(site), "--json", str(out),
                    "--report", str(d / "report"), "--workers", "2"])
     assert rc == 0
+    import multiprocessing
+
+    assert not multiprocessing.active_children()  # the pool's workers are gone
     return buf.getvalue(), json.loads(out.read_text())
 
 

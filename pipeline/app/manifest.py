@@ -1,6 +1,7 @@
 """A campaign's manifest: one passage (a CSV record) or one MCAP log per row.
 
-Format (CSV, UTF-8, a header row; read with pandas, every cell as text so nothing is guessed):
+Format (CSV, UTF-8 with or without a BOM, a header row; read with pandas, every cell as text so
+nothing is guessed):
 
 - ``file`` (required): the record, relative to the manifest's folder; ``.csv`` is one passage,
   ``.mcap`` a log whose passages are re-identified as when it was recorded (its own site and
@@ -54,7 +55,7 @@ def read_manifest(path: str | Path, site: SiteConfig) -> list[ManifestRow]:
     path = Path(path)
     try:
         frame = pd.read_csv(path, dtype=str, keep_default_na=False, skip_blank_lines=False,
-                            skipinitialspace=True, encoding="utf-8")
+                            skipinitialspace=True, encoding="utf-8-sig")
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such manifest") from None
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError,

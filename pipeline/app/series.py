@@ -42,8 +42,8 @@ def _local(jobs: list[SeriesJob], workers: int) -> Iterator[tuple[int, list[dict
             yield i, run_job(job)
         return
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
-                             initializer=init_worker) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker)
+    try:
         futures = {pool.submit(run_job, job): i for i, job in enumerate(jobs)}
         for fut in as_completed(futures):
             i = futures[fut]
@@ -51,6 +51,9 @@ def _local(jobs: list[SeriesJob], workers: int) -> Iterator[tuple[int, list[dict
                 yield i, fut.result()
             except BrokenProcessPool as exc:  # a worker killed (OOM, signal): its rows fail
                 yield i, failed_job(jobs[i], f"worker process lost: {exc}")
+    finally:
+        # Interrupted (Ctrl-C) or done: rows not started are dropped, not run to the end.
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _dask(jobs: list[SeriesJob], address: str) -> Iterator[tuple[int, list[dict]]]:
@@ -68,12 +71,16 @@ def _dask(jobs: list[SeriesJob], address: str) -> Iterator[tuple[int, list[dict]
     with client:
         futures = client.map(run_job, jobs, pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
-        for fut in dask_completed(futures):
-            i = index[fut.key]
-            try:
-                yield i, fut.result()
-            except Exception as exc:  # noqa: BLE001 - a lost worker fails its row, not the run
-                yield i, failed_job(jobs[i], f"Dask task failed: {type(exc).__name__}: {exc}")
+        try:
+            for fut in dask_completed(futures):
+                i = index[fut.key]
+                try:
+                    yield i, fut.result()
+                except Exception as exc:  # noqa: BLE001 - a lost worker fails its row only
+                    yield i, failed_job(jobs[i], f"Dask task failed: {type(exc).__name__}: "
+                                        f"{exc}")
+        finally:
+            client.cancel(futures)  # nothing left running on the cluster for a stopped run
 
 
 def run_passages(jobs: list[SeriesJob], *, workers: int | None = None,
