@@ -255,7 +255,8 @@ def measure_vehicle(vehicle: Vehicle, detectors: list[AxleDetector], times: np.n
             f"from the front axle {meas} m measured, {decl} m declared (hits "
             f"{', '.join(PREFIX + d.id for d in detectors)}; largest residual "
             f"{check.residual_max * 1e3:.1f} ms > the sample interval {dt * 1e3:.3g} ms that "
-            "sampling can explain): is it the declared vehicle?")
+            "sampling can explain): is it the declared vehicle, at a "
+            "constant speed?")
     lo, hi = SPEED_RANGE
     if not lo <= fit.speed <= hi:
         raise DataError(f"vehicle {vehicle.id}: speed from the axle hits {fit.speed:.4g} m/s is "
