@@ -6,12 +6,27 @@ across processes. ``poll(timeout)`` waits for the first frame with ``bus.recv(ti
 takes what is queued with ``recv(0)`` (at most ``MAX_FRAMES_PER_POLL``).
 
 Decoding: the configuration maps (message, signal) -> channel; ``si = physical * scale + offset``
-with ``physical`` the DBC-scaled value (e.g. mm, kN). A message with a ``Counter`` signal (sample
-counter, wraps at 2**bits) gives each sample its index, so lost frames show up as a gap event and
-do not shift later samples: sample ``k`` of a message is at ``t0 + (k - k0) / rate_hz`` with
-``(k0, t0)`` the counter and host receive time of the message's first frame after ``open()``
-(``time_source="host"``; the mapping is emitted as a ``clock_map`` event with ``message``). A
-message without a counter numbers its frames in arrival order.
+with ``physical`` the DBC-scaled value (e.g. mm, kN).
+
+Frame numbering (``pipeline.core.dbc.message_timing``). Each frame of a sample message is one
+sample; its index ``k`` times it: sample ``k`` is at ``t0 + (k - k0) / rate_hz`` with ``(k0, t0)``
+the index and receive time of the message's first frame after ``open()`` (``time_source="host"``;
+the mapping is emitted as a ``clock_map`` event with ``message``). The index comes from
+
+* the message's counter signal (the channel key ``counter``, default a signal named ``Counter``;
+  wraps at 2**bits): ``k`` is the unwrapped counter;
+* else its period ``P`` (the channel key ``period_ms``, default the DBC's ``GenMsgCycleTime``):
+  the frame's receive timestamp ``t_i`` (``msg.timestamp``: the kernel's for socketcan) against
+  the previous frame's, ``k_i = k_{i-1} + 1`` while ``t_i - t_{i-1} <= 1.5 P``, else
+  ``k_{i-1} + round((t_i - t_{i-1}) / P)``. One lost frame makes the spacing 2 P, normal frames
+  P: the threshold halfway between leaves half a period for the jitter of either timestamp, and
+  because it compares neighbours only, a device clock that drifts from the declared rate never
+  accumulates into a false gap. (A host-stamped transport that delivers frames in bursts
+  late by more than P / 2 -- slcan over USB at 1 kHz -- needs a counter.)
+
+Either way lost frames leave their indices unused: the samples after them keep their times,
+the block is cut and a ``gap`` event (``missing`` = frames lost) is emitted and counted
+(``stats.gaps``); nothing is bridged.
 
 Event channels (``axle:<x>``): every frame of the message becomes ``Event(kind="axle",
 time_ns=..., channel=<name>, data={"detector": int(value)})``, timed on the samples' timeline:
@@ -37,8 +52,9 @@ from cantools.database.errors import DecodeError
 
 from acquire.adapter import Adapter, DeviceClock
 from pipeline.core.block import Event
-from pipeline.core.dbc import load_dbc
+from pipeline.core.dbc import MessageTiming, TimingError, load_dbc, message_timing
 from pipeline.core.devices import ChannelSpec, DeviceSpec
+from pipeline.core.errors import ConfigError
 
 try:
     import can
@@ -47,6 +63,9 @@ except ImportError as exc:  # pragma: no cover - python-can is a declared depend
                       name="can") from exc
 
 MAX_FRAMES_PER_POLL = 50_000
+#: a spacing of more than this many periods between two frames of a message without a counter
+#: is a gap (see the module docstring)
+GAP_PERIODS = 1.5
 _EFF, _RTR, _ERR = 0x80000000, 0x40000000, 0x20000000
 
 
@@ -68,11 +87,25 @@ class _MessageMap:
     message: object  # cantools Message
     samples: list[ChannelSpec]
     events: list[ChannelSpec]
+    timing: MessageTiming | None  # None: an event-only message
     counter: DeviceClock | None
     frames: list[tuple[int, dict, bytes]] = field(default_factory=list)  # per poll
     t0: int | None = None
     k0: int = 0
-    next_k: int = 0  # for messages without counter
+    last_k: int = -1  # without counter: index and receive time of the last frame
+    last_ns: int | None = None
+
+    def frame_index(self, arrival: np.ndarray) -> np.ndarray:
+        """Indices of frames without counter from their receive times (int64 ns)."""
+        assert self.timing is not None and self.timing.period_s is not None
+        period_ns = self.timing.period_s * 1e9
+        dt = np.diff(arrival, prepend=arrival[0] if self.last_ns is None else self.last_ns)
+        step = np.where(dt > GAP_PERIODS * period_ns, np.rint(dt / period_ns), 1).astype(np.int64)
+        if self.last_ns is None:
+            step[0] = 1  # the first frame after open() is index 0
+        k = self.last_k + np.cumsum(step)
+        self.last_k, self.last_ns = int(k[-1]), int(arrival[-1])
+        return k
 
 
 class CanAdapter(Adapter):
@@ -84,23 +117,28 @@ class CanAdapter(Adapter):
         super().__init__(spec)
         self.db = load_dbc(spec.dbc)
         self._maps: dict[tuple[int, bool], _MessageMap] = {}
-        by_name: dict[str, _MessageMap] = {}
-        for ch in spec.channels:
-            mm = by_name.get(ch.message)
-            if mm is None:
-                msg = self.db.get_message_by_name(ch.message)
-                counter = next((s for s in msg.signals if s.name == "Counter"), None)
-                mm = _MessageMap(msg, [], [],
-                                 DeviceClock(counter.length) if counter is not None else None)
-                by_name[ch.message] = mm
-                self._maps[(msg.frame_id, bool(msg.is_extended_frame))] = mm
-            (mm.events if ch.is_event else mm.samples).append(ch)
+        for name in dict.fromkeys(ch.message for ch in spec.channels):
+            msg = self.db.get_message_by_name(name)
+            own = [ch for ch in spec.channels if ch.message == name]
+            samples = [ch for ch in own if not ch.is_event]
+            timing = self._timing(msg, samples) if samples else None
+            clock = DeviceClock(timing.counter_bits) if timing and timing.counter else None
+            self._maps[(msg.frame_id, bool(msg.is_extended_frame))] = _MessageMap(
+                msg, samples, [ch for ch in own if ch.is_event], timing, clock)
         self._bus: can.BusABC | None = None
         # The first message with samples times the events (see _event_time).
         self._ref_map = next((m for m in self._maps.values() if m.samples), None)
         self._ref_t: np.ndarray | None = None
         self._ref_last_ns: int | None = None  # time of the last reference sample frame
         self._ref_prev_ns: int | None = None  # ... as it was before the current poll
+
+    def _timing(self, msg, samples: list[ChannelSpec]) -> MessageTiming:
+        counter = next((ch.counter for ch in samples if ch.counter), "")
+        period = next((ch.period_ms for ch in samples if ch.period_ms is not None), None)
+        try:
+            return message_timing(msg, self.spec.rate_hz, counter, period)
+        except TimingError as exc:  # a site file read with check_files off
+            raise ConfigError(f"device {self.id!r}: {self.spec.dbc}: {exc}") from None
 
     def _open_device(self) -> None:
         kwargs = dict(self.spec.bus_options)
@@ -117,7 +155,7 @@ class CanAdapter(Adapter):
         for mm in self._maps.values():
             if mm.counter is not None:
                 mm.counter.reset()
-            mm.t0, mm.k0, mm.next_k = None, 0, 0
+            mm.t0, mm.k0, mm.last_k, mm.last_ns = None, 0, -1, None
         self._ref_last_ns = self._ref_prev_ns = None
         self._reset_timers()
 
@@ -200,10 +238,10 @@ class CanAdapter(Adapter):
             return
         arrival = np.array([f[0] for f in frames], dtype=np.int64)
         if mm.counter is not None:
-            k = mm.counter.unwrap(np.array([f[1]["Counter"] for f in frames], dtype=np.int64))
+            name = mm.timing.counter if mm.timing else None
+            k = mm.counter.unwrap(np.array([f[1][name] for f in frames], dtype=np.int64))
         else:
-            k = mm.next_k + np.arange(len(frames), dtype=np.int64)
-            mm.next_k += len(frames)
+            k = mm.frame_index(arrival)
         if mm.t0 is None:
             mm.t0, mm.k0 = int(arrival[0]), int(k[0])
             self._emit(Event(kind="clock_map", time_ns=mm.t0, source=self.id,

@@ -11,7 +11,13 @@ path (the tests do).
 Encoding: the physical value of a signal is ``(si - offset) / scale`` of the channel mapped to it
 (inverse of the adapter), clipped to the DBC signal's [min, max] (cantools refuses out-of-range
 values) and rounded to the signal's resolution (e.g. 0.0001 mm for ``Disp1``, 1 N for ``Axle1``).
-``Counter`` signals carry ``(start_counter + i) mod 2**bits``. Event channels (``axle:<x>``):
+The counter signal of a message (the channels' ``counter`` key, else a signal named ``Counter``
+unless the channels state ``period_ms``) carries ``(start_counter + i) mod 2**bits``. With
+``rate_hz`` given, every frame of sample ``i`` is stamped ``timestamp = i / rate_hz`` (s from the
+stream's start); :class:`SimulatedCanNode` adds its wall-clock start and sends with
+``preserve_timestamps`` (virtual bus), so the receiver sees the device's cadence, as a
+kernel-timestamped socketcan bus gives it, whatever the pace; ``jitter_s`` adds a seeded uniform
+jitter of ±``jitter_s`` to each stamp. Event channels (``axle:<x>``):
 the message is sent at sample ``i`` only where ``signals[name][i] >= 0``, carrying that detector
 number. Faults after sample ``i``, ``faults={i: kind}``: ``"unknown_id"`` (an extra frame with id
 0x7FF), ``"error_frame"``, ``"truncated"`` (the first message of sample ``i`` with its last data
@@ -39,7 +45,8 @@ UNKNOWN_ID = 0x7FF
 
 def encode_frames(signals: Mapping[str, np.ndarray], channels: Sequence[ChannelSpec],
                   dbc: str = BRIDGEID_DBC, start_counter: int = 0,
-                  faults: Mapping[int, str] | None = None) -> list[can.Message]:
+                  faults: Mapping[int, str] | None = None, rate_hz: float | None = None,
+                  jitter_s: float = 0.0, seed: int = 0) -> list[can.Message]:
     """All frames of the simulated stream, in send order (pure; see the module docstring)."""
     db = load_dbc(dbc)
     faults = dict(faults or {})
@@ -66,11 +73,14 @@ def encode_frames(signals: Mapping[str, np.ndarray], channels: Sequence[ChannelS
             hi = s.maximum if s.maximum is not None else np.inf
             phys = np.clip(np.round(phys / s.scale) * s.scale, lo, hi)
             cols[ch.signal] = phys
-        counter = sigs.get("Counter")
         event = any(ch.is_event for ch in chans)
+        named = next((ch.counter for ch in chans if ch.counter), "")
+        by_period = any(ch.period_ms is not None for ch in chans)
+        counter = sigs[named] if named else None if by_period else sigs.get("Counter")
         plans.append((msg, cols, counter, event))
     plans.sort(key=lambda p: p[0].frame_id)
     frames: list[can.Message] = []
+    rng = np.random.default_rng(seed)
     for i in range(n):
         fault = faults.get(i)
         row: list[can.Message] = []
@@ -81,21 +91,26 @@ def encode_frames(signals: Mapping[str, np.ndarray], channels: Sequence[ChannelS
             for sig, col in cols.items():
                 values[sig] = int(col[i]) if event else float(col[i])
             if counter is not None:
-                values["Counter"] = (start_counter + i) % (1 << counter.length)
+                values[counter.name] = (start_counter + i) % (1 << counter.length)
             data = msg.encode(values, scaling=True, strict=True)
-            row.append(can.Message(arbitration_id=msg.frame_id,
+            stamp = 0.0
+            if rate_hz is not None:
+                stamp = i / rate_hz + (rng.uniform(-jitter_s, jitter_s) if jitter_s else 0.0)
+            row.append(can.Message(arbitration_id=msg.frame_id, timestamp=stamp,
                                    is_extended_id=bool(msg.is_extended_frame), data=data))
         if fault == "drop":
             continue
         if fault == "truncated" and row:
-            row[0] = can.Message(arbitration_id=row[0].arbitration_id,
+            row[0] = can.Message(arbitration_id=row[0].arbitration_id, timestamp=row[0].timestamp,
                                  is_extended_id=row[0].is_extended_id, data=row[0].data[:-1])
         frames.extend(row)
         if fault == "unknown_id":
             frames.append(can.Message(arbitration_id=UNKNOWN_ID, is_extended_id=False,
+                                      timestamp=frames[-1].timestamp if frames else 0.0,
                                       data=b"\x01\x02"))
         elif fault == "error_frame":
-            frames.append(can.Message(is_error_frame=True, is_extended_id=False, data=b""))
+            frames.append(can.Message(is_error_frame=True, is_extended_id=False, data=b"",
+                                      timestamp=frames[-1].timestamp if frames else 0.0))
         elif fault not in (None, "truncated"):
             raise ValueError(f"unknown fault {fault!r}")
     return frames
@@ -107,7 +122,7 @@ class SimulatedCanNode(SimulatedDevice):
     rate_hz: sample rate, Hz (used for pacing); channels: the channel mapping (the same
     ChannelSpecs the adapter uses); dbc: DBC path; bus_kwargs: for ``can.Bus`` (default an
     in-process virtual bus ``channel="bridgeid"``); pace: None = as fast as possible, else ×
-    real time; faults: see the module docstring.
+    real time; faults, jitter_s (s), seed: see the module docstring.
     """
 
     thread_name = "sim-can"
@@ -115,12 +130,15 @@ class SimulatedCanNode(SimulatedDevice):
     def __init__(self, signals: Mapping[str, np.ndarray], rate_hz: float,
                  channels: Sequence[ChannelSpec], dbc: str = BRIDGEID_DBC,
                  bus_kwargs: Mapping[str, object] | None = None, pace: float | None = None, *,
-                 start_counter: int = 0, faults: Mapping[int, str] | None = None) -> None:
+                 start_counter: int = 0, faults: Mapping[int, str] | None = None,
+                 jitter_s: float = 0.0, seed: int = 0) -> None:
         self.rate_hz = float(rate_hz)
         self.pace = pace
-        self.frames = encode_frames(signals, channels, dbc, start_counter, faults)
-        self._per_sample = max(1, len({ch.message for ch in channels if not ch.is_event}))
+        self.frames = encode_frames(signals, channels, dbc, start_counter, faults, self.rate_hz,
+                                    jitter_s, seed)
         kwargs = dict(bus_kwargs or {"interface": "virtual", "channel": "bridgeid"})
+        if kwargs.get("interface") == "virtual":
+            kwargs.setdefault("preserve_timestamps", True)
         self.bus = can.Bus(**kwargs)
         self.sent = 0
         self._init_device()
@@ -133,12 +151,13 @@ class SimulatedCanNode(SimulatedDevice):
             t_start = self._wait_for_start()
             if t_start is None:
                 return
+            wall = time.time() - (time.monotonic() - t_start)  # wall-clock time of t_start
             for msg in self.frames:
                 if self._stop.is_set():
                     break
+                rel, msg.timestamp = msg.timestamp, wall + msg.timestamp
                 if self.pace is not None:
-                    due = t_start + (self.sent // self._per_sample) / (self.rate_hz * self.pace)
-                    delay = due - time.monotonic()
+                    delay = t_start + rel / self.pace - time.monotonic()
                     if delay > 0 and self._stop.wait(delay):  # pacing, not synchronisation
                         break
                 self.bus.send(msg)

@@ -77,6 +77,9 @@ class ChannelSpec:
     units: SI unit string (default from the name's prefix, see ``UNITS_BY_PREFIX``).
     head: serial head index / binary channel byte.
     message, signal: CAN DBC message and signal names.
+    counter, period_ms: CAN: how lost frames of the message are seen -- the signal counting its
+    frames (default: a signal named ``Counter``), else its period, ms (default: the DBC's
+    ``GenMsgCycleTime``); stated on any channel of the message (see ``acquire/can_adapter``).
     """
 
     name: str
@@ -87,6 +90,8 @@ class ChannelSpec:
     head: int = 0
     message: str = ""
     signal: str = ""
+    counter: str = ""
+    period_ms: float | None = None
 
     def __post_init__(self) -> None:
         if not self.units:
@@ -150,7 +155,8 @@ _DEVICE_KEYS = {
 }
 _CHANNEL_KEYS = {
     "serial": {"name", "scale", "offset", "range", "units", "head"},
-    "can": {"name", "scale", "offset", "range", "units", "message", "signal"},
+    "can": {"name", "scale", "offset", "range", "units", "message", "signal", "counter",
+            "period_ms"},
 }
 
 
@@ -282,7 +288,7 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
     channels = tuple(_parse_channel(ctx, c, f"{path}.channels[{j}]", family)
                      for j, c in enumerate(raw_channels))
     _check_channels(ctx, channels, path, family, kw.get("protocol", ""),
-                    kw.get("dbc", "") if check_files else "")
+                    kw.get("dbc", "") if check_files else "", rate)
     return DeviceSpec(id=dev_id, kind=kind, rate_hz=rate, block_size=block_size,
                       channels=channels, **kw)
 
@@ -319,11 +325,13 @@ def _parse_channel(ctx: _Ctx, item: Any, path: str, family: str) -> ChannelSpec:
     else:
         kw["message"] = ctx.get(item, "message", path, str)
         kw["signal"] = ctx.get(item, "signal", path, str)
+        kw["counter"] = ctx.get(item, "counter", path, str, "")
+        kw["period_ms"] = ctx.number(item, "period_ms", path, None, positive=True)
     return ChannelSpec(name=name, scale=scale, offset=offset, range=rng, units=units, **kw)
 
 
 def _check_channels(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str, family: str,
-                    protocol: str, dbc: str) -> None:
+                    protocol: str, dbc: str, rate_hz: float) -> None:
     names: dict[str, int] = {}
     for j, ch in enumerate(channels):
         if ch.name in names:
@@ -343,6 +351,7 @@ def _check_channels(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str, fam
             raise ctx.fail(f"{path}.channels", f"protocol {protocol!r} carries one channel, "
                                                f"got {len(channels)}")
         return
+    _check_can_timing_keys(ctx, channels, path)
     if not dbc:
         return  # DBC not checked (check_files off)
     from pipeline.core.dbc import load_dbc  # cantools is imported only for CAN devices
@@ -360,6 +369,41 @@ def _check_channels(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str, fam
         if ch.signal not in {s.name for s in msg.signals}:
             raise ctx.fail(f"{path}.channels[{j}].signal",
                            f"no signal {ch.signal!r} in message {ch.message!r} of {dbc}")
+    _check_can_timing(ctx, db, channels, path, rate_hz)
+
+
+def _check_can_timing_keys(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str) -> None:
+    """``counter``/``period_ms`` belong to sample messages, one value per message."""
+    stated: dict[tuple[str, str], tuple[object, int]] = {}
+    for j, ch in enumerate(channels):
+        for key, value in (("counter", ch.counter), ("period_ms", ch.period_ms)):
+            if value in ("", None):
+                continue
+            if ch.is_event:
+                raise ctx.fail(f"{path}.channels[{j}].{key}", "event messages are sent when "
+                               "they happen: no counter or period to check")
+            first = stated.setdefault((ch.message, key), (value, j))
+            if first[0] != value:
+                raise ctx.fail(f"{path}.channels[{j}].{key}",
+                               f"message {ch.message!r} has {key} {first[0]!r} "
+                               f"(channels[{first[1]}]), not {value!r}")
+
+
+def _check_can_timing(ctx: _Ctx, db: Any, channels: tuple[ChannelSpec, ...], path: str,
+                      rate_hz: float) -> None:
+    """Every sample message has a counter or a period (``pipeline.core.dbc.message_timing``)."""
+    from pipeline.core.dbc import TimingError, message_timing
+
+    for message in dict.fromkeys(ch.message for ch in channels if not ch.is_event):
+        own = [(j, ch) for j, ch in enumerate(channels) if ch.message == message]
+        counter = next((ch.counter for _, ch in own if ch.counter), "")
+        period = next((ch.period_ms for _, ch in own if ch.period_ms is not None), None)
+        try:
+            message_timing(db.get_message_by_name(message), rate_hz, counter, period)
+        except TimingError as exc:
+            j = next((j for j, ch in own if exc.key != "message"
+                      and getattr(ch, exc.key) not in ("", None)), own[0][0])
+            raise ctx.fail(f"{path}.channels[{j}].{exc.key}", str(exc)) from None
 
 
 def load_devices_toml(path: str | Path) -> list[DeviceSpec]:
