@@ -6,19 +6,28 @@ turns them into ``vehicle`` events (entry time, measured speed). Every block and
 published over Zenoh with congestion control BLOCK; a decimated preview per channel is published
 for viewers. With ``recorder`` set, the very bytes published are also logged locally, so nothing
 is lost while no subscriber is listening.
+
+Status: every ``status_every`` s, and at once when a device faults, comes back or starts
+rejecting everything (:mod:`acquire.device_status`), a ``bridgeid.Status`` message
+``{"node": "acquisition", "state": "acquiring", "devices": {<id>: <health>}}`` goes on the status
+topic (and to the recorder) and to ``on_status`` (the terminal of ``bridgeid live``).
 """
 
 from __future__ import annotations
 
+import logging
 import threading
-from collections.abc import Mapping
+import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Self
 
 import numpy as np
 
 from acquire import sim_clock
+from acquire.adapter import Adapter
 from acquire.axle_detector import AxleTracker, Detector
+from acquire.device_status import DeviceHealth, alarm_s
 from acquire.node import AcquisitionNode
 from acquire.registry import make_adapter
 from pipeline.core.block import Event, SampleBlock
@@ -27,16 +36,36 @@ from pipeline.core.devices import DeviceSpec
 from pipeline.core.errors import ConfigError
 from pipeline.core.transport import Publisher
 
+log = logging.getLogger(__name__)
+
 
 @dataclass
 class AcquisitionCounters:
-    """Published blocks per channel (and their last sequence number), events by kind."""
+    """Published blocks per channel (and their last sequence number), events by kind, the
+    health of each device (:class:`~acquire.device_status.DeviceHealth`)."""
 
     blocks: dict[str, int] = field(default_factory=dict)
     last_seq: dict[str, int] = field(default_factory=dict)
     samples: dict[str, int] = field(default_factory=dict)
     events: dict[str, int] = field(default_factory=dict)
     last_value: dict[str, float] = field(default_factory=dict)
+    devices: dict[str, DeviceHealth] = field(default_factory=dict)
+
+
+def make_adapters(site: SiteConfig, specs: list[DeviceSpec],
+                  signals: Mapping[str, np.ndarray] | None = None) -> list[Adapter]:
+    """The adapters of ``specs`` (registry), simulated kinds fed with ``signals``; opens
+    nothing, so a device that cannot be built fails before anything is started."""
+    adapters = []
+    for spec in specs:
+        sig = None
+        if spec.kind.startswith("sim_"):
+            if signals is None:
+                raise ConfigError(f"{site.path}: device {spec.id!r} is simulated "
+                                  f"({spec.kind}) but no simulated signals were given")
+            sig = {ch.name: signals[ch.name] for ch in spec.channels if ch.name in signals}
+        adapters.append(make_adapter(spec, sig))
+    return adapters
 
 
 class AcquisitionService:
@@ -45,27 +74,24 @@ class AcquisitionService:
     zenoh: where to publish (ZenohSettings or an open session); signals: channel → SI values
     for the simulated device kinds; preview_factor: decimation of the preview topic;
     recorder: optional local McapRecorder receiving the published bytes; adapters: adapters
-    built by the caller (e.g. simulated devices with injected faults) instead of the site's.
+    built by the caller (e.g. simulated devices with injected faults, or by
+    :func:`make_adapters` before anything started) instead of the site's; on_status, status_every
+    (s): see the module docstring.
     """
 
     def __init__(self, site: SiteConfig, zenoh, *, signals: Mapping[str, np.ndarray] | None = None,
                  specs: list[DeviceSpec] | None = None, preview_factor: int = 20,
-                 recorder=None, adapters: list | None = None) -> None:
+                 recorder=None, adapters: list | None = None,
+                 on_status: Callable[[dict], None] | None = None,
+                 status_every: float = 1.0) -> None:
         self.site = site
         if adapters is not None:
             specs = [ad.spec for ad in adapters]
         self.specs = specs if specs is not None else list(site.devices)
         if not self.specs:
             raise ConfigError(f"{site.path}: devices: no [[devices]] to acquire from")
-        self.adapters = list(adapters or [])
-        for spec in self.specs if adapters is None else ():
-            sig = None
-            if spec.kind.startswith("sim_"):
-                if signals is None:
-                    raise ConfigError(f"{site.path}: device {spec.id!r} is simulated "
-                                      f"({spec.kind}) but no simulated signals were given")
-                sig = {ch.name: signals[ch.name] for ch in spec.channels if ch.name in signals}
-            self.adapters.append(make_adapter(spec, sig))
+        self.adapters = list(adapters) if adapters is not None else make_adapters(
+            site, self.specs, signals)
         self._detector_sources = {spec.id for spec in self.specs if any(
             ch.name.startswith("axle:") for ch in spec.channels)}
         self.tracker = None
@@ -79,9 +105,15 @@ class AcquisitionService:
         self.publisher = Publisher(zenoh, site.name)
         self.recorder = recorder
         self.preview_factor = preview_factor
-        self.counters = AcquisitionCounters()
+        self.counters = AcquisitionCounters(
+            devices={spec.id: DeviceHealth(spec.kind, alarm_s(spec)) for spec in self.specs})
         self._lock = threading.Lock()
         self.node = AcquisitionNode(self.adapters, self._sink)
+        self.on_status = on_status
+        self.status_every = float(status_every)
+        self._status_now = threading.Event()  # a device changed state: a status at once
+        self._status_stop = threading.Event()
+        self._status_thread: threading.Thread | None = None
 
     # The sink is called by the node's threads, one call at a time (the node serialises them).
     def _sink(self, item: SampleBlock | Event) -> None:
@@ -119,6 +151,44 @@ class AcquisitionService:
             c.events[item.kind] = c.events.get(item.kind, 0) + 1
             if self.recorder is not None:
                 self.recorder.write_bytes("event", data, publish_time_ns=item.time_ns)
+        health = c.devices.get(item.source)
+        if health is not None and health.add(item):
+            self._status_now.set()
+
+    def status(self) -> dict:
+        """The acquisition's status message (samples/s since the previous call)."""
+        now = time.monotonic()
+        return {"node": "acquisition", "state": "acquiring",
+                "devices": {dev: h.snapshot(now) for dev, h in self.counters.devices.items()}}
+
+    def _emit_status(self) -> None:
+        st = self.status()
+        try:
+            data = self.publisher.publish_status(st)
+            if self.recorder is not None:
+                self.recorder.write_bytes("status", data)
+            if self.on_status is not None:
+                self.on_status(st)
+        except Exception:  # a status is not worth stopping acquisition for
+            log.exception("could not publish the acquisition status")
+
+    def _status_loop(self) -> None:
+        """A status every status_every s, and at once on a state change or a pending alarm."""
+        last = time.monotonic()
+        next_at = last + self.status_every
+        while not self._status_stop.is_set():
+            now = time.monotonic()
+            alarms = [a for h in self.counters.devices.values()
+                      if (a := h.alarm_at()) is not None and a > last]
+            wake = min([next_at, *alarms])
+            self._status_now.wait(max(0.0, wake - now))
+            if self._status_stop.is_set():
+                break
+            now = time.monotonic()
+            if self._status_now.is_set() or now >= wake:
+                self._status_now.clear()
+                self._emit_status()
+                last, next_at = now, now + self.status_every
 
     def start(self) -> AcquisitionService:
         n_sim = sum(1 for ad in self.adapters if ad.spec.kind.startswith("sim_"))
@@ -126,14 +196,25 @@ class AcquisitionService:
             # Simulated devices share one start, once every one of them has opened.
             sim_clock.expect(n_sim)
         self.node.start()
+        if self._status_thread is None:
+            self._status_thread = threading.Thread(target=self._status_loop, daemon=True,
+                                                   name="acquisition-status")
+            self._status_thread.start()
         return self
 
     def stop(self) -> None:
-        """Stop the devices (flushing partial blocks), then the tracker, then the publisher."""
+        """Stop the devices (flushing partial blocks), then the tracker, the status (a last one
+        is sent), then the publisher."""
         self.node.stop()
         if self.tracker is not None:
             for ev in self.tracker.flush():
                 self._publish(ev)
+        if self._status_thread is not None:
+            self._status_stop.set()
+            self._status_now.set()
+            self._status_thread.join(5.0)
+            self._status_thread = None
+            self._emit_status()
         self.publisher.close()
 
     def __enter__(self) -> Self:

@@ -12,6 +12,14 @@ child to stop (SIGTERM: it drains, writes its log's footer, prints its summary) 
 ``--parent-pid``: if its parent dies without stopping it (SIGKILL), it sees that it has been
 re-parented and stops the same way, so no orphan keeps running and no log is left open. A
 child whose output pipe has closed stops printing and stops.
+
+The field terminal (``live``): stdout carries one JSON line per result; stderr one line per
+device at every acquisition status (each second, and at once when a device faults, comes back
+or has rejected everything for 5 s: :mod:`acquire.device_status`), see
+:func:`format_device_lines`. Every problem of the site file is found before the child is
+started or a log file is made (the site is parsed with its files checked, and the adapters are
+built, before anything runs). ``live`` exits 1 with one line per device that delivered no
+valid sample during the whole run.
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ from pathlib import Path
 from typing import Self
 
 from pipeline.core.config import SiteConfig, load_site, parse_site
-from pipeline.core.errors import BridgeidError, DeviceError
+from pipeline.core.errors import BridgeidError, ConfigError, DeviceError
 from pipeline.core.transport import DEFAULT_HISTORY_S, ZenohSettings, free_port, parse_zenoh
 from pipeline.core.transport.settings import check_endpoints
 
@@ -136,6 +144,31 @@ def format_status_line(st: dict) -> str:
             f"{ei}  log {Path(st['current_file']).name if st.get('current_file') else '-'}")
 
 
+def format_device_lines(st: dict) -> list[str]:
+    """One terminal line per device of an acquisition status: state, samples/s, rejects by
+    reason with the first one's raw bytes, the last fault, and why it is in error::
+
+        [ok   ] laser4 (serial): 200.0 samples/s | rejected 0 | last fault -
+        [ERROR] laser4 (serial): every sample rejected for 5.0 s (none accepted since the start)
+                | 0.0 samples/s | rejected malformed 1000 e.g. 'x12\\r\\n' | last fault -
+    """
+    lines = []
+    for dev, h in sorted(st.get("devices", {}).items()):
+        tag = {"ok": "ok   ", "error": "ERROR", "warn": "warn ", "waiting": "wait "}.get(
+            h["state"], h["state"])
+        rej = h.get("rejected") or {}
+        shown = ", ".join(f"{k} {r['count']} e.g. {r['example']}" for k, r in rej.items())
+        fault = h.get("last_fault")
+        last = "last fault -"
+        if fault:  # the device's id heads the adapter's message: once on the line is enough
+            error = fault["error"].removeprefix(f"device {dev!r}: ")
+            last = f"last fault {fault['age_s']:.0f} s ago ({fault['during']}): {error}"
+        why = f"{h['error']} | " if h.get("error") else ""
+        lines.append(f"[{tag}] {dev} ({h['kind']}): {why}{h['rate_hz']:.1f} samples/s | "
+                     f"rejected {shown or 0} | {last}")
+    return lines
+
+
 class PipelineChild:
     """A ``bridgeid pipeline`` child process; its output lines are parsed on a thread."""
 
@@ -239,17 +272,22 @@ class StopSignals:
 def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                             log_dir: str | None, passages: int | None, timeout: float,
                             on_result=None, port: int | None = None, on_child=None,
-                            diagnose: bool = True,
-                            stop: threading.Event | None = None) -> tuple:
+                            diagnose: bool = True, stop: threading.Event | None = None,
+                            on_status=None, on_acquiring=None) -> tuple:
     """Acquisition here, pipeline in a child process, joined by Zenoh on loopback.
 
     Returns (child, acquisition service counters). Stops the acquisition once ``passages``
     results are in (or the simulated signals are exhausted and the child reports nothing more),
     then lets the child drain and stop. When ``stop`` is set (a signal, see
-    :class:`StopSignals`) it stops the acquisition and the child at once.
+    :class:`StopSignals`) it stops the acquisition and the child at once. The adapters are
+    built before the child starts (a device that cannot be built starts nothing). on_status:
+    gets every acquisition status (dict); on_acquiring: called once the devices are started.
     """
-    from acquire.service import AcquisitionService
+    from acquire.service import AcquisitionService, make_adapters
 
+    if not site.devices:
+        raise ConfigError(f"{site.path}: devices: no [[devices]] to acquire from")
+    adapters = make_adapters(site, list(site.devices), signals)
     port = port or free_port()
     listen = f"tcp/127.0.0.1:{port}"
     with tempfile.TemporaryDirectory(prefix="bridgeid-") as tmp:
@@ -269,12 +307,15 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                 if time.monotonic() > ready_by or child.done.is_set():
                     raise DeviceError("the pipeline process did not start: "
                                       + " | ".join(child.lines[-5:]))
-            acq = AcquisitionService(site, ZenohSettings("peer", (), (listen,)), signals=signals)
+            acq = AcquisitionService(site, ZenohSettings("peer", (), (listen,)),
+                                     adapters=adapters, on_status=on_status)
             try:
                 first = acq.specs[0].channels[0].name
                 if not acq.publisher.wait_for_subscribers("raw", first, timeout=10.0):
                     raise DeviceError(f"no pipeline subscribed to {first} on {listen}")
                 acq.start()
+                if on_acquiring is not None:
+                    on_acquiring()
                 deadline = time.monotonic() + timeout
                 while (time.monotonic() < deadline and not child.done.is_set()
                        and not stop.is_set()):
@@ -327,19 +368,40 @@ def run_demo(log_dir: str = "recordings", timeout: float = 180.0) -> int:
     return 0 if len(ok) == n else 1
 
 
+def _to_terminal(lines: list[str]) -> None:
+    """Status lines on stderr (stdout stays one JSON result per line)."""
+    try:
+        print("\n".join(lines), file=sys.stderr, flush=True)
+    except (BrokenPipeError, OSError):
+        pass  # nobody reads the terminal any more; the log has everything
+
+
 def run_live(config: str, log_dir: str, timeout: float | None) -> int:
-    """``bridgeid live``: the site's real devices, the pipeline in a child process."""
-    site = load_site(config)
+    """``bridgeid live``: the site's real devices, the pipeline in a child process; the device
+    lines on stderr (:func:`format_device_lines`). Exit status: 128 + signal number when
+    stopped by a signal, 1 when the pipeline failed or a device delivered no valid sample in
+    the whole run (one line each), else 0."""
+    site = load_site(config)  # every [[devices]] problem, DBCs checked, before anything runs
     if any(d.kind.startswith("sim_") for d in site.devices):
         raise BridgeidError(f"{config}: devices: live runs real devices; this file has "
                             "simulated ones (use `bridgeid demo` or `bridgeid simulate`)")
+    devices = ", ".join(f"{d.id} ({d.kind})" for d in site.devices)
     with StopSignals() as stop:
-        child, _ = run_with_child_pipeline(
+        child, counters = run_with_child_pipeline(
             site, site.text, log_dir=log_dir, passages=None, timeout=timeout or 10 * 86400.0,
-            on_result=lambda r: print(json.dumps(r), flush=True), stop=stop.event)
+            on_result=lambda r: print(json.dumps(r), flush=True), stop=stop.event,
+            on_status=lambda st: _to_terminal(format_device_lines(st)),
+            on_acquiring=lambda: _to_terminal([f"bridgeid live: acquiring from {devices}"]))
     interrupted = stop.exit_status("live", log_dir)
     if interrupted is not None:
         return interrupted
+    from acquire.device_status import no_data_reason
+
+    silent = [no_data_reason(dev, h.snapshot()) for dev, h in
+              (counters.devices.items() if counters is not None else ()) if not h.delivered]
+    if silent:
+        _to_terminal([f"bridgeid live: {line}" for line in silent])
+        return 1
     return 0 if child.proc.returncode in (0, -signal.SIGTERM) else 1
 
 
