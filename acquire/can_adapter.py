@@ -21,8 +21,12 @@ the mapping is emitted as a ``clock_map`` event with ``message``). The index com
   ``k_{i-1} + round((t_i - t_{i-1}) / P)``. One lost frame makes the spacing 2 P, normal frames
   P: the threshold halfway between leaves half a period for the jitter of either timestamp, and
   because it compares neighbours only, a device clock that drifts from the declared rate never
-  accumulates into a false gap. (A host-stamped transport that delivers frames in bursts
-  late by more than P / 2 -- slcan over USB at 1 kHz -- needs a counter.)
+  accumulates into a false gap. A late frame followed by frames that catch up (a host that
+  stamps frames when it reads them, after a stall) is not a gap either: the loss must also be
+  confirmed by the time elapsed up to every later frame of the poll; a late frame that is the
+  last of its poll waits for the next poll (at most one, ~``poll_timeout`` later) to be judged.
+  Stalls that straddle more than that (a host-stamped transport on a loaded host) can still
+  make a false gap: use a counter there.
 
 Either way lost frames leave their indices unused: the samples after them keep their times,
 the block is cut and a ``gap`` event (``missing`` = frames lost) is emitted and counted
@@ -94,16 +98,36 @@ class _MessageMap:
     k0: int = 0
     last_k: int = -1  # without counter: index and receive time of the last frame
     last_ns: int | None = None
+    held: list[tuple[int, dict, bytes]] = field(default_factory=list)  # for the next poll
+
+    def hold_late_tail(self, restored: int) -> None:
+        """Without counter: keep a poll's last frame for the next poll when it came late (a gap
+        or a delay: only the frames after it can tell, see ``frame_index``). Not twice."""
+        if self.timing is None or self.timing.period_s is None or len(self.frames) <= restored:
+            return
+        prev = self.frames[-2][0] if len(self.frames) > 1 else self.last_ns
+        if prev is not None and self.frames[-1][0] - prev > GAP_PERIODS * self.timing.period_s * 1e9:
+            self.held = [self.frames.pop()]
 
     def frame_index(self, arrival: np.ndarray) -> np.ndarray:
-        """Indices of frames without counter from their receive times (int64 ns)."""
+        """Indices of one poll's frames without counter from their receive times (int64 ns;
+        the rule of the module docstring, with the catch-up of late frames)."""
         assert self.timing is not None and self.timing.period_s is not None
-        period_ns = self.timing.period_s * 1e9
-        dt = np.diff(arrival, prepend=arrival[0] if self.last_ns is None else self.last_ns)
-        step = np.where(dt > GAP_PERIODS * period_ns, np.rint(dt / period_ns), 1).astype(np.int64)
-        if self.last_ns is None:
-            step[0] = 1  # the first frame after open() is index 0
-        k = self.last_k + np.cumsum(step)
+        if self.last_ns is None:  # the first frame after open() is index 0, the reference
+            self.last_k, self.last_ns = 0, int(arrival[0])
+            return np.concatenate([[0], self.frame_index(arrival[1:])]).astype(np.int64)
+        if arrival.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        p = self.timing.period_s * 1e9
+        j = np.arange(1, arrival.size + 1)
+        dt = np.diff(arrival, prepend=self.last_ns)
+        step = np.where(dt > GAP_PERIODS * p, np.floor(dt / p + 0.5), 1)
+        by_spacing = np.cumsum(step) - j  # frames lost so far by the spacing rule
+        # Frames lost so far by the time elapsed, as the frames after each one confirm it:
+        # a late frame followed by a burst catching up is not a loss.
+        by_time = np.floor((arrival - self.last_ns) / p + 0.5) - j
+        confirmed = np.minimum.accumulate(by_time[::-1])[::-1]
+        k = self.last_k + j + np.maximum(0, np.minimum(by_spacing, confirmed)).astype(np.int64)
         self.last_k, self.last_ns = int(k[-1]), int(arrival[-1])
         return k
 
@@ -155,11 +179,13 @@ class CanAdapter(Adapter):
         for mm in self._maps.values():
             if mm.counter is not None:
                 mm.counter.reset()
-            mm.t0, mm.k0, mm.last_k, mm.last_ns = None, 0, -1, None
+            mm.t0, mm.k0, mm.last_k, mm.last_ns, mm.held = None, 0, -1, None, []
         self._ref_last_ns = self._ref_prev_ns = None
         self._reset_timers()
 
     def _close_device(self) -> None:
+        self._restore_held()
+        self._flush_all()  # a frame held for the next poll is a sample that arrived
         bus, self._bus = self._bus, None
         if bus is not None:
             bus.shutdown()
@@ -168,7 +194,8 @@ class CanAdapter(Adapter):
         bus = self._bus
         assert bus is not None
         msg = bus.recv(timeout)
-        if msg is None:
+        restored = self._restore_held()
+        if msg is None and not restored:
             return
         n = 0
         maps = self._maps
@@ -178,11 +205,24 @@ class CanAdapter(Adapter):
             if n >= MAX_FRAMES_PER_POLL:
                 break
             msg = bus.recv(0)
+        for mm in maps.values():
+            mm.hold_late_tail(restored.get(id(mm), 0))
+        self._flush_all()
+
+    def _restore_held(self) -> dict[int, int]:
+        """Frames held by the previous poll go first into this one; their count per map."""
+        restored = {}
+        for mm in self._maps.values():
+            if mm.held:
+                mm.frames[:0], restored[id(mm)], mm.held = mm.held, len(mm.held), []
+        return restored
+
+    def _flush_all(self) -> None:
         # Samples first: the events of this poll are timed on the sample frames before them;
         # the previous poll's last frame times an event that came before all of them.
         self._ref_t = None
         self._ref_prev_ns = self._ref_last_ns
-        for mm in sorted(maps.values(), key=lambda m: not m.samples):
+        for mm in sorted(self._maps.values(), key=lambda m: not m.samples):
             if mm.frames:
                 self._flush_message(mm)
 
@@ -222,7 +262,8 @@ class CanAdapter(Adapter):
             return t_ns
         k = -t_ns - 2  # index of the reference sample frame received just before the event
         if k >= 0 and self._ref_t is not None:
-            return int(self._ref_t[k])
+            # (a frame held for the next poll shortens the reference; the one before it then)
+            return int(self._ref_t[min(k, self._ref_t.size - 1)])
         if self._ref_prev_ns is not None:
             return self._ref_prev_ns
         return time.time_ns()  # no sample yet: host time

@@ -6,14 +6,16 @@ from __future__ import annotations
 import uuid
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
 from acquire.can_adapter import CanAdapter
 from acquire.sim_can import SimCanAdapter, SimulatedCanNode
+from pipeline.core.dbc import load_dbc
 from pipeline.core.devices import parse_devices
 from pipeline.core.errors import ConfigError
-from tests.support.adapters import collect, no_leaks
+from tests.support.adapters import Collected, collect, no_leaks
 
 RATE = 1000.0
 PERIOD_NS = 1e9 / RATE
@@ -164,3 +166,76 @@ def test_unchecked_site_file_fails_at_adapter_construction(dbc):
     spec = parse_devices([_device(dbc, "BARE", "x")], "site.toml", check_files=False)[0]
     with pytest.raises(ConfigError, match="device 'can0': .*no counter signal"):
         CanAdapter(spec)
+
+
+def test_late_frame_and_catch_up_burst_is_not_a_gap_a_real_loss_is(dbc):
+    """Host-stamped frames: frame 100 read 3.2 periods late with 101..103 in the same burst
+    (a stalled reader), frames 300..301 lost. One gap, of 2; every sample at its index."""
+    spec = _spec(dbc, "CYC", f"t-{uuid.uuid4().hex}")
+    msg = load_dbc(dbc).get_message_by_name("CYC")
+    n, lost = 500, [300, 301]
+    stamps = 1000.0 + np.arange(n) / RATE
+    stamps[100:104] = stamps[100] + 3.2 / RATE  # late, and the next three in one burst
+    values = np.round(np.linspace(-0.001, 0.001, n) / 1e-7) * 1e-7
+    ad = CanAdapter(spec)
+    ad.open()
+    tx = can.Bus(interface="virtual", channel=spec.can_channel, preserve_timestamps=True)
+    try:
+        for i in np.delete(np.arange(n), lost):  # all queued before the first poll
+            tx.send(can.Message(arbitration_id=msg.frame_id, is_extended_id=False,
+                                timestamp=float(stamps[i]),
+                                data=msg.encode({"Disp": values[i] * 1e3})))
+        got = collect(ad, n - len(lost))
+    finally:
+        tx.shutdown()
+    assert [g.data["missing"] for g in got.kind("gap")] == [2]
+    _check_not_bridged(got, values, lost)
+
+
+def test_late_frame_alone_in_its_poll_waits_for_the_burst_of_the_next(dbc):
+    """The stalled frame 100 is the whole of one poll, its burst (101..103) comes in the next:
+    the frame is judged with the next poll's frames -- no gap, nothing lost, nothing shifted."""
+    spec = _spec(dbc, "CYC", f"t-{uuid.uuid4().hex}")
+    msg = load_dbc(dbc).get_message_by_name("CYC")
+    n = 300
+    stamps = 1000.0 + np.arange(n) / RATE
+    stamps[100:104] = stamps[100] + 3.2 / RATE
+    values = np.round(np.linspace(-0.001, 0.001, n) / 1e-7) * 1e-7
+    ad = CanAdapter(spec)
+    ad.open()
+    tx = can.Bus(interface="virtual", channel=spec.can_channel, preserve_timestamps=True)
+    got = Collected()
+    try:
+        for part, taken in ((range(100), 100), (range(100, 101), 100), (range(101, n), n)):
+            for i in part:
+                tx.send(can.Message(arbitration_id=msg.frame_id, is_extended_id=False,
+                                    timestamp=float(stamps[i]),
+                                    data=msg.encode({"Disp": values[i] * 1e3})))
+            got.add(ad.poll(1.0))  # one poll per part: all of it is queued already
+            assert ad.stats.samples_ok == taken  # frame 100 is held for the next poll ...
+        collect(ad, n, out=got)
+    finally:
+        tx.shutdown()
+    assert got.kind("gap") == [] and ad.stats.samples_ok == n  # ... and judged a delay
+    _check_not_bridged(got, values, [])
+
+
+def test_held_frame_is_not_lost_on_close(dbc):
+    spec = _spec(dbc, "CYC", f"t-{uuid.uuid4().hex}")
+    msg = load_dbc(dbc).get_message_by_name("CYC")
+    ad = CanAdapter(spec)
+    ad.open()
+    tx = can.Bus(interface="virtual", channel=spec.can_channel, preserve_timestamps=True)
+    try:
+        for i, t in enumerate([0.0, 0.001, 0.002, 0.0052]):  # the last one late: held
+            tx.send(can.Message(arbitration_id=msg.frame_id, is_extended_id=False,
+                                timestamp=1000.0 + t, data=msg.encode({"Disp": float(i)})))
+        got = Collected()
+        got.add(ad.poll(1.0))
+        assert ad.stats.samples_ok == 3
+        ad.close()
+        got.add(ad.drain())
+    finally:
+        tx.shutdown()
+    np.testing.assert_allclose(got.values("w:s1"), [0.0, 1e-3, 2e-3, 3e-3])
+    assert [g.data["missing"] for g in got.kind("gap")] == [2]  # 3.2 periods: 2 lost

@@ -255,3 +255,43 @@ def test_device_lines_show_rate_rejects_and_fault():
     assert format_device_lines(st) == [(
         "[ERROR] laser4 (serial): every sample rejected for 5.0 s | 0.0 samples/s | rejected "
         "malformed 7 e.g. 'x\\r\\n' | last fault 3 s ago (poll): unplugged")]
+
+
+def test_acquisition_status_on_the_status_topic_and_in_the_log_at_once_on_a_fault(tmp_path):
+    """The device health rides on the acquisition's bridgeid.Status message: on Zenoh's status
+    topic, in the recorder and to on_status -- the fault of a missing port before the first
+    regular status (status_every = 30 s)."""
+    from acquire.service import AcquisitionService
+    from pipeline.core import transport as tr
+    from pipeline.core.config import parse_site
+    from pipeline.core.wire import decode_json
+
+    site = parse_site(SITE + DEVICE.format(port=tmp_path / "ttyUSB-gone"), "site.toml")
+    logged: list[tuple[str, bytes]] = []
+
+    class Recorder:
+        def write_bytes(self, kind: str, data: bytes, **_kw) -> None:
+            logged.append((kind, data))
+
+    shown = threading.Event()
+    session = tr.open_session(tr.loopback_settings())
+    try:
+        sub = tr.Subscriber(session, site.name, kinds={"status"})
+        acq = AcquisitionService(site, session, recorder=Recorder(), status_every=30.0,
+                                 on_status=lambda st: shown.set())
+        t0 = time.monotonic()
+        acq.start()
+        try:
+            msg = sub.get(timeout=5.0)
+            assert time.monotonic() - t0 < 2.0 and shown.wait(1.0)
+        finally:
+            acq.stop()
+        sub.close()
+    finally:
+        session.close()
+    st = msg.decoded
+    assert st["node"] == "acquisition" and st["devices"]["laser4"]["state"] == "error"
+    assert st["devices"]["laser4"]["last_fault"]["during"] == "open"
+    statuses = [decode_json(d) for k, d in logged if k == "status"]
+    assert statuses[0]["devices"]["laser4"]["error"].startswith("cannot open for")
+    assert [k for k, _ in logged].count("event") >= 1  # the fault event itself
