@@ -34,6 +34,8 @@ from pipeline.core.block import Event, SampleBlock
 
 #: every sample rejected for this long (s) makes the device an error
 REJECT_ALARM_S = 5.0
+#: shortest window of a samples/s figure, s (samples arrive a block at a time)
+RATE_WINDOW_S = 0.5
 #: raw bytes shown of a reject's example
 EXAMPLE_BYTES = 24
 _TEXT = set(range(0x20, 0x7F)) | {0x09, 0x0A, 0x0D}
@@ -77,6 +79,7 @@ class DeviceHealth:
     last_ok: float | None = None  # monotonic time of the last accepted sample
     rejecting_since: float | None = None  # first reject after the last accepted sample
     _rate_mark: tuple[float, int] | None = None
+    _rate: float = 0.0
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def add(self, item: SampleBlock | Event, now: float | None = None) -> bool:
@@ -134,8 +137,10 @@ class DeviceHealth:
         now = time.monotonic() if now is None else now
         with self._lock:
             t_prev, n_prev = self._rate_mark or (now, self.samples)
-            rate = (self.samples - n_prev) / (now - t_prev) if now > t_prev else 0.0
-            self._rate_mark = (now, self.samples)
+            if now - t_prev >= RATE_WINDOW_S or self._rate_mark is None:
+                self._rate = (self.samples - n_prev) / (now - t_prev) if now > t_prev else 0.0
+                self._rate_mark = (now, self.samples)
+            rate = self._rate  # a status right after another keeps the rate of the last window
             err = self._error(now)
             fault = None if self.last_fault is None else {
                 "error": self.last_fault["error"], "during": self.last_fault["during"],

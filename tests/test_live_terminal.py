@@ -222,6 +222,18 @@ def test_alarm_window_covers_two_blocks_of_a_slow_device():
     assert alarm_s(spec(200.0, 20)) == REJECT_ALARM_S and alarm_s(spec(10.0, 100)) == 20.0
 
 
+def test_samples_per_second_over_half_a_second_at_least():
+    import numpy as np
+
+    h = DeviceHealth("serial")
+    h.snapshot(now=0.0)
+    h.add(SampleBlock(channel="w:s4", start_ns=0, rate_hz=200.0, values=np.zeros(200), seq=0,
+                      units="m", source="d"), now=0.9)
+    assert h.snapshot(now=1.0)["rate_hz"] == 200.0
+    assert h.snapshot(now=1.1)["rate_hz"] == 200.0  # an alarm's status right after: kept
+    assert h.snapshot(now=2.0)["rate_hz"] == 0.0
+
+
 def test_open_fault_is_an_error_until_the_reopen():
     h = DeviceHealth("serial")
     assert h.add(Event(kind="fault", time_ns=0, source="d",

@@ -33,6 +33,9 @@ is resolved against the directory of the configuration file)::
     signal = "Disp1"           # DBC physical unit (mm) ...
     name = "w:s4"
     scale = 0.001              # ... times scale -> SI (m)
+    counter = "seq"            # the signal counting DISP_A's frames (default: one named Counter)
+    # period_ms = 1.0          # ... or, without a counter: the frame period (default: the DBC's
+                               # GenMsgCycleTime); must agree with rate_hz (acquire/can_adapter)
 
 A channel whose name starts with ``axle:`` is an event channel: each frame of its message
 becomes ``Event(kind="axle", data={"detector": <signal value>})`` (see ``acquire/axle_detector``).
