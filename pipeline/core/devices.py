@@ -34,6 +34,9 @@ is resolved against the directory of the configuration file)::
     signal = "Disp1"           # DBC physical unit (mm) ...
     name = "w:s4"
     scale = 0.001              # ... times scale -> SI (m)
+    counter = "seq"            # the signal counting DISP_A's frames (default: one named Counter)
+    # period_ms = 1.0          # ... or, without a counter: the frame period (default: the DBC's
+                               # GenMsgCycleTime); must agree with rate_hz (acquire/can_adapter)
 
 Channel units: ``unit`` (e.g. ``"mm"``, ``"µm/m"``, ``"kN"``) is the unit the device sends; it is
 converted to the family's SI unit (``pipeline.core.units.convert``, family from the name's
@@ -63,7 +66,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.core import serial_formats
+from pipeline.core import can_timing, serial_formats
 from pipeline.core.channel_units import DeviceUnit, channel_unit, dbc_units, no_device_unit
 from pipeline.core.errors import ConfigError
 
@@ -93,6 +96,9 @@ class ChannelSpec:
     unit: the unit the device sends, already folded into scale/offset ("" = none declared).
     head: serial head index / binary channel byte / ascii value group / frame field.
     message, signal: CAN DBC message and signal names.
+    counter, period_ms: CAN: how lost frames of the message are seen -- the signal counting its
+    frames (default: a signal named ``Counter``), else its period, ms (default: the DBC's
+    ``GenMsgCycleTime``); stated on any channel of the message (see ``acquire/can_adapter``).
     """
 
     name: str
@@ -104,6 +110,8 @@ class ChannelSpec:
     message: str = ""
     signal: str = ""
     unit: str = ""
+    counter: str = ""
+    period_ms: float | None = None
 
     def __post_init__(self) -> None:
         if not self.units:
@@ -168,7 +176,8 @@ _DEVICE_KEYS = {
 }
 _CHANNEL_KEYS = {
     "serial": {"name", "scale", "offset", "range", "units", "unit", "head"},
-    "can": {"name", "scale", "offset", "range", "units", "unit", "message", "signal"},
+    "can": {"name", "scale", "offset", "range", "units", "unit", "message", "signal",
+            "counter", "period_ms"},
 }
 
 
@@ -308,7 +317,7 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
         kw["serial_format"] = serial_formats.device_format(
             item, where, path, kw["protocol"], [ch.head for ch in channels], kind == "sim_serial")
     _check_channels(ctx, channels, path, family, kw.get("protocol", ""),
-                    kw.get("dbc", "") if check_files else "")
+                    kw.get("dbc", "") if check_files else "", rate)
     return DeviceSpec(id=dev_id, kind=kind, rate_hz=rate, block_size=block_size,
                       channels=channels, **kw)
 
@@ -358,12 +367,14 @@ def _parse_channel(ctx: _Ctx, item: Any, path: str, family: str,
     else:
         kw["message"] = ctx.get(item, "message", path, str)
         kw["signal"] = ctx.get(item, "signal", path, str)
+        kw["counter"] = ctx.get(item, "counter", path, str, "")
+        kw["period_ms"] = ctx.number(item, "period_ms", path, None, positive=True)
     return ChannelSpec(name=name, scale=scale, offset=offset, range=rng, units=label, unit=unit,
                        **kw)
 
 
 def _check_channels(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str, family: str,
-                    protocol: str, dbc: str) -> None:
+                    protocol: str, dbc: str, rate_hz: float) -> None:
     names: dict[str, int] = {}
     for j, ch in enumerate(channels):
         if ch.name in names:
@@ -383,6 +394,7 @@ def _check_channels(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str, fam
             raise ctx.fail(f"{path}.channels", f"protocol {protocol!r} carries one channel, "
                                                f"got {len(channels)}")
         return
+    can_timing.check_timing_keys(ctx, channels, path)
     if not dbc:
         return  # DBC not checked (check_files off)
     from pipeline.core.dbc import load_dbc  # cantools is imported only for CAN devices
@@ -400,6 +412,7 @@ def _check_channels(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str, fam
         if ch.signal not in {s.name for s in msg.signals}:
             raise ctx.fail(f"{path}.channels[{j}].signal",
                            f"no signal {ch.signal!r} in message {ch.message!r} of {dbc}")
+    can_timing.check_timing(ctx, db, channels, path, rate_hz)
 
 
 def load_devices_toml(path: str | Path) -> list[DeviceSpec]:
