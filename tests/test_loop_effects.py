@@ -43,3 +43,28 @@ def test_clean_data_adds_no_effect():
     print(f"\nclean: no effect added in {none:.0%}, unexplained {unexplained:.0%}")
     assert none >= 0.95, [o.chosen for o in out]
     assert unexplained <= 0.05
+    # No other vehicle was there: other_traffic needs evidence (its load at ≥ 3σ, no
+    # parameter at a bound), so it is never fitted to noise.
+    assert not any("other_traffic" in o.chosen for o in out), [o.chosen for o in out]
+
+
+def test_gauge_line_shares_are_found_as_load_distribution():
+    """Three sensors across the deck at midspan with shares 0.7–1.3 (not declared): the loop
+    names load_distribution and EI is that of the line's mean share."""
+    out = [run("load_distribution", seed) for seed in range(10)]
+    print("\nload_distribution:", [(o.chosen, f"{o.err_after:+.3%}") for o in out])
+    assert sum(o.chosen[:1] == ("load_distribution",) for o in out) >= 9, [o.chosen for o in out]
+    assert all(abs(o.err_after) <= max(0.01, 2 * o.std_after) for o in out)
+    assert not any(o.unexplained for o in out)
+
+
+def test_rotational_restraint_at_its_bound_becomes_the_clamped_end_model():
+    """A deck built into its abutments (k_r·L/EI in 2e3..2e4): k_r alone runs to where its σ
+    exceeds it, so the strict acceptance refuses it and the clamped-end model (no parameter)
+    is chosen, with an identified EI."""
+    out = [run("clamped_ends", seed) for seed in range(5)]
+    print("\nclamped_ends:", [(o.chosen, f"{o.err_after:+.2%}") for o in out])
+    assert all(o.chosen[:1] == ("clamped_ends",) for o in out), [o.chosen for o in out]
+    assert all("rotational_restraint" not in o.chosen for o in out)
+    assert all(abs(o.err_after) <= max(0.01, 2 * o.std_after) for o in out)
+    assert all(abs(o.err_before) > 1.0 for o in out)  # the pinned model is far off

@@ -27,6 +27,12 @@ def format_identification(site: SiteConfig, res: Identification, source: str = "
     for s in res.per_sensor:
         lines.append(f"{s.id:<8} {s.x:8.3f} {s.quantity:<12} {s.W0:13.6e} {s.W0_std:10.2e} "
                      f"{s.EI:13.6e} {s.EI_std:10.2e}")
+    for d in res.deck:
+        rel_d = f" ({d.EI / design - 1:+.2%} vs design)" if design else ""
+        shares = ", ".join(f"{k} {v:.3f}" for k, v in d.shares.items())
+        lines.append(f"deck EI (gauge line across the width at x = {d.x:g} m, "
+                     f"{len(d.sensors)} sensors): {d.EI:.6e} ± {d.EI_std:.2e} N m²{rel_d}; "
+                     f"shares η: {shares}")
     if res.modal_series:
         lines.append("")
         lines.append("modal series (seed eq. 18), EI after N eigenfunctions:")

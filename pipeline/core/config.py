@@ -80,6 +80,7 @@ class Structure:
     damping_ratio: float = 0.02
     elements_per_span: int = 20
     segments: tuple[Segment, ...] = ()
+    width: float | None = None  # m, the deck's width (for gauge lines across it)
 
     @property
     def length(self) -> float:
@@ -112,12 +113,14 @@ class SensorSpec:
 
     quantity: ``"displacement"`` (m, positive downward) or ``"strain"`` (1, tension positive).
     z: for strain, distance below the neutral axis, m (bottom-flange gauges have z > 0).
+    y: across the deck, m from one edge (0 ≤ y ≤ structure.width); None: not given.
     """
 
     id: str
     x: float
     quantity: str = "displacement"
     z: float = 0.0
+    y: float | None = None
 
 
 @dataclass(frozen=True)
@@ -214,7 +217,7 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
     structure = _structure(top, where)
     ends = structure.span_ends
     ids = _Ids()
-    sensors = _sensors(top, ends, ids)
+    sensors = _sensors(top, ends, ids, structure.width)
     vehicles = _vehicles(top, ids)
     pulses = _pulses(top, ends, ids)
     ident = _identify(raw, top, where, len(ends))
@@ -304,6 +307,9 @@ def _structure(top: Table, where: str) -> Structure:
         supports.append(Support(float(ends[i]), k_v, k_r))
     if not supports:
         supports = [Support(float(x)) for x in ends]
+    width = st.get("width", NUM, None, positive=True)
+    if width is not None:
+        in_range(st, "structure.width", width, (0.1, 200.0), "m")
     segments = []
     for t in st.list_of_tables("segments"):
         a = t.get("x_start", NUM)
@@ -316,10 +322,12 @@ def _structure(top: Table, where: str) -> Structure:
         segments.append(Segment(a, b, seg_EI))
         t.done()
     st.done()
-    return Structure(spans, mass, EI_design, tuple(supports), damping, eps, tuple(segments))
+    return Structure(spans, mass, EI_design, tuple(supports), damping, eps, tuple(segments),
+                     width)
 
 
-def _sensors(top: Table, ends: list[float], ids: _Ids) -> tuple[SensorSpec, ...]:
+def _sensors(top: Table, ends: list[float], ids: _Ids,
+             width: float | None) -> tuple[SensorSpec, ...]:
     sensors = []
     for t in top.list_of_tables("sensors", required=True):
         sid = t.get("id", str)
@@ -333,8 +341,13 @@ def _sensors(top: Table, ends: list[float], ids: _Ids) -> tuple[SensorSpec, ...]
         z = t.get("z", NUM, None)
         if q == "strain" and (z is None or z == 0):
             t.fail(t.key("z"), "a strain gauge needs z ≠ 0 (m below the neutral axis)")
+        y = t.get("y", NUM, None)
+        if y is not None and width is None:
+            t.fail(t.key("y"), "a position across the deck needs structure.width (m)")
+        if y is not None and not 0 <= y <= width:
+            t.fail(t.key("y"), f"outside the deck's width [0, {width}] m: y = {y} m")
         t.done()
-        sensors.append(SensorSpec(sid, x, q, z or 0.0))
+        sensors.append(SensorSpec(sid, x, q, z or 0.0, y))
     return tuple(sensors)
 
 

@@ -48,7 +48,7 @@ STANDARD_GRAVITY = 9.80665  # m/s², the conventional value that defines kgf and
 _ALIASES = {
     "µε": "microstrain", "με": "microstrain", "ue": "microstrain", "uε": "microstrain",
     "µstrain": "microstrain", "μstrain": "microstrain", "ustrain": "microstrain",
-    "microstrain": "microstrain", "strain": "strain", "ε": "strain",
+    "microstrain": "microstrain", "strain": "strain", "ε": "strain", "µm/m": "µm/m",
     "°c": "degC", "°f": "degF", "℃": "degC", "deg c": "degC", "degc": "degC",
     "grad c": "degC", "°": None,  # a bare degree sign is an angle or a temperature: refuse
     "-": "dimensionless", "1": "dimensionless", "": None,
@@ -78,10 +78,8 @@ IDENTITY = LinearUnit("", 1.0)
 def _registry():
     import pint
 
-    ureg = pint.UnitRegistry(autoconvert_offset_to_baseunit=True)
-    ureg.define("strain = [] = ε")
-    ureg.define("microstrain = 1e-6 * strain")
-    return ureg
+    # pint knows strain and microstrain (dimensionless); the DAQ spellings go through _ALIASES.
+    return pint.UnitRegistry(autoconvert_offset_to_baseunit=True)
 
 
 def _pint_name(unit: str) -> str | None:

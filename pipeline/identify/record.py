@@ -19,6 +19,7 @@ import scipy.signal
 
 from pipeline.core.config import SiteConfig
 from pipeline.core.errors import DataError, IdentifiabilityError
+from pipeline.identify.deck import DeckLine, deck_lines
 from pipeline.identify.estimate import (
     Parameter,
     fit_parameters,
@@ -41,6 +42,7 @@ from pipeline.structure.influence import influence_lines, sensor_load_vectors
 from pipeline.structure.site_model import site_beam
 
 MODAL_TERMS = (1, 2, 4, 6, 10, 20, 50)
+MIN_QUIET = 20  # samples of quiet record before the load, for the baseline and the noise
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,7 @@ class Identification:
     load_sources: dict[str, str] = field(default_factory=dict)
     f1_hz: float = 0.0
     findings: list[Finding] = field(default_factory=list)  # declared vs measured
+    deck: list[DeckLine] = field(default_factory=list)  # gauge lines across the width
 
     def to_json(self) -> dict:
         """The JSON report: EI, EI_std, method, window, per_sensor, modal_series."""
@@ -98,6 +101,7 @@ class Identification:
             "load_sources": self.load_sources,
             "notes": self.notes,
             "findings": [f.to_json() for f in self.findings],
+            **({"deck": [d.to_json() for d in self.deck]} if self.deck else {}),
         }
 
 
@@ -176,14 +180,17 @@ def find_window(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray]
     opts = site.identify
     first, last = load_times(site, t, channels)
     period = 1.0 / f1_hz
-    margin = min(0.5, 0.1 * opts.pre_window)
-    start = max(first - margin, t[0] + opts.pre_window * 0.5)
-    if start > first:
-        raise DataError(f"the record starts at {t[0]:.3f} s, too close to the first load at "
-                        f"{first:.3f} s: need ≥ {opts.pre_window * 0.5 + margin:.2f} s of quiet "
-                        "data before it for the baseline")
-    hold = opts.hold_periods * period
+    # The baseline comes from whatever quiet data the record has before the load (up to
+    # pre_window): a B-WIM record holds a few tenths of a second, and the baseline's
+    # uncertainty from so few samples is carried into σ_W₀ (docs/method.md §5.1).
+    margin = min(0.5, 0.1 * opts.pre_window, 0.5 * max(first - t[0], 0.0))
+    start = first - margin
     quiet = (t >= start - opts.pre_window) & (t < start)
+    if quiet.sum() < MIN_QUIET:
+        raise DataError(f"the record starts at {t[0]:.3f} s, too close to the first load at "
+                        f"{first:.3f} s: {int(quiet.sum())} quiet samples before it, the "
+                        f"baseline needs ≥ {MIN_QUIET}")
+    hold = opts.hold_periods * period
     envelope = np.zeros(len(t))
     for _, name in response_channels(site, channels):
         y = channels[name]
@@ -269,9 +276,9 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
                      "the window was cut and W0 carries a truncation error")
     w = window_weights(t, window)
     quiet = (t >= window.start - site.identify.pre_window) & (t < window.start)
-    if quiet.sum() < 20:
+    if quiet.sum() < MIN_QUIET:
         raise DataError(f"only {int(quiet.sum())} quiet samples before the window start "
-                        f"{window.start:.3f} s; need ≥ 20")
+                        f"{window.start:.3f} s; need ≥ {MIN_QUIET}")
 
     beam = site_beam(site, 1.0)  # relative stiffness: EI = 1 × design ratios
     sensors = [s for s, _ in responses]
@@ -310,8 +317,10 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     modal = {}
     if modal_terms and site.identify.parameters == ("EI",) and rigid:
         modal = modal_series(beam, sensors, loads, W, W_std, A_std, modal_terms)
+    deck, deck_notes = deck_lines(site, per_sensor)
     return Identification(EI, EI_std, method, window, per_sensor, modal, params, chi2, dof,
-                          notes, load_sources, f1, findings(site, t, channels))
+                          notes + deck_notes, load_sources, f1, findings(site, t, channels),
+                          deck)
 
 
 def _window_and_f1(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],

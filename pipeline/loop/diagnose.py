@@ -11,7 +11,16 @@ Procedure, on the stacked residual vector of :mod:`pipeline.loop.residuals`:
 3. Numerical identifiability of each candidate at its solution: the column-normalised weighted
    Jacobian must have full rank and condition ≤ ``COND_LIMIT``; otherwise the candidate is
    rejected as not identifiable with these sensors.
-4. Add the best candidate only when ΔBIC = BIC(current) − BIC(candidate) > ``DELTA_BIC``
+4. Acceptance, strict: a candidate with a parameter at a bound of its search range, or with a
+   parameter that its σ does not resolve in its natural scale (an amount — a stiffness, a lag,
+   a load — with σ ≥ |value|; a location — a position, an entry time, a speed — with σ over half
+   of its range), is not accepted. A family of per-sensor or per-vehicle amounts (lags, a
+   speed change and an acceleration) needs one member resolved: a braking truck has a real
+   deceleration and no speed error, and the family is one effect. Such a candidate is not
+   accepted: the data have not identified it. A rotational restraint that runs to its upper
+   bound is the clamped-end model, which the library has as an effect of its own (no parameter,
+   so it wins on BIC where it fits as well).
+5. Add the best candidate only when ΔBIC = BIC(current) − BIC(candidate) > ``DELTA_BIC``
    (10: "very strong evidence" on the Kass–Raftery scale) and it is the missing effect, not a
    part-fit: either its residual is no longer significant, or it removes at least
    ``MIN_SHARE`` of the excess χ² − dof. Measured: every library effect, injected alone,
@@ -20,10 +29,10 @@ Procedure, on the stacked residual vector of :mod:`pipeline.loop.residuals`:
    single candidate qualifies but the residual is significant, the pairs of the three best
    singles are tried (the pair must beat the current model by ``DELTA_BIC``, each single by
    ``DELTA_BIC`` too, and pass the same share rule).
-5. Repeat until nothing significant is left, at most ``MAX_EFFECTS`` effects (the guard against
+6. Repeat until nothing significant is left, at most ``MAX_EFFECTS`` effects (the guard against
    piling up effects until the residual vanishes: each one must pay ln N per parameter and
    beat the threshold).
-6. If the final residual is still significant (χ² test at level 10⁻³, see residuals.py), the
+7. If the final residual is still significant (χ² test at level 10⁻³, see residuals.py), the
    result is ``unexplained: true``: its size and shape are reported and EI is marked unreliable
    with an inflated σ (below).
 
@@ -47,7 +56,8 @@ import scipy.optimize
 
 from pipeline.core.config import SiteConfig
 from pipeline.identify.record import Identification
-from pipeline.loop.effects import GAIN_NOTE, Effect, Param, library
+from pipeline.identify.deck import MIN_COVER, MIN_GAUGES, width_weights
+from pipeline.loop.effects import GAIN_NOTE, Effect, Param, gauge_lines, library
 from pipeline.loop.forward import ForwardModel, ModelState
 from pipeline.loop.residuals import Residuals, shape_of, summarize
 
@@ -58,6 +68,7 @@ MIN_SHARE = 0.9  # of the excess χ² − dof an effect must remove while the re
 COND_LIMIT = 1.0e4
 MAX_EFFECTS = 3
 N_REFINE = 2  # screened starts refined by the full fit
+BOUND_TOL = 1e-3  # a parameter within this share of its internal range of a bound is "at" it
 
 
 @dataclass
@@ -247,6 +258,30 @@ class Diagnosis:
     def effect_names(self) -> tuple[str, ...]:
         return self.final.names
 
+    def deck_after(self) -> list[dict]:
+        """The deck's EI after the loop, per gauge line across the width: with the shares c_i
+        of effect load_distribution (geometric mean 1 per line) the final EI is that of the
+        line's geometric-mean share, and the width mean Σ q_i c_i (docs/method.md §3.8) turns
+        it into the deck's, EI_deck = EI_after / Σ q_i c_i. Empty without that effect or
+        without a line that spans the width."""
+        p, st = self.passage, self.final.state
+        width = p.site.structure.width if p is not None else None
+        if width is None or st.share is None:
+            return []
+        out = []
+        for line in gauge_lines(p):
+            sens = sorted((p.sensors[i].y, i) for i in line if p.sensors[i].y is not None)
+            if len(sens) < MIN_GAUGES or sens[-1][0] - sens[0][0] < MIN_COVER * width:
+                continue
+            q = width_weights(np.array([y for y, _ in sens]), width)
+            mean_share = float(q @ st.share[[i for _, i in sens]])
+            out.append({"x": float(p.sensors[line[0]].x),
+                        "sensors": [p.sensors[i].id for _, i in sens],
+                        "EI": self.EI_after / mean_share, "EI_std": self.EI_std / mean_share,
+                        "shares": {p.sensors[i].id: float(st.share[i] / mean_share)
+                                   for _, i in sens}})
+        return out
+
     def to_json(self) -> dict:
         """The closed-loop keys of the JSON report, to merge into Identification.to_json()."""
         p = self.passage
@@ -272,6 +307,7 @@ class Diagnosis:
             "residual_before": self.base.residuals.nrms,
             "residual_after": self.final.residuals.nrms,
             "effects": effects, "unexplained": self.unexplained,
+            **({"deck_after": deck} if (deck := self.deck_after()) else {}),
             # When the residual stays unexplained the effects added on the way did not explain
             # it: they are listed but tentative.
             "effects_tentative": self.unexplained,
@@ -280,7 +316,12 @@ class Diagnosis:
                           "significance": "chi2 test, level 1e-3",
                           "residual_before": self.base.residuals.to_json(),
                           "residual_after": self.final.residuals.to_json(),
-                          "candidates": tried, "notes": self.notes},
+                          "candidates": tried, "notes": self.notes,
+                          "lowpass_hz": p.f_c, "f1_model_hz": p.f1_hz,
+                          "f1_measured_hz": p.meta.get("f1_measured_hz"),
+                          "f1_measured_note": p.meta.get("f1_note", ""),
+                          "residual_samples": {s.id: s.n
+                                               for s in self.final.residuals.per_sensor}},
         }
 
 
@@ -322,7 +363,10 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
             c = Candidate(e.name, True, fit.note, current.bic - fit.bic, fit)
             cands.append(c)
         rounds.append(cands)
-        good = [c for c in cands if c.tried and c.fit.identifiable]
+        for c in cands:
+            if c.tried and c.fit.identifiable:
+                c.reason = acceptance_problem(p, c.fit, (c.name,))
+        good = [c for c in cands if c.tried and c.fit.identifiable and not c.reason]
         good.sort(key=lambda c: -c.delta_bic)
         if good and good[0].delta_bic > DELTA_BIC:
             if explains(current, good[0].fit):
@@ -361,6 +405,40 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
                      p)
 
 
+def acceptance_problem(p: ForwardModel, fit: ModelFit, names: tuple[str, ...]) -> str:
+    """Why the parameters of the effects ``names`` in ``fit`` are not identified (step 4 of
+    the module docstring), or "" when they are."""
+    m = _Model(p, fit.effects)
+    lo, hi = m.bounds()
+    su = fit.stds
+    off = 1
+    for e, prm in zip(fit.effects, m.params):
+        if e.name in names:
+            resolved = []
+            for j, q in enumerate(prm):
+                i = off + j
+                v, sd = fit.values[i], su[i]
+                if min(fit.u[i] - lo[i], hi[i] - fit.u[i]) <= BOUND_TOL * (hi[i] - lo[i]):
+                    return (f"{q.name} = {v:.3g} {q.unit} is at a bound of its range "
+                            f"[{q.lower:.3g}, {q.upper:.3g}]: not identified")
+                if q.log:
+                    if not sd < abs(v):
+                        return f"{q.name} = {v:.3g} ± {sd:.2g} {q.unit}: σ ≥ value, not identified"
+                elif q.role == "location":
+                    if not sd < 0.5 * (q.upper - q.lower):
+                        return (f"{q.name} = {v:.3g} ± {sd:.2g} {q.unit}: σ over half of its "
+                                "range, not identified")
+                elif q.min_z > 1.0 and not abs(v) >= q.min_z * sd:
+                    return (f"{q.name} = {v:.3g} ± {sd:.2g} {q.unit}: under {q.min_z:g} σ, no "
+                            "evidence in the data")
+                else:
+                    resolved.append(sd < abs(v))
+            if resolved and not any(resolved):
+                return f"{e.name}: no parameter resolved (σ ≥ |value| for each): not identified"
+        off += len(prm)
+    return ""
+
+
 def excess_share(current: ModelFit, fit: ModelFit) -> float:
     """Share of the current excess χ² − dof that ``fit`` removes (1 when none is left)."""
     r0, r1 = current.residuals, fit.residuals
@@ -382,7 +460,7 @@ def _best_pair(p: ForwardModel, current: ModelFit, top: list[Candidate]):
         for j in range(i + 1, len(top)):
             fit = fit_model(p, current.effects + (top[i].fit.effects[-1],
                                                   top[j].fit.effects[-1]), warm=top[i].fit)
-            if not fit.identifiable:
+            if not fit.identifiable or acceptance_problem(p, fit, fit.names[-2:]):
                 continue
             if current.bic - fit.bic <= DELTA_BIC:
                 continue
@@ -409,6 +487,9 @@ def format_diagnosis(d: Diagnosis) -> str:
         lines.append(f"  effect {e['name']} (ΔBIC {e['criterion']['delta_bic']:.1f}): {ps}")
     if not js["effects"]:
         lines.append("  no effect added")
+    for deck in d.deck_after():
+        lines.append(f"  deck EI after the loop (gauge line at x = {deck['x']:g} m): "
+                     f"{deck['EI']:.6e} ± {deck['EI_std']:.2e} N m²")
     if d.unexplained:
         lines.append(f"  UNEXPLAINED residual: {d.unexplained_shape}")
     return "\n".join(lines)

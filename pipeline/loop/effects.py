@@ -20,6 +20,7 @@ import numpy as np
 from pipeline.loop.forward import ForwardModel, ModelState
 from pipeline.sim.tracks import AxleTrack
 
+MIN_QUIET_SAMPLES = 3  # decimated residual samples of quiet record needed on each side for a drift
 GAIN_NOTE = ("sensor gain is not identifiable against EI within one passage (both enter as "
              "gain/EI); it is not fitted: calibrate the sensors or compare passages")
 
@@ -27,7 +28,14 @@ GAIN_NOTE = ("sensor gain is not identifiable against EI within one passage (bot
 @dataclass(frozen=True)
 class Param:
     """One effect parameter. Internal coordinate for the optimiser: ln(value) when ``log``,
-    else value/scale, so every internal coordinate is O(1)."""
+    else value/scale, so every internal coordinate is O(1).
+
+    ``role`` sets the parameter's natural scale for the acceptance rule of the diagnosis
+    (docs/method.md §7.4): ``"amount"`` — a size whose zero means "no effect" (a stiffness, a
+    lag, a speed change, a load): it must exceed its σ; ``"location"`` — where or when (a
+    position, an entry time, a speed): its σ must stay under half of its range. Log parameters
+    are amounts. ``min_z``: how many σ an amount must stand above zero (1 by default; more where
+    a spurious fit is cheap, e.g. an undeclared vehicle's load)."""
 
     name: str
     init: float
@@ -36,6 +44,8 @@ class Param:
     unit: str
     scale: float = 1.0
     log: bool = False
+    role: str = "amount"
+    min_z: float = 1.0
 
     def to_internal(self, v: float) -> float:
         return math.log(v) if self.log else v / self.scale
@@ -96,10 +106,20 @@ class BaselineDrift(Effect):
         return p.n_sensors
 
     def identifiable(self, p):
+        # From the record itself, not the declared pre_window: the quiet data either side of
+        # the window fix the offset and the slope; one side alone must be long enough that a
+        # slope is not confused with the start or the tail of the response.
+        pre = p.window.start - p.t[0]
         post = p.t[-1] - p.window.end
-        if post < 1.0 and p.site.identify.pre_window < 2.0:
-            return False, "needs ≥ 1 s of record after the decay or ≥ 2 s before the event"
-        return True, ""
+        n_pre, n_post = int(p.quiet_pre.sum()), int(p.quiet_post.sum())
+        if n_pre >= MIN_QUIET_SAMPLES and n_post >= MIN_QUIET_SAMPLES:
+            return True, ""
+        if post >= 1.0 or pre >= 2.0:
+            return True, ""
+        return False, (f"the record has {pre:.2f} s of quiet data before the event and "
+                       f"{post:.2f} s after the decay ({n_pre} and {n_post} residual samples): "
+                       f"a drift needs {MIN_QUIET_SAMPLES} samples on both sides, ≥ 1 s after "
+                       "or ≥ 2 s before")
 
     def apply(self, p, state, values):
         state.drift_free = True
@@ -157,6 +177,29 @@ class RotationalRestraint(Effect):
         return [np.array([c * k]) for c in (0.05, 0.3, 1.0, 5.0)]
 
 
+class ClampedEnds(Effect):
+    """Both end supports fully fixed against rotation (k_r = ∞, the rotation dof eliminated):
+    the limit a rotational restraint runs to on a deck built into its abutments. No parameter
+    beyond EI, so where k_r would go to its upper bound this model has the same fit for one
+    parameter less and wins on BIC, instead of a k_r with σ ≫ k_r."""
+
+    name = "clamped_ends"
+
+    def params(self, p):
+        return []
+
+    def identifiable(self, p):
+        ends = (p.base_k_r[0], p.base_k_r[-1])
+        if all(k is not None and math.isinf(k) for k in ends):
+            return False, "the end supports are already declared clamped"
+        return True, ""
+
+    def apply(self, p, state, values):
+        state.k_r = list(state.k_r)
+        for i in (0, len(state.k_r) - 1):
+            state.k_r[i] = math.inf
+
+
 class StiffnessLoss(Effect):
     """A weakened segment centred at x_c (m) of stated length ℓ = ``rel_length`` × span, with
     flexibility excess δ = ℓ (1/f − 1) (m), f = EI_segment / EI. With it, EI is the sound
@@ -172,7 +215,7 @@ class StiffnessLoss(Effect):
 
     def params(self, p):
         L = p.site.structure.length
-        return [Param("x_c", 0.5 * L, 0.0, L, "m", scale=0.1 * L),
+        return [Param("x_c", 0.5 * L, 0.0, L, "m", scale=0.1 * L, role="location"),
                 Param("delta", 0.5, 1e-3, 100.0, "m", log=True)]
 
     def apply(self, p, state, values):
@@ -280,6 +323,84 @@ class LateralFactor(Effect):
         return [np.full(n, r) for r in (1.0, 0.6, 1.5)]
 
 
+def gauge_lines(p: ForwardModel) -> list[list[int]]:
+    """Sensors that share one cross-section (same x within 1 mm per 10 m of deck, same
+    quantity): the gauge lines across the width, as lists of sensor indices, ≥ 2 each."""
+    tol = 1e-4 * p.site.structure.length
+    lines: list[list[int]] = []
+    for i, s in enumerate(p.sensors):
+        for line in lines:
+            first = p.sensors[line[0]]
+            if abs(first.x - s.x) <= tol and first.quantity == s.quantity:
+                line.append(i)
+                break
+        else:
+            lines.append([i])
+    return [line for line in lines if len(line) >= 2]
+
+
+class LoadDistribution(Effect):
+    """Each sensor of a gauge line across the deck carries its own share of the vehicle:
+    reading_i = c_i · r_i(EI), the c_i of each line normalised to geometric mean 1
+    (docs/method.md §7.3). The mean share and EI enter as share/EI only, and a sensor's gain is
+    confounded with its share within a passage (GAIN_NOTE), so what the data fix are the ratios
+    between the sensors of a line; EI is then the stiffness for the line's mean share, and
+    EI/c_i what sensor i alone would give (its EI/η). Sensors at different x get no share of
+    their own: there a factor would mimic the longitudinal effects (a weakened segment, a
+    spring)."""
+
+    name = "load_distribution"
+
+    def params(self, p):
+        out = []
+        for line in gauge_lines(p):
+            for i in line[1:]:
+                out.append(Param(f"share:{p.sensors[i].id}", 1.0, 0.1, 10.0, "1", log=True))
+        return out
+
+    def identifiable(self, p):
+        if not gauge_lines(p):
+            return False, ("no two sensors share a cross-section: a sensor's share of the load "
+                           "cannot be told from the longitudinal model")
+        return True, ""
+
+    def apply(self, p, state, values):
+        share = np.ones(p.n_sensors) if state.share is None else state.share.copy()
+        k = 0
+        for line in gauge_lines(p):
+            c = np.asarray(values[k:k + len(line) - 1], dtype=float)
+            k += len(line) - 1
+            share[line[1:]] *= c
+            share[line[0]] *= 1.0 / float(np.prod(c))
+        state.share = share
+
+    def starts(self, p, state, residual):
+        # The ratio of measured to predicted W₀ of each sensor, normalised per line.
+        W_pred = p.weights @ p.predict(state)
+        ratio = np.where(W_pred != 0, p.W_meas / np.where(W_pred != 0, W_pred, 1.0), 1.0)
+        ratio = np.clip(np.abs(ratio), 0.11, 9.0)
+        v = []
+        for line in gauge_lines(p):
+            g = np.exp(np.mean(np.log(ratio[line])))
+            v += list(ratio[line[1:]] / g)
+        return [np.array(v), np.ones(len(v))]
+
+    def describe(self, p, values, stds, linear=None):
+        vals, sds = {}, {}
+        k = 0
+        for line in gauge_lines(p):
+            c = np.asarray(values[k:k + len(line) - 1], dtype=float)
+            sc = np.asarray(stds[k:k + len(line) - 1], dtype=float)
+            k += len(line) - 1
+            c0 = 1.0 / float(np.prod(c))
+            # σ of ln c₀ = σ of Σ ln c_k (the correlations between the c_k are left out)
+            s0 = c0 * float(np.sqrt(np.sum((sc / c) ** 2)))
+            for i, ci, si in [(line[0], c0, s0)] + list(zip(line[1:], c, sc)):
+                vals[f"share:{p.sensors[i].id}"] = float(ci)
+                sds[f"share:{p.sensors[i].id}"] = float(si)
+        return vals, sds
+
+
 class TimeLag(Effect):
     """A time lag τ_i (s) of each response channel relative to the load timing: reading(t) =
     r(t − τ). It shifts the time history only; W₀ is unchanged once the response has decayed,
@@ -311,9 +432,11 @@ class OtherTraffic(Effect):
 
     def params(self, p):
         P0 = self._P_scale(p)
-        return [Param("t_entry", p.window.start, p.t[0], p.t[-1], "s", 1.0),
-                Param("speed", 15.0, 2.0, 45.0, "m/s", 1.0),
-                Param("load", 0.3 * P0, 0.0, 5.0 * P0, "N", 0.1 * P0)]
+        return [Param("t_entry", p.window.start, p.t[0], p.t[-1], "s", 1.0, role="location"),
+                Param("speed", 15.0, 2.0, 45.0, "m/s", 1.0, role="location"),
+                # 3σ: a small "vehicle" overlapping the declared one soaks up any model error
+                # of the same timing; an undeclared vehicle must be evident in the data.
+                Param("load", 0.3 * P0, 0.0, 5.0 * P0, "N", 0.1 * P0, min_z=3.0)]
 
     def apply(self, p, state, values):
         te, v, P = values
@@ -356,8 +479,9 @@ def _unit(s) -> str:
 
 def library() -> list[Effect]:
     """The single-passage effect library, in a fixed order (ties go to the earlier one)."""
-    return [BaselineDrift(), SupportSprings(), RotationalRestraint(), StiffnessLoss(),
-            SpeedProfile(), LateralFactor(), TimeLag(), OtherTraffic()]
+    return [BaselineDrift(), SupportSprings(), RotationalRestraint(), ClampedEnds(),
+            StiffnessLoss(), SpeedProfile(), LateralFactor(), LoadDistribution(), TimeLag(),
+            OtherTraffic()]
 
 
 EFFECT_NAMES = tuple(e.name for e in library()) + ("environmental_trend",)

@@ -26,6 +26,7 @@ Units: SI (m, N, s, N m²); strain sensors read strain (1).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
@@ -38,6 +39,7 @@ from pipeline.core.config import SiteConfig
 from pipeline.core.errors import DataError
 from pipeline.identify.integrals import Window, fit_baseline, window_weights
 from pipeline.identify.record import Identification, load_times, response_channels
+from pipeline.loop.free_vibration import measured_f1
 from pipeline.sim.tracks import AxleTrack
 from pipeline.structure.beam import Beam, eigenmodes, hermite_shape, mass_matrix
 from pipeline.structure.influence import SensorSpec, clamped_end_moment, sensor_load_vectors
@@ -66,8 +68,10 @@ class ModelState:
 
     EI: reference flexural rigidity, N m² (the sound stiffness); el_factor: per-element factor on
     the relative EI (stiffness loss); k_v, k_r: per support, N/m and N m/rad (None: rigid
-    vertically / free to rotate); tracks: load paths; lag (s) per sensor; drift_free: fit a
-    linear drift per sensor besides the offset (effect baseline_drift).
+    vertically / free to rotate; k_r = ∞: clamped); tracks: load paths; lag (s) per sensor;
+    drift_free: fit a linear drift per sensor besides the offset (effect baseline_drift);
+    share: per-sensor factor on the response, the sensor's share of the load relative to its
+    gauge line (effect load_distribution; None = 1).
     """
 
     EI: float
@@ -77,6 +81,7 @@ class ModelState:
     tracks: list[AxleTrack]
     lag: np.ndarray
     drift_free: bool = False
+    share: np.ndarray | None = None
 
 
 class BandedStiffness:
@@ -108,7 +113,9 @@ class BandedStiffness:
                 rigid.append(2 * node)
             else:
                 ab[_U, 2 * node] += kv
-            if kr is not None:
+            if kr is not None and math.isinf(kr):
+                rigid.append(2 * node + 1)  # clamped: the rotation is eliminated exactly
+            elif kr is not None:
                 ab[_U, 2 * node + 1] += kr
         for d in rigid:
             ab[:, d] = 0.0
@@ -234,7 +241,8 @@ class ForwardModel:
         # Noise-free records: a relative floor instead of σ = 0 (no division by zero).
         W_std = np.maximum(W_std, 1e-6 * np.abs(W_meas) + 1e-300)
         f1 = ident.f1_hz
-        f1_meas = measured_f1(t, y, load_times(site, t, channels)[1], window.end, f1)
+        f1_found = measured_f1(t, y, load_times(site, t, channels)[1], window.end, f1)
+        f1_meas = f1_found.hz
         # The cut-off follows the lower of the model's and the measured fundamental: an
         # undeclared soft bearing lowers f₁, and free vibration must not leak through.
         f_c = FC_RATIO * min(f1, f1_meas or f1)
@@ -270,6 +278,7 @@ class ForwardModel:
                 zeta=st.damping_ratio, tracks=tracks, positions_measured=measured,
                 base_k_v=[s.k_v for s in st.supports], base_k_r=[s.k_r for s in st.supports])
         p.meta["f1_measured_hz"] = f1_meas
+        p.meta["f1_note"] = f1_found.note
         p._psi = Q.T @ modes.shapes
         tt = t - window.start
         p._basis = np.stack([
@@ -321,9 +330,35 @@ class ForwardModel:
         rows = np.repeat(on, 4)
         op = scipy.sparse.csr_matrix(((N[on] * load[on, None]).ravel(), (rows,
                                       dofs[on].ravel())), shape=(len(self.t), self.beam.n_dof))
-        if len(self._ops) < 64:
+        if len(self._ops) < 128:
             self._ops[key] = (track.s, track.P, op)
         return op
+
+    def _summed_operator(self, tracks: list[AxleTrack]) -> scipy.sparse.csr_matrix:
+        """Σ of the tracks' operators, cached for the same tracks (the fit varies EI and the
+        structure far more often than the load paths)."""
+        key = tuple((id(tr.s), id(tr.P), tr.eta) for tr in tracks)
+        hit = self._ops.get(key)
+        if hit is not None and all(a is tr.s and b is tr.P for (a, b), tr in zip(hit[0], tracks)):
+            return hit[1]
+        op = None
+        for tr in tracks:
+            o = self.operator(tr)
+            op = o if op is None else op + o
+        if len(self._ops) < 128:
+            self._ops[key] = ([(tr.s, tr.P) for tr in tracks], op)
+        return op
+
+    def _end_moment(self, track: AxleTrack, ce: tuple[int, int]) -> np.ndarray:
+        """clamped_end_moment of a strain gauge's element along a track, cached per track."""
+        key = ("cem", id(track.s), ce)
+        hit = self._ops.get(key)
+        if hit is not None and hit[0] is track.s:
+            return hit[1]
+        m = clamped_end_moment(self.beam, ce[0], ce[1], track.s)
+        if len(self._ops) < 128:
+            self._ops[key] = (track.s, m)
+        return m
 
     def track_response(self, X: np.ndarray, track: AxleTrack) -> np.ndarray:
         """Σ η P(t) N(s(t))·X over one track, (n_t, n_cols)."""
@@ -340,20 +375,17 @@ class ForwardModel:
         omega = self.modes_omega * np.sqrt(state.EI / self.EI0)
         n_s = self.n_sensors
         stacked = np.concatenate([U, V, self.modes_shapes], axis=1)
-        op = None
-        for tr in state.tracks:
-            o = self.operator(tr)
-            op = o if op is None else op + o
-        out = op @ stacked
+        out = self._summed_operator(state.tracks) @ stacked
         qs = out[:, :n_s]
         inert = out[:, n_s:2 * n_s]
         pm = out[:, 2 * n_s:]
-        for i, ce in enumerate(self.corr_el):
-            if ce is not None:
-                for tr in state.tracks:
-                    load = tr.eta * np.broadcast_to(tr.P, tr.s.shape)
-                    qs[:, i] += (self.corr_z[i] / EI_el[ce[0]]) * load * clamped_end_moment(
-                        self.beam, ce[0], ce[1], tr.s)
+        gauges = [(i, ce) for i, ce in enumerate(self.corr_el) if ce is not None]
+        if gauges:
+            for tr in state.tracks:
+                load = tr.eta * np.broadcast_to(tr.P, tr.s.shape)
+                for i, ce in gauges:
+                    qs[:, i] += (self.corr_z[i] / EI_el[ce[0]]) * load * self._end_moment(
+                        tr, ce)
         dt = self.dt
         acc = np.gradient(np.gradient(inert, dt, axis=0), dt, axis=0)
         damp = np.gradient(pm, dt, axis=0) @ ((2.0 * self.zeta / omega**3)[:, None] * self._psi.T)
@@ -362,6 +394,9 @@ class ForwardModel:
             for i, lag in enumerate(state.lag):
                 if lag:
                     r[:, i] = np.interp(self.t - lag, self.t, r[:, i], left=0.0, right=0.0)
+        if state.share is not None:
+            c = state.share[None, :]
+            return PredictionParts(r * c, qs * c, -acc * c, -damp * c)
         return PredictionParts(r, qs, -acc, -damp)
 
     def residual_vector(self, state: ModelState) -> np.ndarray:
@@ -409,25 +444,6 @@ class ForwardModel:
     @property
     def n_td(self) -> int:
         return len(self.td_index)
-
-
-def measured_f1(t: np.ndarray, y: np.ndarray, t_left: float, t_end: float,
-                f1_model: float) -> float | None:
-    """Fundamental frequency (Hz) of the free vibration after the last load left, from the
-    peak of the summed power spectrum in [0.4, 2.5]·f1_model; None when the record after the
-    load is shorter than 3 model periods or the peak does not stand 10× above the median."""
-    sel = (t > t_left) & (t <= t_end)
-    if sel.sum() * (t[1] - t[0]) < 3.0 / f1_model:
-        return None
-    seg = y[sel] - y[sel].mean(axis=0)
-    n = 8 * len(seg)
-    spec = np.abs(np.fft.rfft(seg * np.hanning(len(seg))[:, None], n, axis=0)) ** 2
-    f = np.fft.rfftfreq(n, t[1] - t[0])
-    band = (f >= 0.4 * f1_model) & (f <= 2.5 * f1_model)
-    power = spec.sum(axis=1)[band]
-    if power.size == 0 or power.max() < 10.0 * np.median(power):
-        return None
-    return float(f[band][np.argmax(power)])
 
 
 def _tracks(site: SiteConfig, t: np.ndarray, channels: dict, quiet: np.ndarray):

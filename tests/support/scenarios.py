@@ -99,6 +99,23 @@ def simulate(name: str, seed: int) -> Scenario:
         true = parse_site(site_toml(supports=[
             {"x": 0.0, "kind": "pin", "k_r": kr}, {"x": SPAN, "kind": "pin", "k_r": kr}]),
             "<true>")
+    elif name == "clamped_ends":
+        # Built into the abutments: k_r far beyond what the data resolve (k_r·L/EI ≫ 100),
+        # so a fitted k_r runs to where σ ≫ k_r and the clamped-end model must take over.
+        kr = float(rng.uniform(2e3, 2e4) * EI_TRUE / SPAN)
+        true = parse_site(site_toml(supports=[
+            {"x": 0.0, "kind": "pin", "k_r": kr}, {"x": SPAN, "kind": "pin", "k_r": kr}]),
+            "<true>")
+    elif name == "load_distribution":
+        # A gauge line of three sensors across the deck at midspan (and one at 6 m): each
+        # line sensor carries its own share of the lorry (mean 1 over the line).
+        declared = parse_site(site_toml(sensors=(6.0, 12.0, 12.0, 12.0)), "<declared>")
+        true = declared
+        d = rng.uniform(0.7, 1.3, 3)
+        d /= np.exp(np.mean(np.log(d)))
+        opts = _opts(seed, sensor_errors={f"s{i + 2}": SensorErrors(noise_std=NOISE,
+                                                                    gain=float(d[i]))
+                                          for i in range(3)})
     elif name == "stiffness_loss":
         xc = float(rng.uniform(8.0, 16.0))
         true = parse_site(site_toml(segments=[(xc - 1.0, xc + 1.0, 0.4 * EI_TRUE)]), "<true>")
