@@ -76,15 +76,16 @@ def _set_line(lines: list[str], lineno: int, col: int, value: str) -> list[str]:
     (lambda ls: _set_line(ls, 15, 0, "0.265"), (r"row 15, column 't': step 0\.025\d* s "
                                                 r"differs from the sample interval 0\.02\d* s")),
     (lambda ls: _set_line(ls, 1, 2, "q:m2"), r"row 1, column 3: 'q:m2' is not a channel name"),
-    (lambda ls: _set_line(ls, 1, 2, "m2"), r"row 1, column 3: 'm2' is not a channel name"),
-    (lambda ls: _set_line(ls, 1, 0, "time"), r"row 1, column 1: the first column must be 't'"),
+    # a plain name (m2) is a DAQ's extra column, ignored with a note; no time column is an error
+    (lambda ls: _set_line(ls, 1, 0, "tick"), r"row 1, column 1: no time column"),
+    (lambda ls: _set_line(ls, 1, 2, "time"), r"two time columns, 't' and 'time'"),
     (lambda ls: ls[:20] + [ls[20] + ",1.0"] + ls[21:], r"row 21: 5 values, header has 4"),
     # float() would take these and change the record silently
     (lambda ls: _set_line(ls, 8, 3, "1_00000.0"), r"row 8, column 'F:Ta1': not a number: '1_00000"),
     (lambda ls: _set_line(ls, 6, 1, "0x1p-3"), r"row 6, column 'w:m1': not a number: '0x1p-3'"),
     (lambda ls: _set_line(ls, 4, 2, "1e"), r"row 4, column 'w:m2': not a number: '1e'"),
-    # not UTF-8: a Windows-1252 degree sign; a field over the csv module's limit
-    (lambda ls: _set_line(ls, 3, 3, "1\xb0"), r"row 3: byte 0xB0 at offset \d+ is not UTF-8"),
+    # not UTF-8, so read as Windows-1252: the degree sign is text; a field over the limit
+    (lambda ls: _set_line(ls, 3, 3, "1\xb0"), r"row 3, column 'F:Ta1': not a number: '1°'"),
     (lambda ls: _set_line(ls, 11, 2, '"' + "1" * 200_000 + '"'), r"row 11: field larger than"),
 ])
 def test_csv_errors_name_row_and_column(tmp_path, capsys, defect, pattern):

@@ -15,6 +15,7 @@ from pathlib import Path
 from pipeline.core.devices import DeviceSpec, parse_devices
 from pipeline.core.errors import ConfigError
 from pipeline.core.event_limits import MAX_SPEED_MS
+from pipeline.core.import_settings import ImportSettings, parse_import
 from pipeline.core.logging_settings import LoggingSettings, parse_logging
 from pipeline.core.simulation_settings import SimulationOptions, parse_simulation
 from pipeline.core.toml_table import NUM, Table, in_range, numbers
@@ -149,6 +150,7 @@ class SiteConfig:
     logging: LoggingSettings = field(default_factory=LoggingSettings)
     simulation: SimulationOptions = field(default_factory=SimulationOptions)
     text: str = ""
+    imports: ImportSettings = field(default_factory=ImportSettings)  # [import]: CSV columns
 
     def sensor(self, sensor_id: str) -> SensorSpec:
         for s in self.sensors:
@@ -226,9 +228,10 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
                          endpoints_required=False) if "zenoh" in raw else None)
     logging = parse_logging(top.get("logging", dict, {}), where)
     simulation = parse_simulation(top.get("simulation", dict, {}), where)
+    imports = parse_import(top.get("import", dict, {}), where)
     top.done()
     return SiteConfig(where, name, structure, sensors, vehicles, pulses, ident, devices,
-                      detectors, zenoh, logging, simulation, text)
+                      detectors, zenoh, logging, simulation, text, imports)
 
 
 class _Ids:

@@ -1,0 +1,200 @@
+"""Read a CSV record — bridgeid's own format or a DAQ's export — into t and channels (SI).
+
+Parsing is pandas's C engine (``pandas.read_csv(engine="c")``): it tokenises quoted fields, any
+of CR, LF and CRLF, and a decimal comma, at tens of millions of cells a second. pandas rather
+than pyarrow.csv or polars because pandas is already a dependency and its C parser has the one
+option DAQ files need that the others lack (``decimal=","``); one thread is plenty at that speed.
+The layout it is told comes from :mod:`.sniff`, the columns from :mod:`.columns`.
+
+Strictness: every cell read is a plain decimal (``-1.5``, ``2e-3``, ``1,5`` in a decimal-comma
+file; not ``1_0``, hex floats, ``nan``, an empty cell or text), every row has the header's
+width, no field exceeds :data:`FIELD_LIMIT` characters, time strictly increases on a grid
+uniform within 1 %. The fast path parses the columns read straight to float64 (the C parser
+refuses what the regex below refuses); if it fails or meets a NaN/inf, the slow path re-reads
+the cells as strings and validates each column with the regex, vectorised, to name the first
+offending row (its line number in the file) and column. Blank lines are skipped.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.core.csvimport import sniff as sn
+from pipeline.core.csvimport.columns import Column, ColumnPlan, plan
+from pipeline.core.csvimport.record import Record
+from pipeline.core.errors import DataError
+from pipeline.core.import_settings import ImportSettings
+
+FIELD_LIMIT = 131_072  # characters in one field (the csv module's default limit)
+_STRICT = {mark: re.compile(r"\s*" + rx + r"\s*") for mark, rx in sn._NUMBER.items()}
+_NONFINITE = {"nan", "inf", "-inf", "+inf", "infinity", "-infinity", "+infinity"}
+
+
+def read_record(path: str | Path, settings: ImportSettings | None = None) -> Record:
+    """Read and validate a CSV record (module doc); DataError/ConfigError name file, row,
+    column."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read: {exc.strerror}") from exc
+    if not raw.strip():
+        raise DataError(f"{path}: empty file, expected a header row")
+    decoded = sn.decode(raw, str(path))
+    layout = sn.sniff(decoded.text, str(path))
+    cols = plan(str(path), layout.names, layout.units, layout.ncol, settings)
+    body = decoded.text[layout.offset:].rstrip(" \t\r\n")
+    used = [cols.time, *cols.channels]
+    values, lines = _parse(str(path), body, layout, used, _long_line(raw))
+    t = cols.time.unit.apply(values[:, 0])
+    _check_time(str(path), t, lines, cols.time.name)
+    channels = {c.channel: c.unit.apply(values[:, k + 1]) for k, c in enumerate(cols.channels)}
+    return Record(str(path), t, channels, _notes(str(path), decoded, layout, cols))
+
+
+def _notes(path: str, decoded: sn.Decoded, layout: sn.Layout, cols: ColumnPlan) -> list[str]:
+    notes = list(cols.notes)
+    own = (decoded.encoding.startswith("utf-8") and layout.delimiter == "," and layout.names
+           and layout.units is None and layout.skipped == 0 and not layout.trailing)
+    if not own:
+        delim = {"\t": "tab", "ws": "whitespace"}.get(layout.delimiter, repr(layout.delimiter))
+        units = ", ".join(f"{c.name} [{c.unit.unit}]" for c in [cols.time, *cols.channels]
+                          if c.unit.unit)
+        notes.insert(0, f"{path}: read as {decoded.encoding}, {delim}-separated, decimal "
+                        f"{layout.decimal!r}, {layout.skipped} preamble line(s), "
+                        f"{'a row of names' if layout.names else 'no row of names'}"
+                        f"{' and a units row' if layout.units else ''}"
+                        f"{', a trailing delimiter' if layout.trailing else ''}"
+                        + (f"; units: {units}" if units else ""))
+    return notes
+
+
+def _long_line(raw: bytes) -> bool:
+    """Whether any line is longer than FIELD_LIMIT bytes (then fields are measured exactly)."""
+    arr = np.frombuffer(raw, dtype=np.uint8)
+    ends = np.flatnonzero((arr == 10) | (arr == 13))
+    gaps = np.diff(np.concatenate(([-1], ends, [arr.size])))
+    return bool(gaps.size and gaps.max() > FIELD_LIMIT)
+
+
+def _options(layout: sn.Layout) -> dict:
+    sep = r"\s+" if layout.delimiter == "ws" else layout.delimiter
+    return {"sep": sep, "header": None, "engine": "c", "skip_blank_lines": False,
+            "na_filter": False, "quotechar": '"', "index_col": False}
+
+
+def _parse(path: str, body: str, layout: sn.Layout, used: list[Column],
+           long_line: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(values of the used columns, one row per sample; each row's line number in the file)."""
+    idx = [c.index for c in used]
+    if not long_line and body:
+        # Columns not read are parsed as text (never refused); a short row leaves its last
+        # cell empty ('' as text, an error as a number), so that column is checked for ''.
+        dtype = {j: (np.float64 if j in idx else str) for j in range(layout.ncol)}
+        try:
+            df = pd.read_csv(io.StringIO(body), names=range(layout.ncol), dtype=dtype,
+                             decimal=layout.decimal, **_options(layout))
+            values = df[idx].to_numpy(dtype=np.float64)
+            last = df[layout.ncol - 1]
+            short = last.dtype == object and bool((last == "").any())
+            if np.isfinite(values).all() and len(values) >= 2 and not short:
+                return values, np.arange(len(values)) + layout.data_line + 1
+        except (ValueError, pd.errors.ParserError, OverflowError):
+            pass  # the slow path names the row and column
+    return _validated(path, body, layout, used)
+
+
+def _validated(path: str, body: str, layout: sn.Layout,
+               used: list[Column]) -> tuple[np.ndarray, np.ndarray]:
+    """The slow path: cells as strings, each column checked with the strict regex."""
+    first = layout.data_line + 1  # 1-based line number of the body's first line
+    width = layout.ncol
+    try:
+        df = pd.read_csv(io.StringIO(body), dtype=str, names=range(width), **_options(layout))
+    except pd.errors.ParserError as exc:
+        m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(exc))
+        if m:
+            raise DataError(f"{path}: row {first + int(m[2]) - 1}: {m[3]} values, header has "
+                            f"{layout.ncol}") from None
+        raise DataError(f"{path}: row {first}: cannot be parsed: {exc}") from None
+    except (ValueError, OverflowError) as exc:
+        raise DataError(f"{path}: row {first}: cannot be parsed: {exc}") from None
+    if df.empty:
+        raise DataError(f"{path}: 0 data rows; need at least 2")
+    rows = df.to_numpy(dtype=object)
+    for j in range(width):
+        long = df[j].str.len().to_numpy() > FIELD_LIMIT
+        if long.any():
+            raise DataError(f"{path}: row {first + int(np.argmax(long))}: field larger than "
+                            f"field limit ({FIELD_LIMIT})")
+    strict = _STRICT[layout.decimal]
+    good = np.column_stack([df[c.index].str.fullmatch(strict).to_numpy(dtype=bool)
+                            for c in used])
+    blank = np.zeros(len(df), dtype=bool)
+    body_lines = None
+    for i in np.flatnonzero(~good.all(axis=1)):
+        if body_lines is None:
+            body_lines = sn.LINE_END.split(body)
+        line = body_lines[i] if i < len(body_lines) else ""
+        if not line.strip():
+            blank[i] = True
+            continue
+        _raise_cell(path, first + int(i), line, layout, used, rows[i], good[i])
+    keep = ~blank
+    if keep.sum() < 2:
+        raise DataError(f"{path}: {int(keep.sum())} data rows; need at least 2")
+    cells = df.loc[keep, [c.index for c in used]]
+    if layout.decimal == ",":
+        cells = cells.apply(lambda s: s.str.replace(",", ".", regex=False))
+    values = cells.astype(np.float64).to_numpy()
+    lines = np.flatnonzero(keep) + first
+    bad = ~np.isfinite(values)
+    if bad.any():
+        i, k = np.argwhere(bad)[0]
+        raise DataError(f"{path}: row {int(lines[i])}, column {used[k].name!r}: "
+                        f"{cells.iloc[i, k].strip()} is not a finite number")
+    return values, lines
+
+
+def _raise_cell(path: str, lineno: int, line: str, layout: sn.Layout, used: list[Column],
+                row, good) -> None:
+    """Raise the error of one row that failed validation: its width, else its first bad cell."""
+    if layout.delimiter == "ws":
+        n = len(line.split())
+    else:
+        n = len(next(csv.reader([line], delimiter=layout.delimiter)))
+    n -= 1 if layout.trailing and line.rstrip().endswith(layout.delimiter) else 0
+    if n != layout.ncol:
+        raise DataError(f"{path}: row {lineno}: {n} values, header has {layout.ncol}")
+    k = int(np.argmin(good))
+    cell = str(row[used[k].index]).strip()
+    if cell.lower() in _NONFINITE:
+        raise DataError(f"{path}: row {lineno}, column {used[k].name!r}: {cell} is not a finite "
+                        "number")
+    raise DataError(f"{path}: row {lineno}, column {used[k].name!r}: not a number: {cell!r}")
+
+
+def _check_time(path: str, t: np.ndarray, lines: np.ndarray, name: str) -> None:
+    """Time strictly increasing and uniform within 1 % (a gap must not be bridged silently)."""
+    dt = np.diff(t)
+    bad = np.nonzero(~(dt > 0))[0]
+    if len(bad):
+        i = int(bad[0])
+        # float(): a numpy scalar's repr reads "np.float64(…)" in a message.
+        raise DataError(f"{path}: row {int(lines[i + 1])}, column {name!r}: time "
+                        f"{float(t[i + 1])!r} s does not increase (previous row has "
+                        f"{float(t[i])!r} s)")
+    med = float(np.median(dt))
+    jitter = np.nonzero(np.abs(dt - med) > 0.01 * med)[0]
+    if len(jitter):
+        i = int(jitter[0])
+        raise DataError(f"{path}: row {int(lines[i + 1])}, column {name!r}: step "
+                        f"{float(dt[i])!r} s differs from the sample interval {med!r} s by more "
+                        "than 1 % (resample to a uniform grid; a gap in the record must not be "
+                        "bridged silently)")
