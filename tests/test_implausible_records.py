@@ -62,8 +62,6 @@ def test_the_clean_passage_is_identified(passage):
     (lambda w, rng: w * 1e-300, IdentifiabilityError, "outside anything a bridge can be"),
     (lambda w, rng: w * 1e300, DataError, "beyond the physical limit ±10 m"),
     (lambda w, rng: np.full_like(w, 1e300), DataError, "beyond the physical limit"),
-    (lambda w, rng: w * 1e3, IdentifiabilityError, "mm read as m"),  # mm read as m
-    (lambda w, rng: w * 1e-6, IdentifiabilityError, "design value"),  # µm read as m
 ])
 def test_a_record_no_bridge_can_have_is_refused_by_name(passage, tmp_path, capsys, change, error,
                                                          needle):
@@ -83,6 +81,30 @@ def test_a_record_no_bridge_can_have_is_refused_by_name(passage, tmp_path, capsy
         assert cli_main(["identify", str(csv), "--config", str(cfg), *extra]) == 2
         err_text = capsys.readouterr().err
         assert needle in err_text and "Traceback" not in err_text, err_text
+
+
+@pytest.mark.parametrize("factor,ratio", [(1e3, "0.001 ×"), (1e-6, "1e+06 ×")])
+def test_an_EI_far_from_the_design_is_identified_with_a_loud_warning(passage, tmp_path, capsys,
+                                                                     factor, ratio):
+    """mm read as m (1e3) or µm read as m (1e-6): a possible EI, far from the design — a
+    warning naming units and scale, exit 0, and 3 with --strict."""
+    site, t, ch = passage
+    bad = {**ch, "w:s1": np.asarray(ch["w:s1"]) * factor}
+    res = identify_passage(site, t, bad)
+    assert res.EI == pytest.approx(5e9 / factor, rel=0.01)
+    assert len(res.warnings) == 1 and ratio in res.warnings[0]
+    assert "units and scale" in res.warnings[0] and "mm read as m" in res.warnings[0]
+    assert res.to_json()["warnings"] == res.warnings
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(SITE)
+    csv = tmp_path / "rec.csv"
+    write_csv(csv, t, bad)
+    for extra, status in (([], 0), (["--strict"], 3)):
+        capsys.readouterr()
+        assert cli_main(["identify", str(csv), "--config", str(cfg), "--no-diagnose",
+                         *extra]) == status
+        out = capsys.readouterr()
+        assert "WARNING: implausible EI" in out.out and "WARNING: implausible EI" in out.err
 
 
 def test_a_vehicle_declared_outside_the_record_is_named(passage):

@@ -58,6 +58,9 @@ def _add_offline_commands(sub) -> None:
     p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
                    help="close the loop: residuals, effect library, EI before/after (default on)")
     p.add_argument("--report", metavar="DIR", help="write a Markdown report with figures here")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 3 when a result carries a plausibility warning (EI more than 10× "
+                        "from the design, a W0 the declared loads cannot give)")
 
     p = sub.add_parser("simulate", help="start simulated devices for a site's [[devices]] (pty "
                        "paths and CAN channels printed) to rehearse `live`, or write a CSV")
@@ -177,7 +180,9 @@ def _cmd_identify(args) -> int:
     if args.config is None:
         raise ConfigError("identify needs --config SITE.toml for a CSV record")
     site = load_site(args.config)
-    rec = read_csv(args.data)
+    rec = read_csv(args.data, site.imports)
+    for note in rec.notes:
+        print(f"note: {note}")
     window = Window(args.window[0], args.window[1], args.tail) if args.window else None
     result = identify_passage(site, rec.t, rec.channels, window=window)
     print(format_identification(site, result, source=args.data))
@@ -194,7 +199,18 @@ def _cmd_identify(args) -> int:
             print(f"report: {write_report(diag, result, args.report, title=args.data)}")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
-    return 0
+    return _warned_status(args, result.warnings)
+
+
+#: Exit status of `identify --strict` when a result carries a plausibility warning.
+EXIT_WARNING = 3
+
+
+def _warned_status(args, warnings: list[str]) -> int:
+    """0, or EXIT_WARNING under --strict when there are warnings (repeated on stderr, loud)."""
+    for w in warnings:
+        print(f"bridgeid: WARNING: {w}", file=sys.stderr)
+    return EXIT_WARNING if warnings and args.strict else 0
 
 
 def _identify_log(args) -> int:
@@ -218,7 +234,9 @@ def _identify_log(args) -> int:
               f"results reproduced: {'yes' if diff == 0 else f'no (max rel. diff {diff:.3g})'}")
     if args.json:
         Path(args.json).write_text(json.dumps(re.results, indent=2) + "\n")
-    return _reproduced_status(re.logged, diff)
+    status = _reproduced_status(re.logged, diff)
+    warned = _warned_status(args, [w for r in re.results for w in r.get("warnings", [])])
+    return status or warned
 
 
 def _reproduced_status(logged: list, diff: float) -> int:

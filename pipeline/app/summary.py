@@ -34,6 +34,8 @@ def format_identification(site: SiteConfig, res: Identification, source: str = "
             lines.append(f"  N = {n:>3}: {v:.6e} N m²  ({v / res.EI - 1:+.2%} vs exact)")
     for note in res.notes:
         lines.append(f"note: {note}")
+    for warning in res.warnings:
+        lines.append(f"WARNING: {warning}")
     for f in res.findings:
         lines.append(f"finding: {f.text}")
     for ident, src in res.load_sources.items():
@@ -60,5 +62,6 @@ def format_result_line(r: dict, truth: float | None = None) -> str:
     err = f"  (truth {r['EI'] / truth - 1:+.3%})" if truth else ""
     lat = f"  latency {r['latency_ms']:.1f} ms" if r.get("latency_ms") is not None else ""
     found = "".join(f"\n    finding: {f['text']}" for f in r.get("findings", []))
+    found += "".join(f"\n    WARNING: {w}" for w in r.get("warnings", []))
     return (f"{head}  EI = {r['EI']:.5e} ± {r['EI_std']:.2e} N m²{err}  "
             f"window {r['window']['end'] - r['window']['start']:.1f} s  {vs}{lat}{found}")

@@ -1,8 +1,13 @@
 """Records that cannot be a passage, refused before any estimate: values beyond what a sensor of
 that quantity can read, and a load the response does not show (zero, noise only, opposite sign,
-an EI no structure has, or far from the design). docs/method.md §3.7."""
+an EI no structure has). And results that are possible but implausible — an EI more than
+:data:`WARN_FACTOR` from the design, a sensor whose W₀ the declared loads cannot produce within
+that factor — which are identified but carry a loud warning naming units and scale as the first
+suspects (``bridgeid identify --strict`` makes a warning exit 3). docs/method.md §3.7."""
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -18,9 +23,15 @@ PHYSICAL_LIMITS = {"w:": (10.0, "m"), "e:": (0.1, ""), "F:": (1e8, "N"), "x:": (
 #: EI (N m²) of any structure this tool can be used on: a footbridge plank to the stiffest
 #: box girder, with orders of magnitude to spare either side.
 PLAUSIBLE_EI = (1e2, 1e20)
-#: How far the identified EI may lie from the design value: a factor 30 either way is beyond
-#: any repair, damage or modelling error; the unit slips (1e-3, 1e-6, 1e3) are far beyond it.
-DESIGN_FACTOR = 30.0
+#: How far an identified EI may lie from the design value (or one sensor's EI from the combined
+#: one) before the result is warned about: a factor 10 either way is beyond any repair, damage
+#: or modelling error; the unit slips (1e-3 for mm read as m, 1e-6 for µm or µm/m, 1e3 for kN
+#: read as N) are far beyond it.
+WARN_FACTOR = 10.0
+_SUSPECTS = ("first suspects: units and scale — displacement in mm read as m gives 1e-3 × EI, "
+             "µm or strain in µm/m read as 1 gives 1e-6, loads in kN or t read as N give 1e3 "
+             "or 1e4; give the units (a units row or '[mm]' in the CSV's names, or unit/scale in "
+             "the site's [import.columns]) and check the declared loads")
 
 
 def check_physical_range(t: np.ndarray, channels: dict[str, np.ndarray]) -> None:
@@ -41,11 +52,11 @@ def check_physical_range(t: np.ndarray, channels: dict[str, np.ndarray]) -> None
                 "a unit or scale error (scale/units in the site file, a units row in the CSV)?")
 
 
-def check_load_is_seen(names: list[str], W: np.ndarray, W_std: np.ndarray, A: np.ndarray,
-                       EI_design: float | None = None) -> None:
+def check_load_is_seen(names: list[str], W: np.ndarray, W_std: np.ndarray,
+                       A: np.ndarray) -> None:
     """The response integrals must show the load: Wᵢ = Aᵢ·c with the flexibility c = 1/EI
     significantly > 0 (weighted least squares, σ_Wᵢ), and 1/c a stiffness a bridge can have
-    (:data:`PLAUSIBLE_EI`, within :data:`DESIGN_FACTOR` of the design value when one is given).
+    (:data:`PLAUSIBLE_EI`; the design value is :func:`plausibility_warnings`' concern).
     Raises IdentifiabilityError when the channels are flat, carry only noise, respond with the
     opposite sign of the model's, or by orders of magnitude more or less than any bridge."""
     listing = ", ".join(f"{n}: W0 = {w:.4g} ± {s:.2g}" for n, w, s in zip(names, W, W_std))
@@ -78,10 +89,23 @@ def check_load_is_seen(names: list[str], W: np.ndarray, W_std: np.ndarray, A: np
             f"the responses ({listing}) would make EI = {EI:.3g} N m², outside anything a "
             f"bridge can be ({lo:g} … {hi:g} N m²): a unit or scale error in the channels, "
             "or loads declared in the wrong unit?")
-    if EI_design and not 1.0 / DESIGN_FACTOR <= EI / EI_design <= DESIGN_FACTOR:
-        raise IdentifiabilityError(
-            f"the responses ({listing}) would make EI = {EI:.3g} N m², {EI / EI_design:.3g} × "
-            f"the design value {EI_design:.3g}: no repair or damage does that; a unit or scale "
-            "error (mm read as m gives 1e-3, µm 1e-6; set scale/units in the site file or a "
-            "units row in the CSV), or loads in the wrong unit. If the design value is only a "
-            "guess, leave EI_design out")
+
+
+def plausibility_warnings(EI: float, EI_design: float | None,
+                          sensors: Sequence[tuple[str, float]]) -> list[str]:
+    """Warnings (stable text, one per finding) for an identified EI (N m²) more than
+    :data:`WARN_FACTOR` from ``EI_design``, and for every sensor ``(channel, EI_i)`` whose own
+    EI_i = A_i / W0_i lies more than that factor from the combined EI — its W₀ cannot come from
+    the declared loads on the structure the other sensors see (a channel in another unit)."""
+    out = []
+    lo, hi = 1.0 / WARN_FACTOR, WARN_FACTOR
+    if EI_design and np.isfinite(EI) and not lo <= EI / EI_design <= hi:
+        out.append(f"implausible EI: {EI:.3g} N m² is {EI / EI_design:.3g} × the design value "
+                   f"{EI_design:.3g} N m² (more than {WARN_FACTOR:g}× away); {_SUSPECTS}")
+    if len(sensors) > 1 and np.isfinite(EI) and EI > 0:
+        for channel, ei in sensors:
+            if np.isfinite(ei) and ei > 0 and not lo <= ei / EI <= hi:
+                out.append(f"implausible W0 on {channel}: its own EI {ei:.3g} N m² is "
+                           f"{ei / EI:.3g} × the combined {EI:.3g} N m², so its W0 is "
+                           f"{EI / ei:.3g} × what the declared loads give; {_SUSPECTS}")
+    return out

@@ -35,7 +35,11 @@ from pipeline.identify.integrals import (
 )
 from pipeline.identify.load_noise import load_uncertainty, pulse_support
 from pipeline.identify.loads import AxleHistory, LoadIntegral, load_integral, passage_histories
-from pipeline.identify.plausibility import check_load_is_seen, check_physical_range
+from pipeline.identify.plausibility import (
+    check_load_is_seen,
+    check_physical_range,
+    plausibility_warnings,
+)
 from pipeline.structure.beam import StaticSolver, eigenmodes
 from pipeline.structure.influence import influence_lines, sensor_load_vectors
 from pipeline.structure.site_model import site_beam
@@ -76,9 +80,13 @@ class Identification:
     load_sources: dict[str, str] = field(default_factory=dict)
     f1_hz: float = 0.0
     findings: list[Finding] = field(default_factory=list)  # declared vs measured
+    #: implausible results (EI far from the design, a W₀ the loads cannot give): see
+    #: pipeline.identify.plausibility; stable strings, empty when plausible
+    warnings: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict:
-        """The JSON report: EI, EI_std, method, window, per_sensor, modal_series."""
+        """The JSON report: EI, EI_std, method, window, per_sensor, modal_series, …, warnings
+        (a list of strings, empty when the result is plausible)."""
         return {
             "EI": self.EI,
             "EI_std": self.EI_std,
@@ -98,6 +106,7 @@ class Identification:
             "load_sources": self.load_sources,
             "notes": self.notes,
             "findings": [f.to_json() for f in self.findings],
+            "warnings": list(self.warnings),
         }
 
 
@@ -300,7 +309,7 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
                   for ln in lines])
     A_std = load_uncertainty(beam, lines, histories, pulse_std, w, t, quiet, channels)
 
-    check_load_is_seen([name for _, name in responses], W, W_std, A, site.structure.EI_design)
+    check_load_is_seen([name for _, name in responses], W, W_std, A)
 
     rigid = all(s.k_v is None and s.k_r is None for s in site.structure.supports)
     EI, EI_std, chi2, dof, method, params = _estimate(site, beam, sensors, loads, A, A_std, W,
@@ -310,8 +319,10 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     modal = {}
     if modal_terms and site.identify.parameters == ("EI",) and rigid:
         modal = modal_series(beam, sensors, loads, W, W_std, A_std, modal_terms)
+    warnings = plausibility_warnings(EI, site.structure.EI_design,
+                                     [(s.channel, s.EI) for s in per_sensor])
     return Identification(EI, EI_std, method, window, per_sensor, modal, params, chi2, dof,
-                          notes, load_sources, f1, findings(site, t, channels))
+                          notes, load_sources, f1, findings(site, t, channels), warnings)
 
 
 def _window_and_f1(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
