@@ -94,18 +94,22 @@ def check_load_is_seen(names: list[str], W: np.ndarray, W_std: np.ndarray,
 def plausibility_warnings(EI: float, EI_design: float | None,
                           sensors: Sequence[tuple[str, float]]) -> list[str]:
     """Warnings (stable text, one per finding) for an identified EI (N m²) more than
-    :data:`WARN_FACTOR` from ``EI_design``, and for every sensor ``(channel, EI_i)`` whose own
-    EI_i = A_i / W0_i lies more than that factor from the combined EI — its W₀ cannot come from
-    the declared loads on the structure the other sensors see (a channel in another unit)."""
+    :data:`WARN_FACTOR` from ``EI_design``, and, with several sensors, for every sensor
+    ``(channel, EI_i)`` whose own EI_i = A_i / W0_i lies more than that factor from the design
+    value (without one: from the sensors' median) — its W₀ cannot come from the declared loads
+    (a channel in another unit, or with a wrong scale)."""
     out = []
     lo, hi = 1.0 / WARN_FACTOR, WARN_FACTOR
     if EI_design and np.isfinite(EI) and not lo <= EI / EI_design <= hi:
         out.append(f"implausible EI: {EI:.3g} N m² is {EI / EI_design:.3g} × the design value "
                    f"{EI_design:.3g} N m² (more than {WARN_FACTOR:g}× away); {_SUSPECTS}")
-    if len(sensors) > 1 and np.isfinite(EI) and EI > 0:
-        for channel, ei in sensors:
-            if np.isfinite(ei) and ei > 0 and not lo <= ei / EI <= hi:
+    own = [(c, ei) for c, ei in sensors if np.isfinite(ei) and ei > 0]
+    if len(own) > 1:
+        ref, what = ((EI_design, "the design value") if EI_design else
+                     (float(np.median([ei for _, ei in own])), "the sensors' median"))
+        for channel, ei in own:
+            if not lo <= ei / ref <= hi:
                 out.append(f"implausible W0 on {channel}: its own EI {ei:.3g} N m² is "
-                           f"{ei / EI:.3g} × the combined {EI:.3g} N m², so its W0 is "
-                           f"{EI / ei:.3g} × what the declared loads give; {_SUSPECTS}")
+                           f"{ei / ref:.3g} × {what} {ref:.3g} N m², so its W0 is {ref / ei:.3g}"
+                           f" × what the declared loads give there; {_SUSPECTS}")
     return out

@@ -19,7 +19,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from pipeline.core.errors import BridgeidError, DataError
+from pipeline.core.errors import DataError
 from pipeline.core.import_settings import ColumnSpec, ImportSettings
 from pipeline.core.units import IDENTITY, LinearUnit, convert, kind_of
 
@@ -69,10 +69,13 @@ def plan(path: str, names: list[str] | None, units: list[str] | None, ncol: int,
     split = [_split_name(c) for c in names] if names is not None else None
     keys = _keys(path, split, ncol, settings)
     time_j = _time_column(path, split, ncol, settings)
+    if time_j in keys:
+        raise DataError(f"{path}: column {_label(split, time_j)!r}: claimed twice: it is the "
+                        "time column and is mapped in [import.columns]")
     notes, out, seen = [], [], {}
     ignored = []
     for j in range(ncol):
-        label = split[j].written if split else f"column {j + 1}"
+        label = _label(split, j)
         spec = keys.get(j)
         if j == time_j:
             continue
@@ -92,11 +95,15 @@ def plan(path: str, names: list[str] | None, units: list[str] | None, ncol: int,
         notes.append(f"{path}: ignored column(s) that are not channels: "
                      f"{', '.join(repr(c) for c in ignored)} (map them in [import.columns] "
                      "to read them)")
-    tlabel = split[time_j].written if split else f"column {time_j + 1}"
-    time = Column(time_j, "t" if split and split[time_j].written == "t" else tlabel, "t",
+    tlabel = _label(split, time_j)
+    time = Column(time_j, tlabel, "t",
                   _unit(path, time_j, tlabel, "t", split, units,
                         ColumnSpec("t", settings.time_unit)))
     return ColumnPlan(time, out, notes)
+
+
+def _label(split: list[_Name] | None, j: int) -> str:
+    return split[j].written if split else f"column {j + 1}"
 
 
 def _keys(path: str, split: list[_Name] | None, ncol: int,
@@ -173,11 +180,8 @@ def _unit(path: str, j: int, label: str, channel: str, split: list[_Name] | None
         said.append(("the site's [import]", declared))
     if not said:
         return IDENTITY if scale is None else LinearUnit("", scale)
-    try:
-        maps = [(where, convert(u, kind, what=what, scale=scale, mass_as_force=mass))
-                for where, u in said]
-    except BridgeidError:
-        raise
+    maps = [(where, convert(u, kind, what=what, scale=scale, mass_as_force=mass))
+            for where, u in said]
     first = maps[0]
     for where, m in maps[1:]:
         if (m.scale, m.offset) != (first[1].scale, first[1].offset) and not (

@@ -44,18 +44,23 @@ def read_record(path: str | Path, settings: ImportSettings | None = None) -> Rec
         raw = path.read_bytes()
     except OSError as exc:
         raise DataError(f"{path}: cannot read: {exc.strerror}") from exc
+    return parse_bytes(raw, str(path), settings)
+
+
+def parse_bytes(raw: bytes, path: str, settings: ImportSettings | None = None) -> Record:
+    """:func:`read_record` on a file's bytes; ``path`` names it in messages and the record."""
     if not raw.strip():
         raise DataError(f"{path}: empty file, expected a header row")
-    decoded = sn.decode(raw, str(path))
-    layout = sn.sniff(decoded.text, str(path))
-    cols = plan(str(path), layout.names, layout.units, layout.ncol, settings)
+    decoded = sn.decode(raw, path)
+    layout = sn.sniff(decoded.text, path)
+    cols = plan(path, layout.names, layout.units, layout.ncol, settings)
     body = decoded.text[layout.offset:].rstrip(" \t\r\n")
     used = [cols.time, *cols.channels]
-    values, lines = _parse(str(path), body, layout, used, _long_line(raw))
+    values, lines = _parse(path, body, layout, used, _long_line(raw))
     t = cols.time.unit.apply(values[:, 0])
-    _check_time(str(path), t, lines, cols.time.name)
+    _check_time(path, t, lines, cols.time.name)
     channels = {c.channel: c.unit.apply(values[:, k + 1]) for k, c in enumerate(cols.channels)}
-    return Record(str(path), t, channels, _notes(str(path), decoded, layout, cols))
+    return Record(path, t, channels, _notes(path, decoded, layout, cols))
 
 
 def _notes(path: str, decoded: sn.Decoded, layout: sn.Layout, cols: ColumnPlan) -> list[str]:
@@ -64,7 +69,7 @@ def _notes(path: str, decoded: sn.Decoded, layout: sn.Layout, cols: ColumnPlan) 
            and layout.units is None and layout.skipped == 0 and not layout.trailing)
     if not own:
         delim = {"\t": "tab", "ws": "whitespace"}.get(layout.delimiter, repr(layout.delimiter))
-        units = ", ".join(f"{c.name} [{c.unit.unit}]" for c in [cols.time, *cols.channels]
+        units = ", ".join(f"{c.name!r} in {c.unit.unit}" for c in [cols.time, *cols.channels]
                           if c.unit.unit)
         notes.insert(0, f"{path}: read as {decoded.encoding}, {delim}-separated, decimal "
                         f"{layout.decimal!r}, {layout.skipped} preamble line(s), "

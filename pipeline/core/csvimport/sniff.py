@@ -30,12 +30,13 @@ HEAD_CHARS = 1 << 20
 CANDIDATES = (("\t", "."), ("\t", ","), (";", ","), (";", "."), (",", "."), ("ws", "."),
               ("ws", ","))
 LINE_END = re.compile(r"\r\n|\r|\n")
-_NUMBER = {".": r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?",
-           ",": r"[+-]?(?:\d+,?\d*|,\d+)(?:[eE][+-]?\d+)?"}
+# ASCII digits only: \d would take '١' (ARABIC-INDIC ONE), which float() reads as 1.
+_NUMBER = {".": r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?",
+           ",": r"[+-]?(?:[0-9]+,?[0-9]*|,[0-9]+)(?:[eE][+-]?[0-9]+)?"}
 NUMBER = {mark: re.compile(rx) for mark, rx in _NUMBER.items()}
 _MISSING = {"", "nan", "NaN", "NAN", "inf", "-inf", "+inf", "Inf", "-Inf"}
 # A units cell: short, not a number, no ':' (which would make it a channel name).
-_UNIT_CELL = re.compile(r"[\[(]?[^\d\s:=;,+-][^:=;]{0,23}[\])]?|[\[(]?1?[\])]?|-")
+_UNIT_CELL = re.compile(r"[\[(]?[^0-9\s:=;,+-][^:=;]{0,23}[\])]?|[\[(]?1?[\])]?|-")
 
 
 def _whatwg_c1(exc: UnicodeDecodeError):
@@ -99,10 +100,13 @@ def cells(line: str, delimiter: str) -> list[str]:
 
 
 def _is_data(row: list[str], decimal: str) -> bool:
+    """A row of numbers: more than half its cells numbers (or a NaN or empty cell the reader
+    will refuse by name), one at least. A DAQ's text column (``OK``) does not hide a data row;
+    a preamble line ``Sample rate<tab>200`` is not one."""
     rx = NUMBER[decimal]
     numbers = sum(1 for c in row if rx.fullmatch(c))
-    return numbers >= max(1, len(row) // 2) and all(
-        rx.fullmatch(c) or c in _MISSING for c in row)
+    missing = sum(1 for c in row if c in _MISSING)
+    return numbers >= 1 and 2 * (numbers + missing) > len(row)
 
 
 def _width(row: list[str], trailing: bool) -> int:
@@ -110,7 +114,9 @@ def _width(row: list[str], trailing: bool) -> int:
 
 
 def _score(lines: list[str], delimiter: str, decimal: str):
-    """(rows of numbers of the commonest width, width, trailing, first such row) or None."""
+    """(Σ numbers − other cells over the rows of numbers of the commonest width, width,
+    trailing, first such row) or None. Subtracting the other cells makes ``0,5;1,5`` read
+    as two numbers under ';' rather than three cells (one of them '5;1') under ','."""
     rows = [cells(ln, delimiter) if ln.strip() else None for ln in lines]
     data = [(i, r) for i, r in enumerate(rows) if r is not None and _is_data(r, decimal)]
     if not data:
@@ -124,7 +130,10 @@ def _score(lines: list[str], delimiter: str, decimal: str):
     if ncol < 2:
         return None
     first = next(i for i, r in data if len(r) == width)
-    return widths[width], ncol, trailing, first
+    rx = NUMBER[decimal]
+    score = sum(2 * sum(1 for c in r if rx.fullmatch(c)) - len(r) + (1 if trailing else 0)
+                for _, r in data if len(r) == width)
+    return score, ncol, trailing, first
 
 
 def sniff(text: str, path: str) -> Layout:
