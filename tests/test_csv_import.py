@@ -284,3 +284,19 @@ def test_a_huge_field_and_a_nul_are_clear_errors(tmp_path):
     path.write_bytes(("t,w:s1\n" + body).encode("utf-16-le"))  # UTF-16 without its BOM
     with pytest.raises(DataError, match=r"row 1: a NUL character"):
         read_csv(path)
+
+
+@pytest.mark.parametrize("rows, needle", [
+    (["0,1,9", "0.5,2", "1,3"], r"row 2: 3 values, header has 2"),  # a wider first row
+    (["0,1", "0.5,2,9", "1,3"], r"row 3: 3 values, header has 2"),
+    (["0,1", "0.5", "1,3"], r"row 3: 1 values, header has 2"),
+    (["0,1", "0.5,2,", "1,3", ""], None),  # one trailing delimiter and a blank line: fine
+])
+def test_every_row_has_the_headers_width(tmp_path, rows, needle):
+    path = tmp_path / "w.csv"
+    path.write_text("t,w:s1\n" + "\n".join(rows) + "\n")
+    if needle is None:
+        assert read_csv(path).channels["w:s1"].tolist() == [1.0, 2.0, 3.0]
+        return
+    with pytest.raises(DataError, match=needle):
+        read_csv(path)

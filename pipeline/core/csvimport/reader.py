@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import io
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -101,16 +102,21 @@ def _parse(path: str, body: str, layout: sn.Layout, used: list[Column],
     if not long_line and body:
         # Columns not read are parsed as text (never refused); a short row leaves its last
         # cell empty ('' as text, an error as a number), so that column is checked for ''.
-        dtype = {j: (np.float64 if j in idx else str) for j in range(layout.ncol)}
+        # One column more than the data's: a trailing delimiter's empty field, and any row one
+        # value too wide, land there (pandas drops a wider first row's extra field otherwise).
+        dtype = {j: (np.float64 if j in idx else str) for j in range(layout.ncol + 1)}
         try:
-            df = pd.read_csv(io.StringIO(body), names=range(layout.ncol), dtype=dtype,
-                             decimal=layout.decimal, **_options(layout))
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", pd.errors.ParserWarning)
+                df = pd.read_csv(io.StringIO(body), names=range(layout.ncol + 1), dtype=dtype,
+                                 decimal=layout.decimal, **_options(layout))
             values = df[idx].to_numpy(dtype=np.float64)
             last = df[layout.ncol - 1]
             short = last.dtype == object and bool((last == "").any())
-            if np.isfinite(values).all() and len(values) >= 2 and not short:
+            wide = bool((df[layout.ncol] != "").any())
+            if np.isfinite(values).all() and len(values) >= 2 and not (short or wide):
                 return values, np.arange(len(values)) + layout.data_line + 1
-        except (ValueError, pd.errors.ParserError, OverflowError):
+        except (ValueError, pd.errors.ParserError, pd.errors.ParserWarning, OverflowError):
             pass  # the slow path names the row and column
     return _validated(path, body, layout, used)
 
@@ -119,16 +125,19 @@ def _validated(path: str, body: str, layout: sn.Layout,
                used: list[Column]) -> tuple[np.ndarray, np.ndarray]:
     """The slow path: cells as strings, each column checked with the strict regex."""
     first = layout.data_line + 1  # 1-based line number of the body's first line
-    width = layout.ncol
+    width = layout.ncol + 1  # as in the fast path
     try:
-        df = pd.read_csv(io.StringIO(body), dtype=str, names=range(width), **_options(layout))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", pd.errors.ParserWarning)
+            df = pd.read_csv(io.StringIO(body), dtype=str, names=range(width),
+                             **_options(layout))
     except pd.errors.ParserError as exc:
         m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(exc))
         if m:
             raise DataError(f"{path}: row {first + int(m[2]) - 1}: {m[3]} values, header has "
                             f"{layout.ncol}") from None
         raise DataError(f"{path}: row {first}: cannot be parsed: {exc}") from None
-    except (ValueError, OverflowError) as exc:
+    except (ValueError, OverflowError, pd.errors.ParserWarning) as exc:
         raise DataError(f"{path}: row {first}: cannot be parsed: {exc}") from None
     if df.empty:
         raise DataError(f"{path}: 0 data rows; need at least 2")
@@ -140,7 +149,7 @@ def _validated(path: str, body: str, layout: sn.Layout,
                             f"field limit ({FIELD_LIMIT})")
     strict = _STRICT[layout.decimal]
     good = np.column_stack([df[c.index].str.fullmatch(strict).to_numpy(dtype=bool)
-                            for c in used])
+                            for c in used] + [(df[layout.ncol] == "").to_numpy()])
     blank = np.zeros(len(df), dtype=bool)
     body_lines = None
     for i in np.flatnonzero(~good.all(axis=1)):
@@ -174,10 +183,13 @@ def _raise_cell(path: str, lineno: int, line: str, layout: sn.Layout, used: list
         n = len(line.split())
     else:
         n = len(next(csv.reader([line], delimiter=layout.delimiter)))
-    n -= 1 if layout.trailing and line.rstrip().endswith(layout.delimiter) else 0
+    n -= 1 if n == layout.ncol + 1 and line.rstrip().endswith(layout.delimiter) else 0
     if n != layout.ncol:
         raise DataError(f"{path}: row {lineno}: {n} values, header has {layout.ncol}")
     k = int(np.argmin(good))
+    if k == len(used):  # the column beyond the data's is not empty
+        raise DataError(f"{path}: row {lineno}: {layout.ncol + 1} values, header has "
+                        f"{layout.ncol}")
     cell = str(row[used[k].index]).strip()
     if cell.lower() in _NONFINITE:
         raise DataError(f"{path}: row {lineno}, column {used[k].name!r}: {cell} is not a finite "

@@ -30,9 +30,12 @@ HEAD_CHARS = 1 << 20
 CANDIDATES = (("\t", "."), ("\t", ","), (";", ","), (";", "."), (",", "."), ("ws", "."),
               ("ws", ","))
 LINE_END = re.compile(r"\r\n|\r|\n")
-# ASCII digits only: \d would take '١' (ARABIC-INDIC ONE), which float() reads as 1.
-_NUMBER = {".": r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?",
-           ",": r"[+-]?(?:[0-9]+,?[0-9]*|,[0-9]+)(?:[eE][+-]?[0-9]+)?"}
+# ASCII digits only: \d would take '١' (ARABIC-INDIC ONE), which float() reads as 1. Written
+# so that no string matches two ways (``[0-9]+\.?[0-9]*`` backtracks quadratically on a long
+# run of digits followed by a letter).
+_NUMBER = {".": r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?",
+           ",": r"[+-]?(?:[0-9]+(?:,[0-9]*)?|,[0-9]+)(?:[eE][+-]?[0-9]+)?"}
+MAX_SNIFF_CELL = 64  # longer cells are not numbers for the sniffer (the reader checks them)
 NUMBER = {mark: re.compile(rx) for mark, rx in _NUMBER.items()}
 _MISSING = {"", "nan", "NaN", "NAN", "inf", "-inf", "+inf", "Inf", "-Inf"}
 # A units cell: short, not a number, no ':' (which would make it a channel name).
@@ -104,7 +107,7 @@ def _is_data(row: list[str], decimal: str) -> bool:
     will refuse by name), one at least. A DAQ's text column (``OK``) does not hide a data row;
     a preamble line ``Sample rate<tab>200`` is not one."""
     rx = NUMBER[decimal]
-    numbers = sum(1 for c in row if rx.fullmatch(c))
+    numbers = sum(1 for c in row if len(c) <= MAX_SNIFF_CELL and rx.fullmatch(c))
     missing = sum(1 for c in row if c in _MISSING)
     return numbers >= 1 and 2 * (numbers + missing) > len(row)
 
@@ -129,9 +132,11 @@ def _score(lines: list[str], delimiter: str, decimal: str):
     ncol = width - 1 if trailing else width
     if ncol < 2:
         return None
-    first = next(i for i, r in data if len(r) == width)
+    # The data start at the first row of numbers at least that wide (a wider one is an error
+    # the reader names; a narrower one above is a preamble line such as "200<tab>Hz").
+    first = next(i for i, r in data if len(r) >= width)
     rx = NUMBER[decimal]
-    score = sum(2 * sum(1 for c in r if rx.fullmatch(c)) - len(r) + (1 if trailing else 0)
+    score = sum(2 * sum(1 for c in r if len(c) <= MAX_SNIFF_CELL and rx.fullmatch(c)) - len(r) + (1 if trailing else 0)
                 for _, r in data if len(r) == width)
     return score, ncol, trailing, first
 
