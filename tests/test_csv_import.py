@@ -96,14 +96,14 @@ def _exports(t, ch) -> dict[str, tuple[bytes, str | None]]:
             t, ch, "w:s1,e:g2,time_ms", [si[1], si[2], lambda i: _g(t[i] * 1e3)]).encode(), None),
         "headerless with [import]": (_table(
             t, ch, [], [lambda i: _g(t[i] * 1e3), mm[1], lambda i: _g(e[i] / V_PER_STRAIN)],
-            sep="\t").encode(), 'time = 1\ntime_unit = "ms"\n[import.columns]\n'
-            '"2" = { channel = "w:s1", unit = "mm" }\n'
-            f'"3" = {{ channel = "e:g2", unit = "V", scale = {V_PER_STRAIN} }}\n'),
+            sep="\t").encode(), ('time = 1\ntime_unit = "ms"\n[import.columns]\n'
+                                  '"2" = { channel = "w:s1", unit = "mm" }\n'
+                                  f'"3" = {{ channel = "e:g2", unit = "V", scale = {V_PER_STRAIN} }}\n')),
         "DAQ names with [import]": (_table(
             t, ch, ["Zeit;Weg_1;DMS_3", "ms;;"], [lambda i: _g(t[i] * 1e3), mm[1], si[2]],
             sep=";", dec=",").encode("cp1252"),
-            'time = "Zeit"\n[import.columns]\n"Weg_1" = { channel = "w:s1", unit = "mm" }\n'
-            '"DMS_3" = { channel = "e:g2" }\n'),
+            ('time = "Zeit"\n[import.columns]\n"Weg_1" = { channel = "w:s1", unit = "mm" }\n'
+             '"DMS_3" = { channel = "e:g2" }\n')),
         "Windows-1252 (°C in a comment and the units row)": (_table(
             t, ch, ["; Temperatur in °C, Dehnung in µm/m", "Zeit [s];w:s1;e:g2;T:air",
                     "s;mm;µm/m;°C"],
@@ -149,7 +149,7 @@ def test_every_export_style_identifies_to_the_plain_csvs_EI(passage, tmp_path):
 
 
 def test_ignored_columns_and_the_reading_are_noted(passage, tmp_path, capsys):
-    site, t, ch, _ = passage
+    _, t, ch, _ = passage
     raw, _ = _exports(t, ch)["extra columns"]
     path = tmp_path / "extra.csv"
     path.write_bytes(raw)
@@ -192,26 +192,24 @@ def test_displacement_in_mm_without_a_unit_is_a_loud_warning_and_strict_exit_3(p
     mixed.write_text(_table(t, ch, "t,w:s1,e:g2", [lambda i: _g(t[i]),
                                                    lambda i: _g(ch["w:s1"][i] * 1e3),
                                                    lambda i: _g(ch["e:g2"][i])]))
-    res = identify_passage(site, *(lambda r: (r.t, r.channels))(read_csv(mixed)))
+    rec = read_csv(mixed)
+    res = identify_passage(site, rec.t, rec.channels)
     assert any(w.startswith("implausible W0 on w:s1") for w in res.warnings), res.warnings
 
 
 @pytest.mark.parametrize("head, toml, needle", [
     # a units row saying mm and [import] saying m
-    ("Zeit,Weg_1\ns,mm", 'time = "Zeit"\n[import.columns]\n"Weg_1" = { channel = "w:s1", '
-     'unit = "m" }', r"column 'Weg_1': the units row says 'mm' but the site's \[import\] "
-                     r"says 'm'"),
-    ("t [ms],w:s1 [mm]\ns,mm", None, r"column 't \[ms\]': the units row says 's' but its name "
-                                     r"says 'ms'"),
+    ("Zeit,Weg_1\ns,mm", 'time = "Zeit"\n[import.columns]\n"Weg_1" = { channel = "w:s1", unit = "m" }',
+     r"column 'Weg_1': the units row says 'mm' but the site's \[import\] says 'm'"),
+    ("t [ms],w:s1 [mm]\ns,mm", None, r"column 't \[ms\]': the units row says 's' but its name says 'ms'"),
     ("Zeit,Weg_1", 'time = "Zeit"\n[import.columns]\n"Weg_2" = { channel = "w:s1" }',
      r"import.columns.'Weg_2': no column 'Weg_2' in the file"),
     ("t,w:s1,Weg [mm]", '[import.columns]\n"Weg" = { channel = "w:s1" }',
      r"column 'Weg \[mm\]': channel 'w:s1' is already read from column 'w:s1'"),
     ("t,w:s1,Weg,Weg [mm]", '[import.columns]\n"Weg" = { channel = "w:s2" }',
      r"2 columns are named 'Weg'"),
-    ("t,w:s1", '[import.columns]\n"t" = { channel = "w:s2" }', r"column 't': claimed twice|"
-     r"no time column"),
-    ("t,w:s1", 'time = "w:s1"', r"two time|claimed|no time|w:s1"),
+    ("t,w:s1", '[import.columns]\n"t" = { channel = "w:s2" }', r"column 't': claimed twice"),
+    ("t,w:s1", 'time = "Zeit"', r"import.time: no column 'Zeit' in the file"),
     ("t,w:s1\ns,furlong/fortnight", None, r"column 'w:s1': 'furlong/fortnight' is not a unit of"),
     ("t,F:a1\ns,t", None, r"column 'F:a1': 't' is not a unit of force \(a mass"),
     ("t,Weg\ns,V", '[import.columns]\n"Weg" = { channel = "w:s1", unit = "V" }',
@@ -241,8 +239,7 @@ def test_tonnes_are_a_force_where_declared(tmp_path):
 @pytest.mark.parametrize("toml, needle", [
     ('[import.columns]\n"W" = { channel = "w:s1", chanel = "x" }',
      r"import.columns.W.chanel: unknown key"),
-    ('[import.columns]\n"W" = { channel = "s1" }', r"import.columns.W.channel: expected a "
-                                                   r"channel name"),
+    ('[import.columns]\n"W" = { channel = "s1" }', r"import.columns.W.channel: expected a channel"),
     ('[import.columns]\n"A" = { channel = "w:s1" }\n"B" = { channel = "w:s1" }',
      r"import.columns.B.channel: channel 'w:s1' is already given to column 'A'"),
     ('time = 0', r"import.time: a column index is 1-based"),

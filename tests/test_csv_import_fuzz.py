@@ -66,7 +66,7 @@ def _valid(rng: random.Random) -> tuple[str, ImportSettings | None]:
 def _mutate(rng: random.Random, text: str) -> bytes:
     """Bytes of ``text`` in a random encoding, with up to three random mutations."""
     enc = rng.choice(ENCODINGS)
-    raw = text.encode(enc, "replace") if enc != "latin-1" else text.encode(enc, "replace")
+    raw = text.encode(enc, "replace")
     for _ in range(rng.choice([0, 0, 1, 2, 3])):
         op = rng.randrange(8)
         pos = rng.randrange(len(raw) + 1)
@@ -116,7 +116,7 @@ def test_fuzz_daq_reader() -> None:
             assert "fuzz.csv" in str(exc) or "import" in str(exc), (i, str(exc))
             assert "\n" not in str(exc).rstrip() or len(str(exc)) < 2000, i
             outcome[type(exc).__name__] += 1
-        except Exception as exc:  # noqa: BLE001 - the fuzzer's finding, with its input
+        except Exception as exc:  # the fuzzer's finding, with its input
             raise AssertionError(f"input {i} ({raw[:200]!r}, {settings}): "
                                  f"{type(exc).__name__}: {exc}") from exc
         else:
