@@ -9,6 +9,10 @@ conversion back is exact to rounding. Then: mm without a unit → the plausibili
 
 from __future__ import annotations
 
+import sys
+import tempfile
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -51,16 +55,20 @@ def _g(x: float) -> str:
     return f"{x:.17g}"
 
 
-@pytest.fixture(scope="module")
-def passage(tmp_path_factory):
-    """The site, the simulated record and the plain CSV's EI."""
+def _passage(directory: Path):
+    """The site, the simulated record (t, channels as read back) and the plain CSV's EI."""
     site = parse_site(SITE, "<import>")
     rec = simulate_site(site, SimulationOptions(rate_hz=200.0, pre=3.0, noise_std=1e-5, seed=5))
-    plain = tmp_path_factory.mktemp("plain") / "plain.csv"
+    plain = directory / "plain.csv"
     write_csv(plain, rec.t, {"w:s1": rec.channels["w:s1"], "e:g2": rec.channels["e:g2"]})
     back = read_csv(plain)
     assert back.notes == []  # bridgeid's own format needs no note
     return site, rec.t, back.channels, identify_passage(site, back.t, back.channels).EI
+
+
+@pytest.fixture(scope="module")
+def passage(tmp_path_factory):
+    return _passage(tmp_path_factory.mktemp("plain"))
 
 
 def _table(t, ch, header, cols, sep=",", dec=".", end="\n", trail="") -> str:
@@ -297,3 +305,15 @@ def test_every_row_has_the_headers_width(tmp_path, rows, needle):
         return
     with pytest.raises(DataError, match=needle):
         read_csv(path)
+
+
+if __name__ == "__main__":
+    # The README's table: python tests/test_csv_import.py
+    sys.path.insert(0, str(Path(__file__).parent))
+    with tempfile.TemporaryDirectory() as tmp:
+        p = _passage(Path(tmp))
+        print(f"plain CSV: EI = {p[3]:.9e} N m²\n")
+        print("| export style | EI relative difference to the plain CSV |")
+        print("|---|---|")
+        for name, d in export_differences(p, Path(tmp)).items():
+            print(f"| {name} | {d:.1e} |")

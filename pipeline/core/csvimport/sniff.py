@@ -7,10 +7,12 @@ DAQ software on Windows writes ``°C`` and ``µm/m`` in the ANSI code page.
 
 Layout (from the first :data:`HEAD_LINES` lines; CR, LF and CRLF all end a line): the
 delimiter (tab, ``;``, ``,`` or a run of whitespace) and the decimal mark (``.`` or ``,``) are
-the pair under which the most lines are rows of numbers of one width (≥ 2 columns); ties go
-to the narrower reading first listed in :data:`CANDIDATES`. The data start at the first such
-row. Directly above it: the row of names, or the names and a units row under them (a row of the
-same width whose cells read as units, such as ``s``, ``mm``, ``[µm/m]``, ``°C``); anything
+the pair under which the rows of numbers of the commonest width (≥ 2 columns) hold the most
+numbers less other cells (so ``0,5;1,5`` is two numbers, not three cells split at ','); ties go
+to the reading first listed in :data:`CANDIDATES`. The data start at the first row of numbers
+at least that wide (a wider one is the reader's error to name). Directly above it: the row of
+names, or the names and a units row under them (a row of the same width whose cells read as
+units, such as ``s``, ``mm``, ``[µm/m]``, ``°C``); anything
 further up is a preamble (title, comments, DAQ settings) and is skipped. No row of the data's
 width above the data: a headerless file, whose columns the site's ``[import]`` must describe.
 A delimiter after the last value of every row (``1;2;``) is a trailing delimiter, not a column.
