@@ -33,7 +33,7 @@ from pipeline.core.errors import DataError
 from pipeline.core.import_settings import ImportSettings
 
 FIELD_LIMIT = 131_072  # characters in one field (the csv module's default limit)
-_STRICT = {mark: re.compile(r"\s*" + rx + r"\s*") for mark, rx in sn._NUMBER.items()}
+_STRICT = {mark: re.compile(r"\s*" + rx + r"\s*") for mark, rx in sn.NUMBER_PATTERN.items()}
 _NONFINITE = {"nan", "inf", "-inf", "+inf", "infinity", "-infinity", "+infinity"}
 
 

@@ -35,10 +35,10 @@ LINE_END = re.compile(r"\r\n|\r|\n")
 # ASCII digits only: \d would take '١' (ARABIC-INDIC ONE), which float() reads as 1. Written
 # so that no string matches two ways (``[0-9]+\.?[0-9]*`` backtracks quadratically on a long
 # run of digits followed by a letter).
-_NUMBER = {".": r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?",
+NUMBER_PATTERN = {".": r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?",
            ",": r"[+-]?(?:[0-9]+(?:,[0-9]*)?|,[0-9]+)(?:[eE][+-]?[0-9]+)?"}
 MAX_SNIFF_CELL = 64  # longer cells are not numbers for the sniffer (the reader checks them)
-NUMBER = {mark: re.compile(rx) for mark, rx in _NUMBER.items()}
+NUMBER = {mark: re.compile(rx) for mark, rx in NUMBER_PATTERN.items()}
 _MISSING = {"", "nan", "NaN", "NAN", "inf", "-inf", "+inf", "Inf", "-Inf"}
 # A units cell: short, not a number, no ':' (which would make it a channel name).
 _UNIT_CELL = re.compile(r"[\[(]?[^0-9\s:=;,+-][^:=;]{0,23}[\])]?|[\[(]?1?[\])]?|-")
