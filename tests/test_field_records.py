@@ -1,0 +1,78 @@
+"""The loop on field-like records (tests/support/field.py): a short, wide slab with partially
+fixed ends, six strain gauges across the width at midspan, 512 Hz records cut to ±10 m around
+the gauge line, lorries of 2, 3 and 5 axles in two lanes, a time-of-day EI trend and occasional
+traffic in the other lane. The engineer declares pins and one girder-less deck.
+
+Must show: the load distribution and the end fixity are named, the deck EI after the loop is
+right, no passage is called reliable with a large error, few are left unexplained."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.core.errors import BridgeidError
+from pipeline.identify.record import identify_passage
+from pipeline.loop.diagnose import diagnose
+from tests.support.field import field_passage
+
+N_PASSAGES = 30
+
+
+@pytest.fixture(scope="module")
+def campaign():
+    """(passage, identification, diagnosis) per passage; a passage the core refuses (another
+    vehicle already on the deck when the record starts: no quiet baseline) is kept aside with
+    its message, as the series does."""
+    out, refused = [], []
+    for seed in range(N_PASSAGES):
+        fp = field_passage(seed)
+        try:
+            res = identify_passage(fp.declared, fp.t, fp.channels)
+        except BridgeidError as exc:
+            refused.append((fp, str(exc)))
+            continue
+        out.append((fp, res, diagnose(fp.declared, fp.t, fp.channels, res)))
+    return out, refused
+
+
+def _deck_error(fp, d) -> tuple[float, float]:
+    deck = d.deck_after()
+    EI, sd = (deck[0]["EI"], deck[0]["EI_std"]) if deck else (d.EI_after, d.EI_std)
+    return EI / fp.EI_true - 1, sd / fp.EI_true
+
+
+def test_field_campaign_distribution_fixity_and_deck_EI(campaign):
+    done, refused = campaign
+    # Only a passage with another vehicle may be refused, and it says why.
+    assert all(fp.other_vehicle and "not distinguishable from their noise" in why
+               for fp, why in refused), refused
+    rows = [(fp, d, *_deck_error(fp, d)) for fp, _, d in done]
+    for fp, d, err, sd in rows:
+        print(f"lane {fp.lane_y} other {int(fp.other_vehicle)} {d.effect_names} deck "
+              f"{err:+.2%} ± {sd:.2%} reliable {d.EI_reliable}")
+    named = [("load_distribution" in d.effect_names) for _, d, _, _ in rows]
+    fixity = [any(e in d.effect_names for e in ("rotational_restraint", "clamped_ends"))
+              for _, d, _, _ in rows]
+    reliable = [(err, sd) for _, d, err, sd in rows if d.EI_reliable]
+    unexplained = [d.unexplained for _, d, _, _ in rows]
+    print(f"\nload_distribution named {np.mean(named):.0%}, end fixity {np.mean(fixity):.0%}, "
+          f"unexplained {np.mean(unexplained):.0%}; reliable deck EI |error| mean "
+          f"{np.mean([abs(e) for e, _ in reliable]):.2%}, max "
+          f"{max(abs(e) for e, _ in reliable):.2%}")
+    assert np.mean(named) >= 0.9
+    assert np.mean(fixity) >= 0.8
+    # Refused or unexplained: the passages the loop cannot vouch for, ≤ 10 % of the campaign.
+    assert (sum(unexplained) + len(refused)) / N_PASSAGES <= 0.1
+    # No passage is called reliable with an error over 5 %, and the deck EI is within 2 %.
+    assert all(abs(e) <= 0.05 for e, _ in reliable)
+    assert np.mean([abs(e) <= 0.02 for e, _ in reliable]) >= 0.9
+
+
+def test_core_deck_EI_without_the_loop_carries_the_fixity_bias(campaign):
+    """Before the loop the width integral already removes the distribution, but the pinned
+    model is too flexible for partially fixed ends: the deck EI is ~15 % high, which is what
+    the loop's end fixity corrects."""
+    errs = [res.deck[0].EI / fp.EI_true - 1 for fp, res, _ in campaign[0]
+            if not fp.other_vehicle]
+    assert 0.08 < np.median(errs) < 0.25
