@@ -38,7 +38,7 @@ def deck_toml(width=WIDTH, ys=GAUGES_Y, extra_sensor=True) -> str:
 def share(y: np.ndarray, lane_y: float, peak=1.0, c=3.0) -> np.ndarray:
     """A lorry's share across the width: a bump at its lane on a uniform part, width mean 1
     exactly (normalised by the closed-form integral)."""
-    bump = lambda u: peak * np.exp(-((u - lane_y) / c) ** 2)  # noqa: E731
+    bump = lambda u: peak * np.exp(-((u - lane_y) / c) ** 2)
     mean = 1.0 + peak * c * math.sqrt(math.pi) / 2 * (
         math.erf((WIDTH - lane_y) / c) + math.erf(lane_y / c)) / WIDTH
     return (1.0 + bump(np.asarray(y))) / mean

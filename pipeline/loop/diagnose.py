@@ -55,8 +55,8 @@ import numpy as np
 import scipy.optimize
 
 from pipeline.core.config import SiteConfig
-from pipeline.identify.record import Identification
 from pipeline.identify.deck import MIN_COVER, MIN_GAUGES, width_weights
+from pipeline.identify.record import Identification
 from pipeline.loop.effects import GAIN_NOTE, Effect, Param, gauge_lines, library
 from pipeline.loop.forward import ForwardModel, ModelState
 from pipeline.loop.residuals import Residuals, shape_of, summarize
