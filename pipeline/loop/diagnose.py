@@ -435,6 +435,9 @@ def acceptance_problem(p: ForwardModel, fit: ModelFit, names: tuple[str, ...]) -
                     resolved.append(sd < abs(v))
             if resolved and not any(resolved):
                 return f"{e.name}: no parameter resolved (σ ≥ |value| for each): not identified"
+            why = e.evidence(p, fit.values[off:off + len(prm)])
+            if why:
+                return why
         off += len(prm)
     return ""
 

@@ -83,6 +83,11 @@ class Effect:
         """Parameters fitted by linear least squares inside the residual (counted in BIC)."""
         return 0
 
+    def evidence(self, p: ForwardModel, values: np.ndarray) -> str:
+        """Why the fitted values are no evidence of this effect ("" when they are): a check
+        beyond the σ rule, for effects that another, declared cause can mimic."""
+        return ""
+
     def describe(self, p: ForwardModel, values: np.ndarray, stds: np.ndarray,
                  linear=None) -> tuple[dict, dict]:
         """Public parameters (name -> value) and their standard uncertainties; linear: the
@@ -420,6 +425,10 @@ class TimeLag(Effect):
         return [np.zeros(n), np.full(n, 0.05), np.full(n, -0.05)]
 
 
+RIDE_ALONG_SPEED = 0.15  # relative speed difference under which an extra axle rides along
+RIDE_ALONG_S = 0.2  # s around a declared vehicle's entry (front to last axle)
+
+
 class OtherTraffic(Effect):
     """An undeclared vehicle: one equivalent axle of load P (N) entering at t_e (s) at constant
     speed v (m/s) in the declared direction. Grid over (t_e, v) with P solved linearly at each
@@ -437,6 +446,20 @@ class OtherTraffic(Effect):
                 # 3σ: a small "vehicle" overlapping the declared one soaks up any model error
                 # of the same timing; an undeclared vehicle must be evident in the data.
                 Param("load", 0.3 * P0, 0.0, 5.0 * P0, "N", 0.1 * P0, min_z=3.0)]
+
+    def evidence(self, p, values):
+        # A "vehicle" riding with a declared one — about its speed, entering while it enters —
+        # is that vehicle's speed or timing error, which speed_profile describes: a second
+        # vehicle must stand apart in time or in speed.
+        te, v, _ = values
+        for veh in p.site.vehicles:
+            t_last = veh.entry_time + veh.length / veh.speed
+            if abs(v / veh.speed - 1) < RIDE_ALONG_SPEED and \
+                    veh.entry_time - RIDE_ALONG_S <= te <= t_last + RIDE_ALONG_S:
+                return (f"an equivalent axle at {v:.1f} m/s entering at {te:.2f} s rides with "
+                        f"vehicle {veh.id} ({veh.speed:.1f} m/s, entering {veh.entry_time:.2f}–"
+                        f"{t_last:.2f} s): no evidence of a second vehicle")
+        return ""
 
     def apply(self, p, state, values):
         te, v, P = values
