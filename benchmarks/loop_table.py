@@ -44,7 +44,12 @@ def run(name: str, seed: int) -> Outcome:
                    d.unexplained)
 
 
-def table(seeds: int = 10, names=("clean",) + SCENARIOS) -> str:
+#: Scenarios beside the library's one-effect-each set: the clamped-end limit of a rotational
+#: restraint and a gauge line across the deck with its load shares.
+EXTRA = ("clamped_ends", "load_distribution")
+
+
+def table(seeds: int = 10, names=("clean",) + SCENARIOS + EXTRA) -> str:
     rows = [("| injected effect | seeds | right effect chosen | mean abs EI error before | "
              "mean abs EI error after | mean σ after | residual before → after (nRMS) | "
              "unexplained |"), "| --- | ---: | ---: | ---: | ---: | ---: | --- | ---: |"]
