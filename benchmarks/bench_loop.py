@@ -3,7 +3,9 @@
 ``python -m benchmarks.bench_loop`` prints the figures: a three-span bridge (20 + 24 + 20 m),
 eight displacement sensors, one two-axle truck at 15 m/s, 100 Hz, clean data (the full first
 round over the library runs, nothing is added) and data with an undeclared rotational restraint
-(one effect added, a second round runs). Times are wall-clock medians of ``repeats`` runs.
+(one effect added, a second round runs); then field-like short records
+(tests/support/field.py: six strain gauges across a slab at 512 Hz, about 2 s, where the loop adds
+the load distribution and the end fixity). Times are wall-clock medians of ``repeats`` runs.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pipeline.identify.record import identify_passage
 from pipeline.loop.diagnose import diagnose
 from pipeline.loop.forward import ForwardModel
 from pipeline.sim.scenario import simulate_site
+from tests.support.field import field_passage
 from tests.support.scenarios import EI_TRUE, _opts, site_toml
 
 SPANS = (20.0, 24.0, 20.0)
@@ -65,6 +68,19 @@ def main(argv: list[str] | None = None) -> int:
               f"one model evaluation {np.median(evals) * 1e3:.2f} ms); effects "
               f"{list(d.effect_names)}, EI {d.EI_before / EI_TRUE - 1:+.2%} → "
               f"{d.EI_after / EI_TRUE - 1:+.2%}")
+    print("field-like short records: 6 strain gauges across the width, 512 Hz, cut to ±10 m")
+    for seed in (0, 3, 9):
+        fp = field_passage(seed)
+        ident = identify_passage(fp.declared, fp.t, fp.channels)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            d = diagnose(fp.declared, fp.t, fp.channels, ident)
+            times.append(time.perf_counter() - t0)
+        deck = d.deck_after()
+        err = deck[0]["EI"] / fp.EI_true - 1 if deck else float("nan")
+        print(f"  passage {seed} ({len(fp.t)} samples): diagnosis {np.median(times):.3f} s; "
+              f"effects {list(d.effect_names)}, deck EI after the loop {err:+.2%}")
     return 0
 
 
