@@ -106,3 +106,24 @@ def test_the_loop_names_the_load_distribution_of_a_gauge_line():
 def test_positions_across_the_deck_are_checked(edit, match):
     with pytest.raises(ConfigError, match=match):
         parse_site(edit(deck_toml()), "<edited>")
+
+
+def test_measured_influence_lines_show_the_fixity_the_pinned_model_lacks(tmp_path):
+    """A field-like passage (partially fixed ends, declared pins): the influence lines read from
+    the passage agree with the model after the loop (rotational restraint found) and not with
+    the pinned model before it; the report shows them."""
+    from pipeline.loop.influence_estimate import measured_influence_lines
+    from pipeline.loop.report import write_report
+    from tests.support.field import field_passage
+
+    fp = field_passage(3)
+    res = identify_passage(fp.declared, fp.t, fp.channels)
+    d = diagnose(fp.declared, fp.t, fp.channels, res)
+    assert "rotational_restraint" in d.effect_names
+    after = measured_influence_lines(d.passage, d.final.state)
+    before = measured_influence_lines(d.passage, d.base.state)
+    for a, b in zip(after, before):
+        assert a.misfit() < 5.0 and b.misfit() > a.misfit(), (a.sensor, a.misfit(), b.misfit())
+        assert np.all(a.std > 0)
+    md = write_report(d, res, tmp_path / "rep").read_text()
+    assert "## Influence lines" in md and (tmp_path / "rep" / "influence.png").stat().st_size

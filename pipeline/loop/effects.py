@@ -12,88 +12,13 @@ enter as g/EI only, so they cannot be told apart; the report says so instead of 
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-
 import numpy as np
 
-from pipeline.loop.forward import ForwardModel, ModelState
+from pipeline.loop.effect_base import GAIN_NOTE, MIN_QUIET_SAMPLES, Effect, Param
+from pipeline.loop.effects_deck import ClampedEnds, LoadDistribution, gauge_lines
 from pipeline.sim.tracks import AxleTrack
 
-MIN_QUIET_SAMPLES = 3  # decimated residual samples of quiet record needed on each side for a drift
-GAIN_NOTE = ("sensor gain is not identifiable against EI within one passage (both enter as "
-             "gain/EI); it is not fitted: calibrate the sensors or compare passages")
-
-
-@dataclass(frozen=True)
-class Param:
-    """One effect parameter. Internal coordinate for the optimiser: ln(value) when ``log``,
-    else value/scale, so every internal coordinate is O(1).
-
-    ``role`` sets the parameter's natural scale for the acceptance rule of the diagnosis
-    (docs/method.md §7.4): ``"amount"`` — a size whose zero means "no effect" (a stiffness, a
-    lag, a speed change, a load): it must exceed its σ; ``"location"`` — where or when (a
-    position, an entry time, a speed): its σ must stay under half of its range. Log parameters
-    are amounts. ``min_z``: how many σ an amount must stand above zero (1 by default; more where
-    a spurious fit is cheap, e.g. an undeclared vehicle's load)."""
-
-    name: str
-    init: float
-    lower: float
-    upper: float
-    unit: str
-    scale: float = 1.0
-    log: bool = False
-    role: str = "amount"
-    min_z: float = 1.0
-
-    def to_internal(self, v: float) -> float:
-        return math.log(v) if self.log else v / self.scale
-
-    def to_value(self, u):
-        return np.exp(u) if self.log else u * self.scale
-
-    def bounds(self) -> tuple[float, float]:
-        if self.log:
-            return math.log(self.lower), math.log(self.upper)
-        return self.lower / self.scale, self.upper / self.scale
-
-
-class Effect:
-    """Base class. Subclasses set ``name`` and implement params/apply (and may refine
-    identifiable/starts/describe)."""
-
-    name = ""
-
-    def params(self, p: ForwardModel) -> list[Param]:
-        raise NotImplementedError
-
-    def identifiable(self, p: ForwardModel) -> tuple[bool, str]:
-        return True, ""
-
-    def apply(self, p: ForwardModel, state: ModelState, values: np.ndarray) -> None:
-        raise NotImplementedError
-
-    def starts(self, p: ForwardModel, state: ModelState, residual: np.ndarray) -> list[np.ndarray]:
-        """Starting values (parameter values, not internal) to screen; default the inits.
-        state/residual: the current model (without this effect) at its fit."""
-        return [np.array([q.init for q in self.params(p)])]
-
-    def n_linear(self, p: ForwardModel) -> int:
-        """Parameters fitted by linear least squares inside the residual (counted in BIC)."""
-        return 0
-
-    def evidence(self, p: ForwardModel, values: np.ndarray) -> str:
-        """Why the fitted values are no evidence of this effect ("" when they are): a check
-        beyond the σ rule, for effects that another, declared cause can mimic."""
-        return ""
-
-    def describe(self, p: ForwardModel, values: np.ndarray, stds: np.ndarray,
-                 linear=None) -> tuple[dict, dict]:
-        """Public parameters (name -> value) and their standard uncertainties; linear: the
-        (coef, coef_std) of the per-sensor offsets and drifts, (n_s, 2) each."""
-        names = [q.name for q in self.params(p)]
-        return (dict(zip(names, map(float, values))), dict(zip(names, map(float, stds))))
+__all__ = ["EFFECT_NAMES", "GAIN_NOTE", "Effect", "Param", "gauge_lines", "library"]
 
 
 class BaselineDrift(Effect):
@@ -180,29 +105,6 @@ class RotationalRestraint(Effect):
     def starts(self, p, state, residual):
         k = self._scale(p)
         return [np.array([c * k]) for c in (0.05, 0.3, 1.0, 5.0)]
-
-
-class ClampedEnds(Effect):
-    """Both end supports fully fixed against rotation (k_r = ∞, the rotation dof eliminated):
-    the limit a rotational restraint runs to on a deck built into its abutments. No parameter
-    beyond EI, so where k_r would go to its upper bound this model has the same fit for one
-    parameter less and wins on BIC, instead of a k_r with σ ≫ k_r."""
-
-    name = "clamped_ends"
-
-    def params(self, p):
-        return []
-
-    def identifiable(self, p):
-        ends = (p.base_k_r[0], p.base_k_r[-1])
-        if all(k is not None and math.isinf(k) for k in ends):
-            return False, "the end supports are already declared clamped"
-        return True, ""
-
-    def apply(self, p, state, values):
-        state.k_r = list(state.k_r)
-        for i in (0, len(state.k_r) - 1):
-            state.k_r[i] = math.inf
 
 
 class StiffnessLoss(Effect):
@@ -326,84 +228,6 @@ class LateralFactor(Effect):
     def starts(self, p, state, residual):
         n = len(p.site.vehicles) - 1
         return [np.full(n, r) for r in (1.0, 0.6, 1.5)]
-
-
-def gauge_lines(p: ForwardModel) -> list[list[int]]:
-    """Sensors that share one cross-section (same x within 1 mm per 10 m of deck, same
-    quantity): the gauge lines across the width, as lists of sensor indices, ≥ 2 each."""
-    tol = 1e-4 * p.site.structure.length
-    lines: list[list[int]] = []
-    for i, s in enumerate(p.sensors):
-        for line in lines:
-            first = p.sensors[line[0]]
-            if abs(first.x - s.x) <= tol and first.quantity == s.quantity:
-                line.append(i)
-                break
-        else:
-            lines.append([i])
-    return [line for line in lines if len(line) >= 2]
-
-
-class LoadDistribution(Effect):
-    """Each sensor of a gauge line across the deck carries its own share of the vehicle:
-    reading_i = c_i · r_i(EI), the c_i of each line normalised to geometric mean 1
-    (docs/method.md §7.3). The mean share and EI enter as share/EI only, and a sensor's gain is
-    confounded with its share within a passage (GAIN_NOTE), so what the data fix are the ratios
-    between the sensors of a line; EI is then the stiffness for the line's mean share, and
-    EI/c_i what sensor i alone would give (its EI/η). Sensors at different x get no share of
-    their own: there a factor would mimic the longitudinal effects (a weakened segment, a
-    spring)."""
-
-    name = "load_distribution"
-
-    def params(self, p):
-        out = []
-        for line in gauge_lines(p):
-            for i in line[1:]:
-                out.append(Param(f"share:{p.sensors[i].id}", 1.0, 0.1, 10.0, "1", log=True))
-        return out
-
-    def identifiable(self, p):
-        if not gauge_lines(p):
-            return False, ("no two sensors share a cross-section: a sensor's share of the load "
-                           "cannot be told from the longitudinal model")
-        return True, ""
-
-    def apply(self, p, state, values):
-        share = np.ones(p.n_sensors) if state.share is None else state.share.copy()
-        k = 0
-        for line in gauge_lines(p):
-            c = np.asarray(values[k:k + len(line) - 1], dtype=float)
-            k += len(line) - 1
-            share[line[1:]] *= c
-            share[line[0]] *= 1.0 / float(np.prod(c))
-        state.share = share
-
-    def starts(self, p, state, residual):
-        # The ratio of measured to predicted W₀ of each sensor, normalised per line.
-        W_pred = p.weights @ p.predict(state)
-        ratio = np.where(W_pred != 0, p.W_meas / np.where(W_pred != 0, W_pred, 1.0), 1.0)
-        ratio = np.clip(np.abs(ratio), 0.11, 9.0)
-        v = []
-        for line in gauge_lines(p):
-            g = np.exp(np.mean(np.log(ratio[line])))
-            v += list(ratio[line[1:]] / g)
-        return [np.array(v), np.ones(len(v))]
-
-    def describe(self, p, values, stds, linear=None):
-        vals, sds = {}, {}
-        k = 0
-        for line in gauge_lines(p):
-            c = np.asarray(values[k:k + len(line) - 1], dtype=float)
-            sc = np.asarray(stds[k:k + len(line) - 1], dtype=float)
-            k += len(line) - 1
-            c0 = 1.0 / float(np.prod(c))
-            # σ of ln c₀ = σ of Σ ln c_k (the correlations between the c_k are left out)
-            s0 = c0 * float(np.sqrt(np.sum((sc / c) ** 2)))
-            for i, ci, si in [(line[0], c0, s0)] + list(zip(line[1:], c, sc)):
-                vals[f"share:{p.sensors[i].id}"] = float(ci)
-                sds[f"share:{p.sensors[i].id}"] = float(si)
-        return vals, sds
 
 
 class TimeLag(Effect):

@@ -6,7 +6,10 @@
 - ``residuals.png``: the time-domain residual in σ units before and after, with the window;
 - ``integrals.png``: the running integral of every channel with the window, its averaged tail
   and the predicted W₀ before and after;
-- ``effects.png``: ΔBIC of every candidate in each round, with the threshold.
+- ``effects.png``: ΔBIC of every candidate in each round, with the threshold;
+- ``influence.png``: each sensor's influence line measured from the passage (±2σ) against the
+  model's before and after (pipeline/loop/influence_estimate.py), where the model's shape is
+  seen to be right or wrong.
 
 matplotlib with the Agg backend (no display needed).
 """
@@ -24,6 +27,7 @@ import numpy as np
 
 from pipeline.identify.record import Identification
 from pipeline.loop.diagnose import DELTA_BIC, Diagnosis
+from pipeline.loop.influence_estimate import measured_influence_lines
 
 
 def _lp_prediction(d: Diagnosis, fit) -> np.ndarray:
@@ -44,8 +48,9 @@ def write_report(d: Diagnosis, ident: Identification, directory: str | Path,
     _plot_residuals(d, out / "residuals.png")
     _plot_integrals(d, out / "integrals.png")
     _plot_effects(d, out / "effects.png")
+    lines = _plot_influence(d, out / "influence.png")
     md = out / "report.md"
-    md.write_text("\n".join(_markdown(d, title)), encoding="utf-8")
+    md.write_text("\n".join(_markdown(d, title) + lines), encoding="utf-8")
     return md
 
 
@@ -131,6 +136,37 @@ def _plot_effects(d: Diagnosis, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def _plot_influence(d: Diagnosis, path: Path) -> list[str]:
+    """Measured influence lines against the model's before and after; the report's lines."""
+    p = d.passage
+    if not any(tr.vehicle for tr in p.tracks):
+        return []  # a pulse test: no moving load to read a line from
+    after = measured_influence_lines(p, d.final.state)
+    before = measured_influence_lines(p, d.base.state)
+    fig, axes = plt.subplots(p.n_sensors, 1, figsize=(9, 2.0 * p.n_sensors), sharex=True,
+                             squeeze=False)
+    for ax, a, b in zip(axes[:, 0], after, before):
+        ax.fill_between(a.x, a.measured - 2 * a.std, a.measured + 2 * a.std, color="0.8",
+                        label="measured ± 2σ")
+        ax.plot(a.x, a.measured, "k", lw=1.2, label="measured")
+        ax.plot(b.x, b.model, "C3--", lw=1, label="model before")
+        ax.plot(a.x, a.model, "C0", lw=1, label="model after")
+        ax.set_ylabel(f"{a.sensor} [per N]")
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    axes[-1, 0].set_xlabel("load position x [m]")
+    fig.suptitle("influence lines: measured from the passage vs the model")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    lines = ["", "## Influence lines", "",
+             ("Measured from the passage by regularised deconvolution (second-difference "
+              "penalty, λ by GCV), against the model; misfit = RMS of (measured − model)/σ."), "",
+             "| sensor | misfit before | misfit after |", "| --- | ---: | ---: |"]
+    lines += [f"| {a.sensor} | {b.misfit():.2f} | {a.misfit():.2f} |"
+              for a, b in zip(after, before)]
+    return lines + ["", "![influence lines](influence.png)", ""]
 
 
 def _markdown(d: Diagnosis, title: str) -> list[str]:
