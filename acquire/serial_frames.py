@@ -23,10 +23,15 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from acquire.serial_protocols import CRC8_TABLE, Conversion, Parser, ParseResult, Reject
+from acquire.serial_protocols import (
+    CRC8_TABLE,
+    Conversion,
+    JunkRuns,
+    Parser,
+    ParseResult,
+    Reject,
+)
 from pipeline.core.serial_formats import FrameFormat
-
-_JUNK_MAX = 4096
 
 
 def _crc16_table() -> np.ndarray:
@@ -104,7 +109,7 @@ def encode_frames(fmt: FrameFormat, raw: np.ndarray) -> np.ndarray:
     return out
 
 
-class FrameParser(Parser):
+class FrameParser(JunkRuns, Parser):
     """Parser of a :class:`~pipeline.core.serial_formats.FrameFormat` (module docstring)."""
 
     protocol = "frame"
@@ -264,13 +269,3 @@ class FrameParser(Parser):
                        for r in res.rejects]
         return res
 
-    def _add_junk(self, data: bytes, pre: list[tuple[int, Reject]], nframes: int) -> None:
-        self._junk += data
-        while len(self._junk) >= _JUNK_MAX:
-            pre.append((nframes, Reject("sync", bytes(self._junk[:_JUNK_MAX]), None)))
-            del self._junk[:_JUNK_MAX]
-
-    def _flush_junk(self, pre: list[tuple[int, Reject]], nframes: int) -> None:
-        if self._junk:
-            pre.append((nframes, Reject("sync", bytes(self._junk), None)))
-            self._junk = bytearray()

@@ -320,7 +320,26 @@ _TIME_DT = np.dtype("<u4")
 _VALUE_DT = np.dtype("<i4")
 
 
-class BinaryParser(Parser):
+class JunkRuns:
+    """For binary parsers: bytes that are not part of a frame (noise, a false sync) collected and
+    rejected as one ``"sync"`` reject per run of at most ``_JUNK_MAX`` bytes, placed before the
+    ``position``-th value of the result (``pre`` entries for :meth:`Parser._finish`)."""
+
+    _junk: bytearray
+
+    def _add_junk(self, data: bytes, pre: list[tuple[int, Reject]], position: int) -> None:
+        self._junk += data
+        while len(self._junk) >= _JUNK_MAX:
+            pre.append((position, Reject("sync", bytes(self._junk[:_JUNK_MAX]), None)))
+            del self._junk[:_JUNK_MAX]
+
+    def _flush_junk(self, pre: list[tuple[int, Reject]], position: int) -> None:
+        if self._junk:
+            pre.append((position, Reject("sync", bytes(self._junk), None)))
+            self._junk = bytearray()
+
+
+class BinaryParser(JunkRuns, Parser):
     """12-byte framed binary protocol with CRC-8 (layout in the module docstring)."""
 
     protocol = "binary"
@@ -409,16 +428,6 @@ class BinaryParser(Parser):
         self._buf = b""
         return self._finish([], [], [], [], pre)
 
-    def _add_junk(self, data: bytes, pre: list[tuple[int, Reject]], ncand: int) -> None:
-        self._junk += data
-        while len(self._junk) >= _JUNK_MAX:
-            pre.append((ncand, Reject("sync", bytes(self._junk[:_JUNK_MAX]), None)))
-            del self._junk[:_JUNK_MAX]
-
-    def _flush_junk(self, pre: list[tuple[int, Reject]], ncand: int) -> None:
-        if self._junk:
-            pre.append((ncand, Reject("sync", bytes(self._junk), None)))
-            self._junk = bytearray()
 
 
 def _is_overrange(frame: bytes) -> bool:
