@@ -54,9 +54,9 @@ def test_e2e_identifies_every_passage_within_tolerance(e2e):
     results = [r for r in child.results if r["stage"] == "identify"]
     assert [r["status"] for r in results] == ["ok", "ok"], results
     loop = [r for r in child.results if r["stage"] == "diagnosis"]
-    # The loop ran on each passage. The simulated site has no undeclared effect but one: the
-    # axle detectors time each hit to a sample (5 ms at 200 Hz), so the vehicle's entry may be
-    # found a few ms late — at most a time lag that small may be added, nothing else.
+    # The loop ran on each passage. The simulated site has no undeclared effect; the axle
+    # detectors report each hit at the sample nearest its arrival (±2.5 ms at 200 Hz), so at
+    # most a time lag that small may be added, nothing else.
     assert len(loop) == 2
     for d in loop:
         assert not d["unexplained"], d

@@ -52,7 +52,11 @@ def passage_series(site: SiteConfig, opts: SimulationOptions | None = None) -> P
             for a in v.axles:
                 for d in site.axle_detectors:
                     t_hit = v.entry_time + (d.x + a.offset) / v.speed
-                    i = int(np.searchsorted(rec.t, t_hit))
+                    # The sample nearest the arrival: a detector timestamps its edge on the
+                    # DAQ's clock, unbiased within ±Δt/2 (σ Δt/√12). "The first sample at or
+                    # after" would be late by Δt/2 on average, and by a whole sample when the
+                    # arrival falls on the grid and rounding puts it a hair after a sample.
+                    i = int(np.rint((t_hit - rec.t[0]) * rec.rate_hz))
                     if 0 <= i < len(hits):
                         hits[i] = float(d.id)
         signals[name] = hits
@@ -63,8 +67,8 @@ def axle_hit_flags(t: np.ndarray, tracks: list[AxleTrack], detector_x: float,
                    contact: float = 0.3) -> np.ndarray:
     """A detector's ``h:`` column on the grid t (s): 1 from the first sample at or after an
     axle reaches ``detector_x`` (m) while the axle is within ``contact`` m past it (at least
-    that one sample: the trigger), 0 elsewhere; the same leading edge as the simulated CAN
-    node's hits (:func:`passage_series`). tracks: the axles' simulated positions s(t), m."""
+    that one sample: the trigger), 0 elsewhere: a leading edge at the first sample at or after the
+    arrival (the file reader takes Δt/2 off it). tracks: the axles' simulated positions s(t), m."""
     flags = np.zeros(len(t))
     for tr in tracks:
         if not tr.vehicle:
