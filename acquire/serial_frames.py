@@ -130,12 +130,7 @@ class FrameParser(JunkRuns, Parser):
         self._anchored = bool(self._mask.any())  # a frame's start can be told by its bytes
         self._mask_want = [(int(m), int(w)) for m, w in zip(self._mask, self._want, strict=True)
                            if m]
-        self._buf = b""
-        self._junk = bytearray()
-
-    def reset(self) -> None:
-        self._buf = b""
-        self._junk = bytearray()
+        self.reset()
 
     def feed(self, data: bytes) -> ParseResult:
         buf = self._buf + bytes(data)

@@ -321,11 +321,16 @@ _VALUE_DT = np.dtype("<i4")
 
 
 class JunkRuns:
-    """For binary parsers: bytes that are not part of a frame (noise, a false sync) collected and
-    rejected as one ``"sync"`` reject per run of at most ``_JUNK_MAX`` bytes, placed before the
-    ``position``-th value of the result (``pre`` entries for :meth:`Parser._finish`)."""
+    """Binary parsers' state: a partial frame (``_buf``) and bytes outside any frame, rejected as
+    one ``"sync"`` reject per run of ≤ ``_JUNK_MAX`` bytes before the ``position``-th value."""
 
+    _buf: bytes
     _junk: bytearray
+
+    def reset(self) -> None:
+        """Forget a partial frame and the junk collected (after a reconnect)."""
+        self._buf = b""
+        self._junk = bytearray()
 
     def _add_junk(self, data: bytes, pre: list[tuple[int, Reject]], position: int) -> None:
         self._junk += data
@@ -347,12 +352,7 @@ class BinaryParser(JunkRuns, Parser):
 
     def __init__(self, conversions: Mapping[int, Conversion], max_line: int = 256) -> None:
         super().__init__(conversions, max_line)
-        self._buf = b""
-        self._junk = bytearray()
-
-    def reset(self) -> None:
-        self._buf = b""
-        self._junk = bytearray()
+        self.reset()
 
     def feed(self, data: bytes) -> ParseResult:
         buf = self._buf + bytes(data)
