@@ -68,6 +68,34 @@ def width_weights(y: np.ndarray, width: float) -> np.ndarray:
     return q / width
 
 
+def cross_sections(sensors, length: float) -> list[list[int]]:
+    """Indices of ``sensors`` (SensorSpecs) grouped by cross-section: the same x within 1 mm
+    per 10 m of structure (``length``, m) and the same quantity, in the order first seen."""
+    tol = 1e-4 * length
+    groups: list[list[int]] = []
+    for i, s in enumerate(sensors):
+        for g in groups:
+            first = sensors[g[0]]
+            if abs(first.x - s.x) <= tol and first.quantity == s.quantity:
+                g.append(i)
+                break
+        else:
+            groups.append([i])
+    return groups
+
+
+def spanning_gauges(sensors, group: list[int], width: float) -> tuple[list[int], str]:
+    """The sensors of one cross-section that have y, sorted by y, and "" when they make a line
+    across the width (≥ ``MIN_GAUGES`` over ≥ ``MIN_COVER`` of it), else why not."""
+    line = sorted((i for i in group if sensors[i].y is not None), key=lambda i: sensors[i].y)
+    spread = sensors[line[-1]].y - sensors[line[0]].y if line else 0.0
+    if len(line) < MIN_GAUGES or spread < MIN_COVER * width:
+        return line, (f"gauge line at x = {sensors[group[0]].x:g} m: {len(line)} sensor(s) over "
+                      f"{spread:.2f} m of the {width:g} m width; a deck EI needs ≥ {MIN_GAUGES} "
+                      f"spread over ≥ {MIN_COVER:.0%} of it")
+    return line, ""
+
+
 def deck_lines(site: SiteConfig, per_sensor) -> tuple[list[DeckLine], list[str]]:
     """The deck EI of every gauge line across the width (sensors at one x, one quantity, all
     with y, ≥ ``MIN_GAUGES`` of them spread over ≥ ``MIN_COVER`` of the width), and notes on
@@ -76,29 +104,16 @@ def deck_lines(site: SiteConfig, per_sensor) -> tuple[list[DeckLine], list[str]]
     if width is None:
         return [], []
     spec = {s.id: s for s in site.sensors}
-    tol = 1e-4 * site.structure.length
-    groups: list[list] = []
-    for r in per_sensor:
-        s = spec[r.id]
-        if s.y is None:
-            continue
-        for g in groups:
-            if abs(spec[g[0].id].x - s.x) <= tol and g[0].quantity == r.quantity:
-                g.append(r)
-                break
-        else:
-            groups.append([r])
+    sensors = [spec[r.id] for r in per_sensor]
     out, notes = [], []
-    for g in groups:
-        g.sort(key=lambda r: spec[r.id].y)
-        y = np.array([spec[r.id].y for r in g])
-        x = spec[g[0].id].x
-        if len(g) < MIN_GAUGES or np.ptp(y) < MIN_COVER * width:
-            notes.append(f"gauge line at x = {x:g} m: {len(g)} sensor(s) over {np.ptp(y):.2f} m "
-                         f"of the {width:g} m width; a deck EI needs ≥ {MIN_GAUGES} spread over "
-                         f"≥ {MIN_COVER:.0%} of it")
+    for group in cross_sections(sensors, site.structure.length):
+        line, why = spanning_gauges(sensors, group, width)
+        if why:
+            if line:  # a cross-section with no y at all is not meant as a gauge line
+                notes.append(why)
             continue
-        out.append(_line(g, y, x, width))
+        y = np.array([sensors[i].y for i in line])
+        out.append(_line([per_sensor[i] for i in line], y, sensors[line[0]].x, width))
     return out, notes
 
 

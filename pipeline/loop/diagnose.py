@@ -54,7 +54,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.core.config import SiteConfig
-from pipeline.identify.deck import MIN_COVER, MIN_GAUGES, width_weights
+from pipeline.identify.deck import spanning_gauges, width_weights
 from pipeline.identify.record import Identification
 from pipeline.loop.effects import GAIN_NOTE, Effect, gauge_lines, library
 from pipeline.loop.fit import Coordinates, ModelFit, fit_model
@@ -113,17 +113,17 @@ class Diagnosis:
         if width is None or st.share is None:
             return []
         out = []
-        for line in gauge_lines(p):
-            sens = sorted((p.sensors[i].y, i) for i in line if p.sensors[i].y is not None)
-            if len(sens) < MIN_GAUGES or sens[-1][0] - sens[0][0] < MIN_COVER * width:
+        for group in gauge_lines(p):
+            line, why = spanning_gauges(p.sensors, group, width)
+            if why:
                 continue
-            q = width_weights(np.array([y for y, _ in sens]), width)
-            mean_share = float(q @ st.share[[i for _, i in sens]])
+            q = width_weights(np.array([p.sensors[i].y for i in line]), width)
+            mean_share = float(q @ st.share[line])
             out.append({"x": float(p.sensors[line[0]].x),
-                        "sensors": [p.sensors[i].id for _, i in sens],
+                        "sensors": [p.sensors[i].id for i in line],
                         "EI": self.EI_after / mean_share, "EI_std": self.EI_std / mean_share,
                         "shares": {p.sensors[i].id: float(st.share[i] / mean_share)
-                                   for _, i in sens}})
+                                   for i in line}})
         return out
 
     def to_json(self) -> dict:

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 
+from pipeline.identify.deck import cross_sections
 from pipeline.loop.effect_base import Effect, Param
 from pipeline.loop.forward import ForwardModel
 
@@ -36,19 +37,9 @@ class ClampedEnds(Effect):
 
 
 def gauge_lines(p: ForwardModel) -> list[list[int]]:
-    """Sensors that share one cross-section (same x within 1 mm per 10 m of deck, same
-    quantity): the gauge lines across the width, as lists of sensor indices, ≥ 2 each."""
-    tol = 1e-4 * p.site.structure.length
-    lines: list[list[int]] = []
-    for i, s in enumerate(p.sensors):
-        for line in lines:
-            first = p.sensors[line[0]]
-            if abs(first.x - s.x) <= tol and first.quantity == s.quantity:
-                line.append(i)
-                break
-        else:
-            lines.append([i])
-    return [line for line in lines if len(line) >= 2]
+    """Sensors that share one cross-section (:func:`pipeline.identify.deck.cross_sections`):
+    the gauge lines across the width, as lists of sensor indices, ≥ 2 each."""
+    return [g for g in cross_sections(p.sensors, p.site.structure.length) if len(g) >= 2]
 
 
 class LoadDistribution(Effect):
