@@ -39,6 +39,7 @@ from pipeline.identify.integrals import Window, fit_baseline, window_weights
 from pipeline.identify.record import Identification, load_times, response_channels
 from pipeline.loop.banded_stiffness import BandedStiffness
 from pipeline.loop.free_vibration import measured_f1
+from pipeline.loop.zero_phase import filtfilt
 from pipeline.sim.tracks import AxleTrack
 from pipeline.structure.beam import Beam, eigenmodes, hermite_shape, mass_matrix
 from pipeline.structure.influence import SensorSpec, clamped_end_moment, sensor_load_vectors
@@ -89,14 +90,24 @@ def lowpass_sos(f_c: float, rate_hz: float) -> np.ndarray:
 
 def lowpass(sos: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Zero-phase filter along axis 0 (applied to measurement and prediction alike)."""
-    return scipy.signal.sosfiltfilt(sos, x, axis=0)
+    return filtfilt(sos, x)
+
+
+def _gradient(f: np.ndarray, dx: float) -> np.ndarray:
+    """``numpy.gradient(f, dx, axis=0)`` (central differences, one-sided first-order at the
+    ends), with numpy's own operations, without its per-call axis handling."""
+    out = np.empty_like(f)
+    out[1:-1] = (f[2:] - f[:-2]) / (2.0 * dx)
+    out[0] = (f[1] - f[0]) / dx
+    out[-1] = (f[-1] - f[-2]) / dx
+    return out
 
 
 def noise_gain(sos: np.ndarray, n: int = 4096) -> float:
     """Σ h² of the zero-phase filter: white noise of variance σ² comes out with σ²·gain."""
     x = np.zeros(n)
     x[n // 2] = 1.0
-    h = scipy.signal.sosfiltfilt(sos, x)
+    h = filtfilt(sos, x)
     return float(h @ h)
 
 
@@ -152,6 +163,7 @@ class ForwardModel:
     base_k_r: list
     meta: dict = field(default_factory=dict)
     _ops: dict = field(default_factory=dict, repr=False)
+    _parts: dict = field(default_factory=dict, repr=False)
     _basis: np.ndarray | None = field(default=None, repr=False)
     _psi: np.ndarray | None = field(default=None, repr=False)
 
@@ -315,6 +327,35 @@ class ForwardModel:
 
     def predict_parts(self, state: ModelState) -> PredictionParts:
         """The prediction and its terms: quasi-static, inertia, damping (each (n_t, n_s))."""
+        qs, acc, damp, r = self._structural_parts(state)
+        r = r.copy()
+        if np.any(state.lag):
+            for i, lag in enumerate(state.lag):
+                if lag:
+                    r[:, i] = np.interp(self.t - lag, self.t, r[:, i], left=0.0, right=0.0)
+        if state.share is not None:
+            c = state.share[None, :]
+            return PredictionParts(r * c, qs * c, -acc * c, -damp * c)
+        return PredictionParts(r, qs.copy(), -acc, -damp)
+
+    def _structural_parts(self, state: ModelState):
+        """(quasi-static, inertia, damping, total) before the per-sensor lag and share, cached
+        for the last few structures and load paths: a finite-difference Jacobian perturbs the
+        lag and share parameters one at a time around one structure, and those need no new
+        solve. The cache holds the tracks' arrays, so an ``id`` cannot be reused while cached."""
+        key = (state.EI, state.el_factor.tobytes(), tuple(state.k_v), tuple(state.k_r),
+               tuple((id(tr.s), id(tr.P), tr.eta) for tr in state.tracks))
+        hit = self._parts.get(key)
+        if hit is not None and all(a is tr.s and b is tr.P
+                                   for (a, b), tr in zip(hit[0], state.tracks)):
+            return hit[1]
+        parts = self._compute_structural_parts(state)
+        if len(self._parts) >= 8:
+            self._parts.pop(next(iter(self._parts)))
+        self._parts[key] = ([(tr.s, tr.P) for tr in state.tracks], parts)
+        return parts
+
+    def _compute_structural_parts(self, state: ModelState):
         U, V, EI_el = self.fields(state)
         omega = self.modes_omega * np.sqrt(state.EI / self.EI0)
         n_s = self.n_sensors
@@ -331,17 +372,12 @@ class ForwardModel:
                     qs[:, i] += (self.corr_z[i] / EI_el[ce[0]]) * load * self._end_moment(
                         tr, ce)
         dt = self.dt
-        acc = np.gradient(np.gradient(inert, dt, axis=0), dt, axis=0)
-        damp = np.gradient(pm, dt, axis=0) @ ((2.0 * self.zeta / omega**3)[:, None] * self._psi.T)
+        acc = _gradient(_gradient(inert, dt), dt)
+        damp = _gradient(pm, dt) @ ((2.0 * self.zeta / omega**3)[:, None] * self._psi.T)
         r = qs - acc - damp
-        if np.any(state.lag):
-            for i, lag in enumerate(state.lag):
-                if lag:
-                    r[:, i] = np.interp(self.t - lag, self.t, r[:, i], left=0.0, right=0.0)
-        if state.share is not None:
-            c = state.share[None, :]
-            return PredictionParts(r * c, qs * c, -acc * c, -damp * c)
-        return PredictionParts(r, qs, -acc, -damp)
+        for a in (qs, acc, damp, r):
+            a.flags.writeable = False
+        return qs, acc, damp, r
 
     def residual_vector(self, state: ModelState) -> np.ndarray:
         """Stacked weighted residual: W₀ per sensor in σ units, then the low-passed time-domain
