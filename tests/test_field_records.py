@@ -13,8 +13,18 @@ import pytest
 
 from pipeline.core.errors import BridgeidError
 from pipeline.identify.record import identify_passage
+from pipeline.loop.campaign import (
+    CampaignPassage,
+    campaign_passage,
+    fit_campaign,
+    format_campaign,
+    lane_key,
+    weighted_scatter,
+)
 from pipeline.loop.diagnose import diagnose
-from tests.support.field import field_passage
+from pipeline.loop.forward import ForwardModel
+from pipeline.loop.trend import fit_environmental_trend
+from tests.support.field import EI_DECK, KR_RATIO, LANES, SPAN, field_passage
 
 N_PASSAGES = 30
 
@@ -76,3 +86,59 @@ def test_core_deck_EI_without_the_loop_carries_the_fixity_bias(campaign):
     errs = [res.deck[0].EI / fp.EI_true - 1 for fp, res, _ in campaign[0]
             if not fp.other_vehicle]
     assert 0.08 < np.median(errs) < 0.25
+
+
+@pytest.fixture(scope="module")
+def joint(campaign):
+    """The campaign's joint fit of the bridge effects, members labelled by seed."""
+    done, _ = campaign
+    members = [campaign_passage(str(fp.seed), d, fp.declared.vehicles[0].y)
+               for fp, _, d in done]
+    return fit_campaign(members)
+
+
+def test_campaign_fit_shares_the_distribution_per_lane_and_the_end_fixity(campaign, joint):
+    """Over the campaign the load distribution (one set of shares per lane) and the end fixity
+    are bridge effects: fitted once, with the shares of each lane within 1 % of the truth (gauge
+    factor × lane share, geometric mean 1) and k_r within 10 %; the deck EI of every passage of
+    the joint fit within 2 %; only passages with another vehicle are left out."""
+    done, _ = campaign
+    by_seed = {str(fp.seed): fp for fp, _, _ in done}
+    print("\n".join(format_campaign(joint)))
+    assert set(joint.shared) == {"load_distribution", "rotational_restraint"}
+    assert all(by_seed[lb].other_vehicle for lb in set(by_seed) - set(joint.labels))
+    for lane in LANES:
+        fp = next(by_seed[lb] for lb in joint.labels if by_seed[lb].lane_y == lane)
+        truth = fp.shares / np.exp(np.mean(np.log(fp.shares)))
+        fitted = np.ones(len(truth))
+        fitted[1:] = [q.value for q in joint.params if q.group == lane_key(lane)]
+        fitted[0] = 1.0 / np.prod(fitted[1:])
+        assert np.max(np.abs(fitted / truth - 1)) < 0.01, (lane, fitted, truth)
+    (k_r,) = [q for q in joint.params if q.name == "k_r"]
+    assert abs(k_r.value / (KR_RATIO * EI_DECK / SPAN) - 1) < 0.10
+    errors = [deck[0]["EI"] / by_seed[lb].EI_true - 1 for lb, deck in zip(joint.labels,
+                                                                           joint.decks)]
+    print("deck EI errors after the joint fit:", np.round(np.array(errors) * 100, 2))
+    assert max(abs(e) for e in errors) <= 0.02
+
+
+def test_detrended_campaign_scatter_is_that_of_the_campaign_without_the_trend(campaign, joint):
+    """The time-of-day trend fitted to the joint EIs leaves a scatter ≤ 1.5 × that of the same
+    passages without the trend (the same seeds with trend 0, fitted jointly the same way; their
+    own-loop fits serve as the starts)."""
+    done, _ = campaign
+    by_seed = {str(fp.seed): (fp, d) for fp, _, d in done}
+    hours = [by_seed[lb][0].hour for lb in joint.labels]
+    trend = fit_environmental_trend(joint.EI, joint.EI_std, hours=hours)
+    flat = []
+    for lb in joint.labels:
+        fp0 = field_passage(int(lb), trend=0.0)
+        ident = identify_passage(fp0.declared, fp0.t, fp0.channels)
+        p0 = ForwardModel.build(fp0.declared, fp0.t, fp0.channels, ident)
+        flat.append(CampaignPassage(lb, p0, by_seed[lb][1].final, lane_key(fp0.lane_y)))
+    flat_fit = fit_campaign(flat)
+    without = weighted_scatter(flat_fit.EI, flat_fit.EI_std)
+    print(f"scatter: raw {trend.scatter_raw:.3%}, detrended {trend.scatter_corrected:.3%}, "
+          f"campaign without the trend {without:.3%}")
+    assert trend.significant
+    assert trend.scatter_corrected <= 1.5 * without

@@ -105,16 +105,42 @@ def run_passages(jobs: list[SeriesJob], *, workers: int | None = None,
     return [p for res in results for p in (res or [])]
 
 
+def joint_fit(passages: list[dict]):
+    """The campaign's joint fit of the bridge effects (:mod:`pipeline.loop.campaign`) over the
+    passages whose loop was closed (CSV rows), or None with fewer than two. Each such passage
+    gets ``EI_joint`` and ``EI_joint_std`` (N m²) and its pickled model is taken out."""
+    import pickle
+
+    from pipeline.app.series_worker import CAMPAIGN_KEY
+
+    members = [(p, pickle.loads(p.pop(CAMPAIGN_KEY))) for p in passages if CAMPAIGN_KEY in p]
+    if len(members) < 2:
+        return None
+    from pipeline.loop.campaign import fit_campaign
+
+    cf = fit_campaign([cp for _, cp in members])
+    by_label = {lb: i for i, lb in enumerate(cf.labels)}
+    for p, cp in members:
+        i = by_label.get(cp.label)
+        if i is not None:
+            p["EI_joint"], p["EI_joint_std"] = float(cf.EI[i]), float(cf.EI_std[i])
+            p["deck_joint"] = cf.decks[i]
+    return cf
+
+
 def series_points(passages: list[dict]) -> tuple[list[SeriesPoint], list[datetime]]:
-    """The identified passages as points of the series, with their times."""
+    """The identified passages as points of the series, with their times: EI from the
+    campaign's joint fit where it was made, else the passage's own."""
     points, times = [], []
     for p in passages:
         if p.get("status") not in IDENTIFIED:
             continue
         per_sensor = {s["id"]: (float(s["EI"]), float(s["EI_std"]))
                       for s in p.get("per_sensor", [])}
-        points.append(SeriesPoint(float(p["EI"]), float(p["EI_std"]), float(p["hour"]),
-                                  p.get("T"), per_sensor))
+        EI, sd = (p["EI_joint"], p["EI_joint_std"]) if "EI_joint" in p else (p["EI"],
+                                                                            p["EI_std"])
+        points.append(SeriesPoint(float(EI), float(sd), float(p["hour"]), p.get("T"),
+                                  per_sensor))
         times.append(datetime.fromisoformat(p["time"]))
     return points, times
 
@@ -159,19 +185,28 @@ def run_series(manifest: str, config: str, *, json_out: str | None = None,
     site = load_site(config)
     rows = read_manifest(manifest, site)
     passages = run_passages(jobs_of(rows, site, diagnose), workers=workers, scheduler=scheduler)
+    campaign = joint_fit(passages)
     points, times = series_points(passages)
     fit = fit_series(points, T_ref=T_ref)
     print(format_series(passages, fit))
+    extra = []
+    if campaign is not None:
+        from pipeline.loop.campaign import format_campaign
+
+        extra = format_campaign(campaign)
+        print("\n".join(extra))
     failed = len(passages) - len(points)
     series = {"manifest": str(manifest), "site": site.name, "n_passages": len(passages),
-              "n_failed": failed, **fit.to_json()}
+              "n_failed": failed, **fit.to_json(),
+              "campaign": None if campaign is None else campaign.to_json()}
     if json_out:
         Path(json_out).write_text(json.dumps({"passages": passages, "series": series},
                                              indent=1, default=_plain) + "\n")
     if report:
         from pipeline.loop.series_report import write_series_report
 
-        md = write_series_report(points, times, fit, report, title=str(manifest), failed=failed)
+        md = write_series_report(points, times, fit, report, title=str(manifest), failed=failed,
+                                 campaign=extra)
         print(f"report: {md}")
     return 0
 

@@ -16,6 +16,8 @@ import os
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 
+CAMPAIGN_KEY = "_campaign_passage"
+
 
 @dataclass(frozen=True)
 class SeriesJob:
@@ -94,8 +96,18 @@ def _csv_passage(job: SeriesJob) -> dict:
         source = "mean of " + ", ".join(temps)
     vehicle = done.site.vehicles[0]
     moment = datetime.fromisoformat(job.start) + timedelta(seconds=vehicle.entry_time)
-    return {**_head(job), "status": "ok", **_when(moment), "T": T, "T_source": source,
-            "speed": vehicle.speed, "entry_time": vehicle.entry_time, **done.to_json()}
+    out = {**_head(job), "status": "ok", **_when(moment), "T": T, "T_source": source,
+           "speed": vehicle.speed, "entry_time": vehicle.entry_time, **done.to_json()}
+    if done.diag is not None:
+        # The passage's model and fit for the campaign's joint fit, pickled: it goes back to
+        # the parent through the pool or Dask and is taken out before anything is written.
+        import pickle
+
+        from pipeline.loop.campaign import campaign_passage
+
+        out[CAMPAIGN_KEY] = pickle.dumps(campaign_passage(f"row {job.line}", done.diag,
+                                                          vehicle.y))
+    return out
 
 
 def _log_passages(job: SeriesJob) -> list[dict]:

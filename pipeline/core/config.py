@@ -36,6 +36,7 @@ class Vehicle:
     entry_time: float  # s, front axle at x = 0
     lateral_factor: float  # η, share of the load carried by the modelled girder
     axles: tuple[Axle, ...]
+    y: float | None = None  # m across the deck: the lane the vehicle used
 
     @property
     def total_load(self) -> float:
@@ -220,7 +221,7 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
     ends = structure.span_ends
     ids = _Ids()
     sensors = _sensors(top, ends, ids, structure.width)
-    vehicles = _vehicles(top, ids)
+    vehicles = _vehicles(top, ids, structure.width)
     pulses = _pulses(top, ends, ids)
     ident = _identify(raw, top, where, len(ends))
     detectors = _axle_detectors(top, ends)
@@ -344,17 +345,23 @@ def _sensors(top: Table, ends: list[float], ids: _Ids,
         z = t.get("z", NUM, None)
         if q == "strain" and (z is None or z == 0):
             t.fail(t.key("z"), "a strain gauge needs z ≠ 0 (m below the neutral axis)")
-        y = t.get("y", NUM, None)
-        if y is not None and width is None:
-            t.fail(t.key("y"), "a position across the deck needs structure.width (m)")
-        if y is not None and not 0 <= y <= width:
-            t.fail(t.key("y"), f"outside the deck's width [0, {width}] m: y = {y} m")
+        y = _across(t, width)
         t.done()
         sensors.append(SensorSpec(sid, x, q, z or 0.0, y))
     return tuple(sensors)
 
 
-def _vehicles(top: Table, ids: _Ids) -> tuple[Vehicle, ...]:
+def _across(t: Table, width: float | None) -> float | None:
+    """The optional ``y`` of a table: its position across the deck (m, 0 … width)."""
+    y = t.get("y", NUM, None)
+    if y is not None and width is None:
+        t.fail(t.key("y"), "a position across the deck needs structure.width (m)")
+    if y is not None and not 0 <= y <= width:
+        t.fail(t.key("y"), f"outside the deck's width [0, {width}] m: y = {y} m")
+    return y
+
+
+def _vehicles(top: Table, ids: _Ids, width: float | None) -> tuple[Vehicle, ...]:
     vehicles = []
     for t in top.list_of_tables("vehicles"):
         vid = t.get("id", str)
@@ -365,6 +372,7 @@ def _vehicles(top: Table, ids: _Ids) -> tuple[Vehicle, ...]:
         in_range(t, t.key("entry_time"), entry, (-TIME_RANGE_S, TIME_RANGE_S), "s")
         eta = t.get("lateral_factor", NUM, 1.0, positive=True)
         in_range(t, t.key("lateral_factor"), eta, LATERAL_RANGE, "")
+        y = _across(t, width)
         axles = []
         for a in t.list_of_tables("axles", required=True):
             aid = a.get("id", str)
@@ -378,7 +386,7 @@ def _vehicles(top: Table, ids: _Ids) -> tuple[Vehicle, ...]:
         if not axles:
             t.fail(t.key("axles"), "a vehicle needs at least one axle")
         t.done()
-        vehicles.append(Vehicle(vid, speed, entry, eta, tuple(axles)))
+        vehicles.append(Vehicle(vid, speed, entry, eta, tuple(axles), y))
     return tuple(vehicles)
 
 

@@ -58,7 +58,7 @@ from pipeline.identify.deck import spanning_gauges, width_weights
 from pipeline.identify.record import Identification
 from pipeline.loop.effects import GAIN_NOTE, Effect, gauge_lines, library
 from pipeline.loop.fit import Coordinates, ModelFit, fit_model
-from pipeline.loop.forward import ForwardModel
+from pipeline.loop.forward import ForwardModel, ModelState
 from pipeline.loop.residuals import shape_of
 
 DELTA_BIC = 10.0
@@ -103,28 +103,11 @@ class Diagnosis:
         return self.final.names
 
     def deck_after(self) -> list[dict]:
-        """The deck's EI after the loop, per gauge line across the width: with the shares c_i
-        of effect load_distribution (geometric mean 1 per line) the final EI is that of the
-        line's geometric-mean share, and the width mean Σ q_i c_i (docs/method.md §3.8) turns
-        it into the deck's, EI_deck = EI_after / Σ q_i c_i. Empty without that effect or
-        without a line that spans the width."""
-        p, st = self.passage, self.final.state
-        width = p.site.structure.width if p is not None else None
-        if width is None or st.share is None:
+        """The deck's EI after the loop, per gauge line across the width
+        (:func:`deck_lines`); empty without effect load_distribution or a spanning line."""
+        if self.passage is None:
             return []
-        out = []
-        for group in gauge_lines(p):
-            line, why = spanning_gauges(p.sensors, group, width)
-            if why:
-                continue
-            q = width_weights(np.array([p.sensors[i].y for i in line]), width)
-            mean_share = float(q @ st.share[line])
-            out.append({"x": float(p.sensors[line[0]].x),
-                        "sensors": [p.sensors[i].id for i in line],
-                        "EI": self.EI_after / mean_share, "EI_std": self.EI_std / mean_share,
-                        "shares": {p.sensors[i].id: float(st.share[i] / mean_share)
-                                   for i in line}})
-        return out
+        return deck_lines(self.passage, self.final.state, self.EI_after, self.EI_std)
 
     def to_json(self) -> dict:
         """The closed-loop keys of the JSON report, to merge into Identification.to_json()."""
@@ -167,6 +150,29 @@ class Diagnosis:
                           "residual_samples": {s.id: s.n
                                                for s in self.final.residuals.per_sensor}},
         }
+
+
+def deck_lines(p: ForwardModel, state: ModelState, EI: float, EI_std: float) -> list[dict]:
+    """The deck's EI per gauge line across the width: with the shares c_i of effect
+    load_distribution (geometric mean 1 per line) EI is that of the line's geometric-mean
+    share, and the width mean Σ q_i c_i (docs/method.md §3.8) turns it into the deck's,
+    EI_deck = EI / Σ q_i c_i. Empty without shares or without a line that spans the width."""
+    width = p.site.structure.width
+    if width is None or state.share is None:
+        return []
+    out = []
+    for group in gauge_lines(p):
+        line, why = spanning_gauges(p.sensors, group, width)
+        if why:
+            continue
+        q = width_weights(np.array([p.sensors[i].y for i in line]), width)
+        mean_share = float(q @ state.share[line])
+        out.append({"x": float(p.sensors[line[0]].x),
+                    "sensors": [p.sensors[i].id for i in line],
+                    "EI": EI / mean_share, "EI_std": EI_std / mean_share,
+                    "shares": {p.sensors[i].id: float(state.share[i] / mean_share)
+                               for i in line}})
+    return out
 
 
 def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],

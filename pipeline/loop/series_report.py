@@ -26,8 +26,10 @@ from pipeline.loop.series import SeriesFit, SeriesPoint
 
 
 def write_series_report(points: list[SeriesPoint], times: list[datetime], fit: SeriesFit,
-                        directory: str | Path, *, title: str = "", failed: int = 0) -> Path:
-    """Write report.md and the figures into directory (created); returns the Markdown path."""
+                        directory: str | Path, *, title: str = "", failed: int = 0,
+                        campaign: list[str] = ()) -> Path:
+    """Write report.md and the figures into directory (created); returns the Markdown path.
+    ``campaign``: the joint fit's lines (:func:`pipeline.loop.campaign.format_campaign`)."""
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     figures = []
@@ -41,8 +43,10 @@ def write_series_report(points: list[SeriesPoint], times: list[datetime], fit: S
             _plot_hour(points, fit, out / "ei_hour.png")
             figures.append(("EI against the time of day", "ei_hour.png"))
     md = out / "report.md"
-    md.write_text("\n".join(_markdown(points, times, fit, title, failed, figures)) + "\n",
-                  encoding="utf-8")
+    lines = _markdown(points, times, fit, title, failed, figures)
+    if campaign:
+        lines += ["", "## Bridge effects fitted over the campaign", "", "```", *campaign, "```"]
+    md.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return md
 
 
@@ -96,9 +100,11 @@ def _plot_hour(points, fit: SeriesFit, path: Path) -> None:
     if c is not None:
         grid = np.linspace(0, 24, 97)
         w = 2 * np.pi * grid / 24
-        a = c.coefficients.get("cos", 0.0) if c.significant else 0.0
-        b = c.coefficients.get("sin", 0.0) if c.significant else 0.0
-        ax.plot(grid, c.EI_ref + a * np.cos(w) + b * np.sin(w), "k-", label="daily cycle fitted")
+        on = 1.0 if c.significant else 0.0
+        cycle = sum(on * c.coefficients.get(f"cos{m}", 0.0) * np.cos(j * w)
+                    + on * c.coefficients.get(f"sin{m}", 0.0) * np.sin(j * w)
+                    for j, m in ((1, ""), (2, "2")))
+        ax.plot(grid, c.EI_ref + cycle, "k-", label="daily cycle fitted")
     ax.set_xlabel("hour of day (UTC)")
     ax.set_ylabel("EI [N m²]")
     ax.set_xlim(0, 24)

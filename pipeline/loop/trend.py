@@ -10,7 +10,10 @@ is fitted by weighted least squares (σ_i from each identification, inflated by 
 when the scatter exceeds them) and reported as EI at the stated reference temperature T_ref
 (default 20 °C). Without a temperature, the daily cycle of time of day h (hours) is used instead:
 
-    EI_i = EI_0 + a cos(2π h_i/24) + b sin(2π h_i/24),   EI reported as the daily mean EI_0.
+    EI_i = EI_0 + a cos(2π h_i/24) + b sin(2π h_i/24),   EI reported as the daily mean EI_0,
+
+with the second harmonic (a₂ cos(4π h_i/24) + b₂ sin(4π h_i/24)) added when a nested F-test at
+``TREND_LEVEL`` asks for it (≥ 8 passages).
 
 The trend is kept when an F-test on the weighted fit rejects a constant EI at level
 ``TREND_LEVEL``: F = ((χ²₀ − χ²₁)/(k₁ − 1)) / (χ²₁/(n − k₁)) against F(k₁ − 1, n − k₁). The test
@@ -111,6 +114,15 @@ def fit_environmental_trend(EI, EI_std, *, temperature=None, hours=None,
     else:
         raise ValueError("give temperature (°C) or hours (time of day) per passage")
     coef, cov, chi2 = _wls(X, EI, s)
+    if cov_name == "time_of_day" and n - 5 >= 3:
+        # A deck's daily cycle is not a pure sinusoid (it warms fast in the morning and cools
+        # slowly): the second harmonic is kept when a nested F-test asks for it.
+        X2 = np.column_stack([X, np.cos(2 * h), np.sin(2 * h)])
+        coef2, cov2, chi2_2 = _wls(X2, EI, s)
+        if chi2_2 > 0 and scipy.stats.f.sf((chi2 - chi2_2) / 2 / (chi2_2 / (n - 5)), 2,
+                                           n - 5) < TREND_LEVEL:
+            X, coef, cov, chi2 = X2, coef2, cov2, chi2_2
+            names = names + ["cos2", "sin2"]
     k = X.shape[1]
     dbic = (chi2_0 + 1 * math.log(n)) - (chi2 + k * math.log(n))
     f_stat, p_value = _f_test(chi2_0, chi2, k, n)

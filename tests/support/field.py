@@ -55,8 +55,10 @@ def share(y: np.ndarray, lane_y: float, peak: float = 1.2, c: float = 3.0) -> np
     return (1.0 + peak * np.exp(-((np.asarray(y) - lane_y) / c) ** 2)) / mean
 
 
-def site_text(axles, speed: float, entry: float, *, fixity: float | None = None) -> str:
-    """The site as the engineer declares it (pins) or, with ``fixity`` (k_r·L/EI), the true one."""
+def site_text(axles, speed: float, entry: float, *, fixity: float | None = None,
+              lane_y: float | None = None) -> str:
+    """The site as the engineer declares it (pins) or, with ``fixity`` (k_r·L/EI), the true one;
+    ``lane_y``: the lorry's lane across the deck (m), as the engineer notes it."""
     out = ["[site]", 'name = "slab"', "[structure]", f"spans = [{SPAN!r}]",
            f"mass_per_length = {MASS!r}", f"EI_design = {EI_DECK!r}", "damping_ratio = 0.03",
            "elements_per_span = 16", f"width = {WIDTH!r}"]
@@ -68,6 +70,8 @@ def site_text(axles, speed: float, entry: float, *, fixity: float | None = None)
         out += ["[[sensors]]", f'id = "g{i + 1}"', f"x = {SPAN / 2!r}", 'quantity = "strain"',
                 f"z = {Z!r}", f"y = {y!r}"]
     out += ["[[vehicles]]", 'id = "L"', f"speed = {speed!r}", f"entry_time = {entry!r}"]
+    if lane_y is not None:
+        out.append(f"y = {lane_y!r}")
     for j, (load, off) in enumerate(axles):
         out += ["[[vehicles.axles]]", f'id = "La{j + 1}"', f"load = {load!r}",
                 f"offset = {off!r}"]
@@ -86,6 +90,7 @@ class FieldPassage:
     hour: float
     other_vehicle: bool
     shares: np.ndarray
+    seed: int
 
 
 def field_passage(seed: int, *, lane: int | None = None, other_rate: float = 0.1,
@@ -102,7 +107,7 @@ def field_passage(seed: int, *, lane: int | None = None, other_rate: float = 0.1
     entry = (CUT_M - x_gauge) / speed  # record starts with the front axle CUT_M before the gauges
     t = np.arange(0.0, (x_gauge + CUT_M + length + CUT_M) / speed, 1.0 / RATE)
     true = parse_site(site_text(axles, speed, entry, fixity=fixity), "<true>")
-    declared = parse_site(site_text(axles, speed, entry), "<declared>")
+    declared = parse_site(site_text(axles, speed, entry, lane_y=lane_y), "<declared>")
     beam = site_beam(true, EI)
     modes = choose_modes(beam, RATE)
     y = np.array(GAUGES_Y)
@@ -126,7 +131,7 @@ def field_passage(seed: int, *, lane: int | None = None, other_rate: float = 0.1
     reading = total * gauge_factor + offset + noise
     channels = {f"e:{s.id}": reading[:, i] for i, s in enumerate(declared.sensors)}
     return FieldPassage(declared, t, channels, EI, lane_y, hour, other,
-                        share(y, lane_y) * gauge_factor)
+                        share(y, lane_y) * gauge_factor, seed)
 
 
 __all__ = ["FieldPassage", "field_passage", "share"]
