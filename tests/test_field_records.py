@@ -142,3 +142,29 @@ def test_detrended_campaign_scatter_is_that_of_the_campaign_without_the_trend(ca
           f"campaign without the trend {without:.3%}")
     assert trend.significant
     assert trend.scatter_corrected <= 1.5 * without
+
+
+def test_bridgeid_series_shares_the_bridge_effects_of_a_field_campaign(tmp_path):
+    """`bridgeid series` on six field passages written as CSV files (two lanes, one with a
+    second vehicle): the JSON names the shared effects, each passage's joint deck EI is within
+    2 % and the passage with the other vehicle is left out of the joint fit by name."""
+    import json
+
+    from pipeline.app.series import run_series
+    from tests.support.field import write_field_campaign
+
+    site, manifest, passages = write_field_campaign(tmp_path / "campaign", range(6))
+    out = tmp_path / "series.json"
+    assert run_series(str(manifest), str(site), json_out=str(out), workers=2) == 0
+    js = json.loads(out.read_text())
+    campaign = js["series"]["campaign"]
+    assert campaign["shared_effects"] == ["load_distribution", "rotational_restraint"]
+    truth = {f"p{fp.seed:03d}.csv": fp for fp in passages}
+    joint = [p for p in js["passages"] if "EI_joint" in p]
+    assert {p["file"] for p in js["passages"]} - {p["file"] for p in joint} == {
+        name for name, fp in truth.items() if fp.other_vehicle}
+    for p in joint:
+        err = p["deck_joint"][0]["EI"] / truth[p["file"]].EI_true - 1
+        assert abs(err) <= 0.02, (p["file"], err)
+    left_out = [n for n in campaign["notes"] if n.startswith("left out")]
+    assert len(left_out) == 1 and "row " in left_out[0]

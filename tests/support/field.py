@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -59,6 +60,11 @@ def site_text(axles, speed: float, entry: float, *, fixity: float | None = None,
               lane_y: float | None = None) -> str:
     """The site as the engineer declares it (pins) or, with ``fixity`` (k_r·L/EI), the true one;
     ``lane_y``: the lorry's lane across the deck (m), as the engineer notes it."""
+    return deck_text(fixity) + vehicle_text("L", axles, speed, entry, lane_y)
+
+
+def deck_text(fixity: float | None = None) -> str:
+    """The site without vehicles: the slab, its supports and the gauges."""
     out = ["[site]", 'name = "slab"', "[structure]", f"spans = [{SPAN!r}]",
            f"mass_per_length = {MASS!r}", f"EI_design = {EI_DECK!r}", "damping_ratio = 0.03",
            "elements_per_span = 16", f"width = {WIDTH!r}"]
@@ -69,13 +75,43 @@ def site_text(axles, speed: float, entry: float, *, fixity: float | None = None,
     for i, y in enumerate(GAUGES_Y):
         out += ["[[sensors]]", f'id = "g{i + 1}"', f"x = {SPAN / 2!r}", 'quantity = "strain"',
                 f"z = {Z!r}", f"y = {y!r}"]
-    out += ["[[vehicles]]", 'id = "L"', f"speed = {speed!r}", f"entry_time = {entry!r}"]
+    return "\n".join(out) + "\n"
+
+
+def vehicle_text(vid: str, axles, speed: float, entry: float, lane_y: float | None) -> str:
+    """One ``[[vehicles]]`` table; axles as (load N, offset m), ids ``<vid>a<k>``."""
+    out = ["[[vehicles]]", f'id = "{vid}"', f"speed = {speed!r}", f"entry_time = {entry!r}"]
     if lane_y is not None:
         out.append(f"y = {lane_y!r}")
     for j, (load, off) in enumerate(axles):
-        out += ["[[vehicles.axles]]", f'id = "La{j + 1}"', f"load = {load!r}",
+        out += ["[[vehicles.axles]]", f'id = "{vid}a{j + 1}"', f"load = {load!r}",
                 f"offset = {off!r}"]
     return "\n".join(out) + "\n"
+
+
+def write_field_campaign(directory: Path, seeds) -> tuple[Path, Path, list]:
+    """The field passages of ``seeds`` as a campaign for ``bridgeid series``: site.toml (the
+    deck and one vehicle ``L<seed>`` per passage, with its lane y), one CSV per passage, and
+    passages.csv (start: the passage's hour of 2026-06-01, UTC). Returns (site, manifest,
+    passages)."""
+    from pipeline.core.csvdata import write_csv
+
+    directory.mkdir(parents=True, exist_ok=True)
+    passages = [field_passage(seed) for seed in seeds]
+    text = deck_text()
+    rows = ["file,start,vehicle"]
+    for fp in passages:
+        v = fp.declared.vehicles[0]
+        text += vehicle_text(f"L{fp.seed}", [(a.load, a.offset) for a in v.axles], v.speed,
+                             v.entry_time, v.y)
+        name = f"p{fp.seed:03d}.csv"
+        write_csv(directory / name, fp.t, fp.channels)
+        hh, rest = divmod(fp.hour * 3600.0 - v.entry_time, 3600.0)
+        mm, ss = divmod(rest, 60.0)
+        rows.append(f"{name},2026-06-01T{int(hh):02d}:{int(mm):02d}:{ss:09.6f}Z,L{fp.seed}")
+    (directory / "site.toml").write_text(text)
+    (directory / "passages.csv").write_text("\n".join(rows) + "\n")
+    return directory / "site.toml", directory / "passages.csv", passages
 
 
 @dataclass(frozen=True)
