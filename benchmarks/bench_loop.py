@@ -5,7 +5,8 @@ eight displacement sensors, one two-axle truck at 15 m/s, 100 Hz, clean data (th
 round over the library runs, nothing is added) and data with an undeclared rotational restraint
 (one effect added, a second round runs); then field-like short records
 (tests/support/field.py: six strain gauges across a slab at 512 Hz, about 2 s, where the loop adds
-the load distribution and the end fixity). Times are wall-clock medians of ``repeats`` runs.
+the load distribution and the end fixity); one long record (8 sensors × 60 s × 1 kHz) and the
+demo's passage. Times are wall-clock medians of ``repeats`` runs.
 """
 
 from __future__ import annotations
@@ -40,6 +41,28 @@ def _case(restrained: bool, seed: int):
     return declared, rec
 
 
+def _long_record():
+    """benchmarks.bench_core's passage: 8 displacement sensors, 60 s at 1 kHz."""
+    from benchmarks.bench_core import _site_text
+    from pipeline.sim.scenario import SimulationOptions
+
+    site = parse_site(_site_text(), "<bench site>")
+    rec = simulate_site(site, SimulationOptions(rate_hz=1000.0, pre=5.0, tail=8.0,
+                                                noise_std=2e-5, seed=3))
+    n = 60_000
+    return site, rec.t[:n], {k: v[:n] for k, v in rec.channels.items()}, rec.EI
+
+
+def _demo_passage():
+    """The passage ``bridgeid demo --offline`` simulates (the seed's bridge, its embedded
+    simulation settings)."""
+    from pipeline.app.demo import seed_site_text
+
+    site = parse_site(seed_site_text(), "<embedded a2_span4.toml>")
+    rec = simulate_site(site, site.simulation)
+    return site, rec.t, rec.channels, rec.EI
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_loop", description=__doc__)
     ap.add_argument("--repeats", type=int, default=3, help="timed repeats per case (median)")
@@ -68,6 +91,18 @@ def main(argv: list[str] | None = None) -> int:
               f"one model evaluation {np.median(evals) * 1e3:.2f} ms); effects "
               f"{list(d.effect_names)}, EI {d.EI_before / EI_TRUE - 1:+.2%} → "
               f"{d.EI_after / EI_TRUE - 1:+.2%}")
+    for label, (site, t, channels, EI_true) in (("8 sensors × 60 s × 1 kHz", _long_record()),
+                                                 ("the demo's passage", _demo_passage())):
+        ident = identify_passage(site, t, channels)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            d = diagnose(site, t, channels, ident)
+            times.append(time.perf_counter() - t0)
+        print(f"{label} ({len(t)} samples, model grid {d.passage.meta['model_rate_hz']:.1f} Hz, "
+              f"{len(d.passage.t)} samples): diagnosis {np.median(times):.3f} s; effects "
+              f"{list(d.effect_names)}, EI {d.EI_before / EI_true - 1:+.3%} → "
+              f"{d.EI_after / EI_true - 1:+.3%}")
     print("field-like short records: 6 strain gauges across the width, 512 Hz, cut to ±10 m")
     for seed in (0, 3, 9):
         fp = field_passage(seed)

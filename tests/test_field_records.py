@@ -72,6 +72,9 @@ def test_field_campaign_distribution_fixity_and_deck_EI(campaign):
           f"{max(abs(e) for e, _ in reliable):.2%}")
     assert np.mean(named) >= 0.9
     assert np.mean(fixity) >= 0.8
+    # other_traffic needs evidence of a second vehicle: none where there was none.
+    assert not any("other_traffic" in d.effect_names for fp, d, _, _ in rows
+                   if not fp.other_vehicle)
     # Refused or unexplained: the passages the loop cannot vouch for, ≤ 10 % of the campaign.
     assert (sum(unexplained) + len(refused)) / N_PASSAGES <= 0.1
     # No passage is called reliable with an error over 5 %, and the deck EI is within 2 %.

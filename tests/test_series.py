@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import re
+from datetime import UTC, datetime
 from pathlib import Path
 
 import pytest
@@ -127,8 +128,11 @@ def test_a_series_of_logged_passages(tmp_path, capsys):
                                       .read_text()) if r["stage"] == "identify"]
     assert [p["EI"] for p in js["passages"]] == [r["EI"] for r in expected]
     assert [p["passage"] for p in js["passages"]] == [1, 2, 3]
-    assert all(p["vehicle"] == "T1" and p["time"].startswith("2026-12-12T")
-               for p in js["passages"])
+    # Each passage's time is its window's onset, on the recording's (UTC) clock.
+    days = [datetime.fromtimestamp(r["window_ns"]["onset"] / 1e9, tz=UTC).strftime("%Y-%m-%dT")
+            for r in expected]
+    assert all(p["vehicle"] == "T1" and p["time"].startswith(day)
+               for p, day in zip(js["passages"], days))
     assert js["series"]["combined"] is None
     assert "a trend needs at least 4" in capsys.readouterr().out
 
