@@ -31,6 +31,26 @@ def _add_endpoints(p: argparse.ArgumentParser, *, listen_required: bool = False,
                    help=connect_help + " (repeatable)")
 
 
+def _port(text: str) -> int:
+    """A TCP port 0..65535 (argparse type)."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 0..65535 (0: no view), got {port}")
+    return port
+
+
+def _add_foxglove(p: argparse.ArgumentParser,
+                  default: str = "[live_view] port, else 8765 if free") -> None:
+    """``--foxglove-port N``: the Foxglove live view (pipeline/service/live_view.py)."""
+    p.add_argument("--foxglove-port", type=_port, metavar="N",
+                   help="serve the Foxglove live view on 127.0.0.1:N (or the site's "
+                        f"[live_view] host); 0: no view. Default: {default} (a port you "
+                        "choose must be free, else exit 2)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="bridgeid",
@@ -114,11 +134,13 @@ def _add_run_commands(sub) -> None:
     p.add_argument("--log-dir", default="recordings", help="where the MCAP log goes")
     p.add_argument("--offline", action="store_true",
                    help="no devices or Zenoh: simulate one passage and identify it in-process")
+    _add_foxglove(p)
 
     p = sub.add_parser("live", help="acquire from the site's devices and identify every passage")
     _add_config(p)
     p.add_argument("--log-dir", default="recordings", help="where the MCAP logs go")
     p.add_argument("--timeout", type=float, help="stop after this many s")
+    _add_foxglove(p)
 
     p = sub.add_parser("pipeline", help="the pipeline process alone: subscribe, log, identify")
     _add_config(p)
@@ -130,6 +152,9 @@ def _add_run_commands(sub) -> None:
     p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
                    help="close the loop after each passage (default on)")
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)  # stop when it is gone
+    _add_foxglove(p, default="[live_view] port, else none")
+    # from live/demo: their default port, served only if free (pipeline/app/view.py)
+    p.add_argument("--foxglove-if-free", action="store_true", help=argparse.SUPPRESS)
 
 
 def _add_host_commands(sub) -> None:
@@ -348,24 +373,27 @@ def _cmd_demo(args) -> int:
         return run_offline_demo()
     from pipeline.app.live import run_demo
 
-    return run_demo(args.log_dir)
+    return run_demo(args.log_dir, foxglove_port=args.foxglove_port)
 
 
 def _cmd_live(args) -> int:
     from pipeline.app.live import run_live
 
-    return run_live(args.config, args.log_dir, args.timeout)
+    return run_live(args.config, args.log_dir, args.timeout, foxglove_port=args.foxglove_port)
 
 
 def _cmd_pipeline(args) -> int:
     from pipeline.app.live import pipeline_settings, run_pipeline
     from pipeline.core.config import load_site
+    from pipeline.core.live_view_settings import resolve_live_view
 
     site = load_site(args.config)
     return run_pipeline(site, pipeline_settings(site, args.listen, args.connect),
                         log_dir=args.log_dir, passages=args.passages, timeout=args.timeout,
                         json_lines=args.json_lines, diagnose=args.diagnose,
-                        parent_pid=args.parent_pid)
+                        parent_pid=args.parent_pid,
+                        view=resolve_live_view(site.live_view, args.foxglove_port, 0,
+                                               if_free=args.foxglove_if_free))
 
 
 def _cmd_acquire(args) -> int:

@@ -37,6 +37,7 @@ from typing import Self
 
 from pipeline.core.config import SiteConfig, load_site, parse_site
 from pipeline.core.errors import BridgeidError, ConfigError, DeviceError
+from pipeline.core.live_view_settings import DEFAULT_VIEW_PORT, LiveViewRequest, resolve_live_view
 from pipeline.core.transport import DEFAULT_HISTORY_S, ZenohSettings, free_port, parse_zenoh
 from pipeline.core.transport.settings import check_endpoints
 
@@ -87,14 +88,19 @@ class _Lines:
 def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | None,
                  passages: int | None, timeout: float | None, idle: float = 1.0,
                  json_lines: bool = False, quiet: bool = False, diagnose: bool = True,
-                 parent_pid: int | None = None) -> int:
+                 parent_pid: int | None = None, view: LiveViewRequest | None = None) -> int:
     """The pipeline process (``bridgeid pipeline``). Stops on SIGTERM/SIGINT, after ``timeout``
     s, once ``passages`` results are out and no message has come for ``idle`` s (drained),
-    when its output pipe closes, or when ``parent_pid`` is no longer its parent."""
+    when its output pipe closes, or when ``parent_pid`` is no longer its parent. view: the
+    Foxglove live view to serve (:func:`start_view`), started before anything else."""
     from pipeline.app.summary import format_result_line
+    from pipeline.app.view import VIEW_FAILED, start_view
     from pipeline.service.process import PipelineService
 
     out = _Lines()
+    live_view = start_view(site, view, out.print, json_lines)
+    if live_view is VIEW_FAILED:
+        return 2
 
     def on_result(r: dict) -> None:
         if json_lines:
@@ -106,8 +112,13 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
         if not json_lines and not quiet:
             out.print(format_status_line(st))
 
-    svc = PipelineService(site, settings, log_dir=log_dir, on_result=on_result,
-                          on_status=on_status, diagnose=diagnose)
+    try:
+        svc = PipelineService(site, settings, log_dir=log_dir, on_result=on_result,
+                              on_status=on_status, diagnose=diagnose, view=live_view)
+    except BaseException:
+        if live_view is not None:
+            live_view.close()
+        raise
     stop = svc.stop_event
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -128,9 +139,14 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
         summary = {"results": svc.n_results, "received": svc.received,
                    "blocks": svc.pipeline.counters.blocks,
                    "log": svc.recorder.summary() if svc.recorder else None,
-                   "latency_ms": list(svc.latencies_ms)}
+                   "latency_ms": list(svc.latencies_ms),
+                   "view": None if live_view is None else {
+                       "url": live_view.url, "served": live_view.served,
+                       "dropped": live_view.dropped}}
     finally:
         svc.close()
+        if live_view is not None:
+            live_view.close()
     out.print("SUMMARY " + json.dumps(summary))
     return 0
 
@@ -174,10 +190,12 @@ class PipelineChild:
 
     def __init__(self, config_path: str, listen: str, *, log_dir: str | None,
                  passages: int | None, timeout: float, on_result=None,
-                 diagnose: bool = True) -> None:
+                 diagnose: bool = True, view: LiveViewRequest | None = None) -> None:
+        from pipeline.app.view import child_view_args
+
         cmd = [sys.executable, "-m", "pipeline.app.cli", "pipeline", "--config", config_path,
                "--listen", listen, "--timeout", str(timeout), "--json-lines",
-               "--parent-pid", str(os.getpid())]
+               "--parent-pid", str(os.getpid()), *child_view_args(view)]
         if not diagnose:
             cmd.append("--no-diagnose")
         self.diagnose = diagnose
@@ -192,6 +210,8 @@ class PipelineChild:
         self.results: list[dict] = []
         self.summary: dict | None = None
         self.lines: list[str] = []
+        self.view_notice: str | None = None  # the VIEW or VIEW-OFF line (pipeline.app.view)
+        self.error: str | None = None  # why the child refused to start (ERROR line)
         self._on_result = on_result or (lambda r: None)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -203,6 +223,10 @@ class PipelineChild:
             self.lines.append(line)
             if line == "READY":
                 self.ready.set()
+            elif line.startswith(("VIEW ", "VIEW-OFF ")):
+                self.view_notice = line
+            elif line.startswith("ERROR "):
+                self.error = line[6:]
             elif line.startswith("RESULT "):
                 r = json.loads(line[7:])
                 self.results.append(r)
@@ -273,7 +297,8 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                             log_dir: str | None, passages: int | None, timeout: float,
                             on_result=None, port: int | None = None, on_child=None,
                             diagnose: bool = True, stop: threading.Event | None = None,
-                            on_status=None, on_acquiring=None) -> tuple:
+                            on_status=None, on_acquiring=None,
+                            view: LiveViewRequest | None = None) -> tuple:
     """Acquisition here, pipeline in a child process, joined by Zenoh on loopback.
 
     Returns (child, acquisition service counters). Stops the acquisition once ``passages``
@@ -282,6 +307,7 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
     :class:`StopSignals`) it stops the acquisition and the child at once. The adapters are
     built before the child starts (a device that cannot be built starts nothing). on_status:
     gets every acquisition status (dict); on_acquiring: called once the devices are started.
+    view: the live view the child serves (None: none); its notice goes to stderr.
     """
     from acquire.service import AcquisitionService, make_adapters
 
@@ -294,7 +320,8 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
         cfg = Path(tmp) / "site.toml"
         cfg.write_text(config_text, encoding="utf-8")
         child = PipelineChild(str(cfg), listen, log_dir=log_dir, passages=passages,
-                              timeout=timeout, on_result=on_result, diagnose=diagnose)
+                              timeout=timeout, on_result=on_result, diagnose=diagnose,
+                              view=view)
         if on_child is not None:
             on_child(child)
         stop = stop or threading.Event()
@@ -304,9 +331,15 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
             while not child.ready.wait(0.1):
                 if stop.is_set():
                     return child, None
+                if child.done.is_set() and child.error:
+                    raise BridgeidError(child.error)
                 if time.monotonic() > ready_by or child.done.is_set():
                     raise DeviceError("the pipeline process did not start: "
                                       + " | ".join(child.lines[-5:]))
+            if child.view_notice:
+                from pipeline.app.view import view_notice
+
+                _to_terminal([view_notice(child.view_notice)])
             acq = AcquisitionService(site, ZenohSettings("peer", (), (listen,)),
                                      adapters=adapters, on_status=on_status)
             try:
@@ -332,9 +365,11 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
     return child, acq.counters if acq is not None else None
 
 
-def run_demo(log_dir: str = "recordings", timeout: float = 180.0) -> int:
+def run_demo(log_dir: str = "recordings", timeout: float = 180.0,
+             foxglove_port: int | None = None) -> int:
     """``bridgeid demo``: the seed's bridge, simulated serial and CAN devices, three passages of a
-    409 kN truck, through Zenoh on loopback into the pipeline process, logged under log_dir."""
+    409 kN truck, through Zenoh on loopback into the pipeline process, logged under log_dir.
+    foxglove_port: the live view's port (None: 8765 if free; 0: none)."""
     from importlib import resources
 
     from pipeline.app.summary import format_result_line
@@ -354,7 +389,8 @@ def run_demo(log_dir: str = "recordings", timeout: float = 180.0) -> int:
         child, counters = run_with_child_pipeline(
             site, text, signals=series.signals, log_dir=log_dir, passages=n, timeout=timeout,
             on_result=lambda r: print("  " + format_result_line(r, truth=series.recording.EI),
-                                      flush=True), stop=stop.event)
+                                      flush=True), stop=stop.event,
+            view=resolve_live_view(site.live_view, foxglove_port, DEFAULT_VIEW_PORT))
     interrupted = stop.exit_status("demo", log_dir)
     if interrupted is not None:
         return interrupted
@@ -376,11 +412,13 @@ def _to_terminal(lines: list[str]) -> None:
         pass  # nobody reads the terminal any more; the log has everything
 
 
-def run_live(config: str, log_dir: str, timeout: float | None) -> int:
+def run_live(config: str, log_dir: str, timeout: float | None,
+             foxglove_port: int | None = None) -> int:
     """``bridgeid live``: the site's real devices, the pipeline in a child process; the device
     lines on stderr (:func:`format_device_lines`). Exit status: 128 + signal number when
     stopped by a signal, 1 when the pipeline failed or a device delivered no valid sample in
-    the whole run (one line each), else 0."""
+    the whole run (one line each), else 0. foxglove_port: the live view's port (None: the
+    site's ``[live_view]``, else 8765 if free; 0: none)."""
     site = load_site(config)  # every [[devices]] problem, DBCs checked, before anything runs
     if any(d.kind.startswith("sim_") for d in site.devices):
         raise BridgeidError(f"{config}: devices: live runs real devices; this file has "
@@ -391,7 +429,8 @@ def run_live(config: str, log_dir: str, timeout: float | None) -> int:
             site, site.text, log_dir=log_dir, passages=None, timeout=timeout or 10 * 86400.0,
             on_result=lambda r: print(json.dumps(r), flush=True), stop=stop.event,
             on_status=lambda st: _to_terminal(format_device_lines(st)),
-            on_acquiring=lambda: _to_terminal([f"bridgeid live: acquiring from {devices}"]))
+            on_acquiring=lambda: _to_terminal([f"bridgeid live: acquiring from {devices}"]),
+            view=resolve_live_view(site.live_view, foxglove_port, DEFAULT_VIEW_PORT))
     interrupted = stop.exit_status("live", log_dir)
     if interrupted is not None:
         return interrupted

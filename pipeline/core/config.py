@@ -16,6 +16,7 @@ from pipeline.core.devices import DeviceSpec, parse_devices
 from pipeline.core.errors import ConfigError
 from pipeline.core.event_limits import MAX_SPEED_MS
 from pipeline.core.import_settings import ImportSettings, parse_import
+from pipeline.core.live_view_settings import LiveViewSettings, parse_live_view
 from pipeline.core.logging_settings import LoggingSettings, parse_logging
 from pipeline.core.simulation_settings import SimulationOptions, parse_simulation
 from pipeline.core.toml_table import NUM, Table, in_range, numbers
@@ -154,6 +155,7 @@ class SiteConfig:
     simulation: SimulationOptions = field(default_factory=SimulationOptions)
     text: str = ""
     imports: ImportSettings = field(default_factory=ImportSettings)  # [import]: CSV columns
+    live_view: LiveViewSettings | None = None  # [live_view]: the Foxglove view (None: not given)
 
     def sensor(self, sensor_id: str) -> SensorSpec:
         for s in self.sensors:
@@ -232,9 +234,11 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
     logging = parse_logging(top.get("logging", dict, {}), where)
     simulation = parse_simulation(top.get("simulation", dict, {}), where)
     imports = parse_import(top.get("import", dict, {}), where)
+    live_view = (parse_live_view(top.get("live_view", dict), where)
+                 if "live_view" in raw else None)
     top.done()
     return SiteConfig(where, name, structure, sensors, vehicles, pulses, ident, devices,
-                      detectors, zenoh, logging, simulation, text, imports)
+                      detectors, zenoh, logging, simulation, text, imports, live_view)
 
 
 class _Ids:

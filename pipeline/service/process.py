@@ -42,6 +42,7 @@ from pipeline.core.transport import (
     connected,
     open_session,
 )
+from pipeline.service.live_view import LiveView
 from pipeline.service.recorder import LoggingSettings, McapRecorder
 from pipeline.stream.identifier import PassagePipeline
 
@@ -76,8 +77,13 @@ class PipelineService:
                  on_result: Callable[[dict], None] | None = None,
                  on_status: Callable[[dict], None] | None = None,
                  status_every: float = 1.0, diagnose: bool = True,
-                 catch_up_s: float = 60.0) -> None:
+                 catch_up_s: float = 60.0, view: LiveView | None = None) -> None:
         self.site = site
+        # The live view (Foxglove) is fed references through its bounded queue: never waits.
+        self.view = view
+        self._view_active = False  # the passage state the view last showed
+        self._view_next_ns = 0  # data time of the next running-integral sample for the view
+        self._view_clock_ns = 0  # end of the latest block shown: the view's data clock
         self.session = open_session(zenoh)
         self.publisher = Publisher(self.session, site.name, history_s=zenoh.history_s)
         # Outgoing messages go through a queue to a publishing thread: the loop that drains the
@@ -164,6 +170,8 @@ class PipelineService:
             self.recorder.write_bytes("result", data)
         self.results.append(result)
         self.n_results += 1
+        if self.view is not None:
+            self.view.offer_result(window.get("end") or self._view_clock_ns, result)
         self._on_result(result)
 
     def status(self) -> dict:
@@ -233,6 +241,8 @@ class PipelineService:
                     self.recorder.write_bytes("status", data)
                 if self._on_status is not None:
                     self._on_status(st)
+                if self.view is not None:
+                    self.view.offer_status(self._view_clock_ns, st)
 
     def _feed(self, msg: Received) -> None:
         try:
@@ -241,6 +251,8 @@ class PipelineService:
                 self.pipeline.feed_block(msg.decoded)
             elif msg.kind == "event":
                 self.pipeline.feed_event(msg.decoded)
+            if self.view is not None:
+                self._show(msg)
         except Exception as exc:
             # one message: it is logged already; say what went wrong and go on.
             self.errors += 1
@@ -249,6 +261,26 @@ class PipelineService:
                           "status": "failed",
                           "reason": f"{msg.kind} message on {msg.key}: "
                                     f"{type(exc).__name__}: {exc}"})
+
+    def _show(self, msg: Received) -> None:
+        """Hand the message to the live view: the block or event, the passage state when it
+        changed, the running integrals at most at the view's rate (data time)."""
+        view = self.view
+        if msg.kind == "event":
+            view.offer_event(msg.decoded)
+            return
+        if msg.kind != "raw":
+            return
+        block = msg.decoded
+        view.offer_block(block)
+        self._view_clock_ns = max(self._view_clock_ns, block.end_ns)
+        active = self.pipeline.active
+        if active != self._view_active:
+            self._view_active = active
+            view.offer_passage_state(block.end_ns, active)
+        if active and block.end_ns >= self._view_next_ns:
+            self._view_next_ns = block.end_ns + int(1e9 / view.request.max_rate_hz)
+            view.offer_integrals(block.end_ns, self.pipeline.live_integrals)
 
     def _catch_up_over(self) -> bool:
         """The subscriber's catch-up is complete and all it delivered is held here (it counts
