@@ -43,7 +43,8 @@ class FoxgloveClient:
 
     def _read(self) -> None:
         try:
-            for frame in self.ws:
+            while True:
+                frame = self.ws.recv()
                 if isinstance(frame, str):
                     self._control(json.loads(frame))
                 elif frame and frame[0] == MESSAGE_DATA:
