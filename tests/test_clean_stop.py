@@ -18,7 +18,9 @@ from pathlib import Path
 
 import pytest
 
+from pipeline.core.transport import free_port
 from replay.reader import open_log
+from tests.support.foxglove_client import FoxgloveClient
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -42,12 +44,15 @@ def _processes_using(marker: str) -> list[int]:
 
 
 class Demo:
-    """``bridgeid demo --log-dir DIR`` in a process of its own; stdout read on a thread."""
+    """``bridgeid demo --log-dir DIR`` in a process of its own, its live view on a free port
+    (never the default 8765: parallel runs would share it); stdout read on a thread."""
 
     def __init__(self, log_dir: Path) -> None:
         self.log_dir = log_dir
+        self.view_port = free_port()
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "pipeline.app.cli", "demo", "--log-dir", str(log_dir)],
+            [sys.executable, "-m", "pipeline.app.cli", "demo", "--log-dir", str(log_dir),
+             "--foxglove-port", str(self.view_port)],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.first_result = threading.Event()
         self.lines: list[str] = []
@@ -95,8 +100,13 @@ def _log_is_closed(log_dir: Path) -> int:
 def test_signal_mid_run_stops_everything_and_closes_the_log(tmp_path: Path, sig) -> None:
     demo = Demo(tmp_path / "log")
     assert demo.first_result.wait(150) and demo.proc.poll() is None, demo.lines[-5:]
+    # the live view is serving a client when the signal comes
+    viewer = FoxgloveClient(f"ws://127.0.0.1:{demo.view_port}")
+    assert viewer.wait_for(lambda: bool(viewer.messages.get("/bridgeid/w/s4")), 30)
     demo.proc.send_signal(sig)
     rc, err = demo.finish(60)
+    assert viewer.closed.wait(10), "the live view outlived the run"
+    viewer.close()
     assert rc == 128 + sig, (rc, err[-2000:])
     assert "Traceback" not in err, err[-3000:]
     assert f"stopped by {signal.Signals(sig).name}" in err

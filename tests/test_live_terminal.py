@@ -56,7 +56,7 @@ class _Live:
     def __init__(self, cfg: Path, logs: Path, timeout: float) -> None:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "pipeline.app.cli", "live", "--config", str(cfg),
-             "--log-dir", str(logs), "--timeout", str(timeout)],
+             "--log-dir", str(logs), "--timeout", str(timeout), "--foxglove-port", "0"],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         self.lines: queue.Queue = queue.Queue()
         self.seen: list[str] = []

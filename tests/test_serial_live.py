@@ -165,7 +165,8 @@ def test_bridgeid_live_reads_real_serial_ports_of_described_instruments(tmp_path
                                                                             strict=True)))
         log_dir = tmp_path / "log"
         proc = subprocess.Popen([sys.executable, "-m", "pipeline.app.cli", "live", "--config",
-                                 str(cfg), "--log-dir", str(log_dir), "--timeout", "120"],
+                                 str(cfg), "--log-dir", str(log_dir), "--timeout", "120",
+                                 "--foxglove-port", "0"],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         for s in sensors:
             assert s.wait_done(60.0) and s.error is None

@@ -28,8 +28,9 @@ class FoxgloveClient:
     channel."""
 
     def __init__(self, url: str, *, open_timeout: float = 10.0) -> None:
+        # entered as a context manager (websockets ≥ 17.1 warns otherwise); left in close()
         self.ws = connect(url, subprotocols=SUBPROTOCOLS, open_timeout=open_timeout,
-                          max_size=2**24)
+                          max_size=2**24).__enter__()
         self.subprotocol = self.ws.subprotocol
         self.server_info: dict | None = None
         self.channels: dict[int, dict] = {}
@@ -99,5 +100,5 @@ class FoxgloveClient:
             return True
 
     def close(self) -> None:
-        self.ws.close()
+        self.ws.__exit__(None, None, None)
         self._thread.join(5.0)
