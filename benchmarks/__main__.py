@@ -19,6 +19,7 @@ BENCHMARKS = {
     "series": "benchmarks.bench_series",
     "io": "benchmarks.bench_io",
     "e2e": "benchmarks.bench_e2e",
+    "view": "benchmarks.bench_view",
 }
 
 

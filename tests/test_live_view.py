@@ -162,7 +162,7 @@ def watched_run(tmp_path_factory):
     client.closed.wait(10)  # the child stopped: so did its server
     client.close()
     assert "error" not in outcome, outcome
-    with open_log(sorted(log_dir.glob("*.mcap"))[0]) as log:
+    with open_log(min(log_dir.glob("*.mcap"))) as log:
         logged = [(m.kind, m.decoded) for m in log.messages(kinds=("raw", "result"))]
     return site, child, client, logged
 
@@ -221,7 +221,7 @@ def test_the_result_shown_is_the_result_published_and_logged(watched_run):
     in_log = [r for kind, r in logged if kind == "result"]
     assert shown == printed == in_log and len(shown) == 2  # identify, then diagnosis
     ident = shown[0]
-    ei = [m for _, m in client.messages["/bridgeid/ei"]][0]
+    ei = next(m for _, m in client.messages["/bridgeid/ei"])
     assert (ei["EI"], ei["EI_std"], ei["passage"]) == (ident["EI"], ident["EI_std"], 1)
     assert ei["EI_std"] > 0
     for s in ident["per_sensor"]:
@@ -258,8 +258,8 @@ def test_a_chosen_port_in_use_is_an_error_before_anything_starts(tmp_path, occup
     logs = tmp_path / "logs"
     assert main(["demo", "--log-dir", str(logs), "--foxglove-port", str(occupied_port)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"bridgeid: error: live view: port {occupied_port} on 127.0.0.1 is in use "
-                   "(chosen with --foxglove-port or [live_view] port; 0: no view)"], err
+    assert err == [(f"bridgeid: error: live view: port {occupied_port} on 127.0.0.1 is in use "
+                   "(chosen with --foxglove-port or [live_view] port; 0: no view)")], err
     assert not list(logs.glob("*.mcap"))  # the child stopped before its log
 
 
@@ -272,8 +272,8 @@ def test_the_default_port_in_use_warns_and_the_pipeline_goes_on(tmp_path, occupi
     proc = PipelineProcess(tmp_path, *args, "--log-dir", str(tmp_path / "logs"))
     try:
         lines = proc.until("READY")
-        assert lines == [f"VIEW-OFF live view: port {occupied_port} on 127.0.0.1 is in use; "
-                         "going on without it (--foxglove-port N: another port, 0: none)",
+        assert lines == [(f"VIEW-OFF live view: port {occupied_port} on 127.0.0.1 is in use; "
+                         "going on without it (--foxglove-port N: another port, 0: none)"),
                          "READY"]
         assert proc.proc.poll() is None
     finally:
@@ -290,13 +290,13 @@ def _with_view(table: str) -> str:
 
 
 @pytest.mark.parametrize("table, message", [
-    ('host = "10.1.2.3"', "<s>: live_view.host: '10.1.2.3' is not a loopback address; serving "
+    ('host = "10.1.2.3"', ("<s>: live_view.host: '10.1.2.3' is not a loopback address; serving "
                           "the live view on another interface needs 'remote = true' in "
-                          "[live_view]"),
-    ('host = "0.0.0.0"\nremote = true', "<s>: live_view.host: give an explicit interface "
-                                        "address, not a wildcard ('0.0.0.0')"),
-    ('host = "bridge-laptop"\nremote = true', "<s>: live_view.host: expected an IP address or "
-                                              "'localhost', got 'bridge-laptop'"),
+                          "[live_view]")),
+    ('host = "0.0.0.0"\nremote = true', ("<s>: live_view.host: give an explicit interface "
+                                        "address, not a wildcard ('0.0.0.0')")),
+    ('host = "bridge-laptop"\nremote = true', ("<s>: live_view.host: expected an IP address or "
+                                              "'localhost', got 'bridge-laptop'")),
     ("port = 70000", "<s>: live_view.port: must be 0..65535 (0: no view), got 70000"),
     ("prot = 8765", "<s>: live_view.prot: unknown key"),
     ("max_rate_hz = 0.1", "<s>: live_view.max_rate_hz: 0.1 Hz is outside [1, 1000] Hz"),

@@ -239,9 +239,11 @@ class LiveView:
         bins = dec.update(block)
         ch = self._channel(channel_topic(block.channel), SAMPLE_SCHEMA, block.units)
         if ch.has_sinks():
+            send = ch.base.log  # the bytes as they are: JSON written here (finite floats only)
             for t, v, lo, hi in zip(bins.t_ns.tolist(), bins.mean.tolist(), bins.min.tolist(),
                                     bins.max.tolist()):
-                self._log(ch, {"value": v, "min": lo, "max": hi}, t)
+                send(f'{{"value":{v!r},"min":{lo!r},"max":{hi!r}}}'.encode(), t)
+            self.served += bins.n
         if block.channel == self._load_clock:  # the declared loads, at the first sensor's bins
             load = self._channel(f"{PREFIX}/load", LOAD_SCHEMA, "N")
             if load.has_sinks():
