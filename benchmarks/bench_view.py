@@ -86,7 +86,7 @@ def _run(site, messages, view: LiveView | None, pace: float | None,
         wall, cpu = time.perf_counter() - wall, _cpu() - cpu
         drain = time.perf_counter()
         if view is not None:
-            view.close(timeout=60.0)
+            view.close(timeout=60.0, drain=True)
         return wall, cpu, time.perf_counter() - drain
     finally:
         svc.close()

@@ -369,6 +369,11 @@ def _cmd_simulate(args) -> int:
 def _cmd_demo(args) -> int:
     if args.offline:
         from pipeline.app.demo import run_offline_demo
+        from pipeline.core.errors import ConfigError
+
+        if args.foxglove_port:
+            raise ConfigError("demo --offline runs in-process without the pipeline process: "
+                              "no live view to serve (drop --foxglove-port)")
 
         return run_offline_demo()
     from pipeline.app.live import run_demo

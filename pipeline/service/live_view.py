@@ -135,9 +135,10 @@ class LiveView:
         self._loads = LoadTrack(site)
         self._load_clock = next(iter(site_channels(site)), None)
         self._advertise_known()
+        self._stopped = False  # close() was called
+        self._discard = False  # the thread drops what is queued (closing)
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
         self._thread.start()
-        self._closed = False
 
     @classmethod
     def start(cls, site: SiteConfig, request: LiveViewRequest) -> Self:
@@ -192,6 +193,8 @@ class LiveView:
             item = self._queue.get()
             if item is None:
                 return
+            if self._discard:
+                continue  # stopping: what is still queued is not shown (a stop stays quick)
             try:
                 handlers[item[0]](*item[1:])
             except Exception:
@@ -281,12 +284,13 @@ class LiveView:
                   wire.encode_json(status, "bridgeid.Status"), t_ns)
 
     # -- lifetime ----------------------------------------------------------------------------
-    def close(self, timeout: float = 2.0) -> None:
-        """Stop the thread (what is queued is shown first, within ``timeout`` s) and the
-        server. Idempotent."""
-        if self._closed:
+    def close(self, timeout: float = 2.0, *, drain: bool = False) -> None:
+        """Stop the thread and the server. What is still queued is dropped (a stop stays
+        quick), unless ``drain``: then it is shown first, within ``timeout`` s. Idempotent."""
+        if self._stopped:
             return
-        self._closed = True
+        self._stopped = True
+        self._discard = not drain
         try:
             self._queue.put(None, timeout=timeout)
         except queue.Full:

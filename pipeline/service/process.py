@@ -199,6 +199,8 @@ class PipelineService:
             "last_result": None if last is None else {
                 k: last.get(k) for k in ("passage", "stage", "status", "EI", "EI_std")},
             "current_file": str(self.recorder.current_path) if self.recorder else None,
+            "view": None if self.view is None else {
+                "url": self.view.url, "served": self.view.served, "dropped": self.view.dropped},
         })
 
     def run(self, *, until_passages: int | None = None, timeout: float | None = None) -> None:
