@@ -4,8 +4,8 @@ The pipeline process's own path (:class:`~pipeline.service.process.PipelineServi
 message: the streaming identification, then the hand-over to the view) fed a synthetic record
 (16 channels × 1 kHz, passages every 90 s, 100-sample blocks) as fast as it goes, then paced at
 ``--pace`` × real time, each in one run: without the view, then with the view on a free loopback
-port and a WebSocket client subscribed to every channel (so every message is encoded and sent),
-then without again. Prints the
+port and a WebSocket client (another process) subscribed to every channel, so every message is
+encoded and sent, then without again. Prints the
 pipeline's throughput and CPU (this process: pipeline, view thread and server) for each, the
 messages the view served per second, and what it dropped. No log is written; the Zenoh session
 is opened on loopback and carries nothing. Asserts nothing.
@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import resource
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -64,6 +66,30 @@ def _messages(args) -> list[Received]:
     return out
 
 
+def _client(url: str) -> int:
+    """``--client URL``: subscribe to every channel until stdin closes, then print how many
+    messages came (a process of its own: its decoding must not weigh on the pipeline's)."""
+    client = FoxgloveClient(url)
+    print("subscribed" if client.wait_for(lambda: len(client.channels) > 0, 10.0) else "none",
+          flush=True)
+    sys.stdin.read()
+    client.close()
+    print(sum(len(v) for v in client.messages.values()), flush=True)
+    return 0
+
+
+class _ClientProcess:
+    def __init__(self, url: str, channels: int) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_view", "--client",
+                                      url], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     text=True)
+        assert self.proc.stdout.readline().strip() == "subscribed"
+
+    def received(self) -> int:
+        out, _ = self.proc.communicate(timeout=60)
+        return int(out.split()[-1])
+
+
 def _cpu() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
@@ -101,7 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-rate", type=float, default=100.0, help="view bins per channel, Hz")
     ap.add_argument("--pace", type=float, default=10.0,
                     help="the paced runs: × real time (default 10)")
+    ap.add_argument("--client", metavar="URL", help=argparse.SUPPRESS)  # the client process
     args = ap.parse_args(argv)
+    if args.client:
+        return _client(args.client)
 
     site = _site(args.channels)
     messages = _messages(args)
@@ -117,16 +146,14 @@ def main(argv: list[str] | None = None) -> int:
         if label.startswith("on"):
             port = free_port()
             view = LiveView.start(site, LiveViewRequest("127.0.0.1", port, args.max_rate, True))
-            client = FoxgloveClient(f"ws://127.0.0.1:{port}")
-            client.wait_for(lambda c=client: len(c.channels) >= args.channels, 10.0)
+            client = _ClientProcess(f"ws://127.0.0.1:{port}", args.channels)
         wall, cpu, drain = _run(site, messages, view, pace, args.rate)
         served = dropped = ""
         note = None
         if view is not None:
-            got = sum(len(v) for v in client.messages.values())
+            got = client.received()
             served = f"{view.served / (wall + drain):13,.0f}"
             dropped = f"{view.dropped:15d}"
-            client.close()
             note = f"  (client received {got} of the {view.served} messages served)"
         feed = f"{'max' if pace is None else f'{pace:g}x'}, {label}"
         print(f"  {feed:<28} {wall:7.2f} {cpu:7.2f} {100 * cpu / wall:6.0f} "

@@ -23,7 +23,9 @@ the sensors' time. Topics (``w:s4`` becomes ``/bridgeid/w/s4``):
 Off the hot path: the pipeline thread only puts references on a bounded queue
 (:meth:`LiveView.offer_block` and the others never block: when the queue is full the item is
 dropped and counted in :attr:`LiveView.dropped`); decimation, JSON and sending run on the view's
-own thread, and a channel nobody subscribes to is not encoded at all.
+own thread, and a channel nobody subscribes to is not encoded at all. The thread shares the
+interpreter with the pipeline, so it keeps to a budget (:data:`MAX_MESSAGES_PER_S`) rather than
+take the pipeline's time when the data come faster than a view needs.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import logging
 import math
 import queue
 import threading
+import time
 from typing import Self
 
 import foxglove
@@ -50,6 +53,14 @@ from pipeline.stream.load_track import LoadTrack
 log = logging.getLogger(__name__)
 
 QUEUE_SIZE = 4096  # items (blocks, events, results) waiting for the view thread
+#: The view's send budget: 16 channels at 100 Hz are 1600 messages/s; past this many the view
+#: thread pauses (and drops what overflows its queue) instead of taking the pipeline's CPU.
+MAX_MESSAGES_PER_S = 20_000
+BUDGET_SLOT_S = 0.05
+#: Messages the server holds per client before dropping its oldest (the SDK's default is 1024:
+#: one budget slot's burst); a client that cannot keep up loses the oldest samples, never the
+#: pipeline's time.
+CLIENT_BACKLOG = 8192
 PREFIX = "/bridgeid"
 
 _SCHEMA = "https://json-schema.org/draft/2020-12/schema"
@@ -135,6 +146,8 @@ class LiveView:
         self._loads = LoadTrack(site)
         self._load_clock = next(iter(site_channels(site)), None)
         self._advertise_known()
+        self._slot_end = 0.0  # the send budget's current slot (monotonic s) ...
+        self._slot_start_served = 0  # ... and what had been served when it began
         self._stopped = False  # close() was called
         self._discard = False  # the thread drops what is queued (closing)
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
@@ -147,7 +160,8 @@ class LiveView:
         context = foxglove.Context()
         try:
             server = foxglove.start_server(name=f"bridgeid {site.name}", host=request.host,
-                                           port=request.port, context=context)
+                                           port=request.port, context=context,
+                                           message_backlog_size=CLIENT_BACKLOG)
         except RuntimeError as exc:
             if "in use" in str(exc):
                 raise LiveViewError(f"live view: port {request.port} on {request.host} is in "
@@ -199,6 +213,16 @@ class LiveView:
                 handlers[item[0]](*item[1:])
             except Exception:
                 log.exception("live view: could not show a %s item", item[0])
+            self._keep_to_budget()
+
+    def _keep_to_budget(self) -> None:
+        """At most MAX_MESSAGES_PER_S: past the slot's share the thread waits for the next slot
+        (the GIL is then the pipeline's; what queues meanwhile may be dropped and counted)."""
+        now = time.monotonic()
+        if now >= self._slot_end:
+            self._slot_end, self._slot_start_served = now + BUDGET_SLOT_S, self.served
+        elif self.served - self._slot_start_served >= MAX_MESSAGES_PER_S * BUDGET_SLOT_S:
+            time.sleep(self._slot_end - now)  # a rate limit, not a synchronisation
 
     def _advertise_known(self) -> None:
         """Every channel the site names, advertised at once: a client subscribes before the
