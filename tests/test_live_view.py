@@ -37,6 +37,7 @@ from pipeline.core.live_view_settings import (
     resolve_live_view,
 )
 from pipeline.core.transport import free_port
+from pipeline.service.live_view import LiveView
 from pipeline.service.live_view_layout import layout, layout_json, plotted_topics
 from pipeline.sim.streams import passage_series
 from pipeline.stream.decimate import Decimator, decimate
@@ -327,6 +328,20 @@ def test_declared_remote_host_and_the_order_of_the_port() -> None:
     assert resolve_live_view(view, 0, DEFAULT_VIEW_PORT) is None
     assert resolve_live_view(None, None, 0) is None  # `bridgeid pipeline` alone: no view
     assert parse_live_view({"host": "::1"}, "<s>").host == "::1"
+
+
+def test_a_lagging_view_drops_and_counts_and_the_offers_never_wait() -> None:
+    site = parse_site(demo_text(1), "<demo>")
+    view = LiveView.start(site, LiveViewRequest("127.0.0.1", free_port(), 100.0, True),
+                          queue_size=8, showing=False)  # its thread not started: it lags
+    try:
+        for i in range(20):  # returns at once each time, the queue full or not
+            view.offer_block(SampleBlock("w:s4", i * 250_000_000, 200.0, np.zeros(50), i))
+        assert (view.dropped, view.shown) == (12, 0)
+        view.show()
+    finally:
+        view.close(drain=True)
+    assert (view.shown, view.dropped) == (8, 12)
 
 
 # -- the stages it plots ------------------------------------------------------------------------

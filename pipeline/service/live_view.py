@@ -133,14 +133,16 @@ class LiveView:
     """A Foxglove WebSocket server fed by the pipeline process. Use :meth:`start`."""
 
     def __init__(self, site: SiteConfig, request: LiveViewRequest,
-                 server: foxglove.WebSocketServer, context: foxglove.Context) -> None:
+                 server: foxglove.WebSocketServer, context: foxglove.Context, *,
+                 queue_size: int = QUEUE_SIZE, showing: bool = True) -> None:
         self.site, self.request = site, request
         self.server, self.context = server, context
         self.url = f"ws://{request.host}:{server.port}"
         self.port = server.port
         self.dropped = 0  # items not shown because the view lagged (the pipeline never waits)
         self.served = 0  # messages logged to a channel with a subscriber
-        self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_SIZE)
+        self.shown = 0  # items taken from the queue and shown
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._channels: dict[str, foxglove.Channel] = {}
         self._decimators: dict[str, Decimator] = {}
         self._loads = LoadTrack(site)
@@ -151,12 +153,19 @@ class LiveView:
         self._stopped = False  # close() was called
         self._discard = False  # the thread drops what is queued (closing)
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
+        if showing:
+            self.show()
+
+    def show(self) -> None:
+        """Start the view's thread (done at once unless ``showing=False``)."""
         self._thread.start()
 
     @classmethod
-    def start(cls, site: SiteConfig, request: LiveViewRequest) -> Self:
+    def start(cls, site: SiteConfig, request: LiveViewRequest, *, queue_size: int = QUEUE_SIZE,
+              showing: bool = True) -> Self:
         """Bind the server on ``request.host:request.port``; LiveViewError (one line naming the
-        address) when that fails."""
+        address) when that fails. queue_size: items waiting for the view thread; showing:
+        start that thread now (else :meth:`show`)."""
         context = foxglove.Context()
         try:
             server = foxglove.start_server(name=f"bridgeid {site.name}", host=request.host,
@@ -169,7 +178,7 @@ class LiveView:
             why = str(exc).removeprefix("FoxgloveError: ")
             raise LiveViewError(f"live view: cannot serve on {request.host}:{request.port}: "
                                 f"{why}") from exc
-        return cls(site, request, server, context)
+        return cls(site, request, server, context, queue_size=queue_size, showing=showing)
 
     # -- from the pipeline thread: never blocks ----------------------------------------------
     def _offer(self, item: tuple) -> None:
@@ -213,6 +222,7 @@ class LiveView:
                 handlers[item[0]](*item[1:])
             except Exception:
                 log.exception("live view: could not show a %s item", item[0])
+            self.shown += 1
             self._keep_to_budget()
 
     def _keep_to_budget(self) -> None:
@@ -315,11 +325,12 @@ class LiveView:
             return
         self._stopped = True
         self._discard = not drain
-        try:
-            self._queue.put(None, timeout=timeout)
-        except queue.Full:
-            pass  # the thread is stuck; it is a daemon, the server goes anyway
-        self._thread.join(timeout)
+        if self._thread.is_alive():
+            try:
+                self._queue.put(None, timeout=timeout)
+            except queue.Full:
+                pass  # the thread is stuck; it is a daemon, the server goes anyway
+            self._thread.join(timeout)
         for ch in self._channels.values():
             ch.close()
         self.server.stop()
