@@ -56,9 +56,9 @@ QUEUE_SIZE = 4096  # items (blocks, events, results) waiting for the view thread
 #: The view's send budget: 16 channels at 100 Hz are 1600 messages/s; past this many the view
 #: thread pauses (and drops what overflows its queue) instead of taking the pipeline's CPU.
 MAX_MESSAGES_PER_S = 20_000
-BUDGET_SLOT_S = 0.05
-#: Messages the server holds per client before dropping its oldest (the SDK's default is 1024:
-#: one budget slot's burst); a client that cannot keep up loses the oldest samples, never the
+BUDGET_BURST_S = 0.1  # the budget saved up while idle: this many seconds' worth
+#: Messages the server holds per client before dropping its oldest (the SDK's default is 1024,
+#: less than two bursts of the budget); a client that cannot keep up loses the oldest samples, never the
 #: pipeline's time.
 CLIENT_BACKLOG = 8192
 PREFIX = "/bridgeid"
@@ -148,8 +148,9 @@ class LiveView:
         self._loads = LoadTrack(site)
         self._load_clock = next(iter(site_channels(site)), None)
         self._advertise_known()
-        self._slot_end = 0.0  # the send budget's current slot (monotonic s) ...
-        self._slot_start_served = 0  # ... and what had been served when it began
+        self._budget = MAX_MESSAGES_PER_S * BUDGET_BURST_S  # messages it may send now ...
+        self._budget_at = time.monotonic()  # ... counted at this time ...
+        self._budget_served = 0  # ... when it had served this many
         self._stopped = False  # close() was called
         self._discard = False  # the thread drops what is queued (closing)
         self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
@@ -226,13 +227,16 @@ class LiveView:
             self._keep_to_budget()
 
     def _keep_to_budget(self) -> None:
-        """At most MAX_MESSAGES_PER_S: past the slot's share the thread waits for the next slot
-        (the GIL is then the pipeline's; what queues meanwhile may be dropped and counted)."""
+        """At most MAX_MESSAGES_PER_S on average (a token bucket holding BUDGET_BURST_S of
+        them): past it the thread waits (the interpreter is then the pipeline's; what overflows
+        the queue meanwhile is dropped and counted). A late wake-up is made up afterwards."""
         now = time.monotonic()
-        if now >= self._slot_end:
-            self._slot_end, self._slot_start_served = now + BUDGET_SLOT_S, self.served
-        elif self.served - self._slot_start_served >= MAX_MESSAGES_PER_S * BUDGET_SLOT_S:
-            time.sleep(self._slot_end - now)  # a rate limit, not a synchronisation
+        earned = (now - self._budget_at) * MAX_MESSAGES_PER_S
+        self._budget = min(self._budget + earned, MAX_MESSAGES_PER_S * BUDGET_BURST_S)
+        self._budget -= self.served - self._budget_served
+        self._budget_at, self._budget_served = now, self.served
+        if self._budget < 0:
+            time.sleep(-self._budget / MAX_MESSAGES_PER_S)  # a rate limit, not a sync
 
     def _advertise_known(self) -> None:
         """Every channel the site names, advertised at once: a client subscribes before the
