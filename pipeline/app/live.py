@@ -94,11 +94,12 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
     when its output pipe closes, or when ``parent_pid`` is no longer its parent. view: the
     Foxglove live view to serve (:func:`start_view`), started before anything else."""
     from pipeline.app.summary import format_result_line
-    from pipeline.app.view import VIEW_FAILED, start_view
+    from pipeline.app.view import VIEW_FAILED, start_view, view_notice
     from pipeline.service.process import PipelineService
 
     out = _Lines()
-    live_view = start_view(site, view, out.print, json_lines)
+    live_view = start_view(site, view, out.print if json_lines else (
+        lambda line: out.print(view_notice(line))), json_lines)
     if live_view is VIEW_FAILED:
         return 2
 
