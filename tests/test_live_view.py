@@ -330,6 +330,41 @@ def test_declared_remote_host_and_the_order_of_the_port() -> None:
     assert parse_live_view({"host": "::1"}, "<s>").host == "::1"
 
 
+def test_a_measured_force_is_shown_and_integrated_over_the_passage() -> None:
+    site = parse_site(demo_text(1) + '[[pulses]]\nid = "hammer"\nx = 100.0\n', "<demo>")
+    port = free_port()
+    rate, dt = 1000.0, 1e-3
+    rng = np.random.default_rng(5)
+    blocks = [SampleBlock("F:hammer", i * 10**9, rate, 1e4 + 1e3 * rng.random(1000), i, "N")
+              for i in range(4)]
+    with LiveView.start(site, LiveViewRequest("127.0.0.1", port, 100.0, True)) as view:
+        client = FoxgloveClient(f"ws://127.0.0.1:{port}")
+        try:
+            # the channels the site names are advertised at once and subscribed in one
+            # request (the force's before the status): once a status message comes back, the
+            # force's channels are subscribed too. Probe until one does.
+            for _ in range(200):
+                view.offer_status(0, {"state": "idle"})
+                if client.wait_for(lambda: "/bridgeid/status" in client.messages, 0.1):
+                    break
+            assert "/bridgeid/status" in client.messages
+            view.offer_passage_state(0, True)
+            for b in blocks[:3]:
+                view.offer_block(b)
+            view.offer_passage_state(3 * 10**9, False)
+            view.offer_block(blocks[3])  # after the passage: shown, not integrated
+            shown = client.messages["/bridgeid/F/hammer"]
+            integral = client.messages["/bridgeid/integral/F/hammer"]
+            assert client.wait_for(lambda: len(shown) == 400 and len(integral) == 300, 20)
+        finally:
+            client.close()
+    expected = decimate(np.concatenate([b.values for b in blocks]), 0, rate, 10)
+    assert [m["value"] for _, m in shown] == expected.mean.tolist()
+    assert integral[-1][1]["value"] == pytest.approx(
+        sum(float(b.values.sum()) for b in blocks[:3]) * dt, rel=1e-12)
+    assert [t for t, _ in integral] == expected.t_ns[:300].tolist()
+
+
 def test_a_lagging_view_drops_and_counts_and_the_offers_never_wait() -> None:
     site = parse_site(demo_text(1), "<demo>")
     view = LiveView.start(site, LiveViewRequest("127.0.0.1", free_port(), 100.0, True),

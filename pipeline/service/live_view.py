@@ -8,7 +8,8 @@ the sensors' time. Topics (``w:s4`` becomes ``/bridgeid/w/s4``):
 ``/bridgeid/<q>/<id>``          every channel received (``w:``, ``e:``, ``F:``, ``x:``, ``T:``),
                                 decimated to ≤ ``max_rate_hz``: ``value`` (bin mean), ``min``,
                                 ``max``, in the channel's SI unit (:mod:`pipeline.stream.decimate`)
-``/bridgeid/integral/<q>/<id>`` the pipeline's running ∫y dt of the passage in progress (m s, s)
+``/bridgeid/integral/<q>/<id>`` the pipeline's running ∫y dt of the passage in progress (m s, s);
+                                for a measured force ``F:``, ∫F dt (N s) since the passage started
 ``/bridgeid/load``              declared axle loads on the bridge ``force`` (N) and their running
                                 ∫F dt ``integral`` (N s) (:mod:`pipeline.stream.load_track`)
 ``/bridgeid/event``             every event as logged (axle hits, vehicles, faults)
@@ -39,6 +40,7 @@ import time
 from typing import Self
 
 import foxglove
+import numpy as np
 
 from pipeline.core import wire
 from pipeline.core.block import Event, SampleBlock
@@ -146,6 +148,8 @@ class LiveView:
         self._channels: dict[str, foxglove.Channel] = {}
         self._decimators: dict[str, Decimator] = {}
         self._loads = LoadTrack(site)
+        self._in_passage = False  # the passage state last shown
+        self._force_totals: dict[str, float] = {}  # F: channel → ∫F dt since the passage began
         self._load_clock = next(iter(site_channels(site)), None)
         self._advertise_known()
         self._budget = MAX_MESSAGES_PER_S * BUDGET_BURST_S  # messages it may send now ...
@@ -244,9 +248,10 @@ class LiveView:
         units = {n: UNITS_BY_PREFIX.get(n.partition(":")[0], "") for n in site_channels(self.site)}
         units.update({c.name: c.units for d in self.site.devices for c in d.channels
                       if not c.name.startswith("axle:")})  # axle channels are events
+        units.update({p.channel: "N" for p in self.site.pulses})
         for name, unit in units.items():
             self._channel(channel_topic(name), SAMPLE_SCHEMA, unit)
-        for name in site_channels(self.site):
+        for name in [*site_channels(self.site), *(n for n in units if n.startswith("F:"))]:
             self._integral_channel(name)
         for s in self.site.sensors:
             self._channel(f"{PREFIX}/ei/{s.id}", SENSOR_EI_SCHEMA, "N m^2")
@@ -257,7 +262,7 @@ class LiveView:
             self._channel(f"{PREFIX}/{topic}", schema, unit)
 
     def _integral_channel(self, channel: str) -> foxglove.Channel:
-        unit = "m s" if channel.startswith("w:") else "s"
+        unit = {"w": "m s", "F": "N s"}.get(channel.partition(":")[0], "s")
         return self._channel(PREFIX + "/integral" + channel_topic(channel)[len(PREFIX):],
                              INTEGRAL_SCHEMA, unit)
 
@@ -285,6 +290,8 @@ class LiveView:
                                     bins.max.tolist()):
                 send(f'{{"value":{v!r},"min":{lo!r},"max":{hi!r}}}'.encode(), t)
             self.served += bins.n
+        if block.channel.startswith("F:") and self._in_passage:
+            self._force_integral(block.channel, bins, dec.factor / dec.rate_hz)
         if block.channel == self._load_clock:  # the declared loads, at the first sensor's bins
             load = self._channel(f"{PREFIX}/load", LOAD_SCHEMA, "N")
             if load.has_sinks():
@@ -292,6 +299,16 @@ class LiveView:
                     at = self._loads.at(t)
                     if at is not None:
                         self._log(load, {"force": at.force, "integral": at.integral}, t)
+
+    def _force_integral(self, channel: str, bins, bin_s: float) -> None:
+        """Running ∫F dt (N s) of a measured force since the passage started: Σ F_i · dt, as
+        each bin's mean × its length ``bin_s`` (a bin with no finite sample adds nothing)."""
+        running = self._force_totals.get(channel, 0.0) + np.cumsum(bins.mean * bin_s)
+        if running.size:
+            self._force_totals[channel] = float(running[-1])
+        ch = self._integral_channel(channel)
+        for t, value in zip(bins.t_ns.tolist(), running.tolist()):
+            self._log(ch, {"value": value}, t)
 
     def _integrals(self, t_ns: int, integrals: dict[str, float]) -> None:
         for channel, value in integrals.items():
@@ -304,6 +321,9 @@ class LiveView:
         self._log(ch, wire.encode_event(event), event.time_ns)
 
     def _passage(self, t_ns: int, active: bool) -> None:
+        if active and not self._in_passage:
+            self._force_totals.clear()  # the measured forces' integrals start again
+        self._in_passage = active
         ch = self._channel(f"{PREFIX}/passage", PASSAGE_SCHEMA)
         self._log(ch, {"state": "passage" if active else "idle"}, t_ns)
 

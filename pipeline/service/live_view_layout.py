@@ -54,7 +54,9 @@ def layout(site: SiteConfig) -> dict:
             _series(f"{PREFIX}/load.force", "declared loads on the bridge"),
             *[_series(f"{channel_topic(c)}.value", c) for c in forces]], "N"),
         "Plot!load_integral": _plot("running integral ∫F dt of the loads (N s)", [
-            _series(f"{PREFIX}/load.integral", "∫F dt")], "N s"),
+            _series(f"{PREFIX}/load.integral", "∫F dt (declared)"),
+            *[_series(f"{PREFIX}/integral{channel_topic(c)[len(PREFIX):]}.value", f"∫{c} dt")
+              for c in forces]], "N s"),
         "Plot!ei": _plot("EI per passage (N m²)", [
             _series(f"{PREFIX}/ei.EI", "EI"),
             *[_series(f"{PREFIX}/ei/{s.id}.EI", f"EI from {s.id}") for s in site.sensors]],
