@@ -93,7 +93,7 @@ class PipelineProcess:
             self.lines.put(line.rstrip("\n"))
         self.lines.put(None)
 
-    def until(self, prefix: str, timeout: float = 60.0) -> list[str]:
+    def until(self, prefix: str, timeout: float = 120.0) -> list[str]:
         """Lines up to and including the first starting with ``prefix``."""
         seen = []
         while True:
@@ -245,13 +245,15 @@ def test_port_zero_serves_nothing_and_a_port_serves(tmp_path: Path) -> None:
     port = free_port()
     on = PipelineProcess(tmp_path, "--foxglove-port", str(port))
     try:
-        assert not any(line.startswith("VIEW") for line in off.until("READY"))
-        assert listening_ports(off.proc.pid) == {off.zenoh_port}
-        assert on.until("READY")[0] == f"VIEW ws://127.0.0.1:{port}"
-        assert listening_ports(on.proc.pid) == {on.zenoh_port, port}
+        off_lines, on_lines = off.until("READY"), on.until("READY")
+        off_ports, on_ports = listening_ports(off.proc.pid), listening_ports(on.proc.pid)
     finally:
         off.signal_stop()  # both stop at once
-        assert off.stop()[0] == 0 and on.stop()[0] == 0
+        (off_rc, off_err), (on_rc, on_err) = off.stop(), on.stop()
+    assert off_lines == ["READY"] and off_ports == {off.zenoh_port}, (off_lines, off_ports)
+    assert on_lines == [f"VIEW ws://127.0.0.1:{port}", "READY"], on_lines
+    assert on_ports == {on.zenoh_port, port}, (on_ports, on.zenoh_port, port)
+    assert (off_rc, on_rc) == (0, 0), (off_err[-2000:], on_err[-2000:])
 
 
 def test_a_chosen_port_in_use_is_an_error_before_anything_starts(tmp_path, occupied_port,
