@@ -19,6 +19,7 @@ BENCHMARKS = {
     "series": "benchmarks.bench_series",
     "io": "benchmarks.bench_io",
     "e2e": "benchmarks.bench_e2e",
+    "demo_coverage": "benchmarks.bench_demo_coverage",
 }
 
 

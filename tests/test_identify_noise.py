@@ -12,12 +12,14 @@ import numpy as np
 import pytest
 from conftest import make_site, vehicle
 
+from pipeline.core.errors import IdentifiabilityError
 from pipeline.identify.integrals import fit_baseline
 from pipeline.identify.record import identify_passage
 from pipeline.sim.scenario import SensorErrors, SimulationOptions, simulate_site
 
 EI_TRUE = 5.0e8
 N_SEEDS = 100
+N_COLOURED = 200  # seeds per correlation time: a ±2σ coverage from 100 has a spread of ±2.5 %
 
 
 def _site(spans, xs):
@@ -26,13 +28,22 @@ def _site(spans, xs):
                      EI=EI_TRUE, mass=3.0e4, damping=0.03, elements_per_span=10)
 
 
-def _ensemble(site, noise: SensorErrors, seeds):
+def _ensemble(site, noise: SensorErrors, seeds, refused: list | None = None):
+    """EI, σ, coloured flag and S/S_true per seed. A seed whose identification is refused (its
+    σ_W₀ estimated so large that the load is not distinguishable from the noise) goes to
+    ``refused`` when a list is given, else the error propagates."""
     EI, sd, coloured, S_ratio = [], [], [], []
     for seed in seeds:
         opts = SimulationOptions(rate_hz=100.0, pre=5.0, seed=seed,
                                  sensor_errors={s.id: noise for s in site.sensors})
         rec = simulate_site(site, opts)
-        res = identify_passage(site, rec.t, rec.channels)
+        try:
+            res = identify_passage(site, rec.t, rec.channels)
+        except IdentifiabilityError:
+            if refused is None:
+                raise
+            refused.append(seed)
+            continue
         EI.append(res.EI)
         sd.append(res.EI_std)
         # The noise model of the first channel, on the quiet data before the passage.
@@ -74,16 +85,27 @@ def test_white_noise_two_spans_two_sensors_coverage():
     _check_honest(EI, sd)
 
 
-@pytest.mark.parametrize("corr_time", [0.05, 0.2])
+@pytest.mark.parametrize("corr_time", [0.05, 0.2, 0.3])
 def test_coloured_noise_coverage(corr_time):
+    """AR(1) noise: ±2σ coverage within 90–98 % with the window find_window detects. The
+    window's end used to depend on the very noise W₀ integrates (a long window was one holding
+    a large noise excursion): σ/spread 0.93 (τ = 0.2 s) and 0.90 (0.3 s) over 400 seeds, ±2σ
+    coverage 91 % at 0.3 s; over these 200 seeds now 93 % and 94 %; the decay test now looks at the oscillation about a one-period
+    moving mean, which is (nearly) independent of W₀'s noise (docs/method.md §6.1). At
+    τ = 0.3 s the 4 s of quiet data hold about 7 correlation-free stretches, and the rate S
+    estimated from them is sometimes 10× too large: the load is then not distinguishable from
+    the noise, and the identification is refused (≈ 1 % of seeds) rather than reported."""
     site = _site([10.0], [5.0])
     noise = SensorErrors(noise_std=2.0e-4, noise_corr_time=corr_time)
-    EI, sd, coloured, S_ratio = _ensemble(site, noise, range(2000, 2000 + N_SEEDS))
-    _check_honest(EI, sd)
+    refused: list[int] = []
+    EI, sd, coloured, S_ratio = _ensemble(site, noise, range(2000, 2000 + N_COLOURED), refused)
+    coverage, _ = _check_honest(EI, sd)
+    assert coverage <= 0.98, coverage
+    assert len(refused) <= 0.03 * N_COLOURED, refused
     # The colour is detected and the long-run rate recovered (AR(1) estimate from the lag-1
     # autocorrelation; batch means alone underestimate it by ≈ τ/b once τ nears the batch).
     assert np.mean(coloured) > 0.9
-    assert 0.8 < np.mean(S_ratio) < 1.25
+    assert 0.8 < np.mean(S_ratio) < 1.25, np.mean(S_ratio)
 
 
 @pytest.mark.parametrize("corr_time", [0.05, 0.2, 0.3])

@@ -16,6 +16,11 @@ def format_identification(site: SiteConfig, res: Identification, source: str = "
     design = site.structure.EI_design
     rel = f"  ({res.EI / design - 1:+.2%} vs design)" if design else ""
     lines.append(f"EI = {res.EI:.6e} ± {res.EI_std:.2e} N m²{rel}")
+    if res.bias_correction:
+        lines.append(f"bias_correction: {res.bias_correction:+.3e} N m² included in EI "
+                     f"({res.bias_correction / (res.EI - res.bias_correction):+.2%}: the "
+                     "second-order 1/W₀ convexity bias at σ_EI/EI = "
+                     f"{res.EI_std / (res.EI - res.bias_correction):.1%})")
     if len(res.params) > 1:
         lines.append("parameters:")
         for name, (v, sd, unit) in res.params.items():

@@ -15,15 +15,25 @@ from pipeline.core.errors import IdentifiabilityError
 from pipeline.structure.beam import Beam, Modes, StaticSolver, Support, stiffness_matrix
 from pipeline.structure.influence import SensorSpec, sensor_load_vectors
 
+#: The 1/c convexity correction is applied once the bias it removes, (σ_c/c)²·EI, exceeds this
+#: fraction of σ_EI = (σ_c/c)·EI, i.e. once σ_c/c exceeds it: below, it is immaterial (a 1 %
+#: relative noise on W₀ biases EI by 0.01 σ) and leaving it out keeps results of well-measured
+#: passages bit-identical to those computed before it existed.
+BIAS_CORRECTION_MIN_REL = 0.01
+
 
 @dataclass(frozen=True)
 class ScalarEstimate:
-    """EI (N m²) with its standard uncertainty, and the χ² of the fit (n − 1 degrees of freedom)."""
+    """EI (N m²) with its standard uncertainty, and the χ² of the fit (n − 1 degrees of freedom).
+
+    bias_correction: N m², already included in EI (see :func:`single_ei`); 0 when not applied.
+    """
 
     EI: float
     EI_std: float
     chi2: float
     dof: int
+    bias_correction: float = 0.0
 
 
 def single_ei(A: np.ndarray, W: np.ndarray, W_std: np.ndarray,
@@ -32,7 +42,15 @@ def single_ei(A: np.ndarray, W: np.ndarray, W_std: np.ndarray,
 
     Fitting the flexibility c (linear in the data) avoids the bias of averaging ratios. The
     variance of each residual is σ_Wᵢ² + c² σ_Aᵢ² (noise in measured loads), iterated twice.
-    Returns EI = 1/c and σ_EI = σ_c/c².
+    Returns EI = 1/c and σ_EI = σ_c/c², with 1/c's convexity bias removed. With ĉ = c (1 + δ),
+    E[δ] = 0, E[δ²] = r² = (σ_c/c)² (Gaussian), E[1/ĉ] = (1/c) E[1/(1 + δ)] = (1/c)(1 + r² +
+    3r⁴ + …). Only r̂ = σ_c/ĉ = r/(1 + δ) is known, and E[r̂²/ĉ] = (r²/c)(1 + 6r² + …), so
+
+        EI = (1/ĉ)(1 − r̂² + 3r̂⁴)  has  E[EI] = (1/c)(1 + O(r⁶))
+
+    (with −r̂² alone the plug-in over-corrects by 6r⁴: −1 % at r = 0.2). The term −r̂² + 3r̂⁴
+    times 1/ĉ is ``bias_correction``; it is applied from r̂ ≥ BIAS_CORRECTION_MIN_REL
+    (uncorrected, +4 % at r = 0.2; docs/method.md §5.4).
     """
     A = np.asarray(A, float)
     W = np.asarray(W, float)
@@ -50,7 +68,9 @@ def single_ei(A: np.ndarray, W: np.ndarray, W_std: np.ndarray,
         c = float(np.sum(wts * A * W) / np.sum(wts * A * A))
     c_std = float(1.0 / np.sqrt(np.sum(wts * A * A)))
     chi2 = float(np.sum(wts * (W - A * c) ** 2))
-    return ScalarEstimate(1.0 / c, c_std / c**2, chi2, len(A) - 1)
+    rel = abs(c_std / c)
+    correction = (-rel**2 + 3.0 * rel**4) / c if rel >= BIAS_CORRECTION_MIN_REL else 0.0
+    return ScalarEstimate(1.0 / c + correction, c_std / c**2, chi2, len(A) - 1, correction)
 
 
 def combine(values: np.ndarray, stds: np.ndarray) -> tuple[float, float]:

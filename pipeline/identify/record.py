@@ -86,6 +86,9 @@ class Identification:
     #: pipeline.identify.plausibility; stable strings, empty when plausible
     warnings: list[str] = field(default_factory=list)
     deck: list[DeckLine] = field(default_factory=list)  # gauge lines across the width
+    #: N m², included in EI: the second-order correction of 1/c's convexity bias (single_ei;
+    #: 0 where σ_EI/EI < 1 %, and for the FE least squares, which does not apply it)
+    bias_correction: float = 0.0
 
     def to_json(self) -> dict:
         """The JSON report: EI, EI_std, method, window, per_sensor, modal_series, …, warnings
@@ -94,6 +97,7 @@ class Identification:
             "EI": self.EI,
             "EI_std": self.EI_std,
             "EI_unit": "N m^2",
+            "bias_correction": self.bias_correction,
             "method": self.method,
             "window": {"start": self.window.start, "end": self.window.end,
                        "tail": self.window.tail, "timed_out": self.window.timed_out},
@@ -184,8 +188,9 @@ def load_times(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray])
 def find_window(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
                 f1_hz: float) -> Window:
     """Batch window: from just before the first load to the end of a hold of ``hold_periods``
-    fundamental periods during which every response channel stays within decay_k·σ of its
-    baseline, searched from the time the last load left (docs/method.md §6.1)."""
+    fundamental periods during which every response channel's oscillation stays within
+    decay_k·σ and its mean level within decay_k standard errors of the baseline, searched from
+    the time the last load left (docs/method.md §6.1)."""
     opts = site.identify
     first, last = load_times(site, t, channels)
     period = 1.0 / f1_hz
@@ -199,37 +204,73 @@ def find_window(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray]
         raise DataError(f"the record starts at {t[0]:.3f} s, too close to the first load at "
                         f"{first:.3f} s: {int(quiet.sum())} quiet samples before it, the "
                         f"baseline needs ≥ {MIN_QUIET}")
-    hold = opts.hold_periods * period
-    envelope = np.zeros(len(t))
-    for _, name in response_channels(site, channels):
-        y = channels[name]
-        base = fit_baseline(t[quiet], y[quiet], start, channel=name)
-        dev = np.abs(y - base.offset)
-        # Noise-free records: a threshold relative to the peak instead of σ = 0.
-        scale = max(base.sigma * opts.decay_k, 1e-4 * dev.max(), 1e-300)
-        envelope = np.maximum(envelope, dev / scale)
     dt = float(t[1] - t[0])
-    # Envelope: RMS over half a fundamental period (zero crossings do not count), as the
-    # streaming detector's. A running max would never settle on a noisy record: the largest of
-    # n Gaussian samples is ≈ σ·sqrt(2 ln n), 2.9 σ for the 64 samples of half a period at
-    # 500 Hz, so a decayed free vibration was reported timed out.
-    size = max(1, int(0.5 * period / dt))
-    env = np.sqrt(np.maximum(scipy.ndimage.uniform_filter1d(envelope**2, size=size,
-                                                            origin=(size - 1) // 2), 0.0))
-    below = env < 1.0
-    i_last = int(np.searchsorted(t, last))
+    hold = opts.hold_periods * period
     n_hold = max(2, round(hold / dt))
-    run = 0
-    for i in range(i_last, len(t)):
-        run = run + 1 if below[i] else 0
-        if run >= n_hold:
-            end = t[i]
-            if end - start > opts.max_duration:
-                break
-            return Window(float(start), float(end), float(t[i] - t[i - n_hold + 1]))
+    decayed = np.ones(len(t), bool)
+    for _, name in response_channels(site, channels):
+        decayed &= _decayed(t, channels[name], quiet, start, period, n_hold, opts.decay_k,
+                            channel=name)
+    i_last = int(np.searchsorted(t, last))
+    # decayed[i]: the n_hold samples up to i all passed the oscillation test and their mean the
+    # level test; the first such i after the last load left ends the window.
+    for i in np.flatnonzero(decayed[i_last + n_hold - 1:]) + i_last + n_hold - 1:
+        end = t[i]
+        if end - start > opts.max_duration:
+            break
+        return Window(float(start), float(end), float(t[i] - t[i - n_hold + 1]))
     end = min(t[-1], start + opts.max_duration)
     return Window(float(start), float(end), float(min(hold, end - last)) if end > last else 0.0,
                   timed_out=True)
+
+
+def _decayed(t: np.ndarray, y: np.ndarray, quiet: np.ndarray, start: float, period: float,
+             n_hold: int, decay_k: float, *, channel: str) -> np.ndarray:
+    """Per sample i: has the channel decayed over the n_hold samples ending at i?
+
+    Two tests, so that the end chosen does not depend on the noise that W₀ integrates:
+
+    - oscillation: the RMS over half a period of h = (y − a) − (y − a)ₚ, the deviation minus
+      its moving mean over one fundamental period T, below decay_k·σₕ (σₕ: the RMS of h on the
+      quiet data) at every sample of the hold. h keeps the free vibration (f ≥ f₁ passes a
+      one-period mean almost unchanged) and drops the noise's slow part, which is what
+      dominates ∫w dt: h is (nearly) uncorrelated with the window integral, hence for
+      Gaussian noise independent of it, and a long window no longer means one that holds a
+      large noise excursion (with AR(1) noise of τ = 0.3 s, σ_EI/spread was 0.90 and ±2σ
+      coverage 91 % because of it; docs/method.md §6.1);
+    - level: the mean of y − a over the hold within decay_k·√(S/hold + σ_a²) (S the long-run
+      variance rate, σ_a the baseline's uncertainty): a response that has not returned to the
+      baseline (creep, a settled support) is not taken for decayed. On noise alone it fails
+      with probability ≈ 0.3 %, too rarely to select the noise.
+
+    Noise-free records: thresholds relative to the peak (10⁻⁴) instead of σ = 0.
+    """
+    dt = float(t[1] - t[0])
+    base = fit_baseline(t[quiet], y[quiet], start, channel=channel)
+    dev = y - base.offset
+    n_period = max(1, round(period / dt))
+    h = dev - scipy.ndimage.uniform_filter1d(dev, size=n_period, mode="nearest")
+    dq = dev[quiet]
+    h_quiet = dq - scipy.ndimage.uniform_filter1d(dq, size=n_period, mode="nearest")
+    sigma_h = float(np.sqrt(np.mean(h_quiet**2)))
+    scale = max(sigma_h * decay_k, 1e-4 * float(np.abs(dev).max()), 1e-300)
+    # RMS over half a period (zero crossings do not count), trailing, as the streaming
+    # detector's: a running max would never settle on a noisy record (the largest of n
+    # Gaussian samples is ≈ σ·√(2 ln n)).
+    size = max(1, int(0.5 * period / dt))
+    env = np.sqrt(np.maximum(scipy.ndimage.uniform_filter1d(
+        (h / scale) ** 2, size=size, origin=(size - 1) // 2), 0.0))
+    below = (env < 1.0).astype(float)
+    # Trailing sums over the hold (origin puts sample i at the window's end).
+    origin = (n_hold - 1) // 2
+    calm = scipy.ndimage.uniform_filter1d(below, size=n_hold, origin=origin) > 1.0 - 0.5 / n_hold
+    level = scipy.ndimage.uniform_filter1d(dev, size=n_hold, origin=origin)
+    hold_s = n_hold * dt
+    level_limit = max(decay_k * np.sqrt(base.rate_var / hold_s + base.cov[0, 0]),
+                      1e-4 * float(np.abs(dev).max()), 1e-300)
+    out = calm & (np.abs(level) < level_limit)
+    out[: n_hold - 1] = False  # no whole hold yet
+    return out
 
 
 def _build_parameters(site: SiteConfig, beam) -> list[Parameter]:
@@ -319,8 +360,8 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     check_load_is_seen([name for _, name in responses], W, W_std, A)
 
     rigid = all(s.k_v is None and s.k_r is None for s in site.structure.supports)
-    EI, EI_std, chi2, dof, method, params = _estimate(site, beam, sensors, loads, A, A_std, W,
-                                                      W_std, rigid, notes)
+    EI, EI_std, chi2, dof, method, params, bias = _estimate(site, beam, sensors, loads, A, A_std,
+                                                            W, W_std, rigid, notes)
     per_sensor = [_sensor_result(sen, name, ci, a, a_sd)
                   for (sen, name), ci, a, a_sd in zip(responses, integrals, A, A_std)]
     modal = {}
@@ -331,7 +372,7 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     deck, deck_notes = deck_lines(site, per_sensor)
     return Identification(EI, EI_std, method, window, per_sensor, modal, params, chi2, dof,
                           notes + deck_notes, load_sources, f1, findings(site, t, channels),
-                          warnings, deck)
+                          warnings, deck, bias)
 
 
 def _window_and_f1(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
@@ -353,12 +394,14 @@ def _window_and_f1(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarr
 
 def _estimate(site: SiteConfig, beam, sensors, loads: LoadIntegral, A, A_std, W, W_std,
               rigid: bool, notes: list[str]):
-    """(EI, EI_std, chi2, dof, method, params): one EI in closed form (docs/method.md §3.2), or
-    the FE least squares over the declared parameters (§4)."""
+    """(EI, EI_std, chi2, dof, method, params, bias_correction): one EI in closed form
+    (docs/method.md §3.2, its 1/c bias corrected, §5.4), or the FE least squares over the
+    declared parameters (§4; bias_correction 0)."""
     params_spec = site.identify.parameters
+    bias = 0.0
     if params_spec == ("EI",) and rigid:
         est = single_ei(A, W, W_std, A_std)
-        EI, EI_std, chi2, dof = est.EI, est.EI_std, est.chi2, est.dof
+        EI, EI_std, chi2, dof, bias = est.EI, est.EI_std, est.chi2, est.dof, est.bias_correction
         method = "static substitute, influence lines" + (
             " (point pulse)" if site.pulses and not site.vehicles else "")
         params = {"EI": (EI, EI_std, "N m^2")}
@@ -379,7 +422,7 @@ def _estimate(site: SiteConfig, beam, sensors, loads: LoadIntegral, A, A_std, W,
         method = "static substitute, FE least squares (" + ", ".join(fit.names) + ")"
         if not rigid and params_spec == ("EI",):
             notes.append("elastic supports declared: EI fitted with the FE model, springs fixed")
-    return EI, EI_std, chi2, dof, method, params
+    return EI, EI_std, chi2, dof, method, params, bias
 
 
 def _sensor_result(sen, name: str, ci: ChannelIntegral, a: float, a_sd: float) -> SensorResult:

@@ -36,6 +36,7 @@ from pipeline.core.event_limits import event_problem
 from pipeline.identify.integrals import Window
 from pipeline.identify.record import fundamental_frequency, identify_passage
 from pipeline.stream.align import ChannelAligner, Gap
+from pipeline.stream.declared import detector_speed_findings
 from pipeline.stream.detect_types import AxleEvent, DetectParams
 from pipeline.stream.results import PassageResult, of_window
 from pipeline.stream.windows import CompletedPassage, PassageAssembler
@@ -353,7 +354,9 @@ class PassagePipeline:
             # uncertainty enters EI one to one, beside the noise (independent, so in quadrature).
             res = replace(res, EI_std=float(np.hypot(res.EI_std, res.EI * speed_rel)),
                           notes=[*res.notes, (f"EI_std includes the measured speed's relative "
-                                              f"uncertainty {speed_rel:.2e} (axle detectors)")])
+                                              f"uncertainty {speed_rel:.2e} (axle detectors)")],
+                          findings=[*res.findings, *detector_speed_findings(
+                              self.site.vehicles, site.vehicles, speed_rel)])
         self._last_identification = res
         vehicles = [{"id": v.id, "speed": v.speed, "entry_time": v.entry_time}
                     for v in site.vehicles]

@@ -1,0 +1,85 @@
+"""The streaming pipeline reports where the axle detectors contradict the declared speed.
+
+passage_site identifies each passage with the speed the detectors measured; the declared one is
+compared with it and a discrepancy beyond 3σ and 0.5 % is a ``speed`` finding in the passage's
+result (the form of pipeline/identify/findings.py). The demo's bridge and detectors, two
+passages, in-process (no Zenoh): the same simulated stream goes to a pipeline whose site file
+declares the true speed and to one that declares it 10 % low.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from importlib import resources
+
+import numpy as np
+import pytest
+
+from acquire.axle_detector import AxleTracker, Detector
+from pipeline.core.block import Event, SampleBlock
+from pipeline.core.config import parse_site
+from pipeline.sim.streams import passage_series
+from pipeline.stream.identifier import PassagePipeline
+
+BLOCK = 50
+T0_NS = 1_800_000_000_000_000_000
+
+
+@pytest.fixture(scope="module")
+def demo():
+    text = resources.files("pipeline.sites").joinpath("demo.toml").read_text("utf-8")
+    site = parse_site(text, "demo.toml")
+    site = replace(site, simulation=replace(site.simulation, passages=2))
+    return site, passage_series(site)
+
+
+def _run(site, series):
+    """Blocks in data order, each axle hit and vehicle event once the data have reached it
+    (the acquisition's tracker, with its vehicle gap from the detector spacing)."""
+    rate, sig = series.rate_hz, series.signals
+    step = round(1e9 / rate)
+    xs = [d.x for d in site.axle_detectors]
+    gap = max(1.0, 1.5 * (max(xs) - min(xs)) / min(v.speed for v in site.vehicles))
+    tracker = AxleTracker([Detector(d.id, d.x) for d in site.axle_detectors],
+                          vehicle_gap_s=gap)
+    hits = sig["axle:detectors"]
+    pending = list(np.flatnonzero(hits >= 0))
+    pipe = PassagePipeline(site, diagnose=False)
+    for k, a in enumerate(range(0, len(sig["w:s3"]) - BLOCK + 1, BLOCK)):
+        for ch in ("w:s3", "w:s4"):
+            pipe.feed_block(SampleBlock(ch, T0_NS + a * step, rate, sig[ch][a:a + BLOCK].copy(), k))
+        while pending and pending[0] < a + BLOCK:
+            i = int(pending.pop(0))
+            hit = Event("axle", T0_NS + i * step, "can-node",
+                        data={"detector": str(int(hits[i]))})
+            for ev in [*tracker.update(hit), hit]:
+                pipe.feed_event(ev)
+        for ev in tracker.tick(T0_NS + (a + BLOCK) * step):
+            pipe.feed_event(ev)
+    assert pipe.counters.rejected_events == 0, pipe.last_error
+    return [r for r in pipe.results if r.get("stage") == "identify"]
+
+
+def test_declared_speed_10_percent_low_is_a_finding(demo):
+    site, series = demo
+    true_speed = site.vehicles[0].speed
+    as_declared = _run(site, series)
+    wrong = replace(site, vehicles=(replace(site.vehicles[0], speed=0.9 * true_speed),))
+    off = _run(wrong, series)
+    assert [r["status"] for r in as_declared] == ["ok", "ok"]
+    assert [r["status"] for r in off] == ["ok", "ok"]
+    for r in as_declared:
+        assert r["findings"] == []
+    for r_ok, r_off in zip(as_declared, off):
+        speed = [f for f in r_off["findings"] if f["kind"] == "speed"]
+        assert len(speed) == 1, r_off["findings"]
+        f = speed[0]
+        assert f["subject"] == "T1" and f["unit"] == "m/s"
+        assert f["declared"] == pytest.approx(0.9 * true_speed)
+        assert abs(f["measured"] - true_speed) < 3 * f["std"] + 1e-6
+        assert 0 < f["std"] < 0.001 * true_speed
+        assert "axle detectors" in f["text"]
+        # The identification used the measured speed either way: the same EI within a tenth of
+        # σ (the declared speed still sets when the detector expects the vehicle to have left,
+        # which can move the window's end).
+        assert abs(r_off["EI"] - r_ok["EI"]) < 0.1 * r_ok["EI_std"]
