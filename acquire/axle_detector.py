@@ -12,7 +12,10 @@ entry at ``x_entry``). Each hit arrives as ``Event(kind="axle", time_ns=..., dat
 * entry time of the first axle: ``t_{first, 0} + (x_entry - x_first) / v``;
 * a vehicle is complete when every detector has seen as many hits as the first one and nothing
   has hit any detector for ``vehicle_gap_s``; it is then emitted as ``Event(kind="vehicle",
-  data={"vehicle", "speed" (m/s), "entry_time_ns", "n_axles"})``. Unequal hit counts (a missed or
+  data={"vehicle", "speed" (m/s), "entry_time_ns", "n_axles", "axle_offsets"})``, with
+  ``axle_offsets`` (m) each axle's distance behind the first: the speed times the mean over the
+  detectors of its hit's delay after the first axle's (what the site file declares as the axles'
+  ``offset``; the streaming pipeline compares the two). Unequal hit counts (a missed or
   extra hit) give ``Event(kind="rejected", data={"reason": "axle_count_mismatch", ...})``.
 
 Position channels ``x:<vehicle>`` (SampleBlocks of a measured track, m) pass through unchanged;
@@ -158,9 +161,12 @@ class AxleTracker:
                          data={"reason": "bad_speed", "vehicle": vid, "speeds": speeds})
         speed = float(np.mean(speeds))
         entry = t_first[0] + round((self.x_entry - self.detectors[0].x) / speed * 1e9)
+        hits = np.array([v.hits[d.id] for d in self.detectors], dtype=np.float64)  # (det, axle)
+        delays = np.mean(hits - hits[:, :1], axis=0) * 1e-9
         return Event(kind="vehicle", time_ns=v.last_ns, source=self.source,
                      data={"vehicle": vid, "speed": speed, "entry_time_ns": int(entry),
-                           "n_axles": len(t_first)})
+                           "n_axles": len(t_first),
+                           "axle_offsets": [float(speed * d) for d in delays]})
 
     def _track(self, block: SampleBlock) -> list[Event]:
         name = block.channel.split(":", 1)[1]

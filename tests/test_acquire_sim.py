@@ -196,6 +196,9 @@ def test_axle_tracker_speed_entry_and_axles():
     assert v2["speed"] == pytest.approx(12.5, rel=1e-9)
     assert v1["entry_time_ns"] == pytest.approx(1.5e9, abs=2)  # 10 m at 20 m/s after 1 s
     assert v2["entry_time_ns"] == pytest.approx(10.8e9, abs=2)
+    # Each axle's distance behind the first, as the site file declares its offset.
+    assert v1["axle_offsets"] == pytest.approx([0.0, 3.5, 8.0], abs=1e-6)
+    assert v2["axle_offsets"] == pytest.approx([0.0, 4.0], abs=1e-6)
 
 
 def test_axle_tracker_entry_detector_offset_and_three_detectors():

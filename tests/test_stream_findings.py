@@ -1,10 +1,11 @@
-"""The streaming pipeline reports where the axle detectors contradict the declared speed.
+"""The streaming pipeline reports where the axle detectors contradict the site file.
 
-passage_site identifies each passage with the speed the detectors measured; the declared one is
-compared with it and a discrepancy beyond 3σ and 0.5 % is a ``speed`` finding in the passage's
-result (the form of pipeline/identify/findings.py). The demo's bridge and detectors, two
-passages, in-process (no Zenoh): the same simulated stream goes to a pipeline whose site file
-declares the true speed and to one that declares it 10 % low.
+passage_site identifies each passage with the speed the detectors measured; the declared speed
+and axle spacing are compared with the measured ones and a discrepancy beyond 3σ and 0.5 % is a
+finding in the passage's result (the form of pipeline/identify/findings.py;
+pipeline/stream/declared.py). The demo's bridge and detectors, two passages, in-process (no
+Zenoh): the same simulated stream goes to a pipeline whose site file declares the truth, to one
+that declares the speed 10 % low and to one that declares the axles 10 % closer.
 """
 
 from __future__ import annotations
@@ -83,3 +84,33 @@ def test_declared_speed_10_percent_low_is_a_finding(demo):
         # σ (the declared speed still sets when the detector expects the vehicle to have left,
         # which can move the window's end).
         assert abs(r_off["EI"] - r_ok["EI"]) < 0.1 * r_ok["EI_std"]
+
+
+def test_declared_axle_spacing_10_percent_short_is_a_finding(demo):
+    site, series = demo
+    v = site.vehicles[0]
+    true_offset = v.axles[1].offset
+    short = replace(v, axles=(v.axles[0], replace(v.axles[1], offset=0.9 * true_offset)))
+    off = _run(replace(site, vehicles=(short,)), series)
+    assert [r["status"] for r in off] == ["ok", "ok"]
+    for r in off:
+        assert [f["kind"] for f in r["findings"]] == ["axle_offset"], r["findings"]
+        f = r["findings"][0]
+        assert f["subject"] == "T1a2" and f["unit"] == "m"
+        assert f["declared"] == pytest.approx(0.9 * true_offset)
+        assert abs(f["measured"] - true_offset) < 3 * f["std"]
+        assert 0 < f["std"] < 0.02
+
+
+@pytest.mark.parametrize("offsets", [[0.0], [0.0, float("nan")], [0.0, -4.5], "4.5",
+                                     [0.0, True], [0.0, 1e3]])
+def test_malformed_axle_offsets_are_rejected(demo, offsets):
+    """A vehicle event whose axle_offsets are not n_axles numbers of m in [0, 100] is rejected
+    with the reason, before it can reach the detector."""
+    site, _ = demo
+    pipe = PassagePipeline(site, diagnose=False)
+    pipe.feed_event(Event("vehicle", T0_NS, "axles", data={
+        "vehicle": "V1", "speed": 5.5, "entry_time_ns": T0_NS, "n_axles": 2,
+        "axle_offsets": offsets}))
+    assert pipe.counters.rejected_events == 1
+    assert "axle_offsets must be a list of n_axles = 2 numbers of m" in pipe.last_error

@@ -4,7 +4,8 @@ An event comes from any node that can publish on the site's keys, so it is check
 open or time a passage: times are integers of ns within ``EVENT_SLACK_NS`` of the data clock (the
 end of the latest block; before any block, within ±2⁶² ns of the epoch), and a vehicle event
 has an integer ``entry_time_ns`` under the same rule and a ``speed`` in m/s with
-0 < speed ≤ ``MAX_SPEED_MS``. An event that fails is rejected, counted and logged with the reason
+0 < speed ≤ ``MAX_SPEED_MS`` (and, when given, ``n_axles`` axle_offsets in [0,
+``MAX_AXLE_OFFSET_M``] m). An event that fails is rejected, counted and logged with the reason
 by the caller; it never reaches the detector (one with ``time_ns = 10⁴⁰`` froze the pipeline's
 main loop, one without ``entry_time_ns`` raised KeyError).
 """
@@ -15,9 +16,10 @@ import math
 
 from pipeline.core.block import Event
 
-__all__ = ["EVENT_SLACK_NS", "MAX_SPEED_MS", "event_problem"]
+__all__ = ["EVENT_SLACK_NS", "MAX_AXLE_OFFSET_M", "MAX_SPEED_MS", "event_problem"]
 
 MAX_SPEED_MS = 100.0  # 360 km/h: no road or rail vehicle on a bridge under test is faster
+MAX_AXLE_OFFSET_M = 100.0  # m behind the first axle: longer than any road train
 EVENT_SLACK_NS = 3600 * 10**9  # an hour from the data clock: not an event of this stream
 _ABS_LIMIT_NS = 2**62  # the year 2116
 
@@ -52,4 +54,11 @@ def event_problem(event: Event, clock_ns: int | None) -> str | None:
     if n_axles is not None and (isinstance(n_axles, bool) or not isinstance(n_axles, int)
                                 or not 1 <= n_axles <= 100):
         return f"n_axles must be an integer in [1, 100], got {n_axles!r}"
+    offsets = data.get("axle_offsets")
+    if offsets is not None and not (
+            isinstance(offsets, list) and len(offsets) == (n_axles or len(offsets))
+            and all(isinstance(o, (int, float)) and not isinstance(o, bool) and math.isfinite(o)
+                    and 0 <= o <= MAX_AXLE_OFFSET_M for o in offsets)):
+        return (f"axle_offsets must be a list of n_axles = {n_axles} numbers of m in "
+                f"[0, {MAX_AXLE_OFFSET_M:g}], got {offsets!r}")
     return None

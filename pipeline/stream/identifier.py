@@ -36,7 +36,7 @@ from pipeline.core.event_limits import event_problem
 from pipeline.identify.integrals import Window
 from pipeline.identify.record import fundamental_frequency, identify_passage
 from pipeline.stream.align import ChannelAligner, Gap
-from pipeline.stream.declared import detector_speed_findings
+from pipeline.stream.declared import detector_findings, match_vehicle_events
 from pipeline.stream.detect_types import AxleEvent, DetectParams
 from pipeline.stream.results import PassageResult, of_window
 from pipeline.stream.windows import CompletedPassage, PassageAssembler
@@ -268,13 +268,7 @@ class PassagePipeline:
         if not self.site.vehicles:
             return self.site
         events = self._vehicle_events_of(cp)
-        # Vehicle events name vehicles by the tracker's count, not the site's ids: match them to
-        # the declared vehicles in order of arrival (by id where the ids agree).
-        declared = sorted(self.site.vehicles, key=lambda v: v.entry_time)
-        by_id = {e.data.get("vehicle"): e for e in events}
-        if not any(v.id in by_id for v in declared):
-            by_id = {v.id: e for v, e in zip(declared, sorted(
-                events, key=lambda e: int(e.data["entry_time_ns"])))}
+        by_id = match_vehicle_events(self.site.vehicles, events)
         first_declared = min(v.entry_time for v in self.site.vehicles)
         anchor = (events[0].data["entry_time_ns"] if events else cp.window.onset_ns) - cp.t0_ns
         vehicles = []
@@ -355,8 +349,10 @@ class PassagePipeline:
             res = replace(res, EI_std=float(np.hypot(res.EI_std, res.EI * speed_rel)),
                           notes=[*res.notes, (f"EI_std includes the measured speed's relative "
                                               f"uncertainty {speed_rel:.2e} (axle detectors)")],
-                          findings=[*res.findings, *detector_speed_findings(
-                              self.site.vehicles, site.vehicles, speed_rel)])
+                          findings=[*res.findings, *detector_findings(
+                              self.site.vehicles, match_vehicle_events(
+                                  self.site.vehicles, self._vehicle_events_of(cp)),
+                              speed_rel, cp.rate_hz, len(self.site.axle_detectors))])
         self._last_identification = res
         vehicles = [{"id": v.id, "speed": v.speed, "entry_time": v.entry_time}
                     for v in site.vehicles]
