@@ -1,9 +1,11 @@
 """Reported uncertainty is honest: over many seeds the true EI lies within
 ±2 reported σ in ≥ 90 % of them, and the reported σ is within a factor 1.5 of the observed spread.
 
-White displacement noise, and AR(1) coloured noise with correlation times 0.05 s and 0.2 s (the
-latter close to the 0.25 s batches of the batch-means estimator in ``integrals.fit_baseline``,
-where the AR(1) estimate carries the uncertainty). Each seed is a full dynamic simulation and a full identification (window search included).
+White displacement noise, and AR(1) coloured noise with correlation times 0.05, 0.2 and 0.3 s
+(the latter two close to the 0.25 s batches of the batch-means estimator in
+``integrals.fit_baseline``, where the AR(1) estimate carries the uncertainty; for them the ±2σ
+coverage must also stay ≤ 98 %). Each seed is a full dynamic simulation and a full
+identification (window search included).
 """
 
 from __future__ import annotations
