@@ -20,6 +20,7 @@ BENCHMARKS = {
     "io": "benchmarks.bench_io",
     "e2e": "benchmarks.bench_e2e",
     "view": "benchmarks.bench_view",
+    "demo_coverage": "benchmarks.bench_demo_coverage",
 }
 
 

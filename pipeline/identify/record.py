@@ -14,8 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.ndimage
-import scipy.signal
 
 from pipeline.core.config import SiteConfig
 from pipeline.core.errors import DataError, IdentifiabilityError
@@ -30,7 +28,6 @@ from pipeline.identify.findings import Finding, findings
 from pipeline.identify.integrals import (
     ChannelIntegral,
     Window,
-    fit_baseline,
     integrate_channel,
     window_weights,
 )
@@ -41,12 +38,12 @@ from pipeline.identify.plausibility import (
     check_physical_range,
     plausibility_warnings,
 )
+from pipeline.identify.window import MIN_QUIET, find_window, load_times, response_channels
 from pipeline.structure.beam import StaticSolver, eigenmodes
 from pipeline.structure.influence import influence_lines, sensor_load_vectors
 from pipeline.structure.site_model import site_beam
 
 MODAL_TERMS = (1, 2, 4, 6, 10, 20, 50)
-MIN_QUIET = 20  # samples of quiet record before the load, for the baseline and the noise
 
 
 @dataclass(frozen=True)
@@ -86,6 +83,9 @@ class Identification:
     #: pipeline.identify.plausibility; stable strings, empty when plausible
     warnings: list[str] = field(default_factory=list)
     deck: list[DeckLine] = field(default_factory=list)  # gauge lines across the width
+    #: N m², included in EI: the second-order correction of 1/c's convexity bias (single_ei;
+    #: 0 where σ_EI/EI < 1 %, and for the FE least squares, which does not apply it)
+    bias_correction: float = 0.0
 
     def to_json(self) -> dict:
         """The JSON report: EI, EI_std, method, window, per_sensor, modal_series, …, warnings
@@ -94,6 +94,7 @@ class Identification:
             "EI": self.EI,
             "EI_std": self.EI_std,
             "EI_unit": "N m^2",
+            "bias_correction": self.bias_correction,
             "method": self.method,
             "window": {"start": self.window.start, "end": self.window.end,
                        "tail": self.window.tail, "timed_out": self.window.timed_out},
@@ -112,21 +113,6 @@ class Identification:
             "warnings": list(self.warnings),
             **({"deck": [d.to_json() for d in self.deck]} if self.deck else {}),
         }
-
-
-def response_channels(site: SiteConfig, channels: dict[str, np.ndarray]) -> list[tuple]:
-    """(sensor, channel name) for every configured sensor that has a channel in the data."""
-    out = []
-    for s in site.sensors:
-        name = ("w:" if s.quantity == "displacement" else "e:") + s.id
-        if name in channels:
-            out.append((s, name))
-    if not out:
-        expected = ", ".join(("w:" if s.quantity == "displacement" else "e:") + s.id
-                             for s in site.sensors)
-        raise DataError(f"no response channel of a configured sensor in the data (expected one "
-                        f"of {expected}; got {', '.join(sorted(channels))})")
-    return out
 
 
 _MODES: dict[tuple[int, int], tuple] = {}
@@ -148,88 +134,6 @@ def cached_modes(beam, n_modes: int):
 def fundamental_frequency(site: SiteConfig, EI: float) -> float:
     """f₁ (Hz) of the FE model at the given EI."""
     return float(cached_modes(site_beam(site, EI), 1).frequencies_hz[0])
-
-
-def load_times(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray]) -> tuple:
-    """(first time a load can be on the structure, time the last load has left), s."""
-    L = site.structure.length
-    first, last = np.inf, -np.inf
-    for v in site.vehicles:
-        pos = channels.get(f"x:{v.id}")
-        if pos is None:
-            t_in, t_out = v.entry_time, v.entry_time + (L + v.length) / v.speed
-        else:
-            on = (pos >= 0) & (pos - v.length <= L)
-            if not np.any(on):
-                raise DataError(f"channel x:{v.id}: the vehicle is never on the structure")
-            t_in, t_out = t[np.argmax(on)], t[len(on) - 1 - np.argmax(on[::-1])]
-        first, last = min(first, t_in), max(last, t_out)
-    for p in site.pulses:
-        F = channels.get(p.channel)
-        if F is None:
-            raise DataError(f"pulse {p.id}: its force channel {p.channel} is not in the data")
-        dev = np.abs(F - np.median(F[: max(20, len(F) // 20)]))
-        thr = 0.05 * dev.max()
-        hit = np.nonzero(dev > thr)[0]
-        first, last = min(first, t[hit[0]]), max(last, t[hit[-1]])
-    if not np.isfinite(first):
-        raise DataError("the site declares no vehicle and no pulse: nothing loads the structure")
-    if first >= t[-1] or last <= t[0]:
-        raise DataError(f"the loads are on the structure from {first:.6g} s to {last:.6g} s, "
-                        f"outside the record ({t[0]:.6g} … {t[-1]:.6g} s): check the vehicles' "
-                        "entry_time (s from the record's time origin) and speed")
-    return float(first), float(last)
-
-
-def find_window(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
-                f1_hz: float) -> Window:
-    """Batch window: from just before the first load to the end of a hold of ``hold_periods``
-    fundamental periods during which every response channel stays within decay_k·σ of its
-    baseline, searched from the time the last load left (docs/method.md §6.1)."""
-    opts = site.identify
-    first, last = load_times(site, t, channels)
-    period = 1.0 / f1_hz
-    # The baseline comes from whatever quiet data the record has before the load (up to
-    # pre_window): a B-WIM record holds a few tenths of a second, and the baseline's
-    # uncertainty from so few samples is carried into σ_W₀ (docs/method.md §5.1).
-    margin = min(0.5, 0.1 * opts.pre_window, 0.5 * max(first - t[0], 0.0))
-    start = first - margin
-    quiet = (t >= start - opts.pre_window) & (t < start)
-    if quiet.sum() < MIN_QUIET:
-        raise DataError(f"the record starts at {t[0]:.3f} s, too close to the first load at "
-                        f"{first:.3f} s: {int(quiet.sum())} quiet samples before it, the "
-                        f"baseline needs ≥ {MIN_QUIET}")
-    hold = opts.hold_periods * period
-    envelope = np.zeros(len(t))
-    for _, name in response_channels(site, channels):
-        y = channels[name]
-        base = fit_baseline(t[quiet], y[quiet], start, channel=name)
-        dev = np.abs(y - base.offset)
-        # Noise-free records: a threshold relative to the peak instead of σ = 0.
-        scale = max(base.sigma * opts.decay_k, 1e-4 * dev.max(), 1e-300)
-        envelope = np.maximum(envelope, dev / scale)
-    dt = float(t[1] - t[0])
-    # Envelope: RMS over half a fundamental period (zero crossings do not count), as the
-    # streaming detector's. A running max would never settle on a noisy record: the largest of
-    # n Gaussian samples is ≈ σ·sqrt(2 ln n), 2.9 σ for the 64 samples of half a period at
-    # 500 Hz, so a decayed free vibration was reported timed out.
-    size = max(1, int(0.5 * period / dt))
-    env = np.sqrt(np.maximum(scipy.ndimage.uniform_filter1d(envelope**2, size=size,
-                                                            origin=(size - 1) // 2), 0.0))
-    below = env < 1.0
-    i_last = int(np.searchsorted(t, last))
-    n_hold = max(2, round(hold / dt))
-    run = 0
-    for i in range(i_last, len(t)):
-        run = run + 1 if below[i] else 0
-        if run >= n_hold:
-            end = t[i]
-            if end - start > opts.max_duration:
-                break
-            return Window(float(start), float(end), float(t[i] - t[i - n_hold + 1]))
-    end = min(t[-1], start + opts.max_duration)
-    return Window(float(start), float(end), float(min(hold, end - last)) if end > last else 0.0,
-                  timed_out=True)
 
 
 def _build_parameters(site: SiteConfig, beam) -> list[Parameter]:
@@ -319,8 +223,8 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     check_load_is_seen([name for _, name in responses], W, W_std, A)
 
     rigid = all(s.k_v is None and s.k_r is None for s in site.structure.supports)
-    EI, EI_std, chi2, dof, method, params = _estimate(site, beam, sensors, loads, A, A_std, W,
-                                                      W_std, rigid, notes)
+    EI, EI_std, chi2, dof, method, params, bias = _estimate(site, beam, sensors, loads, A, A_std,
+                                                            W, W_std, rigid, notes)
     per_sensor = [_sensor_result(sen, name, ci, a, a_sd)
                   for (sen, name), ci, a, a_sd in zip(responses, integrals, A, A_std)]
     modal = {}
@@ -331,7 +235,7 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     deck, deck_notes = deck_lines(site, per_sensor)
     return Identification(EI, EI_std, method, window, per_sensor, modal, params, chi2, dof,
                           notes + deck_notes, load_sources, f1, findings(site, t, channels),
-                          warnings, deck)
+                          warnings, deck, bias)
 
 
 def _window_and_f1(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
@@ -353,12 +257,14 @@ def _window_and_f1(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarr
 
 def _estimate(site: SiteConfig, beam, sensors, loads: LoadIntegral, A, A_std, W, W_std,
               rigid: bool, notes: list[str]):
-    """(EI, EI_std, chi2, dof, method, params): one EI in closed form (docs/method.md §3.2), or
-    the FE least squares over the declared parameters (§4)."""
+    """(EI, EI_std, chi2, dof, method, params, bias_correction): one EI in closed form
+    (docs/method.md §3.2, its 1/c bias corrected, §5.4), or the FE least squares over the
+    declared parameters (§4; bias_correction 0)."""
     params_spec = site.identify.parameters
+    bias = 0.0
     if params_spec == ("EI",) and rigid:
         est = single_ei(A, W, W_std, A_std)
-        EI, EI_std, chi2, dof = est.EI, est.EI_std, est.chi2, est.dof
+        EI, EI_std, chi2, dof, bias = est.EI, est.EI_std, est.chi2, est.dof, est.bias_correction
         method = "static substitute, influence lines" + (
             " (point pulse)" if site.pulses and not site.vehicles else "")
         params = {"EI": (EI, EI_std, "N m^2")}
@@ -379,7 +285,7 @@ def _estimate(site: SiteConfig, beam, sensors, loads: LoadIntegral, A, A_std, W,
         method = "static substitute, FE least squares (" + ", ".join(fit.names) + ")"
         if not rigid and params_spec == ("EI",):
             notes.append("elastic supports declared: EI fitted with the FE model, springs fixed")
-    return EI, EI_std, chi2, dof, method, params
+    return EI, EI_std, chi2, dof, method, params, bias
 
 
 def _sensor_result(sen, name: str, ci: ChannelIntegral, a: float, a_sd: float) -> SensorResult:
