@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -104,7 +105,9 @@ def test_signal_mid_run_stops_everything_and_closes_the_log(tmp_path: Path, sig)
     viewer = FoxgloveClient(f"ws://127.0.0.1:{demo.view_port}")
     assert viewer.wait_for(lambda: bool(viewer.messages.get("/bridgeid/w/s4")), 30)
     demo.proc.send_signal(sig)
+    t0 = time.monotonic()
     rc, err = demo.finish(60)
+    print(f"\n{signal.Signals(sig).name}: stopped in {time.monotonic() - t0:.1f} s")
     assert viewer.closed.wait(10), "the live view outlived the run"
     viewer.close()
     assert rc == 128 + sig, (rc, err[-2000:])

@@ -338,7 +338,7 @@ class PipelineService:
         self.stop_event.set()
         if self.subscriber is not None:
             self.subscriber.close()
-        self.pipeline.close()  # finishes the diagnoses in progress (their results are logged)
+        self.pipeline.close()  # the diagnosis in progress gets a few seconds, then is skipped
         self._outbox.put(None)
         self._sender.join(timeout=10.0)
         if self.recorder is not None:

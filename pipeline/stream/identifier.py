@@ -21,8 +21,6 @@ the entry time; W₀ and hence EI do not).
 from __future__ import annotations
 
 import logging
-import queue
-import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -38,6 +36,7 @@ from pipeline.identify.record import fundamental_frequency, identify_passage
 from pipeline.stream.align import ChannelAligner, Gap
 from pipeline.stream.declared import detector_findings, match_vehicle_events
 from pipeline.stream.detect_types import AxleEvent, DetectParams
+from pipeline.stream.diagnosis_worker import DiagnosisWorker
 from pipeline.stream.results import PassageResult, of_window
 from pipeline.stream.windows import CompletedPassage, PassageAssembler
 
@@ -101,13 +100,10 @@ class PassagePipeline:
         self.diagnose = diagnose
         # The live pipeline closes the loop on a worker thread (a diagnosis takes seconds; the
         # stream must go on); replay and tests do it in line, so results come in a fixed order.
-        self._jobs: queue.Queue | None = None
-        self._worker: threading.Thread | None = None
+        self._worker: DiagnosisWorker | None = None
         if diagnose and diagnose_async:
-            self._jobs = queue.Queue()
-            self._worker = threading.Thread(target=self._diagnose_loop, name="diagnosis",
-                                            daemon=True)
-            self._worker.start()
+            self._worker = DiagnosisWorker(lambda job: self.diagnosis(*job), self._publish,
+                                           self._skipped_diagnosis)
         # Start of the data after the last gap (or of the stream: a pipeline restarted mid-
         # passage sees its data resume): a passage that may have begun before it is incomplete.
         self._resume_ns: int | None = None
@@ -246,10 +242,10 @@ class PassagePipeline:
             if self.diagnose and result.identified:
                 job = (cp, result, self._last_identification, self.passage_site(cp),
                        self._take_temperature())
-                if self._jobs is not None:
-                    self._jobs.put(job)
+                if self._worker is not None:
+                    self._worker.submit(job)
                 else:
-                    self._run_diagnosis(job)
+                    self._publish(self.diagnosis(*job))
         for a in self._assembler.pop_aborted():
             self.counters.aborted += 1
             self._publish(PassageResult(self._next_number(), self.site.name, "aborted",
@@ -363,40 +359,19 @@ class PassagePipeline:
     @property
     def pending_diagnoses(self) -> int:
         """Diagnoses queued or running on the worker (0 without one)."""
-        return self._jobs.unfinished_tasks if self._jobs is not None else 0
+        return self._worker.pending if self._worker is not None else 0
 
     def close(self) -> None:
-        """Stop the worker (idempotent): the diagnosis in progress finishes; those still queued
-        are reported as skipped, not dropped silently."""
-        if self._worker is None:
-            return
-        while True:
-            try:
-                job = self._jobs.get_nowait()
-            except queue.Empty:
-                break
-            cp, result = job[0], job[1]
-            self._publish(of_window(
-                cp, result.passage, self.site.name, "diagnosis", "skipped",
-                reason="the pipeline stopped before the loop was closed on this passage "
-                       "(re-run `bridgeid identify` on the log)"))
-            self._jobs.task_done()
-        self._jobs.put(None)
-        self._worker.join()
-        self._worker = None
+        """Stop the worker (idempotent): queued diagnoses, and one still running after
+        STOP_WAIT_S, are reported as skipped, not dropped silently."""
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
 
-    def _diagnose_loop(self) -> None:
-        while True:
-            job = self._jobs.get()
-            try:
-                if job is None:
-                    return
-                self._run_diagnosis(job)
-            finally:
-                self._jobs.task_done()
-
-    def _run_diagnosis(self, job) -> None:
-        self._publish(self.diagnosis(*job))
+    def _skipped_diagnosis(self, job, why: str) -> PassageResult:
+        cp, result = job[0], job[1]
+        return of_window(cp, result.passage, self.site.name, "diagnosis", "skipped",
+                         reason=f"{why} (re-run `bridgeid identify` on the log)")
 
     def _take_temperature(self) -> float | None:
         """Mean of the T: channels since the last passage (and start a new mean)."""
