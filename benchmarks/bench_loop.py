@@ -5,8 +5,8 @@ eight displacement sensors, one two-axle truck at 15 m/s, 100 Hz, clean data (th
 round over the library runs, nothing is added) and data with an undeclared rotational restraint
 (one effect added, a second round runs); then field-like short records
 (tests/support/field.py: six strain gauges across a slab at 512 Hz, about 2 s, where the loop adds
-the load distribution and the end fixity); one long record (8 sensors × 60 s × 1 kHz) and the
-demo's passage. Times are wall-clock medians of ``repeats`` runs.
+the load distribution and the end fixity); the demo's passage, and with ``--long`` one long
+record (8 sensors × 60 s × 1 kHz). Times are wall-clock medians of ``repeats`` runs.
 """
 
 from __future__ import annotations
@@ -66,7 +66,10 @@ def _demo_passage():
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_loop", description=__doc__)
     ap.add_argument("--repeats", type=int, default=3, help="timed repeats per case (median)")
-    repeats = ap.parse_args(argv).repeats
+    ap.add_argument("--long", action="store_true",
+                    help="also the 8 sensors × 60 s × 1 kHz record (minutes per diagnosis)")
+    args = ap.parse_args(argv)
+    repeats = args.repeats
     print("closed-loop diagnosis, one passage, 8 displacement sensors, 3 spans, 100 Hz")
     for restrained in (False, True):
         declared, rec = _case(restrained, 1)
@@ -91,16 +94,18 @@ def main(argv: list[str] | None = None) -> int:
               f"one model evaluation {np.median(evals) * 1e3:.2f} ms); effects "
               f"{list(d.effect_names)}, EI {d.EI_before / EI_TRUE - 1:+.2%} → "
               f"{d.EI_after / EI_TRUE - 1:+.2%}")
-    for label, (site, t, channels, EI_true) in (("8 sensors × 60 s × 1 kHz", _long_record()),
-                                                 ("the demo's passage", _demo_passage())):
+    cases = [("the demo's passage", _demo_passage)]
+    if args.long:
+        cases.insert(0, ("8 sensors × 60 s × 1 kHz", _long_record))
+    for label, make in cases:
+        site, t, channels, EI_true = make()
         ident = identify_passage(site, t, channels)
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
             d = diagnose(site, t, channels, ident)
             times.append(time.perf_counter() - t0)
-        print(f"{label} ({len(t)} samples, model grid {d.passage.meta['model_rate_hz']:.1f} Hz, "
-              f"{len(d.passage.t)} samples): diagnosis {np.median(times):.3f} s; effects "
+        print(f"{label} ({len(t)} samples): diagnosis {np.median(times):.3f} s; effects "
               f"{list(d.effect_names)}, EI {d.EI_before / EI_true - 1:+.3%} → "
               f"{d.EI_after / EI_true - 1:+.3%}")
     print("field-like short records: 6 strain gauges across the width, 512 Hz, cut to ±10 m")

@@ -25,11 +25,8 @@ def _noise_free():
 def test_quasi_static_prediction_is_the_simulators_influence_line_response():
     _, rec, _, p = _noise_free()
     parts = p.predict_parts(p.base_state(EI_TRUE))._asdict()
-    # The model's grid is the record's, decimated (every q-th sample): compare there.
-    on_grid = np.searchsorted(rec.t, p.t)
-    assert np.array_equal(rec.t[on_grid], p.t)
     for i, s in enumerate(p.sensors):
-        qs = rec.response.quasi_static[s.id][on_grid]
+        qs = rec.response.quasi_static[s.id]
         assert np.max(np.abs(parts["quasi_static"][:, i] - qs)) < 1e-9 * np.abs(qs).max()
 
 

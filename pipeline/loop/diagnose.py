@@ -144,8 +144,7 @@ class Diagnosis:
                           "residual_before": self.base.residuals.to_json(),
                           "residual_after": self.final.residuals.to_json(),
                           "candidates": tried, "notes": self.notes,
-                          "lowpass_hz": p.f_c, "model_rate_hz": p.meta.get("model_rate_hz"),
-                          "f1_model_hz": p.f1_hz,
+                          "lowpass_hz": p.f_c, "f1_model_hz": p.f1_hz,
                           "f1_measured_hz": p.meta.get("f1_measured_hz"),
                           "f1_measured_note": p.meta.get("f1_note", ""),
                           "residual_samples": {s.id: s.n

@@ -39,7 +39,7 @@ from pipeline.identify.integrals import Window, fit_baseline, window_weights
 from pipeline.identify.record import Identification, load_times, response_channels
 from pipeline.loop.banded_stiffness import BandedStiffness
 from pipeline.loop.free_vibration import measured_f1
-from pipeline.loop.time_grid import gradient, lowpass, lowpass_sos, model_decimation, noise_gain
+from pipeline.loop.zero_phase import filtfilt
 from pipeline.sim.tracks import AxleTrack
 from pipeline.structure.beam import Beam, eigenmodes, hermite_shape, mass_matrix
 from pipeline.structure.influence import SensorSpec, clamped_end_moment, sensor_load_vectors
@@ -47,6 +47,8 @@ from pipeline.structure.site_model import site_beam
 
 #: Low-pass cut-off as a fraction of the fundamental frequency f₁ (zero-phase Butterworth).
 FC_RATIO = 0.5
+#: Order of the Butterworth low-pass (applied forwards and backwards: twice the attenuation).
+LP_ORDER = 4
 #: Model-error floor: relative to each sensor's peak quasi-static response, added in quadrature
 #: to the low-passed noise σ of the time-domain residual. The forward model is first order in
 #: (load frequency / f₁)² and uses the design mass; this floor keeps its second-order error
@@ -78,6 +80,35 @@ class ModelState:
     lag: np.ndarray
     drift_free: bool = False
     share: np.ndarray | None = None
+
+
+def lowpass_sos(f_c: float, rate_hz: float) -> np.ndarray:
+    """Butterworth low-pass (second-order sections), cut-off f_c (Hz)."""
+    return scipy.signal.butter(LP_ORDER, min(f_c, 0.45 * rate_hz), btype="lowpass",
+                               fs=rate_hz, output="sos")
+
+
+def lowpass(sos: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Zero-phase filter along axis 0 (applied to measurement and prediction alike)."""
+    return filtfilt(sos, x)
+
+
+def _gradient(f: np.ndarray, dx: float) -> np.ndarray:
+    """``numpy.gradient(f, dx, axis=0)`` (central differences, one-sided first-order at the
+    ends), with numpy's own operations, without its per-call axis handling."""
+    out = np.empty_like(f)
+    out[1:-1] = (f[2:] - f[:-2]) / (2.0 * dx)
+    out[0] = (f[1] - f[0]) / dx
+    out[-1] = (f[-1] - f[-2]) / dx
+    return out
+
+
+def noise_gain(sos: np.ndarray, n: int = 4096) -> float:
+    """Σ h² of the zero-phase filter: white noise of variance σ² comes out with σ²·gain."""
+    x = np.zeros(n)
+    x[n // 2] = 1.0
+    h = filtfilt(sos, x)
+    return float(h @ h)
 
 
 class PredictionParts(NamedTuple):
@@ -171,25 +202,11 @@ class ForwardModel:
         # The cut-off follows the lower of the model's and the measured fundamental: an
         # undeclared soft bearing lowers f₁, and free vibration must not leak through.
         f_c = FC_RATIO * min(f1, f1_meas or f1)
-        S = np.maximum(rate_var, sigma**2 * dt)  # long-run variance rate (σ²Δt for white noise)
-        q = model_decimation(rate, f_c, bool(site.pulses))
-        model_channels = channels
-        if q > 1:
-            # The model on a grid q times coarser (docs/method.md §7.2): the measurement and the
-            # measured load paths are anti-aliased at 0.8 × its Nyquist (≥ 9.6 f_c, flat below
-            # f_c), then sampled. W_meas stays the full-rate integral.
-            aa = lowpass_sos(0.4 * rate / q, rate)
-            y = lowpass(aa, y)[::q]
-            model_channels = {k: lowpass(aa, np.asarray(v, float))[::q]
-                              for k, v in channels.items() if k[:2] in ("x:", "F:")}
-            t, quiet, dt, rate = t[::q], quiet[::q], dt * q, rate / q
-            # Measured and modelled W₀ by the same quadrature on the same grid.
-            w = window_weights(t, window)
-            W_meas = w @ y
         sos = lowpass_sos(f_c, rate)
         y_lp = lowpass(sos, y)
         gain = noise_gain(sos)
-        sigma_lp = np.sqrt(S * gain / dt)
+        # Long-run variance rate S covers coloured noise too (S = σ²Δt for white noise).
+        sigma_lp = np.sqrt(np.maximum(rate_var, sigma**2 * dt) * gain / dt)
         step = max(1, int(np.floor(rate / (2.0 * f_c))))
         edge = int(np.ceil(0.5 / f_c / dt))  # filter start-up at the record ends
         td_index = np.arange(edge, len(t) - edge, step)
@@ -206,7 +223,7 @@ class ForwardModel:
         EI0 = float(ident.EI)
         n_modes = min(N_DAMPING_MODES, beam.n_dof - 2)
         modes = eigenmodes(beam.with_EI(beam.EI * EI0), n_modes)
-        tracks, measured = _tracks(site, t, model_channels, quiet)
+        tracks, measured = _tracks(site, t, channels, quiet)
         st = site.structure
         p = cls(site=site, t=t, sensors=sensors, channel_names=names, y=y, y_lp=y_lp, weights=w,
                 window=window, W_meas=W_meas, W_std=W_std, sigma=sigma, sigma_lp=sigma_lp,
@@ -217,7 +234,6 @@ class ForwardModel:
                 zeta=st.damping_ratio, tracks=tracks, positions_measured=measured,
                 base_k_v=[s.k_v for s in st.supports], base_k_r=[s.k_r for s in st.supports])
         p.meta["f1_measured_hz"] = f1_meas
-        p.meta["model_rate_hz"] = rate
         p.meta["f1_note"] = f1_found.note
         p._psi = Q.T @ modes.shapes
         tt = t - window.start
@@ -356,8 +372,8 @@ class ForwardModel:
                     qs[:, i] += (self.corr_z[i] / EI_el[ce[0]]) * load * self._end_moment(
                         tr, ce)
         dt = self.dt
-        acc = gradient(gradient(inert, dt), dt)
-        damp = gradient(pm, dt) @ ((2.0 * self.zeta / omega**3)[:, None] * self._psi.T)
+        acc = _gradient(_gradient(inert, dt), dt)
+        damp = _gradient(pm, dt) @ ((2.0 * self.zeta / omega**3)[:, None] * self._psi.T)
         r = qs - acc - damp
         for a in (qs, acc, damp, r):
             a.flags.writeable = False
