@@ -48,8 +48,14 @@ import numpy as np
 
 from pipeline.core.errors import ConfigError, DataError
 from pipeline.stream._grid import index_at_or_after, sample_time_ns
+from pipeline.stream.detect_cf import (
+    QuantisedHistory,
+    onset_bounds,
+    quantise,
+    squared_deviation,
+)
+from pipeline.stream.detect_cf import runs as _runs
 from pipeline.stream.detect_types import (
-    CLIP,
     NOISE_RATIO,
     QMAX,
     SCALE,
@@ -73,23 +79,25 @@ def split_channels(names: Sequence[str], params: DetectParams) -> tuple[list[str
     return response, force
 
 
-def reference_stats(window: np.ndarray, sigma_floor: float) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std (ddof 1) per row of a C-contiguous (channels, pre) window; σ floored > 0."""
-    mu = window.mean(axis=1)
-    sig = np.maximum(window.std(axis=1, ddof=1), sigma_floor)
+def reference_stats(window: np.ndarray, sigma_floor: float,
+                    overwrite: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std (ddof 1) per row of a C-contiguous (channels, pre) window; σ floored > 0.
+
+    The same operations as ``window.mean(axis=1)`` and ``window.std(axis=1, ddof=1)``, so the
+    same bits, without computing the mean twice; ``overwrite`` lets the window hold the
+    deviations (no temporary of the window's size).
+    """
+    n = window.shape[1]
+    mu = np.add.reduce(window, axis=1) / n
+    dev = np.subtract(window, mu[:, None], out=window if overwrite else None)
+    np.multiply(dev, dev, out=dev)
+    sig = np.maximum(np.sqrt(np.add.reduce(dev, axis=1) / (n - 1)), sigma_floor)
     return mu, np.where(sig > 0, sig, np.finfo(np.float64).tiny)
 
 
-def _runs(flags: np.ndarray, carry: int) -> np.ndarray:
-    """Length of the run of True ending at each position, continuing a run of ``carry``."""
-    idx = np.arange(flags.shape[0])
-    last_false = np.where(flags, -1, idx)
-    np.maximum.accumulate(last_false, out=last_false)
-    runs = idx - last_false
-    return np.where(last_false < 0, runs + carry, runs)
-
-
 def _stack(frame: Mapping[str, np.ndarray], names: Sequence[str], n: int | None) -> np.ndarray:
+    """The rows ``names`` of a frame as one (len(names), n) float64 array (finiteness is checked
+    by the caller, on the block's extremes)."""
     rows = []
     for name in names:
         if name not in frame:
@@ -102,11 +110,19 @@ def _stack(frame: Mapping[str, np.ndarray], names: Sequence[str], n: int | None)
         rows.append(row)
     if not rows:
         return np.zeros((0, n or 0))
-    out = rows[0][np.newaxis, :] if len(rows) == 1 else np.stack(rows)
-    if not np.all(np.isfinite(out)):
-        bad = [nm for nm, r in zip(names, rows) if not np.all(np.isfinite(r))]
-        raise DataError(f"non-finite samples in channel(s) {bad}")
-    return out
+    # concatenate + reshape: a quarter of np.stack's cost on 100-sample rows.
+    return rows[0][np.newaxis, :] if len(rows) == 1 else np.concatenate(rows).reshape(len(rows), n)
+
+
+def _nonfinite(names: Sequence[str], rows: np.ndarray) -> list[str]:
+    return [nm for nm, r in zip(names, rows) if not np.all(np.isfinite(r))]
+
+
+def _row_selector(rows: list[int]) -> slice | list[int]:
+    """A slice when ``rows`` are consecutive (a view instead of a fancy-indexing copy)."""
+    if rows and rows == list(range(rows[0], rows[0] + len(rows))):
+        return slice(rows[0], rows[0] + len(rows))
+    return rows
 
 
 class DecayDetector:
@@ -139,14 +155,21 @@ class DecayDetector:
         self.n = SampleCounts.of(params, self.rate_hz)
         nr = len(self.response)
         self._ring = RingBuffer(nr, self.n.pre)
-        self._qhist = np.full((nr, self.n.env - 1), QMAX, dtype=np.int64)
+        self._window = np.empty((nr, self.n.pre))  # scratch of the reference computation
+        self._qhist = QuantisedHistory(nr, self.n.env)
         self._thr = math.ceil(params.k_off**2 * self.n.env * SCALE)
         self._kon2 = params.k_on * params.k_on
         self._names = list(channels)
-        self._rows_r = [self._names.index(c) for c in self.response]
-        self._rows_f = [self._names.index(c) for c in self.force]
+        self._rows_r = _row_selector([self._names.index(c) for c in self.response])
+        self._rows_f = _row_selector([self._names.index(c) for c in self.force])
         self._mu: np.ndarray | None = None
         self._sig: np.ndarray | None = None
+        # Bounds of a calm block (detect_cf.onset_bounds); before the first reference every
+        # finite sample is calm (nothing can start), so the same test checks finiteness.
+        self._lo = np.full(nr, -np.finfo(np.float64).max)
+        self._hi = np.full(nr, np.finfo(np.float64).max)
+        self._f_hi = (np.finfo(np.float64).max if params.force_threshold is None
+                      else float(params.force_threshold))
         self._i = 0  # absolute index of the next sample
         self._active = False
         self._run_on = 0
@@ -159,7 +182,6 @@ class DecayDetector:
         self._events: list[tuple[int, int, int]] = []  # (index, order, earliest-end index)
         self._n_events = 0
         self._done: list[PassageWindow] = []
-        self._menv = QMAX
         self.fired = 0
         self.late_events = 0
         self.ignored_events = 0
@@ -196,7 +218,7 @@ class DecayDetector:
             self._ee = max(self._ee, ee)
             ref = self._reference_at(idx) if retro and idx < self._onset else None
             if ref is not None:  # the reference freezes at the onset: the one in effect at idx
-                self._mu, self._sig = ref
+                self._set_reference(*ref)
                 self._onset = idx
                 self._start = max(idx - self.n.lead, self._prev_end + 1, 0)
             return
@@ -204,7 +226,7 @@ class DecayDetector:
         if ref is None:
             self.ignored_events += 1
             return
-        self._mu, self._sig = ref
+        self._set_reference(*ref)
         self._activate(idx, ee)
 
     def _reference_at(self, idx: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -222,7 +244,11 @@ class DecayDetector:
             self._check_start(start_ns)
         y = _stack(channels, self.response, None)
         f = _stack(channels, self.force, y.shape[1])
-        return self._run(y, f)
+        calm = self._calm_block(y, f)
+        if calm is None:
+            bad = _nonfinite(self.response, y) or _nonfinite(self.force, f)
+            raise DataError(f"non-finite samples in channel(s) {bad}")
+        return self._run(y, f, calm)
 
     def update_stacked(self, arr: np.ndarray, start_ns: int | None = None) -> DecayDetector:
         """Like :meth:`update` for an array of shape (len(channels), n) whose rows follow the
@@ -235,10 +261,10 @@ class DecayDetector:
             self._check_start(start_ns)
         y = arr[self._rows_r]
         f = arr[self._rows_f] if self._rows_f else arr[:0]
-        if not np.all(np.isfinite(y)) or not np.all(np.isfinite(f)):
-            bad = [c for c, r in zip(self._names, arr) if not np.all(np.isfinite(r))]
-            raise DataError(f"non-finite samples in channel(s) {bad}")
-        return self._run(y, f)
+        calm = self._calm_block(y, f)
+        if calm is None:
+            raise DataError(f"non-finite samples in channel(s) {_nonfinite(self._names, arr)}")
+        return self._run(y, f, calm)
 
     def _check_start(self, start_ns: int) -> None:
         expect = sample_time_ns(self.t0_ns, self.rate_hz, self._i)
@@ -246,11 +272,36 @@ class DecayDetector:
             raise DataError(f"frame starts at {start_ns} ns, detector expects {expect} ns "
                             "(gap: start a new detector)")
 
-    def _run(self, y: np.ndarray, f: np.ndarray) -> DecayDetector:
+    def _calm_block(self, y: np.ndarray, f: np.ndarray) -> tuple | None:
+        """Per-channel extremes of the block and whether they are calm under the reference in
+        effect (no sample can give onset evidence or exceed the force threshold:
+        detect_cf.onset_bounds); None when a sample is not finite."""
+        if y.shape[1] == 0:
+            return (None, None, None, True)
+        ymax, ymin = y.max(axis=1), y.min(axis=1)
+        fmax = f.max(axis=1) if f.shape[0] else None
+        calm = self._calm(ymax, ymin, fmax)
+        # NaN fails every comparison and ±inf every finite bound: a calm block is finite.
+        if not calm and not (np.all(np.isfinite(ymax)) and np.all(np.isfinite(ymin))
+                             and (fmax is None or np.all(np.isfinite(fmax)))):
+            return None
+        return (ymax, ymin, fmax, calm)
+
+    def _calm(self, ymax: np.ndarray, ymin: np.ndarray, fmax: np.ndarray | None) -> bool:
+        return bool((ymax <= self._hi).all() and (ymin >= self._lo).all()
+                    and (fmax is None or (fmax <= self._f_hi).all()))
+
+    def _run(self, y: np.ndarray, f: np.ndarray, block: tuple) -> DecayDetector:
+        ymax, ymin, fmax, calm = block
+        n_ = self.n
         n = y.shape[1]
         pos = 0
         while pos < n:
-            pos = self._segment(y, f, pos)
+            a = self._i
+            if (a % n_.ref == 0 and not self._active and a >= n_.pre
+                    and a >= self._ref_ok_from and self._refresh_reference(a)):
+                calm = self._calm(ymax, ymin, fmax)  # new bounds (the block's extremes hold)
+            pos = self._segment(y, f, pos, calm)
         return self
 
     # -- outputs -----------------------------------------------------------------------------
@@ -284,43 +335,58 @@ class DecayDetector:
     @property
     def envelope(self) -> float:
         """Latest RMS envelope in units of the reference σ (max over response channels)."""
-        return math.sqrt(self._menv / (self.n.env * SCALE))
+        if self._i == 0:
+            return math.sqrt(QMAX / (self.n.env * SCALE))
+        menv = int(self._qhist.catch_up(self._ring, self._i).sum(axis=1).max())
+        return math.sqrt(menv / (self.n.env * SCALE))
 
     # -- internals ---------------------------------------------------------------------------
     def _time(self, i: int) -> int:
         return sample_time_ns(self.t0_ns, self.rate_hz, i)
 
-    def _segment(self, y: np.ndarray, f: np.ndarray, pos: int) -> int:
-        """Process samples from ``pos`` up to the next reference boundary or event; return end."""
+    def _segment(self, y: np.ndarray, f: np.ndarray, pos: int, calm: bool) -> int:
+        """Process samples from ``pos`` up to the next reference boundary or event; return end.
+
+        calm: no sample of the block can give onset evidence or force under the reference in
+        effect. An idle segment that is calm (or has no reference yet) and has no event due
+        changes nothing but the sample count: it only goes into the ring, and its quantised d²
+        are left for the history to compute if a passage needs them.
+        """
         n_ = self.n
         base = self._i - pos  # absolute index of y[:, 0]
         a = self._i
-        if a % n_.ref == 0 and not self._active and a >= n_.pre and a >= self._ref_ok_from:
-            self._refresh_reference(a)
         end = min(y.shape[1], (a // n_.ref + 1) * n_.ref - base)
-        if self._events and self._events[0][0] > a:
+        due = bool(self._events) and self._events[0][0] <= a
+        if self._events and not due:
             end = min(end, self._events[0][0] - base)
         ys = y[:, pos:end]
-        length = end - pos
+        if not due and not self._active and (calm or self._mu is None):
+            self._run_on = 0  # no onset evidence in a calm segment (and none before a reference)
+        else:
+            self._segment_exact(ys, f[:, pos:end], a)
+        self._ring.push(ys)
+        self._i = base + end
+        return end
 
-        # Characteristic functions of this segment (one reference throughout).
+    def _segment_exact(self, ys: np.ndarray, fs: np.ndarray, a: int) -> None:
+        """Samples ``a …`` (``ys``, one reference throughout) through the state machine, with
+        the characteristic functions of every sample."""
+        n_ = self.n
+        length = ys.shape[1]
         if self._mu is not None:
-            d = (ys - self._mu[:, None]) / self._sig[:, None]
-            sq = d * d
+            sq = squared_deviation(ys, self._mu, self._sig)
             exceed = (sq > self._kon2).any(axis=0)
-            q = np.rint(np.minimum(sq, CLIP, out=sq) * SCALE).astype(np.int64)
+            q = quantise(sq)
         else:
             exceed = np.zeros(length, dtype=bool)
             q = np.full(ys.shape, QMAX, dtype=np.int64)
-        qq = np.concatenate((self._qhist, q), axis=1)
+        qq = np.concatenate((self._qhist.catch_up(self._ring, a)[:, 1:], q), axis=1)
         c0 = np.zeros((qq.shape[0], qq.shape[1] + 1), dtype=np.int64)
         np.cumsum(qq, axis=1, out=c0[:, 1:])
         msum = (c0[:, n_.env:] - c0[:, : length]).max(axis=0)
-        if n_.env > 1:
-            self._qhist = qq[:, qq.shape[1] - (n_.env - 1):]
-        self._menv = int(msum[-1])
-        if f.shape[0]:
-            forced = (f[:, pos:end] > self.params.force_threshold).any(axis=0)
+        self._qhist.advance(qq[:, qq.shape[1] - n_.env:], a + length)
+        if fs.shape[0]:
+            forced = (fs > self.params.force_threshold).any(axis=0)
         else:
             forced = np.zeros(length, dtype=bool)
 
@@ -336,7 +402,14 @@ class DecayDetector:
             else:
                 self.ignored_events += 1
 
-        # State machine, hopping from transition to transition.
+        self._hop(a, s, exceed, forced, msum)
+
+    def _hop(self, a: int, s: int, exceed: np.ndarray, forced: np.ndarray,
+             msum: np.ndarray) -> None:
+        """The state machine over samples ``a + s …``, hopping from transition to transition
+        (exceed/forced/msum: onset evidence, force and envelope sum of each sample from ``a``)."""
+        n_ = self.n
+        length = exceed.shape[0]
         while s < length:
             if not self._active:
                 if self._mu is None:
@@ -347,11 +420,11 @@ class DecayDetector:
                 if not trig[j]:
                     self._run_on = int(r[-1])
                     break
-                i = base + pos + s + j
+                i = a + s + j
                 self._activate(i - max(int(r[j]), 1) + 1, i)
                 s += j + 1
             else:
-                idx0 = base + pos + s
+                idx0 = a + s
                 quiet = (msum[s:] < self._thr) & ~forced[s:]
                 if self._ee > idx0:
                     quiet[: min(self._ee - idx0, length - s)] = False
@@ -370,20 +443,26 @@ class DecayDetector:
                 else:
                     self._run_q = int(r[-1])
                     break
-        self._ring.push(ys)
-        self._i = base + end
-        return end
 
-    def _refresh_reference(self, a: int) -> None:
-        mu, sig = reference_stats(self._ring.last(self.n.pre), self.params.sigma_floor)
+    def _refresh_reference(self, a: int) -> bool:
+        """Take a new reference at sample ``a`` (step 1); False when it is refused."""
+        window = self._ring.copy_last(self._window)
+        mu, sig = reference_stats(window, self.params.sigma_floor, overwrite=True)
         if (self._mu is None and self._noise is not None and a < self.n.max_len
                 and np.any(sig > NOISE_RATIO * self._noise)):
             self.refused_references += 1  # not quiet: the structure is still moving (step 1)
-            return
-        self._mu, self._sig = mu, sig
+            return False
+        self._set_reference(mu, sig)
         self._refs.append((a, mu, sig))
         while len(self._refs) > 1 and self._refs[1][0] <= a - self.n.late:
             self._refs.popleft()  # the one before is no longer in effect within late_s
+        return True
+
+    def _set_reference(self, mu: np.ndarray, sig: np.ndarray) -> None:
+        """Put (μ, σ) in effect from the next sample on, with its calm bounds."""
+        self._mu, self._sig = mu, sig
+        self._lo, self._hi = onset_bounds(mu, sig, self.params.k_on)
+        self._qhist.set_reference(self._i, mu, sig)
 
     def _activate(self, onset: int, ee: int) -> None:
         self._active = True

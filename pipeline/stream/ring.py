@@ -57,6 +57,18 @@ class RingBuffer:
             return self._buf[:, start:start + k].copy()
         return np.concatenate((self._buf[:, start:], self._buf[:, : (start + k) - self._cap]), axis=1)
 
+    def copy_last(self, out: np.ndarray) -> np.ndarray:
+        """Write the newest ``out.shape[1]`` samples into ``out`` (oldest first); return it."""
+        k = out.shape[1]
+        if k > self._len:
+            raise ValueError(f"ring holds {self._len} samples, {k} requested")
+        start = (self._head - k) % self._cap
+        first = min(k, self._cap - start)
+        out[:, :first] = self._buf[:, start:start + first]
+        if first < k:
+            out[:, first:] = self._buf[:, : k - first]
+        return out
+
     def clear(self) -> None:
         self._head = 0
         self._len = 0
