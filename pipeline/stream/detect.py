@@ -34,7 +34,14 @@ What is implemented (per sample i of the stream, in this order)
 
 :class:`DecayDetector` is the streaming stage (vectorised over blocks), :func:`detect_passages`
 its batch twin; ``tests/support/oracles.py`` has a plain-Python per-sample twin that tests it.
-Parameters, events and windows are in :mod:`pipeline.stream.detect_types`.
+
+Implementation (same decisions, sample for sample, as that twin): an idle block whose samples
+all lie inside per-channel calm bounds (no onset evidence possible, :mod:`.detect_cf`) and that
+has no force or event due changes nothing but the sample count, so it is only stored; the
+reference refreshed every ``ref_every_s`` is computed exactly only when something needs it
+(a passage, a late event, ``noise``) and, until then, stands in as certified bounds from chunk
+summaries (:mod:`.reference`); the quantised envelope samples are computed when a passage needs
+them. So idle data cost two reductions per block.
 """
 
 from __future__ import annotations
@@ -50,11 +57,13 @@ from pipeline.core.errors import ConfigError, DataError
 from pipeline.stream._grid import index_at_or_after, sample_time_ns
 from pipeline.stream.detect_cf import (
     QuantisedHistory,
+    first_run_reaching,
     onset_bounds,
     quantise,
     squared_deviation,
 )
 from pipeline.stream.detect_cf import runs as _runs
+from pipeline.stream.detect_input import nonfinite, row_selector, stack_rows
 from pipeline.stream.detect_types import (
     NOISE_RATIO,
     QMAX,
@@ -65,7 +74,17 @@ from pipeline.stream.detect_types import (
     PassageWindow,
     SampleCounts,
 )
+from pipeline.stream.reference import (
+    ChunkStats,
+    Reference,
+    chunk_size,
+    reference_stats,
+)
 from pipeline.stream.ring import RingBuffer
+
+__all__ = ["DecayDetector", "detect_passages", "reference_stats", "split_channels"]
+
+_BIG = np.finfo(np.float64).max
 
 
 def split_channels(names: Sequence[str], params: DetectParams) -> tuple[list[str], list[str]]:
@@ -77,52 +96,6 @@ def split_channels(names: Sequence[str], params: DetectParams) -> tuple[list[str
         raise ConfigError(f"no response channel (prefixes {params.response_prefixes}) among "
                           f"{list(names)}")
     return response, force
-
-
-def reference_stats(window: np.ndarray, sigma_floor: float,
-                    overwrite: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std (ddof 1) per row of a C-contiguous (channels, pre) window; σ floored > 0.
-
-    The same operations as ``window.mean(axis=1)`` and ``window.std(axis=1, ddof=1)``, so the
-    same bits, without computing the mean twice; ``overwrite`` lets the window hold the
-    deviations (no temporary of the window's size).
-    """
-    n = window.shape[1]
-    mu = np.add.reduce(window, axis=1) / n
-    dev = np.subtract(window, mu[:, None], out=window if overwrite else None)
-    np.multiply(dev, dev, out=dev)
-    sig = np.maximum(np.sqrt(np.add.reduce(dev, axis=1) / (n - 1)), sigma_floor)
-    return mu, np.where(sig > 0, sig, np.finfo(np.float64).tiny)
-
-
-def _stack(frame: Mapping[str, np.ndarray], names: Sequence[str], n: int | None) -> np.ndarray:
-    """The rows ``names`` of a frame as one (len(names), n) float64 array (finiteness is checked
-    by the caller, on the block's extremes)."""
-    rows = []
-    for name in names:
-        if name not in frame:
-            raise DataError(f"channel {name!r} missing from the frame (has {sorted(frame)})")
-        row = np.asarray(frame[name], dtype=np.float64)
-        if row.ndim != 1 or (n is not None and row.shape[0] != n):
-            raise DataError(f"channel {name!r}: expected 1-D array of {n} samples, got shape "
-                            f"{row.shape}")
-        n = row.shape[0]
-        rows.append(row)
-    if not rows:
-        return np.zeros((0, n or 0))
-    # concatenate + reshape: a quarter of np.stack's cost on 100-sample rows.
-    return rows[0][np.newaxis, :] if len(rows) == 1 else np.concatenate(rows).reshape(len(rows), n)
-
-
-def _nonfinite(names: Sequence[str], rows: np.ndarray) -> list[str]:
-    return [nm for nm, r in zip(names, rows) if not np.all(np.isfinite(r))]
-
-
-def _row_selector(rows: list[int]) -> slice | list[int]:
-    """A slice when ``rows`` are consecutive (a view instead of a fancy-indexing copy)."""
-    if rows and rows == list(range(rows[0], rows[0] + len(rows))):
-        return slice(rows[0], rows[0] + len(rows))
-    return rows
 
 
 class DecayDetector:
@@ -152,24 +125,29 @@ class DecayDetector:
         self.t0_ns = int(t0_ns)
         self.params = params
         self.response, self.force = split_channels(channels, params)
-        self.n = SampleCounts.of(params, self.rate_hz)
+        self.n = n_ = SampleCounts.of(params, self.rate_hz)
         nr = len(self.response)
-        self._ring = RingBuffer(nr, self.n.pre)
-        self._window = np.empty((nr, self.n.pre))  # scratch of the reference computation
-        self._qhist = QuantisedHistory(nr, self.n.env)
-        self._thr = math.ceil(params.k_off**2 * self.n.env * SCALE)
+        # The ring holds a reference's window for as long as a late event or the envelope
+        # history may still ask for that reference (see _push).
+        self._keep = max(n_.late, n_.env)
+        self._ring = RingBuffer(nr, n_.pre + n_.ref + self._keep)
+        self._window = np.empty((nr, n_.pre))  # scratch of the exact reference computation
+        g = chunk_size(n_.pre, n_.ref)
+        self._chunks = None if g is None else ChunkStats(nr, g, n_.pre // g)
+        self._lazy: deque[Reference] = deque()  # references not computed exactly, oldest first
+        self._qhist = QuantisedHistory(nr, n_.env)
+        self._thr = math.ceil(params.k_off**2 * n_.env * SCALE)
         self._kon2 = params.k_on * params.k_on
         self._names = list(channels)
-        self._rows_r = _row_selector([self._names.index(c) for c in self.response])
-        self._rows_f = _row_selector([self._names.index(c) for c in self.force])
-        self._mu: np.ndarray | None = None
-        self._sig: np.ndarray | None = None
-        # Bounds of a calm block (detect_cf.onset_bounds); before the first reference every
-        # finite sample is calm (nothing can start), so the same test checks finiteness.
-        self._lo = np.full(nr, -np.finfo(np.float64).max)
-        self._hi = np.full(nr, np.finfo(np.float64).max)
-        self._f_hi = (np.finfo(np.float64).max if params.force_threshold is None
-                      else float(params.force_threshold))
+        self._rows_r = row_selector([self._names.index(c) for c in self.response])
+        self._rows_f = row_selector([self._names.index(c) for c in self.force])
+        self._ref: Reference | None = None
+        # Calm bounds of the reference in effect; before the first one every finite sample is
+        # calm (nothing can start), so the same test checks finiteness.
+        self._lo = np.full(nr, -_BIG)
+        self._hi = np.full(nr, _BIG)
+        self._f_hi = _BIG if params.force_threshold is None else float(params.force_threshold)
+        self._all_true = np.ones(nr, dtype=bool).tobytes()
         self._i = 0  # absolute index of the next sample
         self._active = False
         self._run_on = 0
@@ -187,9 +165,9 @@ class DecayDetector:
         self.ignored_events = 0
         self.refused_references = 0
         self._noise = None if noise_hint is None else np.asarray(noise_hint, dtype=np.float64)
-        # The references of the last late_s (start index, μ, σ): a late event starts its passage
-        # with the one that was in effect at its sample.
-        self._refs: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
+        # The references of the last late_s: a late event starts its passage with the one that
+        # was in effect at its sample.
+        self._refs: deque[Reference] = deque()
 
     # -- inputs ------------------------------------------------------------------------------
     def add_axle(self, event: AxleEvent) -> DecayDetector:
@@ -218,7 +196,7 @@ class DecayDetector:
             self._ee = max(self._ee, ee)
             ref = self._reference_at(idx) if retro and idx < self._onset else None
             if ref is not None:  # the reference freezes at the onset: the one in effect at idx
-                self._set_reference(*ref)
+                self._set_reference(ref)
                 self._onset = idx
                 self._start = max(idx - self.n.lead, self._prev_end + 1, 0)
             return
@@ -226,14 +204,15 @@ class DecayDetector:
         if ref is None:
             self.ignored_events += 1
             return
-        self._set_reference(*ref)
+        self._set_reference(ref)
         self._activate(idx, ee)
 
-    def _reference_at(self, idx: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """The reference (μ, σ) in effect at sample ``idx``, if it is still known."""
-        for start, mu, sig in reversed(self._refs):
-            if start <= idx:
-                return mu, sig
+    def _reference_at(self, idx: int) -> Reference | None:
+        """The reference in effect at sample ``idx`` (computed exactly), if it is still known."""
+        for ref in reversed(self._refs):
+            if ref.start <= idx:
+                self._exact(ref)
+                return ref
         return None
 
     def update(self, frame: Mapping[str, np.ndarray] | object) -> DecayDetector:
@@ -242,13 +221,13 @@ class DecayDetector:
         start_ns = getattr(frame, "start_ns", None)
         if start_ns is not None:
             self._check_start(start_ns)
-        y = _stack(channels, self.response, None)
-        f = _stack(channels, self.force, y.shape[1])
-        calm = self._calm_block(y, f)
-        if calm is None:
-            bad = _nonfinite(self.response, y) or _nonfinite(self.force, f)
+        y = stack_rows(channels, self.response, None)
+        f = stack_rows(channels, self.force, y.shape[1])
+        block = self._calm_block(y, f)
+        if block is None:
+            bad = nonfinite(self.response, y) or nonfinite(self.force, f)
             raise DataError(f"non-finite samples in channel(s) {bad}")
-        return self._run(y, f, calm)
+        return self._run(y, f, block)
 
     def update_stacked(self, arr: np.ndarray, start_ns: int | None = None) -> DecayDetector:
         """Like :meth:`update` for an array of shape (len(channels), n) whose rows follow the
@@ -261,10 +240,10 @@ class DecayDetector:
             self._check_start(start_ns)
         y = arr[self._rows_r]
         f = arr[self._rows_f] if self._rows_f else arr[:0]
-        calm = self._calm_block(y, f)
-        if calm is None:
-            raise DataError(f"non-finite samples in channel(s) {_nonfinite(self._names, arr)}")
-        return self._run(y, f, calm)
+        block = self._calm_block(y, f)
+        if block is None:
+            raise DataError(f"non-finite samples in channel(s) {nonfinite(self._names, arr)}")
+        return self._run(y, f, block)
 
     def _check_start(self, start_ns: int) -> None:
         expect = sample_time_ns(self.t0_ns, self.rate_hz, self._i)
@@ -274,22 +253,26 @@ class DecayDetector:
 
     def _calm_block(self, y: np.ndarray, f: np.ndarray) -> tuple | None:
         """Per-channel extremes of the block and whether they are calm under the reference in
-        effect (no sample can give onset evidence or exceed the force threshold:
-        detect_cf.onset_bounds); None when a sample is not finite."""
+        effect (no sample can give onset evidence or exceed the force threshold); None when a
+        sample is not finite."""
         if y.shape[1] == 0:
             return (None, None, None, True)
-        ymax, ymin = y.max(axis=1), y.min(axis=1)
-        fmax = f.max(axis=1) if f.shape[0] else None
+        ymax, ymin = np.maximum.reduce(y, axis=1), np.minimum.reduce(y, axis=1)
+        fmax = np.maximum.reduce(f, axis=1) if f.shape[0] else None
         calm = self._calm(ymax, ymin, fmax)
         # NaN fails every comparison and ±inf every finite bound: a calm block is finite.
-        if not calm and not (np.all(np.isfinite(ymax)) and np.all(np.isfinite(ymin))
-                             and (fmax is None or np.all(np.isfinite(fmax)))):
+        if not calm and not (np.isfinite(ymax).all() and np.isfinite(ymin).all()
+                             and (fmax is None or np.isfinite(fmax).all())):
             return None
         return (ymax, ymin, fmax, calm)
 
     def _calm(self, ymax: np.ndarray, ymin: np.ndarray, fmax: np.ndarray | None) -> bool:
-        return bool((ymax <= self._hi).all() and (ymin >= self._lo).all()
-                    and (fmax is None or (fmax <= self._f_hi).all()))
+        # Comparing the bytes of the boolean arrays with all-True ones is the cheapest "all"
+        # on 16 values (a reduction costs more than the comparison); NaN compares False.
+        yes = self._all_true
+        return (np.less_equal(ymax, self._hi).tobytes() == yes
+                and np.greater_equal(ymin, self._lo).tobytes() == yes
+                and (fmax is None or bool(np.all(fmax <= self._f_hi))))
 
     def _run(self, y: np.ndarray, f: np.ndarray, block: tuple) -> DecayDetector:
         ymax, ymin, fmax, calm = block
@@ -320,12 +303,12 @@ class DecayDetector:
     @property
     def noise(self) -> np.ndarray | None:
         """σ per response channel of the reference in effect (None before the first)."""
-        return self._sig
+        return None if self._ref is None else self._exact(self._ref)[1]
 
     @property
     def armed(self) -> bool:
         """True once a reference exists."""
-        return self._mu is not None
+        return self._ref is not None
 
     @property
     def samples(self) -> int:
@@ -337,8 +320,8 @@ class DecayDetector:
         """Latest RMS envelope in units of the reference σ (max over response channels)."""
         if self._i == 0:
             return math.sqrt(QMAX / (self.n.env * SCALE))
-        menv = int(self._qhist.catch_up(self._ring, self._i).sum(axis=1).max())
-        return math.sqrt(menv / (self.n.env * SCALE))
+        q = self._qhist.catch_up(self._ring, self._i, self._exact)
+        return math.sqrt(int(q.sum(axis=1).max()) / (self.n.env * SCALE))
 
     # -- internals ---------------------------------------------------------------------------
     def _time(self, i: int) -> int:
@@ -359,12 +342,12 @@ class DecayDetector:
         due = bool(self._events) and self._events[0][0] <= a
         if self._events and not due:
             end = min(end, self._events[0][0] - base)
-        ys = y[:, pos:end]
-        if not due and not self._active and (calm or self._mu is None):
+        ys = y if pos == 0 and end == y.shape[1] else y[:, pos:end]
+        if not due and not self._active and (calm or self._ref is None):
             self._run_on = 0  # no onset evidence in a calm segment (and none before a reference)
         else:
             self._segment_exact(ys, f[:, pos:end], a)
-        self._ring.push(ys)
+        self._push(ys)
         self._i = base + end
         return end
 
@@ -373,22 +356,20 @@ class DecayDetector:
         the characteristic functions of every sample."""
         n_ = self.n
         length = ys.shape[1]
-        if self._mu is not None:
-            sq = squared_deviation(ys, self._mu, self._sig)
-            exceed = (sq > self._kon2).any(axis=0)
-            q = quantise(sq)
+        if self._ref is not None:
+            sq = squared_deviation(ys, *self._exact(self._ref))
+            q = quantise(sq, keep=True)
         else:
-            exceed = np.zeros(length, dtype=bool)
+            sq = None
             q = np.full(ys.shape, QMAX, dtype=np.int64)
-        qq = np.concatenate((self._qhist.catch_up(self._ring, a)[:, 1:], q), axis=1)
+        hist = self._qhist.catch_up(self._ring, a, self._exact)
+        qq = np.concatenate((hist[:, 1:], q), axis=1)
         c0 = np.zeros((qq.shape[0], qq.shape[1] + 1), dtype=np.int64)
         np.cumsum(qq, axis=1, out=c0[:, 1:])
-        msum = (c0[:, n_.env:] - c0[:, : length]).max(axis=0)
+        msum = np.maximum.reduce(c0[:, n_.env:] - c0[:, : length], axis=0)
         self._qhist.advance(qq[:, qq.shape[1] - n_.env:], a + length)
-        if fs.shape[0]:
-            forced = (fs > self.params.force_threshold).any(axis=0)
-        else:
-            forced = np.zeros(length, dtype=bool)
+        forced = (np.logical_or.reduce(fs > self.params.force_threshold, axis=0)
+                  if fs.shape[0] else None)
 
         # Axle events due now.
         s = 0
@@ -396,26 +377,29 @@ class DecayDetector:
             _, _, ee = self._events.pop(0)
             if self._active:
                 self._ee = max(self._ee, ee)
-            elif self._mu is not None:
+            elif self._ref is not None:
                 self._activate(a, ee)
                 s = 1  # the activation sample is not tested for decay
             else:
                 self.ignored_events += 1
+        self._hop(a, s, sq, forced, msum)
 
-        self._hop(a, s, exceed, forced, msum)
-
-    def _hop(self, a: int, s: int, exceed: np.ndarray, forced: np.ndarray,
+    def _hop(self, a: int, s: int, sq: np.ndarray | None, forced: np.ndarray | None,
              msum: np.ndarray) -> None:
         """The state machine over samples ``a + s …``, hopping from transition to transition
-        (exceed/forced/msum: onset evidence, force and envelope sum of each sample from ``a``)."""
+        (sq/forced/msum: d², force and envelope sum of each sample from ``a``; sq None before
+        a reference, forced None without force channels)."""
         n_ = self.n
-        length = exceed.shape[0]
+        length = msum.shape[0]
         while s < length:
             if not self._active:
-                if self._mu is None:
+                if sq is None:
                     break
-                r = _runs(exceed[s:], self._run_on)
-                trig = forced[s:] | (r >= n_.min_on)
+                exceed = np.logical_or.reduce(sq[:, s:] > self._kon2, axis=0)
+                r = _runs(exceed, self._run_on)
+                trig = r >= n_.min_on
+                if forced is not None:
+                    trig |= forced[s:]
                 j = int(np.argmax(trig))
                 if not trig[j]:
                     self._run_on = int(r[-1])
@@ -425,12 +409,13 @@ class DecayDetector:
                 s += j + 1
             else:
                 idx0 = a + s
-                quiet = (msum[s:] < self._thr) & ~forced[s:]
+                quiet = msum[s:] < self._thr
+                if forced is not None:
+                    quiet &= ~forced[s:]
                 if self._ee > idx0:
                     quiet[: min(self._ee - idx0, length - s)] = False
-                r = _runs(quiet, self._run_q)
-                hit = r >= n_.hold
-                j = int(np.argmax(hit)) if hit.any() else length
+                j, self._run_q = first_run_reaching(quiet, self._run_q, n_.hold)
+                j = length if j < 0 else j
                 j_t = self._onset + n_.max_len - idx0
                 if j < length - s and j <= j_t:
                     i = idx0 + j
@@ -441,28 +426,60 @@ class DecayDetector:
                     self._finish(i, i, timed_out=True)
                     s += j_t + 1
                 else:
-                    self._run_q = int(r[-1])
                     break
 
     def _refresh_reference(self, a: int) -> bool:
-        """Take a new reference at sample ``a`` (step 1); False when it is refused."""
-        window = self._ring.copy_last(self._window)
-        mu, sig = reference_stats(window, self.params.sigma_floor, overwrite=True)
-        if (self._mu is None and self._noise is not None and a < self.n.max_len
-                and np.any(sig > NOISE_RATIO * self._noise)):
-            self.refused_references += 1  # not quiet: the structure is still moving (step 1)
-            return False
-        self._set_reference(mu, sig)
-        self._refs.append((a, mu, sig))
-        while len(self._refs) > 1 and self._refs[1][0] <= a - self.n.late:
+        """Take a new reference at sample ``a`` (step 1); False when it is refused. It is
+        computed exactly only when it must be checked against the noise before a gap or when
+        the window is not tiled by chunks; otherwise it stands as certified bounds."""
+        n_ = self.n
+        hinted = self._ref is None and self._noise is not None and a < n_.max_len
+        if hinted or self._chunks is None:
+            ref = Reference(a, self._lo, self._hi)
+            _, sig = self._exact(ref)
+            if hinted and np.any(sig > NOISE_RATIO * self._noise):
+                self.refused_references += 1  # not quiet: the structure is still moving
+                return False
+        else:
+            ref = Reference(a, *self._chunks.bounds(self._ring, a, self.params.k_on,
+                                                    self.params.sigma_floor))
+            self._lazy.append(ref)
+        if self._refs:
+            self._refs[-1].until = a
+        self._set_reference(ref)
+        self._refs.append(ref)
+        while len(self._refs) > 1 and self._refs[1].start <= a - n_.late:
             self._refs.popleft()  # the one before is no longer in effect within late_s
         return True
 
-    def _set_reference(self, mu: np.ndarray, sig: np.ndarray) -> None:
-        """Put (μ, σ) in effect from the next sample on, with its calm bounds."""
-        self._mu, self._sig = mu, sig
-        self._lo, self._hi = onset_bounds(mu, sig, self.params.k_on)
-        self._qhist.set_reference(self._i, mu, sig)
+    def _set_reference(self, ref: Reference) -> None:
+        """Put ``ref`` in effect from the next sample on."""
+        self._ref = ref
+        self._lo, self._hi = ref.lo, ref.hi
+        self._qhist.set_reference(self._i, ref)
+
+    def _exact(self, ref: Reference) -> tuple[np.ndarray, np.ndarray]:
+        """(μ, σ) of ``ref``, computed from the ring the first time (its window is there: _push)."""
+        if ref.mu is None:
+            window = self._ring.copy_range(ref.start - self.n.pre, ref.start, out=self._window)
+            ref.mu, ref.sig = reference_stats(window, self.params.sigma_floor, overwrite=True)
+            ref.lo, ref.hi = onset_bounds(ref.mu, ref.sig, self.params.k_on)
+            if ref is self._ref:
+                self._lo, self._hi = ref.lo, ref.hi
+        return ref.mu, ref.sig
+
+    def _push(self, ys: np.ndarray) -> None:
+        """Store samples in the ring, computing first every reference whose window they would
+        push out while it may still be asked for: the one in effect, and any other that a late
+        event (within late_s) or the envelope history (env samples) can reach."""
+        n = ys.shape[1]
+        oldest_kept = self._i + n - self._ring.capacity
+        while self._lazy and self._lazy[0].start - self.n.pre < oldest_kept:
+            ref = self._lazy.popleft()
+            if (ref.mu is None and (ref is self._ref or ref.until is None
+                                    or ref.until > self._i + n - self._keep)):
+                self._exact(ref)
+        self._ring.push(ys)
 
     def _activate(self, onset: int, ee: int) -> None:
         self._active = True

@@ -19,9 +19,12 @@ quantising every sample on arrival.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from pipeline.stream.detect_types import CLIP, QMAX, SCALE
+from pipeline.stream.reference import Reference
 from pipeline.stream.ring import RingBuffer
 
 _BIG = np.finfo(np.float64).max
@@ -37,15 +40,35 @@ def runs(flags: np.ndarray, carry: int) -> np.ndarray:
     return np.where(last_false < 0, run + carry, run)
 
 
+def first_run_reaching(flags: np.ndarray, carry: int, need: int) -> tuple[int, int]:
+    """(first position where the run of True, continuing a run of ``carry``, reaches ``need``,
+    or −1; the run's length at the end). All-False and all-True flags take no scan."""
+    m = flags.shape[0]
+    if m == 0:
+        return -1, carry
+    if not flags.any():
+        return -1, 0
+    if flags.all():
+        j = max(need - carry - 1, 0)
+        return (j if j < m else -1), carry + m
+    r = runs(flags, carry)
+    hit = r >= need
+    j = int(np.argmax(hit))
+    return (j if hit[j] else -1), int(r[-1])
+
+
 def squared_deviation(y: np.ndarray, mu: np.ndarray, sig: np.ndarray) -> np.ndarray:
     """``d² = ((y − μ)/σ)²`` per sample of a (channels, n) array; μ, σ per channel (units of y)."""
     d = (y - mu[:, None]) / sig[:, None]
     return np.multiply(d, d, out=d)
 
 
-def quantise(sq: np.ndarray) -> np.ndarray:
-    """d² clipped at ``CLIP`` and rounded to integer multiples of 2⁻²⁰ (int64; overwrites sq)."""
-    return np.rint(np.minimum(sq, CLIP, out=sq) * SCALE).astype(np.int64)
+def quantise(sq: np.ndarray, keep: bool = False) -> np.ndarray:
+    """d² clipped at ``CLIP`` and rounded to integer multiples of 2⁻²⁰ (int64); overwrites sq
+    unless ``keep``."""
+    x = np.minimum(sq, CLIP, out=None if keep else sq)
+    x *= SCALE
+    return np.rint(x, out=x).astype(np.int64)
 
 
 def onset_bounds(mu: np.ndarray, sig: np.ndarray, k_on: float) -> tuple[np.ndarray, np.ndarray]:
@@ -76,9 +99,10 @@ def onset_bounds(mu: np.ndarray, sig: np.ndarray, k_on: float) -> tuple[np.ndarr
 class QuantisedHistory:
     """Quantised d² of the newest ``env`` samples of each response channel, computed when asked.
 
-    ``set_reference(i, μ, σ)`` records the reference in effect from sample ``i`` on (μ None: no
-    reference yet, every sample counts ``QMAX``); ``catch_up(ring, now)`` quantises the samples
-    not yet quantised up to ``now`` (exclusive) from the ring of raw samples, and returns the
+    ``set_reference(i, ref)`` records the reference in effect from sample ``i`` on (None: no
+    reference yet, every sample counts ``QMAX``); ``catch_up(ring, now, stats)`` quantises the
+    samples not yet quantised up to ``now`` (exclusive) from the ring of raw samples, with
+    ``stats(ref)`` giving a reference's (μ, σ), and returns the
     (channels, env) int64 array of samples ``now − env … now − 1``; ``advance(q, now)`` stores
     the newest ``env`` quantised samples a caller computed itself.
     """
@@ -87,28 +111,29 @@ class QuantisedHistory:
         self.env = env
         self._q = np.full((n_channels, env), QMAX, dtype=np.int64)
         self._upto = 0  # samples before this index are quantised in _q
-        self._refs: list[tuple[int, np.ndarray | None, np.ndarray | None]] = [(0, None, None)]
+        self._refs: list[tuple[int, Reference | None]] = [(0, None)]
 
-    def set_reference(self, index: int, mu: np.ndarray | None, sig: np.ndarray | None) -> None:
+    def set_reference(self, index: int, ref: Reference) -> None:
         if self._refs[-1][0] == index:
             self._refs.pop()
-        self._refs.append((index, mu, sig))
+        self._refs.append((index, ref))
 
-    def catch_up(self, ring: RingBuffer, now: int) -> np.ndarray:
+    def catch_up(self, ring: RingBuffer, now: int,
+                 stats: Callable[[Reference], tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
         k = min(now - self._upto, self.env)
         if k > 0:
-            raw = ring.last(k)
-            q = np.empty(raw.shape, dtype=np.int64)
             first = now - k
-            for j, (start, mu, sig) in enumerate(self._refs):
+            raw = ring.copy_range(first, now)
+            q = np.empty(raw.shape, dtype=np.int64)
+            for j, (start, ref) in enumerate(self._refs):
                 stop = self._refs[j + 1][0] if j + 1 < len(self._refs) else now
                 a, b = max(start, first) - first, min(stop, now) - first
                 if a >= b:
                     continue
-                if mu is None:
+                if ref is None:
                     q[:, a:b] = QMAX
                 else:
-                    q[:, a:b] = quantise(squared_deviation(raw[:, a:b], mu, sig))
+                    q[:, a:b] = quantise(squared_deviation(raw[:, a:b], *stats(ref)))
             self._q = q if k == self.env else np.concatenate((self._q[:, k:], q), axis=1)
         self._set_upto(now)
         return self._q

@@ -41,9 +41,12 @@ class RingBuffer:
             self._head = 0
             self._len = self._cap
             return
-        first = min(n, self._cap - self._head)
-        self._buf[:, self._head:self._head + first] = x[:, :first]
-        if first < n:
+        head = self._head
+        if head + n <= self._cap:
+            self._buf[:, head:head + n] = x  # the common case: one copy, no slicing of x
+        else:
+            first = self._cap - head
+            self._buf[:, head:] = x[:, :first]
             self._buf[:, : n - first] = x[:, first:]
         self._head = (self._head + n) % self._cap
         self._len = min(self._cap, self._len + n)
@@ -57,16 +60,21 @@ class RingBuffer:
             return self._buf[:, start:start + k].copy()
         return np.concatenate((self._buf[:, start:], self._buf[:, : (start + k) - self._cap]), axis=1)
 
-    def copy_last(self, out: np.ndarray) -> np.ndarray:
-        """Write the newest ``out.shape[1]`` samples into ``out`` (oldest first); return it."""
-        k = out.shape[1]
-        if k > self._len:
-            raise ValueError(f"ring holds {self._len} samples, {k} requested")
-        start = (self._head - k) % self._cap
-        first = min(k, self._cap - start)
-        out[:, :first] = self._buf[:, start:start + first]
-        if first < k:
-            out[:, first:] = self._buf[:, : k - first]
+    def copy_range(self, first: int, stop: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Samples of absolute indices ``first … stop − 1`` (all still held) as a C-contiguous
+        (n_channels, stop − first) array, written into ``out`` when given."""
+        k = stop - first
+        oldest = self.total - self._len
+        if first < oldest or stop > self.total or k < 0:
+            raise ValueError(f"ring holds samples {oldest}..{self.total - 1}, "
+                             f"{first}..{stop - 1} requested")
+        if out is None:
+            out = np.empty((self._buf.shape[0], k))
+        start = (self._head - (self.total - first)) % self._cap
+        part = min(k, self._cap - start)
+        out[:, :part] = self._buf[:, start:start + part]
+        if part < k:
+            out[:, part:] = self._buf[:, : k - part]
         return out
 
     def clear(self) -> None:

@@ -1,0 +1,41 @@
+"""Frames in, stacked float64 arrays out, for the decay detector (:mod:`pipeline.stream.detect`):
+the per-block work that only moves data, kept out of the detector's logic."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from pipeline.core.errors import DataError
+
+
+def stack_rows(frame: Mapping[str, np.ndarray], names: Sequence[str], n: int | None) -> np.ndarray:
+    """The rows ``names`` of a frame as one (len(names), n) float64 array (finiteness is checked
+    by the caller, on the block's extremes); n None: the length of the first row."""
+    rows = []
+    for name in names:
+        if name not in frame:
+            raise DataError(f"channel {name!r} missing from the frame (has {sorted(frame)})")
+        row = np.asarray(frame[name], dtype=np.float64)
+        if row.ndim != 1 or (n is not None and row.shape[0] != n):
+            raise DataError(f"channel {name!r}: expected 1-D array of {n} samples, got shape "
+                            f"{row.shape}")
+        n = row.shape[0]
+        rows.append(row)
+    if not rows:
+        return np.zeros((0, n or 0))
+    # concatenate + reshape: a quarter of np.stack's cost on 100-sample rows.
+    return rows[0][np.newaxis, :] if len(rows) == 1 else np.concatenate(rows).reshape(len(rows), n)
+
+
+def nonfinite(names: Sequence[str], rows: np.ndarray) -> list[str]:
+    """Names of the rows holding a NaN or an infinity."""
+    return [nm for nm, r in zip(names, rows) if not np.all(np.isfinite(r))]
+
+
+def row_selector(rows: list[int]) -> slice | list[int]:
+    """A slice when ``rows`` are consecutive (a view instead of a fancy-indexing copy)."""
+    if rows and rows == list(range(rows[0], rows[0] + len(rows))):
+        return slice(rows[0], rows[0] + len(rows))
+    return rows
