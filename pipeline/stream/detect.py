@@ -35,20 +35,17 @@ What is implemented (per sample i of the stream, in this order)
 :class:`DecayDetector` is the streaming stage (vectorised over blocks), :func:`detect_passages`
 its batch twin; ``tests/support/oracles.py`` has a plain-Python per-sample twin that tests it.
 
-Implementation (same decisions, sample for sample, as that twin): an idle block whose samples
-all lie inside per-channel calm bounds (no onset evidence possible, :mod:`.detect_cf`) and that
-has no force or event due changes nothing but the sample count, so it is only stored; the
-reference refreshed every ``ref_every_s`` is computed exactly only when something needs it
-(a passage, a late event, ``noise``) and, until then, stands in as certified bounds from chunk
-summaries (:mod:`.reference`); the quantised envelope samples are computed when a passage needs
-them. So idle data cost two reductions per block.
+Implementation (the same decisions, sample for sample, as that twin): an idle block whose
+samples all lie inside per-channel calm bounds (no onset evidence possible, :mod:`.detect_cf`),
+with no force or event due, is only stored; the reference is computed exactly only when needed
+(a passage, a late event, ``noise``), standing until then as certified bounds from chunk
+summaries (:mod:`.reference`); quantised envelope samples are computed when a passage needs them.
 """
 
 from __future__ import annotations
 
 import bisect
 import math
-from collections import deque
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -58,12 +55,11 @@ from pipeline.stream._grid import index_at_or_after, sample_time_ns
 from pipeline.stream.detect_cf import (
     QuantisedHistory,
     first_run_reaching,
-    onset_bounds,
     quantise,
     squared_deviation,
 )
 from pipeline.stream.detect_cf import runs as _runs
-from pipeline.stream.detect_input import nonfinite, row_selector, stack_rows
+from pipeline.stream.detect_input import nonfinite, row_selector, split_channels, stack_rows
 from pipeline.stream.detect_types import (
     NOISE_RATIO,
     QMAX,
@@ -74,28 +70,12 @@ from pipeline.stream.detect_types import (
     PassageWindow,
     SampleCounts,
 )
-from pipeline.stream.reference import (
-    ChunkStats,
-    Reference,
-    chunk_size,
-    reference_stats,
-)
-from pipeline.stream.ring import RingBuffer
+from pipeline.stream.reference import Reference, reference_stats
+from pipeline.stream.reference_store import ReferenceStore
 
 __all__ = ["DecayDetector", "detect_passages", "reference_stats", "split_channels"]
 
 _BIG = np.finfo(np.float64).max
-
-
-def split_channels(names: Sequence[str], params: DetectParams) -> tuple[list[str], list[str]]:
-    """(response channels, force channels) among ``names``, in the given order."""
-    response = [c for c in names if c.startswith(params.response_prefixes)]
-    force = ([c for c in names if c.startswith(params.force_prefixes)]
-             if params.force_threshold is not None else [])
-    if not response:
-        raise ConfigError(f"no response channel (prefixes {params.response_prefixes}) among "
-                          f"{list(names)}")
-    return response, force
 
 
 class DecayDetector:
@@ -127,14 +107,9 @@ class DecayDetector:
         self.response, self.force = split_channels(channels, params)
         self.n = n_ = SampleCounts.of(params, self.rate_hz)
         nr = len(self.response)
-        # The ring holds a reference's window for as long as a late event or the envelope
-        # history may still ask for that reference (see _push).
-        self._keep = max(n_.late, n_.env)
-        self._ring = RingBuffer(nr, n_.pre + n_.ref + self._keep)
-        self._window = np.empty((nr, n_.pre))  # scratch of the exact reference computation
-        g = chunk_size(n_.pre, n_.ref)
-        self._chunks = None if g is None else ChunkStats(nr, g, n_.pre // g)
-        self._lazy: deque[Reference] = deque()  # references not computed exactly, oldest first
+        self._store = ReferenceStore(nr, n_, params)
+        self._ring = self._store.ring
+        self._exact = self._store.exact
         self._qhist = QuantisedHistory(nr, n_.env)
         self._thr = math.ceil(params.k_off**2 * n_.env * SCALE)
         self._kon2 = params.k_on * params.k_on
@@ -142,8 +117,8 @@ class DecayDetector:
         self._rows_r = row_selector([self._names.index(c) for c in self.response])
         self._rows_f = row_selector([self._names.index(c) for c in self.force])
         self._ref: Reference | None = None
-        # Calm bounds of the reference in effect; before the first one every finite sample is
-        # calm (nothing can start), so the same test checks finiteness.
+        # Calm bounds before the first reference: every finite sample is calm (nothing can
+        # start), so the same test checks finiteness.
         self._lo = np.full(nr, -_BIG)
         self._hi = np.full(nr, _BIG)
         self._f_hi = _BIG if params.force_threshold is None else float(params.force_threshold)
@@ -165,9 +140,6 @@ class DecayDetector:
         self.ignored_events = 0
         self.refused_references = 0
         self._noise = None if noise_hint is None else np.asarray(noise_hint, dtype=np.float64)
-        # The references of the last late_s: a late event starts its passage with the one that
-        # was in effect at its sample.
-        self._refs: deque[Reference] = deque()
 
     # -- inputs ------------------------------------------------------------------------------
     def add_axle(self, event: AxleEvent) -> DecayDetector:
@@ -194,26 +166,18 @@ class DecayDetector:
         retro = idx >= 0 and idx > self._prev_end and self._i - idx <= self.n.late
         if self._active:
             self._ee = max(self._ee, ee)
-            ref = self._reference_at(idx) if retro and idx < self._onset else None
+            ref = self._store.at(idx) if retro and idx < self._onset else None
             if ref is not None:  # the reference freezes at the onset: the one in effect at idx
                 self._set_reference(ref)
                 self._onset = idx
                 self._start = max(idx - self.n.lead, self._prev_end + 1, 0)
             return
-        ref = self._reference_at(idx) if retro else None
+        ref = self._store.at(idx) if retro else None
         if ref is None:
             self.ignored_events += 1
             return
         self._set_reference(ref)
         self._activate(idx, ee)
-
-    def _reference_at(self, idx: int) -> Reference | None:
-        """The reference in effect at sample ``idx`` (computed exactly), if it is still known."""
-        for ref in reversed(self._refs):
-            if ref.start <= idx:
-                self._exact(ref)
-                return ref
-        return None
 
     def update(self, frame: Mapping[str, np.ndarray] | object) -> DecayDetector:
         """Process the next samples of every channel (contiguous with the previous ones)."""
@@ -256,13 +220,13 @@ class DecayDetector:
         effect (no sample can give onset evidence or exceed the force threshold); None when a
         sample is not finite."""
         if y.shape[1] == 0:
-            return (None, None, None, True)
+            return None, None, None, True
         ymax, ymin = np.maximum.reduce(y, axis=1), np.minimum.reduce(y, axis=1)
         fmax = np.maximum.reduce(f, axis=1) if f.shape[0] else None
         calm = self._calm(ymax, ymin, fmax)
         # NaN fails every comparison and ±inf every finite bound: a calm block is finite.
-        if not calm and not (np.isfinite(ymax).all() and np.isfinite(ymin).all()
-                             and (fmax is None or np.isfinite(fmax).all())):
+        ext = (ymax, ymin) if fmax is None else (ymax, ymin, fmax)
+        if not calm and not all(np.isfinite(e).all() for e in ext):
             return None
         return (ymax, ymin, fmax, calm)
 
@@ -270,8 +234,10 @@ class DecayDetector:
         # Comparing the bytes of the boolean arrays with all-True ones is the cheapest "all"
         # on 16 values (a reduction costs more than the comparison); NaN compares False.
         yes = self._all_true
-        return (np.less_equal(ymax, self._hi).tobytes() == yes
-                and np.greater_equal(ymin, self._lo).tobytes() == yes
+        ref = self._ref
+        lo, hi = (self._lo, self._hi) if ref is None else (ref.lo, ref.hi)
+        return (np.less_equal(ymax, hi).tobytes() == yes
+                and np.greater_equal(ymin, lo).tobytes() == yes
                 and (fmax is None or bool(np.all(fmax <= self._f_hi))))
 
     def _run(self, y: np.ndarray, f: np.ndarray, block: tuple) -> DecayDetector:
@@ -347,7 +313,7 @@ class DecayDetector:
             self._run_on = 0  # no onset evidence in a calm segment (and none before a reference)
         else:
             self._segment_exact(ys, f[:, pos:end], a)
-        self._push(ys)
+        self._store.push(ys, self._i, self._ref)
         self._i = base + end
         return end
 
@@ -430,56 +396,20 @@ class DecayDetector:
 
     def _refresh_reference(self, a: int) -> bool:
         """Take a new reference at sample ``a`` (step 1); False when it is refused. It is
-        computed exactly only when it must be checked against the noise before a gap or when
-        the window is not tiled by chunks; otherwise it stands as certified bounds."""
-        n_ = self.n
-        hinted = self._ref is None and self._noise is not None and a < n_.max_len
-        if hinted or self._chunks is None:
-            ref = Reference(a, self._lo, self._hi)
-            _, sig = self._exact(ref)
-            if hinted and np.any(sig > NOISE_RATIO * self._noise):
-                self.refused_references += 1  # not quiet: the structure is still moving
-                return False
-        else:
-            ref = Reference(a, *self._chunks.bounds(self._ring, a, self.params.k_on,
-                                                    self.params.sigma_floor))
-            self._lazy.append(ref)
-        if self._refs:
-            self._refs[-1].until = a
+        computed exactly only when it must be checked against the noise before a gap."""
+        hinted = self._ref is None and self._noise is not None and a < self.n.max_len
+        ref = self._store.take(a, exact=hinted)
+        if hinted and np.any(ref.sig > NOISE_RATIO * self._noise):
+            self.refused_references += 1  # not quiet: the structure is still moving
+            return False
+        self._store.keep(ref)
         self._set_reference(ref)
-        self._refs.append(ref)
-        while len(self._refs) > 1 and self._refs[1].start <= a - n_.late:
-            self._refs.popleft()  # the one before is no longer in effect within late_s
         return True
 
     def _set_reference(self, ref: Reference) -> None:
         """Put ``ref`` in effect from the next sample on."""
         self._ref = ref
-        self._lo, self._hi = ref.lo, ref.hi
         self._qhist.set_reference(self._i, ref)
-
-    def _exact(self, ref: Reference) -> tuple[np.ndarray, np.ndarray]:
-        """(μ, σ) of ``ref``, computed from the ring the first time (its window is there: _push)."""
-        if ref.mu is None:
-            window = self._ring.copy_range(ref.start - self.n.pre, ref.start, out=self._window)
-            ref.mu, ref.sig = reference_stats(window, self.params.sigma_floor, overwrite=True)
-            ref.lo, ref.hi = onset_bounds(ref.mu, ref.sig, self.params.k_on)
-            if ref is self._ref:
-                self._lo, self._hi = ref.lo, ref.hi
-        return ref.mu, ref.sig
-
-    def _push(self, ys: np.ndarray) -> None:
-        """Store samples in the ring, computing first every reference whose window they would
-        push out while it may still be asked for: the one in effect, and any other that a late
-        event (within late_s) or the envelope history (env samples) can reach."""
-        n = ys.shape[1]
-        oldest_kept = self._i + n - self._ring.capacity
-        while self._lazy and self._lazy[0].start - self.n.pre < oldest_kept:
-            ref = self._lazy.popleft()
-            if (ref.mu is None and (ref is self._ref or ref.until is None
-                                    or ref.until > self._i + n - self._keep)):
-                self._exact(ref)
-        self._ring.push(ys)
 
     def _activate(self, onset: int, ee: int) -> None:
         self._active = True

@@ -7,7 +7,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from pipeline.core.errors import DataError
+from pipeline.core.errors import ConfigError, DataError
+from pipeline.stream.detect_types import DetectParams
 
 
 def stack_rows(frame: Mapping[str, np.ndarray], names: Sequence[str], n: int | None) -> np.ndarray:
@@ -39,3 +40,14 @@ def row_selector(rows: list[int]) -> slice | list[int]:
     if rows and rows == list(range(rows[0], rows[0] + len(rows))):
         return slice(rows[0], rows[0] + len(rows))
     return rows
+
+
+def split_channels(names: Sequence[str], params: DetectParams) -> tuple[list[str], list[str]]:
+    """(response channels, force channels) among ``names``, in the given order."""
+    response = [c for c in names if c.startswith(params.response_prefixes)]
+    force = ([c for c in names if c.startswith(params.force_prefixes)]
+             if params.force_threshold is not None else [])
+    if not response:
+        raise ConfigError(f"no response channel (prefixes {params.response_prefixes}) among "
+                          f"{list(names)}")
+    return response, force

@@ -63,7 +63,7 @@ class Reference:
 
     __slots__ = ("hi", "lo", "mu", "sig", "start", "until")
 
-    def __init__(self, start: int, lo: np.ndarray, hi: np.ndarray) -> None:
+    def __init__(self, start: int, lo: np.ndarray | None, hi: np.ndarray | None) -> None:
         self.start = start
         self.mu: np.ndarray | None = None
         self.sig: np.ndarray | None = None
