@@ -14,6 +14,20 @@ from pipeline.stream.detect_types import DetectParams
 def stack_rows(frame: Mapping[str, np.ndarray], names: Sequence[str], n: int | None) -> np.ndarray:
     """The rows ``names`` of a frame as one (len(names), n) float64 array (finiteness is checked
     by the caller, on the block's extremes); n None: the length of the first row."""
+    try:  # the common case: 1-D arrays of one length, joined in one call
+        rows = [frame[name] for name in names]
+        shape = rows[0].shape
+        if len(shape) == 1 and (n is None or shape[0] == n) and all(r.shape == shape
+                                                                    for r in rows):
+            out = np.concatenate(rows).reshape(len(rows), shape[0])
+            return out if out.dtype == np.float64 else out.astype(np.float64)
+    except (KeyError, IndexError, AttributeError, TypeError, ValueError):
+        pass  # not that case: the checks below name what is wrong
+    return _stack_checked(frame, names, n)
+
+
+def _stack_checked(frame: Mapping[str, np.ndarray], names: Sequence[str],
+                   n: int | None) -> np.ndarray:
     rows = []
     for name in names:
         if name not in frame:
@@ -26,7 +40,6 @@ def stack_rows(frame: Mapping[str, np.ndarray], names: Sequence[str], n: int | N
         rows.append(row)
     if not rows:
         return np.zeros((0, n or 0))
-    # concatenate + reshape: a quarter of np.stack's cost on 100-sample rows.
     return rows[0][np.newaxis, :] if len(rows) == 1 else np.concatenate(rows).reshape(len(rows), n)
 
 
