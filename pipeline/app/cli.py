@@ -11,6 +11,7 @@ from pathlib import Path
 
 from pipeline import __version__
 from pipeline.core.errors import BridgeidError
+from pipeline.core.threads import single_blas_thread
 
 
 def _add_config(p: argparse.ArgumentParser, required: bool = True) -> None:
@@ -169,6 +170,7 @@ def _add_host_commands(sub) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    single_blas_thread()  # pipeline/core/threads.py: BLAS threads spin on a shared machine
     level = os.environ.get("BRIDGEID_LOG_LEVEL")  # e.g. INFO: what the stages do, on stderr
     if level:
         logging.basicConfig(level=level.upper(), stream=sys.stderr,
