@@ -30,7 +30,6 @@ class ReferenceStore:
         self.params = params
         self._keep = max(counts.late, counts.env)
         self.ring = RingBuffer(n_channels, counts.pre + counts.ref + self._keep)
-        self._window = np.empty((n_channels, counts.pre))  # scratch of the exact computation
         g = chunk_size(counts.pre, counts.ref)
         self._chunks = None if g is None else ChunkStats(n_channels, g, counts.pre // g)
         self._lazy: deque[Reference] = deque()  # not computed exactly yet, oldest first
@@ -71,7 +70,9 @@ class ReferenceStore:
         """(μ, σ) of ``ref``; the first time from the ring (its window is there: :meth:`push`),
         and its calm bounds become the exact ones."""
         if ref.mu is None:
-            window = self.ring.copy_range(ref.start - self.n.pre, ref.start, out=self._window)
+            # A fresh array, not a kept scratch: it is needed about once per passage, and with
+            # many channels it is as large as the ring's window.
+            window = self.ring.copy_range(ref.start - self.n.pre, ref.start)
             ref.mu, ref.sig = reference_stats(window, self.params.sigma_floor, overwrite=True)
             ref.lo, ref.hi = onset_bounds(ref.mu, ref.sig, self.params.k_on)
         return ref.mu, ref.sig
