@@ -555,11 +555,11 @@ def replay_child_main(args: argparse.Namespace) -> int:
 
         tracemalloc.start()
     from pipeline.core.config import parse_site
-    from pipeline.core.threads import single_blas_thread
+    from pipeline.core.threads import blas_threads_from_env
     from pipeline.stream.identifier import PassagePipeline
     from replay.reader import open_log
 
-    single_blas_thread()  # as the bridgeid CLI does at start
+    blas_threads_from_env()  # as the bridgeid CLI does at start
     t = time.perf_counter()
     samples = 0
     with open_log(args.replay_child) as log:

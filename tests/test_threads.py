@@ -1,4 +1,4 @@
-"""single_blas_thread: one BLAS thread in a fresh process, the user's setting respected."""
+"""BRIDGEID_BLAS_THREADS: the BLAS thread count of a fresh process, on request only."""
 
 from __future__ import annotations
 
@@ -9,22 +9,29 @@ import sys
 SCRIPT = """
 import numpy
 from threadpoolctl import threadpool_info
-from pipeline.core.threads import single_blas_thread
-changed = single_blas_thread()
+from pipeline.core.threads import blas_threads_from_env
+try:
+    got = blas_threads_from_env()
+except Exception as exc:
+    print(type(exc).__name__, exc)
+    raise SystemExit(0)
 import scipy.linalg  # an OpenBLAS loaded afterwards reads OPENBLAS_NUM_THREADS
-print(changed, sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}))
+print(got, sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}))
 """
 
 
-def run(env_extra: dict[str, str]) -> str:
+def run(value: str | None) -> str:
     env = {k: v for k, v in os.environ.items()
-           if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
-    env.update(env_extra)
+           if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "BRIDGEID_BLAS_THREADS")}
+    if value is not None:
+        env["BRIDGEID_BLAS_THREADS"] = value
     out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
                          text=True, timeout=60, check=True)
     return out.stdout.strip()
 
 
-def test_one_blas_thread_unless_the_user_chose():
-    assert run({}) == "True [1]"
-    assert run({"OPENBLAS_NUM_THREADS": "2"}).startswith("False")
+def test_blas_threads_on_request_only():
+    assert run("1") == "1 [1]"
+    assert run(None).startswith("None")
+    assert run("zero") == ("ConfigError environment variable BRIDGEID_BLAS_THREADS: expected a "
+                           "thread count >= 1, got 'zero'")

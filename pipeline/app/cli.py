@@ -11,7 +11,7 @@ from pathlib import Path
 
 from pipeline import __version__
 from pipeline.core.errors import BridgeidError
-from pipeline.core.threads import single_blas_thread
+from pipeline.core.threads import blas_threads_from_env
 
 
 def _add_config(p: argparse.ArgumentParser, required: bool = True) -> None:
@@ -170,12 +170,12 @@ def _add_host_commands(sub) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    single_blas_thread()  # pipeline/core/threads.py: BLAS threads spin on a shared machine
     level = os.environ.get("BRIDGEID_LOG_LEVEL")  # e.g. INFO: what the stages do, on stderr
     if level:
         logging.basicConfig(level=level.upper(), stream=sys.stderr,
                             format="%(asctime)s %(process)d %(name)s %(levelname)s %(message)s")
     try:
+        blas_threads_from_env()  # e.g. 1: no spinning BLAS threads (pipeline/core/threads.py)
         return _COMMANDS[args.command](args)
     except BridgeidError as exc:
         print(f"bridgeid: error: {exc}", file=sys.stderr)
