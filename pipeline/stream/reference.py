@@ -6,8 +6,8 @@ Why a stand-in: the exact reference costs four passes over ``pre`` samples of ev
 every refresh (five times the data in between, for 5 s windows taken every 1 s) — more than
 everything else the detector does while idle — and while idle it is only needed to tell that a
 block is calm (no sample with ``d² > k_on²``). :class:`ChunkStats` summarises each stretch of
-``g`` samples once (chunk mean c, ``Σ(x − c)``, ``Σ(x − c)²``); :func:`certified_bounds` turns
-the summaries of a window into sample bounds (lo, hi) that are *proven* to lie inside the bounds
+``g`` samples once (a centre c, its first sample; ``Σ(x − c)``, ``Σ(x − c)²``);
+:func:`certified_bounds` turns the summaries of a window into sample bounds (lo, hi) that are *proven* to lie inside the bounds
 the exact reference would give, from standard floating-point error bounds:
 
 - the exact window mean x̄ = Σ_b (g·c_b + S_b)/n, S_b = Σ(x − c_b) known to within the
