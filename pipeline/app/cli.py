@@ -11,6 +11,7 @@ from pathlib import Path
 
 from pipeline import __version__
 from pipeline.core.errors import BridgeidError
+from pipeline.core.threads import blas_threads_from_env
 
 
 def _add_config(p: argparse.ArgumentParser, required: bool = True) -> None:
@@ -199,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         logging.basicConfig(level=level.upper(), stream=sys.stderr,
                             format="%(asctime)s %(process)d %(name)s %(levelname)s %(message)s")
     try:
+        blas_threads_from_env()  # e.g. 1: no spinning BLAS threads (pipeline/core/threads.py)
         return _COMMANDS[args.command](args)
     except BridgeidError as exc:
         print(f"bridgeid: error: {exc}", file=sys.stderr)

@@ -34,22 +34,33 @@ What is implemented (per sample i of the stream, in this order)
 
 :class:`DecayDetector` is the streaming stage (vectorised over blocks), :func:`detect_passages`
 its batch twin; ``tests/support/oracles.py`` has a plain-Python per-sample twin that tests it.
-Parameters, events and windows are in :mod:`pipeline.stream.detect_types`.
+
+Implementation (the same decisions, sample for sample, as that twin): an idle block whose
+samples all lie inside per-channel calm bounds (no onset evidence possible, :mod:`.detect_cf`),
+with no force or event due, is only stored; the reference is computed exactly only when needed
+(a passage, a late event, ``noise``), standing until then as certified bounds from chunk
+summaries (:mod:`.reference`); quantised envelope samples are computed when a passage needs them.
 """
 
 from __future__ import annotations
 
 import bisect
 import math
-from collections import deque
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from pipeline.core.errors import ConfigError, DataError
 from pipeline.stream._grid import index_at_or_after, sample_time_ns
+from pipeline.stream.detect_cf import (
+    QuantisedHistory,
+    first_run_reaching,
+    quantise,
+    squared_deviation,
+)
+from pipeline.stream.detect_cf import runs as _runs
+from pipeline.stream.detect_input import nonfinite, row_selector, split_channels, stack_rows
 from pipeline.stream.detect_types import (
-    CLIP,
     NOISE_RATIO,
     QMAX,
     SCALE,
@@ -59,54 +70,12 @@ from pipeline.stream.detect_types import (
     PassageWindow,
     SampleCounts,
 )
-from pipeline.stream.ring import RingBuffer
+from pipeline.stream.reference import Reference, reference_stats
+from pipeline.stream.reference_store import ReferenceStore
 
+__all__ = ["DecayDetector", "detect_passages", "reference_stats", "split_channels"]
 
-def split_channels(names: Sequence[str], params: DetectParams) -> tuple[list[str], list[str]]:
-    """(response channels, force channels) among ``names``, in the given order."""
-    response = [c for c in names if c.startswith(params.response_prefixes)]
-    force = ([c for c in names if c.startswith(params.force_prefixes)]
-             if params.force_threshold is not None else [])
-    if not response:
-        raise ConfigError(f"no response channel (prefixes {params.response_prefixes}) among "
-                          f"{list(names)}")
-    return response, force
-
-
-def reference_stats(window: np.ndarray, sigma_floor: float) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std (ddof 1) per row of a C-contiguous (channels, pre) window; σ floored > 0."""
-    mu = window.mean(axis=1)
-    sig = np.maximum(window.std(axis=1, ddof=1), sigma_floor)
-    return mu, np.where(sig > 0, sig, np.finfo(np.float64).tiny)
-
-
-def _runs(flags: np.ndarray, carry: int) -> np.ndarray:
-    """Length of the run of True ending at each position, continuing a run of ``carry``."""
-    idx = np.arange(flags.shape[0])
-    last_false = np.where(flags, -1, idx)
-    np.maximum.accumulate(last_false, out=last_false)
-    runs = idx - last_false
-    return np.where(last_false < 0, runs + carry, runs)
-
-
-def _stack(frame: Mapping[str, np.ndarray], names: Sequence[str], n: int | None) -> np.ndarray:
-    rows = []
-    for name in names:
-        if name not in frame:
-            raise DataError(f"channel {name!r} missing from the frame (has {sorted(frame)})")
-        row = np.asarray(frame[name], dtype=np.float64)
-        if row.ndim != 1 or (n is not None and row.shape[0] != n):
-            raise DataError(f"channel {name!r}: expected 1-D array of {n} samples, got shape "
-                            f"{row.shape}")
-        n = row.shape[0]
-        rows.append(row)
-    if not rows:
-        return np.zeros((0, n or 0))
-    out = rows[0][np.newaxis, :] if len(rows) == 1 else np.stack(rows)
-    if not np.all(np.isfinite(out)):
-        bad = [nm for nm, r in zip(names, rows) if not np.all(np.isfinite(r))]
-        raise DataError(f"non-finite samples in channel(s) {bad}")
-    return out
+_BIG = np.finfo(np.float64).max
 
 
 class DecayDetector:
@@ -136,17 +105,24 @@ class DecayDetector:
         self.t0_ns = int(t0_ns)
         self.params = params
         self.response, self.force = split_channels(channels, params)
-        self.n = SampleCounts.of(params, self.rate_hz)
+        self.n = n_ = SampleCounts.of(params, self.rate_hz)
         nr = len(self.response)
-        self._ring = RingBuffer(nr, self.n.pre)
-        self._qhist = np.full((nr, self.n.env - 1), QMAX, dtype=np.int64)
-        self._thr = math.ceil(params.k_off**2 * self.n.env * SCALE)
+        self._store = ReferenceStore(nr, n_, params)
+        self._ring = self._store.ring
+        self._exact = self._store.exact
+        self._qhist = QuantisedHistory(nr, n_.env)
+        self._thr = math.ceil(params.k_off**2 * n_.env * SCALE)
         self._kon2 = params.k_on * params.k_on
         self._names = list(channels)
-        self._rows_r = [self._names.index(c) for c in self.response]
-        self._rows_f = [self._names.index(c) for c in self.force]
-        self._mu: np.ndarray | None = None
-        self._sig: np.ndarray | None = None
+        self._rows_r = row_selector([self._names.index(c) for c in self.response])
+        self._rows_f = row_selector([self._names.index(c) for c in self.force])
+        self._ref: Reference | None = None
+        # Calm bounds before the first reference: every finite sample is calm (nothing can
+        # start), so the same test checks finiteness.
+        self._lo = np.full(nr, -_BIG)
+        self._hi = np.full(nr, _BIG)
+        self._f_hi = _BIG if params.force_threshold is None else float(params.force_threshold)
+        self._all_true = np.ones(nr, dtype=bool).tobytes()
         self._i = 0  # absolute index of the next sample
         self._active = False
         self._run_on = 0
@@ -159,15 +135,11 @@ class DecayDetector:
         self._events: list[tuple[int, int, int]] = []  # (index, order, earliest-end index)
         self._n_events = 0
         self._done: list[PassageWindow] = []
-        self._menv = QMAX
         self.fired = 0
         self.late_events = 0
         self.ignored_events = 0
         self.refused_references = 0
         self._noise = None if noise_hint is None else np.asarray(noise_hint, dtype=np.float64)
-        # The references of the last late_s (start index, μ, σ): a late event starts its passage
-        # with the one that was in effect at its sample.
-        self._refs: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
 
     # -- inputs ------------------------------------------------------------------------------
     def add_axle(self, event: AxleEvent) -> DecayDetector:
@@ -194,25 +166,18 @@ class DecayDetector:
         retro = idx >= 0 and idx > self._prev_end and self._i - idx <= self.n.late
         if self._active:
             self._ee = max(self._ee, ee)
-            ref = self._reference_at(idx) if retro and idx < self._onset else None
+            ref = self._store.at(idx) if retro and idx < self._onset else None
             if ref is not None:  # the reference freezes at the onset: the one in effect at idx
-                self._mu, self._sig = ref
+                self._set_reference(ref)
                 self._onset = idx
                 self._start = max(idx - self.n.lead, self._prev_end + 1, 0)
             return
-        ref = self._reference_at(idx) if retro else None
+        ref = self._store.at(idx) if retro else None
         if ref is None:
             self.ignored_events += 1
             return
-        self._mu, self._sig = ref
+        self._set_reference(ref)
         self._activate(idx, ee)
-
-    def _reference_at(self, idx: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """The reference (μ, σ) in effect at sample ``idx``, if it is still known."""
-        for start, mu, sig in reversed(self._refs):
-            if start <= idx:
-                return mu, sig
-        return None
 
     def update(self, frame: Mapping[str, np.ndarray] | object) -> DecayDetector:
         """Process the next samples of every channel (contiguous with the previous ones)."""
@@ -220,9 +185,13 @@ class DecayDetector:
         start_ns = getattr(frame, "start_ns", None)
         if start_ns is not None:
             self._check_start(start_ns)
-        y = _stack(channels, self.response, None)
-        f = _stack(channels, self.force, y.shape[1])
-        return self._run(y, f)
+        y = stack_rows(channels, self.response, None)
+        f = stack_rows(channels, self.force, y.shape[1])
+        block = self._calm_block(y, f)
+        if block is None:
+            bad = nonfinite(self.response, y) or nonfinite(self.force, f)
+            raise DataError(f"non-finite samples in channel(s) {bad}")
+        return self._run(y, f, block)
 
     def update_stacked(self, arr: np.ndarray, start_ns: int | None = None) -> DecayDetector:
         """Like :meth:`update` for an array of shape (len(channels), n) whose rows follow the
@@ -235,10 +204,10 @@ class DecayDetector:
             self._check_start(start_ns)
         y = arr[self._rows_r]
         f = arr[self._rows_f] if self._rows_f else arr[:0]
-        if not np.all(np.isfinite(y)) or not np.all(np.isfinite(f)):
-            bad = [c for c, r in zip(self._names, arr) if not np.all(np.isfinite(r))]
-            raise DataError(f"non-finite samples in channel(s) {bad}")
-        return self._run(y, f)
+        block = self._calm_block(y, f)
+        if block is None:
+            raise DataError(f"non-finite samples in channel(s) {nonfinite(self._names, arr)}")
+        return self._run(y, f, block)
 
     def _check_start(self, start_ns: int) -> None:
         expect = sample_time_ns(self.t0_ns, self.rate_hz, self._i)
@@ -246,11 +215,42 @@ class DecayDetector:
             raise DataError(f"frame starts at {start_ns} ns, detector expects {expect} ns "
                             "(gap: start a new detector)")
 
-    def _run(self, y: np.ndarray, f: np.ndarray) -> DecayDetector:
+    def _calm_block(self, y: np.ndarray, f: np.ndarray) -> tuple | None:
+        """Per-channel extremes of the block and whether they are calm under the reference in
+        effect (no sample can give onset evidence or exceed the force threshold); None when a
+        sample is not finite."""
+        if y.shape[1] == 0:
+            return None, None, None, True
+        ymax, ymin = np.maximum.reduce(y, axis=1), np.minimum.reduce(y, axis=1)
+        fmax = np.maximum.reduce(f, axis=1) if f.shape[0] else None
+        calm = self._calm(ymax, ymin, fmax)
+        # NaN fails every comparison and ±inf every finite bound: a calm block is finite.
+        ext = (ymax, ymin) if fmax is None else (ymax, ymin, fmax)
+        if not calm and not all(np.isfinite(e).all() for e in ext):
+            return None
+        return (ymax, ymin, fmax, calm)
+
+    def _calm(self, ymax: np.ndarray, ymin: np.ndarray, fmax: np.ndarray | None) -> bool:
+        # Comparing the bytes of the boolean arrays with all-True ones is the cheapest "all"
+        # on 16 values (a reduction costs more than the comparison); NaN compares False.
+        yes = self._all_true
+        ref = self._ref
+        lo, hi = (self._lo, self._hi) if ref is None else (ref.lo, ref.hi)
+        return (np.less_equal(ymax, hi).tobytes() == yes
+                and np.greater_equal(ymin, lo).tobytes() == yes
+                and (fmax is None or bool(np.all(fmax <= self._f_hi))))
+
+    def _run(self, y: np.ndarray, f: np.ndarray, block: tuple) -> DecayDetector:
+        ymax, ymin, fmax, calm = block
+        n_ = self.n
         n = y.shape[1]
         pos = 0
         while pos < n:
-            pos = self._segment(y, f, pos)
+            a = self._i
+            if (a % n_.ref == 0 and not self._active and a >= n_.pre
+                    and a >= self._ref_ok_from and self._refresh_reference(a)):
+                calm = self._calm(ymax, ymin, fmax)  # new bounds (the block's extremes hold)
+            pos = self._segment(y, f, pos, calm)
         return self
 
     # -- outputs -----------------------------------------------------------------------------
@@ -269,12 +269,12 @@ class DecayDetector:
     @property
     def noise(self) -> np.ndarray | None:
         """σ per response channel of the reference in effect (None before the first)."""
-        return self._sig
+        return None if self._ref is None else self._exact(self._ref)[1]
 
     @property
     def armed(self) -> bool:
         """True once a reference exists."""
-        return self._mu is not None
+        return self._ref is not None
 
     @property
     def samples(self) -> int:
@@ -284,45 +284,58 @@ class DecayDetector:
     @property
     def envelope(self) -> float:
         """Latest RMS envelope in units of the reference σ (max over response channels)."""
-        return math.sqrt(self._menv / (self.n.env * SCALE))
+        if self._i == 0:
+            return math.sqrt(QMAX / (self.n.env * SCALE))
+        q = self._qhist.catch_up(self._ring, self._i, self._exact)
+        return math.sqrt(int(q.sum(axis=1).max()) / (self.n.env * SCALE))
 
     # -- internals ---------------------------------------------------------------------------
     def _time(self, i: int) -> int:
         return sample_time_ns(self.t0_ns, self.rate_hz, i)
 
-    def _segment(self, y: np.ndarray, f: np.ndarray, pos: int) -> int:
-        """Process samples from ``pos`` up to the next reference boundary or event; return end."""
+    def _segment(self, y: np.ndarray, f: np.ndarray, pos: int, calm: bool) -> int:
+        """Process samples from ``pos`` up to the next reference boundary or event; return end.
+
+        calm: no sample of the block can give onset evidence or force under the reference in
+        effect. An idle segment that is calm (or has no reference yet) and has no event due
+        changes nothing but the sample count: it only goes into the ring, and its quantised d²
+        are left for the history to compute if a passage needs them.
+        """
         n_ = self.n
         base = self._i - pos  # absolute index of y[:, 0]
         a = self._i
-        if a % n_.ref == 0 and not self._active and a >= n_.pre and a >= self._ref_ok_from:
-            self._refresh_reference(a)
         end = min(y.shape[1], (a // n_.ref + 1) * n_.ref - base)
-        if self._events and self._events[0][0] > a:
+        due = bool(self._events) and self._events[0][0] <= a
+        if self._events and not due:
             end = min(end, self._events[0][0] - base)
-        ys = y[:, pos:end]
-        length = end - pos
-
-        # Characteristic functions of this segment (one reference throughout).
-        if self._mu is not None:
-            d = (ys - self._mu[:, None]) / self._sig[:, None]
-            sq = d * d
-            exceed = (sq > self._kon2).any(axis=0)
-            q = np.rint(np.minimum(sq, CLIP, out=sq) * SCALE).astype(np.int64)
+        ys = y if pos == 0 and end == y.shape[1] else y[:, pos:end]
+        if not due and not self._active and (calm or self._ref is None):
+            self._run_on = 0  # no onset evidence in a calm segment (and none before a reference)
         else:
-            exceed = np.zeros(length, dtype=bool)
+            self._segment_exact(ys, f[:, pos:end], a)
+        self._store.push(ys, self._i, self._ref)
+        self._i = base + end
+        return end
+
+    def _segment_exact(self, ys: np.ndarray, fs: np.ndarray, a: int) -> None:
+        """Samples ``a …`` (``ys``, one reference throughout) through the state machine, with
+        the characteristic functions of every sample."""
+        n_ = self.n
+        length = ys.shape[1]
+        if self._ref is not None:
+            sq = squared_deviation(ys, *self._exact(self._ref))
+            q = quantise(sq, keep=True)
+        else:
+            sq = None
             q = np.full(ys.shape, QMAX, dtype=np.int64)
-        qq = np.concatenate((self._qhist, q), axis=1)
+        hist = self._qhist.catch_up(self._ring, a, self._exact)
+        qq = np.concatenate((hist[:, 1:], q), axis=1)
         c0 = np.zeros((qq.shape[0], qq.shape[1] + 1), dtype=np.int64)
         np.cumsum(qq, axis=1, out=c0[:, 1:])
-        msum = (c0[:, n_.env:] - c0[:, : length]).max(axis=0)
-        if n_.env > 1:
-            self._qhist = qq[:, qq.shape[1] - (n_.env - 1):]
-        self._menv = int(msum[-1])
-        if f.shape[0]:
-            forced = (f[:, pos:end] > self.params.force_threshold).any(axis=0)
-        else:
-            forced = np.zeros(length, dtype=bool)
+        msum = np.maximum.reduce(c0[:, n_.env:] - c0[:, : length], axis=0)
+        self._qhist.advance(qq[:, qq.shape[1] - n_.env:], a + length)
+        forced = (np.logical_or.reduce(fs > self.params.force_threshold, axis=0)
+                  if fs.shape[0] else None)
 
         # Axle events due now.
         s = 0
@@ -330,34 +343,45 @@ class DecayDetector:
             _, _, ee = self._events.pop(0)
             if self._active:
                 self._ee = max(self._ee, ee)
-            elif self._mu is not None:
+            elif self._ref is not None:
                 self._activate(a, ee)
                 s = 1  # the activation sample is not tested for decay
             else:
                 self.ignored_events += 1
+        self._hop(a, s, sq, forced, msum)
 
-        # State machine, hopping from transition to transition.
+    def _hop(self, a: int, s: int, sq: np.ndarray | None, forced: np.ndarray | None,
+             msum: np.ndarray) -> None:
+        """The state machine over samples ``a + s …``, hopping from transition to transition
+        (sq/forced/msum: d², force and envelope sum of each sample from ``a``; sq None before
+        a reference, forced None without force channels)."""
+        n_ = self.n
+        length = msum.shape[0]
         while s < length:
             if not self._active:
-                if self._mu is None:
+                if sq is None:
                     break
-                r = _runs(exceed[s:], self._run_on)
-                trig = forced[s:] | (r >= n_.min_on)
+                exceed = np.logical_or.reduce(sq[:, s:] > self._kon2, axis=0)
+                r = _runs(exceed, self._run_on)
+                trig = r >= n_.min_on
+                if forced is not None:
+                    trig |= forced[s:]
                 j = int(np.argmax(trig))
                 if not trig[j]:
                     self._run_on = int(r[-1])
                     break
-                i = base + pos + s + j
+                i = a + s + j
                 self._activate(i - max(int(r[j]), 1) + 1, i)
                 s += j + 1
             else:
-                idx0 = base + pos + s
-                quiet = (msum[s:] < self._thr) & ~forced[s:]
+                idx0 = a + s
+                quiet = msum[s:] < self._thr
+                if forced is not None:
+                    quiet &= ~forced[s:]
                 if self._ee > idx0:
                     quiet[: min(self._ee - idx0, length - s)] = False
-                r = _runs(quiet, self._run_q)
-                hit = r >= n_.hold
-                j = int(np.argmax(hit)) if hit.any() else length
+                j, self._run_q = first_run_reaching(quiet, self._run_q, n_.hold)
+                j = length if j < 0 else j
                 j_t = self._onset + n_.max_len - idx0
                 if j < length - s and j <= j_t:
                     i = idx0 + j
@@ -368,22 +392,24 @@ class DecayDetector:
                     self._finish(i, i, timed_out=True)
                     s += j_t + 1
                 else:
-                    self._run_q = int(r[-1])
                     break
-        self._ring.push(ys)
-        self._i = base + end
-        return end
 
-    def _refresh_reference(self, a: int) -> None:
-        mu, sig = reference_stats(self._ring.last(self.n.pre), self.params.sigma_floor)
-        if (self._mu is None and self._noise is not None and a < self.n.max_len
-                and np.any(sig > NOISE_RATIO * self._noise)):
-            self.refused_references += 1  # not quiet: the structure is still moving (step 1)
-            return
-        self._mu, self._sig = mu, sig
-        self._refs.append((a, mu, sig))
-        while len(self._refs) > 1 and self._refs[1][0] <= a - self.n.late:
-            self._refs.popleft()  # the one before is no longer in effect within late_s
+    def _refresh_reference(self, a: int) -> bool:
+        """Take a new reference at sample ``a`` (step 1); False when it is refused. It is
+        computed exactly only when it must be checked against the noise before a gap."""
+        hinted = self._ref is None and self._noise is not None and a < self.n.max_len
+        ref = self._store.take(a, exact=hinted)
+        if hinted and np.any(ref.sig > NOISE_RATIO * self._noise):
+            self.refused_references += 1  # not quiet: the structure is still moving
+            return False
+        self._store.keep(ref)
+        self._set_reference(ref)
+        return True
+
+    def _set_reference(self, ref: Reference) -> None:
+        """Put ``ref`` in effect from the next sample on."""
+        self._ref = ref
+        self._qhist.set_reference(self._i, ref)
 
     def _activate(self, onset: int, ee: int) -> None:
         self._active = True

@@ -1,0 +1,37 @@
+"""BRIDGEID_BLAS_THREADS: the BLAS thread count of a fresh process, on request only."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+SCRIPT = """
+import numpy
+from threadpoolctl import threadpool_info
+from pipeline.core.threads import blas_threads_from_env
+try:
+    got = blas_threads_from_env()
+except Exception as exc:
+    print(type(exc).__name__, exc)
+    raise SystemExit(0)
+import scipy.linalg  # an OpenBLAS loaded afterwards reads OPENBLAS_NUM_THREADS
+print(got, sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}))
+"""
+
+
+def run(value: str | None) -> str:
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "BRIDGEID_BLAS_THREADS")}
+    if value is not None:
+        env["BRIDGEID_BLAS_THREADS"] = value
+    out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
+                         text=True, timeout=60, check=True)
+    return out.stdout.strip()
+
+
+def test_blas_threads_on_request_only():
+    assert run("1") == "1 [1]"
+    assert run(None).startswith("None")
+    assert run("zero") == ("ConfigError environment variable BRIDGEID_BLAS_THREADS: expected a "
+                           "thread count >= 1, got 'zero'")
