@@ -13,11 +13,13 @@ from __future__ import annotations
 import io
 import mmap
 import os
+import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 from mcap.exceptions import EndOfFile, McapError
+from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
@@ -26,13 +28,18 @@ from pipeline.core.errors import LogError
 
 __all__ = ["RecoverReport", "exit_status", "recover"]
 
+CHUNK_OPCODE = 0x06
+
 
 @dataclass(frozen=True)
 class RecoverReport:
     """messages: copied; channels: MCAP channels (topics) copied; bytes_lost: bytes of the input
     not copied (damaged records skipped and the unfinished tail); complete: the input had its
     footer and nothing was skipped; error: why reading stopped (``""`` when complete);
-    damaged: (offset, length in bytes, reason) of each damaged record skipped."""
+    damaged: (offset, length in bytes, reason) of each damaged record skipped;
+    expected: the messages the input's own summary counts (None when it has no readable
+    summary, as after a kill); orphaned: intact messages dropped because no channel record
+    (in the data or the summary) declares their channel."""
 
     messages: int
     channels: int
@@ -40,25 +47,38 @@ class RecoverReport:
     complete: bool
     error: str = ""
     damaged: tuple[tuple[int, int, str], ...] = ()
+    expected: int | None = None
+    orphaned: int = 0
+
+    @property
+    def lost_messages(self) -> int | None:
+        """Messages of the input not recovered, when its summary says how many it had."""
+        return None if self.expected is None else max(0, self.expected - self.messages)
 
     def line(self, fixed: str | os.PathLike) -> str:
         """The one-line report both command lines print."""
         skipped = (f"; {len(self.damaged)} damaged record(s) skipped "
                    f"({sum(n for _, n, _ in self.damaged)} bytes, first at offset "
                    f"{self.damaged[0][0]}: {self.damaged[0][2]})" if self.damaged else "")
+        orphans = (f"; {self.orphaned} messages on undeclared channels dropped"
+                   if self.orphaned else "")
         tail = "" if self.complete or not self.error else f"; reading ended: {self.error}"
-        return (f"recovered {self.messages} messages on {self.channels} topics into {fixed}; "
-                f"{self.bytes_lost} bytes not recovered{skipped}{tail}")
+        of = (f" of {self.expected} ({self.lost_messages} lost)"
+              if self.expected is not None else "")
+        return (f"recovered {self.messages}{of} messages on {self.channels} topics into "
+                f"{fixed}; {self.bytes_lost} bytes not recovered{skipped}{orphans}{tail}")
 
 
-class _Damaged(Exception):
-    """A record that cannot be read although the file goes on (bad CRC, bad compression, a
-    message on a channel never declared): skip it by its own length and read on."""
-
-
-# Reading errors that mean "this record is damaged" (not "the file ends here").
+# Reading errors that mean "this record is damaged" (not "the file ends here"). struct.error:
+# a record whose length fits in the file but whose fields do not (a file cut in its summary).
 _DAMAGE = (McapError, ValueError, zlib.error, EOFError, UnicodeDecodeError, MemoryError,
-           OverflowError, _Damaged)
+           OverflowError, struct.error)
+
+
+def _why(exc: Exception) -> str:
+    """A reading error as the report names it (``struct.error``: a record cut inside)."""
+    name = "struct.error" if isinstance(exc, struct.error) else type(exc).__name__
+    return f"{name}: {exc}"[:200]
 
 
 def _is_codec_error(exc: Exception) -> bool:
@@ -69,10 +89,11 @@ def recover(broken_path: str | os.PathLike, fixed_path: str | os.PathLike, *,
             compression: CompressionType = CompressionType.ZSTD) -> RecoverReport:
     """Copy every complete, intact record of ``broken_path`` into a new ``fixed_path``.
 
-    A damaged record (a chunk whose CRC or compression fails, a message on an unknown channel)
-    is skipped by its own length field and reading resynchronises on the next record, so every
+    A damaged record (a chunk whose CRC or compression fails) is skipped by its own length field and reading resynchronises on the next record, so every
     intact chunk after it is kept; reading ends at the end of the data, at a record that runs
     past the end (the cut of a killed writer) or at a length field that cannot be followed.
+    A message whose channel record was lost is declared from the input's summary when that is
+    intact; otherwise it is dropped and counted (``orphaned``).
     ``fixed_path`` must not exist (nothing is ever written over, the input least of all); the
     output is written beside it under a temporary name and linked into place only when done.
     """
@@ -97,12 +118,34 @@ def recover(broken_path: str | os.PathLike, fixed_path: str | os.PathLike, *,
     return copy.report()
 
 
+class _Bounded:
+    """The input file, never read past its end: a damaged length inside a record (a chunk's
+    data length of 2⁴⁰) makes the mcap reader ask for that many bytes, which ``read`` would
+    allocate before finding the file shorter; here the read is cut to what the file holds."""
+
+    def __init__(self, f, size: int) -> None:
+        self.f, self.size = f, size
+
+    def read(self, n: int = -1) -> bytes:
+        left = max(0, self.size - self.f.tell())
+        return self.f.read(left if n is None or n < 0 else min(n, left))
+
+    def tell(self) -> int:
+        return self.f.tell()
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self.f.seek(offset, whence)
+
+    def fileno(self) -> int:
+        return self.f.fileno()
+
+
 class _Copy:
     """The record-by-record copy behind :func:`recover`."""
 
     def __init__(self, src, writer: Writer, broken: Path) -> None:
-        self.src, self.writer, self.broken = src, writer, broken
         self.size = os.fstat(src.fileno()).st_size
+        self.src, self.writer, self.broken = _Bounded(src, self.size), writer, broken
         self.schema_ids: dict[int, int] = {}
         self.channel_ids: dict[int, int] = {}
         self.messages = 0
@@ -110,27 +153,37 @@ class _Copy:
         self.error = ""
         self.good_end = 0  # end of the last record read whole
         self.damaged: list[tuple[int, int, str]] = []
+        self.orphaned = 0
+        self.summary = _readable_summary(src, self.size)
+        self.src.seek(0)
 
     def run(self) -> None:
         skip_magic = False
         while True:
             try:
                 reader = StreamReader(self.src, skip_magic=skip_magic, validate_crcs=True,
-                                      record_size_limit=self.size)
+                                      record_size_limit=self.size, emit_chunks=True)
                 for record in reader.records:
-                    self._copy(record)
-                    # Records inside a chunk are yielded after the whole chunk was read, so the
-                    # position after any yielded record ends a complete top-level record.
+                    if isinstance(record, Chunk):
+                        self._copy_chunk(record)
+                    else:
+                        self._copy(record)
+                    # Only top-level records are yielded (chunks whole), so the position after
+                    # each ends a complete top-level record.
                     self.good_end = self.src.tell()
                 break
-            except EndOfFile as exc:  # the cut: a record that runs past the end of the file
+            except EndOfFile as exc:
+                if self.started and self._fits(self.good_end) and self._skip(exc):
+                    skip_magic = True  # a record inside the file whose fields ran past its end
+                    continue
+                # the cut: a record that runs past the end of the file
                 self.error = f"EndOfFile: {exc}" if str(exc) else "EndOfFile"
                 break
             except Exception as exc:
                 if not (isinstance(exc, _DAMAGE) or _is_codec_error(exc)):
                     raise  # not a damaged file: a bug of ours, let it show
                 if not self.started:
-                    self.error = f"{type(exc).__name__}: {exc}"
+                    self.error = _why(exc)
                     break
                 if not self._skip(exc):
                     break
@@ -142,7 +195,7 @@ class _Copy:
         """Step over the damaged record at ``good_end``: by its own length when that lands on a
         record, else at the next intact chunk found by scanning. False when neither exists (the
         cut of a killed writer, or damage up to the end)."""
-        reason = f"{type(exc).__name__}: {exc}"[:200]
+        reason = _why(exc)
         self.src.seek(self.good_end)
         head = self.src.read(9)
         length = int.from_bytes(head[1:9], "little") if len(head) == 9 else -1
@@ -156,6 +209,26 @@ class _Copy:
         self.src.seek(after)
         self.good_end = after
         return True
+
+    def _copy_chunk(self, chunk: Chunk) -> None:
+        """Copy the records of a chunk whose CRC checks. Reading resumes where the chunk ends
+        by its record length: a damaged data length inside it made the reader read on past
+        that end (the data decompress by their own frame, so its records are intact)."""
+        records = breakup_chunk(chunk, validate_crc=True)
+        read_to = self.src.tell()
+        self.src.seek(self.good_end)
+        head = self.src.read(9)
+        self.src.seek(self.good_end + 9 + int.from_bytes(head[1:], "little")
+                      if len(head) == 9 and head[0] == CHUNK_OPCODE else read_to)
+        for record in records:
+            self._copy(record)
+
+    def _fits(self, offset: int) -> bool:
+        """Whether the record at ``offset`` ends inside the file by its own length (so a read
+        that met the end of the file inside it followed a damaged field, not the cut)."""
+        self.src.seek(offset)
+        head = self.src.read(9)
+        return len(head) == 9 and offset + 9 + int.from_bytes(head[1:], "little") < self.size
 
     def _opcode_at(self, offset: int) -> bool:
         self.src.seek(offset)
@@ -202,9 +275,10 @@ class _Copy:
                     record.topic, record.message_encoding,
                     self.schema_ids.get(record.schema_id, 0), dict(record.metadata))
         elif isinstance(record, Message):
-            cid = self.channel_ids.get(record.channel_id)
-            if cid is None:
-                raise _Damaged(f"message on unknown channel id {record.channel_id}")
+            cid = self._channel(record.channel_id)
+            if cid is None:  # its channel record was in a damaged chunk, and no summary
+                self.orphaned += 1
+                return
             w.add_message(cid, record.log_time, record.data, record.publish_time,
                           record.sequence)
             self.messages += 1
@@ -216,6 +290,21 @@ class _Copy:
         elif isinstance(record, Footer):
             self.complete = True
 
+    def _channel(self, channel_id: int) -> int | None:
+        """The output id of an input channel: declared in the data, else in the input's
+        summary (its copy of every schema and channel, when the footer is intact), else None."""
+        cid = self.channel_ids.get(channel_id)
+        if cid is not None or self.summary is None:
+            return cid
+        ch = self.summary.channels.get(channel_id)
+        if ch is None:
+            return None
+        sc = self.summary.schemas.get(ch.schema_id)
+        if sc is not None:
+            self._copy(sc)
+        self._copy(ch)
+        return self.channel_ids.get(channel_id)
+
     def report(self) -> RecoverReport:
         skipped = sum(n for _, n, _ in self.damaged)
         tail = 0 if self.complete else self.size - self.good_end
@@ -223,9 +312,32 @@ class _Copy:
                              bytes_lost=skipped + tail,
                              complete=self.complete and not self.damaged,
                              error="" if self.complete and not self.damaged else self.error,
-                             damaged=tuple(self.damaged))
+                             damaged=tuple(self.damaged),
+                             expected=_expected_messages(self.summary),
+                             orphaned=self.orphaned)
+
+
+def _readable_summary(src, size: int):
+    """The input's summary (schemas, channels, statistics) when its footer and summary read
+    whole, else None (a killed writer's file has none; a damaged one is not trusted)."""
+    try:
+        summary = make_reader(src, validate_crcs=True).get_summary()
+    except Exception:  # noqa: BLE001 - any damage: recover goes by the data alone
+        return None
+    if summary is None or (summary.statistics is not None
+                           and summary.statistics.message_count > size):
+        return None
+    return summary
+
+
+def _expected_messages(summary) -> int | None:
+    if summary is None or summary.statistics is None:
+        return None
+    return int(summary.statistics.message_count)
 
 
 def exit_status(report: RecoverReport) -> int:
-    """1 when intact data could not be reached past a damaged record, else 0."""
-    return 1 if report.damaged else 0
+    """1 when anything of the input was lost past a damaged record (skipped records, messages
+    on undeclared channels, fewer messages than the input's summary counts), else 0."""
+    lost = report.lost_messages
+    return 1 if report.damaged or report.orphaned or (lost is not None and lost > 0) else 0
