@@ -40,6 +40,7 @@ __all__ = [
     "LogMetadata",
     "PassageArrays",
     "TopicInfo",
+    "foreign_topics",
     "load_passage_arrays",
     "open_log",
 ]
@@ -143,6 +144,25 @@ def check_chunks(f: IO[bytes], size: int, chunk_indexes: Iterable[Any]) -> str:
             return (f"{where}: damaged lengths (data {data_len} bytes, uncompressed {usize}, "
                     f"in a record of {rec_len})")
     return ""
+
+
+def foreign_topics(metadata: LogMetadata, kinds: Iterable[str]) -> list[str]:
+    """Topics named as bridgeid topics of ``kinds`` (``/raw/w:s4``, ``/event``) whose schema or
+    message encoding is not the one bridgeid writes: their messages would be skipped, so a
+    re-identification from such a log would silently miss them. Each as a phrase naming the
+    topic, its schema and encoding, and what was expected."""
+    out = []
+    for info in metadata.topics.values():
+        try:
+            kind, _ = parse_mcap_topic(info.topic)
+        except DataError:
+            continue
+        spec = TOPICS[kind]
+        if kind in kinds and not info.kind:
+            out.append(f"{info.topic!r} has schema {info.schema_name!r} and encoding "
+                       f"{info.message_encoding!r} (bridgeid writes {spec.schema_name!r}, "
+                       f"{spec.message_encoding!r})")
+    return out
 
 
 class LogFile:

@@ -14,10 +14,12 @@ from dataclasses import dataclass
 from pipeline.core.config import SiteConfig, parse_site
 from pipeline.core.errors import LogError
 from pipeline.stream.identifier import PassagePipeline
-from replay.reader import open_log
+from replay.reader import foreign_topics, open_log
 
 #: Result fields compared between a log and its re-identification.
 COMPARED = ("EI", "EI_std")
+#: The kinds of message a re-identification reads.
+READ_KINDS = ("raw", "event", "result")
 
 
 @dataclass(frozen=True)
@@ -54,8 +56,13 @@ def reidentify(path: str, site: SiteConfig | None = None, *,
     logged: list[dict] = []
     n = 0
     with open_log(path) as log:
+        foreign = foreign_topics(log.metadata, READ_KINDS)
+        if foreign:
+            raise LogError(f"{path}: {'; '.join(foreign[:3])}"
+                           f"{f' and {len(foreign) - 3} more' if len(foreign) > 3 else ''}: "
+                           "not a log bridgeid can re-identify (its messages would be skipped)")
         total = log.metadata.message_count
-        for msg in log.messages(kinds=("raw", "event", "result")):
+        for msg in log.messages(kinds=READ_KINDS):
             n += 1
             if msg.kind == "raw":
                 pipe.feed_block(msg.decoded)

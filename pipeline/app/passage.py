@@ -22,12 +22,14 @@ from pipeline.loop.diagnose import Diagnosis
 class PassageAnalysis:
     """The analysis of one record: ``site`` with the vehicles as measured (the declared site
     without ``h:`` columns), the hit measurement, the identification and the diagnosis (None
-    when the loop was not closed)."""
+    when the loop was not closed); notes: how the loop's budget treated a long record
+    (:mod:`pipeline.loop.record_budget`)."""
 
     site: SiteConfig
     hits: AxleHitMeasurement | None
     ident: Identification
     diag: Diagnosis | None
+    notes: tuple[str, ...] = ()
 
     @property
     def EI(self) -> float:
@@ -44,6 +46,7 @@ class PassageAnalysis:
         if self.diag is not None:
             out.update(self.diag.to_json())
         out["axle_hits"] = self.hits.to_json() if self.hits is not None else None
+        out["analysis_notes"] = list(self.notes)
         if self.hits is not None:
             out["findings"] = out["findings"] + [f.to_json() for f in self.hits.findings()]
         return out
@@ -57,6 +60,7 @@ class PassageAnalysis:
         if self.hits is not None:
             lines += self.hits.lines()
             lines += [f"finding: {f.text}" for f in self.hits.findings()]
+        lines += [f"note: {n}" for n in self.notes]
         if self.diag is not None:
             lines.append(format_diagnosis(self.diag))
         return "\n".join(lines)
@@ -69,9 +73,14 @@ def analyse(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
     if hits is not None:
         site = hits.site
     ident = identify_passage(site, t, channels, window=window)
-    diag = None
+    diag, notes = None, ()
     if diagnose:
         from pipeline.loop.diagnose import diagnose as close_loop
+        from pipeline.loop.record_budget import diagnosis_record
 
-        diag = close_loop(site, t, channels, ident)
-    return PassageAnalysis(site, hits, ident, diag)
+        # A long record is averaged (or the loop refused) within the loop's budget.
+        rec = diagnosis_record(t, channels, ident.f1_hz)
+        notes = (rec.note,) if rec.note else ()
+        if not rec.refused:
+            diag = close_loop(site, rec.t, rec.channels, ident)
+    return PassageAnalysis(site, hits, ident, diag, notes)

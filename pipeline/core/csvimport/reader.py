@@ -84,9 +84,15 @@ def _notes(path: str, decoded: sn.Decoded, layout: sn.Layout, cols: ColumnPlan) 
 def _long_line(raw: bytes) -> bool:
     """Whether any line is longer than FIELD_LIMIT bytes (then fields are measured exactly)."""
     arr = np.frombuffer(raw, dtype=np.uint8)
-    ends = np.flatnonzero((arr == 10) | (arr == 13))
-    gaps = np.diff(np.concatenate(([-1], ends, [arr.size])))
-    return bool(gaps.size and gaps.max() > FIELD_LIMIT)
+
+    def longest(ends: np.ndarray) -> int:
+        return int(np.diff(np.concatenate(([-1], ends, [arr.size]))).max())
+
+    # LF first, one mask at a time (a mask is as large as the file); CR only when a file's
+    # LF-separated lines are long (CR line ends, or a long line indeed).
+    if longest(np.flatnonzero(arr == 10)) <= FIELD_LIMIT:
+        return False
+    return longest(np.flatnonzero((arr == 10) | (arr == 13))) > FIELD_LIMIT
 
 
 def _options(layout: sn.Layout) -> dict:
@@ -108,8 +114,11 @@ def _parse(path: str, body: str, layout: sn.Layout, used: list[Column],
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("error", pd.errors.ParserWarning)
-                df = pd.read_csv(io.StringIO(body), names=range(layout.ncol + 1), dtype=dtype,
-                                 decimal=layout.decimal, **_options(layout))
+                # Bytes, not a StringIO: the C parser reads UTF-8 bytes as they are, where a
+                # StringIO holds 4 bytes a character (a 200 MB file took 1.7 GB).
+                df = pd.read_csv(io.BytesIO(body.encode("utf-8")), names=range(layout.ncol + 1),
+                                 dtype=dtype, decimal=layout.decimal, encoding="utf-8",
+                                 **_options(layout))
             values = df[idx].to_numpy(dtype=np.float64)
             last = df[layout.ncol - 1]
             short = last.dtype == object and bool((last == "").any())
