@@ -369,15 +369,13 @@ def _cmd_pipeline(args) -> int:
 
 
 def _cmd_acquire(args) -> int:
-    import signal
-    import threading
-
+    from pipeline.app.live import StopSignals
     from pipeline.app.run_sim import run
 
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    return run(args, stop)
+    # SIGTERM/SIGINT stop the devices and close the session; then one line, 128 + signal.
+    with StopSignals() as signals:
+        rc = run(args, signals.event)
+    return signals.exit_status("acquire", None) or rc
 
 
 def _cmd_router(args) -> int:

@@ -109,8 +109,14 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
     svc = PipelineService(site, settings, log_dir=log_dir, on_result=on_result,
                           on_status=on_status, diagnose=diagnose)
     stop = svc.stop_event
+    signals: list[int] = []
+
+    def on_signal(signum: int, _frame) -> None:
+        signals.append(signum)
+        stop.set()
+
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
     out.print("READY")
     try:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -132,6 +138,12 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
     finally:
         svc.close()
     out.print("SUMMARY " + json.dumps(summary))
+    if signals and signals[0] == signal.SIGINT:
+        # Ctrl-C: the shell's status for it. SIGTERM is how a parent (demo, live) asks its
+        # child to stop: a stop as asked, exit 0.
+        where = f"; log closed in {log_dir}" if log_dir else ""
+        print(f"bridgeid pipeline: stopped by SIGINT{where}", file=sys.stderr)
+        return 128 + signal.SIGINT
     return 0
 
 

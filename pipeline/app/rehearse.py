@@ -9,7 +9,6 @@ passages (:func:`~pipeline.sim.streams.passage_series`).
 
 from __future__ import annotations
 
-import signal
 import threading
 from dataclasses import replace
 
@@ -25,15 +24,22 @@ from pipeline.sim.streams import passage_series
 
 def rehearse(site: SiteConfig, opts: SimulationOptions, *, pace: float = 1.0,
              stop: threading.Event | None = None) -> int:
-    """Start the devices, print where they are, run until every sample is sent or stopped."""
+    """Start the devices, print where they are, run until every sample is sent, ``stop`` is
+    set (0) or SIGTERM/SIGINT comes (one line, 128 + the signal's number)."""
+    from pipeline.app.live import StopSignals
+
+    with StopSignals() as signals:
+        rc = _run_devices(site, opts, pace, stop or signals.event)
+    return signals.exit_status("simulate", None) or rc
+
+
+def _run_devices(site: SiteConfig, opts: SimulationOptions, pace: float,
+                 stop: threading.Event) -> int:
     specs = list(site.devices)
     if not specs:
         raise ConfigError(f"{site.path}: devices: nothing to simulate (no [[devices]])")
     rates = {s.rate_hz for s in specs}
     series = passage_series(site, replace(opts, rate_hz=max(rates)))
-    stop = stop or threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
     running = []
     try:
         for spec in specs:
