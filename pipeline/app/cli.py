@@ -189,7 +189,7 @@ def _cmd_identify(args) -> int:
     from pipeline.app.passage import analyse
     from pipeline.core.config import load_site
     from pipeline.core.csvdata import read_csv
-    from pipeline.core.errors import ConfigError
+    from pipeline.core.errors import ConfigError, DataError, IdentifiabilityError
     from pipeline.identify.integrals import Window
 
     if str(args.data).endswith(".mcap"):
@@ -203,8 +203,12 @@ def _cmd_identify(args) -> int:
     window = Window(args.window[0], args.window[1], args.tail) if args.window else None
     # Axle hits (h: columns) give the vehicles' speeds and entry times, for the identification
     # and the loop alike.
-    done = analyse(site, rec.t, rec.channels, window=window,
-                   diagnose=bool(args.diagnose or args.report))
+    try:
+        done = analyse(site, rec.t, rec.channels, window=window,
+                       diagnose=bool(args.diagnose or args.report))
+    except (DataError, IdentifiabilityError) as exc:
+        # A record no bridge can have, or one the site does not fit: name the record.
+        raise type(exc)(f"{args.data}: {exc}") from exc
     print(done.text(source=args.data))
     report = done.to_json()
     if args.report:

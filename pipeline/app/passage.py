@@ -22,7 +22,7 @@ from pipeline.loop.diagnose import Diagnosis
 class PassageAnalysis:
     """The analysis of one record: ``site`` with the vehicles as measured (the declared site
     without ``h:`` columns), the hit measurement, the identification and the diagnosis (None
-    when the loop was not closed); notes: how the loop's budget treated a long record
+    when the loop was not closed); notes: why the loop was not run on a long record
     (:mod:`pipeline.loop.record_budget`)."""
 
     site: SiteConfig
@@ -76,11 +76,11 @@ def analyse(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
     diag, notes = None, ()
     if diagnose:
         from pipeline.loop.diagnose import diagnose as close_loop
-        from pipeline.loop.record_budget import diagnosis_record
+        from pipeline.loop.record_budget import budget_note
 
-        # A long record is averaged (or the loop refused) within the loop's budget.
-        rec = diagnosis_record(t, channels, ident.f1_hz)
-        notes = (rec.note,) if rec.note else ()
-        if not rec.refused:
-            diag = close_loop(site, rec.t, rec.channels, ident)
+        # A record over the loop's budget is identified, not diagnosed, and says so.
+        note = budget_note(len(t))
+        notes = (note,) if note else ()
+        if not note:
+            diag = close_loop(site, t, channels, ident)
     return PassageAnalysis(site, hits, ident, diag, notes)
