@@ -371,3 +371,100 @@ def test_a_five_million_row_record_is_identified_and_the_loop_refused_by_its_bud
     report = json.loads((long_record / "out.json").read_text())
     assert abs(report["EI"] / 5.0e8 - 1) < 3 * report["EI_std"] / 5.0e8 + 1e-3, report["EI"]
     assert report["EI_std"] > 0 and len(report["analysis_notes"]) == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Hostile events into a running pipeline
+
+
+def test_a_running_pipeline_rejects_hostile_events_and_identifies_the_next_passage(tmp_path):
+    """Events anyone on the bus could publish (time_ns = 10⁴⁰, speed 0 or "fast", no entry
+    time, bytes that are not an event) into a live ``bridgeid pipeline`` on loopback, then a
+    normal passage: it is identified, each bad event counted in the status and logged; Ctrl-C
+    then stops the process with one line, exit 130, its log finished (footer, readable)."""
+    import signal
+    from dataclasses import replace
+
+    from pipeline.app.live import PipelineChild
+    from pipeline.core.block import Event
+    from pipeline.core.config import parse_site
+    from pipeline.core.transport import Publisher, ZenohSettings, free_port
+    from pipeline.sim.streams import passage_series
+
+    text = SHORT_SPAN.replace("passages = 3", "passages = 1")
+    site = parse_site(text, "<short span>")
+    (tmp_path / "site.toml").write_text(text)
+    series = passage_series(site, replace(site.simulation, passages=1))
+    rate, w = series.rate_hz, series.signals["w:s1"]
+    t0_ns = 1_700_000_000 * 10**9
+    listen = f"tcp/127.0.0.1:{free_port()}"
+    child = PipelineChild(str(tmp_path / "site.toml"), listen, log_dir=str(tmp_path / "log"),
+                          passages=None, timeout=120.0, diagnose=False)
+    hostile = [Event("axle", 10**40, "attacker", data={"detector": 0}),
+               Event("vehicle", t0_ns, "attacker", data={"speed": 0, "entry_time_ns": t0_ns}),
+               Event("vehicle", t0_ns, "attacker",
+                     data={"speed": "fast", "entry_time_ns": t0_ns}),
+               Event("vehicle", t0_ns, "attacker", data={"speed": 5.0}),  # no entry time
+               Event("vehicle", t0_ns, "attacker",
+                     data={"speed": 5.0, "entry_time_ns": 10**40})]
+    try:
+        assert child.ready.wait(60.0), child.lines[-5:]
+        with Publisher(ZenohSettings("peer", (), (listen,)), site.name) as pub:
+            assert pub.wait_for_subscribers("raw", "w:s1", timeout=20.0)
+            block = 25
+            blocks = [SampleBlock("w:s1", t0_ns + round(i * 1e9 / rate), rate, w[i:i + block],
+                                  i // block) for i in range(0, len(w), block)]
+            pub.publish_block(blocks[0])  # the data clock starts
+            for e in hostile:
+                pub.publish_event(e)
+            pub.publish_bytes("event", b"{not an event")
+            for b in blocks[1:]:
+                pub.publish_block(b)
+            deadline_ok = _wait(lambda: any(r.get("status") == "ok" for r in child.results)
+                                and _status(tmp_path / "log") is not None, child, 60.0)
+        assert deadline_ok, child.lines[-5:]
+        child.proc.send_signal(signal.SIGINT)
+        rc = child.proc.wait(30.0)
+    finally:
+        child.stop()
+        if child.proc.stdout is not None:
+            child.proc.stdout.close()
+    ok = [r for r in child.results if r.get("status") == "ok"]
+    assert len(ok) == 1 and abs(ok[0]["EI"] / series.recording.EI - 1) < 0.02, child.results
+    assert rc == 130, (rc, child.lines[-3:])
+    [path] = (tmp_path / "log").glob("*.mcap")
+    with open_log(path) as log:  # the footer is there: it opens without recover
+        events = [m for m in log.messages(kinds=("event",), decode=False)]
+        statuses = [json.loads(m.data) for m in log.messages(kinds=("status",), decode=False)]
+    # every event is logged as it came; the bytes that are not an event as a rejected event
+    # with those bytes and the reason
+    # (once more if a history query brought it again: it is rejected each time it comes)
+    rejected = [json.loads(m.data) for m in events if b'"kind":"rejected"' in m.data]
+    assert len(events) - len(rejected) == len(hostile), [m.data[:80] for m in events]
+    assert rejected and all("cannot decode JSON" in r["data"]["reason"]
+                            and r["raw_b64"] == "e25vdCBhbiBldmVudA==" for r in rejected), rejected
+    last = statuses[-1]
+    assert last["rejected_events"] == len(hostile), last
+    assert last["rejected_messages"] >= 1, last
+
+
+def _status(log_dir: Path) -> dict | None:
+    """The last status line of the log being written, or None (read from its complete part)."""
+    from reliability_harness import read_messages
+
+    files = sorted(log_dir.glob("*.mcap"))
+    msgs = [d for p in files for topic, _, d in read_messages(p) if topic == "/status"]
+    return json.loads(msgs[-1]) if msgs else None
+
+
+def _wait(pred, child, timeout: float) -> bool:
+    """Wait (on the child's result notifications, with a deadline) until ``pred()``."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline or child.done.is_set():
+            return pred()
+        child.changed.wait(0.5)
+        child.changed.clear()
+    return True

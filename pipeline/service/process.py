@@ -33,6 +33,7 @@ from typing import Self
 
 from pipeline import __version__
 from pipeline.core import wire
+from pipeline.core.block import Event
 from pipeline.core.config import SiteConfig
 from pipeline.core.transport import (
     Publisher,
@@ -211,6 +212,7 @@ class PipelineService:
                 msg = self.subscriber.get(timeout=0.1)
             except queue.Empty:
                 msg = None
+            self._log_rejected()
             if msg is not None:
                 self.last_message_at = time.monotonic()
                 self.received[msg.kind] += 1
@@ -233,6 +235,18 @@ class PipelineService:
                     self.recorder.write_bytes("status", data)
                 if self._on_status is not None:
                     self._on_status(st)
+
+    def _log_rejected(self) -> None:
+        """Log each message the subscriber rejected (not decodable, a foreign key) as a
+        ``rejected`` event with its first bytes, as the adapters log a bad sample."""
+        recent = self.subscriber.stats.rejected_recent
+        while recent:
+            key, raw, reason = recent.popleft()
+            log.warning("message on %s rejected: %s", key, reason)
+            if self.recorder is not None:
+                event = Event("rejected", time.time_ns(), "pipeline", key,
+                              {"reason": reason[:500]}, raw)
+                self.recorder.write_bytes("event", wire.encode_event(event))
 
     def _feed(self, msg: Received) -> None:
         try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import queue
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -41,12 +42,16 @@ class SubscriberStats:
     delivered: dict[str, int] = field(default_factory=lambda: {k: 0 for k in topics.TOPICS})
     rejected: int = 0
     last_error: str = ""
+    #: the latest rejected messages, for the log: (key, first REJECTED_BYTES bytes, reason)
+    rejected_recent: deque = field(default_factory=lambda: deque(maxlen=REJECTED_KEPT))
     missed: int = 0
     duplicates: int = 0
     from_history: int = 0
     recovered: int = 0
 
 
+REJECTED_KEPT = 256  # rejected messages held for the log between two reads of the owner
+REJECTED_BYTES = 4096  # of each rejected message's payload kept (a hostile one may be huge)
 HISTORY_WAIT_S = 2.0  # longest wait for a remote history cache to be known before asking
 RANGE_WAIT_S = 2.0  # the same for one stream's missing range (a live message proved it exists)
 RANGE_TIMEOUT_S = 5.0  # a range query holds its stream: a cache that never answers is given up
@@ -119,6 +124,11 @@ class Subscriber(_SessionUser):
         except DataError as exc:
             self.stats.rejected += 1
             self.stats.last_error = f"{key}: {exc}"
+            try:
+                raw = payload_bytes()[:REJECTED_BYTES]
+            except Exception:  # noqa: BLE001 - no payload to keep: the reason is logged alone
+                raw = b""
+            self.stats.rejected_recent.append((key, raw, str(exc)))
             return None
         return Received(kind, key, channel, payload, decoded, from_history)
 
