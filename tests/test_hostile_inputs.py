@@ -249,6 +249,10 @@ def test_damaged_logs_are_clear_errors_and_recover_keeps_every_intact_chunk(logs
         "identify LOG --report --window": (["identify", "flips.mcap", "--report", "rep",
                                             "--window", "0", "1"],
                                            "--window, --report apply to a CSV record"),
+        "replay in-process --speed --wait": (["replay", "flips.mcap", "--speed", "5", "--wait",
+                                              "1"], "--speed, --wait apply to republishing"),
+        "replay --to --no-diagnose": (["replay", "flips.mcap", "--to", "tcp/127.0.0.1:7447",
+                                       "--no-diagnose"], "--diagnose/--no-diagnose apply"),
     }
     recovers = [["recover", "len40.mcap", "fixed-len40.mcap"],
                 ["recover", "flips.mcap", "fixed-flips.mcap"],

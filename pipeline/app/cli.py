@@ -91,14 +91,14 @@ def _add_offline_commands(sub) -> None:
     p.add_argument("log", metavar="LOG.mcap")
     _add_config(p, required=False)
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--speed", type=float, default=1.0, help="× real time when republishing")
+    g.add_argument("--speed", type=float, help="× real time when republishing (default 1)")
     g.add_argument("--max", action="store_true", help="as fast as possible")
     p.add_argument("--to", metavar="ENDPOINT",
                    help="republish over Zenoh to a pipeline listening here (default: feed the "
                         "pipeline in-process)")
-    p.add_argument("--wait", type=float, default=10.0,
+    p.add_argument("--wait", type=float,
                    help="with --to: s to wait for a subscriber before refusing (default 10)")
-    p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
+    p.add_argument("--diagnose", action=argparse.BooleanOptionalAction,
                    help="in-process: close the loop on each passage as the live pipeline did "
                         "(default on; off compares the identifications only)")
 
@@ -271,6 +271,7 @@ def _cmd_replay(args) -> int:
     from pipeline.core.config import load_site
     from replay.reidentify import compare_results, reidentify
 
+    _refuse_unused_replay_options(args)
     site = load_site(args.config) if args.config else None
     if args.to is None:
         def progress(n, total):
@@ -278,7 +279,7 @@ def _cmd_replay(args) -> int:
                   file=sys.stderr, flush=True)
 
         re = reidentify(args.log, site, on_result=lambda r: print(format_result_line(r)),
-                        progress=progress, diagnose=args.diagnose)
+                        progress=progress, diagnose=args.diagnose is not False)
         print(file=sys.stderr)
         diff = compare_results(re.results, re.logged)
         print(f"replayed {re.messages} messages in-process: {len(re.results)} passage(s); "
@@ -296,15 +297,31 @@ def _cmd_replay(args) -> int:
         raw = sorted(t.channel for t in log.metadata.topics.values() if t.kind == "raw")
     with Publisher(command_line_settings(site, [], [args.to]), site.name) as pub:
         # A replay that reaches nobody did not do its job: wait for a subscriber, or refuse.
-        if raw and not pub.wait_for_subscribers("raw", raw[0], timeout=args.wait):
+        wait = 10.0 if args.wait is None else args.wait
+        if raw and not pub.wait_for_subscribers("raw", raw[0], timeout=wait):
             raise DeviceError(f"replay --to {args.to}: no pipeline subscribed to {raw[0]!r} "
-                              f"within {args.wait:g} s; nothing was sent")
-        speed = None if args.max else args.speed
+                              f"within {wait:g} s; nothing was sent")
+        speed = None if args.max else (1.0 if args.speed is None else args.speed)
         report = Player(args.log, pub, speed, progress=lambda p: print(
             f"\rreplay: {p.sent}/{p.total} messages, {p.elapsed_s:.1f} s", end="",
             file=sys.stderr, flush=True)).run()
     print(f"\nrepublished: {report}")
     return 0
+
+
+def _refuse_unused_replay_options(args) -> None:
+    """Options of one replay mode given to the other are refused, not ignored."""
+    from pipeline.core.errors import ConfigError
+
+    if args.to is None:
+        unused = [o for o, given in (("--speed", args.speed is not None), ("--max", args.max),
+                                     ("--wait", args.wait is not None)) if given]
+        if unused:
+            raise ConfigError(f"replay {args.log}: {', '.join(unused)} apply to republishing "
+                              "(--to ENDPOINT), not to the in-process replay")
+    elif args.diagnose is not None:
+        raise ConfigError(f"replay {args.log}: --diagnose/--no-diagnose apply to the in-process "
+                          "replay; with --to the receiving pipeline decides")
 
 
 def _cmd_recover(args) -> int:
