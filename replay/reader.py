@@ -326,6 +326,11 @@ class PassageArrays:
     gaps: list[Gap]
 
 
+#: Longest gap between two blocks of a channel that :func:`load_passage_arrays` fills with NaN
+#: (a day; a passage's record is minutes).
+MAX_GAP_NS = 86_400 * 10**9
+
+
 class _Assembler:
     def __init__(self, first: SampleBlock, where: str, on_gap: str) -> None:
         self.first = first
@@ -350,6 +355,12 @@ class _Assembler:
                             f"{b.start_ns} ns, {pos - k:+.2f} samples off the grid of the "
                             f"previous blocks")
         missing = k - self.n
+        if missing * dt_ns > MAX_GAP_NS:
+            # Filling it with NaN would allocate it: a block time no stream of this log has.
+            raise DataError(f"{self.where}: channel {ch!r} block seq {b.seq} starts at "
+                            f"{b.start_ns} ns, {missing * dt_ns / 1e9:.3g} s after the previous "
+                            f"block (seq {last.seq}); more than {MAX_GAP_NS / 1e9:g} s: a damaged "
+                            "or foreign block time")
         if b.seq <= last.seq or missing < 0:
             raise DataError(f"{self.where}: channel {ch!r}: block seq {b.seq} at {b.start_ns} ns "
                             f"overlaps or repeats block seq {last.seq} (ends {last.end_ns} ns)")

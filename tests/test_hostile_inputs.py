@@ -472,3 +472,21 @@ def _wait(pred, child, timeout: float) -> bool:
         child.changed.wait(0.5)
         child.changed.clear()
     return True
+
+
+def test_a_block_time_far_outside_the_log_is_refused_not_allocated(tmp_path):
+    """A raw block 10⁸ s after the previous one, on its grid: reassembling the channel would
+    fill the gap with 10¹¹ NaN (745 GiB; a MemoryError before). It is refused by name."""
+    from pipeline.core.errors import DataError
+    from replay.reader import load_passage_arrays
+
+    with McapRecorder(tmp_path, "short-span", SHORT_SPAN, "test", LoggingSettings()) as rec:
+        for i in range(20):
+            blk = SampleBlock("w:s1", 10**18 + i * 10**8, 1000.0, np.zeros(100), i)
+            rec.write_block(blk, log_time_ns=blk.end_ns)
+        far = SampleBlock("w:s1", 10**18 + 10**17, 1000.0, np.zeros(100), 20)
+        rec.write_block(far, log_time_ns=10**18 + 21 * 10**8)
+        path = rec.current_path
+    with pytest.raises(DataError, match=r"block seq 20 starts at 1100000000000000000 ns, 1e\+08 s "
+                                        r"after the previous block \(seq 19\)"):
+        load_passage_arrays(path, on_gap="mark")
