@@ -160,6 +160,11 @@ def test_hostile_site_files_and_csv_records_are_clear_errors(work):
         (work / f"rec{i}.csv").write_bytes(("\n".join(edit(lines)) + "\n").encode(encoding))
         cases.append(["identify", f"rec{i}.csv", "--config", "site.toml"])
         expect.append((name, needle, f"rec{i}.csv"))
+    with open(work / "huge.csv", "wb") as f:  # sparse: 600 MiB said, nothing written
+        f.truncate(600 * 2**20)
+    cases.append(["identify", "huge.csv", "--config", "site.toml"])
+    expect.append(("a 600 MiB record", "629145600 bytes; a CSV record has at most 536870912",
+                   "huge.csv"))
     good, *results = run_batch(cases, work)
     assert good["rc"] == 0 and "EI =" in good["out"], good  # the setup identifies
     for (name, needle, names), r in zip(expect, results):

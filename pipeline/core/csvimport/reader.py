@@ -33,6 +33,9 @@ from pipeline.core.errors import DataError
 from pipeline.core.import_settings import ImportSettings
 
 FIELD_LIMIT = 131_072  # characters in one field (the csv module's default limit)
+#: Largest CSV record read: 512 MiB, about 12 million rows of three channels. Measured: a
+#: 208 MB file of 5 million rows peaks at 1.18 GB resident while it is read.
+MAX_FILE_BYTES = 512 * 2**20
 _STRICT = {mark: re.compile(r"\s*" + rx + r"\s*") for mark, rx in sn.NUMBER_PATTERN.items()}
 _NONFINITE = {"nan", "inf", "-inf", "+inf", "infinity", "-infinity", "+infinity"}
 
@@ -42,10 +45,18 @@ def read_record(path: str | Path, settings: ImportSettings | None = None) -> Rec
     column."""
     path = Path(path)
     try:
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise DataError(f"{path}: {size} bytes; a CSV record has at most {MAX_FILE_BYTES} "
+                            "(reading takes about 6 times its size in memory): cut it to the "
+                            "passage")
         raw = path.read_bytes()
     except OSError as exc:
         raise DataError(f"{path}: cannot read: {exc.strerror}") from exc
-    return parse_bytes(raw, str(path), settings)
+    try:
+        return parse_bytes(raw, str(path), settings)
+    except MemoryError:
+        raise DataError(f"{path}: not enough memory to read its {size} bytes") from None
 
 
 def parse_bytes(raw: bytes, path: str, settings: ImportSettings | None = None) -> Record:
