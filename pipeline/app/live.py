@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -302,7 +303,7 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
     adapters = make_adapters(site, list(site.devices), signals)
     port = port or free_port()
     listen = f"tcp/127.0.0.1:{port}"
-    with tempfile.TemporaryDirectory(prefix="bridgeid-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="bridgeid-", ignore_cleanup_errors=True) as tmp:
         cfg = Path(tmp) / "site.toml"
         cfg.write_text(config_text, encoding="utf-8")
         child = PipelineChild(str(cfg), listen, log_dir=log_dir, passages=passages,
@@ -319,6 +320,9 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                 if time.monotonic() > ready_by or child.done.is_set():
                     raise DeviceError("the pipeline process did not start: "
                                       + " | ".join(child.lines[-5:]))
+            # The child has read its site file: remove the folder now, so a parent killed
+            # later (SIGKILL runs no `finally`) leaves nothing behind in the temp directory.
+            shutil.rmtree(tmp, ignore_errors=True)
             acq = AcquisitionService(site, ZenohSettings("peer", (), (listen,)),
                                      adapters=adapters, on_status=on_status)
             try:
