@@ -40,6 +40,7 @@ __all__ = [
     "LogMetadata",
     "PassageArrays",
     "TopicInfo",
+    "foreign_topics",
     "load_passage_arrays",
     "open_log",
 ]
@@ -143,6 +144,25 @@ def check_chunks(f: IO[bytes], size: int, chunk_indexes: Iterable[Any]) -> str:
             return (f"{where}: damaged lengths (data {data_len} bytes, uncompressed {usize}, "
                     f"in a record of {rec_len})")
     return ""
+
+
+def foreign_topics(metadata: LogMetadata, kinds: Iterable[str]) -> list[str]:
+    """Topics named as bridgeid topics of ``kinds`` (``/raw/w:s4``, ``/event``) whose schema or
+    message encoding is not the one bridgeid writes: their messages would be skipped, so a
+    re-identification from such a log would silently miss them. Each as a phrase naming the
+    topic, its schema and encoding, and what was expected."""
+    out = []
+    for info in metadata.topics.values():
+        try:
+            kind, _ = parse_mcap_topic(info.topic)
+        except DataError:
+            continue
+        spec = TOPICS[kind]
+        if kind in kinds and not info.kind:
+            out.append(f"{info.topic!r} has schema {info.schema_name!r} and encoding "
+                       f"{info.message_encoding!r} (bridgeid writes {spec.schema_name!r}, "
+                       f"{spec.message_encoding!r})")
+    return out
 
 
 class LogFile:
@@ -306,6 +326,11 @@ class PassageArrays:
     gaps: list[Gap]
 
 
+#: Longest gap between two blocks of a channel that :func:`load_passage_arrays` fills with NaN
+#: (a day; a passage's record is minutes).
+MAX_GAP_NS = 86_400 * 10**9
+
+
 class _Assembler:
     def __init__(self, first: SampleBlock, where: str, on_gap: str) -> None:
         self.first = first
@@ -330,6 +355,12 @@ class _Assembler:
                             f"{b.start_ns} ns, {pos - k:+.2f} samples off the grid of the "
                             f"previous blocks")
         missing = k - self.n
+        if missing * dt_ns > MAX_GAP_NS:
+            # Filling it with NaN would allocate it: a block time no stream of this log has.
+            raise DataError(f"{self.where}: channel {ch!r} block seq {b.seq} starts at "
+                            f"{b.start_ns} ns, {missing * dt_ns / 1e9:.3g} s after the previous "
+                            f"block (seq {last.seq}); more than {MAX_GAP_NS / 1e9:g} s: a damaged "
+                            "or foreign block time")
         if b.seq <= last.seq or missing < 0:
             raise DataError(f"{self.where}: channel {ch!r}: block seq {b.seq} at {b.start_ns} ns "
                             f"overlaps or repeats block seq {last.seq} (ends {last.end_ns} ns)")

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -121,8 +122,14 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
             live_view.close()
         raise
     stop = svc.stop_event
+    signals: list[int] = []
+
+    def on_signal(signum: int, _frame) -> None:
+        signals.append(signum)
+        stop.set()
+
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
     out.print("READY")
     try:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -149,6 +156,12 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
         if live_view is not None:
             live_view.close()
     out.print("SUMMARY " + json.dumps(summary))
+    if signals and signals[0] == signal.SIGINT:
+        # Ctrl-C: the shell's status for it. SIGTERM is how a parent (demo, live) asks its
+        # child to stop: a stop as asked, exit 0.
+        where = f"; log closed in {log_dir}" if log_dir else ""
+        print(f"bridgeid pipeline: stopped by SIGINT{where}", file=sys.stderr)
+        return 128 + signal.SIGINT
     return 0
 
 
@@ -317,7 +330,7 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
     adapters = make_adapters(site, list(site.devices), signals)
     port = port or free_port()
     listen = f"tcp/127.0.0.1:{port}"
-    with tempfile.TemporaryDirectory(prefix="bridgeid-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="bridgeid-", ignore_cleanup_errors=True) as tmp:
         cfg = Path(tmp) / "site.toml"
         cfg.write_text(config_text, encoding="utf-8")
         child = PipelineChild(str(cfg), listen, log_dir=log_dir, passages=passages,
@@ -341,6 +354,9 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                 from pipeline.app.view import view_notice
 
                 _to_terminal([view_notice(child.view_notice)])
+            # The child has read its site file: remove the folder now, so a parent killed
+            # later (SIGKILL runs no `finally`) leaves nothing behind in the temp directory.
+            shutil.rmtree(tmp, ignore_errors=True)
             acq = AcquisitionService(site, ZenohSettings("peer", (), (listen,)),
                                      adapters=adapters, on_status=on_status)
             try:
