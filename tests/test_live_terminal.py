@@ -25,7 +25,7 @@ from acquire.device_status import (
 from acquire.sim_device import close_fds, open_raw_pty
 from pipeline.app import live
 from pipeline.app.cli import main
-from pipeline.app.live import format_device_lines
+from pipeline.app.status_lines import format_device_lines
 from pipeline.core.block import Event, SampleBlock
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 from typing import Self
 
+from pipeline.app.status_lines import format_device_lines, format_status_line, to_terminal
 from pipeline.core.config import SiteConfig, load_site, parse_site
 from pipeline.core.errors import BridgeidError, ConfigError, DeviceError
 from pipeline.core.live_view_settings import DEFAULT_VIEW_PORT, LiveViewRequest, resolve_live_view
@@ -163,40 +164,6 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
         print(f"bridgeid pipeline: stopped by SIGINT{where}", file=sys.stderr)
         return 128 + signal.SIGINT
     return 0
-
-
-def format_status_line(st: dict) -> str:
-    """One terminal line of the pipeline's status."""
-    chans = "  ".join(f"{ch} {c['rate_hz']:.0f}/s" for ch, c in sorted(st["channels"].items()))
-    last = st.get("last_result") or {}
-    ei = f"  last EI {last['EI']:.4e}" if last.get("EI") else ""
-    return (f"[{st['state']:<7}] {chans}  passages {st['passages']}  aborted {st['aborted']}"
-            f"{ei}  log {Path(st['current_file']).name if st.get('current_file') else '-'}")
-
-
-def format_device_lines(st: dict) -> list[str]:
-    """One terminal line per device of an acquisition status: state, samples/s, rejects by
-    reason with the first one's raw bytes, the last fault, and why it is in error::
-
-        [ok   ] laser4 (serial): 200.0 samples/s | rejected 0 | last fault -
-        [ERROR] laser4 (serial): every sample rejected for 5.0 s (none accepted since the start)
-                | 0.0 samples/s | rejected malformed 1000 e.g. 'x12\\r\\n' | last fault -
-    """
-    lines = []
-    for dev, h in sorted(st.get("devices", {}).items()):
-        tag = {"ok": "ok   ", "error": "ERROR", "warn": "warn ", "waiting": "wait "}.get(
-            h["state"], h["state"])
-        rej = h.get("rejected") or {}
-        shown = ", ".join(f"{k} {r['count']} e.g. {r['example']}" for k, r in rej.items())
-        fault = h.get("last_fault")
-        last = "last fault -"
-        if fault:  # the device's id heads the adapter's message: once on the line is enough
-            error = fault["error"].removeprefix(f"device {dev!r}: ")
-            last = f"last fault {fault['age_s']:.0f} s ago ({fault['during']}): {error}"
-        why = f"{h['error']} | " if h.get("error") else ""
-        lines.append(f"[{tag}] {dev} ({h['kind']}): {why}{h['rate_hz']:.1f} samples/s | "
-                     f"rejected {shown or 0} | {last}")
-    return lines
 
 
 class PipelineChild:
@@ -353,7 +320,7 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
             if child.view_notice:
                 from pipeline.app.view import view_notice
 
-                _to_terminal([view_notice(child.view_notice)])
+                to_terminal([view_notice(child.view_notice)])
             # The child has read its site file: remove the folder now, so a parent killed
             # later (SIGKILL runs no `finally`) leaves nothing behind in the temp directory.
             shutil.rmtree(tmp, ignore_errors=True)
@@ -421,14 +388,6 @@ def run_demo(log_dir: str = "recordings", timeout: float = 180.0,
     return 0 if len(ok) == n else 1
 
 
-def _to_terminal(lines: list[str]) -> None:
-    """Status lines on stderr (stdout stays one JSON result per line)."""
-    try:
-        print("\n".join(lines), file=sys.stderr, flush=True)
-    except (BrokenPipeError, OSError):
-        pass  # nobody reads the terminal any more; the log has everything
-
-
 def run_live(config: str, log_dir: str, timeout: float | None,
              foxglove_port: int | None = None) -> int:
     """``bridgeid live``: the site's real devices, the pipeline in a child process; the device
@@ -445,8 +404,8 @@ def run_live(config: str, log_dir: str, timeout: float | None,
         child, counters = run_with_child_pipeline(
             site, site.text, log_dir=log_dir, passages=None, timeout=timeout or 10 * 86400.0,
             on_result=lambda r: print(json.dumps(r), flush=True), stop=stop.event,
-            on_status=lambda st: _to_terminal(format_device_lines(st)),
-            on_acquiring=lambda: _to_terminal([f"bridgeid live: acquiring from {devices}"]),
+            on_status=lambda st: to_terminal(format_device_lines(st)),
+            on_acquiring=lambda: to_terminal([f"bridgeid live: acquiring from {devices}"]),
             view=resolve_live_view(site.live_view, foxglove_port, DEFAULT_VIEW_PORT))
     interrupted = stop.exit_status("live", log_dir)
     if interrupted is not None:
@@ -456,7 +415,7 @@ def run_live(config: str, log_dir: str, timeout: float | None,
     silent = [no_data_reason(dev, h.snapshot()) for dev, h in
               (counters.devices.items() if counters is not None else ()) if not h.delivered]
     if silent:
-        _to_terminal([f"bridgeid live: {line}" for line in silent])
+        to_terminal([f"bridgeid live: {line}" for line in silent])
         return 1
     return 0 if child.proc.returncode in (0, -signal.SIGTERM) else 1
 

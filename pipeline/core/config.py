@@ -15,6 +15,7 @@ from pathlib import Path
 from pipeline.core.devices import DeviceSpec, parse_devices
 from pipeline.core.errors import ConfigError
 from pipeline.core.event_limits import MAX_SPEED_MS
+from pipeline.core.identify_settings import IdentifyOptions, parse_identify
 from pipeline.core.import_settings import ImportSettings, parse_import
 from pipeline.core.live_view_settings import LiveViewSettings, parse_live_view
 from pipeline.core.logging_settings import LoggingSettings, parse_logging
@@ -127,20 +128,6 @@ class SensorSpec:
 
 
 @dataclass(frozen=True)
-class IdentifyOptions:
-    """How to identify. parameters: ``EI`` (one EI), ``EI_span`` (one per span),
-    ``EI_segment`` (one per [[structure.segments]] plus the rest), ``k_v:<i>`` (support i's
-    vertical spring), ``k_r:<i>``, ``eta`` (lateral factor)."""
-
-    parameters: tuple[str, ...] = ("EI",)
-    pre_window: float = 4.0  # s of quiet data before onset used for the baseline
-    onset_k: float = 6.0  # onset when |y − baseline| > onset_k·σ
-    decay_k: float = 3.0  # decayed when the envelope < decay_k·σ ...
-    hold_periods: float = 5.0  # ... for this many fundamental periods
-    max_duration: float = 600.0  # s, a passage longer than this times out
-
-
-@dataclass(frozen=True)
 class SiteConfig:
     path: str
     name: str
@@ -225,7 +212,7 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
     sensors = _sensors(top, ends, ids, structure.width)
     vehicles = _vehicles(top, ids, structure.width)
     pulses = _pulses(top, ends, ids)
-    ident = _identify(raw, top, where, len(ends))
+    ident = parse_identify(raw, top, where, len(ends))
     detectors = _axle_detectors(top, ends)
     # Every other section, validated now whichever command reads the file (a typo in [zenoh]
     # is reported by `identify` too), into typed settings.
@@ -410,28 +397,6 @@ def _pulses(top: Table, ends: list[float], ids: _Ids) -> tuple[Pulse, ...]:
     return tuple(pulses)
 
 
-def _identify(raw: dict, top: Table, where: str, n_supports: int) -> IdentifyOptions:
-    ident = IdentifyOptions()
-    if "identify" in raw:
-        t = Table(top.get("identify", dict), where, "identify")
-        params = t.get("parameters", list, ["EI"])
-        for i, p in enumerate(params):
-            if not isinstance(p, str) or not _valid_parameter(p, n_supports):
-                t.fail(f"identify.parameters[{i}]", f"unknown parameter {p!r} (expected EI, "
-                       f"EI_span, EI_segment, eta, k_v:<support index>, k_r:<support index>)")
-        ident = IdentifyOptions(
-            tuple(params),
-            t.get("pre_window", NUM, 4.0, positive=True),
-            t.get("onset_k", NUM, 6.0, positive=True),
-            t.get("decay_k", NUM, 3.0, positive=True),
-            t.get("hold_periods", NUM, 5.0, positive=True),
-            t.get("max_duration", NUM, 600.0, positive=True),
-        )
-        t.done()
-    top.seen.add("identify")
-    return ident
-
-
 def _axle_detectors(top: Table, ends: list[float]) -> tuple[AxleDetector, ...]:
     detectors = []
     for t in top.list_of_tables("axle_detectors"):
@@ -444,10 +409,3 @@ def _axle_detectors(top: Table, ends: list[float]) -> tuple[AxleDetector, ...]:
     if len({d.id for d in detectors}) != len(detectors):
         top.fail("axle_detectors", "duplicate detector id")
     return tuple(detectors)
-
-
-def _valid_parameter(p: str, n_supports: int) -> bool:
-    if p in ("EI", "EI_span", "EI_segment", "eta"):
-        return True
-    kind, _, idx = p.partition(":")
-    return kind in ("k_v", "k_r") and idx.isdigit() and int(idx) < n_supports
