@@ -238,6 +238,7 @@ class _Solved:
     chi2: float
     n: int
     k: int
+    converged: bool = True
 
     @property
     def bic(self) -> float:
@@ -265,7 +266,8 @@ def _solve(passages: list[CampaignPassage], shared: tuple[str, ...], lib: dict[s
                                        ftol=1e-7, xtol=1e-7, gtol=1e-8, max_nfev=200)
     J = scipy.sparse.csr_matrix(sol.jac)
     cov = np.linalg.pinv((J.T @ J).toarray())
-    return _Solved(j, sol.x, cov, float(sol.fun @ sol.fun), len(sol.fun), j.k())
+    return _Solved(j, sol.x, cov, float(sol.fun @ sol.fun), len(sol.fun), j.k(),
+                   sol.status != 0)
 
 
 def _shared_parameters(s: _Solved, effect: str) -> list[SharedParameter]:
@@ -368,6 +370,9 @@ def fit_campaign(passages: list[CampaignPassage],
         shared = tuple(e for e in shared if e not in refused)
         full = _solve(passages, shared, lib, full)
     params = [q for e in shared for q in _shared_parameters(full, e)]
+    if not full.converged:
+        notes.append("the joint fit stopped at its evaluation limit (200): its values are the "
+                     "last iterate, not a converged minimum")
     EI, EI_std = _passage_EI(full)
     return CampaignFit(shared, params, [cp.label for cp in passages], _passage_decks(full, EI, EI_std),
                        np.array([cp.fit.EI for cp in passages]),
