@@ -196,3 +196,16 @@ class AxleTracker:
                       channel=block.channel,
                       data={"vehicle": name, "speed": speed, "entry_time_ns": int(entry),
                             "n_axles": None})]
+
+
+def site_tracker(site) -> AxleTracker | None:
+    """The tracker for a site's ``[[axle_detectors]]`` (None without any): hits of one vehicle
+    may be apart by the travel time between the outer detectors at the slowest declared
+    speed, so the vehicle gap is 1.5 × that (at least 1 s)."""
+    if not site.axle_detectors:
+        return None
+    xs = [d.x for d in site.axle_detectors]
+    slowest = min((v.speed for v in site.vehicles), default=1.0)
+    gap = max(1.0, 1.5 * (max(xs) - min(xs)) / slowest)
+    return AxleTracker([Detector(d.id, d.x) for d in site.axle_detectors], vehicle_gap_s=gap)
+

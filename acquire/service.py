@@ -26,7 +26,7 @@ import numpy as np
 
 from acquire import sim_clock
 from acquire.adapter import Adapter
-from acquire.axle_detector import AxleTracker, Detector
+from acquire.axle_detector import site_tracker
 from acquire.device_status import DeviceHealth, alarm_s
 from acquire.node import AcquisitionNode
 from acquire.registry import make_adapter
@@ -94,14 +94,7 @@ class AcquisitionService:
             site, self.specs, signals)
         self._detector_sources = {spec.id for spec in self.specs if any(
             ch.name.startswith("axle:") for ch in spec.channels)}
-        self.tracker = None
-        if site.axle_detectors:
-            xs = [d.x for d in site.axle_detectors]
-            slowest = min((v.speed for v in site.vehicles), default=1.0)
-            # Hits of one vehicle may be apart by the travel time between the outer detectors.
-            gap = max(1.0, 1.5 * (max(xs) - min(xs)) / slowest)
-            self.tracker = AxleTracker([Detector(d.id, d.x) for d in site.axle_detectors],
-                                       vehicle_gap_s=gap)
+        self.tracker = site_tracker(site)
         self.publisher = Publisher(zenoh, site.name)
         self.recorder = recorder
         self.preview_factor = preview_factor

@@ -13,49 +13,18 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import replace
-from importlib import resources
 
 import numpy as np
 
-from acquire.axle_detector import AxleTracker, Detector
-from pipeline.core.block import Event, SampleBlock
-from pipeline.core.config import parse_site
 from pipeline.sim.streams import passage_series
-from pipeline.stream.identifier import PassagePipeline
-
-BLOCK = 50
-T0_NS = 1_800_000_000_000_000_000
+from tests.support.streamed_demo import demo_site, stream
 
 
 def demo_passages(seed: int) -> list[tuple[float, float]]:
     """(relative error, z) of each identified passage of the demo simulated with ``seed``."""
-    text = resources.files("pipeline.sites").joinpath("demo.toml").read_text("utf-8")
-    site = parse_site(text, "demo.toml")
-    site = replace(site, simulation=replace(site.simulation, seed=seed))
+    site = demo_site(seed=seed)
     series = passage_series(site)
-    rate, sig = series.rate_hz, series.signals
-    step = round(1e9 / rate)
-    xs = [d.x for d in site.axle_detectors]
-    # As acquire/service.py: one vehicle's hits may be apart by the outer detectors' travel time.
-    gap = max(1.0, 1.5 * (max(xs) - min(xs)) / min(v.speed for v in site.vehicles))
-    tracker = AxleTracker([Detector(d.id, d.x) for d in site.axle_detectors],
-                          vehicle_gap_s=gap)
-    hits = sig["axle:detectors"]
-    pending = list(np.flatnonzero(hits >= 0))
-    pipe = PassagePipeline(site, diagnose=False)
-    for k, a in enumerate(range(0, len(sig["w:s3"]) - BLOCK + 1, BLOCK)):
-        for ch in ("w:s3", "w:s4"):
-            pipe.feed_block(SampleBlock(ch, T0_NS + a * step, rate,
-                                        sig[ch][a:a + BLOCK].copy(), k))
-        while pending and pending[0] < a + BLOCK:
-            i = int(pending.pop(0))
-            hit = Event("axle", T0_NS + i * step, "can-node",
-                        data={"detector": str(int(hits[i]))})
-            for ev in [*tracker.update(hit), hit]:
-                pipe.feed_event(ev)
-        for ev in tracker.tick(T0_NS + (a + BLOCK) * step):
-            pipe.feed_event(ev)
+    pipe = stream(site, series)
     EI = series.recording.EI
     return [((r["EI"] - EI) / EI, (r["EI"] - EI) / r["EI_std"]) for r in pipe.results
             if r.get("stage") == "identify" and r["status"] == "ok"]

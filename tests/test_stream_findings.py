@@ -11,52 +11,24 @@ that declares the speed 10 % low and to one that declares the axles 10 % closer.
 from __future__ import annotations
 
 from dataclasses import replace
-from importlib import resources
 
-import numpy as np
 import pytest
 
-from acquire.axle_detector import AxleTracker, Detector
-from pipeline.core.block import Event, SampleBlock
-from pipeline.core.config import parse_site
+from pipeline.core.block import Event
 from pipeline.sim.streams import passage_series
 from pipeline.stream.identifier import PassagePipeline
-
-BLOCK = 50
-T0_NS = 1_800_000_000_000_000_000
+from tests.support.streamed_demo import T0_NS, demo_site, stream
 
 
 @pytest.fixture(scope="module")
 def demo():
-    text = resources.files("pipeline.sites").joinpath("demo.toml").read_text("utf-8")
-    site = parse_site(text, "demo.toml")
-    site = replace(site, simulation=replace(site.simulation, passages=2))
+    site = demo_site(passages=2)
     return site, passage_series(site)
 
 
 def _run(site, series):
-    """Blocks in data order, each axle hit and vehicle event once the data have reached it
-    (the acquisition's tracker, with its vehicle gap from the detector spacing)."""
-    rate, sig = series.rate_hz, series.signals
-    step = round(1e9 / rate)
-    xs = [d.x for d in site.axle_detectors]
-    gap = max(1.0, 1.5 * (max(xs) - min(xs)) / min(v.speed for v in site.vehicles))
-    tracker = AxleTracker([Detector(d.id, d.x) for d in site.axle_detectors],
-                          vehicle_gap_s=gap)
-    hits = sig["axle:detectors"]
-    pending = list(np.flatnonzero(hits >= 0))
-    pipe = PassagePipeline(site, diagnose=False)
-    for k, a in enumerate(range(0, len(sig["w:s3"]) - BLOCK + 1, BLOCK)):
-        for ch in ("w:s3", "w:s4"):
-            pipe.feed_block(SampleBlock(ch, T0_NS + a * step, rate, sig[ch][a:a + BLOCK].copy(), k))
-        while pending and pending[0] < a + BLOCK:
-            i = int(pending.pop(0))
-            hit = Event("axle", T0_NS + i * step, "can-node",
-                        data={"detector": str(int(hits[i]))})
-            for ev in [*tracker.update(hit), hit]:
-                pipe.feed_event(ev)
-        for ev in tracker.tick(T0_NS + (a + BLOCK) * step):
-            pipe.feed_event(ev)
+    """The passages streamed in-process (tests/support/streamed_demo.py); no event rejected."""
+    pipe = stream(site, series)
     assert pipe.counters.rejected_events == 0, pipe.last_error
     return [r for r in pipe.results if r.get("stage") == "identify"]
 
