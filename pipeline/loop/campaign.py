@@ -164,7 +164,8 @@ class _Joint:
             self.coords, self.index, self.passages)])
 
     def rows(self) -> list[int]:
-        return [len(c.p.residual_vector(c.p.base_state(c.p.EI0))) for c in self.coords]
+        """Each passage's residual length: per sensor its W₀ and its time-history samples."""
+        return [c.p.n_sensors * (1 + c.p.n_td) for c in self.coords]
 
     def sparsity(self, rows: list[int]) -> scipy.sparse.csr_matrix:
         S = scipy.sparse.lil_matrix((sum(rows), self.size), dtype=np.int8)
