@@ -555,11 +555,11 @@ def replay_child_main(args: argparse.Namespace) -> int:
 
         tracemalloc.start()
     from pipeline.core.config import parse_site
-    from pipeline.core.threads import blas_threads_from_env
+    from pipeline.core.threads import configure_blas_threads
     from pipeline.stream.identifier import PassagePipeline
     from replay.reader import open_log
 
-    blas_threads_from_env()  # as the bridgeid CLI does at start
+    configure_blas_threads()  # as the bridgeid CLI does at start
     t = time.perf_counter()
     samples = 0
     with open_log(args.replay_child) as log:

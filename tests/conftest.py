@@ -12,6 +12,12 @@ from collections.abc import Sequence
 import pytest
 
 from pipeline.core.config import SiteConfig, parse_site
+from pipeline.core.threads import configure_blas_threads
+
+# The suite computes in-process what the bridgeid commands compute in their own processes (for
+# example re-identifying the golden log against the results the pipeline child logged): both
+# run with the product's BLAS thread count, so the last bits agree.
+configure_blas_threads()
 
 
 def _value(v) -> str:

@@ -1,4 +1,4 @@
-"""BRIDGEID_BLAS_THREADS: the BLAS thread count of a fresh process, on request only."""
+"""The BLAS thread count of a fresh bridgeid process: one unless BRIDGEID_BLAS_THREADS says."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import sys
 SCRIPT = """
 import numpy
 from threadpoolctl import threadpool_info
-from pipeline.core.threads import blas_threads_from_env
+from pipeline.core.threads import configure_blas_threads
 try:
-    got = blas_threads_from_env()
+    got = configure_blas_threads()
 except Exception as exc:
     print(type(exc).__name__, exc)
     raise SystemExit(0)
@@ -30,8 +30,9 @@ def run(value: str | None) -> str:
     return out.stdout.strip()
 
 
-def test_blas_threads_on_request_only():
+def test_blas_threads_one_by_default_and_on_request():
+    assert run(None) == "1 [1]"
     assert run("1") == "1 [1]"
-    assert run(None).startswith("None")
+    assert run("2") == "2 [2]"
     assert run("zero") == ("ConfigError environment variable BRIDGEID_BLAS_THREADS: expected a "
                            "thread count >= 1, got 'zero'")

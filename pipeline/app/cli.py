@@ -10,7 +10,7 @@ from pathlib import Path
 
 from pipeline.app.cli_parser import build_parser
 from pipeline.core.errors import BridgeidError
-from pipeline.core.threads import blas_threads_from_env
+from pipeline.core.threads import configure_blas_threads
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -20,7 +20,7 @@ def main(argv: list[str] | None = None) -> int:
         logging.basicConfig(level=level.upper(), stream=sys.stderr,
                             format="%(asctime)s %(process)d %(name)s %(levelname)s %(message)s")
     try:
-        blas_threads_from_env()  # e.g. 1: no spinning BLAS threads (pipeline/core/threads.py)
+        configure_blas_threads()  # one BLAS thread unless asked: pipeline/core/threads.py
         return _COMMANDS[args.command](args)
     except BridgeidError as exc:
         print(f"bridgeid: error: {exc}", file=sys.stderr)
