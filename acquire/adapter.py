@@ -27,8 +27,9 @@ Time base (integer ns):
   (``time.time_ns()`` at arrival); the mapping is emitted as
   ``Event(kind="clock_map", data={"device_ns", "host_ns", "time_source": "device"})``.
 * ``time_source="host"``: the device streams at the declared ``rate_hz``; sample ``i`` (counted
-  from the first sample after ``open()``) gets ``t0 + round(i * 1e9 / rate_hz)`` with ``t0`` the
-  host arrival time of the first sample; the mapping is emitted as
+  from the first sample after ``open()``) gets ``t0 + round(i * 1e9 / rate_hz)``, ``t0`` anchored
+  on the host arrival time of the last sample of the first read (serial: see
+  ``acquire/serial_adapter.py``; CAN: each frame's receive time); the mapping is emitted as
   ``Event(kind="clock_map", data={"sample_index": 0, "host_ns": t0, "rate_hz": ...,
   "time_source": "host"})``. ``stats.host_lag_ns`` tracks arrival time minus assigned time of the
   latest sample, which grows if the declared rate is slower than the device's real rate.

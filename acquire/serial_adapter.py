@@ -11,7 +11,12 @@ Time base (see ``acquire/adapter.py``):
 * ``plain_ts``, ``binary`` and ``ascii`` with a ``timestamp_group`` carry a device clock: ``time_source="device"``. The last sample
   of the first read after ``open()`` is mapped onto the host arrival time of that read.
 * ``keyence``, ``plain``, ``frame`` and ``optoncdt`` do not: ``time_source="host"``; sample slot ``i`` of a head is at
-  ``t0 + i / rate_hz`` with ``t0`` the arrival time of the first read. A rejected line whose head
+  ``t0 + i / rate_hz``. ``t0`` is anchored on the *last* sample of the first read: it arrived
+  with that read, while the read's earlier samples waited in the port's buffer, by as long as
+  the host took to come round (a busy host reads late and many samples at once). So
+  ``t0 = arrival − (k − 1) / rate_hz`` for a first read ending at slot ``k − 1``; anchoring on
+  the first sample put the whole wait into every time stamp, a lag against the other devices
+  that the closed loop then found as ``time_lag``. A rejected line whose head
   is known (saturated, alarm, non-finite) still occupies its head's slot, so the time base does not
   slip; on a one-channel device so does a malformed line. On a multi-head device a malformed line
   cannot be given a head and occupies no slot (the rejected event records it). A frame
@@ -187,19 +192,30 @@ class SerialAdapter(Adapter):
             slot_rejects.setdefault(name, []).append(rej.index)
         if res.values.size == 0 and not slot_rejects:
             return
-        if self._t0 is None:
-            self._t0 = arrival_ns
-            self._emit(Event(kind="clock_map", time_ns=arrival_ns, source=self.id,
-                             data={"sample_index": 0, "host_ns": arrival_ns,
-                                   "rate_hz": self.spec.rate_hz, "time_source": "host"}))
         period = 1e9 / self.spec.rate_hz
+        timed = []
         for head, name in self._head_channel.items():
             pos = np.flatnonzero(res.heads == head)
             rej_idx = np.asarray(slot_rejects.get(name, []), dtype=np.int64)
             base = self._next_slot[name]
             slots = base + np.arange(pos.size) + np.searchsorted(rej_idx, pos, side="right")
             self._next_slot[name] = base + pos.size + rej_idx.size
+            timed.append((name, pos, slots))
+        if self._t0 is None:
+            last_slot = max(self._next_slot.values()) - 1
+            self._t0 = arrival_ns - round(last_slot * period * self._host_seconds_per_second())
+            self._emit(Event(kind="clock_map", time_ns=self._t0, source=self.id,
+                             data={"sample_index": 0, "host_ns": self._t0,
+                                   "rate_hz": self.spec.rate_hz, "time_source": "host",
+                                   "anchor": {"sample_index": last_slot,
+                                              "arrival_ns": arrival_ns}}))
+        for name, pos, slots in timed:
             if pos.size:
                 t_ns = self._t0 + np.round(slots * period).astype(np.int64)
                 self._emit_timed(name, res.values[pos], t_ns)
                 self.stats.host_lag_ns = arrival_ns - int(t_ns[-1])
+
+    def _host_seconds_per_second(self) -> float:
+        """Host time per second of the device's own time base: 1 for a real device, which
+        streams in real time (a simulated one overrides it with its pace)."""
+        return 1.0

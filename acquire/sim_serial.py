@@ -395,6 +395,11 @@ class SimSerialAdapter(SerialAdapter):
         # only now: pyserial flushes the input buffer when it opens the port
         self.sensor.start()
 
+    def _host_seconds_per_second(self) -> float:
+        # The sensor sends rate_hz × pace samples per host second, or as fast as the pty takes
+        # them (pace None), when the first read's samples were all sent at about the same time.
+        return 1.0 / self.spec.pace if self.spec.pace else 0.0
+
     def _close_device(self) -> None:
         try:
             super()._close_device()

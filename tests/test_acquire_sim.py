@@ -94,6 +94,41 @@ def test_paced_sensor_delivers_everything():
     np.testing.assert_allclose(got.values("w:s1"), vals, atol=0.5e-7)
 
 
+def test_late_first_read_does_not_delay_the_time_base():
+    """A host that reads a real-time sensor late gets many samples in its first read; they were
+    sent over the time it was away. The time base is anchored on the read's last sample, so no
+    sample is stamped later than it arrived (anchored on the first, every stamp of the run was
+    late by the whole wait: 60 samples = 120 ms here)."""
+    rate, n_late = 500.0, 60
+    sim = SimulatedSerialSensor(np.zeros(400), rate, "plain", pace=1.0)
+    spec = DeviceSpec(id="p", kind="serial", rate_hz=rate, protocol="plain",
+                      channels=(ChannelSpec("w:s1", scale=1e-3),), port=sim.port_path)
+    lags, items = [], []
+    try:
+        ad = SerialAdapter(spec)
+        ad.open()
+        sim.start()
+        deadline = time.monotonic() + 10.0
+        line = len(b"0.000000000\r\n")  # at least this many bytes per sample
+        while sim.bytes_written < n_late * line and time.monotonic() < deadline:
+            time.sleep(0.002)  # the host is busy elsewhere: the scenario, not synchronisation
+        while ad.stats.samples_ok < 400 and time.monotonic() < deadline:
+            before = ad.stats.samples_ok
+            items += ad.poll(0.05)
+            if ad.stats.samples_ok > before:
+                lags.append(ad.stats.host_lag_ns)
+        ad.close()
+    finally:
+        sim.close()
+    maps = [e for e in items + ad.drain() if isinstance(e, Event) and e.kind == "clock_map"]
+    assert ad.stats.samples_ok == 400 and len(lags) > 5
+    assert lags[0] == 0  # the first read's last sample is stamped at its arrival
+    # Later reads: each last sample stamped no later than its arrival, less the first read's
+    # own latency (a few periods at most on a busy machine).
+    assert min(lags) > -3e9 / rate, [lag / 1e6 for lag in lags]
+    assert len(maps) == 1 and maps[0].data["anchor"]["sample_index"] >= n_late - 1
+
+
 def _repoint(link: str, target: str) -> None:
     tmp = f"{link}.new"
     os.symlink(target, tmp)
