@@ -68,7 +68,8 @@ def format_result_line(r: dict, truth: float | None = None) -> str:
         return (f"passage {r.get('passage')}: loop closed — effects: {effects}; residual "
                 f"{r['residual_before']:.2f} → {r['residual_after']:.2f}; EI "
                 f"{r['EI_before']:.5e} → {r['EI_after']:.5e} ± {r['EI_std']:.2e}{err}"
-                + ("  UNEXPLAINED residual" if r.get("unexplained") else "") + trend)
+                + ("  UNEXPLAINED residual" if r.get("unexplained") else "") + trend
+                + _campaign_line(r, truth))
     vs = ", ".join(f"{v['id']} {v['speed'] * 3.6:.1f} km/h" for v in r.get("vehicles", []))
     err = f"  (truth {r['EI'] / truth - 1:+.3%})" if truth else ""
     lat = f"  latency {r['latency_ms']:.1f} ms" if r.get("latency_ms") is not None else ""
@@ -76,3 +77,18 @@ def format_result_line(r: dict, truth: float | None = None) -> str:
     found += "".join(f"\n    WARNING: {w}" for w in r.get("warnings", []))
     return (f"{head}  EI = {r['EI']:.5e} ± {r['EI_std']:.2e} N m²{err}  "
             f"window {r['window']['end'] - r['window']['start']:.1f} s  {vs}{lat}{found}")
+
+
+def _campaign_line(r: dict, truth: float | None) -> str:
+    """The live series' joint fit as it stands after this passage (pipeline.stream.live_series),
+    or nothing when none was made."""
+    cf = r.get("campaign")
+    if not cf or not cf.get("shared_effects"):
+        return ""
+    mine = [p for p in cf["passages"] if p["label"] == f"passage {r.get('passage')}"]
+    ei = ""
+    if mine:
+        err = f" (truth {mine[0]['EI'] / truth - 1:+.3%})" if truth else ""
+        ei = f"; EI joint {mine[0]['EI']:.5e} ± {mine[0]['EI_std']:.2e}{err}"
+    return (f"\n    series: {', '.join(cf['shared_effects'])} shared by the last "
+            f"{len(cf['passages'])} passages{ei}")

@@ -9,8 +9,9 @@ give the same results on the same samples; the streaming stages themselves are c
 After each identification the loop is closed (:func:`pipeline.loop.diagnose.diagnose`: residuals,
 effect library, EI before/after) and a second result with ``stage = "diagnosis"`` follows the
 first (``stage = "identify"``, published as soon as the passage has decayed). Over the series of
-passages the environmental trend of EI is fitted against the mean of a ``T:`` temperature
-channel when one is streamed, else against the time of day.
+passages the bridge's effects are fitted jointly and the environmental trend of EI against the
+mean of a ``T:`` temperature channel when one is streamed, else against the time of day
+(:mod:`pipeline.stream.live_series`).
 
 Vehicle timing: a ``vehicle`` event (from axle detectors: entry time and measured speed) moves
 the site's declared vehicles to that entry time and speed; without one, the declared vehicles are
@@ -37,12 +38,12 @@ from pipeline.stream.align import ChannelAligner, Gap
 from pipeline.stream.declared import detector_findings, match_vehicle_events
 from pipeline.stream.detect_types import AxleEvent, DetectParams
 from pipeline.stream.diagnosis_worker import DiagnosisWorker
+from pipeline.stream.live_series import LiveSeries
 from pipeline.stream.results import PassageResult, of_window
 from pipeline.stream.windows import CompletedPassage, PassageAssembler
 
 log = logging.getLogger(__name__)
 
-SERIES_MAX = 5000  # passages kept for the environmental trend
 RECENT_EVENTS = 64  # axle hits and vehicle events kept
 
 
@@ -111,9 +112,8 @@ class PassagePipeline:
         # The recent axle hits and vehicle events are enough (a passage looks back one
         # pre-window); bounded for days of operation.
         self._axle_times: deque[int] = deque(maxlen=RECENT_EVENTS)
-        # EI, σ, hour, T of the passages diagnosed: the environmental trend's data (the last
-        # SERIES_MAX: weeks of passages; older ones are dropped)
-        self._series: deque[tuple[float, float, float, float | None]] = deque(maxlen=SERIES_MAX)
+        # The passages diagnosed: the campaign's joint fit and the environmental trend
+        self._series = LiveSeries()
         self._last_identification = None
         self._temperature: dict[str, tuple[float, int]] = {}  # T: channel → (sum, n)
         self.params = params or detect_params(site)
@@ -382,32 +382,21 @@ class PassagePipeline:
     def diagnosis(self, cp: CompletedPassage, result: PassageResult, ident, site: SiteConfig,
                   temperature: float | None) -> PassageResult:
         """Close the loop on a passage identified (``ident``, on ``site`` with the vehicles
-        placed); add the series' environmental trend."""
+        placed); add the series' joint fit and environmental trend (:class:`LiveSeries`)."""
         from pipeline.loop.diagnose import diagnose
-        from pipeline.loop.trend import fit_environmental_trend
 
         t, channels, _ = passage_arrays(cp)
         try:
-            d = diagnose(site, t, channels, ident).to_json()
+            dg = diagnose(site, t, channels, ident)
         except BridgeidError as exc:
             return of_window(cp, result.passage, self.site.name, "diagnosis", "failed",
                              reason=str(exc))
-        hours = (cp.t0_ns / 3.6e12) % 24.0
-        self._series.append((d["EI_after"], d["EI_std"], hours, temperature))
-        trend = None
-        if len(self._series) >= 4:
-            EI, sd, h, T = (np.array(col, dtype=object) for col in zip(*self._series))
-            use_T = all(x is not None for x in T)
-            try:
-                fit = fit_environmental_trend(
-                    EI.astype(float), sd.astype(float),
-                    temperature=T.astype(float) if use_T else None,
-                    hours=None if use_T else h.astype(float))
-                trend = fit.to_json()
-            except ValueError as exc:
-                trend = {"name": "environmental_trend", "error": str(exc)}
+        d = dg.to_json()
+        lane_y = site.vehicles[0].y if len(site.vehicles) == 1 else None
+        series = self._series.add(f"passage {result.passage}", dg, d["EI_after"], d["EI_std"],
+                                  (cp.t0_ns / 3.6e12) % 24.0, temperature, lane_y)
         return of_window(cp, result.passage, self.site.name, "diagnosis", "ok",
-                         body={"temperature": temperature, **d, "environmental_trend": trend})
+                         body={"temperature": temperature, **d, **series})
 
 
 def passage_arrays(cp: CompletedPassage) -> tuple[np.ndarray, dict[str, np.ndarray], Window]:
