@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pipeline.core.config import SiteConfig, parse_site
 from pipeline.core.errors import LogError
 from pipeline.stream.identifier import PassagePipeline
+from pipeline.stream.live_series import LiveSeries
 from replay.reader import foreign_topics, open_log
 
 #: Result fields compared between a log and its re-identification.
@@ -30,6 +31,7 @@ class Reidentification:
     results: list[dict]
     logged: list[dict]
     messages: int
+    series: LiveSeries | None = None  # the re-identified passages' series (with its members)
 
 
 def log_site(path: str, site: SiteConfig | None = None) -> SiteConfig:
@@ -46,13 +48,14 @@ def log_site(path: str, site: SiteConfig | None = None) -> SiteConfig:
 def reidentify(path: str, site: SiteConfig | None = None, *,
                on_result: Callable[[dict], None] | None = None,
                progress: Callable[[int, int], None] | None = None,
-               diagnose: bool = True) -> Reidentification:
+               diagnose: bool = True, series: LiveSeries | None = None) -> Reidentification:
     """Feed the log's raw blocks and events to a fresh pipeline; collect its results.
 
     diagnose=False skips closing the loop (seconds per passage); the logged diagnoses are then
-    left out of ``logged``, so :func:`compare_results` compares the identifications only."""
+    left out of ``logged``, so :func:`compare_results` compares the identifications only.
+    series: the series the diagnosed passages join (default: the pipeline's own)."""
     site = log_site(path, site)
-    pipe = PassagePipeline(site, on_result=on_result, diagnose=diagnose)
+    pipe = PassagePipeline(site, on_result=on_result, diagnose=diagnose, series=series)
     logged: list[dict] = []
     n = 0
     with open_log(path) as log:
@@ -72,7 +75,7 @@ def reidentify(path: str, site: SiteConfig | None = None, *,
                 logged.append(msg.decoded)
             if progress is not None and n % 5000 == 0:
                 progress(n, total)
-    return Reidentification(site, pipe.results, logged, n)
+    return Reidentification(site, pipe.results, logged, n, pipe.series)
 
 
 def compare_results(new: list[dict], logged: list[dict]) -> float:

@@ -202,3 +202,49 @@ def test_a_kept_trend_always_reduces_a_scatter_that_is_never_negative():
             else:
                 assert fit.scatter_corrected == fit.scatter_raw
     assert kept > 50
+
+
+def _restrained_log(d: Path) -> tuple[Path, Path, float]:
+    """A log of three passages over a span declared pinned whose ends are restrained, streamed
+    as 50-sample blocks into an MCAP log the way the pipeline logs them; its site file."""
+    from pipeline.core.block import SampleBlock
+    from pipeline.core.config import parse_site
+    from pipeline.service.recorder import LoggingSettings, McapRecorder
+    from pipeline.sim.streams import passage_series
+    from tests.support.scenarios import SPAN, site_toml
+
+    k_r = 0.75 * EI_TRUE / SPAN
+    sim = ("\n[simulation]\nrate_hz = 100.0\npre = 5.0\nnoise_std = 5e-5\npassages = 3\n"
+           "interval = 25.0\nseed = 3\n")
+    text = site_toml() + sim
+    true = parse_site(site_toml(supports=[{"x": 0.0, "kind": "pin", "k_r": k_r},
+                                          {"x": SPAN, "kind": "pin", "k_r": k_r}]) + sim, "<true>")
+    signals = passage_series(true).signals
+    t0, step, n = 1_800_000_000_000_000_000, 10_000_000, len(signals["w:s1"])
+    with McapRecorder(d / "logs", "loop-test", text, "0.1.0", LoggingSettings()) as rec:
+        for k, a in enumerate(range(0, n - 49, 50)):
+            for ch in ("w:s1", "w:s2", "w:s3"):
+                rec.write_block(SampleBlock(ch, t0 + a * step, 100.0, signals[ch][a:a + 50], k),
+                                log_time_ns=t0 + (a + 50) * step)
+        path = rec.current_path
+    site = d / "site.toml"
+    site.write_text(text, encoding="utf-8")
+    return Path(path), site, k_r
+
+
+def test_the_passages_of_a_log_join_the_campaign_fit(tmp_path):
+    log, site, k_r = _restrained_log(tmp_path)
+    manifest = tmp_path / "logs.csv"
+    manifest.write_text(f"file,start,vehicle,T\n{log},,,\n", encoding="utf-8")
+    out = tmp_path / "logs.json"
+    assert main(["series", str(manifest), "--config", str(site), "--json", str(out),
+                 "--workers", "1"]) == 0
+    js = json.loads(out.read_text())
+    cf = js["series"]["campaign"]
+    assert cf["shared_effects"] == ["rotational_restraint"], cf
+    assert [p["label"] for p in cf["passages"]] == [f"row 2 passage {i}" for i in (1, 2, 3)]
+    (q,) = cf["params"]
+    assert abs(q["value"] - k_r) < 4 * q["std"], (q, k_r)
+    for p in js["passages"]:
+        assert abs(p["EI_joint"] - EI_TRUE) < 3 * p["EI_joint_std"], p
+        assert "_campaign_passage" not in p

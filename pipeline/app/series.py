@@ -107,7 +107,8 @@ def run_passages(jobs: list[SeriesJob], *, workers: int | None = None,
 
 def joint_fit(passages: list[dict]):
     """The campaign's joint fit of the bridge effects (:mod:`pipeline.loop.campaign`) over the
-    passages whose loop was closed (CSV rows), or None with fewer than two. Each such passage
+    passages whose loop was closed (CSV rows, every passage of a log), or None with fewer than
+    two. Each such passage
     gets ``EI_joint`` and ``EI_joint_std`` (N m²) and its pickled model is taken out."""
     import pickle
 

@@ -111,7 +111,10 @@ def _csv_passage(job: SeriesJob) -> dict:
 
 
 def _log_passages(job: SeriesJob) -> list[dict]:
+    from dataclasses import replace
+
     from pipeline.core.config import parse_site
+    from pipeline.stream.live_series import LiveSeries
     from replay.reidentify import log_site, reidentify
 
     campaign = parse_site(job.site_text, job.site_path, check_files=False)
@@ -119,7 +122,11 @@ def _log_passages(job: SeriesJob) -> list[dict]:
     if site.name != campaign.name:
         return [_failed(job, f"the log is of site {site.name!r}, the campaign of "
                         f"{campaign.name!r}")]
-    re = reidentify(job.file, site, diagnose=job.diagnose)
+    # Every closed-loop passage of the log is kept (not only the recent ones a live series
+    # fits) and none is fitted here: the parent fits them with the whole campaign.
+    series = LiveSeries(campaign_max=None, joint_fit=False)
+    re = reidentify(job.file, site, diagnose=job.diagnose, series=series)
+    members = {cp.label: cp for cp in series.members}
     by_passage: dict[int, dict[str, dict]] = {}
     for r in re.results:
         by_passage.setdefault(int(r.get("passage", 0)), {})[r.get("stage") or "none"] = r
@@ -144,7 +151,14 @@ def _log_passages(job: SeriesJob) -> list[dict]:
         report.pop("stage", None)
         vehicles = ident.get("vehicles") or [{}]
         head.update(vehicle=vehicles[0].get("id"), speed=vehicles[0].get("speed"))
-        out.append({**_head(job), **head, "status": "ok", **_when(moment), "T": T,
-                    "T_source": "manifest" if job.T is not None else (
-                        "T: channels of the log" if T is not None else None), **report})
+        row = {**_head(job), **head, "status": "ok", **_when(moment), "T": T,
+               "T_source": "manifest" if job.T is not None else (
+                   "T: channels of the log" if T is not None else None), **report}
+        member = members.get(f"passage {number}")
+        if member is not None:
+            import pickle
+
+            row[CAMPAIGN_KEY] = pickle.dumps(replace(member, label=f"row {job.line} passage "
+                                                                   f"{number}"))
+        out.append(row)
     return out or [_failed(job, "no passage found in the log")]

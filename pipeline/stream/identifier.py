@@ -91,12 +91,13 @@ class PassagePipeline:
     channel named by the site's vehicles. Blocks of other channels are counted and ignored.
     keep_results: keep only the last this many result dicts in :attr:`results` (a live pipeline
     runs for days; every result went to ``on_result`` already); None keeps all (replay).
+    series: the series the diagnosed passages join (default a :class:`LiveSeries` of its own).
     """
 
     def __init__(self, site: SiteConfig, *, on_result: Callable[[dict], None] | None = None,
                  channels: list[str] | None = None, params: DetectParams | None = None,
                  diagnose: bool = True, diagnose_async: bool = False,
-                 keep_results: int | None = None):
+                 keep_results: int | None = None, series: LiveSeries | None = None):
         self.site = site
         self.diagnose = diagnose
         # The live pipeline closes the loop on a worker thread (a diagnosis takes seconds; the
@@ -113,7 +114,7 @@ class PassagePipeline:
         # pre-window); bounded for days of operation.
         self._axle_times: deque[int] = deque(maxlen=RECENT_EVENTS)
         # The passages diagnosed: the campaign's joint fit and the environmental trend
-        self._series = LiveSeries()
+        self.series = series or LiveSeries()
         self._last_identification = None
         self._temperature: dict[str, tuple[float, int]] = {}  # T: channel → (sum, n)
         self.params = params or detect_params(site)
@@ -393,7 +394,7 @@ class PassagePipeline:
                              reason=str(exc))
         d = dg.to_json()
         lane_y = site.vehicles[0].y if len(site.vehicles) == 1 else None
-        series = self._series.add(f"passage {result.passage}", dg, d["EI_after"], d["EI_std"],
+        series = self.series.add(f"passage {result.passage}", dg, d["EI_after"], d["EI_std"],
                                   (cp.t0_ns / 3.6e12) % 24.0, temperature, lane_y)
         return of_window(cp, result.passage, self.site.name, "diagnosis", "ok",
                          body={"temperature": temperature, **d, **series})

@@ -46,9 +46,20 @@ class _Point:
 class LiveSeries:
     """Passages in (:meth:`add`), the series' joint fit and trend out, as JSON."""
 
-    def __init__(self, series_max: int = SERIES_MAX, campaign_max: int = CAMPAIGN_MAX):
+    def __init__(self, series_max: int = SERIES_MAX, campaign_max: int | None = CAMPAIGN_MAX,
+                 joint_fit: bool = True):
+        """campaign_max: members kept (None: all, for a log whose passages another fit takes
+        as members of a larger campaign, see :attr:`members`); joint_fit=False keeps them
+        without fitting after each passage."""
         self._points: deque[_Point] = deque(maxlen=series_max)
         self._members: deque = deque(maxlen=campaign_max)  # CampaignPassage
+        self._joint = joint_fit
+
+    @property
+    def members(self) -> list:
+        """The closed-loop passages kept (:class:`pipeline.loop.campaign.CampaignPassage`,
+        labelled ``passage N``), oldest first."""
+        return list(self._members)
 
     def add(self, label: str, diagnosis, EI: float, EI_std: float, hour: float,
             temperature: float | None, lane_y: float | None) -> dict:
@@ -68,7 +79,7 @@ class LiveSeries:
         from pipeline.loop.campaign import candidates, fit_campaign
 
         members = [cp for cp in self._members if not cp.unexplained]
-        if len(members) < 2 or not candidates(members)[0]:
+        if not self._joint or len(members) < 2 or not candidates(members)[0]:
             return None
         try:
             cf = fit_campaign(list(self._members))
