@@ -69,6 +69,17 @@ def site_channels(site: SiteConfig) -> list[str]:
     return [("w:" if s.quantity == "displacement" else "e:") + s.id for s in site.sensors]
 
 
+def measured_load_channels(site: SiteConfig) -> list[str]:
+    """The measured loads and positions a site's devices stream: ``F:<axle id>`` of a vehicle's
+    axle, ``x:<vehicle id>``, a pulse's force channel — the channels identification reads by
+    these names (pipeline/identify/loads.py). Only those a device declares: the aligner waits
+    for every channel it is given, and a channel no device sends would hold every passage."""
+    named = [f"F:{a.id}" for v in site.vehicles for a in v.axles]
+    named += [f"x:{v.id}" for v in site.vehicles] + [p.channel for p in site.pulses]
+    streamed = {ch.name for dev in site.devices for ch in dev.channels}
+    return [ch for ch in dict.fromkeys(named) if ch in streamed]
+
+
 @dataclass
 class PassageCounters:
     """What the pipeline has seen: blocks and samples per channel, passages, rejects."""
@@ -118,7 +129,7 @@ class PassagePipeline:
         self._last_identification = None
         self._temperature: dict[str, tuple[float, int]] = {}  # T: channel → (sum, n)
         self.params = params or detect_params(site)
-        self.channels = channels or site_channels(site)
+        self.channels = channels or [*site_channels(site), *measured_load_channels(site)]
         self.on_result = on_result or (lambda r: None)
         self.counters = PassageCounters()
         self._reported = 0  # passages reported so far, any outcome: their numbers
@@ -126,7 +137,9 @@ class PassagePipeline:
         self.results: list[dict] | deque[dict] = (
             [] if keep_results is None else deque(maxlen=keep_results))
         self._aligner: ChannelAligner | None = None
-        self._assembler = PassageAssembler(self.params)
+        responses = set(site_channels(site))
+        self._detect = [c for c in self.channels if c in responses] or None
+        self._assembler = PassageAssembler(self.params, detect=self._detect)
         self._vehicle_events: deque[Event] = deque(maxlen=RECENT_EVENTS)
         self.last_error = ""
 
@@ -173,7 +186,7 @@ class PassagePipeline:
             self._publish(PassageResult(self._next_number(), self.site.name, "aborted",
                                         reason=reason))
         self._aligner = None
-        self._assembler = PassageAssembler(self.params,
+        self._assembler = PassageAssembler(self.params, detect=self._detect,
                                            event_timing=self._assembler.event_timing)
         for ev in self._vehicle_events:
             self._assembler.add_axle(self._axle_of(ev))

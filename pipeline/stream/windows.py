@@ -114,10 +114,14 @@ class PassageAssembler:
     ∫y dt per channel of the passage in progress.
     """
 
-    def __init__(self, params: DetectParams, *, event_timing: dict[str, int] | None = None
-                 ) -> None:
+    def __init__(self, params: DetectParams, *, event_timing: dict[str, int] | None = None,
+                 detect: Sequence[str] | None = None) -> None:
         self.params = params
         self._names: list[str] | None = None
+        # The channels the detector watches (default all): the responses, not a measured axle
+        # load or a vehicle's position, which move whether or not the bridge does.
+        self._detect = None if detect is None else list(detect)
+        self._det_rows: list[int] | None = None
         self.rate_hz: float | None = None
         self._det: DecayDetector | None = None
         self._seg_t0 = 0
@@ -154,6 +158,11 @@ class PassageAssembler:
         if self._names is None:
             self._names = list(frame.channels)
             self.rate_hz = frame.rate_hz
+            if self._detect is not None and self._detect != self._names:
+                missing = [c for c in self._detect if c not in self._names]
+                if missing:
+                    raise DataError(f"channels to detect on {missing} are not in the frames")
+                self._det_rows = [self._names.index(c) for c in self._detect]
         elif list(frame.channels) != self._names:
             raise DataError(f"frame channels {list(frame.channels)} differ from {self._names}")
         if self._det is not None and abs(frame.start_ns - self._expect_ns) * self.rate_hz > 0.5e9:
@@ -164,7 +173,7 @@ class PassageAssembler:
             self._start_segment(frame.start_ns)
         arr = np.stack([np.asarray(frame.channels[c], dtype=np.float64) for c in self._names])
         self._buf.append(arr)
-        self._det.update_stacked(arr)
+        self._det.update_stacked(arr if self._det_rows is None else arr[self._det_rows])
         self._expect_ns = sample_time_ns(self._seg_t0, self.rate_hz, self._buf.end)
         for window in self._det.pop_completed():
             self._complete(window)
@@ -211,7 +220,8 @@ class PassageAssembler:
 
     def _start_segment(self, t0_ns: int) -> None:
         self._seg_t0 = int(t0_ns)
-        self._det = DecayDetector(self.rate_hz, t0_ns, self._names, self.params,
+        watched = self._names if self._det_rows is None else self._detect
+        self._det = DecayDetector(self.rate_hz, t0_ns, watched, self.params,
                                   noise_hint=self._noise)
         self._counts = SampleCounts.of(self.params, self.rate_hz)
         for ev in self._axles:
