@@ -14,9 +14,10 @@ mean of a ``T:`` temperature channel when one is streamed, else against the time
 (:mod:`pipeline.stream.live_series`).
 
 Vehicle timing: a ``vehicle`` event (from axle detectors: entry time and measured speed) moves
-the site's declared vehicles to that entry time and speed; without one, the declared vehicles are
-placed at the detected onset with their declared speeds (only the time-domain shape depends on
-the entry time; W₀ and hence EI do not).
+the site's declared vehicles to that entry time and speed; without one, the declared vehicles
+keep their declared speeds and are placed where their quasi-static response best matches the
+measured one (:mod:`pipeline.identify.entry_time`), before the detected onset (only the
+time-domain shape depends on the entry time; W₀ and hence EI do not).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from pipeline.core.block import Event, SampleBlock
 from pipeline.core.config import SiteConfig
 from pipeline.core.errors import BridgeidError
 from pipeline.core.event_limits import event_problem
+from pipeline.identify.entry_time import entry_from_response
 from pipeline.identify.integrals import Window
 from pipeline.identify.record import fundamental_frequency, identify_passage
 from pipeline.stream.align import ChannelAligner, Gap
@@ -280,7 +282,14 @@ class PassagePipeline:
         events = self._vehicle_events_of(cp)
         by_id = match_vehicle_events(self.site.vehicles, events)
         first_declared = min(v.entry_time for v in self.site.vehicles)
-        anchor = (events[0].data["entry_time_ns"] if events else cp.window.onset_ns) - cp.t0_ns
+        if events:
+            anchor = events[0].data["entry_time_ns"] - cp.t0_ns
+        else:
+            # No axle detector: when the response says the vehicles entered (a matched filter
+            # on their declared loads, pipeline/identify/entry_time.py), else at the onset.
+            entry = entry_from_response(self.site, cp.rate_hz, cp.channels, cp.n_pre,
+                                        round((cp.window.onset_ns - cp.t0_ns) * cp.rate_hz / 1e9))
+            anchor = (cp.window.onset_ns - cp.t0_ns if entry is None else round(entry * 1e9))
         vehicles = []
         for v in self.site.vehicles:
             ev = by_id.get(v.id)
