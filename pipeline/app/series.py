@@ -140,8 +140,10 @@ def series_points(passages: list[dict]) -> tuple[list[SeriesPoint], list[datetim
                       for s in p.get("per_sensor", [])}
         EI, sd = (p["EI_joint"], p["EI_joint_std"]) if "EI_joint" in p else (p["EI"],
                                                                             p["EI_std"])
+        # the calibration's relative share, as the passage's own identification found it
+        cal = float(p.get("EI_std_calibration") or 0.0) / float(p["EI"]) * float(EI)
         points.append(SeriesPoint(float(EI), float(sd), float(p["hour"]), p.get("T"),
-                                  per_sensor))
+                                  per_sensor, min(abs(cal), float(sd))))
         times.append(datetime.fromisoformat(p["time"]))
     return points, times
 

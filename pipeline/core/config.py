@@ -118,6 +118,8 @@ class SensorSpec:
     quantity: ``"displacement"`` (m, positive downward) or ``"strain"`` (1, tension positive).
     z: for strain, distance below the neutral axis, m (bottom-flange gauges have z > 0).
     y: across the deck, m from one edge (0 ≤ y ≤ structure.width); None: not given.
+    gain_std: relative standard uncertainty of the sensor's calibration (a gauge factor's
+    tolerance, a laser's scale), 1; the same in every passage (pipeline/identify/calibration.py).
     """
 
     id: str
@@ -125,6 +127,7 @@ class SensorSpec:
     quantity: str = "displacement"
     z: float = 0.0
     y: float | None = None
+    gain_std: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -337,8 +340,12 @@ def _sensors(top: Table, ends: list[float], ids: _Ids,
         if q == "strain" and (z is None or z == 0):
             t.fail(t.key("z"), "a strain gauge needs z ≠ 0 (m below the neutral axis)")
         y = _across(t, width)
+        gain_std = t.get("gain_std", NUM, 0.0, nonneg=True)
+        if gain_std >= 0.5:
+            t.fail(t.key("gain_std"), f"a relative calibration uncertainty below 0.5 (e.g. 0.01 "
+                                      f"for 1 %), got {gain_std}")
         t.done()
-        sensors.append(SensorSpec(sid, x, q, z or 0.0, y))
+        sensors.append(SensorSpec(sid, x, q, z or 0.0, y, gain_std))
     return tuple(sensors)
 
 

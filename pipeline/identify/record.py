@@ -17,6 +17,7 @@ import numpy as np
 
 from pipeline.core.config import SiteConfig
 from pipeline.core.errors import DataError, IdentifiabilityError
+from pipeline.identify.calibration import ei_calibration_std, with_calibration
 from pipeline.identify.deck import DeckLine, deck_lines
 from pipeline.identify.estimate import (
     Parameter,
@@ -86,6 +87,9 @@ class Identification:
     #: N m², included in EI: the second-order correction of 1/c's convexity bias (single_ei;
     #: 0 where σ_EI/EI < 1 %, and for the FE least squares, which does not apply it)
     bias_correction: float = 0.0
+    #: N m², included in EI_std: its share from the sensors' calibration (gain_std), which a
+    #: series does not average down (pipeline/identify/calibration.py)
+    EI_std_calibration: float = 0.0
 
     def to_json(self) -> dict:
         """The JSON report: EI, EI_std, method, window, per_sensor, modal_series, …, warnings
@@ -93,6 +97,7 @@ class Identification:
         return {
             "EI": self.EI,
             "EI_std": self.EI_std,
+            "EI_std_calibration": self.EI_std_calibration,
             "EI_unit": "N m^2",
             "bias_correction": self.bias_correction,
             "method": self.method,
@@ -215,7 +220,8 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     load_sources.update({p.id: f"channel {p.channel}" for p in site.pulses})
 
     W = np.array([ci.W for ci in integrals])
-    W_std = np.array([ci.W_std for ci in integrals])
+    gain_std = np.array([sen.gain_std for sen in sensors])
+    W_std = with_calibration(W, np.array([ci.W_std for ci in integrals]), gain_std)
     A = np.array([ln.u @ loads.R0 + ln.corr_scale * loads.corr.get(ln.sensor.id, 0.0)
                   for ln in lines])
     A_std = load_uncertainty(beam, lines, histories, pulse_std, w, t, quiet, channels)
@@ -225,8 +231,15 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     rigid = all(s.k_v is None and s.k_r is None for s in site.structure.supports)
     EI, EI_std, chi2, dof, method, params, bias = _estimate(site, beam, sensors, loads, A, A_std,
                                                             W, W_std, rigid, notes)
-    per_sensor = [_sensor_result(sen, name, ci, a, a_sd)
-                  for (sen, name), ci, a, a_sd in zip(responses, integrals, A, A_std)]
+    calibration = 0.0
+    if np.any(gain_std > 0):
+        if method.startswith("static substitute, influence lines"):
+            calibration = ei_calibration_std(EI, A, W, W_std, A_std, gain_std)
+        else:
+            notes.append("EI_std includes the sensors' calibration (gain_std); the FE least "
+                         "squares does not separate its share (EI_std_calibration 0)")
+    per_sensor = [_sensor_result(sen, name, ci, a, a_sd, sd)
+                  for (sen, name), ci, a, a_sd, sd in zip(responses, integrals, A, A_std, W_std)]
     modal = {}
     if modal_terms and site.identify.parameters == ("EI",) and rigid:
         modal = modal_series(beam, sensors, loads, W, W_std, A_std, modal_terms)
@@ -235,7 +248,7 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     deck, deck_notes = deck_lines(site, per_sensor)
     return Identification(EI, EI_std, method, window, per_sensor, modal, params, chi2, dof,
                           notes + deck_notes, load_sources, f1, findings(site, t, channels),
-                          warnings, deck, bias)
+                          warnings, deck, bias, calibration)
 
 
 def _window_and_f1(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
@@ -288,11 +301,13 @@ def _estimate(site: SiteConfig, beam, sensors, loads: LoadIntegral, A, A_std, W,
     return EI, EI_std, chi2, dof, method, params, bias
 
 
-def _sensor_result(sen, name: str, ci: ChannelIntegral, a: float, a_sd: float) -> SensorResult:
-    """One sensor's own EI = A / W₀ and its σ (W₀ and A independent)."""
+def _sensor_result(sen, name: str, ci: ChannelIntegral, a: float, a_sd: float,
+                   w_sd: float) -> SensorResult:
+    """One sensor's own EI = A / W₀ and its σ (W₀ and A independent; ``w_sd``: σ of W₀ with
+    the sensor's calibration)."""
     ei_i = a / ci.W if ci.W != 0 else np.inf
-    rel = np.sqrt((ci.W_std / ci.W) ** 2 + (a_sd / a) ** 2) if ci.W and a else np.inf
-    return SensorResult(sen.id, sen.x, sen.quantity, name, ci.W, ci.W_std, a, a_sd,
+    rel = np.sqrt((w_sd / ci.W) ** 2 + (a_sd / a) ** 2) if ci.W and a else np.inf
+    return SensorResult(sen.id, sen.x, sen.quantity, name, ci.W, float(w_sd), a, a_sd,
                         float(ei_i), float(abs(ei_i) * rel))
 
 

@@ -10,7 +10,7 @@ sensor, so their results compare. Failed passages are counted, not fitted.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -29,6 +29,7 @@ class SeriesPoint:
     hour: float
     T: float | None = None
     per_sensor: dict[str, tuple[float, float]] = field(default_factory=dict)
+    EI_std_calibration: float = 0.0  # N m², the sensors' calibration share of EI_std
 
 
 @dataclass(frozen=True)
@@ -76,8 +77,19 @@ def fit_series(points: list[SeriesPoint], *, T_ref: float = T_REF_DEFAULT) -> Se
             return fit_environmental_trend(EI, sd, temperature=[p.T for p in sel], T_ref=T_ref)
         return fit_environmental_trend(EI, sd, hours=[p.hour for p in sel])
 
-    combined = fit(np.array([p.EI for p in points]), np.array([p.EI_std for p in points]),
-                   range(n))
+    # The sensors' calibration is the same in every passage: the trend is fitted to the
+    # noise part of each σ, and the calibration part added to EI_ref as a systematic term
+    # (pipeline/identify/calibration.py), not divided by √n.
+    sd = np.array([p.EI_std for p in points])
+    cal = np.array([p.EI_std_calibration for p in points])
+    combined = fit(np.array([p.EI for p in points]),
+                   np.sqrt(np.maximum(sd**2 - cal**2, (1e-3 * sd) ** 2)), range(n))
+    if np.any(cal > 0):
+        rel = float(np.mean(cal / np.array([p.EI for p in points])))
+        combined = replace(combined, EI_ref_std=float(np.hypot(combined.EI_ref_std,
+                                                               rel * combined.EI_ref)))
+        notes.append(f"EI_ref's σ includes the sensors' calibration, {rel:.3%} of EI, as a "
+                     "systematic term (the same in every passage)")
     per_sensor = {}
     sensors = sorted({s for p in points for s in p.per_sensor})
     for sid in sensors:
