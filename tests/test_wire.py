@@ -152,10 +152,11 @@ def test_preview_ignores_nan_and_gives_null_for_empty_bins() -> None:
 
 
 def test_topic_registry_and_mcap_topics() -> None:
-    assert set(topics.TOPICS) == {"raw", "event", "result", "status", "preview"}
+    assert set(topics.TOPICS) == {"raw", "frame", "event", "result", "status", "preview"}
     assert topics.mcap_topic("raw", "w:s4") == "/raw/w:s4"
     assert topics.mcap_topic("event") == "/event"
-    for kind, ch in [("raw", "w:s4"), ("preview", "e:g1/x"), ("result", ""), ("status", "")]:
+    for kind, ch in [("raw", "w:s4"), ("frame", "dev1"), ("preview", "e:g1/x"), ("result", ""),
+                     ("status", "")]:
         assert topics.parse_mcap_topic(topics.mcap_topic(kind, ch)) == (kind, ch)
     for spec in topics.TOPICS.values():
         if spec.message_encoding == "json":

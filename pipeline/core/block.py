@@ -82,3 +82,87 @@ class Event:
     channel: str = ""
     data: dict = field(default_factory=dict)
     raw: bytes = b""
+
+
+@dataclass(frozen=True)
+class FrameBlock:
+    """Consecutive samples of several channels that share one clock (one device's frame).
+
+    source: id of the device; the frame's key on Zenoh and its MCAP topic (``/frame/<source>``).
+    start_ns: time of ``values[:, 0]`` in integer nanoseconds; rate_hz: sample rate in Hz.
+    channels: channel names (as in :class:`SampleBlock`), one per row of ``values``.
+    units: SI unit string per channel (same length as ``channels``).
+    values: float64 array of shape (len(channels), n), SI units; row k is ``channels[k]``.
+    seq: frame sequence number of this source, from 0, +1 per frame; it is every channel's block
+        seq too (:meth:`block`), so a frame and the per-channel blocks cut from it align alike.
+    time_source: ``"device"`` or ``"host"`` (as for SampleBlock).
+    """
+
+    source: str
+    start_ns: int
+    rate_hz: float
+    channels: tuple[str, ...]
+    units: tuple[str, ...]
+    values: np.ndarray
+    seq: int
+    time_source: str = "host"
+
+    def __post_init__(self) -> None:
+        values = np.asarray(self.values)
+        if values.dtype != np.float64:
+            values = values.astype(np.float64)  # never truncate: counts become float64 exactly
+        channels, units = tuple(self.channels), tuple(self.units)
+        if values.ndim != 2 or values.shape[0] != len(channels):
+            raise ValueError(f"frame of {self.source!r}: values of shape {values.shape} for "
+                             f"{len(channels)} channels; expected ({len(channels)}, n)")
+        if len(units) != len(channels):
+            raise ValueError(f"frame of {self.source!r}: {len(units)} units for "
+                             f"{len(channels)} channels")
+        if len(set(channels)) != len(channels):
+            raise ValueError(f"frame of {self.source!r}: duplicate channel names")
+        if not self.rate_hz > 0:
+            raise ValueError(f"frame of {self.source!r}: rate_hz must be > 0, got {self.rate_hz}")
+        object.__setattr__(self, "values", values)
+        object.__setattr__(self, "channels", channels)
+        object.__setattr__(self, "units", units)
+        object.__setattr__(self, "start_ns", int(self.start_ns))
+
+    @property
+    def n(self) -> int:
+        """Samples per channel."""
+        return int(self.values.shape[1])
+
+    @property
+    def dt(self) -> float:
+        """Sample interval, s."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def end_ns(self) -> int:
+        """Time one sample interval after the last sample (start of the next frame), ns."""
+        return self.start_ns + round(self.n * 1e9 / self.rate_hz)
+
+    def block(self, k: int) -> SampleBlock:
+        """Row ``k`` as a SampleBlock (its values a view of the frame's row)."""
+        return SampleBlock(self.channels[k], self.start_ns, self.rate_hz, self.values[k],
+                           self.seq, self.units[k], self.source, self.time_source)
+
+    def blocks(self) -> list[SampleBlock]:
+        """Every row as a SampleBlock, in channel order."""
+        return [self.block(k) for k in range(len(self.channels))]
+
+    @classmethod
+    def of_blocks(cls, source: str, blocks: list[SampleBlock], seq: int | None = None
+                  ) -> FrameBlock:
+        """The frame of blocks that share start, rate and length (ValueError otherwise)."""
+        if not blocks:
+            raise ValueError(f"frame of {source!r}: no block")
+        b0 = blocks[0]
+        for b in blocks[1:]:
+            if (b.start_ns, b.rate_hz, b.n) != (b0.start_ns, b0.rate_hz, b0.n):
+                raise ValueError(f"frame of {source!r}: block of {b.channel!r} starts at "
+                                 f"{b.start_ns} ns, {b.rate_hz} Hz, {b.n} samples; "
+                                 f"{b0.channel!r} at {b0.start_ns} ns, {b0.rate_hz} Hz, {b0.n}")
+        return cls(source, b0.start_ns, b0.rate_hz, tuple(b.channel for b in blocks),
+                   tuple(b.units for b in blocks), np.stack([b.values for b in blocks]),
+                   b0.seq if seq is None else seq, b0.time_source)

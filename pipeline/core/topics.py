@@ -17,18 +17,20 @@ from pipeline.core.wire import (
     decode_event,
     decode_json,
 )
+from pipeline.core.wire_frame import FRAME_SCHEMA_NAME, decode_frame, frame_schema_data
 
 
 @dataclass(frozen=True)
 class TopicSpec:
     """How one topic kind is encoded.
 
-    kind: ``raw`` | ``event`` | ``result`` | ``status`` | ``preview``.
-    per_channel: True when the topic carries one channel (``/raw/<channel>``).
+    kind: ``raw`` | ``frame`` | ``event`` | ``result`` | ``status`` | ``preview``.
+    per_channel: True when the topic is named after one channel (``/raw/<channel>``) or, for
+        ``frame``, one device (``/frame/<source>``).
     schema_name / schema_encoding / schema_data: the MCAP Schema record.
     message_encoding: MCAP channel message encoding (``protobuf`` | ``json``).
     zenoh_encoding: the Zenoh encoding string set on publication.
-    decoder: bytes -> decoded object (SampleBlock, Event or dict).
+    decoder: bytes -> decoded object (SampleBlock, FrameBlock, Event or dict).
     """
 
     kind: str
@@ -58,6 +60,13 @@ TOPICS: dict[str, TopicSpec] = {
         schema_data=_block_schema_data(), message_encoding="protobuf",
         zenoh_encoding=f"application/protobuf;{BLOCK_SCHEMA_NAME}", decoder=decode_block,
     ),
+    # One device's frame of channels sharing a clock (pipeline.core.wire_frame).
+    "frame": TopicSpec(
+        kind="frame", per_channel=True, schema_name=FRAME_SCHEMA_NAME,
+        schema_encoding="protobuf", schema_data=frame_schema_data(),
+        message_encoding="protobuf", zenoh_encoding=f"application/protobuf;{FRAME_SCHEMA_NAME}",
+        decoder=decode_frame,
+    ),
     "event": _json_spec("event", "bridgeid.Event", False, decode_event),
     "result": _json_spec("result", "bridgeid.Result", False, decode_json),
     "status": _json_spec("status", "bridgeid.Status", False, decode_json),
@@ -79,7 +88,7 @@ def decode(kind: str, data: bytes) -> Any:
 
 
 def mcap_topic(kind: str, channel: str = "") -> str:
-    """MCAP topic of a kind: ``/raw/w:s4``, ``/preview/w:s4``, ``/event``, ``/result``, ``/status``.
+    """MCAP topic of a kind: ``/raw/w:s4``, ``/frame/<source>``, ``/preview/w:s4``, ``/event``, ``/result``, ``/status``.
 
     Channel names are kept as they are (MCAP topics are free strings).
     """

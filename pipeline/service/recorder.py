@@ -4,8 +4,8 @@ Each file holds, before any message:
 - a Metadata record ``bridgeid`` {site, software_version, file_index, created_ns, wire schema};
 - an Attachment ``site.toml`` (media type ``application/toml``) with the site configuration text.
 
-Messages are the wire bytes of :mod:`pipeline.core.wire` (the bytes on Zenoh), on topics
-``/raw/<channel>``, ``/preview/<channel>``, ``/event``, ``/result``, ``/status``.
+Messages are the wire bytes of :mod:`pipeline.core.wire` and :mod:`pipeline.core.wire_frame`
+(the bytes on Zenoh), on topics ``/raw/<channel>``, ``/frame/<source>``, ``/preview/<channel>``, ``/event``, ``/result``, ``/status``.
 ``publish_time`` = the block's ``start_ns`` (the event's ``time_ns``), ``log_time`` = time of
 receipt (host clock, ns since the epoch); ``sequence`` = the block's seq modulo 2**32.
 
@@ -36,8 +36,8 @@ from typing import IO, Any, Self
 
 from mcap.writer import CompressionType, Writer
 
-from pipeline.core import topics, wire
-from pipeline.core.block import Event, SampleBlock
+from pipeline.core import topics, wire, wire_frame
+from pipeline.core.block import Event, FrameBlock, SampleBlock
 from pipeline.core.errors import LogError
 from pipeline.core.logging_settings import LoggingSettings, parse_logging
 
@@ -284,13 +284,13 @@ class McapRecorder:
                     sequence: int = 0) -> None:
         """Record already-encoded wire bytes of a topic kind (the bytes received on Zenoh).
 
-        For ``raw`` without ``channel`` or ``publish_time_ns`` the block is decoded to find them
-        (costs a decode). ``log_time_ns`` defaults to now; ``publish_time_ns`` to the block start
+        For ``raw`` (``frame``) without ``channel`` (the source) or ``publish_time_ns`` the block
+        is decoded to find them (costs a decode). ``log_time_ns`` defaults to now; ``publish_time_ns`` to the block start
         (raw) or the log time.
         """
-        if kind == "raw" and (not channel or publish_time_ns is None):
-            b = wire.decode_block(data)
-            channel = channel or b.channel
+        if kind in ("raw", "frame") and (not channel or publish_time_ns is None):
+            b = wire.decode_block(data) if kind == "raw" else wire_frame.decode_frame(data)
+            channel = channel or (b.channel if kind == "raw" else b.source)
             publish_time_ns = b.start_ns if publish_time_ns is None else publish_time_ns
             sequence = sequence or b.seq
         topic = topics.mcap_topic(kind, channel)
@@ -325,6 +325,13 @@ class McapRecorder:
         data = wire.encode_block(b)
         self.write_bytes("raw", data, channel=b.channel, publish_time_ns=b.start_ns,
                          log_time_ns=log_time_ns, sequence=b.seq)
+        return data
+
+    def write_frame(self, f: FrameBlock, log_time_ns: int | None = None) -> bytes:
+        """Encode and record a frame on ``/frame/<source>``; returns the bytes written."""
+        data = wire_frame.encode_frame(f)
+        self.write_bytes("frame", data, channel=f.source, publish_time_ns=f.start_ns,
+                         log_time_ns=log_time_ns, sequence=f.seq)
         return data
 
     def write_event(self, e: Event, log_time_ns: int | None = None) -> bytes:

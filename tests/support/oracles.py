@@ -134,3 +134,15 @@ def encode_block_reference(b: SampleBlock) -> bytes:
     except (ValueError, TypeError) as exc:
         raise DataError(f"cannot encode block of channel {b.channel!r} seq {b.seq}: {exc}") from exc
     return msg.SerializeToString()
+
+
+def encode_frame_reference(f) -> bytes:
+    """``bridgeid.FrameBlock`` bytes serialised by protobuf itself (the spliced encoder's
+    oracle)."""
+    from pipeline.core.wire_frame import FrameMessage
+
+    msg = FrameMessage(source=f.source, start_ns=f.start_ns, rate_hz=f.rate_hz, seq=f.seq,
+                       n=f.n, time_source=f.time_source)
+    for name, unit, row in zip(f.channels, f.units, f.values):
+        msg.channels.add(name=name, units=unit).values.extend(row.tolist())
+    return msg.SerializeToString()

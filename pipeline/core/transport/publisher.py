@@ -9,8 +9,8 @@ from typing import Any
 import zenoh
 
 from pipeline.core import history as hist
-from pipeline.core import topics, wire
-from pipeline.core.block import Event, SampleBlock
+from pipeline.core import topics, wire, wire_frame
+from pipeline.core.block import Event, FrameBlock, SampleBlock
 from pipeline.core.errors import DataError
 from pipeline.core.transport.keys import key_for, site_prefix
 from pipeline.core.transport.session import _SessionUser, _wait_matching
@@ -20,11 +20,11 @@ from pipeline.core.transport.settings import DEFAULT_HISTORY_S, ZenohSettings
 def cache_depth(kind: str, history_s: float, block_s: float | None = None) -> int:
     """Messages a Publisher caches per key of ``kind`` to cover ``history_s`` seconds.
 
-    raw: one block every ``block_s`` seconds (the first block's duration; 100 blocks/s assumed
+    raw, frame: one block (frame) every ``block_s`` seconds (the first block's duration; 100 blocks/s assumed
     when unknown), plus one; events: up to 20 per second (axle hits of a convoy); results: one per
     second at most; status: only the last.
     """
-    if kind == "raw":
+    if kind in ("raw", "frame"):
         per_s = 100.0 if not block_s or block_s <= 0 else 1.0 / block_s
         return max(2, math.ceil(history_s * per_s) + 1)
     if kind == "event":
@@ -131,6 +131,12 @@ class Publisher(_SessionUser):
     def publish_block(self, b: SampleBlock) -> bytes:
         data = wire.encode_block(b)
         self.publish_bytes("raw", data, b.channel, b.n / b.rate_hz if b.rate_hz > 0 else None)
+        return data
+
+    def publish_frame(self, f: FrameBlock) -> bytes:
+        """Publish a device's frame as one ``bridgeid.FrameBlock`` on ``…/frame/<source>``."""
+        data = wire_frame.encode_frame(f)
+        self.publish_bytes("frame", data, f.source, f.n / f.rate_hz if f.n else None)
         return data
 
     def publish_preview(self, b: SampleBlock, factor: int) -> bytes:
