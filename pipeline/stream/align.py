@@ -24,30 +24,62 @@ samples at indices already released are dropped.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.core.block import SampleBlock
+from pipeline.core.block import FrameBlock, SampleBlock
 from pipeline.core.errors import DataError
 from pipeline.stream._grid import sample_time_ns
+from pipeline.stream.detect_input import row_selector
+
+
+class Rows(Mapping):
+    """The rows of a (channels, n) array as a read-only mapping name → row (views), made
+    without a step per channel: a frame of thousands of channels is passed on as one array."""
+
+    __slots__ = ("_index", "names", "stacked")
+
+    def __init__(self, names: tuple[str, ...], stacked: np.ndarray,
+                 index: dict[str, int] | None = None) -> None:
+        self.names = names
+        self.stacked = stacked
+        self._index = index if index is not None else {n: k for k, n in enumerate(names)}
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.stacked[self._index[name]]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.names)
+
+    def __len__(self) -> int:
+        return len(self.names)
 
 
 @dataclass(frozen=True)
 class AlignedFrame:
     """Samples of every channel on the common grid: ``channels[name][k]`` is at grid index
-    ``index + k``, time ``start_ns`` for k = 0. All arrays have ``n`` samples."""
+    ``index + k``, time ``start_ns`` for k = 0. All arrays have ``n`` samples. ``channels`` is a
+    dict, or :class:`Rows` over one (channels, n) array when the frame came whole from a
+    :class:`~pipeline.core.block.FrameBlock` (:attr:`stacked` is then that array)."""
 
     start_ns: int
     rate_hz: float
     index: int
-    channels: dict[str, np.ndarray]
+    channels: Mapping[str, np.ndarray]
 
     @property
     def n(self) -> int:
         """Samples per channel."""
+        if isinstance(self.channels, Rows):
+            return self.channels.stacked.shape[1]
         return next(iter(self.channels.values())).shape[0] if self.channels else 0
+
+    @property
+    def stacked(self) -> np.ndarray | None:
+        """The (channels, n) array in channel order when there is one already, else None."""
+        return self.channels.stacked if isinstance(self.channels, Rows) else None
 
 
 @dataclass(frozen=True)
@@ -67,6 +99,24 @@ class Gap:
     expected_seq: int
     got_seq: int
     missing_samples: int
+
+
+@dataclass
+class _Lockstep:
+    """The state every channel shares in lockstep; ``samples``: received and released by each
+    since the channels' own counters were last brought up to date."""
+
+    expect_ns: int
+    expect_seq: int
+    idx: int
+    phase_ns: int
+    samples: int = 0
+
+
+def nonfinite_rows(names: Sequence[str], rows: np.ndarray) -> list[str]:
+    """Names of the rows holding a NaN or an infinity."""
+    bad = ~np.isfinite(rows).all(axis=1)
+    return [names[k] for k in np.flatnonzero(bad)]
 
 
 @dataclass
@@ -163,29 +213,70 @@ class ChannelAligner:
         # channel, which would make a round of one block per channel quadratic in the number
         # of channels.
         self._waiting: set[str] | None = None
+        self._names_t = tuple(self._names)
+        self._index = {n: k for k, n in enumerate(self._names)}
+        # Lockstep: every channel released up to _next, nothing pending, no gap, each expecting
+        # the same seq at the same time (what whole frames of every channel leave behind). A
+        # frame that continues it is released as it is, with no step per channel; the
+        # channels' own state is brought up to date (_sync) only when something else comes.
+        self._lock: _Lockstep | None = None
+        self._plans: dict[tuple[str, ...], tuple[list[int], slice | list[int] | None]] = {}
 
     # -- counters ----------------------------------------------------------------------------
     @property
     def received(self) -> dict[str, int]:
+        self._sync()
         return {n: c.received for n, c in self._ch.items()}
 
     @property
     def released(self) -> dict[str, int]:
+        self._sync()
         return {n: c.released for n, c in self._ch.items()}
 
     @property
     def dropped(self) -> dict[str, int]:
+        self._sync()
         return {n: c.dropped for n, c in self._ch.items()}
 
     @property
     def pending(self) -> dict[str, int]:
+        self._sync()
         return {n: sum(v.shape[0] for _, v in c.pieces) for n, c in self._ch.items()}
 
     @property
     def phase_ns(self) -> dict[str, int]:
         """Offset of each channel's latest block start from the grid, ns (|.| <= half a sample
         for contiguous data; grows if a device clock runs off the nominal rate)."""
+        self._sync()
         return {n: c.phase_ns for n, c in self._ch.items()}
+
+    def _sync(self) -> None:
+        """Write the lockstep's shared state back into every channel (it stays in lockstep)."""
+        lock = self._lock
+        if lock is None or not lock.samples:
+            return
+        for c in self._ch.values():
+            c.received += lock.samples
+            c.released += lock.samples
+            c.expect_ns, c.expect_seq, c.expect_idx = lock.expect_ns, lock.expect_seq, lock.idx
+            c.phase_ns = lock.phase_ns
+        lock.samples = 0
+
+    def _leave_lockstep(self) -> None:
+        self._sync()
+        self._lock = None
+
+    def _try_lockstep(self) -> None:
+        if self._gaps or self._next is None:
+            return
+        first = next(iter(self._ch.values()))
+        key = (first.expect_ns, first.expect_seq, first.expect_idx)
+        if key[0] is None or key[2] != self._next:
+            return
+        for c in self._ch.values():
+            if c.pieces or (c.expect_ns, c.expect_seq, c.expect_idx) != key:
+                return
+        self._lock = _Lockstep(key[0], key[1], key[2], first.phase_ns)
 
     def grid_time(self, index: int) -> int:
         return sample_time_ns(self._grid_t0, self.rate_hz, index)
@@ -193,6 +284,8 @@ class ChannelAligner:
     # -- input -------------------------------------------------------------------------------
     def update(self, block: SampleBlock) -> ChannelAligner:
         """Place one block and release what every channel now covers."""
+        if self._lock is not None:
+            self._leave_lockstep()
         ch = self._ch.get(block.channel)
         if ch is None:
             raise DataError(f"block of unknown channel {block.channel!r} (aligner has "
@@ -247,6 +340,47 @@ class ChannelAligner:
             if self._waiting:
                 return self  # still held back: nothing to release
         self._release()
+        return self
+
+    def update_frame(self, frame: FrameBlock) -> ChannelAligner:
+        """Place a frame: its rows of this aligner's channels (other rows are not looked at).
+
+        The same as :meth:`update` with each row as a block (seq = the frame's seq), and done
+        so when the frame does not simply continue a lockstep of every channel; when it does, it
+        is released whole as one (channels, n) array, with no step per channel.
+        """
+        plan = self._plans.get(frame.channels)
+        if plan is None:
+            at = {n: k for k, n in enumerate(frame.channels)}
+            rows = [at[n] for n in self._names if n in at]
+            whole = row_selector(rows) if len(rows) == len(self._names) else None
+            if len(self._plans) > 64:
+                self._plans.clear()
+            plan = self._plans[frame.channels] = (sorted(rows), whole)  # slow path: frame order
+        rows, whole = plan
+        lock = self._lock
+        if (whole is not None and lock is not None and frame.seq == lock.expect_seq
+                and abs(frame.start_ns - lock.expect_ns) <= 0.5e9 / self.rate_hz
+                and abs(frame.rate_hz - self.rate_hz) <= 1e-9 * self.rate_hz):
+            values = frame.values[whole]
+            if not np.isfinite(values).all():
+                raise DataError(f"frame of {frame.source!r}: seq {frame.seq} has non-finite "
+                                f"samples in {nonfinite_rows(self._names, values)[:5]}")
+            n = values.shape[1]
+            if n:
+                start = lock.idx
+                self._out.append(AlignedFrame(self.grid_time(start), self.rate_hz, start,
+                                              Rows(self._names_t, values, self._index)))
+                lock.phase_ns = frame.start_ns - self.grid_time(start)
+                lock.idx += n
+                self._next = lock.idx
+            lock.samples += n
+            lock.expect_ns, lock.expect_seq = frame.end_ns, frame.seq + 1
+            return self
+        for k in rows:
+            self.update(frame.block(k))
+        if whole is not None:
+            self._try_lockstep()
         return self
 
     def pop(self) -> list[AlignedFrame | Gap]:

@@ -23,20 +23,27 @@ from __future__ import annotations
 import logging
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import numpy as np
 
-from pipeline.core.block import Event, SampleBlock
+from pipeline.core.block import Event, FrameBlock, SampleBlock
 from pipeline.core.config import SiteConfig
 from pipeline.core.errors import BridgeidError
 from pipeline.core.event_limits import event_problem
 from pipeline.identify.integrals import Window
-from pipeline.identify.record import fundamental_frequency, identify_passage
+from pipeline.identify.record import identify_passage
 from pipeline.stream.align import ChannelAligner, Gap
 from pipeline.stream.declared import detector_findings, match_vehicle_events
 from pipeline.stream.detect_types import AxleEvent, DetectParams
 from pipeline.stream.diagnosis_worker import DiagnosisWorker
+from pipeline.stream.feed_plan import (
+    FramePlan,
+    PassageCounters,
+    detect_params,
+    frame_plan,
+    site_channels,
+)
 from pipeline.stream.results import PassageResult, of_window
 from pipeline.stream.windows import CompletedPassage, PassageAssembler
 
@@ -44,43 +51,6 @@ log = logging.getLogger(__name__)
 
 SERIES_MAX = 5000  # passages kept for the environmental trend
 RECENT_EVENTS = 64  # axle hits and vehicle events kept
-
-
-def detect_params(site: SiteConfig) -> DetectParams:
-    """Detection parameters from the site's [identify] options and the model's f₁."""
-    opts = site.identify
-    f1 = fundamental_frequency(site, site.structure.EI_design or 1.0)
-    lead = min(0.5, 0.1 * opts.pre_window)
-    if site.vehicles and not site.axle_detectors:
-        # Without an axle detector the onset is seen only once the vehicle is close enough to a
-        # sensor to move it above the noise, possibly after it has crossed several spans. The
-        # window must start before the vehicle entered: at most (sensor x)/(speed) before the
-        # onset, whatever the sensitivity.
-        slowest = min(v.speed for v in site.vehicles)
-        lead = max(lead, max(s.x for s in site.sensors) / slowest)
-    return DetectParams(
-        f1_hz=f1, n_periods=opts.hold_periods, k_on=opts.onset_k, k_off=opts.decay_k,
-        pre_s=opts.pre_window, max_duration_s=max(opts.max_duration, 2 * lead), lead_s=lead)
-
-
-def site_channels(site: SiteConfig) -> list[str]:
-    """Response channels of the configured sensors, in config order."""
-    return [("w:" if s.quantity == "displacement" else "e:") + s.id for s in site.sensors]
-
-
-@dataclass
-class PassageCounters:
-    """What the pipeline has seen: blocks and samples per channel, passages, rejects."""
-
-    blocks: dict[str, int] = field(default_factory=dict)
-    samples: dict[str, int] = field(default_factory=dict)
-    ignored_blocks: int = 0  # blocks of channels the site does not use (still logged)
-    passages: int = 0
-    aborted: int = 0
-    failed: int = 0
-    events: int = 0
-    rejected_events: int = 0  # events unfit to feed the detector (pipeline/core/event_limits.py)
-    errors: int = 0  # blocks the streaming stages refused (each restarts them, see feed_block)
 
 
 class PassagePipeline:
@@ -128,6 +98,7 @@ class PassagePipeline:
         self._assembler = PassageAssembler(self.params)
         self._vehicle_events: deque[Event] = deque(maxlen=RECENT_EVENTS)
         self.last_error = ""
+        self._plans: dict[tuple[str, ...], FramePlan] = {}  # per frame layout
 
     # -- inputs ------------------------------------------------------------------------------
     def feed_block(self, block: SampleBlock) -> None:
@@ -149,16 +120,53 @@ class PassagePipeline:
             if self._aligner is None:
                 self._aligner = ChannelAligner(self.channels, block.rate_hz)
             self._aligner.update(block)
-            for item in self._aligner.pop():
-                if isinstance(item, Gap):
-                    self._resume_pending = True
-                elif self._resume_pending and item.n:
-                    self._resume_ns, self._resume_pending = item.start_ns, False
-                self._assembler.update(item)
+            self._assemble()
         except (BridgeidError, ValueError, IndexError, ArithmeticError) as exc:
             self._restart(f"block seq {block.seq} of {block.channel!r} refused: "
                           f"{type(exc).__name__}: {exc}")
         self._collect()
+
+    def feed_frame(self, frame: FrameBlock) -> None:
+        """Feed one device's frame: the same as feeding each of its rows as a block (seq = the
+        frame's), done on the whole (channels, n) array when it continues the stream of every
+        aligned channel (:meth:`ChannelAligner.update_frame`)."""
+        c = self.counters
+        plan = self._plans.get(frame.channels)
+        if plan is None:
+            if len(self._plans) > 64:
+                self._plans.clear()
+            plan = self._plans[frame.channels] = frame_plan(frame.channels, self.channels)
+        n = frame.n
+        for k in plan.temperature:
+            if n:
+                name = frame.channels[k]
+                total, m = self._temperature.get(name, (0.0, 0))
+                self._temperature[name] = (total + float(frame.values[k].sum()), m + n)
+        c.ignored_blocks += plan.ignored
+        if not plan.used:
+            return
+        blocks, samples = c.blocks, c.samples
+        for name in plan.used:
+            blocks[name] = blocks.get(name, 0) + 1
+            samples[name] = samples.get(name, 0) + n
+        self._clock_ns = max(self._clock_ns or frame.end_ns, frame.end_ns)
+        try:
+            if self._aligner is None:
+                self._aligner = ChannelAligner(self.channels, frame.rate_hz)
+            self._aligner.update_frame(frame)
+            self._assemble()
+        except (BridgeidError, ValueError, IndexError, ArithmeticError) as exc:
+            self._restart(f"frame seq {frame.seq} of {frame.source!r} refused: "
+                          f"{type(exc).__name__}: {exc}")
+        self._collect()
+
+    def _assemble(self) -> None:
+        for item in self._aligner.pop():
+            if isinstance(item, Gap):
+                self._resume_pending = True
+            elif self._resume_pending and item.n:
+                self._resume_ns, self._resume_pending = item.start_ns, False
+            self._assembler.update(item)
 
     def _restart(self, reason: str) -> None:
         # Report the passage in progress (if any) as aborted, then start the stages afresh:

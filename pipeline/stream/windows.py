@@ -118,6 +118,7 @@ class PassageAssembler:
                  ) -> None:
         self.params = params
         self._names: list[str] | None = None
+        self._names_of: tuple[str, ...] | None = None  # the names tuple checked last
         self.rate_hz: float | None = None
         self._det: DecayDetector | None = None
         self._seg_t0 = 0
@@ -151,18 +152,25 @@ class PassageAssembler:
         frame = item
         if frame.n == 0:
             return self
+        names = getattr(frame.channels, "names", None)  # Rows: a tuple, the same each frame
         if self._names is None:
             self._names = list(frame.channels)
             self.rate_hz = frame.rate_hz
-        elif list(frame.channels) != self._names:
-            raise DataError(f"frame channels {list(frame.channels)} differ from {self._names}")
+        if names is None or names is not self._names_of:
+            if list(frame.channels) != self._names:
+                raise DataError(f"frame channels {list(frame.channels)} differ from "
+                                f"{self._names}")
+            self._names_of = names
         if self._det is not None and abs(frame.start_ns - self._expect_ns) * self.rate_hz > 0.5e9:
             gap = Gap("*", "time", -1, self._expect_ns, frame.start_ns, -1, -1,
                       round((frame.start_ns - self._expect_ns) * self.rate_hz / 1e9))
             self._break(gap, "frames not contiguous")
         if self._det is None:
             self._start_segment(frame.start_ns)
-        arr = np.stack([np.asarray(frame.channels[c], dtype=np.float64) for c in self._names])
+        arr = frame.stacked
+        if arr is None:
+            arr = np.stack([np.asarray(frame.channels[c], dtype=np.float64)
+                            for c in self._names])
         self._buf.append(arr)
         self._det.update_stacked(arr)
         self._expect_ns = sample_time_ns(self._seg_t0, self.rate_hz, self._buf.end)

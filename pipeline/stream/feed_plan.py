@@ -1,0 +1,73 @@
+"""What the passage pipeline takes from a site and from a frame: the detection parameters, the
+channels it aligns, its counters, and which rows of a device's frame it uses (:class:`FramePlan`,
+computed once per frame layout, so a frame of thousands of channels costs no step per channel
+beyond the counters)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from pipeline.core.config import SiteConfig
+from pipeline.identify.record import fundamental_frequency
+from pipeline.stream.detect_types import DetectParams
+
+__all__ = ["FramePlan", "PassageCounters", "detect_params", "frame_plan", "site_channels"]
+
+
+def detect_params(site: SiteConfig) -> DetectParams:
+    """Detection parameters from the site's [identify] options and the model's f₁."""
+    opts = site.identify
+    f1 = fundamental_frequency(site, site.structure.EI_design or 1.0)
+    lead = min(0.5, 0.1 * opts.pre_window)
+    if site.vehicles and not site.axle_detectors:
+        # Without an axle detector the onset is seen only once the vehicle is close enough to a
+        # sensor to move it above the noise, possibly after it has crossed several spans. The
+        # window must start before the vehicle entered: at most (sensor x)/(speed) before the
+        # onset, whatever the sensitivity.
+        slowest = min(v.speed for v in site.vehicles)
+        lead = max(lead, max(s.x for s in site.sensors) / slowest)
+    return DetectParams(
+        f1_hz=f1, n_periods=opts.hold_periods, k_on=opts.onset_k, k_off=opts.decay_k,
+        pre_s=opts.pre_window, max_duration_s=max(opts.max_duration, 2 * lead), lead_s=lead)
+
+
+def site_channels(site: SiteConfig) -> list[str]:
+    """Response channels of the configured sensors, in config order."""
+    return [("w:" if s.quantity == "displacement" else "e:") + s.id for s in site.sensors]
+
+
+@dataclass
+class PassageCounters:
+    """What the pipeline has seen: blocks and samples per channel, passages, rejects."""
+
+    blocks: dict[str, int] = field(default_factory=dict)
+    samples: dict[str, int] = field(default_factory=dict)
+    ignored_blocks: int = 0  # blocks of channels the site does not use (still logged)
+    passages: int = 0
+    aborted: int = 0
+    failed: int = 0
+    events: int = 0
+    rejected_events: int = 0  # events unfit to feed the detector (pipeline/core/event_limits.py)
+    errors: int = 0  # blocks the streaming stages refused (each restarts them, see feed_block)
+
+
+
+
+@dataclass(frozen=True)
+class FramePlan:
+    """The rows of a frame layout the pipeline uses: ``used`` (names of aligned channels),
+    ``temperature`` (row indices of ``T:`` channels), ``ignored`` (how many rows it does not
+    align, counted like ignored blocks)."""
+
+    used: tuple[str, ...]
+    temperature: tuple[int, ...]
+    ignored: int
+
+
+def frame_plan(frame_channels: tuple[str, ...], aligned: list[str] | set[str]) -> FramePlan:
+    """The :class:`FramePlan` of a frame with rows ``frame_channels`` for the ``aligned``
+    channels of a pipeline."""
+    wanted = set(aligned)
+    used = tuple(c for c in frame_channels if c in wanted)
+    temps = tuple(k for k, c in enumerate(frame_channels) if c.startswith("T:"))
+    return FramePlan(used, temps, len(frame_channels) - len(used))
