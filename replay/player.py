@@ -47,13 +47,13 @@ class Player:
 
     path: MCAP log. publisher: where to send (its site may differ from the recorded one).
     speed: replay speed factor (> 0) or None for as fast as possible.
-    kinds: topic kinds to republish; default raw blocks and events (results, status and
+    kinds: topic kinds to republish; default raw blocks, device frames and events (results, status and
         previews are what a live pipeline computes again).
     progress: called every ``progress_every`` messages and at the end with a Progress.
     """
 
     def __init__(self, path: str | os.PathLike, publisher: Publisher, speed: float | None = 1.0,
-                 *, kinds: Iterable[str] = ("raw", "event"),
+                 *, kinds: Iterable[str] = ("raw", "frame", "event"),
                  progress: Callable[[Progress], None] | None = None,
                  progress_every: int = 1000) -> None:
         if speed is not None and not speed > 0:

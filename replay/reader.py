@@ -1,8 +1,9 @@
 """Read bridgeid MCAP logs: metadata, a streaming message iterator, per-channel sample arrays.
 
-Decoding uses only :mod:`pipeline.core.wire` (protobuf ``bridgeid.SampleBlock`` and JSON), chosen by the
-channel's message encoding and schema name; nothing in a log is unpickled or executed. Messages
-of unknown schemas are yielded with ``decoded=None``.
+Decoding uses only :mod:`pipeline.core.wire` and :mod:`pipeline.core.wire_frame` (protobuf
+``bridgeid.SampleBlock``, ``bridgeid.FrameBlock`` and JSON), chosen by the channel's message
+encoding and schema name; nothing in a log is unpickled or executed. Messages of unknown
+schemas are yielded with ``decoded=None``.
 
 Memory: :meth:`LogFile.messages` streams through the mcap reader (one chunk, or the chunks
 overlapping in time, at a time), so it does not grow with the log. Only
@@ -387,7 +388,8 @@ class _Assembler:
 
 def load_passage_arrays(path: str | os.PathLike, channels: Iterable[str] | None = None, *,
                         on_gap: str = "error") -> PassageArrays:
-    """Reassemble per-channel uniformly sampled arrays from the raw blocks of a log.
+    """Reassemble per-channel uniformly sampled arrays from the raw blocks of a log (and the
+    rows of its device frames, each row a block of that channel).
 
     Blocks of a channel must follow each other: seq + 1 and start on the grid where the previous
     block ended (within a quarter sample). A gap raises DataError naming the channel, seq and
@@ -401,18 +403,20 @@ def load_passage_arrays(path: str | os.PathLike, channels: Iterable[str] | None 
     where = str(path)
     with open_log(path) as log:
         topics = [t for t, info in log.metadata.topics.items()
-                  if info.kind == "raw" and (wanted is None or info.channel in wanted)]
-        if wanted is not None:
-            absent = wanted - {log.metadata.topics[t].channel for t in topics}
-            if absent:
-                raise DataError(f"{where}: no raw blocks of channel(s) {sorted(absent)}")
+                  if info.kind == "frame"
+                  or info.kind == "raw" and (wanted is None or info.channel in wanted)]
         for msg in log.messages(topics):
-            b = msg.decoded
-            a = asm.get(b.channel)
-            if a is None:
-                asm[b.channel] = _Assembler(b, where, on_gap)
-            else:
-                a.add(b)
+            blocks = msg.decoded.blocks() if msg.kind == "frame" else (msg.decoded,)
+            for b in blocks:
+                if wanted is not None and b.channel not in wanted:
+                    continue
+                a = asm.get(b.channel)
+                if a is None:
+                    asm[b.channel] = _Assembler(b, where, on_gap)
+                else:
+                    a.add(b)
+        if wanted is not None and wanted - set(asm):
+            raise DataError(f"{where}: no raw blocks of channel(s) {sorted(wanted - set(asm))}")
     if not asm:
         raise DataError(f"{where}: the log holds no raw sample blocks")
     series = {name: a.series() for name, a in sorted(asm.items())}

@@ -19,7 +19,7 @@ from replay.reader import foreign_topics, open_log
 #: Result fields compared between a log and its re-identification.
 COMPARED = ("EI", "EI_std")
 #: The kinds of message a re-identification reads.
-READ_KINDS = ("raw", "event", "result")
+READ_KINDS = ("raw", "frame", "event", "result")
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,8 @@ def reidentify(path: str, site: SiteConfig | None = None, *,
             n += 1
             if msg.kind == "raw":
                 pipe.feed_block(msg.decoded)
+            elif msg.kind == "frame":
+                pipe.feed_frame(msg.decoded)
             elif msg.kind == "event":
                 pipe.feed_event(msg.decoded)
             elif diagnose or msg.decoded.get("stage") != "diagnosis":

@@ -141,12 +141,14 @@ def _cmd_replay(args) -> int:
 
     site = log_site(args.log, site)
     with open_log(args.log) as log:
-        raw = sorted(t.channel for t in log.metadata.topics.values() if t.kind == "raw")
+        # (kind, key chunk) of the first sample topic: a channel's blocks or a device's frames
+        raw = sorted((t.kind, t.channel) for t in log.metadata.topics.values()
+                     if t.kind in ("raw", "frame"))
     with Publisher(command_line_settings(site, [], [args.to]), site.name) as pub:
         # A replay that reaches nobody did not do its job: wait for a subscriber, or refuse.
         wait = 10.0 if args.wait is None else args.wait
-        if raw and not pub.wait_for_subscribers("raw", raw[0], timeout=wait):
-            raise DeviceError(f"replay --to {args.to}: no pipeline subscribed to {raw[0]!r} "
+        if raw and not pub.wait_for_subscribers(*raw[0], timeout=wait):
+            raise DeviceError(f"replay --to {args.to}: no pipeline subscribed to {raw[0][1]!r} "
                               f"within {wait:g} s; nothing was sent")
         speed = None if args.max else (1.0 if args.speed is None else args.speed)
         report = Player(args.log, pub, speed, progress=lambda p: print(

@@ -123,8 +123,10 @@ def soak(passages: int, *, pace: float = PACE, log_dir: str | None = None,
     seqs: dict[str, list[int]] = {}
     for path in sorted(Path(log_dir).glob("*.mcap")):
         with open_log(path) as log:
-            for msg in log.messages(kinds=("raw",), decode=True):
-                seqs.setdefault(msg.decoded.channel, []).append(msg.decoded.seq)
+            for msg in log.messages(kinds=("raw", "frame"), decode=True):
+                d = msg.decoded
+                for ch in (d.channels if msg.kind == "frame" else (d.channel,)):
+                    seqs.setdefault(ch, []).append(d.seq)
     complete = all(sorted(seqs.get(ch, [])) == list(range(n)) for ch, n in counters.blocks.items())
     ok = [r for r in child.results if r.get("stage") == "identify" and r.get("status") == "ok"]
     statuses = [f"{r.get('status')}" + (f" ({r.get('reason')})" if r.get("reason") else "")

@@ -43,7 +43,7 @@ import foxglove
 import numpy as np
 
 from pipeline.core import wire
-from pipeline.core.block import Event, SampleBlock
+from pipeline.core.block import Event, FrameBlock, SampleBlock
 from pipeline.core.config import SiteConfig
 from pipeline.core.devices import UNITS_BY_PREFIX
 from pipeline.core.errors import BridgeidError
@@ -196,6 +196,11 @@ class LiveView:
         """A raw block as received."""
         self._offer(("block", block))
 
+    def offer_frame(self, frame: FrameBlock) -> None:
+        """A device's frame as received: one item, cut into its rows' blocks on the view's
+        thread (a frame of many channels must not fill the queue)."""
+        self._offer(("frame", frame))
+
     def offer_integrals(self, t_ns: int, integrals: dict[str, float]) -> None:
         """The running integrals (channel → ∫y dt) at data time ``t_ns``."""
         self._offer(("integrals", t_ns, integrals))
@@ -215,7 +220,7 @@ class LiveView:
 
     # -- the view thread ---------------------------------------------------------------------
     def _run(self) -> None:
-        handlers = {"block": self._block, "integrals": self._integrals, "event": self._event,
+        handlers = {"block": self._block, "frame": self._frame, "integrals": self._integrals, "event": self._event,
                     "passage": self._passage, "result": self._result, "status": self._status}
         while True:
             item = self._queue.get()
@@ -299,6 +304,10 @@ class LiveView:
                     at = self._loads.at(t)
                     if at is not None:
                         self._log(load, {"force": at.force, "integral": at.integral}, t)
+
+    def _frame(self, frame: FrameBlock) -> None:
+        for k in range(len(frame.channels)):
+            self._block(frame.block(k))
 
     def _force_integral(self, channel: str, bins, bin_s: float) -> None:
         """Running ∫F dt (N s) of a measured force since the passage started: Σ F_i · dt, as

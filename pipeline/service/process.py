@@ -1,7 +1,9 @@
 """The pipeline process: Zenoh → log everything → identify each passage → publish the result.
 
 Every message received on ``bridgeid/<site>/**`` is written to MCAP as the very bytes received
-(raw blocks, events, previews); raw blocks and events also feed the :class:`PassagePipeline`.
+(raw blocks, device frames, events, previews), by a writer thread
+(:mod:`pipeline.service.log_writer`: the thread draining Zenoh only queues them); raw blocks,
+frames and events also feed the :class:`PassagePipeline`, a frame whole (``feed_frame``).
 Each result is published on ``…/result`` and logged; a status message (channels, rates, last
 values, event state, last result, current log file) goes on ``…/status`` every ``status_every``
 seconds and to the terminal through ``on_status``.
@@ -44,6 +46,7 @@ from pipeline.core.transport import (
     open_session,
 )
 from pipeline.service.live_view import LiveView
+from pipeline.service.log_writer import LogWriter
 from pipeline.service.recorder import LoggingSettings, McapRecorder
 from pipeline.stream.identifier import PassagePipeline
 
@@ -95,10 +98,12 @@ class PipelineService:
                                         daemon=True)
         self._sender.start()
         self.recorder = None
+        self._log: LogWriter | None = None
         if log_dir is not None:
             settings = logging or site.logging
             self.recorder = McapRecorder(log_dir, site.name, site.text, __version__, settings,
                                          on_new_file=self._announce_file)
+            self._log = LogWriter(self.recorder)
         self._on_result = on_result or (lambda r: None)
         self._on_status = on_status
         self.status_every = status_every
@@ -119,7 +124,7 @@ class PipelineService:
         self.results: deque[dict] = deque(maxlen=KEEP_RESULTS)
         self.n_results = 0
         self.latencies_ms: deque[float] = deque(maxlen=KEEP_LATENCIES)
-        self.received = {"raw": 0, "event": 0, "preview": 0}
+        self.received = {"raw": 0, "frame": 0, "event": 0, "preview": 0}
         self._last_block_rx = 0.0
         self.last_message_at = 0.0  # monotonic time a message was last taken from the queue
         self._started = time.monotonic()
@@ -129,7 +134,7 @@ class PipelineService:
 
     def _subscribe(self) -> None:
         self.subscriber = Subscriber(self.session, self.site.name,
-                                     kinds={"raw", "event", "preview"}, maxsize=8192,
+                                     kinds={"raw", "frame", "event", "preview"}, maxsize=8192,
                                      history=self.history)
         if self.history:
             self._catch_up = []
@@ -167,8 +172,7 @@ class PipelineService:
             self.latencies_ms.append(result["latency_ms"])
         data = wire.encode_json(result, "bridgeid.Result")
         self._outbox.put(("result", data))
-        if self.recorder is not None:
-            self.recorder.write_bytes("result", data)
+        self._write("result", data)
         self.results.append(result)
         self.n_results += 1
         if self.view is not None:
@@ -226,8 +230,7 @@ class PipelineService:
             if msg is not None:
                 self.last_message_at = time.monotonic()
                 self.received[msg.kind] += 1
-                if self.recorder is not None:
-                    self.recorder.write_bytes(msg.kind, msg.payload, channel=msg.channel)
+                self._write_received(msg)
                 if self._catch_up is not None:
                     self._catch_up.append(msg)
                 else:
@@ -241,12 +244,27 @@ class PipelineService:
                 st = self.status()
                 data = wire.encode_json(st, "bridgeid.Status")
                 self._outbox.put(("status", data))
-                if self.recorder is not None:
-                    self.recorder.write_bytes("status", data)
+                self._write("status", data)
                 if self._on_status is not None:
                     self._on_status(st)
                 if self.view is not None:
                     self.view.offer_status(self._view_clock_ns, st)
+
+    def _write(self, kind: str, data: bytes) -> None:
+        if self._log is not None:
+            self._log.put(kind, data, log_time_ns=time.time_ns())
+
+    def _write_received(self, msg: Received) -> None:
+        """Queue a received message for the log, the bytes as received, stamped now; a block's
+        or frame's start and seq come from the subscriber's decoding (not decoded again)."""
+        if self._log is None:
+            return
+        d = msg.decoded
+        if msg.kind in ("raw", "frame") and d is not None:
+            self._log.put(msg.kind, msg.payload, channel=msg.channel, publish_time_ns=d.start_ns,
+                          log_time_ns=time.time_ns(), sequence=d.seq)
+        else:
+            self._log.put(msg.kind, msg.payload, channel=msg.channel, log_time_ns=time.time_ns())
 
     def _log_rejected(self) -> None:
         """Log each message the subscriber rejected (not decodable, a foreign key) as a
@@ -255,16 +273,19 @@ class PipelineService:
         while recent:
             key, raw, reason = recent.popleft()
             log.warning("message on %s rejected: %s", key, reason)
-            if self.recorder is not None:
+            if self._log is not None:
                 event = Event("rejected", time.time_ns(), "pipeline", key,
                               {"reason": reason[:500]}, raw)
-                self.recorder.write_bytes("event", wire.encode_event(event))
+                self._write("event", wire.encode_event(event))
 
     def _feed(self, msg: Received) -> None:
         try:
             if msg.kind == "raw":
                 self._last_block_rx = time.monotonic()
                 self.pipeline.feed_block(msg.decoded)
+            elif msg.kind == "frame":
+                self._last_block_rx = time.monotonic()
+                self.pipeline.feed_frame(msg.decoded)
             elif msg.kind == "event":
                 self.pipeline.feed_event(msg.decoded)
             if self.view is not None:
@@ -285,10 +306,13 @@ class PipelineService:
         if msg.kind == "event":
             view.offer_event(msg.decoded)
             return
-        if msg.kind != "raw":
+        if msg.kind == "raw":
+            view.offer_block(msg.decoded)
+        elif msg.kind == "frame":
+            view.offer_frame(msg.decoded)
+        else:
             return
         block = msg.decoded
-        view.offer_block(block)
         self._view_clock_ns = max(self._view_clock_ns, block.end_ns)
         active = self.pipeline.active
         if active != self._view_active:
@@ -314,7 +338,7 @@ class PipelineService:
         held, self._catch_up = self._catch_up or [], None
         streams: dict[str, list[tuple[int, int, Received]]] = {}
         for msg in held:
-            if msg.kind == "raw":
+            if msg.kind in ("raw", "frame"):
                 t = msg.decoded.start_ns
             elif msg.kind == "event":
                 t = msg.decoded.time_ns
@@ -322,7 +346,7 @@ class PipelineService:
                 continue
             # events before blocks of the same time: an axle hit opens the passage
             streams.setdefault(msg.key, []).append((t, 0 if msg.kind == "event" else 1, msg))
-        ends = [m.decoded.end_ns for m in held if m.kind == "raw" and m.from_history]
+        ends = [m.decoded.end_ns for m in held if m.kind in ("raw", "frame") and m.from_history]
         self.catch_up_until_ns = max(ends) if ends else None
         log.info("catch-up: %d messages (%d from the caches) from %d keys merged in time order",
                  len(held), sum(m.from_history for m in held), len(streams))
@@ -331,17 +355,19 @@ class PipelineService:
 
     def drain(self, quiet_s: float = 0.3) -> int:
         """Log the messages still queued (a stop must not lose what already arrived), until none
-        has come for ``quiet_s``; they are not identified. Returns how many were logged."""
+        has come for ``quiet_s``; they are not identified. Returns how many were logged, once
+        everything queued for the log is written."""
         n = 0
         while self.subscriber is not None:
             try:
                 msg = self.subscriber.get(timeout=quiet_s)
             except queue.Empty:
-                return n
+                break
             self.received[msg.kind] += 1
             n += 1
-            if self.recorder is not None:
-                self.recorder.write_bytes(msg.kind, msg.payload, channel=msg.channel)
+            self._write_received(msg)
+        if self._log is not None:
+            self._log.wait()
         return n
 
     def close(self) -> None:
@@ -355,6 +381,8 @@ class PipelineService:
         self.pipeline.close()  # the diagnosis in progress gets a few seconds, then is skipped
         self._outbox.put(None)
         self._sender.join(timeout=10.0)
+        if self._log is not None:
+            self._log.close()  # what is queued is written first
         if self.recorder is not None:
             self.recorder.close()
             self.recorder = None
