@@ -2,7 +2,8 @@
 
 ``AcquisitionNode(adapters, sink)`` runs one thread per adapter (a slow or faulted device never
 holds up another). Each thread opens its adapter, polls it, and calls ``sink(item)`` for every
-SampleBlock/Event -- calls are serialised by a lock, so a sink (Zenoh publisher, MCAP logger)
+SampleBlock/Event (a FrameBlock for the blocks of one time of a device whose spec says
+``frames``, :mod:`acquire.framing`) -- calls are serialised by a lock, so a sink (Zenoh publisher, MCAP logger)
 need not be thread-safe. A sink that raises is logged and counted (``sink_errors``); acquisition
 goes on.
 
@@ -26,12 +27,13 @@ from dataclasses import dataclass
 from typing import Self
 
 from acquire.adapter import Adapter, fault_types
-from pipeline.core.block import Event, SampleBlock
+from acquire.framing import group_frames
+from pipeline.core.block import Event, FrameBlock, SampleBlock
 from pipeline.core.errors import BridgeidError, DeviceError
 
 log = logging.getLogger(__name__)
 
-Sink = Callable[[SampleBlock | Event], None]
+Sink = Callable[[SampleBlock | FrameBlock | Event], None]
 
 
 @dataclass
@@ -95,9 +97,11 @@ class AcquisitionNode:
 
     # ---- per-adapter loop -----------------------------------------------------------------
 
-    def _deliver(self, items: Sequence[SampleBlock | Event]) -> None:
+    def _deliver(self, items: Sequence[SampleBlock | Event], frames: bool = False) -> None:
         if not items:
             return
+        if frames:
+            items = group_frames(items)
         with self._lock:
             for item in items:
                 self.stats.items += 1
@@ -147,10 +151,10 @@ class AcquisitionNode:
                     items = ad.drain()
                     ad.close()
                     items += ad.drain()
-                    self._deliver(items)
+                    self._deliver(items, ad.spec.frames)
                     self._event(ad, "fault", {"error": str(exc), "during": "poll"}, fault_ns)
                     continue
-                self._deliver(items)
+                self._deliver(items, ad.spec.frames)
         finally:
             ad.close()
-            self._deliver(ad.drain())
+            self._deliver(ad.drain(), ad.spec.frames)

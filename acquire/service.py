@@ -30,7 +30,7 @@ from acquire.axle_detector import site_tracker
 from acquire.device_status import DeviceHealth, alarm_s
 from acquire.node import AcquisitionNode
 from acquire.registry import make_adapter
-from pipeline.core.block import Event, SampleBlock
+from pipeline.core.block import Event, FrameBlock, SampleBlock
 from pipeline.core.config import SiteConfig
 from pipeline.core.devices import DeviceSpec
 from pipeline.core.errors import ConfigError
@@ -109,11 +109,11 @@ class AcquisitionService:
         self._status_thread: threading.Thread | None = None
 
     # The sink is called by the node's threads, one call at a time (the node serialises them).
-    def _sink(self, item: SampleBlock | Event) -> None:
+    def _sink(self, item: SampleBlock | FrameBlock | Event) -> None:
         out = [item]
         if self.tracker is not None and (isinstance(item, Event) and item.kind == "axle"):
             out += self.tracker.update(item)
-        elif (self.tracker is not None and isinstance(item, SampleBlock)
+        elif (self.tracker is not None and isinstance(item, (SampleBlock, FrameBlock))
               and item.source in self._detector_sources):
             # Time advances for the tracker only on the clock of the device that reports the
             # hits: another device's host clock may run ahead of it by a fraction of a second,
@@ -122,8 +122,38 @@ class AcquisitionService:
         for it in out:
             self._publish(it)
 
-    def _publish(self, item: SampleBlock | Event) -> None:
+    def _publish_frame(self, f: FrameBlock) -> None:
+        """One message for the frame; the counters, previews and health per channel as for
+        its rows published one by one."""
         c = self.counters
+        data = self.publisher.publish_frame(f)
+        if self.recorder is not None:
+            self.recorder.write_bytes("frame", data, channel=f.source,
+                                      publish_time_ns=f.start_ns, sequence=f.seq)
+        health = c.devices.get(f.source)
+        now = False
+        for k, name in enumerate(f.channels):
+            c.blocks[name] = c.blocks.get(name, 0) + 1
+            c.samples[name] = c.samples.get(name, 0) + f.n
+            c.last_seq[name] = f.seq
+            if f.n:
+                c.last_value[name] = float(f.values[k, -1])
+            row = f.block(k)
+            if self.preview_factor and f.n >= self.preview_factor:
+                prev = self.publisher.publish_preview(row, self.preview_factor)
+                if self.recorder is not None:
+                    self.recorder.write_bytes("preview", prev, channel=name,
+                                              publish_time_ns=f.start_ns)
+            if health is not None:
+                now = health.add(row) or now
+        if now:
+            self._status_now.set()
+
+    def _publish(self, item: SampleBlock | FrameBlock | Event) -> None:
+        c = self.counters
+        if isinstance(item, FrameBlock):
+            self._publish_frame(item)
+            return
         if isinstance(item, SampleBlock):
             data = self.publisher.publish_block(item)
             c.blocks[item.channel] = c.blocks.get(item.channel, 0) + 1

@@ -11,6 +11,7 @@ Example (serial laser, Keyence-style ASCII)::
                                # | ascii | frame | optoncdt  (pipeline/core/serial_formats.py)
     rate_hz = 1000.0           # declared stream rate, Hz
     block_size = 100           # samples per block
+    frames = false             # true: the channels' blocks of one time as one bridgeid.FrameBlock
     [[devices.channels]]
     name = "w:s4"              # channel this device feeds
     unit = "mm"                # the device's unit: converted to SI (m) by pipeline.core.units
@@ -129,7 +130,8 @@ class DeviceSpec:
     """A validated device.
 
     id: device id; kind: registry kind; rate_hz: declared sample rate, Hz; block_size: samples
-    per block. Serial: port (path or callable returning one), baudrate, protocol, max_line
+    per block; frames: publish the blocks of all channels that share a start as one frame
+    (:class:`~pipeline.core.block.FrameBlock`) instead of one message per channel. Serial: port (path or callable returning one), baudrate, protocol, max_line
     (bytes). CAN: interface, can_channel, bitrate (bit/s or None), dbc (path), bus_options.
     Simulated devices: pace (None = as fast as the transport accepts, else × real time).
     """
@@ -139,6 +141,7 @@ class DeviceSpec:
     rate_hz: float
     channels: tuple[ChannelSpec, ...]
     block_size: int = 100
+    frames: bool = False
     port: str | Callable[[], str] | None = None
     baudrate: int = 115200
     protocol: str = ""
@@ -167,7 +170,7 @@ class DeviceSpec:
 
 # ---- validation -----------------------------------------------------------------------------
 
-_COMMON = {"id", "kind", "rate_hz", "block_size", "channels"}
+_COMMON = {"id", "kind", "rate_hz", "block_size", "frames", "channels"}
 _DEVICE_KEYS = {
     "serial": _COMMON | {"port", "baudrate", "protocol", "max_line"} | set(_PROTOCOL_KEYS),
     "sim_serial": _COMMON | {"baudrate", "protocol", "max_line", "pace"} | set(_PROTOCOL_KEYS),
@@ -266,7 +269,7 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
     if block_size < 1:
         raise ctx.fail(f"{path}.block_size", f"must be >= 1, got {block_size}")
     family = "serial" if kind in ("serial", "sim_serial") else "can"
-    kw: dict[str, Any] = {}
+    kw: dict[str, Any] = {"frames": ctx.get(item, "frames", path, bool, False)}
     if kind in ("sim_serial", "sim_can"):
         pace = ctx.number(item, "pace", path, None, positive=True)
         kw["pace"] = pace
