@@ -17,19 +17,22 @@ from __future__ import annotations
 import queue
 import threading
 
+from pipeline.core.byte_queue import ByteBoundedQueue
 from pipeline.core.errors import LogError
 from pipeline.service.recorder import McapRecorder
 
 QUEUE_ITEMS = 4096  # messages queued at most (each a reference to bytes already received)
+QUEUE_BYTES = 256 << 20  # and their bytes: frames of many channels are megabytes each
 _PUT_WAIT_S = 0.5  # a full queue is re-checked this often for a writer that failed
 
 
 class LogWriter:
     """Writes to ``recorder`` on its own thread, in the order of :meth:`put`."""
 
-    def __init__(self, recorder: McapRecorder, maxsize: int = QUEUE_ITEMS) -> None:
+    def __init__(self, recorder: McapRecorder, maxsize: int = QUEUE_ITEMS,
+                 max_bytes: int = QUEUE_BYTES) -> None:
         self.recorder = recorder
-        self._queue: queue.Queue = queue.Queue(maxsize=maxsize)
+        self._queue = ByteBoundedQueue(maxsize, max_bytes)
         self._error: LogError | None = None
         self._closed = False
         self.written = 0
@@ -46,7 +49,7 @@ class LogWriter:
             if self._error is not None:
                 raise self._error
             try:
-                self._queue.put(item, timeout=_PUT_WAIT_S)
+                self._queue.put(item, len(data), timeout=_PUT_WAIT_S)
                 return
             except queue.Full:
                 continue
@@ -84,5 +87,5 @@ class LogWriter:
         if self._closed:
             return
         self._closed = True
-        self._queue.put(None)
+        self._queue.put(None, 0)
         self._thread.join()

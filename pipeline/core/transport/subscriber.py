@@ -12,6 +12,7 @@ import zenoh
 
 from pipeline.core import history as hist
 from pipeline.core import topics
+from pipeline.core.byte_queue import ByteBoundedQueue
 from pipeline.core.errors import DataError
 from pipeline.core.transport.keys import parse_key, site_prefix
 from pipeline.core.transport.session import _SessionUser, _wait_matching
@@ -54,6 +55,7 @@ REJECTED_KEPT = 256  # rejected messages held for the log between two reads of t
 REJECTED_BYTES = 4096  # of each rejected message's payload kept (a hostile one may be huge)
 HISTORY_WAIT_S = 2.0  # longest wait for a remote history cache to be known before asking
 RANGE_WAIT_S = 2.0  # the same for one stream's missing range (a live message proved it exists)
+MAX_QUEUED_BYTES = 256 << 20  # payload bytes held in the queue at most (besides the item bound)
 RANGE_TIMEOUT_S = 5.0  # a range query holds its stream: a cache that never answers is given up
 
 
@@ -61,7 +63,8 @@ class Subscriber(_SessionUser):
     """Subscribes to ``bridgeid/<site>/**`` and delivers :class:`Received` messages.
 
     Either ``callback`` (called on Zenoh's thread, must be quick) or a bounded FIFO queue of
-    ``maxsize`` items read with :meth:`get` / iteration. When the queue is full, Zenoh's delivery
+    ``maxsize`` items and ``max_bytes`` of payload (:mod:`pipeline.core.byte_queue`; frames of
+    many channels are megabytes each) read with :meth:`get` / iteration. When the queue is full, Zenoh's delivery
     thread waits: with BLOCK congestion control on the publisher that back-pressure reaches the
     sender, so nothing is dropped. Undecodable messages are counted in :attr:`stats`, not
     delivered. ``kinds`` restricts delivery (e.g. ``{"raw", "event"}``); ``decode=False`` gives
@@ -82,13 +85,14 @@ class Subscriber(_SessionUser):
 
     def __init__(self, target: ZenohSettings | zenoh.Session, site: str, *,
                  callback: Callable[[Received], None] | None = None, maxsize: int = 4096,
+                 max_bytes: int = MAX_QUEUED_BYTES,
                  kinds: set[str] | frozenset[str] | None = None, decode: bool = True,
                  history: bool = False, history_wait_s: float = HISTORY_WAIT_S) -> None:
         self._take_session(target)
         self.site = site
         self.stats = SubscriberStats()
         self._callback = callback
-        self._queue: queue.Queue[Received] = queue.Queue(maxsize=maxsize)
+        self._queue = ByteBoundedQueue(maxsize, max_bytes)
         self._kinds = frozenset(kinds) if kinds is not None else None
         self._decode = decode
         self._closed = False
@@ -185,7 +189,7 @@ class Subscriber(_SessionUser):
             return
         while not self._closed:
             try:
-                self._queue.put(msg, timeout=0.5)
+                self._queue.put(msg, len(msg.payload), timeout=0.5)
                 return
             except queue.Full:
                 continue  # back-pressure; re-check closed so close() never deadlocks
