@@ -38,10 +38,12 @@ def site_channels(site: SiteConfig) -> list[str]:
 
 @dataclass
 class PassageCounters:
-    """What the pipeline has seen: blocks and samples per channel, passages, rejects."""
+    """What the pipeline has seen: blocks and samples per channel, passages, rejects.
 
-    blocks: dict[str, int] = field(default_factory=dict)
-    samples: dict[str, int] = field(default_factory=dict)
+    A frame counts one block of each of its channels; it is tallied once per frame layout and
+    spread over the channels only when :attr:`blocks` or :attr:`samples` is read (a status
+    each second), not once per channel per frame."""
+
     ignored_blocks: int = 0  # blocks of channels the site does not use (still logged)
     passages: int = 0
     aborted: int = 0
@@ -49,8 +51,42 @@ class PassageCounters:
     events: int = 0
     rejected_events: int = 0  # events unfit to feed the detector (pipeline/core/event_limits.py)
     errors: int = 0  # blocks the streaming stages refused (each restarts them, see feed_block)
+    _blocks: dict[str, int] = field(default_factory=dict, repr=False)
+    _samples: dict[str, int] = field(default_factory=dict, repr=False)
+    _tally: dict[tuple[str, ...], list[int]] = field(default_factory=dict, repr=False)
 
+    def add_block(self, channel: str, n: int) -> None:
+        """One block of ``n`` samples of ``channel``."""
+        self._blocks[channel] = self._blocks.get(channel, 0) + 1
+        self._samples[channel] = self._samples.get(channel, 0) + n
 
+    def add_frame(self, channels: tuple[str, ...], n: int) -> None:
+        """One block of ``n`` samples of each of ``channels`` (a frame)."""
+        tally = self._tally.get(channels)
+        if tally is None:
+            self._tally[channels] = [1, n]
+        else:
+            tally[0] += 1
+            tally[1] += n
+
+    def _fold(self) -> None:
+        for channels, (frames, samples) in self._tally.items():
+            for name in channels:
+                self._blocks[name] = self._blocks.get(name, 0) + frames
+                self._samples[name] = self._samples.get(name, 0) + samples
+        self._tally.clear()
+
+    @property
+    def blocks(self) -> dict[str, int]:
+        """Blocks per aligned channel (a frame: one of each of its channels)."""
+        self._fold()
+        return self._blocks
+
+    @property
+    def samples(self) -> dict[str, int]:
+        """Samples per aligned channel."""
+        self._fold()
+        return self._samples
 
 
 @dataclass(frozen=True)

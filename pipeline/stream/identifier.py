@@ -113,8 +113,7 @@ class PassagePipeline:
         if block.channel not in self.channels:
             c.ignored_blocks += 1
             return
-        c.blocks[block.channel] = c.blocks.get(block.channel, 0) + 1
-        c.samples[block.channel] = c.samples.get(block.channel, 0) + block.n
+        c.add_block(block.channel, block.n)
         self._clock_ns = max(self._clock_ns or block.end_ns, block.end_ns)
         try:
             if self._aligner is None:
@@ -145,10 +144,7 @@ class PassagePipeline:
         c.ignored_blocks += plan.ignored
         if not plan.used:
             return
-        blocks, samples = c.blocks, c.samples
-        for name in plan.used:
-            blocks[name] = blocks.get(name, 0) + 1
-            samples[name] = samples.get(name, 0) + n
+        c.add_frame(plan.used, n)
         self._clock_ns = max(self._clock_ns or frame.end_ns, frame.end_ns)
         try:
             if self._aligner is None:
