@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.core import transport as tr
-from pipeline.core.block import Event, SampleBlock
+from pipeline.core.block import Event, FrameBlock, SampleBlock
 
 NOISE_STD = 2.0e-5  # m, as the demo's simulated sensors
 DEMO = Path(__file__).resolve().parent.parent / "pipeline" / "sites" / "demo.toml"
@@ -154,19 +154,40 @@ def publisher_main(args: argparse.Namespace) -> int:
     block_s = block / rate
     block_ns = round(block * 1e9 / rate)
     n_blocks = max(1, round(seconds / block_s))
+    kind = "frame" if args.frames else "raw"
     session = tr.open_session(tr.loopback_settings(args.port, listen=False))
     try:
         sub, latest, changed = _status_watcher(session, args.site)
-        pub = tr.Publisher(session, args.site)
-        if not pub.wait_for_subscribers("raw", names[0], timeout=30):
+        # The history cache holds history_s of every message: 60 s (the default) at 10 M
+        # samples/s would be 4.8 GB; a frame series keeps 2 s.
+        pub = tr.Publisher(session, args.site, history_s=2.0 if args.frames else None)
+        if not pub.wait_for_subscribers(kind, "bench" if args.frames else names[0],
+                                        timeout=30):
             print("no subscriber", file=sys.stderr)
             return 3
+        # Frames are windows of 32 MB of noise, none repeated within 32 MB of the stream:
+        # zstd must not find repeats in a 1 MiB chunk that a device's noise would not have.
+        noise = (np.random.default_rng(3).standard_normal(max(4 << 20, 2 * n * block))
+                 * NOISE_STD if args.frames else np.zeros(0))
+
+        def frame_at(j: int) -> np.ndarray:
+            start = (j * n * block) % (noise.size - n * block + 1)
+            return noise[start:start + n * block].reshape(n, block)
+
         print("READY", flush=True)
         base_ns = time.time_ns()
         t0 = time.monotonic()
         lag_max = 0.0
         lag = 0.0
-        for j in range(n_blocks):
+        for j in range(n_blocks if args.frames else 0):  # one FrameBlock of every channel
+            lag = time.monotonic() - (t0 + j * block_s)
+            if lag < -1e-3:
+                time.sleep(-lag)  # pacing at the nominal rate (not synchronisation)
+                lag = 0.0
+            lag_max = max(lag_max, lag)
+            pub.publish_frame(FrameBlock("bench", base_ns + j * block_ns, rate, tuple(names),
+                                         ("m",) * n, frame_at(j), j))
+        for j in range(0 if args.frames else n_blocks):
             for k, ch in enumerate(names):
                 due = t0 + (j + k / n) * block_s
                 lag = time.monotonic() - due
@@ -177,10 +198,10 @@ def publisher_main(args: argparse.Namespace) -> int:
                 pub.publish_block(SampleBlock(ch, base_ns + j * block_ns, rate,
                                               pool[(j * 7 + k) % 64], j, "m", "bench"))
         t_sent = time.monotonic()
-        sent = n_blocks * n
+        sent = n_blocks * (1 if args.frames else n)
         drained = None
         while time.monotonic() - t_sent < args.drain:
-            if latest.get("received", {}).get("raw", 0) >= sent:
+            if latest.get("received", {}).get(kind, 0) >= sent:
                 drained = time.monotonic() - t_sent
                 break
             changed.wait(0.2)
@@ -188,9 +209,10 @@ def publisher_main(args: argparse.Namespace) -> int:
         ru = resource.getrusage(resource.RUSAGE_SELF)
         print("SENT " + json.dumps({
             # the last message's slot ends block_s/n after it is due
-            "blocks": sent, "per_channel": n_blocks, "send_s": t_sent - t0 + block_s / n,
+            "blocks": sent, "per_channel": n_blocks,
+            "send_s": t_sent - t0 + block_s / (1 if args.frames else n),
             "final_lag_s": lag, "max_lag_s": lag_max, "drained_s": drained,
-            "received_status": latest.get("received", {}).get("raw", 0),
+            "received_status": latest.get("received", {}).get(kind, 0),
             "publisher_cpu_s": ru.ru_utime + ru.ru_stime}), flush=True)
         pub.close()
         sub.close()
@@ -217,6 +239,8 @@ class StepResult:
     publisher_cpu: float
     held: bool
     hung: bool  # the pipeline did not stop on SIGTERM (killed; its log recovered)
+    frames: bool = False  # one FrameBlock per block time of every channel, not a block each
+    limits: object = None  # benchmarks.e2e_limits.Limits of the step's messages, same run
 
 
 def _log_blocks(log_dir: Path, complete: bool) -> tuple[int, dict[str, list[int]]]:
@@ -234,13 +258,16 @@ def _log_blocks(log_dir: Path, complete: bool) -> tuple[int, dict[str, list[int]
             f.unlink()
             f = fixed.rename(f)
         with open_log(f) as log:
-            for m in log.messages(kinds={"raw"}):
-                seqs.setdefault(m.channel, []).append(m.decoded.seq)
+            for m in log.messages(kinds={"raw", "frame"}):
+                names = m.decoded.channels if m.kind == "frame" else (m.channel,)
+                for name in names:  # a frame is every channel's block of that seq
+                    seqs.setdefault(name, []).append(m.decoded.seq)
                 total += 1
     return total, seqs
 
 
-def run_step(tmp: Path, channels: int, rate: float, block: int, seconds: float) -> StepResult:
+def run_step(tmp: Path, channels: int, rate: float, block: int, seconds: float,
+             frames: bool = False) -> StepResult:
     site = "bench"
     cfg = tmp / f"site{channels}.toml"
     cfg.write_text(bench_site_text(site, channels, rate))
@@ -251,7 +278,8 @@ def run_step(tmp: Path, channels: int, rate: float, block: int, seconds: float) 
         pub = subprocess.Popen(
             [sys.executable, "-m", "benchmarks.bench_e2e", "--publisher", "--port", str(port),
              "--site", site, "--channels", str(channels), "--rate", str(rate), "--block",
-             str(block), "--seconds", str(seconds), "--drain", "30"],
+             str(block), "--seconds", str(seconds), "--drain", "30",
+             *(["--frames"] if frames else [])],
             stdout=subprocess.PIPE, text=True)
         assert pub.stdout is not None
         first = pub.stdout.readline()
@@ -274,12 +302,14 @@ def run_step(tmp: Path, channels: int, rate: float, block: int, seconds: float) 
     drained = sent.get("drained_s")
     held = (not hung and lost == 0 and complete and sent.get("max_lag_s", 99) < 1.0 and drained is not None
             and drained < 3.0)
-    received = ((child.summary or {}).get("received") or {}).get("raw", 0)
+    received = ((child.summary or {}).get("received") or {}).get("frame" if frames else "raw", 0)
+    per_msg = block * (channels if frames else 1)
     return StepResult(channels, rate, channels * rate,
-                      sent.get("blocks", 0) * block / max(sent.get("send_s", 1e-9), 1e-9),
+                      sent.get("blocks", 0) * per_msg / max(sent.get("send_s", 1e-9), 1e-9),
                       received, logged, lost, complete, sent.get("max_lag_s", float("nan")),
                       drained, 100 * (cpu1 - cpu0) / (w1 - w0),
-                      100 * sent.get("publisher_cpu_s", 0.0) / max(w1 - w0, 1e-9), held, hung)
+                      100 * sent.get("publisher_cpu_s", 0.0) / max(w1 - w0, 1e-9), held, hung,
+                      frames)
 
 
 def bench_throughput(args: argparse.Namespace) -> None:
@@ -317,6 +347,53 @@ def bench_throughput(args: argparse.Namespace) -> None:
     for r in sorted(held, key=lambda r: -r.offered)[:1]:
         print(f"  highest held: {r.channels} channels x {r.rate_hz:.0f} Hz = "
               f"{r.offered / 1e6:.3f} M samples/s for {args.seconds:g} s, no block lost")
+    if not held:
+        print("  held: none")
+
+
+def bench_frame_throughput(args: argparse.Namespace) -> None:
+    """a, with frames: one FrameBlock of every channel per ``--frame-s`` s, each step beside
+    its limits measured right after it (benchmarks/e2e_limits.py)."""
+    from benchmarks.e2e_limits import measure
+
+    print(f"== a'. sustained rate, device frames: publisher process -> one bridgeid.FrameBlock "
+          f"of every channel per {args.frame_s:g} s -> Zenoh (loopback, BLOCK) -> bridgeid "
+          f"pipeline process (feed_frame; MCAP on its writer thread, zstd, fsync each 1 s "
+          f"flush); {args.seconds:g} s per step; limits of the same frames measured after "
+          f"each step, M samples/s")
+    print(f"  {'channels x rate':>16} {'frame':>6} {'offered/s':>11} {'sent/s':>11} "
+          f"{'frames':>7} {'logged':>7} {'lost':>4} {'seq ok':>6} {'pub lag':>8} {'drain':>6} "
+          f"{'pipe CPU':>8} {'pub CPU':>7}  held  {'cumsum':>7} {'zenoh':>7} {'mcap':>7}")
+    held: list[StepResult] = []
+    with tempfile.TemporaryDirectory(prefix="bench-e2e-") as tmp:
+        stopped = False
+        for step in _steps(args.frame_steps):
+            if step is None:
+                print("  --", flush=True)
+                stopped = False
+                continue
+            if stopped:
+                continue
+            ch, rate = step
+            n = max(1, round(rate * args.frame_s))
+            r = run_step(Path(tmp), ch, rate, n, args.seconds, frames=True)
+            lim = measure(ch, n)
+            drain = "-" if r.drained_s is None else f"{r.drained_s:.1f}s"
+            print(f"  {r.channels:>7d} x {r.rate_hz:>6.0f} {n:>6d} {r.offered:>11,.0f} "
+                  f"{r.sent_rate:>11,.0f} {r.received:>7d} {r.logged:>7d} {r.lost:>4d} "
+                  f"{r.seq_complete!s:>6} {r.max_lag_s:>7.2f}s {drain:>6} "
+                  f"{r.pipeline_cpu:>7.0f}% {r.publisher_cpu:>6.0f}%  "
+                  f"{'yes ' if r.held else 'NO  '}  {lim.cumsum:>7.1f} {lim.zenoh:>7.1f} "
+                  f"{lim.mcap:>7.1f}"
+                  f"{'  (pipeline hung: killed after SIGTERM, log recovered)' if r.hung else ''}",
+                  flush=True)
+            if r.held:
+                held.append(r)
+            else:
+                stopped = True  # the first step not held ends its series
+    for r in sorted(held, key=lambda r: -r.offered)[:1]:
+        print(f"  highest held: {r.channels} channels x {r.rate_hz:.0f} Hz = "
+              f"{r.offered / 1e6:.3f} M samples/s for {args.seconds:g} s, no frame lost")
     if not held:
         print("  held: none")
 
@@ -644,12 +721,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a: channels x rate steps, comma separated; '/' starts another series "
                     "(each series stops at its first step not held)")
     ap.add_argument("--block", type=int, default=1000, help="a: samples per block")
+    ap.add_argument("--frame-steps", default="1024x1000,2048x1000,4096x1000,6144x1000,8192x1000,"
+                    "12288x1000/16x128000,16x320000,16x640000,16x960000,16x1280000",
+                    help="a': channels x rate steps of frames ('/' starts another series)")
+    ap.add_argument("--frame-s", type=float, default=0.1, help="a': seconds of data per frame")
+    ap.add_argument("--frames", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--passages", type=int, default=20, help="b: passages")
     ap.add_argument("--pace", type=float, default=50.0, help="b: × real time")
     ap.add_argument("--interval", type=float, default=120.0,
                     help="b: s between passages (the demo's 55 s lets passages merge, see report)")
     ap.add_argument("--replay-minutes", default="10,60", help="c: log lengths, minutes")
-    for part in ("throughput", "latency", "replay"):
+    for part in ("throughput", "frames", "latency", "replay"):
         ap.add_argument(f"--skip-{part}", action="store_true")
     # child process modes
     ap.add_argument("--publisher", action="store_true", help=argparse.SUPPRESS)
@@ -687,6 +769,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{os.getloadavg()[0]:.2f})", flush=True)
     if not args.skip_throughput:
         bench_throughput(args)
+    if not args.skip_frames:
+        bench_frame_throughput(args)
     if not args.skip_latency:
         bench_latency(args)
     if not args.skip_replay:
