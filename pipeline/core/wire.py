@@ -5,6 +5,8 @@ Topic kinds and their encodings (the registry is :data:`pipeline.core.topics.TOP
 ``raw``      SampleBlock as protobuf ``bridgeid.SampleBlock`` (schema below, stored in every MCAP
              file as a ``FileDescriptorSet``, so ``mcap cat``, Foxglove and the
              ``mcap-protobuf-support`` decoder read it without this package).
+``frame``    FrameBlock (a device's channels of one time) as protobuf ``bridgeid.FrameBlock``
+             (:mod:`pipeline.core.wire_frame`).
 ``event``    Event as JSON (``bridgeid.Event``, JSON Schema stored in the file), raw bytes base64.
 ``result``   identification results as JSON (``bridgeid.Result``; free-form object).
 ``status``   pipeline / node status as JSON (``bridgeid.Status``; free-form object).

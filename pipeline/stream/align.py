@@ -19,6 +19,14 @@ end (a device clock that went back), it replaces the channel's pending samples i
 samples at indices already released are dropped.
 
 ``pop()`` returns released :class:`AlignedFrame` and :class:`Gap` items in time order.
+
+Device frames (:class:`~pipeline.core.block.FrameBlock`, ``update_frame``) are the same as their
+rows fed as blocks, and are treated so, except in the common case: once every channel has been
+released up to the same index with nothing pending (lockstep), a frame holding every channel
+that continues all of them (seq and start as expected) is released at once as one
+(channels, n) array (:class:`Rows`), without a step per channel. The channels' own counters and
+expectations are brought up to date only when something else comes (a block, a frame that does
+not continue, a counter read).
 """
 
 from __future__ import annotations

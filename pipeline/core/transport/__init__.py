@@ -3,6 +3,8 @@
 Key space (one site per deployment)::
 
     bridgeid/<site>/raw/<sensor>       SampleBlock, protobuf (wire.py)
+    bridgeid/<site>/frame/<device>     FrameBlock: a device's channels of one time, protobuf
+                                       (wire_frame.py)
     bridgeid/<site>/preview/<sensor>   decimated preview, JSON
     bridgeid/<site>/event              Event, JSON
     bridgeid/<site>/result             identification result, JSON
