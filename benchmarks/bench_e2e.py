@@ -91,14 +91,18 @@ _SENSOR_X = (19.5, 62.4, 109.2, 156.0, 198.9, 50.7, 97.5, 144.3, 167.7, 29.25, 7
              191.1, 9.75, 208.65, 179.4 - 11.7)
 
 
-def bench_site_text(name: str, n_sensors: int, rate_hz: float) -> str:
+def bench_site_text(name: str, n_sensors: int, rate_hz: float,
+                    compression: str | None = None) -> str:
     """A site file: the demo bridge, ``n_sensors`` displacement sensors ``s0…`` (channels
-    ``w:s<i>``), the demo truck, no devices (the bench publishes blocks itself)."""
+    ``w:s<i>``), the demo truck, no devices (the bench publishes blocks itself); the MCAP
+    chunk ``compression`` in ``[logging]`` when given (default: the site default, zstd)."""
     supports = "".join(f'[[structure.supports]]\nx = {x}\nkind = "pin"\n' for x in _SUPPORT_X)
     text = _STRUCTURE.format(name=name, supports=supports, rate=float(rate_hz), noise=NOISE_STD)
     for i in range(n_sensors):
         text += (f'\n[[sensors]]\nid = "s{i}"\nx = {_SENSOR_X[i % len(_SENSOR_X)]}\n'
                  f'quantity = "displacement"\n')
+    if compression is not None:
+        text += f'\n[logging]\ncompression = "{compression}"\n'
     return text
 
 
@@ -267,10 +271,10 @@ def _log_blocks(log_dir: Path, complete: bool) -> tuple[int, dict[str, list[int]
 
 
 def run_step(tmp: Path, channels: int, rate: float, block: int, seconds: float,
-             frames: bool = False) -> StepResult:
+             frames: bool = False, compression: str | None = None) -> StepResult:
     site = "bench"
     cfg = tmp / f"site{channels}.toml"
-    cfg.write_text(bench_site_text(site, channels, rate))
+    cfg.write_text(bench_site_text(site, channels, rate, compression))
     log_dir = tmp / f"log{channels}x{rate:g}"
     port = tr.free_port()
     child = _pipeline_child(cfg, port, log_dir, timeout=seconds + 300)
@@ -358,7 +362,8 @@ def bench_frame_throughput(args: argparse.Namespace) -> None:
 
     print(f"== a'. sustained rate, device frames: publisher process -> one bridgeid.FrameBlock "
           f"of every channel per {args.frame_s:g} s -> Zenoh (loopback, BLOCK) -> bridgeid "
-          f"pipeline process (feed_frame; MCAP on its writer thread, zstd, fsync each 1 s "
+          f"pipeline process (feed_frame; MCAP on its writer thread, "
+          f"{args.compression or 'zstd'}, fsync each 1 s "
           f"flush); {args.seconds:g} s per step; limits of the same frames measured after "
           f"each step, M samples/s")
     print(f"  {'channels x rate':>16} {'frame':>6} {'offered/s':>11} {'sent/s':>11} "
@@ -376,8 +381,9 @@ def bench_frame_throughput(args: argparse.Namespace) -> None:
                 continue
             ch, rate = step
             n = max(1, round(rate * args.frame_s))
-            r = run_step(Path(tmp), ch, rate, n, args.seconds, frames=True)
-            lim = measure(ch, n)
+            r = run_step(Path(tmp), ch, rate, n, args.seconds, frames=True,
+                         compression=args.compression)
+            lim = measure(ch, n, args.compression or "zstd")
             drain = "-" if r.drained_s is None else f"{r.drained_s:.1f}s"
             print(f"  {r.channels:>7d} x {r.rate_hz:>6.0f} {n:>6d} {r.offered:>11,.0f} "
                   f"{r.sent_rate:>11,.0f} {r.received:>7d} {r.logged:>7d} {r.lost:>4d} "
@@ -726,6 +732,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a': channels x rate steps of frames ('/' starts another series)")
     ap.add_argument("--frame-s", type=float, default=0.1, help="a': seconds of data per frame")
     ap.add_argument("--frames", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--compression", choices=("zstd", "lz4", "none"),
+                    help="a': the site's [logging] compression (default the site default, zstd)")
     ap.add_argument("--passages", type=int, default=20, help="b: passages")
     ap.add_argument("--pace", type=float, default=50.0, help="b: × real time")
     ap.add_argument("--interval", type=float, default=120.0,

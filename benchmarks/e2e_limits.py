@@ -56,13 +56,14 @@ def cumsum_msps(frames: list[FrameBlock], seconds: float = 1.0) -> float:
     return done / (time.perf_counter() - t0) / 1e6
 
 
-def mcap_msps(frames: list[FrameBlock], seconds: float = 2.0) -> float:
-    """McapRecorder.write_bytes of the encoded frames (zstd, a flush and fsync every 1 s, as
-    the pipeline's default [logging]), then its close, over the samples written."""
+def mcap_msps(frames: list[FrameBlock], compression: str = "zstd", seconds: float = 2.0) -> float:
+    """McapRecorder.write_bytes of the encoded frames (``compression``, a flush and fsync every
+    1 s, as the pipeline's default [logging]), then its close, over the samples written."""
     data = [wire_frame.encode_frame(f) for f in frames]
     with tempfile.TemporaryDirectory(prefix="bench-limits-") as tmp:
         done, t0 = 0, time.perf_counter()
-        with McapRecorder(tmp, "limits", "", "bench", LoggingSettings()) as rec:
+        with McapRecorder(tmp, "limits", "", "bench",
+                          LoggingSettings(compression=compression)) as rec:
             i = 0
             while time.perf_counter() - t0 < seconds:
                 f = frames[i % len(frames)]
@@ -126,10 +127,10 @@ def zenoh_msps(channels: int, n: int, seconds: float = 3.0) -> float:
     return (got["n"] - 1) * channels * n / dt / 1e6 if dt > 0 else float("nan")
 
 
-def measure(channels: int, n: int) -> Limits:
+def measure(channels: int, n: int, compression: str = "zstd") -> Limits:
     """The three limits for frames of ``channels`` × ``n`` samples."""
     frames = bench_frames(channels, n)
-    return Limits(cumsum_msps(frames), zenoh_msps(channels, n), mcap_msps(frames))
+    return Limits(cumsum_msps(frames), zenoh_msps(channels, n), mcap_msps(frames, compression))
 
 
 def where_time_goes(channels: int, n: int, rate_hz: float, frames: int = 40) -> dict[str, float]:
