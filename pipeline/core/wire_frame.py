@@ -38,6 +38,7 @@ valid form, e.g. unpacked) is parsed by protobuf once and the layout cached for 
 from __future__ import annotations
 
 import sys
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -174,6 +175,7 @@ def _layout(channels: tuple[str, ...], units: tuple[str, ...], n: int) -> _Layou
 
 
 _ENC_LAYOUTS: dict[tuple, _Layout] = {}
+_CACHE_LOCK = threading.Lock()
 _DEC_LAYOUTS: dict[tuple, list[_Layout]] = {}
 
 
@@ -181,9 +183,11 @@ def _cached_layout(channels: tuple[str, ...], units: tuple[str, ...], n: int) ->
     key = (channels, units, n)
     lay = _ENC_LAYOUTS.get(key)
     if lay is None:
-        if len(_ENC_LAYOUTS) >= _LAYOUTS_KEPT:
-            _ENC_LAYOUTS.pop(next(iter(_ENC_LAYOUTS)))
-        lay = _ENC_LAYOUTS[key] = _layout(channels, units, n)
+        lay = _layout(channels, units, n)
+        with _CACHE_LOCK:
+            if len(_ENC_LAYOUTS) >= _LAYOUTS_KEPT:
+                _ENC_LAYOUTS.pop(next(iter(_ENC_LAYOUTS)))
+            _ENC_LAYOUTS[key] = lay
     return lay
 
 
@@ -314,10 +318,10 @@ def decode_frame(data: bytes) -> FrameBlock:
         body = np.frombuffer(data, np.uint8, offset=cut)
         if _matches(lay, body):  # the canonical form: keep the layout for the next frames
             key = (msg.source, n, body.shape[0])
-            if key not in _DEC_LAYOUTS and len(_DEC_LAYOUTS) >= _LAYOUTS_KEPT:
-                _DEC_LAYOUTS.pop(next(iter(_DEC_LAYOUTS)))
-            kept = _DEC_LAYOUTS.setdefault(key, [])
-            kept[:] = [lay, *kept[:3]]
+            with _CACHE_LOCK:  # decoders run on Zenoh's threads and on replay's
+                if key not in _DEC_LAYOUTS and len(_DEC_LAYOUTS) >= _LAYOUTS_KEPT:
+                    _DEC_LAYOUTS.pop(next(iter(_DEC_LAYOUTS)))
+                _DEC_LAYOUTS[key] = [lay, *_DEC_LAYOUTS.get(key, [])[:3]]
             return _frame(msg, lay, _samples(lay, body))
     values = (np.array([np.array(c.values, dtype=np.float64) for c in msg.channels])
               if names else np.zeros((0, n)))

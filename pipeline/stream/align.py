@@ -374,12 +374,11 @@ class ChannelAligner:
             if not np.isfinite(values).all():
                 raise DataError(f"frame of {frame.source!r}: seq {frame.seq} has non-finite "
                                 f"samples in {nonfinite_rows(self._names, values)[:5]}")
-            n = values.shape[1]
+            n, start = values.shape[1], lock.idx
+            lock.phase_ns = frame.start_ns - self.grid_time(start)
             if n:
-                start = lock.idx
                 self._out.append(AlignedFrame(self.grid_time(start), self.rate_hz, start,
                                               Rows(self._names_t, values, self._index)))
-                lock.phase_ns = frame.start_ns - self.grid_time(start)
                 lock.idx += n
                 self._next = lock.idx
             lock.samples += n
