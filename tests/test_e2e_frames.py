@@ -1,19 +1,28 @@
 """End to end with device frames: the demo's two displacement sensors on one simulated serial
 device (two heads, ``frames = true``) → one bridgeid.FrameBlock per block time over Zenoh → the
-pipeline child (feed_frame, the MCAP writer thread) → the log holds every frame, once, as
-``/frame/<device>``; both passages are identified and re-identifying the log reproduces every
-logged result exactly (without the loop, to stay cheap)."""
+pipeline child (feed_frame, the MCAP writer thread, the live view) → the log holds every frame,
+once, as ``/frame/<device>``; both passages are identified, re-identifying the log reproduces
+every logged result exactly (without the loop, to stay cheap), and a Foxglove client is shown
+each channel's rows decimated to 100 Hz, none missing."""
 
 from __future__ import annotations
 
+import queue
+import threading
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
+
 from pipeline.app.live import run_with_child_pipeline
 from pipeline.core.config import parse_site
+from pipeline.core.live_view_settings import LiveViewRequest
+from pipeline.core.transport import free_port
 from pipeline.sim.streams import passage_series
+from pipeline.stream.decimate import decimate
 from replay.reader import open_log
 from replay.reidentify import compare_results, reidentify
+from tests.support.foxglove_client import FoxgloveClient
 
 LASER = '''[[devices.channels]]
 name = "w:s4"
@@ -37,29 +46,68 @@ def frames_text() -> str:
                         + '[[devices.channels]]\nname = "w:s3"\nscale = 0.001\nhead = 1\n')
 
 
-def test_frames_end_to_end_are_logged_identified_and_replayed(tmp_path: Path) -> None:
+def _watched(site, text, series, log_dir: Path):
+    """The run with the view on a free port and a client subscribed from READY on."""
+    port = free_port()
+    children: queue.Queue = queue.Queue()
+    outcome: dict = {}
+
+    def run() -> None:
+        try:
+            outcome["run"] = run_with_child_pipeline(
+                site, text, signals=series.signals, log_dir=str(log_dir), passages=2,
+                timeout=120.0, diagnose=False, on_child=children.put,
+                view=LiveViewRequest("127.0.0.1", port, 100.0, True))
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            outcome["error"] = exc
+            children.put(None)
+
+    runner = threading.Thread(target=run, daemon=True)
+    runner.start()
+    child = children.get(timeout=60)
+    assert child is not None, outcome
+    assert child.ready.wait(60), child.lines[-5:]
+    client = FoxgloveClient(f"ws://127.0.0.1:{port}")
+    runner.join(180)
+    client.closed.wait(10)  # the child stopped: so did its server
+    client.close()
+    assert "error" not in outcome, outcome
+    return outcome["run"], client
+
+
+def test_frames_end_to_end_are_logged_identified_replayed_and_shown(tmp_path: Path) -> None:
     text = frames_text()
     site = parse_site(text, "<demo-frames>")
     assert [d.frames for d in site.devices] == [True, False]
     series = passage_series(site)
-    child, counters = run_with_child_pipeline(site, text, signals=series.signals,
-                                              log_dir=str(tmp_path), passages=2, timeout=120.0,
-                                              diagnose=False)
+    (child, counters), client = _watched(site, text, series, tmp_path)
     assert child.proc.returncode == 0, child.lines[-5:]
     results = [r for r in child.results if r["stage"] == "identify"]
     assert [r["status"] for r in results] == ["ok", "ok"], results
     for r in results:
         assert abs(r["EI"] - series.recording.EI) < 3 * r["EI_std"]
     (log_path,) = sorted(tmp_path.glob("*.mcap"))
-    seqs: list[int] = []
+    frames = []
     with open_log(log_path) as log:
         assert not [t for t, i in log.metadata.topics.items() if i.kind == "raw"]
         for msg in log.messages(kinds=("frame",)):
             assert msg.channel == "laser4" and msg.decoded.channels == ("w:s4", "w:s3")
-            seqs.append(msg.decoded.seq)
+            frames.append(msg.decoded)
+    seqs = [f.seq for f in frames]
     assert counters.blocks["w:s3"] == counters.blocks["w:s4"] == len(seqs) > 100
     assert sorted(seqs) == list(range(len(seqs)))  # every frame logged once
     assert child.summary["received"]["frame"] == len(seqs)
     re = reidentify(str(log_path), diagnose=False)
     assert len(re.results) == len(re.logged) == 2
     assert compare_results(re.results, re.logged) == 0.0
+    assert child.summary["view"]["dropped"] == 0
+    for k, channel in enumerate(("w:s4", "w:s3")):  # the view: each row, decimated
+        shown = client.messages[f"/bridgeid/{channel.replace(':', '/')}"]
+        values = np.concatenate([f.values[k] for f in frames])
+        expected = decimate(values, frames[0].start_ns, frames[0].rate_hz, 2)  # 200 → 100 Hz
+        by_time = dict(zip(expected.t_ns.tolist(), zip(expected.mean.tolist(),
+                                                       expected.min.tolist(),
+                                                       expected.max.tolist())))
+        assert len(shown) == len(by_time) > 1000
+        for t, m in shown:
+            assert (m["value"], m["min"], m["max"]) == by_time[t]
