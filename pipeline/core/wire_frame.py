@@ -265,14 +265,14 @@ def _matches(lay: _Layout, body: np.ndarray) -> bool:
 
 
 def _samples(lay: _Layout, body: np.ndarray) -> np.ndarray:
-    out = np.empty((len(lay.channels), lay.n), np.float64)
+    out = np.empty((len(lay.channels), lay.n), "<f8")  # the wire's byte order
     if lay.n == 0:
-        return out
+        return out.astype(np.float64)
     dest = out.view(np.uint8)
     for run in lay.runs:
         view = body[run.offset: run.offset + run.stride * (run.r1 - run.r0)]
         dest[run.r0:run.r1] = view.reshape(run.r1 - run.r0, run.stride)[:, run.plen:]
-    return out if _LITTLE else out.byteswap().view(out.dtype.newbyteorder())
+    return out if _LITTLE else out.astype(np.float64)  # native order on a big-endian host
 
 
 def _parse(data: bytes) -> FrameMessage:
