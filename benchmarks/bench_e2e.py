@@ -595,10 +595,13 @@ PASSAGE_EVERY_S = 300
 FIRST_PASSAGE_S = 120
 
 
-def write_replay_log(directory: Path, minutes: float, passage: dict[str, np.ndarray]) -> Path:
+def write_replay_log(directory: Path, minutes: float, passage: dict[str, np.ndarray],
+                     frames: bool = False) -> Path:
     """A ``minutes`` long 16-channel 1 kHz log of 1000-sample blocks: seeded noise, and the
-    simulated ``passage`` (channel -> samples) every 5 min from minute 2. Returns its path."""
+    simulated ``passage`` (channel -> samples) every 5 min from minute 2; with ``frames`` each
+    second's 16 blocks are one device frame (``bridgeid.FrameBlock``). Returns its path."""
     from pipeline import __version__
+    from pipeline.core.block import FrameBlock
     from pipeline.service.recorder import LoggingSettings, McapRecorder
 
     names = [f"w:s{i}" for i in range(REPLAY_CHANNELS)]
@@ -623,6 +626,11 @@ def write_replay_log(directory: Path, minutes: float, passage: dict[str, np.ndar
                     for i, ch in enumerate(names):
                         vals[i, lo - a:hi - a] = passage[ch][lo - s:hi - s]
             t_ns = base_ns + j * 1_000_000_000
+            if frames:
+                rec.write_frame(FrameBlock("bench", t_ns, REPLAY_RATE, tuple(names),
+                                           ("m",) * len(names), vals, j),
+                                log_time_ns=t_ns + 1_000_000_000)
+                continue
             for i, ch in enumerate(names):
                 rec.write_block(SampleBlock(ch, t_ns, REPLAY_RATE, vals[i], j, "m", "bench"),
                                 log_time_ns=t_ns + 1_000_000_000)
@@ -654,10 +662,13 @@ def replay_child_main(args: argparse.Namespace) -> int:
         except TypeError:  # a PassagePipeline without the diagnosis stage
             pipe = PassagePipeline(site)
         span_s = (log.metadata.end_ns - log.metadata.start_ns) / 1e9 + 1.0
-        for m in log.messages(kinds={"raw", "event"}):
+        for m in log.messages(kinds={"raw", "frame", "event"}):
             if m.kind == "raw":
                 pipe.feed_block(m.decoded)
                 samples += m.decoded.n
+            elif m.kind == "frame":
+                pipe.feed_frame(m.decoded)
+                samples += m.decoded.values.size
             else:
                 pipe.feed_event(m.decoded)
     wall = time.perf_counter() - t
@@ -693,26 +704,29 @@ def bench_replay(args: argparse.Namespace) -> None:
     passage = dict(rec.channels)
     truth = rec.EI
     with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:
-        for minutes in (float(m) for m in args.replay_minutes.split(",")):
-            d = Path(tmp) / f"m{minutes:g}"
-            t = time.perf_counter()
-            path = write_replay_log(d, minutes, passage)
-            wt = time.perf_counter() - t
-            size = path.stat().st_size
-            r = _replay_run(path, False, args.diagnose)
-            m = _replay_run(path, True, args.diagnose)
-            path.unlink()
-            d.rmdir()
-            res = r.get("results", [])
-            ok = [ei for s, ei in res if s == "ok"]
-            err = max((abs(ei / truth - 1) for ei in ok), default=float("nan"))
-            rtf = r["log_s"] / r["wall_s"]
-            print(f"  {minutes:4.0f} min log: {size / 2**20:7.1f} MiB written in {wt:5.1f} s; "
-                  f"replay {r['samples'] / 1e6:6.1f} M samples in {r['wall_s']:6.2f} s = "
-                  f"{rtf:6.0f}x real time ({r['samples'] / r['wall_s'] / 1e6:.1f} M samples/s); "
-                  f"maxrss {r['maxrss_mb']:.0f} MB; tracemalloc peak "
-                  f"{m.get('tracemalloc_peak_mb', float('nan')):.1f} MB; passages "
-                  f"{len(ok)} ok / {len(res)} (max |EI/truth - 1| {err:.3%})", flush=True)
+        for frames in (False, True):
+            print("  one message per channel and block:" if not frames else
+                  "  one bridgeid.FrameBlock per second (16 channels):")
+            for minutes in (float(m) for m in args.replay_minutes.split(",")):
+                d = Path(tmp) / f"m{minutes:g}{'f' if frames else ''}"
+                t = time.perf_counter()
+                path = write_replay_log(d, minutes, passage, frames)
+                wt = time.perf_counter() - t
+                size = path.stat().st_size
+                r = _replay_run(path, False, args.diagnose)
+                m = _replay_run(path, True, args.diagnose)
+                path.unlink()
+                d.rmdir()
+                res = r.get("results", [])
+                ok = [ei for s, ei in res if s == "ok"]
+                err = max((abs(ei / truth - 1) for ei in ok), default=float("nan"))
+                rtf = r["log_s"] / r["wall_s"]
+                print(f"  {minutes:4.0f} min log: {size / 2**20:7.1f} MiB written in {wt:5.1f} s; "
+                      f"replay {r['samples'] / 1e6:6.1f} M samples in {r['wall_s']:6.2f} s = "
+                      f"{rtf:6.0f}x real time ({r['samples'] / r['wall_s'] / 1e6:.1f} M "
+                      f"samples/s); maxrss {r['maxrss_mb']:.0f} MB; tracemalloc peak "
+                      f"{m.get('tracemalloc_peak_mb', float('nan')):.1f} MB; passages "
+                      f"{len(ok)} ok / {len(res)} (max |EI/truth - 1| {err:.3%})", flush=True)
 
 
 # --------------------------------------------------------------------------------------------
