@@ -12,9 +12,24 @@ import numpy as np
 
 from pipeline.loop.forward import ForwardModel, ModelState
 
+MAX_DERIVED = 16  # load paths kept per passage by derived()
 MIN_QUIET_SAMPLES = 3  # decimated residual samples of quiet record needed on each side for a drift
 GAIN_NOTE = ("sensor gain is not identifiable against EI within one passage (both enter as "
              "gain/EI); it is not fitted: calibrate the sensors or compare passages")
+
+
+def derived(p: ForwardModel, key: tuple, make):
+    """``make()`` once per ``key`` (an effect's name and the parameter values it depends on):
+    a load path an effect computes from its values is then the same array at every evaluation
+    with those values, so a finite difference in another parameter (EI, a share) finds the
+    model's caches, which hold arrays by identity. The last ``MAX_DERIVED`` are kept."""
+    memo = p._derived
+    hit = memo.get(key)
+    if hit is None:
+        if len(memo) >= MAX_DERIVED:
+            memo.pop(next(iter(memo)))
+        hit = memo[key] = make()
+    return hit
 
 
 @dataclass(frozen=True)

@@ -12,9 +12,11 @@ enter as g/EI only, so they cannot be told apart; the report says so instead of 
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
-from pipeline.loop.effect_base import GAIN_NOTE, MIN_QUIET_SAMPLES, Effect, Param
+from pipeline.loop.effect_base import GAIN_NOTE, MIN_QUIET_SAMPLES, Effect, Param, derived
 from pipeline.loop.effects_deck import ClampedEnds, LoadDistribution, gauge_lines
 from pipeline.sim.tracks import AxleTrack
 
@@ -179,10 +181,16 @@ class SpeedProfile(Effect):
         for k, v in enumerate(self._vehicles(p)):
             v0 = v.speed + values[2 * k]
             acc = values[2 * k + 1]
-            tau = p.t - v.entry_time
-            s = _accelerated(tau, v0, acc, self.v_min)
-            state.tracks = [AxleTrack(tr.id, tr.vehicle, s - tr.offset, tr.P, tr.eta, tr.offset)
+            offsets = tuple(tr.offset for tr in state.tracks if tr.vehicle == v.id)
+            pos = iter(derived(p, (self.name, v.id, v0, acc, offsets),
+                               partial(self._positions, p, v, v0, acc, offsets)))
+            state.tracks = [AxleTrack(tr.id, tr.vehicle, next(pos), tr.P, tr.eta, tr.offset)
                             if tr.vehicle == v.id else tr for tr in state.tracks]
+
+    def _positions(self, p, v, v0, acc, offsets) -> list[np.ndarray]:
+        """Each axle's position (m) on the sample times, per offset behind the front axle."""
+        s = _accelerated(p.t - v.entry_time, v0, acc, self.v_min)
+        return [s - off for off in offsets]
 
     def starts(self, p, state, residual):
         n = len(self._vehicles(p))
@@ -287,8 +295,8 @@ class OtherTraffic(Effect):
 
     def apply(self, p, state, values):
         te, v, P = values
-        s = v * (p.t - te)
-        state.tracks = state.tracks + [AxleTrack("other", "other", s, np.full(len(p.t), P), 1.0)]
+        state.tracks = state.tracks + [derived(p, (self.name, te, v, P), partial(
+            _equivalent_axle, p.t, te, v, P))]
 
     def starts(self, p, state, residual):
         L = p.site.structure.length
@@ -318,6 +326,11 @@ class OtherTraffic(Effect):
         gain = np.where(P > 0, num**2 / np.where(den > 0, den, np.inf), 0.0)
         best = np.argsort(gain)[::-1][:3]
         return [np.array([nodes[g][0], nodes[g][1], max(P[g], 1.0)]) for g in best]
+
+
+def _equivalent_axle(t: np.ndarray, te: float, v: float, P: float) -> AxleTrack:
+    """The undeclared vehicle's axle of load P (N) entering at te (s) at v (m/s)."""
+    return AxleTrack("other", "other", v * (t - te), np.full(len(t), P), 1.0)
 
 
 def _unit(s) -> str:

@@ -166,6 +166,7 @@ class ForwardModel:
     _parts: dict = field(default_factory=dict, repr=False)
     _basis: np.ndarray | None = field(default=None, repr=False)
     _psi: np.ndarray | None = field(default=None, repr=False)
+    _derived: dict = field(default_factory=dict, repr=False)  # effect_base.derived
 
     # --- construction ------------------------------------------------------------------------
     @classmethod
@@ -280,12 +281,15 @@ class ForwardModel:
         hit = self._ops.get(key)
         if hit is not None and hit[0] is track.s and hit[1] is track.P:
             return hit[2]
-        dofs, N = hermite_shape(self.beam, track.s)
-        load = track.eta * np.broadcast_to(track.P, track.s.shape)
-        on = np.nonzero(np.any(N != 0, axis=1))[0]
-        rows = np.repeat(on, 4)
-        op = scipy.sparse.csr_matrix(((N[on] * load[on, None]).ravel(), (rows,
-                                      dofs[on].ravel())), shape=(len(self.t), self.beam.n_dof))
+        # Shapes only where the axle is on the beam: a long record holds it there briefly.
+        nodes = self.beam.nodes
+        near = np.nonzero((track.s >= nodes[0]) & (track.s <= nodes[-1]))[0]
+        dofs, N = hermite_shape(self.beam, track.s[near])
+        load = track.eta * np.broadcast_to(track.P, track.s.shape)[near]
+        nz = np.any(N != 0, axis=1)
+        rows = np.repeat(near[nz], 4)
+        op = scipy.sparse.csr_matrix(((N[nz] * load[nz, None]).ravel(), (rows,
+                                      dofs[nz].ravel())), shape=(len(self.t), self.beam.n_dof))
         if len(self._ops) < 128:
             self._ops[key] = (track.s, track.P, op)
         return op
