@@ -133,8 +133,7 @@ def fit_model(p: ForwardModel, effects: tuple[Effect, ...], *, warm: ModelFit | 
         res0 = p.residual_from_prediction(np.zeros((len(p.t), p.n_sensors)))
         costs = []
         for s in starts:
-            st = m.state(s)
-            res1 = p.residual_from_prediction(p.predict(st), st.drift_free)
+            res1 = p.residual_vector(m.state(s))
             pm = res0 - res1
             c = float(res0 @ pm / (pm @ pm)) if pm @ pm > 0 else 1.0
             c = min(max(c, 0.2), 5.0)

@@ -18,8 +18,9 @@ the core, since the corrections integrate to zero over a passage that starts and
 Everything that does not depend on θ is precomputed in :class:`Passage`: the relative beam, the
 sensor load vectors, the mass matrix, the banded assembly pattern, the measured channels with
 the pre-event offset removed, their low-passed version and the noise statistics. One model
-evaluation costs one banded Cholesky factorisation, 2 + n_modes solves with n_s right-hand sides,
-a few gathers along the axle paths and a zero-phase filter of n_s series.
+evaluation costs one banded Cholesky factorisation, 2 + n_modes solves with n_s right-hand sides
+and, for the residual, products with the tracks' operators as the residual reads them
+(:mod:`pipeline.loop.readout`): its cost does not grow with the record's length.
 
 Units: SI (m, N, s, N m²); strain sensors read strain (1).
 """
@@ -39,7 +40,8 @@ from pipeline.identify.integrals import Window, fit_baseline, window_weights
 from pipeline.identify.record import Identification, load_times, response_channels
 from pipeline.loop.banded_stiffness import BandedStiffness
 from pipeline.loop.free_vibration import measured_f1
-from pipeline.loop.zero_phase import filtfilt
+from pipeline.loop.readout import Readout, time_gradient
+from pipeline.loop.zero_phase import filtfilt, noise_gain
 from pipeline.sim.tracks import AxleTrack
 from pipeline.structure.beam import Beam, eigenmodes, hermite_shape, mass_matrix
 from pipeline.structure.influence import SensorSpec, clamped_end_moment, sensor_load_vectors
@@ -91,24 +93,6 @@ def lowpass_sos(f_c: float, rate_hz: float) -> np.ndarray:
 def lowpass(sos: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Zero-phase filter along axis 0 (applied to measurement and prediction alike)."""
     return filtfilt(sos, x)
-
-
-def _gradient(f: np.ndarray, dx: float) -> np.ndarray:
-    """``numpy.gradient(f, dx, axis=0)`` (central differences, one-sided first-order at the
-    ends), with numpy's own operations, without its per-call axis handling."""
-    out = np.empty_like(f)
-    out[1:-1] = (f[2:] - f[:-2]) / (2.0 * dx)
-    out[0] = (f[1] - f[0]) / dx
-    out[-1] = (f[-1] - f[-2]) / dx
-    return out
-
-
-def noise_gain(sos: np.ndarray, n: int = 4096) -> float:
-    """Σ h² of the zero-phase filter: white noise of variance σ² comes out with σ²·gain."""
-    x = np.zeros(n)
-    x[n // 2] = 1.0
-    h = filtfilt(sos, x)
-    return float(h @ h)
 
 
 class PredictionParts(NamedTuple):
@@ -166,6 +150,7 @@ class ForwardModel:
     _parts: dict = field(default_factory=dict, repr=False)
     _basis: np.ndarray | None = field(default=None, repr=False)
     _psi: np.ndarray | None = field(default=None, repr=False)
+    _readout: Readout | None = field(default=None, repr=False)
     _derived: dict = field(default_factory=dict, repr=False)  # effect_base.derived
 
     # --- construction ------------------------------------------------------------------------
@@ -258,6 +243,13 @@ class ForwardModel:
                           np.zeros(n_s))
 
     @property
+    def readout(self) -> Readout:
+        """How the residual reads the model (:mod:`pipeline.loop.readout`), made on first use."""
+        if self._readout is None:
+            self._readout = Readout(self)
+        return self._readout
+
+    @property
     def n_sensors(self) -> int:
         return len(self.sensors)
 
@@ -320,10 +312,6 @@ class ForwardModel:
             self._ops[key] = (track.s, m)
         return m
 
-    def track_response(self, X: np.ndarray, track: AxleTrack) -> np.ndarray:
-        """Σ η P(t) N(s(t))·X over one track, (n_t, n_cols)."""
-        return self.operator(track) @ X
-
     def predict(self, state: ModelState) -> np.ndarray:
         """Predicted readings (n_t, n_s) without the per-sensor offsets and drifts (those are
         fitted linearly, see :meth:`residual_vector`)."""
@@ -376,8 +364,8 @@ class ForwardModel:
                     qs[:, i] += (self.corr_z[i] / EI_el[ce[0]]) * load * self._end_moment(
                         tr, ce)
         dt = self.dt
-        acc = _gradient(_gradient(inert, dt), dt)
-        damp = _gradient(pm, dt) @ ((2.0 * self.zeta / omega**3)[:, None] * self._psi.T)
+        acc = time_gradient(time_gradient(inert, dt), dt)
+        damp = time_gradient(pm, dt) @ ((2.0 * self.zeta / omega**3)[:, None] * self._psi.T)
         r = qs - acc - damp
         for a in (qs, acc, damp, r):
             a.flags.writeable = False
@@ -386,8 +374,10 @@ class ForwardModel:
     def residual_vector(self, state: ModelState) -> np.ndarray:
         """Stacked weighted residual: W₀ per sensor in σ units, then the low-passed time-domain
         residual on the decimated grid in units of σ_td (sensor-major), with each sensor's
-        offset (and drift, when ``state.drift_free``) eliminated by linear least squares."""
-        return self.residual_from_prediction(self.predict(state), state.drift_free)
+        offset (and drift, when ``state.drift_free``) eliminated by linear least squares. Read
+        through :class:`pipeline.loop.readout.Readout`."""
+        read = self.readout.read(state)
+        return self._project(read[0], read[1:], state.drift_free, False)[0]
 
     def residual_from_prediction(self, r: np.ndarray, drift_free: bool = False) -> np.ndarray:
         """The residual vector of a prediction (see :meth:`residual_vector`)."""
@@ -400,8 +390,15 @@ class ForwardModel:
         return self._residual(r, drift_free, True)
 
     def _residual(self, r: np.ndarray, drift_free: bool, with_std: bool):
-        W_res = (self.W_meas - self.weights @ r) / self.W_std  # (n_s,)
-        td = (self.y_lp[self.td_index] - lowpass(self.sos, r)[self.td_index]) / self.sigma_td
+        return self._project(self.weights @ r, lowpass(self.sos, r)[self.td_index], drift_free,
+                             with_std)
+
+    def _project(self, W_pred: np.ndarray, td_pred: np.ndarray, drift_free: bool,
+                 with_std: bool):
+        """The residual of a predicted W₀ (n_s,) and low-passed prediction (n_td, n_s), the
+        offsets (and drifts) projected out: (vector, coef, coef_std)."""
+        W_res = (self.W_meas - W_pred) / self.W_std  # (n_s,)
+        td = (self.y_lp[self.td_index] - td_pred) / self.sigma_td
         res = np.concatenate([W_res[None, :], td], axis=0)  # (1 + n_td, n_s)
         B = self._basis if drift_free else self._basis[:, :1]  # (1 + n_td, nb) unscaled
         scale = np.concatenate([1.0 / self.W_std[None, :],

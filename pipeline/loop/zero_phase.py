@@ -45,3 +45,45 @@ def filtfilt(sos: np.ndarray, x: np.ndarray) -> np.ndarray:
     y, _ = scipy.signal.sosfilt(sos, ext, axis=0, zi=zi * ext[:1])
     y, _ = scipy.signal.sosfilt(sos, y[::-1], axis=0, zi=zi * y[-1:])
     return y[::-1][edge:-edge]
+
+
+def noise_gain(sos: np.ndarray, n: int = 4096) -> float:
+    """Σ h² of the zero-phase filter: white noise of variance σ² comes out with σ²·gain."""
+    x = np.zeros(n)
+    x[n // 2] = 1.0
+    h = filtfilt(sos, x)
+    return float(h @ h)
+
+
+def filtfilt_rows(sos: np.ndarray, n: int, index: np.ndarray) -> np.ndarray:
+    """Rows ``index`` of the (n, n) matrix A of :func:`filtfilt` on series of length ``n``:
+    ``filtfilt_rows(sos, n, idx) @ x == filtfilt(sos, x)[idx]`` to rounding, for any x (n, ...).
+
+    filtfilt is linear in x: A = C·R·F·R·F·E, with E the odd extension, F one ``sosfilt`` pass
+    started from the state zi·(its first sample), R the time reversal and C the crop. A pass is
+    F = L + z e₀ᵀ (L the filter's lower-triangular Toeplitz matrix, z its zero-input response from
+    zi), so Aᵀ = Eᵀ·Fᵀ·R·Fᵀ·R·Cᵀ with Fᵀu = R·L·R·u + e₀ (z·u): the rows cost two filter passes
+    over len(index) unit vectors instead of n passes over A's columns.
+    """
+    index = np.asarray(index, dtype=int)
+    zi, edge = _initial_state(sos)
+    if n <= edge:
+        return filtfilt(sos, np.eye(n))[index]  # scipy's ValueError: too short to pad
+    m = n + 2 * edge
+    z, _ = scipy.signal.sosfilt(sos, np.zeros(m), zi=zi)
+
+    def pass_t(u: np.ndarray) -> np.ndarray:  # Fᵀ u, u (m, k)
+        out = scipy.signal.sosfilt(sos, u[::-1], axis=0)[::-1]
+        out[0] += z @ u
+        return out
+
+    u = np.zeros((m, len(index)))
+    u[edge + index, np.arange(len(index))] = 1.0  # Cᵀ, then R is folded into the next line
+    d = pass_t(pass_t(u[::-1])[::-1])
+    # Eᵀ: ext[k] = 2x₀ − x[edge − k] and ext[edge + n + k] = 2x_{n−1} − x[n − 2 − k], k < edge.
+    x = d[edge:edge + n].copy()
+    x[0] += 2.0 * d[:edge].sum(axis=0)
+    x[edge:0:-1] -= d[:edge]
+    x[-1] += 2.0 * d[edge + n:].sum(axis=0)
+    x[n - 2:n - 2 - edge:-1] -= d[edge + n:]
+    return np.ascontiguousarray(x.T)

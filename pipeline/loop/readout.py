@@ -1,0 +1,196 @@
+"""The forward model as the residual reads it, straight from the nodal fields (docs/method.md §7.1).
+
+The residual (:meth:`pipeline.loop.forward.ForwardModel.residual_vector`) reads a prediction
+r (n_t, n_s) through one linear map of time only,
+
+    T r = [ w·r ; LP(r)[td] ]                  (1 + n_td, n_s)
+
+(w the identification's window weights: the predicted W₀; LP the zero-phase low-pass and td
+the decimated residual grid). The prediction is linear in the tracks' operators,
+
+    r = Σ_k η_k [ O_k U + z (P_k m_k)/EI_e − G² O_k V − (G O_k Φ) diag(2ζ/ω³) Ψᵀ ]
+
+(O_k the sparse (n_t, n_dof) operator of track k for unit η, U = K⁻¹Q and V = K⁻¹MU the fields,
+Φ the damping modes, Ψ = QᵀΦ, G the time derivative of ``numpy.gradient``, m_k the clamped-end
+moment of a strain gauge's element along the track), so T can be applied to each track's
+operators once: T O_k, T G² O_k and T G O_k Φ, each (1 + n_td, ·). A model evaluation is then a
+factorisation, the solves and products of (1 + n_td)-row matrices with the fields: its cost no
+longer grows with the record's length n_t, and it is the same prediction to rounding, the
+full-rate W₀ included (tests/test_loop_readout.py checks it against the plain computation).
+
+The rows of LP at td come from the filter's adjoint (:func:`pipeline.loop.zero_phase.filtfilt_rows`).
+A time lag (effect time_lag) shifts the full-rate prediction by interpolation, which does not
+commute with the low-pass at the record's ends: a state with a lag is evaluated at full rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import scipy.sparse
+
+from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
+
+#: Structures whose read predictions are kept (finite differences in shares reuse one).
+MAX_STRUCTURES = 8
+
+
+def time_gradient(f: np.ndarray, dx: float) -> np.ndarray:
+    """``numpy.gradient(f, dx, axis=0)`` (central differences, one-sided first-order at the
+    ends), with numpy's own operations, without its per-call axis handling."""
+    out = np.empty_like(f)
+    out[1:-1] = (f[2:] - f[:-2]) / (2.0 * dx)
+    out[0] = (f[1] - f[0]) / dx
+    out[-1] = (f[-1] - f[-2]) / dx
+    return out
+
+
+def gradient_matrix(n: int, dx: float) -> scipy.sparse.csr_matrix:
+    """(n, n) matrix of ``numpy.gradient`` along axis 0: central differences inside, one-sided
+    first-order at the ends (spacing dx, s)."""
+    c = 1.0 / (2.0 * dx)
+    rows = np.concatenate([[0, 0], np.repeat(np.arange(1, n - 1), 2), [n - 1, n - 1]])
+    cols = np.concatenate([[0, 1], np.stack([np.arange(n - 2), np.arange(2, n)], 1).ravel(),
+                           [n - 2, n - 1]])
+    vals = np.concatenate([[-1.0 / dx, 1.0 / dx], np.tile([-c, c], n - 2),
+                           [-1.0 / dx, 1.0 / dx]])
+    return scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(n, n))
+
+
+class Readout:
+    """T applied to the passage's tracks, and the read prediction T r of a model state.
+
+    ``p`` is the :class:`~pipeline.loop.forward.ForwardModel`; the read matrix T
+    (1 + n_td, n_t) is built on first use."""
+
+    def __init__(self, p):
+        self.p = p
+        self._T: np.ndarray | None = None
+        self._Tt: np.ndarray | None = None
+        self._G: scipy.sparse.csr_matrix | None = None
+        self._tracks: dict = {}
+        self._sums: dict = {}
+        self._structures: dict = {}
+        # The passage's own load paths (the arrays stay referenced by p.tracks).
+        self._own = {(id(tr.s), id(tr.P)) for tr in p.tracks}
+
+    @property
+    def T(self) -> np.ndarray:
+        if self._T is None:
+            p = self.p
+            self._T = np.vstack([p.weights[None, :], filtfilt_rows(p.sos, len(p.t), p.td_index)])
+            self._G = gradient_matrix(len(p.t), p.dt)
+        return self._T
+
+    def _apply(self, X) -> np.ndarray:
+        """T X for a sparse (n_t, k) X, (1 + n_td, k): as (Xᵀ Tᵀ)ᵀ with Tᵀ kept contiguous, the
+        sparse product runs over X's non-zeros only."""
+        if self._Tt is None:
+            self._Tt = np.ascontiguousarray(self.T.T)
+        return np.asarray((X.T @ self._Tt).T)
+
+    def _track(self, track) -> tuple[np.ndarray, ...]:
+        """(T O, T G² O, T G O Φ, T(P m) per gauge) of one track at unit η."""
+        key = (id(track.s), id(track.P))
+        hit = self._tracks.get(key)
+        if hit is not None and hit[0] is track.s and hit[1] is track.P:
+            return hit[2]
+        p = self.p
+        T = self.T
+        op = p.operator(replace(track, eta=1.0))
+        G_op = self._G @ op
+        read = [self._apply(op), self._apply(self._G @ G_op), self._apply(G_op) @ p.modes_shapes]
+        corr = np.zeros((T.shape[0], p.n_sensors))
+        P = np.broadcast_to(track.P, track.s.shape)
+        for i, ce in enumerate(p.corr_el):
+            if ce is not None:
+                m = P * p._end_moment(track, ce)
+                nz = np.nonzero(m)[0]
+                corr[:, i] = T[:, nz] @ m[nz]
+        read.append(corr)
+        self._tracks[key] = (track.s, track.P, tuple(read))
+        return self._tracks[key][2]
+
+    def _summed(self, tracks) -> tuple[np.ndarray, ...]:
+        """Σ η_k of the tracks' read operators, kept for the last few track sets."""
+        key = tuple((id(tr.s), id(tr.P), tr.eta) for tr in tracks)
+        hit = self._sums.get(key)
+        if hit is not None and all(a is tr.s and b is tr.P for (a, b), tr in zip(hit[0], tracks)):
+            return hit[1]
+        total = None
+        for tr in tracks:
+            part = [tr.eta * a for a in self._track(tr)]
+            total = part if total is None else [a + b for a, b in zip(total, part)]
+        if len(self._sums) >= MAX_STRUCTURES:
+            self._sums.pop(next(iter(self._sums)))
+        self._sums[key] = ([(tr.s, tr.P) for tr in tracks], tuple(total))
+        return self._sums[key][1]
+
+    def covers(self, state) -> bool:
+        """Whether the state is read from the fields: no lag, and every track on a load path of
+        the passage itself (any η). A track the fit moves (a speed change, an undeclared
+        vehicle) is new at every evaluation: reading its operators, T·O over its non-zeros,
+        costs more than the full-rate evaluation, which reads it instead."""
+        if np.any(state.lag):
+            return False
+        own = self._own
+        return all((id(tr.s), id(tr.P)) in own for tr in state.tracks)
+
+    def read(self, state) -> np.ndarray:
+        """T r of the state, (1 + n_td, n_s): row 0 the predicted W₀, then the low-passed
+        prediction on the residual grid. From the fields for a state this :meth:`covers`, else
+        from the full-rate prediction, one sensor's column at a time: each column depends on
+        the structure, the tracks and that sensor's lag only, and the share scales it (T is
+        linear), so a finite difference in one lag or in the shares reads one column or none."""
+        key = (state.EI, state.el_factor.tobytes(), tuple(state.k_v), tuple(state.k_r),
+               tuple((id(tr.s), id(tr.P), tr.eta) for tr in state.tracks))
+        hit = self._structures.get(key)
+        if hit is None or not all(a is tr.s and b is tr.P
+                                  for (a, b), tr in zip(hit[0], state.tracks)):
+            if len(self._structures) >= MAX_STRUCTURES:
+                self._structures.pop(next(iter(self._structures)))
+            hit = ([(tr.s, tr.P) for tr in state.tracks], {})
+            self._structures[key] = hit
+        cols = hit[1]
+        if self.covers(state):
+            r = cols.get("fields")
+            if r is None:
+                r = cols["fields"] = self._structural(state)
+        else:
+            r = self._full_rate(state, cols)
+        return r * state.share[None, :] if state.share is not None else r
+
+    def _full_rate(self, state, cols: dict) -> np.ndarray:
+        """The read of the full-rate prediction with each sensor's lag, from ``cols`` (per
+        (sensor, lag), for this structure and these tracks) where it holds them."""
+        p = self.p
+        want = [(i, float(lag)) for i, lag in enumerate(state.lag)]
+        missing = [i for i, k in enumerate(want) if k not in cols]
+        if missing:
+            r = p._structural_parts(state)[3]
+            block = np.empty((len(p.t), len(missing)))
+            for j, i in enumerate(missing):
+                lag = state.lag[i]
+                block[:, j] = np.interp(p.t - lag, p.t, r[:, i], left=0.0, right=0.0) \
+                    if lag else r[:, i]
+            read = np.vstack([p.weights @ block, filtfilt(p.sos, block)[p.td_index]])
+            if len(cols) > 4 * p.n_sensors:
+                cols.clear()  # a lag fit adds n_s columns per step: keep the latest only
+            for j, i in enumerate(missing):
+                cols[want[i]] = read[:, j]
+        return np.stack([cols[k] for k in want], axis=1)
+
+    def _structural(self, state) -> np.ndarray:
+        p = self.p
+        U, V, EI_el = p.fields(state)
+        read_op, read_acc, read_damp, corr = self._summed(state.tracks)
+        qs = read_op @ U
+        for i, ce in enumerate(p.corr_el):
+            if ce is not None:
+                qs[:, i] += (p.corr_z[i] / EI_el[ce[0]]) * corr[:, i]
+        omega = p.modes_omega * math.sqrt(state.EI / p.EI0)
+        r = qs - read_acc @ V - read_damp @ ((2.0 * p.zeta / omega**3)[:, None] * p._psi.T)
+        r.flags.writeable = False
+        return r

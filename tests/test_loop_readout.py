@@ -1,0 +1,90 @@
+"""The read path of the forward model (pipeline/loop/readout.py) against the plain computation:
+the same residual to rounding, for every kind of model state the library makes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.core.config import parse_site
+from pipeline.identify.record import identify_passage
+from pipeline.loop.effects import library
+from pipeline.loop.forward import ForwardModel, lowpass_sos
+from pipeline.loop.readout import gradient_matrix, time_gradient
+from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
+from pipeline.sim.scenario import simulate_site
+from tests.support.field import field_passage
+from tests.support.scenarios import _opts, site_toml
+
+
+@pytest.mark.parametrize("n, f_c", [(40, 5.0), (301, 1.0), (2000, 0.8)])
+def test_rows_of_the_zero_phase_filter_are_its_matrix(n, f_c):
+    sos = lowpass_sos(f_c, 100.0)
+    idx = np.arange(2, n - 2, 7)
+    x = np.random.default_rng(n).standard_normal((n, 3))
+    ref = filtfilt(sos, x)[idx]
+    got = filtfilt_rows(sos, n, idx) @ x
+    assert np.abs(got - ref).max() < 1e-12 * np.abs(ref).max()
+
+
+def test_gradient_matrix_is_the_time_gradient():
+    x = np.random.default_rng(1).standard_normal((50, 2))
+    np.testing.assert_allclose(gradient_matrix(50, 0.01) @ x, time_gradient(x, 0.01),
+                               rtol=1e-12, atol=1e-12)
+
+
+def _states(p: ForwardModel):
+    """The passage's base state and, for each identifiable effect, a state with it applied
+    away from its initial values (lags included: those must take the full-rate path)."""
+    yield "base", p.base_state(1.03 * p.EI0)
+    for e in library():
+        if not e.identifiable(p)[0]:
+            continue
+        st = p.base_state(1.03 * p.EI0)
+        vals = [q.init * 1.3 if q.log else q.init + 0.37 * q.scale for q in e.params(p)]
+        e.apply(p, st, np.array(vals))
+        yield e.name, st
+
+
+def _passages():
+    fp = field_passage(3)  # strain gauges: the clamped-end-moment correction is read too
+    site = parse_site(site_toml(spans=(20.0, 24.0), sensors=(8.0, 30.0)), "<readout>")
+    rec = simulate_site(site, _opts(2))
+    for declared, t, channels in ((fp.declared, fp.t, fp.channels),
+                                  (site, rec.t, rec.channels)):
+        ident = identify_passage(declared, t, channels)
+        yield ForwardModel.build(declared, t, channels, ident)
+
+
+def test_read_residual_is_the_full_rate_residual_for_every_effect():
+    seen = set()
+    for p in _passages():
+        for name, st in _states(p):
+            plain = p.residual_from_prediction(p.predict(st), st.drift_free)
+            got = p.residual_vector(st)
+            assert got.shape == plain.shape
+            # σ units: rounding of sums in another order, far below any decision's scale
+            assert np.abs(got - plain).max() < 1e-8, name
+            seen.add((name, p._readout.covers(st)))
+    # The read path did the work for the structural effects; moved tracks and lags did not.
+    assert ("rotational_restraint", True) in seen and ("load_distribution", True) in seen
+    assert ("speed_profile", False) in seen and ("time_lag", False) in seen
+
+
+def test_cached_columns_follow_one_lag_and_the_shares():
+    """The full-rate read keeps a column per (sensor, lag): a step in one lag or in a share, as
+    a finite-difference Jacobian takes, must read what the plain computation gives."""
+    fp = field_passage(3)
+    ident = identify_passage(fp.declared, fp.t, fp.channels)
+    p = ForwardModel.build(fp.declared, fp.t, fp.channels, ident)
+    lib = {e.name: e for e in library()}
+    st = p.base_state(p.EI0)
+    lib["time_lag"].apply(p, st, np.full(p.n_sensors, 0.004))
+    p.residual_vector(st)
+    for step in range(3):
+        st.lag = st.lag.copy()
+        st.lag[step] += 1e-3
+        st.share = np.linspace(0.9, 1.1, p.n_sensors) * (1 + 0.01 * step)
+        plain = p.residual_from_prediction(p.predict(st), st.drift_free)
+        assert np.abs(p.residual_vector(st) - plain).max() < 1e-8
+
