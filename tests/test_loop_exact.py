@@ -11,7 +11,7 @@ from pipeline.loop.effects import _accelerated, library
 from pipeline.loop.forward import ForwardModel
 from pipeline.sim.scenario import simulate_site
 from pipeline.sim.tracks import AxleTrack
-from pipeline.structure.beam import hermite_shape
+from pipeline.structure.beam import hermite_shape, path_response
 from tests.support.scenarios import _opts, site_toml
 
 
@@ -55,3 +55,18 @@ def test_load_paths_an_effect_derives_are_the_plain_ones_made_once():
         assert first is again
         assert np.array_equal(first.s, v * (p.t - te)) and np.all(first.P == P)
     assert apply(ot, [1.0, 12.0, 2e4])[-1].s is not apply(ot, [1.5, 12.0, 2e4])[-1].s
+
+
+def test_moved_tracks_gathered_along_their_path_are_the_operator_products():
+    """A moved track is read by path_response, not by an operator: the same numbers."""
+    p = _passage()
+    X = np.random.default_rng(4).standard_normal((p.beam.n_dof, 5))
+    moved = AxleTrack("x", "x", 9.0 * (p.t - p.t[0]) - 30.0, 1e4 * (1 + 0.1 * np.sin(p.t)), 0.8)
+    for tr in p.tracks + [moved]:
+        plain = p.operator(tr) @ X
+        got = path_response(p.beam, tr.s, tr.eta * np.broadcast_to(tr.P, tr.s.shape), X)
+        np.testing.assert_allclose(got, plain, rtol=1e-12, atol=1e-12 * np.abs(plain).max())
+    both = p._along_tracks(p.tracks + [moved], X)
+    plain = sum(p.operator(tr) @ X for tr in p.tracks + [moved])
+    np.testing.assert_allclose(both, plain, rtol=1e-12, atol=1e-12 * np.abs(plain).max())
+

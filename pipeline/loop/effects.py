@@ -19,7 +19,7 @@ import numpy as np
 from pipeline.loop.effect_base import GAIN_NOTE, MIN_QUIET_SAMPLES, Effect, Param, derived
 from pipeline.loop.effects_deck import ClampedEnds, LoadDistribution, gauge_lines
 from pipeline.sim.tracks import AxleTrack
-from pipeline.structure.beam import hermite_shape
+from pipeline.structure.beam import path_response
 
 __all__ = ["EFFECT_NAMES", "GAIN_NOTE", "Effect", "Param", "gauge_lines", "library"]
 
@@ -311,17 +311,13 @@ class OtherTraffic(Effect):
             return super().starts(p, state, residual)
         # The grid's Jacobian columns, built a chunk of nodes at a time: all the responses at
         # once would hold n_t × n_s × n_grid floats (over a GB for a minute at 200 Hz). Each
-        # node's unit-load response is gathered where its axle is on the beam (Hermite shapes
-        # on those samples only, no operator: each node is used once).
-        ends = p.beam.nodes[[0, -1]]
+        # node's unit-load response is gathered along its path (no operator: each node is used
+        # once).
+        ones = np.ones(len(p.t))
         blocks = []
         for k in range(0, len(nodes), 32):
-            R = np.zeros((len(p.t), p.n_sensors, len(nodes[k:k + 32])))
-            for g, (te, v) in enumerate(nodes[k:k + 32]):
-                s = v * (p.t - te)
-                near = np.nonzero((s >= ends[0]) & (s <= ends[1]))[0]
-                dofs, N = hermite_shape(p.beam, s[near])
-                R[near, :, g] = np.einsum("ij,ijk->ik", N, U[dofs])
+            R = np.stack([path_response(p.beam, v * (p.t - te), ones, U)
+                          for te, v in nodes[k:k + 32]], axis=2)  # (n_t, n_s, chunk)
             blocks.append(np.concatenate([
                 -np.einsum("t,tsg->sg", p.weights, R) / p.W_std[:, None],
                 -(p.lowpass_columns(R)[p.td_index] / p.sigma_td[None, :, None]).transpose(

@@ -40,10 +40,11 @@ from pipeline.identify.integrals import Window, fit_baseline, window_weights
 from pipeline.identify.record import Identification, load_times, response_channels
 from pipeline.loop.banded_stiffness import BandedStiffness
 from pipeline.loop.free_vibration import measured_f1
+from pipeline.loop.load_paths import load_paths
 from pipeline.loop.readout import Readout, time_gradient
 from pipeline.loop.zero_phase import filtfilt, noise_gain
 from pipeline.sim.tracks import AxleTrack
-from pipeline.structure.beam import Beam, eigenmodes, hermite_shape, mass_matrix
+from pipeline.structure.beam import Beam, eigenmodes, hermite_shape, mass_matrix, path_response
 from pipeline.structure.influence import SensorSpec, clamped_end_moment, sensor_load_vectors
 from pipeline.structure.site_model import site_beam
 
@@ -209,7 +210,7 @@ class ForwardModel:
         EI0 = float(ident.EI)
         n_modes = min(N_DAMPING_MODES, beam.n_dof - 2)
         modes = eigenmodes(beam.with_EI(beam.EI * EI0), n_modes)
-        tracks, measured = _tracks(site, t, channels, quiet)
+        tracks, measured = load_paths(site, t, channels, quiet)
         st = site.structure
         p = cls(site=site, t=t, sensors=sensors, channel_names=names, y=y, y_lp=y_lp, weights=w,
                 window=window, W_meas=W_meas, W_std=W_std, sigma=sigma, sigma_lp=sigma_lp,
@@ -301,6 +302,16 @@ class ForwardModel:
             self._ops[key] = ([(tr.s, tr.P) for tr in tracks], op)
         return op
 
+    def _along_tracks(self, tracks: list[AxleTrack], X: np.ndarray) -> np.ndarray:
+        """Σ over the tracks of η P N·X, (n_t, k): the passage's own load paths by their cached
+        operators, a moved one (new at every evaluation) gathered along its path."""
+        own = [tr for tr in tracks if self.readout.own(tr)]
+        out = self._summed_operator(own) @ X if own else np.zeros((len(self.t), X.shape[1]))
+        for tr in tracks:
+            if not self.readout.own(tr):
+                out += path_response(self.beam, tr.s, tr.eta * np.broadcast_to(tr.P, tr.s.shape), X)
+        return out
+
     def _end_moment(self, track: AxleTrack, ce: tuple[int, int]) -> np.ndarray:
         """clamped_end_moment of a strain gauge's element along a track, cached per track."""
         key = ("cem", id(track.s), ce)
@@ -352,7 +363,7 @@ class ForwardModel:
         omega = self.modes_omega * np.sqrt(state.EI / self.EI0)
         n_s = self.n_sensors
         stacked = np.concatenate([U, V, self.modes_shapes], axis=1)
-        out = self._summed_operator(state.tracks) @ stacked
+        out = self._along_tracks(state.tracks, stacked)
         qs = out[:, :n_s]
         inert = out[:, n_s:2 * n_s]
         pm = out[:, 2 * n_s:]
@@ -425,23 +436,3 @@ class ForwardModel:
     @property
     def n_td(self) -> int:
         return len(self.td_index)
-
-
-def _tracks(site: SiteConfig, t: np.ndarray, channels: dict, quiet: np.ndarray):
-    """Load paths from the site and the record: measured x:/F: channels where present."""
-    out: list[AxleTrack] = []
-    measured: dict[str, bool] = {}
-    for v in site.vehicles:
-        pos = channels.get(f"x:{v.id}")
-        measured[v.id] = pos is not None
-        for a in v.axles:
-            s = (pos - a.offset) if pos is not None else v.speed * (t - v.entry_time) - a.offset
-            F = channels.get(f"F:{a.id}")
-            P = np.asarray(F, float) if F is not None else np.full(len(t), a.load)
-            out.append(AxleTrack(a.id, v.id, np.asarray(s, float), P, v.lateral_factor,
-                                 a.offset))
-    for p in site.pulses:
-        F = channels[p.channel]
-        F = F - float(np.mean(F[quiet]))
-        out.append(AxleTrack(p.id, "", np.full(len(t), p.x), F, 1.0))
-    return out, measured

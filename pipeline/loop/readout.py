@@ -133,10 +133,11 @@ class Readout:
         the passage itself (any η). A track the fit moves (a speed change, an undeclared
         vehicle) is new at every evaluation: reading its operators, T·O over its non-zeros,
         costs more than the full-rate evaluation, which reads it instead."""
-        if np.any(state.lag):
-            return False
-        own = self._own
-        return all((id(tr.s), id(tr.P)) in own for tr in state.tracks)
+        return not np.any(state.lag) and all(self.own(tr) for tr in state.tracks)
+
+    def own(self, track) -> bool:
+        """Whether the track runs on one of the passage's own load paths (any η)."""
+        return (id(track.s), id(track.P)) in self._own
 
     def read(self, state) -> np.ndarray:
         """T r of the state, (1 + n_td, n_s): row 0 the predicted W₀, then the low-passed

@@ -255,6 +255,17 @@ def hermite_shape(beam: Beam, s) -> tuple[np.ndarray, np.ndarray]:
     return dofs, N
 
 
+def path_response(beam: Beam, s: np.ndarray, load: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Σ load·N(s)·X at each sample of a load path: the reading of nodal fields X (n_dof, k)
+    under a load (N) at s (m), (n, k), zero where s is off the beam. The shapes are evaluated
+    only where the load is on the beam (a long record holds it there briefly)."""
+    out = np.zeros((len(s), X.shape[1]))
+    near = np.nonzero((s >= beam.nodes[0]) & (s <= beam.nodes[-1]))[0]
+    dofs, N = hermite_shape(beam, s[near])
+    out[near] = np.einsum("ij,ijk->ik", N * load[near, None], X[dofs])
+    return out
+
+
 def interpolate(beam: Beam, q: np.ndarray, s) -> np.ndarray:
     """Field value at s (m) from nodal dofs q (deflection and slope): exact for static fields."""
     dofs, N = hermite_shape(beam, s)
