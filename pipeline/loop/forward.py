@@ -411,23 +411,29 @@ class ForwardModel:
         W_res = (self.W_meas - W_pred) / self.W_std  # (n_s,)
         td = (self.y_lp[self.td_index] - td_pred) / self.sigma_td
         res = np.concatenate([W_res[None, :], td], axis=0)  # (1 + n_td, n_s)
-        B = self._basis if drift_free else self._basis[:, :1]  # (1 + n_td, nb) unscaled
-        scale = np.concatenate([1.0 / self.W_std[None, :],
-                                np.broadcast_to(1.0 / self.sigma_td, (self.n_td, self.n_sensors))
-                                ], axis=0)  # (1 + n_td, n_s)
-        # Per sensor: normal equations of the (1 or 2) linear columns, solved as a batch.
-        A = B[None, :, :] * scale.T[:, :, None]  # (n_s, 1 + n_td, nb)
-        N = np.einsum("sij,sik->sjk", A, A)
+        A, N = self._offset_columns(drift_free)
         rhs = np.einsum("sij,is->sj", A, res)
         sol = np.linalg.solve(N, rhs[:, :, None])[:, :, 0]
         res = res - np.einsum("sij,sj->is", A, sol)
         coef = np.zeros((self.n_sensors, 2))
         coef_std = np.zeros((self.n_sensors, 2))
-        nb = B.shape[1]
+        nb = A.shape[2]
         coef[:, :nb] = sol
         if with_std:
             coef_std[:, :nb] = np.sqrt(np.diagonal(np.linalg.inv(N), axis1=1, axis2=2))
         return res.T.ravel(), coef, coef_std
+
+    def _offset_columns(self, drift_free: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(A, N) of the per-sensor offset (and drift) columns in σ units, (n_s, 1 + n_td, nb),
+        and their normal matrices, (n_s, nb, nb): the same for every prediction, made once."""
+        hit = self._ops.get(("offset columns", drift_free))
+        if hit is None:
+            B = self._basis if drift_free else self._basis[:, :1]  # (1 + n_td, nb) unscaled
+            scale = np.concatenate([1.0 / self.W_std[None, :], np.broadcast_to(
+                1.0 / self.sigma_td, (self.n_td, self.n_sensors))], axis=0)  # (1 + n_td, n_s)
+            A = B[None, :, :] * scale.T[:, :, None]
+            hit = self._ops[("offset columns", drift_free)] = (A, np.einsum("sij,sik->sjk", A, A))
+        return hit
 
     def lowpass_columns(self, x: np.ndarray) -> np.ndarray:
         """The passage's low-pass along time (axis 0) of any array (n_t, ...)."""
