@@ -78,8 +78,9 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(repeats):
             t0 = time.perf_counter()
             p = ForwardModel.build(declared, rec.t, rec.channels, ident)
-            t1 = time.perf_counter()
             st = p.base_state(ident.EI)
+            p.residual_vector(st)  # the first evaluation makes the readout: part of the build
+            t1 = time.perf_counter()
             for _ in range(20):
                 p.residual_vector(st)
             t2 = time.perf_counter()
@@ -90,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
             times.append(t3 - t2)
         label = "undeclared rotational restraint" if restrained else "clean"
         print(f"  {label:<32} samples {len(rec.t)}, residuals {len(d.base.residuals.vector)}: "
-              f"diagnosis {np.median(times):.3f} s (build {np.median(builds) * 1e3:.1f} ms, "
+              f"diagnosis {np.median(times):.3f} s (build and readout {np.median(builds) * 1e3:.1f} ms, "
               f"one model evaluation {np.median(evals) * 1e3:.2f} ms); effects "
               f"{list(d.effect_names)}, EI {d.EI_before / EI_TRUE - 1:+.2%} → "
               f"{d.EI_after / EI_TRUE - 1:+.2%}")
