@@ -176,7 +176,10 @@ class Readout:
                 lag = state.lag[i]
                 block[:, j] = np.interp(p.t - lag, p.t, r[:, i], left=0.0, right=0.0) \
                     if lag else r[:, i]
-            read = np.vstack([p.weights @ block, filtfilt(p.sos, block)[p.td_index]])
+            # W₀ by einsum, not BLAS: a threaded gemv over n_t samples spin-waits on a busy
+            # machine (README, "What is in the way": 28 ms instead of 5 µs).
+            read = np.vstack([np.einsum("t,tk->k", p.weights, block),
+                              filtfilt(p.sos, block)[p.td_index]])
             if len(cols) > 4 * p.n_sensors:
                 cols.clear()  # a lag fit adds n_s columns per step: keep the latest only
             for j, i in enumerate(missing):
