@@ -81,8 +81,8 @@ def main(argv: list[str] | None = None) -> int:
             st = p.base_state(ident.EI)
             p.residual_vector(st)  # the first evaluation makes the readout: part of the build
             t1 = time.perf_counter()
-            for _ in range(20):
-                p.residual_vector(st)
+            for k in range(20):  # each at another EI: a new structure, not a cached one
+                p.residual_vector(p.base_state(ident.EI * (1.0 + 1e-6 * (k + 1))))
             t2 = time.perf_counter()
             d = diagnose(declared, rec.t, rec.channels, ident, passage=p)
             t3 = time.perf_counter()
