@@ -10,7 +10,7 @@ from pipeline.core.config import parse_site
 from pipeline.identify.record import identify_passage
 from pipeline.loop.effects import library
 from pipeline.loop.forward import ForwardModel, lowpass_sos
-from pipeline.loop.readout import gradient_matrix, time_gradient
+from pipeline.loop.readout import ROW_CHUNK, gradient_matrix, time_gradient
 from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
 from pipeline.sim.scenario import simulate_site
 from tests.support.field import field_passage
@@ -58,7 +58,9 @@ def _passages():
 
 def test_read_residual_is_the_full_rate_residual_for_every_effect():
     seen = set()
-    for p in _passages():
+    passages = list(_passages())
+    assert max(p.n_td for p in passages) > ROW_CHUNK  # T built over several filter passes
+    for p in passages:
         for name, st in _states(p):
             plain = p.residual_from_prediction(p.predict(st), st.drift_free)
             got = p.residual_vector(st)
@@ -87,4 +89,14 @@ def test_cached_columns_follow_one_lag_and_the_shares():
         st.share = np.linspace(0.9, 1.1, p.n_sensors) * (1 + 0.01 * step)
         plain = p.residual_from_prediction(p.predict(st), st.drift_free)
         assert np.abs(p.residual_vector(st) - plain).max() < 1e-8
+
+
+def test_a_readout_that_does_not_pay_reads_every_state_at_full_rate():
+    p = next(_passages())
+    p.readout.usable = False  # as for a residual grid nearly as fine as the record
+    for name, st in _states(p):
+        assert not p.readout.covers(st)
+        plain = p.residual_from_prediction(p.predict(st), st.drift_free)
+        assert np.abs(p.residual_vector(st) - plain).max() < 1e-8, name
+    assert p.readout._Tt is None  # T never built
 

@@ -21,6 +21,9 @@ full-rate W₀ included (tests/test_loop_readout.py checks it against the plain 
 The rows of LP at td come from the filter's adjoint (:func:`pipeline.loop.zero_phase.filtfilt_rows`).
 A time lag (effect time_lag) shifts the full-rate prediction by interpolation, which does not
 commute with the low-pass at the record's ends: a state with a lag is evaluated at full rate.
+So is every state when T does not pay or does not fit: when (1 + n_td)·n_dof exceeds
+``READ_RATIO``·n_t (a residual grid nearly as fine as the record, where reading the fields
+costs more than filtering the prediction) or T would hold more than ``MAX_READ_ENTRIES``.
 """
 
 from __future__ import annotations
@@ -33,6 +36,13 @@ import scipy.sparse
 
 from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
 
+#: T is used while (1 + n_td)·n_dof ≤ READ_RATIO·n_t (a full-rate evaluation costs some tens of
+#: operations per sample and sensor, a read one (1 + n_td)·n_dof per sensor).
+READ_RATIO = 50.0
+#: At most this many entries in T (8 bytes each: 100 MB).
+MAX_READ_ENTRIES = 12_500_000
+#: Rows of T computed per filter pass (bounds the pass's working memory).
+ROW_CHUNK = 64
 #: Structures whose read predictions are kept (finite differences in shares reuse one).
 MAX_STRUCTURES = 8
 
@@ -67,8 +77,11 @@ class Readout:
 
     def __init__(self, p):
         self.p = p
-        self._T: np.ndarray | None = None
-        self._Tt: np.ndarray | None = None
+        n_read, n_t = 1 + p.n_td, len(p.t)
+        #: Whether states are read from the fields at all (module docstring).
+        self.usable = n_read * n_t <= MAX_READ_ENTRIES and \
+            n_read * p.beam.n_dof <= READ_RATIO * n_t
+        self._Tt: np.ndarray | None = None  # Tᵀ, (n_t, 1 + n_td), C-contiguous
         self._G: scipy.sparse.csr_matrix | None = None
         self._tracks: dict = {}
         self._sums: dict = {}
@@ -77,19 +90,23 @@ class Readout:
         self._own = {(id(tr.s), id(tr.P)) for tr in p.tracks}
 
     @property
-    def T(self) -> np.ndarray:
-        if self._T is None:
+    def Tt(self) -> np.ndarray:
+        """Tᵀ (n_t, 1 + n_td), kept transposed so that products with sparse operators run
+        over their non-zeros; built on first use, ``ROW_CHUNK`` rows of T per filter pass."""
+        if self._Tt is None:
             p = self.p
-            self._T = np.vstack([p.weights[None, :], filtfilt_rows(p.sos, len(p.t), p.td_index)])
+            Tt = np.empty((len(p.t), 1 + p.n_td))
+            Tt[:, 0] = p.weights
+            for k in range(0, p.n_td, ROW_CHUNK):
+                idx = p.td_index[k:k + ROW_CHUNK]
+                Tt[:, 1 + k:1 + k + len(idx)] = filtfilt_rows(p.sos, len(p.t), idx).T
+            self._Tt = Tt
             self._G = gradient_matrix(len(p.t), p.dt)
-        return self._T
+        return self._Tt
 
     def _apply(self, X) -> np.ndarray:
-        """T X for a sparse (n_t, k) X, (1 + n_td, k): as (Xᵀ Tᵀ)ᵀ with Tᵀ kept contiguous, the
-        sparse product runs over X's non-zeros only."""
-        if self._Tt is None:
-            self._Tt = np.ascontiguousarray(self.T.T)
-        return np.asarray((X.T @ self._Tt).T)
+        """T X for a sparse (n_t, k) X, (1 + n_td, k), as (Xᵀ Tᵀ)ᵀ."""
+        return np.asarray((X.T @ self.Tt).T)
 
     def _track(self, track) -> tuple[np.ndarray, ...]:
         """(T O, T G² O, T G O Φ, T(P m) per gauge) of one track at unit η."""
@@ -98,17 +115,17 @@ class Readout:
         if hit is not None and hit[0] is track.s and hit[1] is track.P:
             return hit[2]
         p = self.p
-        T = self.T
+        Tt = self.Tt
         op = p.operator(replace(track, eta=1.0))
         G_op = self._G @ op
         read = [self._apply(op), self._apply(self._G @ G_op), self._apply(G_op) @ p.modes_shapes]
-        corr = np.zeros((T.shape[0], p.n_sensors))
+        corr = np.zeros((Tt.shape[1], p.n_sensors))
         P = np.broadcast_to(track.P, track.s.shape)
         for i, ce in enumerate(p.corr_el):
             if ce is not None:
                 m = P * p._end_moment(track, ce)
                 nz = np.nonzero(m)[0]
-                corr[:, i] = T[:, nz] @ m[nz]
+                corr[:, i] = m[nz] @ Tt[nz]
         read.append(corr)
         self._tracks[key] = (track.s, track.P, tuple(read))
         return self._tracks[key][2]
@@ -133,7 +150,7 @@ class Readout:
         the passage itself (any η). A track the fit moves (a speed change, an undeclared
         vehicle) is new at every evaluation: reading its operators, T·O over its non-zeros,
         costs more than the full-rate evaluation, which reads it instead."""
-        return not np.any(state.lag) and all(self.own(tr) for tr in state.tracks)
+        return self.usable and not np.any(state.lag) and all(self.own(tr) for tr in state.tracks)
 
     def own(self, track) -> bool:
         """Whether the track runs on one of the passage's own load paths (any η)."""
