@@ -44,6 +44,16 @@ def _states(p: ForwardModel):
         vals = [q.init * 1.3 if q.log else q.init + 0.37 * q.scale for q in e.params(p)]
         e.apply(p, st, np.array(vals))
         yield e.name, st
+    lib = {e.name: e for e in library()}
+    # Moved tracks on the beam at the record's ends: a vehicle slowing to walking pace stays on
+    # it to the end; an undeclared one is on it from the start.
+    st = p.base_state(p.EI0)
+    lib["speed_profile"].apply(p, st, np.tile([-0.5 * p.site.vehicles[0].speed, -6.0],
+                                              len(p.site.vehicles)))
+    yield "speed_profile", st
+    st = p.base_state(p.EI0)
+    lib["other_traffic"].apply(p, st, np.array([p.t[0] - 0.3, 12.0, 3e4]))
+    yield "other_traffic", st
 
 
 def _passages():
@@ -68,9 +78,10 @@ def test_read_residual_is_the_full_rate_residual_for_every_effect():
             # σ units: rounding of sums in another order, far below any decision's scale
             assert np.abs(got - plain).max() < 1e-8, name
             seen.add((name, p._readout.covers(st)))
-    # The read path did the work for the structural effects; moved tracks and lags did not.
+    # The read path did the work for every state but those with a lag.
     assert ("rotational_restraint", True) in seen and ("load_distribution", True) in seen
-    assert ("speed_profile", False) in seen and ("time_lag", False) in seen
+    assert ("speed_profile", True) in seen and ("other_traffic", True) in seen
+    assert ("time_lag", False) in seen
 
 
 def test_cached_columns_follow_one_lag_and_the_shares():

@@ -19,8 +19,11 @@ longer grows with the record's length n_t, and it is the same prediction to roun
 full-rate W₀ included (tests/test_loop_readout.py checks it against the plain computation).
 
 The rows of LP at td come from the filter's adjoint (:func:`pipeline.loop.zero_phase.filtfilt_rows`).
-A time lag (effect time_lag) shifts the full-rate prediction by interpolation, which does not
-commute with the low-pass at the record's ends: a state with a lag is evaluated at full rate.
+A track the fit moves (speed_profile, other_traffic) is new at every evaluation: its part is
+computed on the samples where its axle is on the beam and read there, T's columns over that
+range. A time lag (effect time_lag) shifts the full-rate prediction by interpolation, which
+does not commute with the low-pass at the record's ends: a state with a lag is evaluated at
+full rate.
 So is every state when T does not pay or does not fit: when (1 + n_td)·n_dof exceeds
 ``READ_RATIO``·n_t (a residual grid nearly as fine as the record, where reading the fields
 costs more than filtering the prediction) or T would hold more than ``MAX_READ_ENTRIES``.
@@ -35,6 +38,8 @@ import numpy as np
 import scipy.sparse
 
 from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
+from pipeline.structure.beam import path_response
+from pipeline.structure.influence import clamped_end_moment
 
 #: T is used while (1 + n_td)·n_dof ≤ READ_RATIO·n_t (a full-rate evaluation costs some tens of
 #: operations per sample and sensor, a read one (1 + n_td)·n_dof per sensor).
@@ -146,11 +151,11 @@ class Readout:
         return self._sums[key][1]
 
     def covers(self, state) -> bool:
-        """Whether the state is read from the fields: no lag, and every track on a load path of
-        the passage itself (any η). A track the fit moves (a speed change, an undeclared
-        vehicle) is new at every evaluation: reading its operators, T·O over its non-zeros,
-        costs more than the full-rate evaluation, which reads it instead."""
-        return self.usable and not np.any(state.lag) and all(self.own(tr) for tr in state.tracks)
+        """Whether the state is read from the fields: T is usable and the state has no lag.
+        The passage's own load paths are read through their cached T·O; a track the fit moves
+        (a speed change, an undeclared vehicle: new at every evaluation) by
+        :meth:`_read_moved`, over the samples where its axle is on the beam."""
+        return self.usable and not np.any(state.lag)
 
     def own(self, track) -> bool:
         """Whether the track runs on one of the passage's own load paths (any η)."""
@@ -206,12 +211,43 @@ class Readout:
     def _structural(self, state) -> np.ndarray:
         p = self.p
         U, V, EI_el = p.fields(state)
-        read_op, read_acc, read_damp, corr = self._summed(state.tracks)
-        qs = read_op @ U
-        for i, ce in enumerate(p.corr_el):
-            if ce is not None:
-                qs[:, i] += (p.corr_z[i] / EI_el[ce[0]]) * corr[:, i]
         omega = p.modes_omega * math.sqrt(state.EI / p.EI0)
-        r = qs - read_acc @ V - read_damp @ ((2.0 * p.zeta / omega**3)[:, None] * p._psi.T)
+        damp = (2.0 * p.zeta / omega**3)[:, None] * p._psi.T  # (n_modes, n_s)
+        own = [tr for tr in state.tracks if self.own(tr)]
+        r = np.zeros((1 + p.n_td, p.n_sensors))
+        if own:
+            read_op, read_acc, read_damp, corr = self._summed(own)
+            qs = read_op @ U
+            for i, ce in enumerate(p.corr_el):
+                if ce is not None:
+                    qs[:, i] += (p.corr_z[i] / EI_el[ce[0]]) * corr[:, i]
+            r = qs - read_acc @ V - read_damp @ damp
+        for tr in state.tracks:
+            if not self.own(tr):
+                r = r + self._read_moved(tr, U, V, EI_el, damp)
         r.flags.writeable = False
         return r
+
+    def _read_moved(self, tr, U, V, EI_el, damp) -> np.ndarray:
+        """T r of one moved track, from its samples on the beam padded by 3: the prediction is
+        zero outside them and the time derivatives G, G² reach 1 and 2 samples out, so the
+        one-sided ends of the derivatives on the padded range fall on zeros, as on the record."""
+        p = self.p
+        nodes = p.beam.nodes
+        on = np.nonzero((tr.s >= nodes[0]) & (tr.s <= nodes[-1]))[0]
+        if not len(on):
+            return np.zeros((1 + p.n_td, p.n_sensors))
+        a, b = max(on[0] - 3, 0), min(on[-1] + 4, len(p.t))
+        n_s = p.n_sensors
+        s = tr.s[a:b]
+        load = tr.eta * np.broadcast_to(tr.P, tr.s.shape)[a:b]
+        out = path_response(p.beam, s, load, np.concatenate([U, V, p.modes_shapes], axis=1))
+        qs = out[:, :n_s]
+        for i, ce in enumerate(p.corr_el):
+            if ce is not None:
+                qs[:, i] += (p.corr_z[i] / EI_el[ce[0]]) * load * clamped_end_moment(
+                    p.beam, ce[0], ce[1], s)
+        dt = p.dt
+        r = qs - time_gradient(time_gradient(out[:, n_s:2 * n_s], dt), dt) - \
+            time_gradient(out[:, 2 * n_s:], dt) @ damp
+        return self.Tt[a:b].T @ r
