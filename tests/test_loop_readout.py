@@ -8,7 +8,7 @@ import pytest
 
 from pipeline.core.config import parse_site
 from pipeline.identify.record import identify_passage
-from pipeline.loop.effects import library
+from pipeline.loop.effects import _grid_columns, library
 from pipeline.loop.forward import ForwardModel, lowpass_sos
 from pipeline.loop.readout import ROW_CHUNK, gradient_matrix, time_gradient
 from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
@@ -110,4 +110,16 @@ def test_a_readout_that_does_not_pay_reads_every_state_at_full_rate():
         plain = p.residual_from_prediction(p.predict(st), st.drift_free)
         assert np.abs(p.residual_vector(st) - plain).max() < 1e-8, name
     assert p.readout._Tt is None  # T never built
+
+
+def test_other_traffic_start_grid_read_by_T_is_the_filtered_one():
+    p = next(_passages())
+    U, _, _ = p.fields(p.base_state(p.EI0))
+    nodes = [(p.t[0] - 0.5, 10.0), (p.window.start, 15.0), (p.window.start + 0.2, 28.0),
+             (p.t[-1] + 1.0, 6.0)]  # the last never reaches the beam
+    read = _grid_columns(p, nodes, U)
+    p.readout.usable = False
+    plain = _grid_columns(p, nodes, U)
+    assert np.abs(read).max() > 0 and not np.any(read[:, -1])
+    np.testing.assert_allclose(read, plain, rtol=0, atol=1e-10 * np.abs(plain).max())
 

@@ -309,26 +309,46 @@ class OtherTraffic(Effect):
                 nodes.append((te, v))
         if not nodes:
             return super().starts(p, state, residual)
-        # The grid's Jacobian columns, built a chunk of nodes at a time: all the responses at
-        # once would hold n_t × n_s × n_grid floats (over a GB for a minute at 200 Hz). Each
-        # node's unit-load response is gathered along its path (no operator: each node is used
-        # once).
-        ones = np.ones(len(p.t))
-        blocks = []
-        for k in range(0, len(nodes), 32):
-            R = np.stack([path_response(p.beam, v * (p.t - te), ones, U)
-                          for te, v in nodes[k:k + 32]], axis=2)  # (n_t, n_s, chunk)
-            blocks.append(np.concatenate([
-                -np.einsum("t,tsg->sg", p.weights, R) / p.W_std[:, None],
-                -(p.lowpass_columns(R)[p.td_index] / p.sigma_td[None, :, None]).transpose(
-                    1, 0, 2).reshape(-1, R.shape[2])], axis=0))
-        J = np.concatenate(blocks, axis=1)
+        J = _grid_columns(p, nodes, U)
         num = J.T @ residual
         den = np.einsum("ig,ig->g", J, J)
         P = -num / np.where(den > 0, den, np.inf)
         gain = np.where(P > 0, num**2 / np.where(den > 0, den, np.inf), 0.0)
         best = np.argsort(gain)[::-1][:3]
         return [np.array([nodes[g][0], nodes[g][1], max(P[g], 1.0)]) for g in best]
+
+
+def _grid_columns(p, nodes: list[tuple[float, float]], U: np.ndarray) -> np.ndarray:
+    """Jacobian columns of other_traffic's start grid, (n_s (1 + n_td), n_nodes): the residual's
+    derivative in the load of a unit axle entering at te (s) at v (m/s), W₀ rows then the time
+    rows sensor-major (quasi-static: U the sensor fields). Each node's response is gathered
+    where its axle is on the beam and read there by T's columns (pipeline.loop.readout); without
+    a usable readout it is filtered at full rate, a chunk of nodes at a time (all at once would
+    hold n_t × n_s × n_grid floats: over a GB for a minute at 200 Hz)."""
+    ends = p.beam.nodes[[0, -1]]
+    n_s = p.n_sensors
+    ones = np.ones(len(p.t))
+    if p.readout.usable:
+        Tt = p.readout.Tt
+        J = np.zeros((n_s * (1 + p.n_td), len(nodes)))
+        for g, (te, v) in enumerate(nodes):
+            s = v * (p.t - te)
+            on = np.nonzero((s >= ends[0]) & (s <= ends[1]))[0]
+            if len(on):
+                a, b = on[0], on[-1] + 1
+                read = path_response(p.beam, s[a:b], ones[a:b], U).T @ Tt[a:b]  # (n_s, 1 + n_td)
+                J[:n_s, g] = -read[:, 0] / p.W_std
+                J[n_s:, g] = -(read[:, 1:] / p.sigma_td[:, None]).ravel()
+        return J
+    blocks = []
+    for k in range(0, len(nodes), 32):
+        R = np.stack([path_response(p.beam, v * (p.t - te), ones, U)
+                      for te, v in nodes[k:k + 32]], axis=2)  # (n_t, n_s, chunk)
+        blocks.append(np.concatenate([
+            -np.einsum("t,tsg->sg", p.weights, R) / p.W_std[:, None],
+            -(p.lowpass_columns(R)[p.td_index] / p.sigma_td[None, :, None]).transpose(
+                1, 0, 2).reshape(-1, R.shape[2])], axis=0))
+    return np.concatenate(blocks, axis=1)
 
 
 def _equivalent_axle(t: np.ndarray, te: float, v: float, P: float) -> AxleTrack:
