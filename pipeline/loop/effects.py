@@ -12,11 +12,14 @@ enter as g/EI only, so they cannot be told apart; the report says so instead of 
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
-from pipeline.loop.effect_base import GAIN_NOTE, MIN_QUIET_SAMPLES, Effect, Param
+from pipeline.loop.effect_base import GAIN_NOTE, MIN_QUIET_SAMPLES, Effect, Param, derived
 from pipeline.loop.effects_deck import ClampedEnds, LoadDistribution, gauge_lines
 from pipeline.sim.tracks import AxleTrack
+from pipeline.structure.beam import path_response
 
 __all__ = ["EFFECT_NAMES", "GAIN_NOTE", "Effect", "Param", "gauge_lines", "library"]
 
@@ -179,10 +182,16 @@ class SpeedProfile(Effect):
         for k, v in enumerate(self._vehicles(p)):
             v0 = v.speed + values[2 * k]
             acc = values[2 * k + 1]
-            tau = p.t - v.entry_time
-            s = _accelerated(tau, v0, acc, self.v_min)
-            state.tracks = [AxleTrack(tr.id, tr.vehicle, s - tr.offset, tr.P, tr.eta, tr.offset)
+            offsets = tuple(tr.offset for tr in state.tracks if tr.vehicle == v.id)
+            pos = iter(derived(p, (self.name, v.id, v0, acc, offsets),
+                               partial(self._positions, p, v, v0, acc, offsets)))
+            state.tracks = [AxleTrack(tr.id, tr.vehicle, next(pos), tr.P, tr.eta, tr.offset)
                             if tr.vehicle == v.id else tr for tr in state.tracks]
+
+    def _positions(self, p, v, v0, acc, offsets) -> list[np.ndarray]:
+        """Each axle's position (m) on the sample times, per offset behind the front axle."""
+        s = _accelerated(p.t - v.entry_time, v0, acc, self.v_min)
+        return [s - off for off in offsets]
 
     def starts(self, p, state, residual):
         n = len(self._vehicles(p))
@@ -287,8 +296,8 @@ class OtherTraffic(Effect):
 
     def apply(self, p, state, values):
         te, v, P = values
-        s = v * (p.t - te)
-        state.tracks = state.tracks + [AxleTrack("other", "other", s, np.full(len(p.t), P), 1.0)]
+        state.tracks = state.tracks + [derived(p, (self.name, te, v, P), partial(
+            _equivalent_axle, p.t, te, v, P))]
 
     def starts(self, p, state, residual):
         L = p.site.structure.length
@@ -300,24 +309,51 @@ class OtherTraffic(Effect):
                 nodes.append((te, v))
         if not nodes:
             return super().starts(p, state, residual)
-        # The grid's Jacobian columns, built a chunk of nodes at a time: all the responses at
-        # once would hold n_t × n_s × n_grid floats (over a GB for a minute at 200 Hz).
-        ones = np.ones(len(p.t))
-        blocks = []
-        for k in range(0, len(nodes), 32):
-            R = np.stack([p.track_response(U, AxleTrack("other", "other", v * (p.t - te), ones, 1.0))
-                          for te, v in nodes[k:k + 32]], axis=2)  # (n_t, n_s, chunk)
-            blocks.append(np.concatenate([
-                -np.einsum("t,tsg->sg", p.weights, R) / p.W_std[:, None],
-                -(p.lowpass_columns(R)[p.td_index] / p.sigma_td[None, :, None]).transpose(
-                    1, 0, 2).reshape(-1, R.shape[2])], axis=0))
-        J = np.concatenate(blocks, axis=1)
+        J = _grid_columns(p, nodes, U)
         num = J.T @ residual
         den = np.einsum("ig,ig->g", J, J)
         P = -num / np.where(den > 0, den, np.inf)
         gain = np.where(P > 0, num**2 / np.where(den > 0, den, np.inf), 0.0)
         best = np.argsort(gain)[::-1][:3]
         return [np.array([nodes[g][0], nodes[g][1], max(P[g], 1.0)]) for g in best]
+
+
+def _grid_columns(p, nodes: list[tuple[float, float]], U: np.ndarray) -> np.ndarray:
+    """Jacobian columns of other_traffic's start grid, (n_s (1 + n_td), n_nodes): the residual's
+    derivative in the load of a unit axle entering at te (s) at v (m/s), W₀ rows then the time
+    rows sensor-major (quasi-static: U the sensor fields). Each node's response is gathered
+    where its axle is on the beam and read there by T's columns (pipeline.loop.readout); without
+    a usable readout it is filtered at full rate, a chunk of nodes at a time (all at once would
+    hold n_t × n_s × n_grid floats: over a GB for a minute at 200 Hz)."""
+    ends = p.beam.nodes[[0, -1]]
+    n_s = p.n_sensors
+    ones = np.ones(len(p.t))
+    if p.readout.usable:
+        Tt = p.readout.Tt
+        J = np.zeros((n_s * (1 + p.n_td), len(nodes)))
+        for g, (te, v) in enumerate(nodes):
+            s = v * (p.t - te)
+            on = np.nonzero((s >= ends[0]) & (s <= ends[1]))[0]
+            if len(on):
+                a, b = on[0], on[-1] + 1
+                read = path_response(p.beam, s[a:b], ones[a:b], U).T @ Tt[a:b]  # (n_s, 1 + n_td)
+                J[:n_s, g] = -read[:, 0] / p.W_std
+                J[n_s:, g] = -(read[:, 1:] / p.sigma_td[:, None]).ravel()
+        return J
+    blocks = []
+    for k in range(0, len(nodes), 32):
+        R = np.stack([path_response(p.beam, v * (p.t - te), ones, U)
+                      for te, v in nodes[k:k + 32]], axis=2)  # (n_t, n_s, chunk)
+        blocks.append(np.concatenate([
+            -np.einsum("t,tsg->sg", p.weights, R) / p.W_std[:, None],
+            -(p.lowpass_columns(R)[p.td_index] / p.sigma_td[None, :, None]).transpose(
+                1, 0, 2).reshape(-1, R.shape[2])], axis=0))
+    return np.concatenate(blocks, axis=1)
+
+
+def _equivalent_axle(t: np.ndarray, te: float, v: float, P: float) -> AxleTrack:
+    """The undeclared vehicle's axle of load P (N) entering at te (s) at v (m/s)."""
+    return AxleTrack("other", "other", v * (t - te), np.full(len(t), P), 1.0)
 
 
 def _unit(s) -> str:

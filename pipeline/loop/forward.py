@@ -18,8 +18,9 @@ the core, since the corrections integrate to zero over a passage that starts and
 Everything that does not depend on θ is precomputed in :class:`Passage`: the relative beam, the
 sensor load vectors, the mass matrix, the banded assembly pattern, the measured channels with
 the pre-event offset removed, their low-passed version and the noise statistics. One model
-evaluation costs one banded Cholesky factorisation, 2 + n_modes solves with n_s right-hand sides,
-a few gathers along the axle paths and a zero-phase filter of n_s series.
+evaluation costs one banded Cholesky factorisation, 2 + n_modes solves with n_s right-hand sides
+and, for the residual, products with the tracks' operators as the residual reads them
+(:mod:`pipeline.loop.readout`): its cost does not grow with the record's length.
 
 Units: SI (m, N, s, N m²); strain sensors read strain (1).
 """
@@ -39,9 +40,11 @@ from pipeline.identify.integrals import Window, fit_baseline, window_weights
 from pipeline.identify.record import Identification, load_times, response_channels
 from pipeline.loop.banded_stiffness import BandedStiffness
 from pipeline.loop.free_vibration import measured_f1
-from pipeline.loop.zero_phase import filtfilt
+from pipeline.loop.load_paths import load_paths
+from pipeline.loop.readout import Readout, time_gradient
+from pipeline.loop.zero_phase import filtfilt, noise_gain
 from pipeline.sim.tracks import AxleTrack
-from pipeline.structure.beam import Beam, eigenmodes, hermite_shape, mass_matrix
+from pipeline.structure.beam import Beam, eigenmodes, hermite_shape, mass_matrix, path_response
 from pipeline.structure.influence import SensorSpec, clamped_end_moment, sensor_load_vectors
 from pipeline.structure.site_model import site_beam
 
@@ -91,24 +94,6 @@ def lowpass_sos(f_c: float, rate_hz: float) -> np.ndarray:
 def lowpass(sos: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Zero-phase filter along axis 0 (applied to measurement and prediction alike)."""
     return filtfilt(sos, x)
-
-
-def _gradient(f: np.ndarray, dx: float) -> np.ndarray:
-    """``numpy.gradient(f, dx, axis=0)`` (central differences, one-sided first-order at the
-    ends), with numpy's own operations, without its per-call axis handling."""
-    out = np.empty_like(f)
-    out[1:-1] = (f[2:] - f[:-2]) / (2.0 * dx)
-    out[0] = (f[1] - f[0]) / dx
-    out[-1] = (f[-1] - f[-2]) / dx
-    return out
-
-
-def noise_gain(sos: np.ndarray, n: int = 4096) -> float:
-    """Σ h² of the zero-phase filter: white noise of variance σ² comes out with σ²·gain."""
-    x = np.zeros(n)
-    x[n // 2] = 1.0
-    h = filtfilt(sos, x)
-    return float(h @ h)
 
 
 class PredictionParts(NamedTuple):
@@ -166,6 +151,8 @@ class ForwardModel:
     _parts: dict = field(default_factory=dict, repr=False)
     _basis: np.ndarray | None = field(default=None, repr=False)
     _psi: np.ndarray | None = field(default=None, repr=False)
+    _readout: Readout | None = field(default=None, repr=False)
+    _derived: dict = field(default_factory=dict, repr=False)  # effect_base.derived
 
     # --- construction ------------------------------------------------------------------------
     @classmethod
@@ -223,7 +210,7 @@ class ForwardModel:
         EI0 = float(ident.EI)
         n_modes = min(N_DAMPING_MODES, beam.n_dof - 2)
         modes = eigenmodes(beam.with_EI(beam.EI * EI0), n_modes)
-        tracks, measured = _tracks(site, t, channels, quiet)
+        tracks, measured = load_paths(site, t, channels, quiet)
         st = site.structure
         p = cls(site=site, t=t, sensors=sensors, channel_names=names, y=y, y_lp=y_lp, weights=w,
                 window=window, W_meas=W_meas, W_std=W_std, sigma=sigma, sigma_lp=sigma_lp,
@@ -257,6 +244,13 @@ class ForwardModel:
                           np.zeros(n_s))
 
     @property
+    def readout(self) -> Readout:
+        """How the residual reads the model (:mod:`pipeline.loop.readout`), made on first use."""
+        if self._readout is None:
+            self._readout = Readout(self)
+        return self._readout
+
+    @property
     def n_sensors(self) -> int:
         return len(self.sensors)
 
@@ -280,12 +274,15 @@ class ForwardModel:
         hit = self._ops.get(key)
         if hit is not None and hit[0] is track.s and hit[1] is track.P:
             return hit[2]
-        dofs, N = hermite_shape(self.beam, track.s)
-        load = track.eta * np.broadcast_to(track.P, track.s.shape)
-        on = np.nonzero(np.any(N != 0, axis=1))[0]
-        rows = np.repeat(on, 4)
-        op = scipy.sparse.csr_matrix(((N[on] * load[on, None]).ravel(), (rows,
-                                      dofs[on].ravel())), shape=(len(self.t), self.beam.n_dof))
+        # Shapes only where the axle is on the beam: a long record holds it there briefly.
+        nodes = self.beam.nodes
+        near = np.nonzero((track.s >= nodes[0]) & (track.s <= nodes[-1]))[0]
+        dofs, N = hermite_shape(self.beam, track.s[near])
+        load = track.eta * np.broadcast_to(track.P, track.s.shape)[near]
+        nz = np.any(N != 0, axis=1)
+        rows = np.repeat(near[nz], 4)
+        op = scipy.sparse.csr_matrix(((N[nz] * load[nz, None]).ravel(), (rows,
+                                      dofs[nz].ravel())), shape=(len(self.t), self.beam.n_dof))
         if len(self._ops) < 128:
             self._ops[key] = (track.s, track.P, op)
         return op
@@ -305,6 +302,16 @@ class ForwardModel:
             self._ops[key] = ([(tr.s, tr.P) for tr in tracks], op)
         return op
 
+    def _along_tracks(self, tracks: list[AxleTrack], X: np.ndarray) -> np.ndarray:
+        """Σ over the tracks of η P N·X, (n_t, k): the passage's own load paths by their cached
+        operators, a moved one (new at every evaluation) gathered along its path."""
+        own = [tr for tr in tracks if self.readout.own(tr)]
+        out = self._summed_operator(own) @ X if own else np.zeros((len(self.t), X.shape[1]))
+        for tr in tracks:
+            if not self.readout.own(tr):
+                out += path_response(self.beam, tr.s, tr.eta * np.broadcast_to(tr.P, tr.s.shape), X)
+        return out
+
     def _end_moment(self, track: AxleTrack, ce: tuple[int, int]) -> np.ndarray:
         """clamped_end_moment of a strain gauge's element along a track, cached per track."""
         key = ("cem", id(track.s), ce)
@@ -315,10 +322,6 @@ class ForwardModel:
         if len(self._ops) < 128:
             self._ops[key] = (track.s, m)
         return m
-
-    def track_response(self, X: np.ndarray, track: AxleTrack) -> np.ndarray:
-        """Σ η P(t) N(s(t))·X over one track, (n_t, n_cols)."""
-        return self.operator(track) @ X
 
     def predict(self, state: ModelState) -> np.ndarray:
         """Predicted readings (n_t, n_s) without the per-sensor offsets and drifts (those are
@@ -360,7 +363,7 @@ class ForwardModel:
         omega = self.modes_omega * np.sqrt(state.EI / self.EI0)
         n_s = self.n_sensors
         stacked = np.concatenate([U, V, self.modes_shapes], axis=1)
-        out = self._summed_operator(state.tracks) @ stacked
+        out = self._along_tracks(state.tracks, stacked)
         qs = out[:, :n_s]
         inert = out[:, n_s:2 * n_s]
         pm = out[:, 2 * n_s:]
@@ -372,8 +375,8 @@ class ForwardModel:
                     qs[:, i] += (self.corr_z[i] / EI_el[ce[0]]) * load * self._end_moment(
                         tr, ce)
         dt = self.dt
-        acc = _gradient(_gradient(inert, dt), dt)
-        damp = _gradient(pm, dt) @ ((2.0 * self.zeta / omega**3)[:, None] * self._psi.T)
+        acc = time_gradient(time_gradient(inert, dt), dt)
+        damp = time_gradient(pm, dt) @ ((2.0 * self.zeta / omega**3)[:, None] * self._psi.T)
         r = qs - acc - damp
         for a in (qs, acc, damp, r):
             a.flags.writeable = False
@@ -382,8 +385,10 @@ class ForwardModel:
     def residual_vector(self, state: ModelState) -> np.ndarray:
         """Stacked weighted residual: W₀ per sensor in σ units, then the low-passed time-domain
         residual on the decimated grid in units of σ_td (sensor-major), with each sensor's
-        offset (and drift, when ``state.drift_free``) eliminated by linear least squares."""
-        return self.residual_from_prediction(self.predict(state), state.drift_free)
+        offset (and drift, when ``state.drift_free``) eliminated by linear least squares. Read
+        through :class:`pipeline.loop.readout.Readout`."""
+        read = self.readout.read(state)
+        return self._project(read[0], read[1:], state.drift_free, False)[0]
 
     def residual_from_prediction(self, r: np.ndarray, drift_free: bool = False) -> np.ndarray:
         """The residual vector of a prediction (see :meth:`residual_vector`)."""
@@ -396,26 +401,39 @@ class ForwardModel:
         return self._residual(r, drift_free, True)
 
     def _residual(self, r: np.ndarray, drift_free: bool, with_std: bool):
-        W_res = (self.W_meas - self.weights @ r) / self.W_std  # (n_s,)
-        td = (self.y_lp[self.td_index] - lowpass(self.sos, r)[self.td_index]) / self.sigma_td
+        return self._project(self.weights @ r, lowpass(self.sos, r)[self.td_index], drift_free,
+                             with_std)
+
+    def _project(self, W_pred: np.ndarray, td_pred: np.ndarray, drift_free: bool,
+                 with_std: bool):
+        """The residual of a predicted W₀ (n_s,) and low-passed prediction (n_td, n_s), the
+        offsets (and drifts) projected out: (vector, coef, coef_std)."""
+        W_res = (self.W_meas - W_pred) / self.W_std  # (n_s,)
+        td = (self.y_lp[self.td_index] - td_pred) / self.sigma_td
         res = np.concatenate([W_res[None, :], td], axis=0)  # (1 + n_td, n_s)
-        B = self._basis if drift_free else self._basis[:, :1]  # (1 + n_td, nb) unscaled
-        scale = np.concatenate([1.0 / self.W_std[None, :],
-                                np.broadcast_to(1.0 / self.sigma_td, (self.n_td, self.n_sensors))
-                                ], axis=0)  # (1 + n_td, n_s)
-        # Per sensor: normal equations of the (1 or 2) linear columns, solved as a batch.
-        A = B[None, :, :] * scale.T[:, :, None]  # (n_s, 1 + n_td, nb)
-        N = np.einsum("sij,sik->sjk", A, A)
+        A, N = self._offset_columns(drift_free)
         rhs = np.einsum("sij,is->sj", A, res)
         sol = np.linalg.solve(N, rhs[:, :, None])[:, :, 0]
         res = res - np.einsum("sij,sj->is", A, sol)
         coef = np.zeros((self.n_sensors, 2))
         coef_std = np.zeros((self.n_sensors, 2))
-        nb = B.shape[1]
+        nb = A.shape[2]
         coef[:, :nb] = sol
         if with_std:
             coef_std[:, :nb] = np.sqrt(np.diagonal(np.linalg.inv(N), axis1=1, axis2=2))
         return res.T.ravel(), coef, coef_std
+
+    def _offset_columns(self, drift_free: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(A, N) of the per-sensor offset (and drift) columns in σ units, (n_s, 1 + n_td, nb),
+        and their normal matrices, (n_s, nb, nb): the same for every prediction, made once."""
+        hit = self._ops.get(("offset columns", drift_free))
+        if hit is None:
+            B = self._basis if drift_free else self._basis[:, :1]  # (1 + n_td, nb) unscaled
+            scale = np.concatenate([1.0 / self.W_std[None, :], np.broadcast_to(
+                1.0 / self.sigma_td, (self.n_td, self.n_sensors))], axis=0)  # (1 + n_td, n_s)
+            A = B[None, :, :] * scale.T[:, :, None]
+            hit = self._ops[("offset columns", drift_free)] = (A, np.einsum("sij,sik->sjk", A, A))
+        return hit
 
     def lowpass_columns(self, x: np.ndarray) -> np.ndarray:
         """The passage's low-pass along time (axis 0) of any array (n_t, ...)."""
@@ -424,23 +442,3 @@ class ForwardModel:
     @property
     def n_td(self) -> int:
         return len(self.td_index)
-
-
-def _tracks(site: SiteConfig, t: np.ndarray, channels: dict, quiet: np.ndarray):
-    """Load paths from the site and the record: measured x:/F: channels where present."""
-    out: list[AxleTrack] = []
-    measured: dict[str, bool] = {}
-    for v in site.vehicles:
-        pos = channels.get(f"x:{v.id}")
-        measured[v.id] = pos is not None
-        for a in v.axles:
-            s = (pos - a.offset) if pos is not None else v.speed * (t - v.entry_time) - a.offset
-            F = channels.get(f"F:{a.id}")
-            P = np.asarray(F, float) if F is not None else np.full(len(t), a.load)
-            out.append(AxleTrack(a.id, v.id, np.asarray(s, float), P, v.lateral_factor,
-                                 a.offset))
-    for p in site.pulses:
-        F = channels[p.channel]
-        F = F - float(np.mean(F[quiet]))
-        out.append(AxleTrack(p.id, "", np.full(len(t), p.x), F, 1.0))
-    return out, measured

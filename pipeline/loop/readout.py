@@ -1,0 +1,253 @@
+"""The forward model as the residual reads it, straight from the nodal fields (docs/method.md §7.1).
+
+The residual (:meth:`pipeline.loop.forward.ForwardModel.residual_vector`) reads a prediction
+r (n_t, n_s) through one linear map of time only,
+
+    T r = [ w·r ; LP(r)[td] ]                  (1 + n_td, n_s)
+
+(w the identification's window weights: the predicted W₀; LP the zero-phase low-pass and td
+the decimated residual grid). The prediction is linear in the tracks' operators,
+
+    r = Σ_k η_k [ O_k U + z (P_k m_k)/EI_e − G² O_k V − (G O_k Φ) diag(2ζ/ω³) Ψᵀ ]
+
+(O_k the sparse (n_t, n_dof) operator of track k for unit η, U = K⁻¹Q and V = K⁻¹MU the fields,
+Φ the damping modes, Ψ = QᵀΦ, G the time derivative of ``numpy.gradient``, m_k the clamped-end
+moment of a strain gauge's element along the track), so T can be applied to each track's
+operators once: T O_k, T G² O_k and T G O_k Φ, each (1 + n_td, ·). A model evaluation is then a
+factorisation, the solves and products of (1 + n_td)-row matrices with the fields: its cost no
+longer grows with the record's length n_t, and it is the same prediction to rounding, the
+full-rate W₀ included (tests/test_loop_readout.py checks it against the plain computation).
+
+The rows of LP at td come from the filter's adjoint (:func:`pipeline.loop.zero_phase.filtfilt_rows`).
+A track the fit moves (speed_profile, other_traffic) is new at every evaluation: its part is
+computed on the samples where its axle is on the beam and read there, T's columns over that
+range. A time lag (effect time_lag) shifts the full-rate prediction by interpolation, which
+does not commute with the low-pass at the record's ends: a state with a lag is evaluated at
+full rate.
+So is every state when T does not pay or does not fit: when (1 + n_td)·n_dof exceeds
+``READ_RATIO``·n_t (a residual grid nearly as fine as the record, where reading the fields
+costs more than filtering the prediction) or T would hold more than ``MAX_READ_ENTRIES``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import scipy.sparse
+
+from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
+from pipeline.structure.beam import path_response
+from pipeline.structure.influence import clamped_end_moment
+
+#: T is used while (1 + n_td)·n_dof ≤ READ_RATIO·n_t (a full-rate evaluation costs some tens of
+#: operations per sample and sensor, a read one (1 + n_td)·n_dof per sensor).
+READ_RATIO = 50.0
+#: At most this many entries in T (8 bytes each: 100 MB).
+MAX_READ_ENTRIES = 12_500_000
+#: Rows of T computed per filter pass (bounds the pass's working memory).
+ROW_CHUNK = 64
+#: Structures whose read predictions are kept (finite differences in shares reuse one).
+MAX_STRUCTURES = 8
+
+
+def time_gradient(f: np.ndarray, dx: float) -> np.ndarray:
+    """``numpy.gradient(f, dx, axis=0)`` (central differences, one-sided first-order at the
+    ends), with numpy's own operations, without its per-call axis handling."""
+    out = np.empty_like(f)
+    out[1:-1] = (f[2:] - f[:-2]) / (2.0 * dx)
+    out[0] = (f[1] - f[0]) / dx
+    out[-1] = (f[-1] - f[-2]) / dx
+    return out
+
+
+def gradient_matrix(n: int, dx: float) -> scipy.sparse.csr_matrix:
+    """(n, n) matrix of ``numpy.gradient`` along axis 0: central differences inside, one-sided
+    first-order at the ends (spacing dx, s)."""
+    c = 1.0 / (2.0 * dx)
+    rows = np.concatenate([[0, 0], np.repeat(np.arange(1, n - 1), 2), [n - 1, n - 1]])
+    cols = np.concatenate([[0, 1], np.stack([np.arange(n - 2), np.arange(2, n)], 1).ravel(),
+                           [n - 2, n - 1]])
+    vals = np.concatenate([[-1.0 / dx, 1.0 / dx], np.tile([-c, c], n - 2),
+                           [-1.0 / dx, 1.0 / dx]])
+    return scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(n, n))
+
+
+class Readout:
+    """T applied to the passage's tracks, and the read prediction T r of a model state.
+
+    ``p`` is the :class:`~pipeline.loop.forward.ForwardModel`; the read matrix T
+    (1 + n_td, n_t) is built on first use."""
+
+    def __init__(self, p):
+        self.p = p
+        n_read, n_t = 1 + p.n_td, len(p.t)
+        #: Whether states are read from the fields at all (module docstring).
+        self.usable = n_read * n_t <= MAX_READ_ENTRIES and \
+            n_read * p.beam.n_dof <= READ_RATIO * n_t
+        self._Tt: np.ndarray | None = None  # Tᵀ, (n_t, 1 + n_td), C-contiguous
+        self._G: scipy.sparse.csr_matrix | None = None
+        self._tracks: dict = {}
+        self._sums: dict = {}
+        self._structures: dict = {}
+        # The passage's own load paths (the arrays stay referenced by p.tracks).
+        self._own = {(id(tr.s), id(tr.P)) for tr in p.tracks}
+
+    @property
+    def Tt(self) -> np.ndarray:
+        """Tᵀ (n_t, 1 + n_td), kept transposed so that products with sparse operators run
+        over their non-zeros; built on first use, ``ROW_CHUNK`` rows of T per filter pass."""
+        if self._Tt is None:
+            p = self.p
+            Tt = np.empty((len(p.t), 1 + p.n_td))
+            Tt[:, 0] = p.weights
+            for k in range(0, p.n_td, ROW_CHUNK):
+                idx = p.td_index[k:k + ROW_CHUNK]
+                Tt[:, 1 + k:1 + k + len(idx)] = filtfilt_rows(p.sos, len(p.t), idx).T
+            self._Tt = Tt
+            self._G = gradient_matrix(len(p.t), p.dt)
+        return self._Tt
+
+    def _apply(self, X) -> np.ndarray:
+        """T X for a sparse (n_t, k) X, (1 + n_td, k), as (Xᵀ Tᵀ)ᵀ."""
+        return np.asarray((X.T @ self.Tt).T)
+
+    def _track(self, track) -> tuple[np.ndarray, ...]:
+        """(T O, T G² O, T G O Φ, T(P m) per gauge) of one track at unit η."""
+        key = (id(track.s), id(track.P))
+        hit = self._tracks.get(key)
+        if hit is not None and hit[0] is track.s and hit[1] is track.P:
+            return hit[2]
+        p = self.p
+        Tt = self.Tt
+        op = p.operator(replace(track, eta=1.0))
+        G_op = self._G @ op
+        read = [self._apply(op), self._apply(self._G @ G_op), self._apply(G_op) @ p.modes_shapes]
+        corr = np.zeros((Tt.shape[1], p.n_sensors))
+        P = np.broadcast_to(track.P, track.s.shape)
+        for i, ce in enumerate(p.corr_el):
+            if ce is not None:
+                m = P * p._end_moment(track, ce)
+                nz = np.nonzero(m)[0]
+                corr[:, i] = m[nz] @ Tt[nz]
+        read.append(corr)
+        self._tracks[key] = (track.s, track.P, tuple(read))
+        return self._tracks[key][2]
+
+    def _summed(self, tracks) -> tuple[np.ndarray, ...]:
+        """Σ η_k of the tracks' read operators, kept for the last few track sets."""
+        key = tuple((id(tr.s), id(tr.P), tr.eta) for tr in tracks)
+        hit = self._sums.get(key)
+        if hit is not None and all(a is tr.s and b is tr.P for (a, b), tr in zip(hit[0], tracks)):
+            return hit[1]
+        total = None
+        for tr in tracks:
+            part = [tr.eta * a for a in self._track(tr)]
+            total = part if total is None else [a + b for a, b in zip(total, part)]
+        if len(self._sums) >= MAX_STRUCTURES:
+            self._sums.pop(next(iter(self._sums)))
+        self._sums[key] = ([(tr.s, tr.P) for tr in tracks], tuple(total))
+        return self._sums[key][1]
+
+    def covers(self, state) -> bool:
+        """Whether the state is read from the fields: T is usable and the state has no lag.
+        The passage's own load paths are read through their cached T·O; a track the fit moves
+        (a speed change, an undeclared vehicle: new at every evaluation) by
+        :meth:`_read_moved`, over the samples where its axle is on the beam."""
+        return self.usable and not np.any(state.lag)
+
+    def own(self, track) -> bool:
+        """Whether the track runs on one of the passage's own load paths (any η)."""
+        return (id(track.s), id(track.P)) in self._own
+
+    def read(self, state) -> np.ndarray:
+        """T r of the state, (1 + n_td, n_s): row 0 the predicted W₀, then the low-passed
+        prediction on the residual grid. From the fields for a state this :meth:`covers`, else
+        from the full-rate prediction, one sensor's column at a time: each column depends on
+        the structure, the tracks and that sensor's lag only, and the share scales it (T is
+        linear), so a finite difference in one lag or in the shares reads one column or none."""
+        key = (state.EI, state.el_factor.tobytes(), tuple(state.k_v), tuple(state.k_r),
+               tuple((id(tr.s), id(tr.P), tr.eta) for tr in state.tracks))
+        hit = self._structures.get(key)
+        if hit is None or not all(a is tr.s and b is tr.P
+                                  for (a, b), tr in zip(hit[0], state.tracks)):
+            if len(self._structures) >= MAX_STRUCTURES:
+                self._structures.pop(next(iter(self._structures)))
+            hit = ([(tr.s, tr.P) for tr in state.tracks], {})
+            self._structures[key] = hit
+        cols = hit[1]
+        if self.covers(state):
+            r = cols.get("fields")
+            if r is None:
+                r = cols["fields"] = self._structural(state)
+        else:
+            r = self._full_rate(state, cols)
+        return r * state.share[None, :] if state.share is not None else r
+
+    def _full_rate(self, state, cols: dict) -> np.ndarray:
+        """The read of the full-rate prediction with each sensor's lag, from ``cols`` (per
+        (sensor, lag), for this structure and these tracks) where it holds them."""
+        p = self.p
+        want = [(i, float(lag)) for i, lag in enumerate(state.lag)]
+        missing = [i for i, k in enumerate(want) if k not in cols]
+        if missing:
+            r = p._structural_parts(state)[3]
+            block = np.empty((len(p.t), len(missing)))
+            for j, i in enumerate(missing):
+                lag = state.lag[i]
+                block[:, j] = np.interp(p.t - lag, p.t, r[:, i], left=0.0, right=0.0) \
+                    if lag else r[:, i]
+            # W₀ by einsum, not BLAS: a threaded gemv over n_t samples spin-waits on a busy
+            # machine (README, "What is in the way": 28 ms instead of 5 µs).
+            read = np.vstack([np.einsum("t,tk->k", p.weights, block),
+                              filtfilt(p.sos, block)[p.td_index]])
+            if len(cols) > 4 * p.n_sensors:
+                cols.clear()  # a lag fit adds n_s columns per step: keep the latest only
+            for j, i in enumerate(missing):
+                cols[want[i]] = read[:, j]
+        return np.stack([cols[k] for k in want], axis=1)
+
+    def _structural(self, state) -> np.ndarray:
+        p = self.p
+        U, V, EI_el = p.fields(state)
+        omega = p.modes_omega * math.sqrt(state.EI / p.EI0)
+        damp = (2.0 * p.zeta / omega**3)[:, None] * p._psi.T  # (n_modes, n_s)
+        own = [tr for tr in state.tracks if self.own(tr)]
+        r = np.zeros((1 + p.n_td, p.n_sensors))
+        if own:
+            read_op, read_acc, read_damp, corr = self._summed(own)
+            qs = read_op @ U
+            for i, ce in enumerate(p.corr_el):
+                if ce is not None:
+                    qs[:, i] += (p.corr_z[i] / EI_el[ce[0]]) * corr[:, i]
+            r = qs - read_acc @ V - read_damp @ damp
+        for tr in state.tracks:
+            if not self.own(tr):
+                r = r + self._read_moved(tr, U, V, EI_el, damp)
+        r.flags.writeable = False
+        return r
+
+    def _read_moved(self, tr, U, V, EI_el, damp) -> np.ndarray:
+        """T r of one moved track, from its samples on the beam padded by 3: the prediction is
+        zero outside them and the time derivatives G, G² reach 1 and 2 samples out, so the
+        one-sided ends of the derivatives on the padded range fall on zeros, as on the record."""
+        p = self.p
+        nodes = p.beam.nodes
+        on = np.nonzero((tr.s >= nodes[0]) & (tr.s <= nodes[-1]))[0]
+        if not len(on):
+            return np.zeros((1 + p.n_td, p.n_sensors))
+        a, b = max(on[0] - 3, 0), min(on[-1] + 4, len(p.t))
+        n_s = p.n_sensors
+        s = tr.s[a:b]
+        load = tr.eta * np.broadcast_to(tr.P, tr.s.shape)[a:b]
+        out = path_response(p.beam, s, load, np.concatenate([U, V, p.modes_shapes], axis=1))
+        qs = out[:, :n_s]
+        for i, ce in enumerate(p.corr_el):
+            if ce is not None:
+                qs[:, i] += (p.corr_z[i] / EI_el[ce[0]]) * load * clamped_end_moment(
+                    p.beam, ce[0], ce[1], s)
+        dt = p.dt
+        r = qs - time_gradient(time_gradient(out[:, n_s:2 * n_s], dt), dt) - \
+            time_gradient(out[:, 2 * n_s:], dt) @ damp
+        return self.Tt[a:b].T @ r
