@@ -16,8 +16,9 @@ quasi-static response of sensor j to vehicles entering at t = 0 is the template
 
 and the entry time T maximises Σ_j ⟨y_j, p_j(· − T)⟩² / (‖p_j‖² σ_j²): each sensor's amplitude
 is fitted freely (least squares, so a gauge's own share, gain or a wrong EI do not bias the
-time), the correlation weighs each sensor by its noise σ_j. Computed for every sample shift at
-once by FFT correlation, refined between samples by a parabola through the peak. The search
+time), the correlation weighs each sensor by its noise σ_j. Computed for every shift at once by
+FFT correlation on block means of the record down to MATCH_RATE_HZ (the template cached per
+site and rate), refined between shifts by a parabola through the peak. The search
 runs over the entries that put the vehicle on the structure at the onset.
 """
 
@@ -27,31 +28,58 @@ import numpy as np
 from scipy.signal import correlate
 
 from pipeline.core.config import SiteConfig
-from pipeline.structure.influence import influence_lines
+from pipeline.structure.beam import path_response
+from pipeline.structure.influence import clamped_end_moment, influence_lines
 from pipeline.structure.site_model import site_beam
 
+#: The match runs on block means of the record down to this rate at most (Hz): the template is
+#: smooth on the scale of a sample there, and the parabola through the peak places the entry
+#: between samples; the cost no longer grows with the DAQ's rate.
+MATCH_RATE_HZ = 200.0
 
-def _template(site: SiteConfig, rate_hz: float) -> tuple[np.ndarray, list[str]]:
-    """(n_sensors, K) quasi-static response on the sample grid to the declared vehicles
-    entering at t = 0 (the first declared one; the others at their declared delays), and the
-    channel name of each row."""
+_TEMPLATES: dict[tuple[int, float], tuple[SiteConfig, np.ndarray, list[str]]] = {}
+
+
+def _template(site: SiteConfig, rate_hz: float, q: int) -> tuple[np.ndarray, list[str]]:
+    """(n_sensors, K) quasi-static response to the declared vehicles entering at t = 0 (the
+    first declared one; the others at their declared delays), at the centres of blocks of
+    ``q`` samples at ``rate_hz``, and the channel name of each row. Cached per site and rate:
+    it depends on nothing the passage measured."""
+    key = (id(site), rate_hz * 1e6 + q)
+    hit = _TEMPLATES.get(key)
+    if hit is not None and hit[0] is site:
+        return hit[1], hit[2]
     beam = site_beam(site, 1.0)
     lines = influence_lines(beam, list(site.sensors))
+    U = np.stack([ln.u for ln in lines], axis=1)
     L = site.structure.length
     first = min(v.entry_time for v in site.vehicles)
     end = max(v.entry_time - first + (L + v.length) / v.speed for v in site.vehicles)
-    t = np.arange(int(np.ceil(end * rate_hz)) + 1) / rate_hz
+    t = (np.arange(int(np.ceil(end * rate_hz / q)) + 1) * q + 0.5 * (q - 1)) / rate_hz
     P = np.zeros((len(lines), t.size))
     for v in site.vehicles:
         for a in v.axles:
             s = v.speed * (t - (v.entry_time - first)) - a.offset
-            on = (s >= 0.0) & (s <= L)
-            if not on.any():
+            on = np.flatnonzero((s >= 0.0) & (s <= L))
+            if not on.size:
                 continue
+            load = v.lateral_factor * a.load
+            P[:, on] += load * path_response(beam, s[on], np.ones(on.size), U).T
             for j, line in enumerate(lines):
-                P[j, on] += v.lateral_factor * a.load * line(beam, s[on])
+                if line.corr_scale:  # a strain gauge's local term (pipeline/structure/influence.py)
+                    P[j, on] += load * line.corr_scale * clamped_end_moment(
+                        beam, line.element, line.end, s[on])
     names = [("w:" if s.quantity == "displacement" else "e:") + s.id for s in site.sensors]
+    if len(_TEMPLATES) > 16:
+        _TEMPLATES.clear()
+    _TEMPLATES[key] = (site, P, names)
     return P, names
+
+
+def _block_means(y: np.ndarray, q: int) -> np.ndarray:
+    """Means of consecutive blocks of q samples (the last partial block dropped)."""
+    n = y.size // q
+    return y[:n * q].reshape(n, q).mean(axis=1) if q > 1 else y
 
 
 def entry_from_response(site: SiteConfig, rate_hz: float, channels: dict[str, np.ndarray],
@@ -61,9 +89,11 @@ def entry_from_response(site: SiteConfig, rate_hz: float, channels: dict[str, np
     ``onset``); None when no sensor's template and record overlap (nothing to match)."""
     if not site.vehicles:
         return None
-    P, names = _template(site, rate_hz)
+    q = max(1, int(rate_hz // MATCH_RATE_HZ))
+    P, names = _template(site, rate_hz, q)
     K = P.shape[1]
-    lo, hi = onset - (K - 1), onset  # the vehicle is on the structure at the onset
+    onset_c = onset // q  # the block holding the onset
+    lo, hi = onset_c - (K - 1), onset_c  # the vehicle is on the structure at the onset
     score, used = None, 0
     for p, name in zip(P, names):
         y = channels.get(name)
@@ -71,10 +101,13 @@ def entry_from_response(site: SiteConfig, rate_hz: float, channels: dict[str, np
         if y is None or not energy > 0.0:
             continue
         quiet = y[:n_pre] if n_pre >= 8 else y[:1]
-        sigma = float(np.std(quiet)) if quiet.size >= 8 else 0.0
+        # σ of a block mean of the quiet data (the noise the match sees)
+        quiet_c = _block_means(quiet, q)
+        sigma = float(np.std(quiet_c)) if quiet_c.size >= 8 else 0.0
+        yc = _block_means(y - np.median(quiet), q)
         # full correlation: index i is the shift k = i − (K − 1) of the template's start
-        c = correlate(y - np.median(quiet), p, mode="full", method="fft")
-        e = _overlap_energy(p, y.size)
+        c = correlate(yc, p, mode="full", method="fft")
+        e = _overlap_energy(p, yc.size)
         with np.errstate(divide="ignore", invalid="ignore"):
             s = np.where(e > 0.0, c**2 / e, 0.0) / (sigma**2 if sigma > 0 else 1.0)
         score = s if score is None else score + s
@@ -92,7 +125,7 @@ def entry_from_response(site: SiteConfig, rate_hz: float, channels: dict[str, np
         den = a - 2.0 * b + c2
         if den < 0.0:
             delta = float(np.clip(0.5 * (a - c2) / den, -0.5, 0.5))
-    return (k[i] + delta) / rate_hz
+    return (k[i] + delta) * q / rate_hz
 
 
 def _overlap_energy(p: np.ndarray, n: int) -> np.ndarray:
