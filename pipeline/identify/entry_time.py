@@ -25,7 +25,7 @@ runs over the entries that put the vehicle on the structure at the onset.
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import correlate
+from scipy.fft import irfft, next_fast_len, rfft
 
 from pipeline.core.config import SiteConfig
 from pipeline.structure.beam import path_response
@@ -94,37 +94,44 @@ def entry_from_response(site: SiteConfig, rate_hz: float, channels: dict[str, np
     K = P.shape[1]
     onset_c = onset // q  # the block holding the onset
     lo, hi = onset_c - (K - 1), onset_c  # the vehicle is on the structure at the onset
-    score, used = None, 0
-    for p, name in zip(P, names):
-        y = channels.get(name)
-        energy = float(p @ p)
-        if y is None or not energy > 0.0:
-            continue
-        quiet = y[:n_pre] if n_pre >= 8 else y[:1]
-        # σ of a block mean of the quiet data (the noise the match sees)
-        quiet_c = _block_means(quiet, q)
-        sigma = float(np.std(quiet_c)) if quiet_c.size >= 8 else 0.0
-        yc = _block_means(y - np.median(quiet), q)
-        # full correlation: index i is the shift k = i − (K − 1) of the template's start
-        c = correlate(yc, p, mode="full", method="fft")
-        e = _overlap_energy(p, yc.size)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = np.where(e > 0.0, c**2 / e, 0.0) / (sigma**2 if sigma > 0 else 1.0)
-        score = s if score is None else score + s
-        used += 1
+    used = [(p, channels[name]) for p, name in zip(P, names)
+            if name in channels and float(p @ p) > 0.0]
     if not used:
         return None
-    k = np.arange(score.size) - (K - 1)
+    n = min(y.size for _, y in used) // q
+    # Only the record the template can cover at the shifts searched enters the match.
+    a, b = max(0, lo), min(n, hi + K)
+    if b <= a:
+        return None
+    rows, segments, sigmas = [], [], []
+    for p, y in used:
+        quiet = y[:n_pre] if n_pre >= 8 else y[:1]
+        quiet_c = _block_means(quiet, q)  # σ of a block mean: the noise the match sees
+        sigmas.append(float(np.std(quiet_c)) if quiet_c.size >= 8 else 0.0)
+        segments.append(_block_means(y[a * q:b * q], q) - np.median(quiet))
+        rows.append(p)
+    Y = np.stack(segments)
+    T = np.stack(rows)
+    m = next_fast_len(Y.shape[1] + K - 1, real=True)
+    # Full correlation of the segment with each template (a convolution with it reversed):
+    # index i is the shift a + i − (K − 1) on the whole record.
+    c = irfft(rfft(Y, m, axis=1) * rfft(T[:, ::-1], m, axis=1), m, axis=1)[:, :Y.shape[1] + K - 1]
+    e = np.stack([_overlap_energy(t, b - a) for t in T])
+    w = np.array([1.0 / sg**2 if sg > 0 else 1.0 for sg in sigmas])[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        score = np.sum(np.where(e > 0.0, c**2 / e, 0.0) * w, axis=0)
+    K_eff = K - a  # so that k below is the shift on the whole record
+    k = np.arange(score.size) - (K_eff - 1)
     inside = (k >= lo) & (k <= hi)
     if not inside.any():
         return None
     i = int(np.flatnonzero(inside)[np.argmax(score[inside])])
     delta = 0.0
     if 0 < i < score.size - 1 and inside[i - 1] and inside[i + 1]:
-        a, b, c2 = score[i - 1], score[i], score[i + 1]
-        den = a - 2.0 * b + c2
+        s0, s1, s2 = score[i - 1], score[i], score[i + 1]
+        den = s0 - 2.0 * s1 + s2
         if den < 0.0:
-            delta = float(np.clip(0.5 * (a - c2) / den, -0.5, 0.5))
+            delta = float(np.clip(0.5 * (s0 - s2) / den, -0.5, 0.5))
     return (k[i] + delta) * q / rate_hz
 
 
