@@ -58,6 +58,7 @@ from google.protobuf.message import DecodeError
 
 from pipeline.core.block import Event, SampleBlock
 from pipeline.core.errors import DataError
+from pipeline.core.protobuf_bytes import file_descriptor_set, varint
 
 __all__ = [
     "BLOCK_SCHEMA_NAME",
@@ -119,18 +120,7 @@ BlockMessage = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(BLOCK
 
 
 def _block_schema_data() -> bytes:
-    fds = descriptor_pb2.FileDescriptorSet()
-    fds.file.append(_FILE_PROTO)
-    return fds.SerializeToString()
-
-
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while n >= 0x80:
-        out.append((n & 0x7F) | 0x80)
-        n >>= 7
-    out.append(n)
-    return bytes(out)
+    return file_descriptor_set(_FILE_PROTO)
 
 
 def _header(b: SampleBlock) -> bytes:
@@ -156,7 +146,7 @@ def encode_block(b: SampleBlock) -> bytes:
         return head  # proto3 omits an empty packed field
     values = b.values if _LITTLE else b.values.astype("<f8")
     payload = values.tobytes()
-    return b"".join((head, _VALUES_TAG, _varint(len(payload)), payload))
+    return b"".join((head, _VALUES_TAG, varint(len(payload)), payload))
 
 
 def decode_block(data: bytes) -> SampleBlock:

@@ -47,6 +47,7 @@ from google.protobuf.message import DecodeError
 
 from pipeline.core.block import FrameBlock
 from pipeline.core.errors import DataError
+from pipeline.core.protobuf_bytes import file_descriptor_set, varint
 
 __all__ = ["FRAME_SCHEMA_NAME", "FrameMessage", "decode_frame", "encode_frame",
            "frame_schema_data"]
@@ -102,22 +103,11 @@ FrameMessage = message_factory.GetMessageClass(_POOL.FindMessageTypeByName(FRAME
 
 def frame_schema_data() -> bytes:
     """The ``FileDescriptorSet`` of ``bridgeid.FrameBlock`` (the MCAP Schema record's data)."""
-    fds = descriptor_pb2.FileDescriptorSet()
-    fds.file.append(_FILE_PROTO)
-    return fds.SerializeToString()
-
-
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while n >= 0x80:
-        out.append((n & 0x7F) | 0x80)
-        n >>= 7
-    out.append(n)
-    return bytes(out)
+    return file_descriptor_set(_FILE_PROTO)
 
 
 def _field(tag: int, payload: bytes) -> bytes:
-    return bytes([tag]) + _varint(len(payload)) + payload if payload else b""
+    return bytes([tag]) + varint(len(payload)) + payload if payload else b""
 
 
 @dataclass(frozen=True)
@@ -164,8 +154,8 @@ def _layout(channels: tuple[str, ...], units: tuple[str, ...], n: int) -> _Layou
     for k, (name, unit) in enumerate(zip(channels, units)):
         inner = _field(_NAME_TAG, name.encode("utf-8")) + _field(_UNITS_TAG, unit.encode("utf-8"))
         if payload:
-            inner += bytes([_VALUES_TAG]) + _varint(payload)
-        prefix = bytes([_CHANNELS_TAG]) + _varint(len(inner) + payload) + inner
+            inner += bytes([_VALUES_TAG]) + varint(payload)
+        prefix = bytes([_CHANNELS_TAG]) + varint(len(inner) + payload) + inner
         if group and len(prefix) != len(group[0]):
             close(k)
             group, start = [], k
