@@ -173,3 +173,33 @@ def test_header_round_trip() -> None:
 
     assert hist.parse_header(Att(hist.header(2**64 - 1, 5))) == (2**64 - 1, 5)
     assert hist.parse_header(None) is None and hist.parse_header(Att(b"short")) is None
+
+
+def test_caches_stay_within_their_byte_bound_newest_kept() -> None:
+    """At 10 M samples/s the 60 s of history a publisher keeps by default would be 4.8 GB: the
+    caches hold at most max_bytes, dropping the oldest of the key that sends, then of the
+    others, each key keeping its newest message."""
+    caches = hist.BoundedCaches(max_bytes=10_000)
+    caches.add_key(KEY, hist._Cached("h/raw", None, depth=1000))
+    caches.add_key(OTHER, hist._Cached("h/event", None, depth=1000))
+    for seq in range(3):
+        caches.append(OTHER, seq, b"e" * 100)
+    for seq in range(100):
+        caches.append(KEY, seq, b"x" * 1000)
+        assert caches.bytes <= 10_000
+        assert caches.bytes == sum(len(d) for c in caches.keys.values() for _, d in c.entries)
+    raw = [s for s, _ in caches.keys[KEY].entries]
+    assert raw == list(range(91, 100))  # the newest that fit beside the events
+    assert [s for s, _ in caches.keys[OTHER].entries] == [0, 1, 2]
+    assert caches.dropped == 91
+    # One message larger than the bound: the other keys give way down to their newest.
+    caches.append(KEY, 100, b"y" * 12_000)
+    assert [s for s, _ in caches.keys[KEY].entries] == [100]
+    assert [s for s, _ in caches.keys[OTHER].entries] == [2]
+    # The depth still drops the oldest on its own, with the bytes kept right.
+    small = hist.BoundedCaches(max_bytes=10**6)
+    small.add_key(KEY, hist._Cached("h/raw", None, depth=2))
+    for seq in range(5):
+        small.append(KEY, seq, b"z" * 10)
+    assert [s for s, _ in small.keys[KEY].entries] == [3, 4] and small.bytes == 20
+    assert small.dropped == 0

@@ -17,7 +17,8 @@ The protocol:
   when the Publisher is created, so a restarted publisher is a new stream) and the message's
   sequence number on its key (u64, from 0). See :func:`header` / :func:`parse_header`.
 * **Cache.** With ``history_s`` > 0 the publisher keeps the last ``cache_depth`` messages of
-  each key and answers queries on ``bridgeid/<site>/history/**`` (:class:`HistoryCache`). A
+  each key, within :data:`HISTORY_MAX_BYTES` in all, and answers queries on
+  ``bridgeid/<site>/history/**`` (:class:`HistoryCache`). A
   reply carries the message's bytes on ``bridgeid/<site>/history/<kind>[/<sensor>]`` with the
   same header. Parameters ``stream=<16 hex>`` and ``from=<seq>``/``to=<seq>`` (inclusive, ``to``
   exclusive) restrict it.
@@ -87,15 +88,57 @@ def history_prefix(site_prefix: str) -> str:
 # Publisher side
 
 
+#: Bytes one publisher's caches may hold in all (oldest messages dropped first, each key keeping
+#: its newest). Why: the depth is set in seconds, and at 10 M samples/s the default 60 s of raw
+#: data is 4.8 GB, more than a field laptop has to spare. A late subscriber then gets less
+#: history; the log is not affected (the pipeline writes what it receives).
+HISTORY_MAX_BYTES = 256 * 2**20
+
+
 class _Cached:
     """The last ``depth`` messages of one key: (seq, payload bytes), oldest first."""
 
     __slots__ = ("encoding", "entries", "history_key")
 
-    def __init__(self, history_key: str, encoding: zenoh.Encoding, depth: int) -> None:
+    def __init__(self, history_key: str, encoding: zenoh.Encoding | None, depth: int) -> None:
         self.history_key = history_key
         self.encoding = encoding
         self.entries: deque[tuple[int, bytes]] = deque(maxlen=depth)
+
+
+class BoundedCaches:
+    """The per-key caches of one publisher within ``max_bytes`` in all (not thread-safe: the
+    :class:`HistoryCache` holds its lock). ``dropped``: messages dropped for the byte bound
+    (beyond the depth a cache drops its oldest by design, not counted)."""
+
+    def __init__(self, max_bytes: int = HISTORY_MAX_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self.keys: dict[str, _Cached] = {}
+        self.bytes = 0
+        self.dropped = 0
+
+    def add_key(self, key: str, cached: _Cached) -> None:
+        old = self.keys.get(key)
+        if old is not None:
+            self.bytes -= sum(len(d) for _, d in old.entries)
+        self.keys[key] = cached
+
+    def append(self, key: str, seq: int, data: bytes) -> None:
+        q = self.keys[key].entries
+        if q.maxlen is not None and len(q) == q.maxlen and q:
+            self.bytes -= len(q[0][1])  # the deque drops it on append
+        q.append((seq, data))
+        self.bytes += len(data)
+        # Over the bound: this key's oldest go first (a key that sends much pays for it), then
+        # the other keys' oldest, each keeping its newest message.
+        while self.bytes > self.max_bytes and len(q) > 1:
+            self.bytes -= len(q.popleft()[1])
+            self.dropped += 1
+        if self.bytes > self.max_bytes:
+            for other in self.keys.values():
+                while self.bytes > self.max_bytes and len(other.entries) > 1:
+                    self.bytes -= len(other.entries.popleft()[1])
+                    self.dropped += 1
 
 
 class HistoryCache:
@@ -109,7 +152,8 @@ class HistoryCache:
     def __init__(self, session: zenoh.Session, site_prefix: str, stream: int) -> None:
         self.stream = stream
         self._prefix = site_prefix
-        self._keys: dict[str, _Cached] = {}
+        self._caches = BoundedCaches()
+        self._keys = self._caches.keys
         self._lock = threading.Lock()
         self._queryable = session.declare_queryable(f"{history_prefix(site_prefix)}/**",
                                                     self._on_query)
@@ -117,12 +161,17 @@ class HistoryCache:
     def add_key(self, key: str, encoding: zenoh.Encoding, depth: int) -> None:
         rest = key[len(self._prefix) + 1:]
         with self._lock:
-            self._keys[key] = _Cached(f"{history_prefix(self._prefix)}/{rest}", encoding, depth)
+            self._caches.add_key(key, _Cached(f"{history_prefix(self._prefix)}/{rest}",
+                                              encoding, depth))
 
     def append(self, key: str, seq: int, data: bytes) -> None:
-        entry = self._keys[key]
         with self._lock:
-            entry.entries.append((seq, data))
+            self._caches.append(key, seq, data)
+
+    @property
+    def dropped(self) -> int:
+        """Messages dropped from the caches for their byte bound (:data:`HISTORY_MAX_BYTES`)."""
+        return self._caches.dropped
 
     def _on_query(self, query: zenoh.Query) -> None:
         try:
