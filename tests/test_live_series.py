@@ -68,3 +68,17 @@ def test_passages_without_a_bridge_effect_cost_no_joint_solve():
         out = _add(series, i, _diagnosed(seed, restrained=False))
         assert out["campaign"] is None
     assert np.isfinite(series._points[-1].EI)
+
+
+def test_the_terminal_line_shows_the_series_fit():
+    from pipeline.app.summary import format_result_line
+
+    r = {"passage": 2, "stage": "diagnosis", "status": "ok", "EI": 1.2e10, "effects": [],
+         "residual_before": 1.0, "residual_after": 0.5, "EI_before": 1.1e10, "EI_after": 1.2e10,
+         "EI_std": 1e7, "campaign": {"shared_effects": ["rotational_restraint"], "passages": [
+             {"label": "passage 1", "EI": 1.19e10, "EI_std": 8e6},
+             {"label": "passage 2", "EI": 1.21e10, "EI_std": 8e6}]}}
+    line = format_result_line(r, truth=1.2e10)
+    assert line.endswith("\n    series: rotational_restraint shared by the last 2 passages; "
+                         "EI joint 1.21000e+10 ± 8.00e+06 (truth +0.833%)"), line
+    assert "series:" not in format_result_line({**r, "campaign": None})
