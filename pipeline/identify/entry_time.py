@@ -37,7 +37,7 @@ from pipeline.structure.site_model import site_beam
 #: between samples; the cost no longer grows with the DAQ's rate.
 MATCH_RATE_HZ = 200.0
 
-_TEMPLATES: dict[tuple[int, float], tuple[SiteConfig, np.ndarray, list[str]]] = {}
+_TEMPLATES: dict[tuple[int, float, int], tuple[SiteConfig, np.ndarray, list[str]]] = {}
 
 
 def _template(site: SiteConfig, rate_hz: float, q: int) -> tuple[np.ndarray, list[str]]:
@@ -45,7 +45,7 @@ def _template(site: SiteConfig, rate_hz: float, q: int) -> tuple[np.ndarray, lis
     first declared one; the others at their declared delays), at the centres of blocks of
     ``q`` samples at ``rate_hz``, and the channel name of each row. Cached per site and rate:
     it depends on nothing the passage measured."""
-    key = (id(site), rate_hz * 1e6 + q)
+    key = (id(site), float(rate_hz), q)
     hit = _TEMPLATES.get(key)
     if hit is not None and hit[0] is site:
         return hit[1], hit[2]
