@@ -7,22 +7,18 @@ each channel's rows decimated to 100 Hz, none missing."""
 
 from __future__ import annotations
 
-import queue
-import threading
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.app.live import run_with_child_pipeline
 from pipeline.core.config import parse_site
-from pipeline.core.live_view_settings import LiveViewRequest
 from pipeline.core.transport import free_port
 from pipeline.sim.streams import passage_series
 from pipeline.stream.decimate import decimate
 from replay.reader import open_log
 from replay.reidentify import compare_results, reidentify
-from tests.support.foxglove_client import FoxgloveClient
+from tests.support.foxglove_client import run_watched
 
 LASER = '''[[devices.channels]]
 name = "w:s4"
@@ -46,41 +42,13 @@ def frames_text() -> str:
                         + '[[devices.channels]]\nname = "w:s3"\nscale = 0.001\nhead = 1\n')
 
 
-def _watched(site, text, series, log_dir: Path):
-    """The run with the view on a free port and a client subscribed from READY on."""
-    port = free_port()
-    children: queue.Queue = queue.Queue()
-    outcome: dict = {}
-
-    def run() -> None:
-        try:
-            outcome["run"] = run_with_child_pipeline(
-                site, text, signals=series.signals, log_dir=str(log_dir), passages=2,
-                timeout=120.0, diagnose=False, on_child=children.put,
-                view=LiveViewRequest("127.0.0.1", port, 100.0, True))
-        except BaseException as exc:  # noqa: BLE001 - reported by the test
-            outcome["error"] = exc
-            children.put(None)
-
-    runner = threading.Thread(target=run, daemon=True)
-    runner.start()
-    child = children.get(timeout=60)
-    assert child is not None, outcome
-    assert child.ready.wait(60), child.lines[-5:]
-    client = FoxgloveClient(f"ws://127.0.0.1:{port}")
-    runner.join(180)
-    client.closed.wait(10)  # the child stopped: so did its server
-    client.close()
-    assert "error" not in outcome, outcome
-    return outcome["run"], client
-
-
 def test_frames_end_to_end_are_logged_identified_replayed_and_shown(tmp_path: Path) -> None:
     text = frames_text()
     site = parse_site(text, "<demo-frames>")
     assert [d.frames for d in site.devices] == [True, False]
     series = passage_series(site)
-    (child, counters), client = _watched(site, text, series, tmp_path)
+    (child, counters), client = run_watched(site, text, series.signals, tmp_path, free_port(),
+                                            passages=2, diagnose=False)
     assert child.proc.returncode == 0, child.lines[-5:]
     results = [r for r in child.results if r["stage"] == "identify"]
     assert [r["status"] for r in results] == ["ok", "ok"], results

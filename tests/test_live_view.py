@@ -25,7 +25,6 @@ import numpy as np
 import pytest
 
 from pipeline.app.cli import main
-from pipeline.app.live import run_with_child_pipeline
 from pipeline.app.view import child_view_args
 from pipeline.core.block import Event, SampleBlock
 from pipeline.core.config import parse_site
@@ -43,7 +42,7 @@ from pipeline.sim.streams import passage_series
 from pipeline.stream.decimate import Decimator, decimate
 from pipeline.stream.load_track import LoadTrack
 from replay.reader import open_log
-from tests.support.foxglove_client import FoxgloveClient
+from tests.support.foxglove_client import FoxgloveClient, run_watched
 
 pytestmark = pytest.mark.timeout(240)
 ROOT = Path(__file__).resolve().parent.parent
@@ -139,30 +138,8 @@ def watched_run(tmp_path_factory):
     text = demo_text(1)
     site = parse_site(text, "<demo>")
     series = passage_series(site)
-    port = free_port()
-    children: queue.Queue = queue.Queue()
-    outcome: dict = {}
-
-    def run() -> None:
-        try:
-            outcome["run"] = run_with_child_pipeline(
-                site, text, signals=series.signals, log_dir=str(log_dir), passages=1,
-                timeout=120.0, on_child=children.put,
-                view=LiveViewRequest("127.0.0.1", port, 100.0, True))
-        except BaseException as exc:  # noqa: BLE001 - reported by the test
-            outcome["error"] = exc
-            children.put(None)
-
-    runner = threading.Thread(target=run, daemon=True)
-    runner.start()
-    child = children.get(timeout=60)
-    assert child is not None, outcome
-    assert child.ready.wait(60), child.lines[-5:]
-    client = FoxgloveClient(f"ws://127.0.0.1:{port}")
-    runner.join(180)
-    client.closed.wait(10)  # the child stopped: so did its server
-    client.close()
-    assert "error" not in outcome, outcome
+    (child, _), client = run_watched(site, text, series.signals, log_dir, free_port(),
+                                     passages=1)
     with open_log(min(log_dir.glob("*.mcap"))) as log:
         logged = [(m.kind, m.decoded) for m in log.messages(kinds=("raw", "result"))]
     return site, child, client, logged

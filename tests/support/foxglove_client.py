@@ -102,3 +102,39 @@ class FoxgloveClient:
     def close(self) -> None:
         self.ws.__exit__(None, None, None)
         self._thread.join(5.0)
+
+
+def run_watched(site, text: str, signals, log_dir, port: int, **run_kw):
+    """A run of acquisition + pipeline child (``run_with_child_pipeline``, ``run_kw`` passed on)
+    with the live view on ``port`` and a client connected once the child is READY (before the
+    acquisition starts), so it sees the whole run. Returns (the run's result, the client,
+    closed once the child's server stopped)."""
+    import queue
+
+    from pipeline.app.live import run_with_child_pipeline
+    from pipeline.core.live_view_settings import LiveViewRequest
+
+    children: queue.Queue = queue.Queue()
+    outcome: dict = {}
+
+    def run() -> None:
+        try:
+            outcome["run"] = run_with_child_pipeline(
+                site, text, signals=signals, log_dir=str(log_dir), timeout=120.0,
+                on_child=children.put, view=LiveViewRequest("127.0.0.1", port, 100.0, True),
+                **run_kw)
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            outcome["error"] = exc
+            children.put(None)
+
+    runner = threading.Thread(target=run, daemon=True)
+    runner.start()
+    child = children.get(timeout=60)
+    assert child is not None, outcome
+    assert child.ready.wait(60), child.lines[-5:]
+    client = FoxgloveClient(f"ws://127.0.0.1:{port}")
+    runner.join(180)
+    client.closed.wait(10)  # the child stopped: so did its server
+    client.close()
+    assert "error" not in outcome, outcome
+    return outcome["run"], client
