@@ -4,9 +4,7 @@ put, in order, and a write that fails is raised to the thread that puts."""
 
 from __future__ import annotations
 
-import errno
 import io
-import os
 import queue
 import threading
 from pathlib import Path
@@ -21,6 +19,7 @@ from pipeline.core.errors import LogError
 from pipeline.service.log_writer import LogWriter
 from pipeline.service.recorder import LoggingSettings, McapRecorder
 from replay.reader import open_log
+from tests.support.full_disk import FullAfter
 
 
 def test_byte_bound_items_bound_fifo_and_a_big_item_alone() -> None:
@@ -85,24 +84,10 @@ def test_writer_thread_logs_everything_in_order(tmp_path: Path) -> None:
     assert got == [(10**9 + i, i) for i in range(300)]
 
 
-class _FullAfter(io.FileIO):
-    """A file whose writes fail with ENOSPC past ``limit`` bytes (a full disk)."""
-
-    def __init__(self, path: Path, limit: int) -> None:
-        super().__init__(path, "xb")
-        self.limit = limit
-
-    def write(self, data) -> int:
-        room = self.limit - self.tell()
-        if room <= 0:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return super().write(bytes(data)[:room])
-
-
 def test_a_failed_write_is_raised_to_the_thread_that_puts(tmp_path: Path) -> None:
     settings = LoggingSettings(flush_interval_s=0.0, chunk_size=4096, fsync=False)
     rec = McapRecorder(tmp_path, "a9", "", "t", settings,
-                       opener=lambda p: io.BufferedWriter(_FullAfter(p, 60_000)))
+                       opener=lambda p: io.BufferedWriter(FullAfter(p, 60_000)))
     lw = LogWriter(rec)
     with pytest.raises(LogError, match="disk full"):
         for b in _blocks(5000):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import errno
 import io
 import os
 import subprocess
@@ -20,6 +19,7 @@ from pipeline.core.block import Event, SampleBlock
 from pipeline.core.errors import ConfigError, LogError
 from pipeline.service.recorder import LoggingSettings, McapRecorder, parse_logging
 from replay.recover import recover
+from tests.support.full_disk import FullAfter
 
 CONFIG = '[site]\nname = "a9"\nspan_m = 24.0\n'
 WHERE = "sites/a9.toml"
@@ -180,21 +180,6 @@ def test_closed_recorder_refuses(tmp_path) -> None:
 # ------------------------------------------------------------------ disk full
 
 
-class _FullAfter(io.FileIO):
-    """A real file whose writes fail with ENOSPC once ``limit`` bytes are in it (simulated full
-    disk, like a write(2) on a full filesystem: a short write, then the error)."""
-
-    def __init__(self, path: Path, limit: int) -> None:
-        super().__init__(path, "xb")
-        self.limit = limit
-
-    def write(self, data) -> int:
-        room = self.limit - self.tell()
-        if room <= 0:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return super().write(bytes(data)[:room])
-
-
 def _fill_until_full(rec: McapRecorder, nmax: int) -> LogError:
     for b in _blocks(nmax):
         try:
@@ -207,7 +192,7 @@ def _fill_until_full(rec: McapRecorder, nmax: int) -> LogError:
 def test_disk_full_simulated_stops_cleanly_and_keeps_flushed_data(tmp_path) -> None:
     settings = LoggingSettings(flush_interval_s=0.0, chunk_size=4096, fsync=False)
     rec = McapRecorder(tmp_path, "a9", CONFIG, "0.1.0", settings,
-                       opener=lambda p: io.BufferedWriter(_FullAfter(p, 60_000)))
+                       opener=lambda p: io.BufferedWriter(FullAfter(p, 60_000)))
     exc = _fill_until_full(rec, 10_000)
     assert "disk full" in str(exc) and rec.files[0].name in str(exc)
     flushed = rec.messages_flushed
