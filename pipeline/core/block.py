@@ -11,8 +11,26 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+class _Sampled:
+    """The times a block or frame derives from its ``start_ns``, ``rate_hz`` and ``n``."""
+
+    start_ns: int
+    rate_hz: float
+    n: int
+
+    @property
+    def dt(self) -> float:
+        """Sample interval, s."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def end_ns(self) -> int:
+        """Time one sample interval after the last sample (start of the next block), ns."""
+        return self.start_ns + round(self.n * 1e9 / self.rate_hz)
+
+
 @dataclass(frozen=True)
-class SampleBlock:
+class SampleBlock(_Sampled):
     """Consecutive, uniformly sampled values of one channel.
 
     channel: channel name as in the CSV header, e.g. ``"w:s4"`` (displacement, m),
@@ -50,16 +68,6 @@ class SampleBlock:
         """Number of samples."""
         return int(self.values.shape[0])
 
-    @property
-    def dt(self) -> float:
-        """Sample interval, s."""
-        return 1.0 / self.rate_hz
-
-    @property
-    def end_ns(self) -> int:
-        """Time one sample interval after the last sample (start of the next block), ns."""
-        return self.start_ns + round(self.n * 1e9 / self.rate_hz)
-
     def times(self) -> np.ndarray:
         """Sample times in s (float64, epoch-relative)."""
         return self.start_ns * 1e-9 + np.arange(self.n) / self.rate_hz
@@ -85,7 +93,7 @@ class Event:
 
 
 @dataclass(frozen=True)
-class FrameBlock:
+class FrameBlock(_Sampled):
     """Consecutive samples of several channels that share one clock (one device's frame).
 
     source: id of the device; the frame's key on Zenoh and its MCAP topic (``/frame/<source>``).
@@ -131,16 +139,6 @@ class FrameBlock:
     def n(self) -> int:
         """Samples per channel."""
         return int(self.values.shape[1])
-
-    @property
-    def dt(self) -> float:
-        """Sample interval, s."""
-        return 1.0 / self.rate_hz
-
-    @property
-    def end_ns(self) -> int:
-        """Time one sample interval after the last sample (start of the next frame), ns."""
-        return self.start_ns + round(self.n * 1e9 / self.rate_hz)
 
     def block(self, k: int) -> SampleBlock:
         """Row ``k`` as a SampleBlock (its values a view of the frame's row)."""
