@@ -40,7 +40,13 @@ from pipeline.identify.integrals import Window, fit_baseline, window_weights
 from pipeline.identify.record import Identification, load_times, response_channels
 from pipeline.loop.banded_stiffness import BandedStiffness
 from pipeline.loop.free_vibration import measured_f1
-from pipeline.loop.load_paths import load_paths
+from pipeline.loop.load_paths import (
+    load_paths,
+    same_tracks,
+    structure_key,
+    track_arrays,
+    tracks_key,
+)
 from pipeline.loop.readout import Readout, time_gradient
 from pipeline.loop.zero_phase import filtfilt, noise_gain
 from pipeline.sim.tracks import AxleTrack
@@ -290,16 +296,16 @@ class ForwardModel:
     def _summed_operator(self, tracks: list[AxleTrack]) -> scipy.sparse.csr_matrix:
         """Σ of the tracks' operators, cached for the same tracks (the fit varies EI and the
         structure far more often than the load paths)."""
-        key = tuple((id(tr.s), id(tr.P), tr.eta) for tr in tracks)
+        key = tracks_key(tracks)
         hit = self._ops.get(key)
-        if hit is not None and all(a is tr.s and b is tr.P for (a, b), tr in zip(hit[0], tracks)):
+        if hit is not None and same_tracks(hit[0], tracks):
             return hit[1]
         op = None
         for tr in tracks:
             o = self.operator(tr)
             op = o if op is None else op + o
         if len(self._ops) < 128:
-            self._ops[key] = ([(tr.s, tr.P) for tr in tracks], op)
+            self._ops[key] = (track_arrays(tracks), op)
         return op
 
     def _along_tracks(self, tracks: list[AxleTrack], X: np.ndarray) -> np.ndarray:
@@ -346,16 +352,14 @@ class ForwardModel:
         for the last few structures and load paths: a finite-difference Jacobian perturbs the
         lag and share parameters one at a time around one structure, and those need no new
         solve. The cache holds the tracks' arrays, so an ``id`` cannot be reused while cached."""
-        key = (state.EI, state.el_factor.tobytes(), tuple(state.k_v), tuple(state.k_r),
-               tuple((id(tr.s), id(tr.P), tr.eta) for tr in state.tracks))
+        key = structure_key(state)
         hit = self._parts.get(key)
-        if hit is not None and all(a is tr.s and b is tr.P
-                                   for (a, b), tr in zip(hit[0], state.tracks)):
+        if hit is not None and same_tracks(hit[0], state.tracks):
             return hit[1]
         parts = self._compute_structural_parts(state)
         if len(self._parts) >= 8:
             self._parts.pop(next(iter(self._parts)))
-        self._parts[key] = ([(tr.s, tr.P) for tr in state.tracks], parts)
+        self._parts[key] = (track_arrays(state.tracks), parts)
         return parts
 
     def _compute_structural_parts(self, state: ModelState):

@@ -31,3 +31,29 @@ def load_paths(site: SiteConfig, t: np.ndarray, channels: dict, quiet: np.ndarra
         F = F - float(np.mean(F[quiet]))
         out.append(AxleTrack(p.id, "", np.full(len(t), p.x), F, 1.0))
     return out, measured
+
+
+# The forward model's caches hold results per set of load paths. A path is identified by its
+# arrays (id) and η; the cache keeps the arrays themselves, so an id cannot be reused while the
+# entry lives, and a hit is confirmed by identity.
+
+def tracks_key(tracks) -> tuple:
+    """The cache key of a set of load paths (their arrays' ids and η)."""
+    return tuple((id(tr.s), id(tr.P), tr.eta) for tr in tracks)
+
+
+def track_arrays(tracks) -> list[tuple]:
+    """The arrays a cache entry keeps for :func:`same_tracks`."""
+    return [(tr.s, tr.P) for tr in tracks]
+
+
+def same_tracks(arrays, tracks) -> bool:
+    """True when a cache entry's kept arrays are these load paths' own."""
+    return all(a is tr.s and b is tr.P for (a, b), tr in zip(arrays, tracks))
+
+
+def structure_key(state) -> tuple:
+    """The cache key of a model state's structure (EI, element factors, springs) and load
+    paths: what the structural prediction depends on before each sensor's lag and share."""
+    return (state.EI, state.el_factor.tobytes(), tuple(state.k_v), tuple(state.k_r),
+            tracks_key(state.tracks))

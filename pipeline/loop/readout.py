@@ -37,6 +37,7 @@ from dataclasses import replace
 import numpy as np
 import scipy.sparse
 
+from pipeline.loop.load_paths import same_tracks, structure_key, track_arrays, tracks_key
 from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
 from pipeline.structure.beam import path_response
 from pipeline.structure.influence import clamped_end_moment
@@ -137,9 +138,9 @@ class Readout:
 
     def _summed(self, tracks) -> tuple[np.ndarray, ...]:
         """Σ η_k of the tracks' read operators, kept for the last few track sets."""
-        key = tuple((id(tr.s), id(tr.P), tr.eta) for tr in tracks)
+        key = tracks_key(tracks)
         hit = self._sums.get(key)
-        if hit is not None and all(a is tr.s and b is tr.P for (a, b), tr in zip(hit[0], tracks)):
+        if hit is not None and same_tracks(hit[0], tracks):
             return hit[1]
         total = None
         for tr in tracks:
@@ -147,7 +148,7 @@ class Readout:
             total = part if total is None else [a + b for a, b in zip(total, part)]
         if len(self._sums) >= MAX_STRUCTURES:
             self._sums.pop(next(iter(self._sums)))
-        self._sums[key] = ([(tr.s, tr.P) for tr in tracks], tuple(total))
+        self._sums[key] = (track_arrays(tracks), tuple(total))
         return self._sums[key][1]
 
     def covers(self, state) -> bool:
@@ -167,14 +168,12 @@ class Readout:
         from the full-rate prediction, one sensor's column at a time: each column depends on
         the structure, the tracks and that sensor's lag only, and the share scales it (T is
         linear), so a finite difference in one lag or in the shares reads one column or none."""
-        key = (state.EI, state.el_factor.tobytes(), tuple(state.k_v), tuple(state.k_r),
-               tuple((id(tr.s), id(tr.P), tr.eta) for tr in state.tracks))
+        key = structure_key(state)
         hit = self._structures.get(key)
-        if hit is None or not all(a is tr.s and b is tr.P
-                                  for (a, b), tr in zip(hit[0], state.tracks)):
+        if hit is None or not same_tracks(hit[0], state.tracks):
             if len(self._structures) >= MAX_STRUCTURES:
                 self._structures.pop(next(iter(self._structures)))
-            hit = ([(tr.s, tr.P) for tr in state.tracks], {})
+            hit = (track_arrays(state.tracks), {})
             self._structures[key] = hit
         cols = hit[1]
         if self.covers(state):
