@@ -113,23 +113,13 @@ class PassagePipeline:
         aborted with the reason, the stages restart from the next block (``counters.errors``)."""
         c = self.counters
         if block.channel.startswith("T:") and block.n:
-            # Temperature: slow, not aligned; its mean since the last passage goes with the next.
-            total, n = self._temperature.get(block.channel, (0.0, 0))
-            self._temperature[block.channel] = (total + float(block.values.sum()), n + block.n)
+            self._add_temperature(block.channel, block.values)
         if block.channel not in self.channels:
             c.ignored_blocks += 1
             return
         c.add_block(block.channel, block.n)
-        self._clock_ns = max(self._clock_ns or block.end_ns, block.end_ns)
-        try:
-            if self._aligner is None:
-                self._aligner = ChannelAligner(self.channels, block.rate_hz)
-            self._aligner.update(block)
-            self._assemble()
-        except (BridgeidError, ValueError, IndexError, ArithmeticError) as exc:
-            self._restart(f"block seq {block.seq} of {block.channel!r} refused: "
-                          f"{type(exc).__name__}: {exc}")
-        self._collect()
+        self._align(block, lambda al: al.update(block),
+                    f"block seq {block.seq} of {block.channel!r}")
 
     def feed_frame(self, frame: FrameBlock) -> None:
         """Feed one device's frame: the same as feeding each of its rows as a block (seq = the
@@ -141,25 +131,32 @@ class PassagePipeline:
             if len(self._plans) > 64:
                 self._plans.clear()
             plan = self._plans[frame.channels] = frame_plan(frame.channels, self.channels)
-        n = frame.n
-        for k in plan.temperature:
-            if n:
-                name = frame.channels[k]
-                total, m = self._temperature.get(name, (0.0, 0))
-                self._temperature[name] = (total + float(frame.values[k].sum()), m + n)
+        if frame.n:
+            for k in plan.temperature:
+                self._add_temperature(frame.channels[k], frame.values[k])
         c.ignored_blocks += plan.ignored
         if not plan.used:
             return
-        c.add_frame(plan.used, n)
-        self._clock_ns = max(self._clock_ns or frame.end_ns, frame.end_ns)
+        c.add_frame(plan.used, frame.n)
+        self._align(frame, lambda al: al.update_frame(frame),
+                    f"frame seq {frame.seq} of {frame.source!r}")
+
+    def _add_temperature(self, channel: str, values: np.ndarray) -> None:
+        # Temperature: slow, not aligned; its mean since the last passage goes with the next.
+        total, n = self._temperature.get(channel, (0.0, 0))
+        self._temperature[channel] = (total + float(values.sum()), n + values.size)
+
+    def _align(self, item: SampleBlock | FrameBlock, update, what: str) -> None:
+        """Advance the data clock, hand ``item`` to the aligner (``update``) and its released
+        frames to the assembler; a refusal restarts the stages (see :meth:`feed_block`)."""
+        self._clock_ns = max(self._clock_ns or item.end_ns, item.end_ns)
         try:
             if self._aligner is None:
-                self._aligner = ChannelAligner(self.channels, frame.rate_hz)
-            self._aligner.update_frame(frame)
+                self._aligner = ChannelAligner(self.channels, item.rate_hz)
+            update(self._aligner)
             self._assemble()
         except (BridgeidError, ValueError, IndexError, ArithmeticError) as exc:
-            self._restart(f"frame seq {frame.seq} of {frame.source!r} refused: "
-                          f"{type(exc).__name__}: {exc}")
+            self._restart(f"{what} refused: {type(exc).__name__}: {exc}")
         self._collect()
 
     def _assemble(self) -> None:
