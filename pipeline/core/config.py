@@ -129,6 +129,11 @@ class SensorSpec:
     y: float | None = None
     gain_std: float = 0.0
 
+    @property
+    def channel(self) -> str:
+        """The sensor's channel name: ``w:<id>`` (displacement) or ``e:<id>`` (strain)."""
+        return ("w:" if self.quantity == "displacement" else "e:") + self.id
+
 
 @dataclass(frozen=True)
 class SiteConfig:

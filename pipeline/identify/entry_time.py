@@ -69,7 +69,7 @@ def _template(site: SiteConfig, rate_hz: float, q: int) -> tuple[np.ndarray, lis
                 if line.corr_scale:  # a strain gauge's local term (pipeline/structure/influence.py)
                     P[j, on] += load * line.corr_scale * clamped_end_moment(
                         beam, line.element, line.end, s[on])
-    names = [("w:" if s.quantity == "displacement" else "e:") + s.id for s in site.sensors]
+    names = [s.channel for s in site.sensors]
     if len(_TEMPLATES) > 16:
         _TEMPLATES.clear()
     _TEMPLATES[key] = (site, P, names)

@@ -20,12 +20,10 @@ def response_channels(site: SiteConfig, channels: dict[str, np.ndarray]) -> list
     """(sensor, channel name) for every configured sensor that has a channel in the data."""
     out = []
     for s in site.sensors:
-        name = ("w:" if s.quantity == "displacement" else "e:") + s.id
-        if name in channels:
-            out.append((s, name))
+        if s.channel in channels:
+            out.append((s, s.channel))
     if not out:
-        expected = ", ".join(("w:" if s.quantity == "displacement" else "e:") + s.id
-                             for s in site.sensors)
+        expected = ", ".join(s.channel for s in site.sensors)
         raise DataError(f"no response channel of a configured sensor in the data (expected one "
                         f"of {expected}; got {', '.join(sorted(channels))})")
     return out

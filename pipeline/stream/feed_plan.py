@@ -34,7 +34,7 @@ def detect_params(site: SiteConfig) -> DetectParams:
 
 def site_channels(site: SiteConfig) -> list[str]:
     """Response channels of the configured sensors, in config order."""
-    return [("w:" if s.quantity == "displacement" else "e:") + s.id for s in site.sensors]
+    return [s.channel for s in site.sensors]
 
 
 def measured_load_channels(site: SiteConfig) -> list[str]:
