@@ -89,6 +89,7 @@ class PassagePipeline:
         # The passages diagnosed: the campaign's joint fit and the environmental trend
         self.series = series or LiveSeries()
         self._last_identification = None
+        self._last_site: SiteConfig | None = None
         self._temperature: dict[str, tuple[float, int]] = {}  # T: channel → (sum, n)
         self.params = params or detect_params(site)
         self.channels = channels or [*site_channels(site), *measured_load_channels(site)]
@@ -247,7 +248,9 @@ class PassagePipeline:
             result = self.identify(cp, number)
             self._publish(result)
             if self.diagnose and result.identified:
-                job = (cp, result, self._last_identification, self.passage_site(cp),
+                # the identification and the site with its vehicles placed, as identify() made
+                # them (placing them from the response is a matched filter: not done twice)
+                job = (cp, result, self._last_identification, self._last_site,
                        self._take_temperature())
                 if self._worker is not None:
                     self._worker.submit(job)
@@ -363,7 +366,7 @@ class PassagePipeline:
                               self.site.vehicles, match_vehicle_events(
                                   self.site.vehicles, self._vehicle_events_of(cp)),
                               speed_rel, cp.rate_hz, len(self.site.axle_detectors))])
-        self._last_identification = res
+        self._last_identification, self._last_site = res, site
         vehicles = [{"id": v.id, "speed": v.speed, "entry_time": v.entry_time}
                     for v in site.vehicles]
         return of_window(cp, number, self.site.name, "identify",
