@@ -70,6 +70,36 @@ def test_fast_paths_give_the_twins_windows_at_every_block_size(seed, block):
         assert got == want, (seed, block, params)
 
 
+@pytest.mark.parametrize("block", [13, 100])
+def test_blocks_kept_aside_in_a_passage_end_it_at_the_same_block(block):
+    """In a passage, blocks in which the quiet hold cannot be complete are kept aside and
+    evaluated in one batch later: the twin's windows, each reported at the block holding its
+    last sample; reading the envelope or an axle event in between evaluates them first."""
+    t0, ch, axles = busy_record(4)
+    params = DetectParams(f1_hz=F1, force_threshold=5e4)
+    want = detect_passages_reference(t0, RATE, ch, params, axles=axles)
+    names = list(ch)
+    arr = np.stack([ch[c] for c in names])
+    for read_envelope in (False, True):
+        det = DecayDetector(RATE, t0, names, params)
+        for ev in axles:
+            det.add_axle(ev)
+        got, kept = [], 0
+        for p in range(0, arr.shape[1], block):
+            stop = min(p + block, arr.shape[1])
+            det.update_stacked(arr[:, p:stop])
+            kept = max(kept, det._pending.n)
+            assert det.samples == stop
+            if read_envelope and p % (3 * block) == 0:
+                assert det.envelope >= 0.0 and det._pending.n == 0
+            for w in det.pop_completed():
+                end = round((w.end_ns - t0) * RATE / 1e9)
+                assert p <= end < stop, (w, p, stop)
+                got.append(w)
+        assert got == want
+        assert kept >= (3 if read_envelope else 5) * block  # the batches were taken
+
+
 def test_stream_after_a_gap_restarts_like_the_twin_on_each_part():
     """A gap ends one detector and starts another on the data after it (as the passage
     assembler does); each part gives the twin's windows on that part."""
@@ -98,14 +128,15 @@ def exact_d2(y, mu, sig):
 
 
 def test_certified_bounds_lie_inside_the_exact_references_calm_bounds():
-    """Over offsets up to 10⁶ σ, scales 10⁻⁹…10³, drift and steps: every sample between the
+    """Over offsets up to 10⁶ σ (both summaries of a chunk), scales 10⁻⁹…10³, drift and steps: every sample between the
     certified bounds has d² ≤ k_on² under the exact reference, and for stationary noise the
     certified interval is nearly as wide as the exact one."""
     rng = np.random.default_rng(1)
     k_on, g, k = 5.0, 200, 5
     for trial in range(200):
         scale = 10.0 ** rng.uniform(-9, 3)
-        offset = rng.uniform(-1e6, 1e6, (3, 1)) * scale * rng.choice([0.0, 1.0])
+        # offsets up to 10³ σ take the raw sums, larger ones the centred ones
+        offset = rng.uniform(-1e6, 1e6, (3, 1)) * scale * rng.choice([0.0, 1e-3, 1.0])
         x = rng.standard_normal((3, g * (k + 2))) * scale + offset
         if trial % 3 == 1:
             x += np.linspace(0, 5 * scale, x.shape[1])  # drift

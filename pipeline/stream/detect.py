@@ -39,7 +39,9 @@ Implementation (the same decisions, sample for sample, as that twin): an idle bl
 samples all lie inside per-channel calm bounds (no onset evidence possible, :mod:`.detect_cf`),
 with no force or event due, is only stored; the reference is computed exactly only when needed
 (a passage, a late event, ``noise``), standing until then as certified bounds from chunk
-summaries (:mod:`.reference`); quantised envelope samples are computed when a passage needs them.
+summaries (:mod:`.reference`); quantised envelope samples are computed when a passage needs them;
+in a passage, blocks in which it cannot end are kept aside and evaluated in one batch with the
+block that may end it (:mod:`.detect_blocks`).
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ import numpy as np
 
 from pipeline.core.errors import ConfigError, DataError
 from pipeline.stream._grid import index_at_or_after, sample_time_ns
+from pipeline.stream.detect_blocks import BlockTriage, PendingBlocks
 from pipeline.stream.detect_cf import (
     QuantisedHistory,
     first_run_reaching,
@@ -78,7 +81,7 @@ __all__ = ["DecayDetector", "detect_passages", "reference_stats", "split_channel
 _BIG = np.finfo(np.float64).max
 
 
-class DecayDetector:
+class DecayDetector(BlockTriage):
     """Streaming passage detector (onset + decay) over one multi-channel sample grid.
 
     rate_hz: sample rate, Hz; t0_ns: time of the first sample fed; channels: names of the
@@ -123,7 +126,8 @@ class DecayDetector:
         self._hi = np.full(nr, _BIG)
         self._f_hi = _BIG if params.force_threshold is None else float(params.force_threshold)
         self._all_true = np.ones(nr, dtype=bool).tobytes()
-        self._i = 0  # absolute index of the next sample
+        self._i = 0  # absolute index of the next sample to evaluate
+        self._pending = PendingBlocks()  # samples from _i on, kept aside in a passage
         self._active = False
         self._run_on = 0
         self._run_q = 0
@@ -144,6 +148,8 @@ class DecayDetector:
     # -- inputs ------------------------------------------------------------------------------
     def add_axle(self, event: AxleEvent) -> DecayDetector:
         """Schedule an axle event (see module docstring, step 3)."""
+        self._flush()  # blocks kept aside are evaluated first: the event's lateness is as
+        # it would have been without them
         idx = index_at_or_after(self.t0_ns, self.rate_hz, event.time_ns)
         if self._i == 0:
             idx = max(idx, 0)  # before any data: due at the first sample (as in the batch twin)
@@ -187,11 +193,7 @@ class DecayDetector:
             self._check_start(start_ns)
         y = stack_rows(channels, self.response, None)
         f = stack_rows(channels, self.force, y.shape[1])
-        block = self._calm_block(y, f)
-        if block is None:
-            bad = nonfinite(self.response, y) or nonfinite(self.force, f)
-            raise DataError(f"non-finite samples in channel(s) {bad}")
-        return self._run(y, f, block)
+        return self._feed(y, f, lambda: nonfinite(self.response, y) or nonfinite(self.force, f))
 
     def update_stacked(self, arr: np.ndarray, start_ns: int | None = None) -> DecayDetector:
         """Like :meth:`update` for an array of shape (len(channels), n) whose rows follow the
@@ -204,41 +206,35 @@ class DecayDetector:
             self._check_start(start_ns)
         y = arr[self._rows_r]
         f = arr[self._rows_f] if self._rows_f else arr[:0]
-        block = self._calm_block(y, f)
+        return self._feed(y, f, lambda: nonfinite(self._names, arr))
+
+    def _feed(self, y: np.ndarray, f: np.ndarray, bad_channels) -> DecayDetector:
+        """One block of response rows ``y`` and force rows ``f``; ``bad_channels()`` names
+        the channels of a non-finite sample for the error."""
+        n = y.shape[1]
+        block = self._block_state(y, f)
+        if block is not None and block[3] and n and self._quiet_through(n):
+            # The idle fast path: a calm block here is only stored (what _run and _segment
+            # would do with it, in one step).
+            self._run_on = 0
+            self._store.push(y, self._i, self._ref)
+            self._i += n
+            return self
         if block is None:
-            raise DataError(f"non-finite samples in channel(s) {nonfinite(self._names, arr)}")
+            raise DataError(f"non-finite samples in channel(s) {bad_channels()}")
+        if self._active:
+            if n and self._cannot_end_in(n):
+                self._pending.add(y, f)
+                return self
+            if self._pending:
+                y, f = self._pending.take(y, f)
         return self._run(y, f, block)
 
-    def _check_start(self, start_ns: int) -> None:
-        expect = sample_time_ns(self.t0_ns, self.rate_hz, self._i)
-        if abs(int(start_ns) - expect) * self.rate_hz > 0.5e9:
-            raise DataError(f"frame starts at {start_ns} ns, detector expects {expect} ns "
-                            "(gap: start a new detector)")
-
-    def _calm_block(self, y: np.ndarray, f: np.ndarray) -> tuple | None:
-        """Per-channel extremes of the block and whether they are calm under the reference in
-        effect (no sample can give onset evidence or exceed the force threshold); None when a
-        sample is not finite."""
-        if y.shape[1] == 0:
-            return None, None, None, True
-        ymax, ymin = np.maximum.reduce(y, axis=1), np.minimum.reduce(y, axis=1)
-        fmax = np.maximum.reduce(f, axis=1) if f.shape[0] else None
-        calm = self._calm(ymax, ymin, fmax)
-        # NaN fails every comparison and ±inf every finite bound: a calm block is finite.
-        ext = (ymax, ymin) if fmax is None else (ymax, ymin, fmax)
-        if not calm and not all(np.isfinite(e).all() for e in ext):
-            return None
-        return (ymax, ymin, fmax, calm)
-
-    def _calm(self, ymax: np.ndarray, ymin: np.ndarray, fmax: np.ndarray | None) -> bool:
-        # Comparing the bytes of the boolean arrays with all-True ones is the cheapest "all"
-        # on 16 values (a reduction costs more than the comparison); NaN compares False.
-        yes = self._all_true
-        ref = self._ref
-        lo, hi = (self._lo, self._hi) if ref is None else (ref.lo, ref.hi)
-        return (np.less_equal(ymax, hi).tobytes() == yes
-                and np.greater_equal(ymin, lo).tobytes() == yes
-                and (fmax is None or bool(np.all(fmax <= self._f_hi))))
+    def _flush(self) -> None:
+        """Evaluate the blocks kept aside (:meth:`_cannot_end_in`)."""
+        if self._pending:
+            y, f = self._pending.take()
+            self._run(y, f, (None, None, None, False))
 
     def _run(self, y: np.ndarray, f: np.ndarray, block: tuple) -> DecayDetector:
         ymax, ymin, fmax, calm = block
@@ -249,6 +245,8 @@ class DecayDetector:
             a = self._i
             if (a % n_.ref == 0 and not self._active and a >= n_.pre
                     and a >= self._ref_ok_from and self._refresh_reference(a)):
+                if ymax is None:  # a block that began in a passage (see _block_state)
+                    ymax, ymin, fmax, _ = self._calm_block(y, f)
                 calm = self._calm(ymax, ymin, fmax)  # new bounds (the block's extremes hold)
             pos = self._segment(y, f, pos, calm)
         return self
@@ -279,11 +277,12 @@ class DecayDetector:
     @property
     def samples(self) -> int:
         """Samples processed."""
-        return self._i
+        return self._i + self._pending.n
 
     @property
     def envelope(self) -> float:
         """Latest RMS envelope in units of the reference σ (max over response channels)."""
+        self._flush()
         if self._i == 0:
             return math.sqrt(QMAX / (self.n.env * SCALE))
         q = self._qhist.catch_up(self._ring, self._i, self._exact)

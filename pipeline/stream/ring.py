@@ -77,6 +77,20 @@ class RingBuffer:
             out[:, part:] = self._buf[:, : k - part]
         return out
 
+    def view_range(self, first: int, stop: int) -> np.ndarray | None:
+        """A read-only view of the samples of absolute indices ``first … stop − 1`` when they
+        lie in one piece of the buffer (no wrap), else None (use :meth:`copy_range`)."""
+        k = stop - first
+        if first < self.total - self._len or stop > self.total or k < 0:
+            raise ValueError(f"ring holds samples {self.total - self._len}..{self.total - 1}, "
+                             f"{first}..{stop - 1} requested")
+        start = (self._head - (self.total - first)) % self._cap
+        if start + k > self._cap:
+            return None
+        view = self._buf[:, start:start + k]
+        view.flags.writeable = False
+        return view
+
     def clear(self) -> None:
         self._head = 0
         self._len = 0
