@@ -1,8 +1,9 @@
 """Throughput of the streaming integrator and detector: ``python -m benchmarks.bench_stream``.
 
 16 channels × 1 kHz × 600 s (9.6 M samples, with a few synthetic passages) fed in 100-sample
-blocks; each figure is the best of ``--repeat`` runs, and is set against ``numpy.cumsum`` over
-the same (16, 600000) array. Prints figures; asserts nothing.
+blocks; each figure is the best of ``--repeat`` rounds (every measurement once per round, so
+all see the same load), and is set against ``numpy.cumsum`` over the same (16, 600000) array.
+Prints figures; asserts nothing.
 """
 
 from __future__ import annotations
@@ -30,6 +31,19 @@ def _best(fn, repeat: int) -> float:
     return best
 
 
+def _best_interleaved(fns: dict, repeat: int) -> dict[str, float]:
+    """Best time of each function over ``repeat`` rounds, each round running every function
+    once: on a shared machine the load changes between rounds, and a ratio of two bests taken
+    in the same rounds compares like with like."""
+    best = dict.fromkeys(fns, float("inf"))
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t)
+    return best
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--channels", type=int, default=16)
@@ -49,17 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     frames = [{c: y[k, p:p + args.block] for k, c in enumerate(names)}
               for p in range(0, n, args.block)]
 
-    t_cumsum = _best(lambda: np.cumsum(y, axis=1), args.repeat)
-
     def run_integrator():
         integ = RunningIntegrator(args.rate, rec.t0_ns, nch)
         for b in blocks:
             integ.update(b)
         return integ
-
-    t_int = _best(run_integrator, args.repeat)
-    t_int_one = _best(lambda: RunningIntegrator(args.rate, rec.t0_ns, nch).update(y),
-                      args.repeat)
 
     params = DetectParams(f1_hz=3.0)
     fired = []
@@ -70,14 +78,20 @@ def main(argv: list[str] | None = None) -> int:
             det.update(f)
         fired.append(det.fired)
 
-    t_det = _best(run_detector, args.repeat)
-
     def run_detector_stacked():
         det = DecayDetector(args.rate, rec.t0_ns, names, params)
         for b in blocks:
             det.update_stacked(b)
 
-    t_det2 = _best(run_detector_stacked, args.repeat)
+    best = _best_interleaved({
+        "cumsum": lambda: np.cumsum(y, axis=1),
+        "int": run_integrator,
+        "int_one": lambda: RunningIntegrator(args.rate, rec.t0_ns, nch).update(y),
+        "det": run_detector,
+        "det2": run_detector_stacked,
+    }, args.repeat)
+    t_cumsum, t_int, t_int_one = best["cumsum"], best["int"], best["int_one"]
+    t_det, t_det2 = best["det"], best["det2"]
 
     print(f"data: {nch} channels x {args.rate:g} Hz x {args.seconds:g} s = {total / 1e6:.1f} M "
           f"samples, {len(blocks)} blocks of {args.block} samples")
