@@ -2,7 +2,8 @@
 (pipeline/identify/entry_time.py): a stream of three lorry passages over a span without axle
 detectors, and the entry time each identification placed its vehicle at, against the simulated
 one. Placed at the detected onset instead, the lorry was 80–90 ms late here (the closed loop then
-reported a time_lag of 80 ms on every sensor)."""
+reported a time_lag of 80 ms on every sensor). The closed loop then fits the entry time in its
+base model: the clean stream shows no effect, and the entry the loop gives is on the truth."""
 
 from __future__ import annotations
 
@@ -44,6 +45,38 @@ def test_streamed_vehicles_are_placed_where_they_entered(seed):
     # dynamic model puts the residual lag at 3–5 ms); the onset is 80–90 ms late.
     assert np.max(np.abs(np.subtract(placed, truth))) < 1.0 / RATE, (placed, truth)
     assert np.min(np.subtract(onsets, truth)) > 0.05, (onsets, truth)
+
+
+def _stream(site, diagnose):
+    series = passage_series(site)
+    pipe = PassagePipeline(site, diagnose=diagnose)
+    n = len(series.signals["w:s1"])
+    for k, a in enumerate(range(0, n - BLOCK + 1, BLOCK)):
+        for ch in ("w:s1", "w:s2", "w:s3"):
+            pipe.feed_block(SampleBlock(ch, T0 + round(a * 1e9 / RATE), RATE,
+                                        series.signals[ch][a:a + BLOCK].copy(), k))
+    pipe.close()
+    return series, pipe
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_the_loop_fits_the_entry_placed_from_the_response(seed):
+    """Without axle detectors the loop's base model has the entry time as a parameter: on a
+    clean simulation no effect is added (a common time_lag of 3–5 ms was, on every passage,
+    before), and the entry it gives is within 3σ and 1 ms of the simulated one."""
+    site = _site(seed)
+    series, pipe = _stream(site, diagnose=True)
+    ids = [r for r in pipe.results if r["stage"] == "identify"]
+    loop = [r for r in pipe.results if r["stage"] == "diagnosis"]
+    assert [r["status"] for r in loop] == ["ok"] * 3, loop
+    truth = [site.simulation.pre + v.entry_time for v in series.vehicles]
+    for r, d, t_true in zip(ids, loop, truth):
+        assert d["effects"] == [] and not d["unexplained"], d["effects"]
+        assert d["EI_after"] == r["EI"]  # no effect: EI stays the W₀ result
+        fitted = d["base_params"]["entry_time"]
+        shift, sd = fitted["params"]["entry_shift"], fitted["params_std"]["entry_shift"]
+        err = (r["t0_ns"] - T0) / 1e9 + r["vehicles"][0]["entry_time"] + shift - t_true
+        assert abs(err) < min(3 * sd, 1e-3), (err, sd)
 
 
 def test_nothing_to_match_gives_no_entry():

@@ -56,7 +56,7 @@ import numpy as np
 from pipeline.core.config import SiteConfig
 from pipeline.identify.deck import spanning_gauges, width_weights
 from pipeline.identify.record import Identification
-from pipeline.loop.effects import GAIN_NOTE, Effect, gauge_lines, library
+from pipeline.loop.effects import GAIN_NOTE, Effect, EntryTime, gauge_lines, library
 from pipeline.loop.fit import Coordinates, ModelFit, fit_model
 from pipeline.loop.forward import ForwardModel, ModelState
 from pipeline.loop.residuals import shape_of
@@ -97,10 +97,12 @@ class Diagnosis:
     unexplained_shape: dict | None
     notes: list[str] = field(default_factory=list)
     passage: ForwardModel | None = None
+    n_base: int = 0  # effects of the base model (the entry time placed from the response)
 
     @property
     def effect_names(self) -> tuple[str, ...]:
-        return self.final.names
+        """The effects the loop added (not the base model's parameters)."""
+        return self.final.names[self.n_base:]
 
     def deck_after(self) -> list[dict]:
         """The deck's EI after the loop, per gauge line across the width
@@ -112,18 +114,21 @@ class Diagnosis:
     def to_json(self) -> dict:
         """The closed-loop keys of the JSON report, to merge into Identification.to_json()."""
         p = self.passage
-        effects = []
+        effects, base = [], {}
         off = 1
         _, coef, coef_std = p.residual_and_coefficients(
             p.predict(self.final.state), self.final.state.drift_free)
-        for e in self.final.effects:
+        for k, e in enumerate(self.final.effects):
             n = len(e.params(p))
             vals, stds = e.describe(p, self.final.values[off:off + n],
                                     self.final.stds[off:off + n], (coef, coef_std))
+            off += n
+            if k < self.n_base:
+                base[e.name] = {"params": vals, "params_std": stds}
+                continue
             effects.append({"name": e.name, "params": vals, "params_std": stds,
                             "criterion": {"name": "BIC", "delta_bic": self.criteria[e.name],
                                           "threshold": DELTA_BIC}})
-            off += n
         tried = [{"round": i + 1, "name": c.name, "tried": c.tried, "reason": c.reason,
                   "delta_bic": None if not math.isfinite(c.delta_bic) else c.delta_bic,
                   "EI": c.fit.EI if c.fit is not None else None}
@@ -134,6 +139,9 @@ class Diagnosis:
             "residual_before": self.base.residuals.nrms,
             "residual_after": self.final.residuals.nrms,
             "effects": effects, "unexplained": self.unexplained,
+            # Parameters of the base model beside EI (the entry time the response gave, when
+            # nothing else timed the vehicles), fitted in every model the loop tried.
+            **({"base_params": base} if base else {}),
             **({"deck_after": deck} if (deck := self.deck_after()) else {}),
             # When the residual stays unexplained the effects added on the way did not explain
             # it: they are listed but tentative.
@@ -177,11 +185,19 @@ def deck_lines(p: ForwardModel, state: ModelState, EI: float, EI_std: float) -> 
 
 def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
              ident: Identification, *, effects: list[Effect] | None = None,
-             passage: ForwardModel | None = None) -> Diagnosis:
-    """Run the loop of the module docstring on one passage and its core identification."""
+             passage: ForwardModel | None = None, entry_free: bool = False) -> Diagnosis:
+    """Run the loop of the module docstring on one passage and its core identification.
+
+    entry_free: the vehicles were placed from the response (no axle detector, no position
+    channel timed them): their entry time is then a parameter of the base model
+    (:class:`~pipeline.loop.effects.EntryTime`), so the time the data give for it is not
+    reported as a missing effect (a time lag common to every sensor)."""
     p = passage or ForwardModel.build(site, t, channels, ident)
+    p.meta["entry_free"] = bool(entry_free and site.vehicles
+                                and not any(p.positions_measured.values()))
     lib = library() if effects is None else list(effects)
-    base = fit_model(p, ())
+    base_effects: tuple[Effect, ...] = (EntryTime(),) if p.meta["entry_free"] else ()
+    base = fit_model(p, base_effects)
     if site.pulses and not site.vehicles:
         # A pulse test: after the pulse the structure vibrates freely, which the quasi-static
         # forward model cannot describe, so its residual is no evidence of a missing effect
@@ -189,7 +205,7 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
         # with W₀: EI and σ as identified, the residual reported for information only.
         return Diagnosis(float(ident.EI), float(ident.EI_std), float(ident.EI),
                          float(ident.EI_std), True, base, base, [], {}, False, None,
-                         [PULSE_NOTE], p)
+                         [PULSE_NOTE], p, len(base_effects))
     current = base
     rounds: list[list[Candidate]] = []
     criteria: dict[str, float] = {}
@@ -198,8 +214,9 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
         ok, why = e.identifiable(p)
         if not ok:
             notes.append(f"{e.name}: not identifiable here: {why}")
-    while len(current.effects) < MAX_EFFECTS:
-        if current.effects and not current.residuals.significant:
+    n_base = len(base_effects)
+    while len(current.effects) - n_base < MAX_EFFECTS:
+        if len(current.effects) > n_base and not current.residuals.significant:
             break  # the residual is noise: nothing left to explain (the pile-up guard)
         cands = []
         for e in lib:
@@ -228,7 +245,7 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
                          f"{MIN_SHARE:.0%}, or no significant residual left): a part-fit, not "
                          "the missing effect")
         if current.residuals.significant and len(good) >= 2 and \
-                len(current.effects) + 2 <= MAX_EFFECTS:
+                len(current.effects) - n_base + 2 <= MAX_EFFECTS:
             pair = _best_pair(p, current, good[:3])
             if pair is not None:
                 fit, _ = pair
@@ -241,7 +258,7 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
         break
     unexplained = bool(current.residuals.significant)
     shape = shape_of(p, current.state, current.residuals) if unexplained else None
-    added = bool(current.effects)
+    added = len(current.effects) > n_base
     EI_after = current.EI if added else float(ident.EI)
     birge = math.sqrt(max(1.0, current.residuals.chi2 / current.residuals.dof))
     EI_std = (current.EI_std if added else float(ident.EI_std)) * birge
@@ -252,7 +269,7 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
                      "σ inflated to the spread of the estimates")
     return Diagnosis(float(ident.EI), float(ident.EI_std), float(EI_after), float(EI_std),
                      not unexplained, base, current, rounds, criteria, unexplained, shape, notes,
-                     p)
+                     p, n_base)
 
 
 def acceptance_problem(p: ForwardModel, fit: ModelFit, names: tuple[str, ...]) -> str:
@@ -340,6 +357,9 @@ def format_diagnosis(d: Diagnosis) -> str:
         lines.append(f"  effect {e['name']} (ΔBIC {e['criterion']['delta_bic']:.1f}): {ps}")
     if not js["effects"]:
         lines.append("  no effect added")
+    for name, b in js.get("base_params", {}).items():
+        ps = ", ".join(f"{k} = {v:.4g} ± {b['params_std'][k]:.2g}" for k, v in b["params"].items())
+        lines.append(f"  base model {name} (placed from the response): {ps}")
     for deck in d.deck_after():
         lines.append(f"  deck EI after the loop (gauge line at x = {deck['x']:g} m): "
                      f"{deck['EI']:.6e} ± {deck['EI_std']:.2e} N m²")

@@ -242,20 +242,65 @@ class LateralFactor(Effect):
 class TimeLag(Effect):
     """A time lag τ_i (s) of each response channel relative to the load timing: reading(t) =
     r(t − τ). It shifts the time history only; W₀ is unchanged once the response has decayed,
-    so a lag biases EI little — its signature is in the time-domain residual."""
+    so a lag biases EI little — its signature is in the time-domain residual.
+
+    When the vehicles' entry was placed from the response (:class:`EntryTime` in the base
+    model), a lag common to every sensor is that entry time: only the lags of the other
+    sensors relative to the first are parameters (the first's is 0)."""
 
     name = "time_lag"
 
+    def _lagged(self, p):
+        return p.sensors[1:] if entry_is_free(p) else p.sensors
+
     def params(self, p):
         lim = 1.0 / p.f_c
-        return [Param(f"lag:{s.id}", 0.0, -lim, lim, "s", 0.01) for s in p.sensors]
+        return [Param(f"lag:{s.id}", 0.0, -lim, lim, "s", 0.01) for s in self._lagged(p)]
+
+    def identifiable(self, p):
+        if not self._lagged(p):
+            return False, ("one sensor and the entry time placed from the response: its lag "
+                           "is the entry time, fitted in the base model")
+        return True, ""
 
     def apply(self, p, state, values):
-        state.lag = state.lag + np.asarray(values)
+        lags = np.asarray(values)
+        if entry_is_free(p):
+            lags = np.concatenate([[0.0], lags])
+        state.lag = state.lag + lags
 
     def starts(self, p, state, residual):
-        n = p.n_sensors
+        n = len(self._lagged(p))
         return [np.zeros(n), np.full(n, 0.05), np.full(n, -0.05)]
+
+
+ENTRY_SHIFT_S = 0.25  # s: range of the entry time fitted in the base model, either side
+
+
+def entry_is_free(p) -> bool:
+    """True when the vehicles' entry time is a parameter of the base model (it was placed from
+    the response, not timed by axle detectors or measured positions)."""
+    return bool(p.meta.get("entry_free"))
+
+
+class EntryTime(Effect):
+    """The shift δ (s) of the declared vehicles' entry time, in the *base* model when no axle
+    detector or position channel timed it and it was placed from the response (the matched
+    filter of :mod:`pipeline.identify.entry_time`, or the onset): a common shift of every
+    load path is reading(t) = r(t − δ) on every sensor. Not a missing effect — the time the
+    data give for an entry nothing else measured — so it is never searched, and its value and
+    σ are reported beside EI."""
+
+    name = "entry_time"
+
+    def params(self, p):
+        return [Param("entry_shift", 0.0, -ENTRY_SHIFT_S, ENTRY_SHIFT_S, "s", 0.01)]
+
+    def apply(self, p, state, values):
+        state.lag = state.lag + float(values[0])
+
+    def starts(self, p, state, residual):
+        return [np.zeros(1)]
 
 
 RIDE_ALONG_SPEED = 0.15  # relative speed difference under which an extra axle rides along

@@ -295,6 +295,11 @@ class PassagePipeline:
                                         first_declared))
         return replace(self.site, vehicles=tuple(vehicles))
 
+    def entry_from_response(self, cp: CompletedPassage) -> bool:
+        """True when :meth:`passage_site` placed this passage's vehicles from the response:
+        no vehicle event (axle detectors) matched them."""
+        return bool(self.site.vehicles) and not self._vehicle_events_of(cp)
+
     def incomplete_reason(self, cp: CompletedPassage) -> str:
         """Why a detected passage cannot be a whole passage, or "" when it can.
 
@@ -404,7 +409,7 @@ class PassagePipeline:
 
         t, channels, _ = passage_arrays(cp)
         try:
-            dg = diagnose(site, t, channels, ident)
+            dg = diagnose(site, t, channels, ident, entry_free=self.entry_from_response(cp))
         except BridgeidError as exc:
             return of_window(cp, result.passage, self.site.name, "diagnosis", "failed",
                              reason=str(exc))
