@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 from conftest import make_site, vehicle
 
+from pipeline.core.errors import DataError
+from pipeline.identify.integrals import Window
 from pipeline.identify.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 
@@ -72,3 +74,25 @@ def test_noise_free_identification_within_0p1_percent(damping, speed, n_axles, n
         assert res.window.end == pytest.approx(rec.t[-1])
         assert res.window.tail == pytest.approx(site.identify.hold_periods / res.f1_hz,
                                                 abs=2.0 / rate)
+
+
+@pytest.mark.parametrize("spans", [[10.0], [8.0, 10.0]])
+def test_a_vehicle_leaving_in_the_averaged_tail_is_integrated_on_the_samples(spans):
+    """A declared-speed vehicle that leaves 20–200 ms into the averaged tail (as when the decay
+    hold starts while the last axle is near the end support) is not refused: its load is
+    integrated with the tail's weights, as the response is, within 0.1 %. One still on the
+    structure at the window's end is refused, naming the vehicle."""
+    site = make_site(spans, _sensors(spans),
+                     [vehicle("T", 10.0, 0.5, AXLES[:2], lateral_factor=0.8)],
+                     EI=EI_TRUE, mass=MASS, damping=0.05, elements_per_span=8)
+    rec = simulate_site(site, SimulationOptions(rate_hz=200.0, pre=3.0, damping_ratio=0.05))
+    w = identify_passage(site, rec.t, rec.channels).window
+    v = site.vehicles[0]
+    t_out = v.entry_time + (sum(spans) + v.length) / v.speed
+    for into in (0.02, 0.06, 0.2):
+        res = identify_passage(site, rec.t, rec.channels,
+                               window=Window(w.start, w.end, w.end - t_out + into))
+        assert abs(res.EI / EI_TRUE - 1) <= 1e-3, (into, res.EI / EI_TRUE - 1)
+        assert any("in the averaged tail" in n for n in res.notes), res.notes
+    with pytest.raises(DataError, match="vehicle T"):
+        identify_passage(site, rec.t, rec.channels, window=Window(w.start, t_out - 0.1, 0.5))

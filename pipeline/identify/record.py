@@ -11,7 +11,7 @@ squares; propagate the noise measured in the quiet window into every estimate.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -213,8 +213,7 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
                                channel=p.channel)
         point_loads.append((p.x, fi.W))
         pulse_std[p.id] = (p.x, fi.W_std)
-    histories = passage_histories(site, t, channels)
-    _check_coverage(site, window, histories, notes)
+    histories = _check_coverage(site, t, window, passage_histories(site, t, channels), notes)
     loads: LoadIntegral = load_integral(beam, histories, w, lines, point_loads=point_loads)
     load_sources = {h.id: f"{h.load_source}, {h.position_source}" for h in histories}
     load_sources.update({p.id: f"channel {p.channel}" for p in site.pulses})
@@ -332,16 +331,35 @@ def modal_series(beam, sensors, loads: LoadIntegral, W, W_std, A_std,
     return {n: single_ei(np.array(a), W, W_std, A_std).EI for n, a in per_n.items()}
 
 
-def _check_coverage(site: SiteConfig, window: Window, histories: list[AxleHistory],
-                    notes: list[str]) -> None:
-    """A declared-speed axle must cross the whole structure inside the window (closed form)."""
+def _check_coverage(site: SiteConfig, t: np.ndarray, window: Window,
+                    histories: list[AxleHistory], notes: list[str]) -> list[AxleHistory]:
+    """A declared-speed vehicle must be on the structure only inside the window; the histories
+    to integrate.
+
+    The closed form (a constant load over the whole structure) is the complete crossing, and
+    W is the running integral averaged over the tail: a vehicle that leaves in the tail (the
+    detector's decay hold, where the response is already quiet) is integrated on the samples
+    with the tail's weights instead, as W is, so R₀ and W stay the same integral. One still on
+    the structure at the window's end, or on it before the start, is refused."""
     L = site.structure.length
+    out = list(histories)
     for v in site.vehicles:
-        if any(h.s is None for h in histories if h.id in {a.id for a in v.axles}):
-            t_in = v.entry_time
-            t_out = v.entry_time + (L + v.length) / v.speed
-            if t_in < window.start or t_out > window.end - window.tail:
-                raise DataError(
-                    f"vehicle {v.id}: declared on the structure from {t_in:.2f} s to "
-                    f"{t_out:.2f} s, outside the integration window [{window.start:.2f}, "
-                    f"{window.end:.2f}] s (check entry_time and speed, or the record length)")
+        ids = {a.id for a in v.axles}
+        if not any(h.s is None for h in histories if h.id in ids):
+            continue
+        t_in = v.entry_time
+        t_out = v.entry_time + (L + v.length) / v.speed
+        if t_in < window.start or t_out > window.end:
+            raise DataError(
+                f"vehicle {v.id}: declared on the structure from {t_in:.2f} s to "
+                f"{t_out:.2f} s, outside the integration window [{window.start:.2f}, "
+                f"{window.end:.2f}] s (check entry_time and speed, or the record length)")
+        if t_out > window.end - window.tail:
+            offset = {a.id: a.offset for a in v.axles}
+            out = [replace(h, s=v.speed * (t - t_in) - offset[h.id], speed=None,
+                           position_source="declared speed, on the samples")
+                   if h.id in ids and h.s is None else h for h in out]
+            notes.append(f"vehicle {v.id} leaves at {t_out:.2f} s, in the averaged tail "
+                         f"[{window.end - window.tail:.2f}, {window.end:.2f}] s: its load is "
+                         "integrated on the samples with the tail's weights, as the response")
+    return out
