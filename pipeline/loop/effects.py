@@ -12,6 +12,7 @@ enter as g/EI only, so they cannot be told apart; the report says so instead of 
 
 from __future__ import annotations
 
+import math
 from functools import partial
 
 import numpy as np
@@ -370,20 +371,14 @@ def _grid_columns(p, nodes: list[tuple[float, float]], U: np.ndarray) -> np.ndar
     where its axle is on the beam and read there by T's columns (pipeline.loop.readout); without
     a usable readout it is filtered at full rate, a chunk of nodes at a time (all at once would
     hold n_t × n_s × n_grid floats: over a GB for a minute at 200 Hz)."""
-    ends = p.beam.nodes[[0, -1]]
     n_s = p.n_sensors
     ones = np.ones(len(p.t))
     if p.readout.usable:
         Tt = p.readout.Tt
         J = np.zeros((n_s * (1 + p.n_td), len(nodes)))
-        for g, (te, v) in enumerate(nodes):
-            s = v * (p.t - te)
-            on = np.nonzero((s >= ends[0]) & (s <= ends[1]))[0]
-            if len(on):
-                a, b = on[0], on[-1] + 1
-                read = path_response(p.beam, s[a:b], ones[a:b], U).T @ Tt[a:b]  # (n_s, 1 + n_td)
-                J[:n_s, g] = -read[:, 0] / p.W_std
-                J[n_s:, g] = -(read[:, 1:] / p.sigma_td[:, None]).ravel()
+        for g, read in _grid_reads(p, nodes, U, Tt):
+            J[:n_s, g] = -read[:, 0] / p.W_std
+            J[n_s:, g] = -(read[:, 1:] / p.sigma_td[:, None]).ravel()
         return J
     blocks = []
     for k in range(0, len(nodes), 32):
@@ -394,6 +389,38 @@ def _grid_columns(p, nodes: list[tuple[float, float]], U: np.ndarray) -> np.ndar
             -(p.lowpass_columns(R)[p.td_index] / p.sigma_td[None, :, None]).transpose(
                 1, 0, 2).reshape(-1, R.shape[2])], axis=0))
     return np.concatenate(blocks, axis=1)
+
+
+def _grid_reads(p, nodes: list[tuple[float, float]], U: np.ndarray, Tt: np.ndarray):
+    """(node index, T-read (n_s, 1 + n_td)) of each grid node's unit axle that is on the beam
+    inside the record. The nodes of one speed whose entries differ by whole samples are time
+    shifts of one response: it is evaluated once per speed, on the samples (extended beyond
+    the record) of a whole crossing, and each node reads its shifted rows; any other node is
+    evaluated on its own."""
+    ends = p.beam.nodes[[0, -1]]
+    t0, dt, n_t = float(p.t[0]), p.dt, len(p.t)
+    by_speed: dict[float, list[tuple[int, float]]] = {}
+    for g, (te, v) in enumerate(nodes):
+        by_speed.setdefault(v, []).append((g, te))
+    for v, group in by_speed.items():
+        te0 = group[0][1]
+        j0 = math.floor((te0 + ends[0] / v - t0) / dt) - 1
+        j1 = math.ceil((te0 + ends[1] / v - t0) / dt) + 2
+        s = v * (t0 + np.arange(j0, j1) * dt - te0)
+        base = path_response(p.beam, s, np.ones(len(s)), U)  # (j1 − j0, n_s), 0 off the beam
+        for g, te in group:
+            k = (te - te0) / dt
+            if abs(k - round(k)) > 1e-6:
+                s_g = v * (p.t - te)
+                on = np.nonzero((s_g >= ends[0]) & (s_g <= ends[1]))[0]
+                if len(on):
+                    a, b = on[0], on[-1] + 1
+                    yield g, path_response(p.beam, s_g[a:b], np.ones(b - a), U).T @ Tt[a:b]
+                continue
+            a, b = j0 + round(k), j1 + round(k)
+            lo, hi = max(a, 0), min(b, n_t)
+            if hi > lo:
+                yield g, base[lo - a:hi - a].T @ Tt[lo:hi]
 
 
 def _equivalent_axle(t: np.ndarray, te: float, v: float, P: float) -> AxleTrack:
