@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.core.errors import DataError
 from pipeline.stream.detect import DecayDetector
 from pipeline.stream.detect_cf import first_run_reaching, onset_bounds, runs
 from pipeline.stream.detect_types import AxleEvent, DetectParams
@@ -98,6 +99,33 @@ def test_blocks_kept_aside_in_a_passage_end_it_at_the_same_block(block):
                 got.append(w)
         assert got == want
         assert kept >= (3 if read_envelope else 5) * block  # the batches were taken
+
+
+def test_a_non_finite_sample_in_a_passage_is_refused_and_a_huge_finite_one_is_not():
+    """In a passage a block is checked by one sum: a NaN or an infinity is refused, naming its
+    channel, before anything is kept aside; finite samples whose sum overflows are accepted."""
+    t0, ch, _ = busy_record(4)
+    params = DetectParams(f1_hz=F1, force_threshold=5e4)
+    names = list(ch)
+    arr = np.stack([ch[c] for c in names])
+    det = DecayDetector(RATE, t0, names, params)
+    p = 0
+    while det.active is None:
+        det.update_stacked(arr[:, p:p + 50])
+        p += 50
+    held = det.samples
+    bad = arr[:, p:p + 50].copy()
+    bad[2, 7] = np.nan
+    with pytest.raises(DataError, match=names[2]):
+        det.update_stacked(bad)
+    bad[2, 7] = -np.inf
+    with pytest.raises(DataError, match=names[2]):
+        det.update_stacked(bad)
+    assert det.samples == held
+    huge = arr[:, p:p + 50].copy()
+    huge[1, :] = 1e308  # finite: the row's sum overflows, the elementwise test passes it
+    det.update_stacked(huge)
+    assert det.samples == held + 50 and det.active is not None
 
 
 def test_stream_after_a_gap_restarts_like_the_twin_on_each_part():

@@ -21,6 +21,13 @@ from pipeline.core.errors import DataError
 from pipeline.stream._grid import sample_time_ns
 
 
+def _sum(rows: np.ndarray) -> float:
+    """Σ of all samples; an overflow is no error here (it only sends the block to the
+    elementwise test)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return float(np.add.reduce(rows, axis=None))
+
+
 class BlockTriage:
     """Mixin of :class:`pipeline.stream.detect.DecayDetector`: the per-block checks and
     decisions (they read the detector's state and change none)."""
@@ -59,8 +66,7 @@ class BlockTriage:
         if not self._active or y.shape[1] == 0:
             return self._calm_block(y, f)
         for rows in (y, f):
-            if (rows.shape[0] and not math.isfinite(float(np.add.reduce(rows, axis=None)))
-                    and not np.isfinite(rows).all()):
+            if rows.shape[0] and not math.isfinite(_sum(rows)) and not np.isfinite(rows).all():
                 return None
         return None, None, None, False
 
