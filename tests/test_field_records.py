@@ -171,3 +171,27 @@ def test_bridgeid_series_shares_the_bridge_effects_of_a_field_campaign(tmp_path)
         assert abs(err) <= 0.02, (p["file"], err)
     left_out = [n for n in campaign["notes"] if n.startswith("left out")]
     assert len(left_out) == 1 and "row " in left_out[0]
+    # The left-out passage has no deck EI (its residual stayed unexplained): the trend stays
+    # on the line EI of every passage, never a mixture.
+    assert not any("deck's EI" in n for n in js["series"]["notes"]), js["series"]["notes"]
+
+
+def test_the_series_trend_is_fitted_to_the_decks_ei_when_every_passage_has_it(tmp_path):
+    """Five field passages without a second vehicle: each has its deck EI from the joint fit,
+    so the trend is fitted to it (the note says so) and its EI_ref lies with the decks' EIs,
+    not with the gauge lines' share-weighted ones."""
+    import json
+
+    from pipeline.app.series import run_series
+    from tests.support.field import write_field_campaign
+
+    site, manifest, passages = write_field_campaign(tmp_path / "campaign", (0, 1, 2, 3, 5))
+    assert not any(fp.other_vehicle for fp in passages)
+    out = tmp_path / "series.json"
+    assert run_series(str(manifest), str(site), json_out=str(out), workers=1) == 0
+    js = json.loads(out.read_text())
+    assert any("deck's EI" in n for n in js["series"]["notes"]), js["series"]["notes"]
+    deck = np.mean([p["deck_joint"][0]["EI"] for p in js["passages"]])
+    line = np.mean([p["EI_joint"] for p in js["passages"]])
+    ref = js["series"]["combined"]["EI_ref"]
+    assert abs(ref - deck) < abs(ref - line), (ref, deck, line)

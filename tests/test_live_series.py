@@ -82,3 +82,22 @@ def test_the_terminal_line_shows_the_series_fit():
     assert line.endswith("\n    series: rotational_restraint shared by the last 2 passages; "
                          "EI joint 1.21000e+10 ± 8.00e+06 (truth +0.833%)"), line
     assert "series:" not in format_result_line({**r, "campaign": None})
+
+
+def test_the_trend_follows_the_decks_ei_when_every_passage_has_it():
+    """Where every passage has the deck's EI (gauge lines across the width), the trend is
+    fitted to it, the quantity that does not move with the lane; when one passage lacks it the
+    whole trend stays on the line EI (never a mixture)."""
+    diagnosed = [_diagnosed(seed, restrained=False) for seed in range(4)]
+    for missing in (None, 3):
+        series = LiveSeries(joint_fit=False)
+        for i, d in enumerate(diagnosed):
+            js = d.to_json()
+            deck = None if i == missing else (1.25 * js["EI_after"], 1.25 * js["EI_std"])
+            out = series.add(f"passage {i}", d, js["EI_after"], js["EI_std"], hour=8.0 + i,
+                             temperature=None, lane_y=None, deck=deck)
+        trend = out["environmental_trend"]
+        line = np.mean([d.to_json()["EI_after"] for d in diagnosed])
+        want, quantity = (1.25 * line, "deck") if missing is None else (line, "line")
+        assert trend["EI_quantity"] == quantity
+        assert abs(trend["EI_ref"] / want - 1) < 0.01, (trend["EI_ref"], want)

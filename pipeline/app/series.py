@@ -17,6 +17,7 @@ import sys
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
 
@@ -129,17 +130,29 @@ def joint_fit(passages: list[dict]):
     return cf
 
 
+def _deck(p: dict) -> list[dict]:
+    """A passage's deck EI per spanning gauge line: from the campaign's joint fit where it was
+    made, else its own loop's (empty without either)."""
+    return p.get("deck_joint") or p.get("deck_after") or []
+
+
 def series_points(passages: list[dict]) -> tuple[list[SeriesPoint], list[datetime]]:
     """The identified passages as points of the series, with their times: EI from the
     campaign's joint fit where it was made, else the passage's own."""
     points, times = [], []
-    for p in passages:
-        if p.get("status") not in IDENTIFIED:
-            continue
+    identified = [p for p in passages if p.get("status") in IDENTIFIED]
+    # The deck's EI where every passage has it (gauge lines across the width integrate out
+    # the share of the load each line carries, which moves with the lane), else the line EI
+    # of every passage: one quantity for the whole trend.
+    on_deck = bool(identified) and all(_deck(p) for p in identified)
+    for p in identified:
         per_sensor = {s["id"]: (float(s["EI"]), float(s["EI_std"]))
                       for s in p.get("per_sensor", [])}
-        EI, sd = (p["EI_joint"], p["EI_joint_std"]) if "EI_joint" in p else (p["EI"],
-                                                                            p["EI_std"])
+        if on_deck:
+            EI, sd = _deck(p)[0]["EI"], _deck(p)[0]["EI_std"]
+        else:
+            EI, sd = (p["EI_joint"], p["EI_joint_std"]) if "EI_joint" in p else (p["EI"],
+                                                                                p["EI_std"])
         # the calibration's relative share, as the passage's own identification found it
         cal = float(p.get("EI_std_calibration") or 0.0) / float(p["EI"]) * float(EI)
         points.append(SeriesPoint(float(EI), float(sd), float(p["hour"]), p.get("T"),
@@ -191,6 +204,11 @@ def run_series(manifest: str, config: str, *, json_out: str | None = None,
     campaign = joint_fit(passages)
     points, times = series_points(passages)
     fit = fit_series(points, T_ref=T_ref)
+    identified = [p for p in passages if p.get("status") in IDENTIFIED]
+    if identified and all(_deck(p) for p in identified):
+        note = ("the trend is fitted to the deck's EI (the first gauge line across the width "
+                "of each passage)")
+        fit = replace(fit, notes=(*fit.notes, note))
     print(format_series(passages, fit))
     extra = []
     if campaign is not None:

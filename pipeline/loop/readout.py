@@ -39,7 +39,7 @@ import scipy.sparse
 
 from pipeline.loop.load_paths import same_tracks, structure_key, track_arrays, tracks_key
 from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
-from pipeline.structure.beam import path_response
+from pipeline.structure.beam import path_response, path_shapes
 from pipeline.structure.influence import clamped_end_moment
 
 #: T is used while (1 + n_td)·n_dof ≤ READ_RATIO·n_t (a full-rate evaluation costs some tens of
@@ -92,6 +92,7 @@ class Readout:
         self._tracks: dict = {}
         self._sums: dict = {}
         self._structures: dict = {}
+        self._shapes: dict = {}  # _shapes_of
         # The passage's own load paths (the arrays stay referenced by p.tracks).
         self._own = {(id(tr.s), id(tr.P)) for tr in p.tracks}
 
@@ -227,6 +228,20 @@ class Readout:
         r.flags.writeable = False
         return r
 
+    def _shapes_of(self, s: np.ndarray) -> tuple:
+        """:func:`path_shapes` of a moved track's samples, kept for the last few paths: a
+        finite-difference step in EI, a share or a load reads the same path with other fields
+        (the path is recognised by its values, so a track built anew with them is found)."""
+        key = (len(s), float(s[0]), float(s[-1]))
+        hit = self._shapes.get(key)
+        if hit is not None and np.array_equal(hit[0], s):
+            return hit[1]
+        if len(self._shapes) >= 8:
+            self._shapes.pop(next(iter(self._shapes)))
+        shapes = path_shapes(self.p.beam, s)
+        self._shapes[key] = (s.copy(), shapes)
+        return shapes
+
     def _read_moved(self, tr, U, V, EI_el, damp) -> np.ndarray:
         """T r of one moved track, from its samples on the beam padded by 3: the prediction is
         zero outside them and the time derivatives G, G² reach 1 and 2 samples out, so the
@@ -240,7 +255,8 @@ class Readout:
         n_s = p.n_sensors
         s = tr.s[a:b]
         load = tr.eta * np.broadcast_to(tr.P, tr.s.shape)[a:b]
-        out = path_response(p.beam, s, load, np.concatenate([U, V, p.modes_shapes], axis=1))
+        out = path_response(p.beam, s, load, np.concatenate([U, V, p.modes_shapes], axis=1),
+                            self._shapes_of(s))
         qs = out[:, :n_s]
         for i, ce in enumerate(p.corr_el):
             if ce is not None:

@@ -415,8 +415,10 @@ class PassagePipeline:
                              reason=str(exc))
         d = dg.to_json()
         lane_y = site.vehicles[0].y if len(site.vehicles) == 1 else None
+        deck = d.get("deck_after")
         series = self.series.add(f"passage {result.passage}", dg, d["EI_after"], d["EI_std"],
-                                  (cp.t0_ns / 3.6e12) % 24.0, temperature, lane_y)
+                                  (cp.t0_ns / 3.6e12) % 24.0, temperature, lane_y,
+                                  (deck[0]["EI"], deck[0]["EI_std"]) if deck else None)
         return of_window(cp, result.passage, self.site.name, "diagnosis", "ok",
                          body={"temperature": temperature, **d, **series})
 

@@ -41,6 +41,7 @@ class _Point:
     EI_std: float
     hour: float
     T: float | None
+    deck: tuple[float, float] | None = None  # the deck's EI and σ (N m²), where known
 
 
 class LiveSeries:
@@ -62,13 +63,15 @@ class LiveSeries:
         return list(self._members)
 
     def add(self, label: str, diagnosis, EI: float, EI_std: float, hour: float,
-            temperature: float | None, lane_y: float | None) -> dict:
+            temperature: float | None, lane_y: float | None,
+            deck: tuple[float, float] | None = None) -> dict:
         """Add a passage's diagnosis (:class:`pipeline.loop.diagnose.Diagnosis`, its loop's
         ``EI``/``EI_std`` in N m²); returns ``{"campaign": …, "environmental_trend": …}`` for
         its result (each None when there is not enough to fit)."""
         from pipeline.loop.campaign import campaign_passage
 
-        point = _Point(label, float(EI), float(EI_std), float(hour), temperature)
+        point = _Point(label, float(EI), float(EI_std), float(hour), temperature,
+                       None if deck is None else (float(deck[0]), float(deck[1])))
         self._points.append(point)
         # The JSON of the diagnosis is made already: the model's caches may go.
         self._members.append(campaign_passage(label, diagnosis, lane_y))
@@ -85,10 +88,12 @@ class LiveSeries:
             cf = fit_campaign(list(self._members))
         except ValueError as exc:  # nothing left to fit jointly
             return {"error": str(exc)}
-        joint = dict(zip(cf.labels, zip(cf.EI, cf.EI_std)))
+        joint = dict(zip(cf.labels, zip(cf.EI, cf.EI_std, cf.decks)))
         for p in self._points:
             if p.label in joint:
-                p.EI, p.EI_std = (float(v) for v in joint[p.label])
+                EI, sd, deck = joint[p.label]
+                p.EI, p.EI_std = float(EI), float(sd)
+                p.deck = (float(deck[0]["EI"]), float(deck[0]["EI_std"])) if deck else None
         return cf.to_json()
 
     def _trend(self) -> dict | None:
@@ -96,8 +101,12 @@ class LiveSeries:
 
         if len(self._points) < 4:
             return None
-        EI = np.array([p.EI for p in self._points])
-        sd = np.array([p.EI_std for p in self._points])
+        # The deck's EI where every passage has it (gauge lines across the width: the
+        # load's share of each line, which moves with the lane, is integrated out), else the
+        # line EI of every passage: one quantity for the whole trend.
+        on_deck = all(p.deck is not None for p in self._points)
+        EI = np.array([p.deck[0] if on_deck else p.EI for p in self._points])
+        sd = np.array([p.deck[1] if on_deck else p.EI_std for p in self._points])
         use_T = all(p.T is not None for p in self._points)
         try:
             fit = fit_environmental_trend(
@@ -106,4 +115,4 @@ class LiveSeries:
                 hours=None if use_T else np.array([p.hour for p in self._points]))
         except ValueError as exc:
             return {"name": "environmental_trend", "error": str(exc)}
-        return fit.to_json()
+        return {**fit.to_json(), "EI_quantity": "deck" if on_deck else "line"}

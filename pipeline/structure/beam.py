@@ -255,15 +255,25 @@ def hermite_shape(beam: Beam, s) -> tuple[np.ndarray, np.ndarray]:
     return dofs, N
 
 
-def path_response(beam: Beam, s: np.ndarray, load: np.ndarray, X: np.ndarray) -> np.ndarray:
+def path_response(beam: Beam, s: np.ndarray, load: np.ndarray, X: np.ndarray,
+                  shapes: tuple | None = None) -> np.ndarray:
     """Σ load·N(s)·X at each sample of a load path: the reading of nodal fields X (n_dof, k)
     under a load (N) at s (m), (n, k), zero where s is off the beam. The shapes are evaluated
-    only where the load is on the beam (a long record holds it there briefly)."""
+    only where the load is on the beam (a long record holds it there briefly); ``shapes``:
+    :func:`path_shapes` of this ``s``, when the caller kept them (the same path read with other
+    fields)."""
     out = np.zeros((len(s), X.shape[1]))
-    near = np.nonzero((s >= beam.nodes[0]) & (s <= beam.nodes[-1]))[0]
-    dofs, N = hermite_shape(beam, s[near])
+    near, dofs, N = path_shapes(beam, s) if shapes is None else shapes
     out[near] = np.einsum("ij,ijk->ik", N * load[near, None], X[dofs])
     return out
+
+
+def path_shapes(beam: Beam, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(samples on the beam, their dofs, their shape-function values) of a load path s (m), as
+    :func:`path_response` uses them."""
+    near = np.nonzero((s >= beam.nodes[0]) & (s <= beam.nodes[-1]))[0]
+    dofs, N = hermite_shape(beam, s[near])
+    return near, dofs, N
 
 
 def interpolate(beam: Beam, q: np.ndarray, s) -> np.ndarray:
