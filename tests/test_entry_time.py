@@ -26,28 +26,8 @@ def _site(seed: int, noise: float = 5e-5):
     return parse_site(site_toml() + sim, "<site>")
 
 
-@pytest.mark.parametrize("seed", [1, 2])
-def test_streamed_vehicles_are_placed_where_they_entered(seed):
-    site = _site(seed)
-    series = passage_series(site)
-    pipe = PassagePipeline(site, diagnose=False)
-    n = len(series.signals["w:s1"])
-    for k, a in enumerate(range(0, n - BLOCK + 1, BLOCK)):
-        for ch in ("w:s1", "w:s2", "w:s3"):
-            pipe.feed_block(SampleBlock(ch, T0 + round(a * 1e9 / RATE), RATE,
-                                        series.signals[ch][a:a + BLOCK].copy(), k))
-    results = [r for r in pipe.results if r["stage"] == "identify"]
-    assert [r["status"] for r in results] == ["ok"] * 3, results
-    placed = [(r["t0_ns"] - T0) / 1e9 + r["vehicles"][0]["entry_time"] for r in results]
-    truth = [site.simulation.pre + v.entry_time for v in series.vehicles]
-    onsets = [(r["window_ns"]["onset"] - T0) / 1e9 for r in results]
-    # Within one sample of the truth (the quasi-static template leaves a few ms: the loop's
-    # dynamic model puts the residual lag at 3–5 ms); the onset is 80–90 ms late.
-    assert np.max(np.abs(np.subtract(placed, truth))) < 1.0 / RATE, (placed, truth)
-    assert np.min(np.subtract(onsets, truth)) > 0.05, (onsets, truth)
-
-
 def _stream(site, diagnose):
+    """The site's simulated passages streamed in BLOCK-sample blocks through a pipeline."""
     series = passage_series(site)
     pipe = PassagePipeline(site, diagnose=diagnose)
     n = len(series.signals["w:s1"])
@@ -57,6 +37,21 @@ def _stream(site, diagnose):
                                         series.signals[ch][a:a + BLOCK].copy(), k))
     pipe.close()
     return series, pipe
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_streamed_vehicles_are_placed_where_they_entered(seed):
+    site = _site(seed)
+    series, pipe = _stream(site, diagnose=False)
+    results = [r for r in pipe.results if r["stage"] == "identify"]
+    assert [r["status"] for r in results] == ["ok"] * 3, results
+    placed = [(r["t0_ns"] - T0) / 1e9 + r["vehicles"][0]["entry_time"] for r in results]
+    truth = [site.simulation.pre + v.entry_time for v in series.vehicles]
+    onsets = [(r["window_ns"]["onset"] - T0) / 1e9 for r in results]
+    # Within one sample of the truth (the quasi-static template is about 4 ms late; the loop
+    # fits the rest, below); the onset is 80–90 ms late.
+    assert np.max(np.abs(np.subtract(placed, truth))) < 1.0 / RATE, (placed, truth)
+    assert np.min(np.subtract(onsets, truth)) > 0.05, (onsets, truth)
 
 
 @pytest.mark.parametrize("seed", [3, 4])
