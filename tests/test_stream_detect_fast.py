@@ -91,6 +91,9 @@ def test_blocks_kept_aside_in_a_passage_end_it_at_the_same_block(block):
             det.update_stacked(arr[:, p:stop])
             kept = max(kept, det._pending.n)
             assert det.samples == stop
+            held = det._pending.n
+            det.update_stacked(arr[:, stop:stop])  # an empty block changes nothing
+            assert det._pending.n == held and det.samples == stop
             if read_envelope and p % (3 * block) == 0:
                 assert det.envelope >= 0.0 and det._pending.n == 0
             for w in det.pop_completed():

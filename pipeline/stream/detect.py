@@ -212,8 +212,10 @@ class DecayDetector(BlockTriage):
         """One block of response rows ``y`` and force rows ``f``; ``bad_channels()`` names
         the channels of a non-finite sample for the error."""
         n = y.shape[1]
+        if n == 0:
+            return self  # nothing to evaluate (and nothing kept aside is due)
         block = self._block_state(y, f)
-        if block is not None and block[3] and n and self._quiet_through(n):
+        if block is not None and block[3] and self._quiet_through(n):
             # The idle fast path: a calm block here is only stored (what _run and _segment
             # would do with it, in one step).
             self._run_on = 0
@@ -223,7 +225,7 @@ class DecayDetector(BlockTriage):
         if block is None:
             raise DataError(f"non-finite samples in channel(s) {bad_channels()}")
         if self._active:
-            if n and self._cannot_end_in(n):
+            if self._cannot_end_in(n):
                 self._pending.add(y, f)
                 return self
             if self._pending:

@@ -63,7 +63,7 @@ class BlockTriage:
         checked (one sum over the block: a finite sum has no NaN or infinity in it; a sum
         that overflows takes the elementwise test) and the extremes are left for :meth:`_run` to
         compute if the passage ends and a reference is taken inside the block."""
-        if not self._active or y.shape[1] == 0:
+        if not self._active:
             return self._calm_block(y, f)
         for rows in (y, f):
             if rows.shape[0] and not math.isfinite(_sum(rows)) and not np.isfinite(rows).all():
