@@ -101,7 +101,6 @@ class BlockTriage:
                 and (fmax is None or bool(np.all(fmax <= self._f_hi))))
 
 
-
 class PendingBlocks:
     """Response and force rows of consecutive blocks, in arrival order; ``n`` samples held."""
 
