@@ -136,16 +136,23 @@ def _deck(p: dict) -> list[dict]:
     return p.get("deck_joint") or p.get("deck_after") or []
 
 
-def series_points(passages: list[dict]) -> tuple[list[SeriesPoint], list[datetime]]:
-    """The identified passages as points of the series, with their times: EI from the
-    campaign's joint fit where it was made, else the passage's own."""
-    points, times = [], []
+def trend_on_deck(passages: list[dict]) -> bool:
+    """Whether the trend is fitted to the deck's EI: every identified passage has it (gauge
+    lines across the width integrate out the share of the load each line carries, which moves
+    with the lane); else to the line EI of every passage, one quantity for the whole trend."""
     identified = [p for p in passages if p.get("status") in IDENTIFIED]
-    # The deck's EI where every passage has it (gauge lines across the width integrate out
-    # the share of the load each line carries, which moves with the lane), else the line EI
-    # of every passage: one quantity for the whole trend.
-    on_deck = bool(identified) and all(_deck(p) for p in identified)
-    for p in identified:
+    return bool(identified) and all(_deck(p) for p in identified)
+
+
+def series_points(passages: list[dict]) -> tuple[list[SeriesPoint], list[datetime]]:
+    """The identified passages as points of the series, with their times: the deck's EI when
+    :func:`trend_on_deck`, else EI from the campaign's joint fit where it was made, else the
+    passage's own."""
+    points, times = [], []
+    on_deck = trend_on_deck(passages)
+    for p in passages:
+        if p.get("status") not in IDENTIFIED:
+            continue
         per_sensor = {s["id"]: (float(s["EI"]), float(s["EI_std"]))
                       for s in p.get("per_sensor", [])}
         if on_deck:
@@ -204,8 +211,7 @@ def run_series(manifest: str, config: str, *, json_out: str | None = None,
     campaign = joint_fit(passages)
     points, times = series_points(passages)
     fit = fit_series(points, T_ref=T_ref)
-    identified = [p for p in passages if p.get("status") in IDENTIFIED]
-    if identified and all(_deck(p) for p in identified):
+    if trend_on_deck(passages):
         note = ("the trend is fitted to the deck's EI (the first gauge line across the width "
                 "of each passage)")
         fit = replace(fit, notes=(*fit.notes, note))
