@@ -78,12 +78,7 @@ class BlockTriage:
             return None, None, None, True
         ymax, ymin = np.maximum.reduce(y, axis=1), np.minimum.reduce(y, axis=1)
         fmax = np.maximum.reduce(f, axis=1) if f.shape[0] else None
-        return self._extremes_checked(ymax, ymin, fmax, self._calm(ymax, ymin, fmax))
-
-    @staticmethod
-    def _extremes_checked(ymax: np.ndarray, ymin: np.ndarray, fmax: np.ndarray | None,
-                          calm: bool) -> tuple | None:
-        """(ymax, ymin, fmax, calm), or None when an extreme is not finite."""
+        calm = self._calm(ymax, ymin, fmax)
         # NaN fails every comparison and ±inf every finite bound: a calm block is finite.
         ext = (ymax, ymin) if fmax is None else (ymax, ymin, fmax)
         if not calm and not all(np.isfinite(e).all() for e in ext):
