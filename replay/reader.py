@@ -5,9 +5,10 @@ Decoding uses only :mod:`pipeline.core.wire` and :mod:`pipeline.core.wire_frame`
 encoding and schema name; nothing in a log is unpickled or executed. Messages of unknown
 schemas are yielded with ``decoded=None``.
 
-Memory: :meth:`LogFile.messages` streams through the mcap reader (one chunk, or the chunks
-overlapping in time, at a time), so it does not grow with the log. Only
-:func:`load_passage_arrays`, whose result is the arrays, holds the samples.
+Memory: :meth:`LogFile.messages` streams chunk by chunk (:mod:`replay.chunks`, a few chunks at
+a time; or through mcap's heap merge, the chunks that overlap in time at a time, when they
+overlap), so it does not grow with the log. Only :func:`load_passage_arrays`, whose result is
+the arrays, holds the samples.
 
 A file without footer (writer killed) raises LogError pointing at :func:`replay.recover.recover`.
 """
@@ -25,13 +26,14 @@ import numpy as np
 import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader, make_reader
-from mcap.records import Channel, Schema
+from mcap.records import Channel, Message, Schema
+from mcap.summary import Summary
 
 from pipeline.core.block import SampleBlock
 from pipeline.core.errors import DataError, LogError
 from pipeline.core.topics import TOPICS, parse_mcap_topic
-from pipeline.core.topics import decode as decode_message
 from pipeline.service.recorder import CONFIG_ATTACHMENT, METADATA_NAME
+from replay.chunks import chunk_messages, file_order
 
 __all__ = [
     "ChannelSeries",
@@ -234,27 +236,49 @@ class LogFile:
             kind_set = set(kinds)
             by_kind = [t for t, info in self.metadata.topics.items() if info.kind in kind_set]
             wanted = by_kind if wanted is None else [t for t in wanted if t in by_kind]
-        kind_cache: dict[int, tuple[str, str]] = {}
+        summary = self._reader.get_summary()
+        assert summary is not None  # checked at open
+        # per channel id: topic, kind, channel name, decoder (None: not decoded)
+        known: dict[int, tuple[str, str, str, Any]] = {}
         try:
-            for schema, channel, message in self._reader.iter_messages(
-                    topics=wanted, log_time_order=True):
-                kc = kind_cache.get(channel.id)
+            for channel, message in self._ordered(summary, wanted):
+                kc = known.get(channel.id)
                 if kc is None:
-                    kc = kind_cache[channel.id] = _kind_of(channel, schema)
-                kind, name = kc
+                    kind, name = _kind_of(channel, summary.schemas.get(channel.schema_id))
+                    kc = known[channel.id] = (channel.topic, kind, name,
+                                              TOPICS[kind].decoder if decode and kind else None)
+                topic, kind, name, decoder = kc
                 decoded = None
-                if decode and kind:
+                if decoder is not None:
                     try:
-                        decoded = decode_message(kind, message.data)
+                        decoded = decoder(message.data)
                     except DataError as exc:
-                        raise DataError(f"{self.path}: topic {channel.topic!r} message at "
-                                        f"log time {message.log_time} ns: {exc}") from exc
-                yield LogMessage(channel.topic, kind, name, message.log_time,
-                                 message.publish_time, message.data, decoded)
+                        raise DataError(f"{self.path}: topic {topic!r} message at log time "
+                                        f"{message.log_time} ns: {exc}") from exc
+                yield LogMessage(topic, kind, name, message.log_time, message.publish_time,
+                                 message.data, decoded)
         except READ_ERRORS as exc:
             raise LogError(f"{self.path}: cannot read messages ({type(exc).__name__}: {exc}); "
                            f"the log is damaged: `bridgeid recover` copies every intact chunk "
                            f"to a new log") from exc
+
+    def _ordered(self, summary: Summary, topics: list[str] | None
+                 ) -> Iterator[tuple[Channel, Message]]:
+        """(channel, message) of ``topics`` (None: all) in log-time order: chunk by chunk in
+        file order when that is log-time order (:mod:`replay.chunks`), else through mcap's
+        heap merge."""
+        wanted = None if topics is None else set(topics)
+        ids = None if wanted is None else {
+            cid for cid, ch in summary.channels.items() if ch.topic in wanted}
+        chunks = file_order(summary.chunk_indexes, ids) if summary.chunk_indexes else None
+        if chunks is None:
+            for _, channel, message in self._reader.iter_messages(topics=topics,
+                                                                  log_time_order=True):
+                yield channel, message
+            return
+        channels = summary.channels
+        for message in chunk_messages(self._file, chunks, ids, validate_crc=True):
+            yield channels[message.channel_id], message
 
     def close(self) -> None:
         self._file.close()

@@ -27,19 +27,26 @@ that continues all of them (seq and start as expected) is released at once as on
 (channels, n) array (:class:`Rows`), without a step per channel. The channels' own counters and
 expectations are brought up to date only when something else comes (a block, a frame that does
 not continue, a counter read).
+
+Per-channel blocks get the same in lockstep: the next block of each channel (same start, same
+length, the expected seq) is gathered into a :class:`~pipeline.stream.align_state.Round`, and
+the round is released as one (channels, n) array by the block that completes it, which is
+where placing the blocks one by one would release it. Anything else first places the round's
+blocks one by one, in the order they came (``tests/test_stream_rounds.py`` compares both).
 """
 
 from __future__ import annotations
 
-from collections import deque
+import math
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from pipeline.core.block import FrameBlock, SampleBlock
 from pipeline.core.errors import DataError
 from pipeline.stream._grid import sample_time_ns
+from pipeline.stream.align_state import Round, _Channel, _Lockstep
 from pipeline.stream.detect_input import row_selector
 
 
@@ -109,87 +116,10 @@ class Gap:
     missing_samples: int
 
 
-@dataclass
-class _Lockstep:
-    """The state every channel shares in lockstep; ``samples``: received and released by each
-    since the channels' own counters were last brought up to date."""
-
-    expect_ns: int
-    expect_seq: int
-    idx: int
-    phase_ns: int
-    samples: int = 0
-
-
 def nonfinite_rows(names: Sequence[str], rows: np.ndarray) -> list[str]:
     """Names of the rows holding a NaN or an infinity."""
     bad = ~np.isfinite(rows).all(axis=1)
     return [names[k] for k in np.flatnonzero(bad)]
-
-
-@dataclass
-class _Channel:
-    pieces: deque = field(default_factory=deque)  # [grid start index, values], contiguous
-    expect_ns: int | None = None
-    expect_seq: int = 0
-    expect_idx: int = 0
-    received: int = 0
-    released: int = 0
-    dropped: int = 0
-    phase_ns: int = 0
-
-    def first_index(self) -> int | None:
-        return self.pieces[0][0] if self.pieces else None
-
-    def covered_until(self, start: int) -> int:
-        """End (exclusive) of the contiguous data from ``start``; ``start`` when none."""
-        end = start
-        for s, v in self.pieces:
-            if s > end:
-                break
-            end = max(end, s + v.shape[0])
-        return end
-
-    def drop_before(self, index: int) -> int:
-        n = 0
-        while self.pieces and self.pieces[0][0] < index:
-            s, v = self.pieces[0]
-            cut = min(index - s, v.shape[0])
-            n += cut
-            if cut == v.shape[0]:
-                self.pieces.popleft()
-            else:
-                self.pieces[0] = [index, v[cut:]]
-        self.dropped += n
-        return n
-
-    def drop_from(self, index: int) -> int:
-        """Drop the pending samples at grid indices >= ``index`` (counted)."""
-        n = 0
-        while self.pieces and self.pieces[-1][0] + self.pieces[-1][1].shape[0] > index:
-            s, v = self.pieces[-1]
-            keep = max(index - s, 0)
-            n += v.shape[0] - keep
-            if keep == 0:
-                self.pieces.pop()
-            else:
-                self.pieces[-1] = [s, v[:keep]]
-        self.dropped += n
-        return n
-
-    def take(self, start: int, stop: int) -> np.ndarray:
-        parts = []
-        while self.pieces and self.pieces[0][0] < stop:
-            s, v = self.pieces[0]
-            k = min(stop - s, v.shape[0])
-            parts.append(v[:k])
-            if k == v.shape[0]:
-                self.pieces.popleft()
-            else:
-                self.pieces[0] = [s + k, v[k:]]
-        out = parts[0] if len(parts) == 1 else np.concatenate(parts)
-        self.released += out.shape[0]
-        return out
 
 
 class ChannelAligner:
@@ -229,26 +159,27 @@ class ChannelAligner:
         # channels' own state is brought up to date (_sync) only when something else comes.
         self._lock: _Lockstep | None = None
         self._plans: dict[tuple[str, ...], tuple[list[int], slice | list[int] | None]] = {}
+        self._round: Round | None = None  # blocks gathered in lockstep (update)
 
     # -- counters ----------------------------------------------------------------------------
     @property
     def received(self) -> dict[str, int]:
-        self._sync()
+        self._settle()
         return {n: c.received for n, c in self._ch.items()}
 
     @property
     def released(self) -> dict[str, int]:
-        self._sync()
+        self._settle()
         return {n: c.released for n, c in self._ch.items()}
 
     @property
     def dropped(self) -> dict[str, int]:
-        self._sync()
+        self._settle()
         return {n: c.dropped for n, c in self._ch.items()}
 
     @property
     def pending(self) -> dict[str, int]:
-        self._sync()
+        self._settle()
         return {n: sum(v.shape[0] for _, v in c.pieces) for n, c in self._ch.items()}
 
     @property
@@ -270,12 +201,26 @@ class ChannelAligner:
             c.phase_ns = lock.phase_ns
         lock.samples = 0
 
+    def _settle(self) -> None:
+        """Bring the channels' own state up to date (for a counter read): a round being
+        gathered is placed block by block, which leaves lockstep; otherwise it is kept."""
+        if self._round is not None:
+            self._leave_lockstep()
+        else:
+            self._sync()
+
     def _leave_lockstep(self) -> None:
+        """Leave lockstep: every channel's own state brought up to date, and a round being
+        gathered placed block by block (:meth:`_place`), as it would have been without it."""
+        blocks = self._round.blocks if self._round is not None else ()
+        self._round = None
         self._sync()
         self._lock = None
+        for b in blocks:
+            self._place(b)
 
     def _try_lockstep(self) -> None:
-        if self._gaps or self._next is None:
+        if self._lock is not None or self._gaps or self._next is None:
             return
         first = next(iter(self._ch.values()))
         key = (first.expect_ns, first.expect_seq, first.expect_idx)
@@ -291,9 +236,58 @@ class ChannelAligner:
 
     # -- input -------------------------------------------------------------------------------
     def update(self, block: SampleBlock) -> ChannelAligner:
-        """Place one block and release what every channel now covers."""
+        """Place one block and release what every channel now covers.
+
+        In lockstep, a block that continues it is gathered into a :class:`Round` instead; when
+        every channel's block of that time is in, the round is released as one (channels, n)
+        array: the frame placing each block would release, with no step per channel."""
         if self._lock is not None:
+            if self._gather(block):
+                return self
             self._leave_lockstep()
+        self._place(block)
+        ch = self._ch[block.channel]
+        if self._next == ch.expect_idx and not ch.pieces:
+            self._try_lockstep()  # this block completed a release: every channel may be level
+        return self
+
+    def _gather(self, block: SampleBlock) -> bool:
+        """Put ``block`` in the round when it continues the lockstep; False when it does not."""
+        lock = self._lock
+        k = self._index.get(block.channel)
+        if (k is None or block.seq != lock.expect_seq or not block.values.shape[0]
+                or abs(block.start_ns - lock.expect_ns) > 0.5e9 / self.rate_hz
+                or abs(block.rate_hz - self.rate_hz) > 1e-9 * self.rate_hz
+                or self._round is not None and not self._round.takes(k, block)):
+            return False
+        values = block.values
+        # v·v is finite when every sample is (and |v| < 1e154): one pass, where isfinite is two
+        if not math.isfinite(values.dot(values)) and not np.isfinite(values).all():
+            raise DataError(f"channel {block.channel!r}: block seq {block.seq} has non-finite "
+                            "samples")
+        if self._round is None:
+            self._round = Round(len(self._names), block)
+        if self._round.add(k, block):
+            rows, self._round = self._round.rows, None
+            self._release_whole(rows, block.start_ns, block.end_ns, block.seq)
+        return True
+
+    def _release_whole(self, rows: np.ndarray, start_ns: int, end_ns: int, seq: int) -> None:
+        """Release ``rows`` (channels, n), every channel's samples from ``start_ns`` to
+        ``end_ns`` with sequence number ``seq``, as the next frame of the lockstep."""
+        lock = self._lock
+        n, start = rows.shape[1], lock.idx
+        lock.phase_ns = start_ns - self.grid_time(start)
+        if n:
+            self._out.append(AlignedFrame(self.grid_time(start), self.rate_hz, start,
+                                          Rows(self._names_t, rows, self._index)))
+            lock.idx += n
+            self._next = lock.idx
+        lock.samples += n
+        lock.expect_ns, lock.expect_seq = end_ns, seq + 1
+
+    def _place(self, block: SampleBlock) -> None:
+        """Place one block on its channel (not in lockstep) and release what can be."""
         ch = self._ch.get(block.channel)
         if ch is None:
             raise DataError(f"block of unknown channel {block.channel!r} (aligner has "
@@ -337,7 +331,7 @@ class ChannelAligner:
             ch.expect_ns, ch.expect_seq, ch.expect_idx = block.end_ns, block.seq + 1, end_idx
             ch.phase_ns = block.start_ns - self.grid_time(idx)
             self._release()
-            return self
+            return
         if values.shape[0]:
             ch.pieces.append([idx, values])
         ch.phase_ns = block.start_ns - self.grid_time(idx)
@@ -346,9 +340,8 @@ class ChannelAligner:
             if values.shape[0]:
                 self._waiting.discard(block.channel)  # its data now reaches past _next
             if self._waiting:
-                return self  # still held back: nothing to release
+                return  # still held back: nothing to release
         self._release()
-        return self
 
     def update_frame(self, frame: FrameBlock) -> ChannelAligner:
         """Place a frame: its rows of this aligner's channels (other rows are not looked at).
@@ -367,22 +360,15 @@ class ChannelAligner:
             plan = self._plans[frame.channels] = (sorted(rows), whole)  # slow path: frame order
         rows, whole = plan
         lock = self._lock
-        if (whole is not None and lock is not None and frame.seq == lock.expect_seq
+        if (whole is not None and lock is not None and self._round is None
+                and frame.seq == lock.expect_seq
                 and abs(frame.start_ns - lock.expect_ns) <= 0.5e9 / self.rate_hz
                 and abs(frame.rate_hz - self.rate_hz) <= 1e-9 * self.rate_hz):
             values = frame.values[whole]
             if not np.isfinite(values).all():
                 raise DataError(f"frame of {frame.source!r}: seq {frame.seq} has non-finite "
                                 f"samples in {nonfinite_rows(self._names, values)[:5]}")
-            n, start = values.shape[1], lock.idx
-            lock.phase_ns = frame.start_ns - self.grid_time(start)
-            if n:
-                self._out.append(AlignedFrame(self.grid_time(start), self.rate_hz, start,
-                                              Rows(self._names_t, values, self._index)))
-                lock.idx += n
-                self._next = lock.idx
-            lock.samples += n
-            lock.expect_ns, lock.expect_seq = frame.end_ns, frame.seq + 1
+            self._release_whole(values, frame.start_ns, frame.end_ns, frame.seq)
             return self
         for k in rows:
             self.update(frame.block(k))

@@ -93,6 +93,7 @@ class PassagePipeline:
         self._temperature: dict[str, tuple[float, int]] = {}  # T: channel → (sum, n)
         self.params = params or detect_params(site)
         self.channels = channels or [*site_channels(site), *measured_load_channels(site)]
+        self._aligned = frozenset(self.channels)
         self.on_result = on_result or (lambda r: None)
         self.counters = PassageCounters()
         self._reported = 0  # passages reported so far, any outcome: their numbers
@@ -115,12 +116,11 @@ class PassagePipeline:
         c = self.counters
         if block.channel.startswith("T:") and block.n:
             self._add_temperature(block.channel, block.values)
-        if block.channel not in self.channels:
+        if block.channel not in self._aligned:
             c.ignored_blocks += 1
             return
-        c.add_block(block.channel, block.n)
-        self._align(block, lambda al: al.update(block),
-                    f"block seq {block.seq} of {block.channel!r}")
+        c.add_block(block.channel, block.values.shape[0])
+        self._align(block, ChannelAligner.update)
 
     def feed_frame(self, frame: FrameBlock) -> None:
         """Feed one device's frame: the same as feeding each of its rows as a block (seq = the
@@ -139,24 +139,26 @@ class PassagePipeline:
         if not plan.used:
             return
         c.add_frame(plan.used, frame.n)
-        self._align(frame, lambda al: al.update_frame(frame),
-                    f"frame seq {frame.seq} of {frame.source!r}")
+        self._align(frame, ChannelAligner.update_frame)
 
     def _add_temperature(self, channel: str, values: np.ndarray) -> None:
         # Temperature: slow, not aligned; its mean since the last passage goes with the next.
         total, n = self._temperature.get(channel, (0.0, 0))
         self._temperature[channel] = (total + float(values.sum()), n + values.size)
 
-    def _align(self, item: SampleBlock | FrameBlock, update, what: str) -> None:
-        """Advance the data clock, hand ``item`` to the aligner (``update``) and its released
-        frames to the assembler; a refusal restarts the stages (see :meth:`feed_block`)."""
+    def _align(self, item: SampleBlock | FrameBlock, update) -> None:
+        """Advance the data clock, hand ``item`` to the aligner (``update(aligner, item)``) and
+        its released frames to the assembler; a refusal restarts the stages (see
+        :meth:`feed_block`)."""
         self._clock_ns = max(self._clock_ns or item.end_ns, item.end_ns)
         try:
             if self._aligner is None:
                 self._aligner = ChannelAligner(self.channels, item.rate_hz)
-            update(self._aligner)
+            update(self._aligner, item)
             self._assemble()
         except (BridgeidError, ValueError, IndexError, ArithmeticError) as exc:
+            what = (f"frame seq {item.seq} of {item.source!r}" if isinstance(item, FrameBlock)
+                    else f"block seq {item.seq} of {item.channel!r}")
             self._restart(f"{what} refused: {type(exc).__name__}: {exc}")
         self._collect()
 

@@ -37,6 +37,14 @@ class FullScanAligner(ChannelAligner):
     def _waiting(self, value) -> None:
         pass
 
+class BlockByBlockAligner(ChannelAligner):
+    """The aligner that places every block on its own channel: no round is gathered in
+    lockstep (the reference the rounds are tested against)."""
+
+    def _gather(self, block) -> bool:
+        return False
+
+
 def detect_passages_reference(
     t0_ns: int,
     rate_hz: float,
