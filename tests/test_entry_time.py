@@ -48,9 +48,9 @@ def test_streamed_vehicles_are_placed_where_they_entered(seed):
     placed = [(r["t0_ns"] - T0) / 1e9 + r["vehicles"][0]["entry_time"] for r in results]
     truth = [site.simulation.pre + v.entry_time for v in series.vehicles]
     onsets = [(r["window_ns"]["onset"] - T0) / 1e9 for r in results]
-    # Within one sample of the truth (the quasi-static template is about 4 ms late; the loop
-    # fits the rest, below); the onset is 80–90 ms late.
-    assert np.max(np.abs(np.subtract(placed, truth))) < 1.0 / RATE, (placed, truth)
+    # Within a tenth of a sample of the truth (the plain quasi-static template was 4.3 ms
+    # late here: see the next test); the onset is 80–90 ms late.
+    assert np.max(np.abs(np.subtract(placed, truth))) < 0.1 / RATE, (placed, truth)
     assert np.min(np.subtract(onsets, truth)) > 0.05, (onsets, truth)
 
 
@@ -72,6 +72,32 @@ def test_the_loop_fits_the_entry_placed_from_the_response(seed):
         shift, sd = fitted["params"]["entry_shift"], fitted["params_std"]["entry_shift"]
         err = (r["t0_ns"] - T0) / 1e9 + r["vehicles"][0]["entry_time"] + shift - t_true
         assert abs(err) < min(3 * sd, 1e-3), (err, sd)
+
+
+@pytest.mark.parametrize(("spans", "sensors", "speed", "rate", "plain_ms"), [
+    ((24.0,), (6.0, 12.0, 18.0), 15.0, 100.0, 4.23),
+    ((24.0,), (6.0, 12.0, 18.0), 25.0, 1000.0, 3.24),
+    ((12.0,), (3.0, 6.0, 9.0), 20.0, 500.0, 0.57),
+    ((20.0, 20.0), (10.0, 30.0), 15.0, 200.0, 1.29),
+    ((40.0,), (10.0, 20.0), 10.0, 100.0, 6.33),
+])
+def test_the_dynamic_response_places_the_vehicle_where_it_entered(spans, sensors, speed, rate,
+                                                                  plain_ms):
+    """Noise-free dynamic response (modal simulation, ζ = 2 %): matched against the plain
+    quasi-static template, the vehicle was placed ``plain_ms`` late (the free vibration and the
+    damping's lag); with the low-passed record and the damping correction, within 1 ms (under
+    0.1 ms on all but the 40 m span at f₁ = 1.4 Hz: 0.85 ms)."""
+    vehicles = [("T", speed, 1.0, 1.0, [(1.5e5, 0.0), (2.5e5, 4.5)])]
+    sim = (f"\n[simulation]\nrate_hz = {rate}\npre = 5.0\nnoise_std = 1e-12\npassages = 1\n"
+           "interval = 25.0\nseed = 1\n")
+    site = parse_site(site_toml(spans=spans, sensors=sensors, vehicles=vehicles) + sim, "<s>")
+    series = passage_series(site)
+    truth = site.simulation.pre + series.vehicles[0].entry_time
+    a = int((truth - 3.0) * rate)
+    record = {s.channel: series.signals[s.channel][a:int((truth + 10.0) * rate)]
+              for s in site.sensors}
+    entry = entry_from_response(site, rate, record, int(1.5 * rate), int(3.3 * rate))
+    assert abs(entry + a / rate - truth) < 1e-3, (entry + a / rate - truth, plain_ms)
 
 
 def test_nothing_to_match_gives_no_entry():

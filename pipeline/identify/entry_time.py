@@ -20,16 +20,37 @@ time), the correlation weighs each sensor by its noise σ_j. Computed for every 
 FFT correlation on block means of the record down to MATCH_RATE_HZ (the template cached per
 site and rate), refined between shifts by a parabola through the peak. The search
 runs over the entries that put the vehicle on the structure at the onset.
+
+The measured response is dynamic, the quasi-static template is not: matched as they are, the
+free vibration the vehicle sets off (it starts at the entry and rings after it, so it does not
+cancel) and the damping's lag placed the vehicle 4.2 ms late on a 24 m span at f₁ = 3.9 Hz
+(ζ = 2 %, 15 m/s). So, when the site declares its design EI (which gives f₁): the record is
+low-passed at FC_RATIO·f₁ (zero-phase Butterworth, which moves nothing in time) before the
+match, and the template carries the first-order damping correction of the closed loop's
+forward model (pipeline/loop/forward.py),
+
+    p_j(t) −= Σ_n ψ_jn (2ζ/ω_n³) ṗ_n(t)        (ψ_jn: sensor j's reading of mode n,
+                                                 p_n = φ_nᵀ f(t): the modal load, N_MODES modes)
+
+On that span the vehicle is then placed 0.07 ms early without noise, within ±0.35 ms with
+50 µm of noise at 100 Hz (``tests/test_entry_time.py``). Without a design EI, f₁ is unknown
+and the plain template is matched.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import scipy.signal
 from scipy.fft import irfft, next_fast_len, rfft
 
 from pipeline.core.config import SiteConfig
-from pipeline.structure.beam import path_response
-from pipeline.structure.influence import clamped_end_moment, influence_lines
+from pipeline.structure.beam import Beam, eigenmodes, path_response
+from pipeline.structure.influence import (
+    InfluenceLine,
+    clamped_end_moment,
+    influence_lines,
+    sensor_load_vectors,
+)
 from pipeline.structure.site_model import site_beam
 
 #: The match runs on block means of the record down to this rate at most (Hz): the template is
@@ -37,19 +58,32 @@ from pipeline.structure.site_model import site_beam
 #: between samples; the cost no longer grows with the DAQ's rate.
 MATCH_RATE_HZ = 200.0
 
-_TEMPLATES: dict[tuple[int, float, int], tuple[SiteConfig, np.ndarray, list[str]]] = {}
+#: Low-pass cut-off of the record before the match, as a fraction of f₁ (the closed loop's).
+FC_RATIO = 0.5
+#: Butterworth order of that low-pass (applied forwards and backwards).
+LP_ORDER = 4
+#: Record filtered beyond the matched segment, each side: periods of the low-pass cut-off.
+EDGE_PERIODS = 3.0
+#: Modes in the template's damping correction.
+N_MODES = 3
+
+_TEMPLATES: dict[tuple[int, float, int],
+                 tuple[SiteConfig, np.ndarray, list[str], float | None]] = {}
 
 
-def _template(site: SiteConfig, rate_hz: float, q: int) -> tuple[np.ndarray, list[str]]:
-    """(n_sensors, K) quasi-static response to the declared vehicles entering at t = 0 (the
-    first declared one; the others at their declared delays), at the centres of blocks of
-    ``q`` samples at ``rate_hz``, and the channel name of each row. Cached per site and rate:
-    it depends on nothing the passage measured."""
+def _template(site: SiteConfig, rate_hz: float, q: int
+              ) -> tuple[np.ndarray, list[str], float | None]:
+    """(n_sensors, K) response to the declared vehicles entering at t = 0 (the first declared
+    one; the others at their declared delays), at the centres of blocks of ``q`` samples at
+    ``rate_hz``, the channel name of each row, and f₁ (Hz) of the design structure (None
+    without a design EI: then the response is the quasi-static one alone). Cached per site and
+    rate: it depends on nothing the passage measured."""
     key = (id(site), float(rate_hz), q)
     hit = _TEMPLATES.get(key)
     if hit is not None and hit[0] is site:
-        return hit[1], hit[2]
-    beam = site_beam(site, 1.0)
+        return hit[1], hit[2], hit[3]
+    designed = site.structure.EI_design is not None
+    beam = site_beam(site)  # at the design EI (1 without one: the shape is the same)
     lines = influence_lines(beam, list(site.sensors))
     U = np.stack([ln.u for ln in lines], axis=1)
     L = site.structure.length
@@ -57,6 +91,8 @@ def _template(site: SiteConfig, rate_hz: float, q: int) -> tuple[np.ndarray, lis
     end = max(v.entry_time - first + (L + v.length) / v.speed for v in site.vehicles)
     t = (np.arange(int(np.ceil(end * rate_hz / q)) + 1) * q + 0.5 * (q - 1)) / rate_hz
     P = np.zeros((len(lines), t.size))
+    modes = eigenmodes(beam, min(N_MODES, beam.n_dof - 2)) if designed else None
+    pm = np.zeros((t.size, 0 if modes is None else modes.omega.size))
     for v in site.vehicles:
         for a in v.axles:
             s = v.speed * (t - (v.entry_time - first)) - a.offset
@@ -65,15 +101,42 @@ def _template(site: SiteConfig, rate_hz: float, q: int) -> tuple[np.ndarray, lis
                 continue
             load = v.lateral_factor * a.load
             P[:, on] += load * path_response(beam, s[on], np.ones(on.size), U).T
-            for j, line in enumerate(lines):
-                if line.corr_scale:  # a strain gauge's local term (pipeline/structure/influence.py)
-                    P[j, on] += load * line.corr_scale * clamped_end_moment(
-                        beam, line.element, line.end, s[on])
+            _add_gauge_terms(P, beam, lines, s[on], on, load)
+            if modes is not None:
+                pm[on] += load * path_response(beam, s[on], np.ones(on.size), modes.shapes)
+    f1 = None
+    if modes is not None:
+        Q, _ = sensor_load_vectors(beam, list(site.sensors))
+        psi = Q.T @ modes.shapes  # (n_sensors, n_modes): each sensor's reading of each mode
+        zeta = site.structure.damping_ratio
+        P -= ((np.gradient(pm, q / rate_hz, axis=0) if t.size > 1 else pm * 0.0)
+              @ ((2.0 * zeta / modes.omega**3)[:, None] * psi.T)).T
+        f1 = float(modes.omega[0] / (2.0 * np.pi))
     names = [s.channel for s in site.sensors]
     if len(_TEMPLATES) > 16:
         _TEMPLATES.clear()
-    _TEMPLATES[key] = (site, P, names)
-    return P, names
+    _TEMPLATES[key] = (site, P, names, f1)
+    return P, names, f1
+
+
+def _add_gauge_terms(P: np.ndarray, beam: Beam, lines: list[InfluenceLine], s: np.ndarray,
+                     on: np.ndarray, load: float) -> None:
+    """A strain gauge's local term (pipeline/structure/influence.py) at samples ``on``."""
+    for j, line in enumerate(lines):
+        if line.corr_scale:
+            P[j, on] += load * line.corr_scale * clamped_end_moment(beam, line.element,
+                                                                    line.end, s)
+
+
+def _lowpass(f1_hz: float | None, rate_hz: float, y: np.ndarray) -> np.ndarray:
+    """``y`` (rows) low-passed at FC_RATIO·f₁, zero-phase; as it is when f₁ is unknown, the
+    cut-off is not below the match rate's Nyquist band or ``y`` is too short to pad."""
+    if f1_hz is None or not FC_RATIO * f1_hz < 0.45 * rate_hz:
+        return y
+    sos = scipy.signal.butter(LP_ORDER, FC_RATIO * f1_hz, fs=rate_hz, output="sos")
+    if y.shape[-1] <= 3 * (2 * sos.shape[0] + 1):
+        return y
+    return scipy.signal.sosfiltfilt(sos, y, axis=-1)
 
 
 def _block_means(y: np.ndarray, q: int) -> np.ndarray:
@@ -90,7 +153,7 @@ def entry_from_response(site: SiteConfig, rate_hz: float, channels: dict[str, np
     if not site.vehicles:
         return None
     q = max(1, int(rate_hz // MATCH_RATE_HZ))
-    P, names = _template(site, rate_hz, q)
+    P, names, f1 = _template(site, rate_hz, q)
     K = P.shape[1]
     onset_c = onset // q  # the block holding the onset
     lo, hi = onset_c - (K - 1), onset_c  # the vehicle is on the structure at the onset
@@ -103,14 +166,18 @@ def entry_from_response(site: SiteConfig, rate_hz: float, channels: dict[str, np
     a, b = max(0, lo), min(n, hi + K)
     if b <= a:
         return None
+    # The low-pass runs over a margin of record either side (what there is of it), so that its
+    # edges, where it is not zero-phase, stay off the segment matched.
+    margin = 0 if f1 is None else int(np.ceil(EDGE_PERIODS / (FC_RATIO * f1) * rate_hz / q))
+    a2, b2 = max(0, a - margin), min(n, b + margin)
     rows, segments, sigmas = [], [], []
     for p, y in used:
         quiet = y[:n_pre] if n_pre >= 8 else y[:1]
         quiet_c = _block_means(quiet, q)  # σ of a block mean: the noise the match sees
         sigmas.append(float(np.std(quiet_c)) if quiet_c.size >= 8 else 0.0)
-        segments.append(_block_means(y[a * q:b * q], q) - np.median(quiet))
+        segments.append(_block_means(y[a2 * q:b2 * q], q) - np.median(quiet))
         rows.append(p)
-    Y = np.stack(segments)
+    Y = _lowpass(f1, rate_hz / q, np.stack(segments))[:, a - a2:b - a2]
     T = np.stack(rows)
     m = next_fast_len(Y.shape[1] + K - 1, real=True)
     # Full correlation of the segment with each template (a convolution with it reversed):
