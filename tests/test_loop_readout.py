@@ -8,9 +8,10 @@ import pytest
 
 from pipeline.core.config import parse_site
 from pipeline.identify.record import identify_passage
-from pipeline.loop.effects import _grid_columns, library
+from pipeline.loop.effects import library
 from pipeline.loop.forward import ForwardModel, lowpass_sos
 from pipeline.loop.readout import ROW_CHUNK, gradient_matrix, time_gradient
+from pipeline.loop.start_grid import grid_columns
 from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
 from pipeline.sim.scenario import simulate_site
 from tests.support.field import field_passage
@@ -117,9 +118,66 @@ def test_other_traffic_start_grid_read_by_T_is_the_filtered_one():
     U, _, _ = p.fields(p.base_state(p.EI0))
     nodes = [(p.t[0] - 0.5, 10.0), (p.window.start, 15.0), (p.window.start + 0.2, 28.0),
              (p.t[-1] + 1.0, 6.0)]  # the last never reaches the beam
-    read = _grid_columns(p, nodes, U)
+    read = grid_columns(p, nodes, U)
     p.readout.usable = False
-    plain = _grid_columns(p, nodes, U)
+    plain = grid_columns(p, nodes, U)
     assert np.abs(read).max() > 0 and not np.any(read[:, -1])
     np.testing.assert_allclose(read, plain, rtol=0, atol=1e-10 * np.abs(plain).max())
 
+
+
+def test_moved_tracks_read_on_a_coarse_grid_match_every_sample():
+    """At 1 kHz a moved track (speed_profile, other_traffic) is computed on every m-th sample
+    (m = 9 here) and read through T folded with the cubic interpolation: against every sample,
+    0.0007 and 0.0012 σ apart on the W₀ rows, 0.028 and 0.013 σ on the time rows (bounded
+    here at 0.005 and 0.05 σ); the start grid's columns 2·10⁻⁵ of their size apart. Tracks on
+    the beam at the record's ends are read at every sample: no difference."""
+    from pipeline.sim.scenario import SimulationOptions
+
+    site = parse_site(site_toml(spans=(20.0, 24.0), sensors=(8.0, 30.0)), "<coarse>")
+    rec = simulate_site(site, SimulationOptions(rate_hz=1000.0, pre=3.0, tail=6.0,
+                                                noise_std=2e-5, seed=5))
+    ident = identify_passage(site, rec.t, rec.channels)
+    p = ForwardModel.build(site, rec.t, rec.channels, ident)
+    ro = p.readout
+    m = ro.coarse_step
+    assert m >= 5 and ro.usable
+    worst = {}
+    for name, st in _states(p):
+        if not any(not ro.own(tr) for tr in st.tracks):
+            continue
+        ro._structures.clear()
+        ro.coarse_step = 1
+        exact = p.residual_vector(st)
+        ro._structures.clear()
+        ro.coarse_step = m
+        got = p.residual_vector(st)
+        d = np.abs(got - exact)
+        w0, td = d[:p.n_sensors].max(), d[p.n_sensors:].max()
+        worst[name] = max(worst.get(name, 0.0), td)
+        assert w0 < 5e-3 and td < 0.05, (name, w0, td)
+    assert set(worst) == {"speed_profile", "other_traffic"}
+    assert ro._coarse is not None  # the folded matrices were used
+    U, _, _ = p.fields(p.base_state(p.EI0))
+    nodes = [(p.window.start - 0.4, 10.0), (p.window.start + 0.2, 15.0),
+             (p.window.start + 0.2013, 15.0), (p.t[0] - 0.5, 20.0)]  # a shift, off the grid, cut
+    coarse = grid_columns(p, nodes, U)
+    ro.coarse_step = 1
+    exact = grid_columns(p, nodes, U)
+    assert np.all(np.abs(exact).max(axis=0) > 0)  # every node reaches the beam
+    np.testing.assert_allclose(coarse, exact, rtol=0, atol=1e-3 * np.abs(exact).max())
+
+
+def test_the_start_grid_finds_the_samples_on_the_beam_as_the_comparison_does():
+    from pipeline.loop.start_grid import _on_beam
+
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        n = int(rng.integers(2, 500))
+        dt = float(rng.choice([1e-3, 1 / 512, 0.01]))
+        t = rng.uniform(-5, 5) + np.arange(n) * dt
+        v, te = rng.uniform(3, 40), rng.uniform(t[0] - 3, t[-1] + 1)
+        ends = np.array([0.0, rng.uniform(5, 70)])
+        s = v * (t - te)
+        np.testing.assert_array_equal(_on_beam(t, v, te, ends),
+                                      np.nonzero((s >= ends[0]) & (s <= ends[1]))[0])

@@ -12,15 +12,14 @@ enter as g/EI only, so they cannot be told apart; the report says so instead of 
 
 from __future__ import annotations
 
-import math
 from functools import partial
 
 import numpy as np
 
 from pipeline.loop.effect_base import GAIN_NOTE, MIN_QUIET_SAMPLES, Effect, Param, derived
 from pipeline.loop.effects_deck import ClampedEnds, LoadDistribution, gauge_lines
+from pipeline.loop.start_grid import grid_columns
 from pipeline.sim.tracks import AxleTrack
-from pipeline.structure.beam import path_response
 
 __all__ = ["EFFECT_NAMES", "GAIN_NOTE", "Effect", "Param", "gauge_lines", "library"]
 
@@ -355,72 +354,13 @@ class OtherTraffic(Effect):
                 nodes.append((te, v))
         if not nodes:
             return super().starts(p, state, residual)
-        J = _grid_columns(p, nodes, U)
+        J = grid_columns(p, nodes, U)
         num = J.T @ residual
         den = np.einsum("ig,ig->g", J, J)
         P = -num / np.where(den > 0, den, np.inf)
         gain = np.where(P > 0, num**2 / np.where(den > 0, den, np.inf), 0.0)
         best = np.argsort(gain)[::-1][:3]
         return [np.array([nodes[g][0], nodes[g][1], max(P[g], 1.0)]) for g in best]
-
-
-def _grid_columns(p, nodes: list[tuple[float, float]], U: np.ndarray) -> np.ndarray:
-    """Jacobian columns of other_traffic's start grid, (n_s (1 + n_td), n_nodes): the residual's
-    derivative in the load of a unit axle entering at te (s) at v (m/s), W₀ rows then the time
-    rows sensor-major (quasi-static: U the sensor fields). Each node's response is gathered
-    where its axle is on the beam and read there by T's columns (pipeline.loop.readout); without
-    a usable readout it is filtered at full rate, a chunk of nodes at a time (all at once would
-    hold n_t × n_s × n_grid floats: over a GB for a minute at 200 Hz)."""
-    n_s = p.n_sensors
-    ones = np.ones(len(p.t))
-    if p.readout.usable:
-        Tt = p.readout.Tt
-        J = np.zeros((n_s * (1 + p.n_td), len(nodes)))
-        for g, read in _grid_reads(p, nodes, U, Tt):
-            J[:n_s, g] = -read[:, 0] / p.W_std
-            J[n_s:, g] = -(read[:, 1:] / p.sigma_td[:, None]).ravel()
-        return J
-    blocks = []
-    for k in range(0, len(nodes), 32):
-        R = np.stack([path_response(p.beam, v * (p.t - te), ones, U)
-                      for te, v in nodes[k:k + 32]], axis=2)  # (n_t, n_s, chunk)
-        blocks.append(np.concatenate([
-            -np.einsum("t,tsg->sg", p.weights, R) / p.W_std[:, None],
-            -(p.lowpass_columns(R)[p.td_index] / p.sigma_td[None, :, None]).transpose(
-                1, 0, 2).reshape(-1, R.shape[2])], axis=0))
-    return np.concatenate(blocks, axis=1)
-
-
-def _grid_reads(p, nodes: list[tuple[float, float]], U: np.ndarray, Tt: np.ndarray):
-    """(node index, T-read (n_s, 1 + n_td)) of each grid node's unit axle that is on the beam
-    inside the record. The nodes of one speed whose entries differ by whole samples are time
-    shifts of one response: it is evaluated once per speed, on the samples (extended beyond
-    the record) of a whole crossing, and each node reads its shifted rows; any other node is
-    evaluated on its own."""
-    ends = p.beam.nodes[[0, -1]]
-    t0, dt, n_t = float(p.t[0]), p.dt, len(p.t)
-    by_speed: dict[float, list[tuple[int, float]]] = {}
-    for g, (te, v) in enumerate(nodes):
-        by_speed.setdefault(v, []).append((g, te))
-    for v, group in by_speed.items():
-        te0 = group[0][1]
-        j0 = math.floor((te0 + ends[0] / v - t0) / dt) - 1
-        j1 = math.ceil((te0 + ends[1] / v - t0) / dt) + 2
-        s = v * (t0 + np.arange(j0, j1) * dt - te0)
-        base = path_response(p.beam, s, np.ones(len(s)), U)  # (j1 − j0, n_s), 0 off the beam
-        for g, te in group:
-            k = (te - te0) / dt
-            if abs(k - round(k)) > 1e-6:
-                s_g = v * (p.t - te)
-                on = np.nonzero((s_g >= ends[0]) & (s_g <= ends[1]))[0]
-                if len(on):
-                    a, b = on[0], on[-1] + 1
-                    yield g, path_response(p.beam, s_g[a:b], np.ones(b - a), U).T @ Tt[a:b]
-                continue
-            a, b = j0 + round(k), j1 + round(k)
-            lo, hi = max(a, 0), min(b, n_t)
-            if hi > lo:
-                yield g, base[lo - a:hi - a].T @ Tt[lo:hi]
 
 
 def _equivalent_axle(t: np.ndarray, te: float, v: float, P: float) -> AxleTrack:

@@ -21,7 +21,12 @@ full-rate W₀ included (tests/test_loop_readout.py checks it against the plain 
 The rows of LP at td come from the filter's adjoint (:func:`pipeline.loop.zero_phase.filtfilt_rows`).
 A track the fit moves (speed_profile, other_traffic) is new at every evaluation: its part is
 computed on the samples where its axle is on the beam and read there, T's columns over that
-range. A time lag (effect time_lag) shifts the full-rate prediction by interpolation, which
+range. On a record sampled far above what T keeps (``COARSE_PER_FC``·f_c, at least
+``COARSE_MIN_HZ``), it is computed on every m-th sample only, and read through T folded with
+the cubic-convolution interpolation C from those samples to all (Keys, a = −½: exact for
+quadratics): T C, T G C and T G² C, built once. The interpolation's error is of order (h·f)³
+for content at f, with h = m/rate, and T low-passes it further: far below the model-error
+floor (tests/test_loop_readout.py measures it in σ units on a 1 kHz record). A time lag (effect time_lag) shifts the full-rate prediction by interpolation, which
 does not commute with the low-pass at the record's ends: a state with a lag is evaluated at
 full rate.
 So is every state when T does not pay or does not fit: when (1 + n_td)·n_dof exceeds
@@ -51,6 +56,29 @@ MAX_READ_ENTRIES = 12_500_000
 ROW_CHUNK = 64
 #: Structures whose read predictions are kept (finite differences in shares reuse one).
 MAX_STRUCTURES = 8
+#: A moved track is computed on a coarse grid of at least this rate (Hz) ...
+COARSE_MIN_HZ = 100.0
+#: ... and at least this many times the low-pass cut-off f_c.
+COARSE_PER_FC = 50.0
+
+
+def cubic_interpolation(n: int, m: int) -> scipy.sparse.csr_matrix:
+    """(n, n_c) matrix C of cubic-convolution interpolation (Keys, a = −½) from the samples
+    0, m, 2m, … to the samples 0 … n − 1: row t holds the weights of the four coarse samples
+    around t (those before 0 or past the record dropped: a moved track is read this way only
+    where it is off the beam near the record's ends, so they stand for zeros)."""
+    n_c = (n - 1) // m + 1
+    t = np.arange(n)
+    j = t // m
+    x = (t - j * m) / m  # position between coarse samples j and j + 1
+    w = np.stack([((-0.5 * x + 1.0) * x - 0.5) * x,          # Keys kernel at x + 1
+                  (1.5 * x - 2.5) * x * x + 1.0,             # at x
+                  ((-1.5 * x + 2.0) * x + 0.5) * x,          # at 1 − x
+                  (0.5 * x - 0.5) * x * x], axis=1)          # at 2 − x
+    cols = j[:, None] + np.arange(-1, 3)[None, :]
+    keep = (cols >= 0) & (cols < n_c)
+    rows = np.broadcast_to(t[:, None], cols.shape)
+    return scipy.sparse.csr_matrix((w[keep], (rows[keep], cols[keep])), shape=(n, n_c))
 
 
 def time_gradient(f: np.ndarray, dx: float) -> np.ndarray:
@@ -93,6 +121,10 @@ class Readout:
         self._sums: dict = {}
         self._structures: dict = {}
         self._shapes: dict = {}  # _shapes_of
+        #: Coarse step (samples) for moved tracks; 1 computes them at every sample.
+        rate = 1.0 / p.dt
+        self.coarse_step = max(1, int(rate / max(COARSE_MIN_HZ, COARSE_PER_FC * p.f_c) + 1e-9))
+        self._coarse: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         # The passage's own load paths (the arrays stay referenced by p.tracks).
         self._own = {(id(tr.s), id(tr.P)) for tr in p.tracks}
 
@@ -114,6 +146,17 @@ class Readout:
     def _apply(self, X) -> np.ndarray:
         """T X for a sparse (n_t, k) X, (1 + n_td, k), as (Xᵀ Tᵀ)ᵀ."""
         return np.asarray((X.T @ self.Tt).T)
+
+    @property
+    def coarse(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """((T C)ᵀ, (T G C)ᵀ, (T G² C)ᵀ), each (n_c, 1 + n_td), built on first use."""
+        if self._coarse is None:
+            Tt = self.Tt
+            C = cubic_interpolation(len(self.p.t), self.coarse_step)
+            GC = self._G @ C
+            self._coarse = tuple(np.ascontiguousarray(X.T @ Tt) for X in (C, GC,
+                                                                          self._G @ GC))
+        return self._coarse
 
     def _track(self, track) -> tuple[np.ndarray, ...]:
         """(T O, T G² O, T G O Φ, T(P m) per gauge) of one track at unit η."""
@@ -245,16 +288,35 @@ class Readout:
     def _read_moved(self, tr, U, V, EI_el, damp) -> np.ndarray:
         """T r of one moved track, from its samples on the beam padded by 3: the prediction is
         zero outside them and the time derivatives G, G² reach 1 and 2 samples out, so the
-        one-sided ends of the derivatives on the padded range fall on zeros, as on the record."""
+        one-sided ends of the derivatives on the padded range fall on zeros, as on the record.
+        With a coarse step m > 1, and the track off the beam for 2m samples at the record's
+        start and 3m at its end, from every m-th sample over its range and the coarse samples
+        around, read through the folded T C, T G C, T G² C (module docstring)."""
         p = self.p
         nodes = p.beam.nodes
         on = np.nonzero((tr.s >= nodes[0]) & (tr.s <= nodes[-1]))[0]
         if not len(on):
             return np.zeros((1 + p.n_td, p.n_sensors))
+        m = self.coarse_step
+        if m > 1 and on[0] >= 2 * m and on[-1] + 3 * m <= len(p.t) - 1:
+            # the coarse samples whose interpolation reaches the track's, all in the record
+            j = slice(on[0] // m - 1, on[-1] // m + 3)
+            qs, inert, pm = self._moved_parts(tr, np.arange(j.start, j.stop) * m, U, V, EI_el)
+            c0, c1, c2 = self.coarse
+            return c0[j].T @ qs - c2[j].T @ inert - (c1[j].T @ pm) @ damp
         a, b = max(on[0] - 3, 0), min(on[-1] + 4, len(p.t))
+        qs, inert, pm = self._moved_parts(tr, np.arange(a, b), U, V, EI_el)
+        dt = p.dt
+        r = qs - time_gradient(time_gradient(inert, dt), dt) - time_gradient(pm, dt) @ damp
+        return self.Tt[a:b].T @ r
+
+    def _moved_parts(self, tr, idx: np.ndarray, U, V, EI_el):
+        """(quasi-static reading, inertia field reading, modal loads) of a moved track at the
+        samples ``idx``."""
+        p = self.p
         n_s = p.n_sensors
-        s = tr.s[a:b]
-        load = tr.eta * np.broadcast_to(tr.P, tr.s.shape)[a:b]
+        s = tr.s[idx]
+        load = tr.eta * np.broadcast_to(tr.P, tr.s.shape)[idx]
         out = path_response(p.beam, s, load, np.concatenate([U, V, p.modes_shapes], axis=1),
                             self._shapes_of(s))
         qs = out[:, :n_s]
@@ -262,7 +324,4 @@ class Readout:
             if ce is not None:
                 qs[:, i] += (p.corr_z[i] / EI_el[ce[0]]) * load * clamped_end_moment(
                     p.beam, ce[0], ce[1], s)
-        dt = p.dt
-        r = qs - time_gradient(time_gradient(out[:, n_s:2 * n_s], dt), dt) - \
-            time_gradient(out[:, 2 * n_s:], dt) @ damp
-        return self.Tt[a:b].T @ r
+        return qs, out[:, n_s:2 * n_s], out[:, 2 * n_s:]
