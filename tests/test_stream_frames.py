@@ -137,3 +137,22 @@ def test_frame_block_checks_its_shape() -> None:
     with pytest.raises(ValueError, match="starts at"):
         FrameBlock.of_blocks("dev", [SampleBlock("a", T0, RATE, np.zeros(3), 0),
                                      SampleBlock("b", T0 + STEP, RATE, np.zeros(3), 0)])
+
+
+def test_the_same_refusal_frame_after_frame_is_logged_once_and_counted(caplog) -> None:
+    """Frames at a rate the detector cannot take (2.56 MHz: its envelope and reference windows
+    would exceed 2^20 and 2^21 samples) are each refused; the refusal is logged once."""
+    from pipeline.stream.identifier import PassagePipeline
+
+    site = demo_site(passages=1)
+    pipe = PassagePipeline(site, diagnose=False)
+    names = tuple(pipe.channels)
+    rate = 2.56e6
+    with caplog.at_level("WARNING", logger="pipeline.stream.identifier"):
+        for seq in range(5):
+            pipe.feed_frame(FrameBlock("dev", T0 + seq * 10 * 390, rate, names,
+                                       ("m",) * len(names), np.zeros((len(names), 10)), seq))
+    assert pipe.counters.errors == 5
+    assert "ConfigError" in pipe.last_error and "2560000" in pipe.last_error
+    logged = [r for r in caplog.records if "restarts its streaming stages" in r.getMessage()]
+    assert len(logged) == 1

@@ -174,8 +174,13 @@ class PassagePipeline:
         # Report the passage in progress (if any) as aborted, then start the stages afresh:
         # nothing is integrated across the block that could not be placed.
         self.counters.errors += 1
+        # The same refusal block after block (a rate the detector cannot take) is logged once,
+        # then counted (counters.errors): 16 x 2.56 MHz frames logged 8 lines a second.
+        why = reason.split(" refused: ", 1)[-1]
+        if why != self.last_error.split(" refused: ", 1)[-1]:
+            log.warning("pipeline restarts its streaming stages: %s (repeats of this refusal "
+                        "are counted, not logged)", reason)
         self.last_error = reason
-        log.warning("pipeline restarts its streaming stages: %s", reason)
         self._collect()
         if self._assembler.active:
             self.counters.aborted += 1
