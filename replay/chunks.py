@@ -75,9 +75,8 @@ def chunk_messages(f: IO[bytes], chunks: list[ChunkIndex],
     here, when its messages are reached; closing the iterator early stops the worker."""
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-chunks")
     ahead: deque[Future[list[Message]]] = deque()
-    todo = iter(chunks)
     try:
-        for ci in todo:
+        for ci in chunks:
             ahead.append(pool.submit(_load, f, ci, channel_ids, validate_crc))
             if len(ahead) > CHUNKS_AHEAD:
                 yield from ahead.popleft().result()

@@ -32,9 +32,11 @@ forward model (pipeline/loop/forward.py),
     p_j(t) −= Σ_n ψ_jn (2ζ/ω_n³) ṗ_n(t)        (ψ_jn: sensor j's reading of mode n,
                                                  p_n = φ_nᵀ f(t): the modal load, N_MODES modes)
 
-On that span the vehicle is then placed 0.07 ms early without noise, within ±0.35 ms with
-50 µm of noise at 100 Hz (``tests/test_entry_time.py``). Without a design EI, f₁ is unknown
-and the plain template is matched.
+On that span the vehicle is then placed 0.03–0.07 ms late without noise and within −0.15 to
++0.20 ms with 50 µm of noise at 100 Hz (three seeds, three passages each); on four other
+noise-free spans and speeds within 0.07 ms, and 0.85 ms on a 40 m span at f₁ = 1.4 Hz
+(``tests/test_entry_time.py``). Without a design EI, f₁ is unknown and the plain template is
+matched.
 """
 
 from __future__ import annotations
