@@ -26,9 +26,9 @@ range. On a record sampled far above what T keeps (``COARSE_PER_FC``·f_c, at le
 the cubic-convolution interpolation C from those samples to all (Keys, a = −½: exact for
 quadratics): T C, T G C and T G² C, built once. The interpolation's error is of order (h·f)³
 for content at f, with h = m/rate, and T low-passes it further: far below the model-error
-floor (tests/test_loop_readout.py measures it in σ units on a 1 kHz record). A time lag (effect time_lag) shifts the full-rate prediction by interpolation, which
-does not commute with the low-pass at the record's ends: a state with a lag is evaluated at
-full rate.
+floor (tests/test_loop_readout.py measures it in σ units on a 1 kHz record).
+A time lag (effect time_lag) shifts the full-rate prediction by interpolation, which does not
+commute with the low-pass at the record's ends: a state with a lag is evaluated at full rate.
 So is every state when T does not pay or does not fit: when (1 + n_td)·n_dof exceeds
 ``READ_RATIO``·n_t (a residual grid nearly as fine as the record, where reading the fields
 costs more than filtering the prediction) or T would hold more than ``MAX_READ_ENTRIES``.
