@@ -156,7 +156,8 @@ def series_points(passages: list[dict]) -> tuple[list[SeriesPoint], list[datetim
         per_sensor = {s["id"]: (float(s["EI"]), float(s["EI_std"]))
                       for s in p.get("per_sensor", [])}
         if on_deck:
-            EI, sd = _deck(p)[0]["EI"], _deck(p)[0]["EI_std"]
+            first_line = _deck(p)[0]
+            EI, sd = first_line["EI"], first_line["EI_std"]
         else:
             EI, sd = (p["EI_joint"], p["EI_joint_std"]) if "EI_joint" in p else (p["EI"],
                                                                                 p["EI_std"])

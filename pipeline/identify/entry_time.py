@@ -111,7 +111,8 @@ def _template(site: SiteConfig, rate_hz: float, q: int
         Q, _ = sensor_load_vectors(beam, list(site.sensors))
         psi = Q.T @ modes.shapes  # (n_sensors, n_modes): each sensor's reading of each mode
         zeta = site.structure.damping_ratio
-        P -= ((np.gradient(pm, q / rate_hz, axis=0) if t.size > 1 else pm * 0.0)
+        # (t has two samples at least: the crossing takes a time > 0)
+        P -= (np.gradient(pm, q / rate_hz, axis=0)
               @ ((2.0 * zeta / modes.omega**3)[:, None] * psi.T)).T
         f1 = float(modes.omega[0] / (2.0 * np.pi))
     names = [s.channel for s in site.sensors]

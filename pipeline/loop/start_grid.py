@@ -68,7 +68,6 @@ def _grid_reads(p, nodes: list[tuple[float, float]], U: np.ndarray):
             on = _on_beam(p.t, v, te, ends)
             if not len(on):
                 continue
-            s_g = v * (p.t[on[0]:on[-1] + 1] - te)
             k = (te - te0) / (m * dt)
             inside = on[0] >= 2 * m and on[-1] + 3 * m <= n_t - 1
             if m > 1 and not inside or abs(k - round(k)) > 1e-6:
@@ -78,7 +77,8 @@ def _grid_reads(p, nodes: list[tuple[float, float]], U: np.ndarray):
                     yield g, r.T @ read_t[j[0]:j[-1] + 1]
                 else:
                     a, b = on[0], on[-1] + 1
-                    yield g, path_response(p.beam, s_g, np.ones(b - a), U).T @ ro.Tt[a:b]
+                    yield g, path_response(p.beam, v * (p.t[a:b] - te), np.ones(b - a),
+                                           U).T @ ro.Tt[a:b]
                 continue
             a, b = j0 + round(k), j1 + round(k)
             lo, hi = max(a, 0), min(b, len(read_t))

@@ -231,6 +231,10 @@ class ChannelAligner:
                 return
         self._lock = _Lockstep(key[0], key[1], key[2], first.phase_ns)
 
+    def _at_rate(self, rate_hz: float) -> bool:
+        """Whether a block's or frame's rate is the aligner's (to 1e-9 of it)."""
+        return abs(rate_hz - self.rate_hz) <= 1e-9 * self.rate_hz
+
     def grid_time(self, index: int) -> int:
         return sample_time_ns(self._grid_t0, self.rate_hz, index)
 
@@ -257,7 +261,7 @@ class ChannelAligner:
         k = self._index.get(block.channel)
         if (k is None or block.seq != lock.expect_seq or not block.values.shape[0]
                 or abs(block.start_ns - lock.expect_ns) > 0.5e9 / self.rate_hz
-                or abs(block.rate_hz - self.rate_hz) > 1e-9 * self.rate_hz
+                or not self._at_rate(block.rate_hz)
                 or self._round is not None and not self._round.takes(k, block)):
             return False
         values = block.values
@@ -292,7 +296,7 @@ class ChannelAligner:
         if ch is None:
             raise DataError(f"block of unknown channel {block.channel!r} (aligner has "
                             f"{self._names})")
-        if abs(block.rate_hz - self.rate_hz) > 1e-9 * self.rate_hz:
+        if not self._at_rate(block.rate_hz):
             raise DataError(f"channel {block.channel!r}: block seq {block.seq} at "
                             f"{block.rate_hz} Hz, aligner expects {self.rate_hz} Hz")
         if not np.all(np.isfinite(block.values)):
@@ -363,7 +367,7 @@ class ChannelAligner:
         if (whole is not None and lock is not None and self._round is None
                 and frame.seq == lock.expect_seq
                 and abs(frame.start_ns - lock.expect_ns) <= 0.5e9 / self.rate_hz
-                and abs(frame.rate_hz - self.rate_hz) <= 1e-9 * self.rate_hz):
+                and self._at_rate(frame.rate_hz)):
             values = frame.values[whole]
             if not np.isfinite(values).all():
                 raise DataError(f"frame of {frame.source!r}: seq {frame.seq} has non-finite "

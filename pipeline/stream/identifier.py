@@ -106,6 +106,7 @@ class PassagePipeline:
         self._assembler = PassageAssembler(self.params, detect=self._detect)
         self._vehicle_events: deque[Event] = deque(maxlen=RECENT_EVENTS)
         self.last_error = ""
+        self._last_refusal = ""  # why the stages last restarted (_restart)
         self._plans: dict[tuple[str, ...], FramePlan] = {}  # per frame layout
 
     # -- inputs ------------------------------------------------------------------------------
@@ -159,7 +160,7 @@ class PassagePipeline:
         except (BridgeidError, ValueError, IndexError, ArithmeticError) as exc:
             what = (f"frame seq {item.seq} of {item.source!r}" if isinstance(item, FrameBlock)
                     else f"block seq {item.seq} of {item.channel!r}")
-            self._restart(f"{what} refused: {type(exc).__name__}: {exc}")
+            self._restart(what, f"{type(exc).__name__}: {exc}")
         self._collect()
 
     def _assemble(self) -> None:
@@ -170,16 +171,17 @@ class PassagePipeline:
                 self._resume_ns, self._resume_pending = item.start_ns, False
             self._assembler.update(item)
 
-    def _restart(self, reason: str) -> None:
+    def _restart(self, what: str, why: str) -> None:
         # Report the passage in progress (if any) as aborted, then start the stages afresh:
         # nothing is integrated across the block that could not be placed.
         self.counters.errors += 1
+        reason = f"{what} refused: {why}"
         # The same refusal block after block (a rate the detector cannot take) is logged once,
         # then counted (counters.errors): 16 x 2.56 MHz frames logged 8 lines a second.
-        why = reason.split(" refused: ", 1)[-1]
-        if why != self.last_error.split(" refused: ", 1)[-1]:
+        if why != self._last_refusal:
             log.warning("pipeline restarts its streaming stages: %s (repeats of this refusal "
                         "are counted, not logged)", reason)
+        self._last_refusal = why
         self.last_error = reason
         self._collect()
         if self._assembler.active:
