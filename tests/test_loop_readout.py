@@ -10,7 +10,7 @@ from pipeline.core.config import parse_site
 from pipeline.identify.record import identify_passage
 from pipeline.loop.effects import library
 from pipeline.loop.forward import ForwardModel, lowpass_sos
-from pipeline.loop.readout import ROW_CHUNK, gradient_matrix, time_gradient
+from pipeline.loop.readout import ROW_CHUNK, delayed, gradient_matrix, time_gradient
 from pipeline.loop.start_grid import grid_columns
 from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
 from pipeline.sim.scenario import simulate_site
@@ -34,6 +34,43 @@ def test_gradient_matrix_is_the_time_gradient():
                                rtol=1e-12, atol=1e-12)
 
 
+def test_delayed_is_numpy_interp_of_the_shifted_times():
+    """Lags of any size and sign, whole samples and fractions, beyond the record's length."""
+    rng = np.random.default_rng(4)
+    for _ in range(2000):
+        n = int(rng.integers(1, 60))
+        dx = float(rng.uniform(1e-3, 0.1))
+        x = rng.standard_normal(n)
+        q = int(rng.integers(-n - 3, n + 3)) if rng.random() < 0.3 else rng.uniform(-1.5, 1.5) * n
+        lag = q * dx
+        pos = np.arange(n) - lag / dx  # each sample's time t − lag, in samples
+        ref = np.interp(pos, np.arange(n), x, left=0.0, right=0.0)
+        # where t − lag is within rounding of the first or the last sample, either is right
+        keep = (np.abs(pos) > 1e-9) & (np.abs(pos - (n - 1)) > 1e-9)
+        np.testing.assert_allclose(delayed(x, lag, dx)[keep], ref[keep], rtol=0, atol=1e-12)
+
+
+def test_full_rate_parts_rescaled_from_another_EI_are_the_computed_ones():
+    """Rigid or clamped supports: the parts scale as EI⁻¹, EI⁻², EI^(−3/2); with a spring they
+    are computed anew."""
+    for p in _passages():
+        lib = {e.name: e for e in library()}
+        ref = p.base_state(0.9 * p.EI0)
+        clamped = p.base_state(0.9 * p.EI0)
+        lib["clamped_ends"].apply(p, clamped, np.zeros(0))
+        sprung = p.base_state(0.9 * p.EI0)
+        lib["rotational_restraint"].apply(p, sprung, np.array(
+            [q.init for q in lib["rotational_restraint"].params(p)]))
+        for st in (ref, clamped, sprung):
+            p._structural_parts(st)  # the reference
+            st.EI = 1.17 * p.EI0
+            got = p._structural_parts(st)
+            exact = p._compute_structural_parts(st)
+            for g, e in zip(got, exact):
+                np.testing.assert_allclose(g, e, rtol=0, atol=1e-9 * np.abs(e).max())
+            assert any(k[0] == "scaled" for k in p._parts) and np.abs(exact[2]).max() > 0
+
+
 def _states(p: ForwardModel):
     """The passage's base state and, for each identifiable effect, a state with it applied
     away from its initial values (lags included: those must take the full-rate path)."""
@@ -55,6 +92,15 @@ def _states(p: ForwardModel):
     st = p.base_state(p.EI0)
     lib["other_traffic"].apply(p, st, np.array([p.t[0] - 0.3, 12.0, 3e4]))
     yield "other_traffic", st
+    # Lags of either sign, beyond a sample's, with a moved track on the beam at the record's
+    # end and an undeclared vehicle on it from the start: the lagged range reaches both ends.
+    lagged = lib["time_lag"].params(p)
+    st = p.base_state(p.EI0)
+    lib["speed_profile"].apply(p, st, np.tile([-0.5 * p.site.vehicles[0].speed, -6.0],
+                                              len(p.site.vehicles)))
+    lib["other_traffic"].apply(p, st, np.array([p.t[0] - 0.3, 12.0, 3e4]))
+    lib["time_lag"].apply(p, st, np.linspace(-0.031, 0.047, len(lagged)))
+    yield "time_lag", st
 
 
 def _passages():
@@ -76,8 +122,10 @@ def test_read_residual_is_the_full_rate_residual_for_every_effect():
             plain = p.residual_from_prediction(p.predict(st), st.drift_free)
             got = p.residual_vector(st)
             assert got.shape == plain.shape
-            # σ units: rounding of sums in another order, far below any decision's scale
-            assert np.abs(got - plain).max() < 1e-8, name
+            # σ units: rounding of sums in another order, and of K's factor at another EI
+            # where the plain prediction is rescaled from one (1e-8 on these W₀ rows), far
+            # below any decision's scale
+            assert np.abs(got - plain).max() < 1e-7, name
             seen.add((name, p._readout.covers(st)))
     # The read path did the work for every state but those with a lag.
     assert ("rotational_restraint", True) in seen and ("load_distribution", True) in seen
@@ -100,7 +148,7 @@ def test_cached_columns_follow_one_lag_and_the_shares():
         st.lag[step] += 1e-3
         st.share = np.linspace(0.9, 1.1, p.n_sensors) * (1 + 0.01 * step)
         plain = p.residual_from_prediction(p.predict(st), st.drift_free)
-        assert np.abs(p.residual_vector(st) - plain).max() < 1e-8
+        assert np.abs(p.residual_vector(st) - plain).max() < 1e-7
 
 
 def test_a_readout_that_does_not_pay_reads_every_state_at_full_rate():
@@ -109,7 +157,7 @@ def test_a_readout_that_does_not_pay_reads_every_state_at_full_rate():
     for name, st in _states(p):
         assert not p.readout.covers(st)
         plain = p.residual_from_prediction(p.predict(st), st.drift_free)
-        assert np.abs(p.residual_vector(st) - plain).max() < 1e-8, name
+        assert np.abs(p.residual_vector(st) - plain).max() < 1e-7, name
     assert p.readout._Tt is None  # T never built
 
 
@@ -144,8 +192,8 @@ def test_moved_tracks_read_on_a_coarse_grid_match_every_sample():
     assert m >= 5 and ro.usable
     worst = {}
     for name, st in _states(p):
-        if not any(not ro.own(tr) for tr in st.tracks):
-            continue
+        if not any(not ro.own(tr) for tr in st.tracks) or np.any(st.lag):
+            continue  # a lagged state reads its moved tracks at every sample
         ro._structures.clear()
         ro.coarse_step = 1
         exact = p.residual_vector(st)
@@ -181,3 +229,21 @@ def test_the_start_grid_finds_the_samples_on_the_beam_as_the_comparison_does():
         s = v * (t - te)
         np.testing.assert_array_equal(_on_beam(t, v, te, ends),
                                       np.nonzero((s >= ends[0]) & (s <= ends[1]))[0])
+
+
+def test_a_model_and_its_readout_are_freed_without_the_cyclic_collector():
+    """A long record's model holds T and the folded matrices (tens of MB): dropping the last
+    reference must free it at once, not at the collector's next full pass."""
+    import gc
+    import weakref
+
+    p = next(_passages())
+    p.residual_vector(p.base_state(p.EI0))
+    assert p.readout._Tt is not None
+    model = weakref.ref(p)
+    gc.disable()
+    try:
+        del p
+        assert model() is None
+    finally:
+        gc.enable()

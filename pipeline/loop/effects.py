@@ -239,6 +239,9 @@ class LateralFactor(Effect):
         return [np.full(n, r) for r in (1.0, 0.6, 1.5)]
 
 
+LAG_START = 0.05  # s: the lag fit's starts either side of zero, where they reach beyond it
+
+
 class TimeLag(Effect):
     """A time lag τ_i (s) of each response channel relative to the load timing: reading(t) =
     r(t − τ). It shifts the time history only; W₀ is unchanged once the response has decayed,
@@ -271,7 +274,12 @@ class TimeLag(Effect):
 
     def starts(self, p, state, residual):
         n = len(self._lagged(p))
-        return [np.zeros(n), np.full(n, 0.05), np.full(n, -0.05)]
+        # The residual keeps frequencies up to f_c: a lag within a quarter of that period lies
+        # in the basin of the fit from zero, which reaches it. Starts there would only find
+        # the same solution again (a second refinement of 0.6 s on a minute at 1 kHz).
+        if LAG_START < 0.25 / p.f_c:
+            return [np.zeros(n)]
+        return [np.zeros(n), np.full(n, LAG_START), np.full(n, -LAG_START)]
 
 
 ENTRY_SHIFT_S = 0.25  # s: range of the entry time fitted in the base model, either side

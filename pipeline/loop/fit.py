@@ -17,6 +17,8 @@ from pipeline.loop.residuals import Residuals, summarize
 
 COND_LIMIT = 1.0e4
 N_REFINE = 2  # screened starts refined by the full fit
+#: The screen re-scales EI at each start by at most this factor either way.
+SCALE_REACH = 5.0
 
 
 @dataclass
@@ -130,16 +132,22 @@ def fit_model(p: ForwardModel, effects: tuple[Effect, ...], *, warm: ModelFit | 
     if len(starts) > N_REFINE:
         # Screen with EI re-scaled at each start: the prediction is ∝ 1/EI to first order, so
         # the best scale c follows linearly from the residuals at zero and full prediction.
+        # A start whose best scale lies outside [1/SCALE_REACH, SCALE_REACH] makes a response
+        # the data reject at every EI within that factor of its own (on a long fast record a
+        # wrong acceleration costs 10⁷ times the best start's χ²): it is not refined, unless
+        # it is the best one.
         res0 = p.residual_from_prediction(np.zeros((len(p.t), p.n_sensors)))
-        costs = []
+        costs, reach = [], []
         for s in starts:
             res1 = p.residual_vector(m.state(s))
             pm = res0 - res1
             c = float(res0 @ pm / (pm @ pm)) if pm @ pm > 0 else 1.0
-            c = min(max(c, 0.2), 5.0)
+            reach.append(1.0 / SCALE_REACH <= c <= SCALE_REACH)
+            c = min(max(c, 1.0 / SCALE_REACH), SCALE_REACH)
             s[0] = np.clip(s[0] - math.log(c), lo[0], hi[0])
             costs.append(float(np.sum((res0 - c * pm) ** 2)))
-        starts = [starts[i] for i in np.argsort(costs)[:N_REFINE]]
+        order = np.argsort(costs)
+        starts = [starts[i] for k, i in enumerate(order[:N_REFINE]) if k == 0 or reach[i]]
     best = None
     for s in starts:
         sol = scipy.optimize.least_squares(m.residual, s, bounds=(lo, hi), method="trf",

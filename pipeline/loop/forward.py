@@ -27,6 +27,7 @@ Units: SI (m, N, s, N m²); strain sensors read strain (1).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
@@ -47,7 +48,7 @@ from pipeline.loop.load_paths import (
     track_arrays,
     tracks_key,
 )
-from pipeline.loop.readout import Readout, time_gradient
+from pipeline.loop.readout import Readout, delayed, time_gradient
 from pipeline.loop.zero_phase import filtfilt, noise_gain
 from pipeline.sim.tracks import AxleTrack
 from pipeline.structure.beam import Beam, eigenmodes, hermite_shape, mass_matrix, path_response
@@ -341,7 +342,7 @@ class ForwardModel:
         if np.any(state.lag):
             for i, lag in enumerate(state.lag):
                 if lag:
-                    r[:, i] = np.interp(self.t - lag, self.t, r[:, i], left=0.0, right=0.0)
+                    r[:, i] = delayed(r[:, i], lag, self.dt)
         if state.share is not None:
             c = state.share[None, :]
             return PredictionParts(r * c, qs * c, -acc * c, -damp * c)
@@ -356,11 +357,40 @@ class ForwardModel:
         hit = self._parts.get(key)
         if hit is not None and same_tracks(hit[0], state.tracks):
             return hit[1]
-        parts = self._compute_structural_parts(state)
+        parts = self._scaled_parts(state)
         if len(self._parts) >= 8:
             self._parts.pop(next(iter(self._parts)))
         self._parts[key] = (track_arrays(state.tracks), parts)
         return parts
+
+    def _scaled_parts(self, state: ModelState):
+        """The structural parts, from those of the same structure at another EI where the
+        supports are rigid or clamped (no spring): K then scales with EI, so with a = EI_ref/EI
+        the fields scale as U ∝ a and V = K⁻¹MU ∝ a², ω³ ∝ a^(−3/2), and
+
+            quasi-static ∝ a,   inertia ∝ a²,   damping ∝ a^(3/2)
+
+        exactly (the strain gauges' end-moment term ∝ 1/EI_el ∝ a). A fit that moves EI
+        alone (a lag fit, the entry time) then needs the full-rate prediction once."""
+        if any(kv is not None for kv in state.k_v) or \
+                any(kr is not None and not math.isinf(kr) for kr in state.k_r):
+            return self._compute_structural_parts(state)
+        key = ("scaled",) + structure_key(state)[1:]
+        hit = self._parts.get(key)
+        if hit is None or not same_tracks(hit[0], state.tracks):
+            parts = self._compute_structural_parts(state)
+            self._parts.pop(key, None)
+            if len(self._parts) >= 8:
+                self._parts.pop(next(iter(self._parts)))
+            self._parts[key] = (track_arrays(state.tracks), (state.EI, parts[:3]))
+            return parts
+        EI_ref, (qs, acc, damp) = hit[1]
+        a = EI_ref / state.EI
+        qs, acc, damp = a * qs, (a * a) * acc, (a * math.sqrt(a)) * damp
+        r = qs - acc - damp
+        for x in (qs, acc, damp, r):
+            x.flags.writeable = False
+        return qs, acc, damp, r
 
     def _compute_structural_parts(self, state: ModelState):
         U, V, EI_el = self.fields(state)

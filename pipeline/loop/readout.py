@@ -37,6 +37,7 @@ costs more than filtering the prediction) or T would hold more than ``MAX_READ_E
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import replace
 
 import numpy as np
@@ -91,6 +92,28 @@ def time_gradient(f: np.ndarray, dx: float) -> np.ndarray:
     return out
 
 
+def delayed(x: np.ndarray, lag: float, dx: float) -> np.ndarray:
+    """x(t − lag) on a uniform grid of step dx by linear interpolation, zero where t − lag falls
+    outside the record: ``numpy.interp(t − lag, t, x, left=0, right=0)`` (to rounding), as two
+    shifted copies, without the search for each sample's interval."""
+    n = len(x)
+    q = lag / dx
+    k = math.floor(q)
+    a = q - k
+    out = np.zeros_like(x)
+    for shift, w in ((k, 1.0 - a), (k + 1, a)):  # out[j] += w·x[j − shift]
+        if w == 0.0 or abs(shift) >= n:
+            continue
+        if shift >= 0:
+            out[shift:] += w * x[:n - shift]
+        else:
+            out[:n + shift] += w * x[-shift:]
+    # samples whose time t − lag lies before the first sample or after the last one
+    out[:min(max(math.ceil(q), 0), n)] = 0.0
+    out[min(max(math.floor(n - 1 + q) + 1, 0), n):] = 0.0
+    return out
+
+
 def gradient_matrix(n: int, dx: float) -> scipy.sparse.csr_matrix:
     """(n, n) matrix of ``numpy.gradient`` along axis 0: central differences inside, one-sided
     first-order at the ends (spacing dx, s)."""
@@ -110,7 +133,10 @@ class Readout:
     (1 + n_td, n_t) is built on first use."""
 
     def __init__(self, p):
-        self.p = p
+        # The model holds its readout: a plain reference back would make a cycle, and a long
+        # record's model (T alone is n_t·(1 + n_td) floats: 49 MB for a minute at 1 kHz) would
+        # then stay in memory until the cyclic collector ran, passage after passage.
+        self.p = weakref.proxy(p)
         n_read, n_t = 1 + p.n_td, len(p.t)
         #: Whether states are read from the fields at all (module docstring).
         self.usable = n_read * n_t <= MAX_READ_ENTRIES and \
@@ -239,8 +265,7 @@ class Readout:
             block = np.empty((len(p.t), len(missing)))
             for j, i in enumerate(missing):
                 lag = state.lag[i]
-                block[:, j] = np.interp(p.t - lag, p.t, r[:, i], left=0.0, right=0.0) \
-                    if lag else r[:, i]
+                block[:, j] = delayed(r[:, i], lag, p.dt) if lag else r[:, i]
             # W₀ by einsum, not BLAS: a threaded gemv over n_t samples spin-waits on a busy
             # machine (README, "What is in the way": 28 ms instead of 5 µs).
             read = np.vstack([np.einsum("t,tk->k", p.weights, block),
