@@ -4,9 +4,11 @@
 eight displacement sensors, one two-axle truck at 15 m/s, 100 Hz, clean data (the full first
 round over the library runs, nothing is added) and data with an undeclared rotational restraint
 (one effect added, a second round runs); then field-like short records
-(tests/support/field.py: six strain gauges across a slab at 512 Hz, about 2 s, where the loop adds
-the load distribution and the end fixity); the demo's passage, and with ``--long`` one long
-record (8 sensors × 60 s × 1 kHz). Times are wall-clock medians of ``repeats`` runs.
+(tests/support/field.py: six strain gauges across a slab at 512 Hz, about 2 s, where the loop
+adds the load distribution and the end fixity); the demo's passage, timed by its axle
+detectors, and placed from the response (the entry time a parameter of the base model); and
+with ``--long`` one long record (8 sensors × 60 s × 1 kHz). Times are wall-clock medians of
+``repeats`` runs.
 """
 
 from __future__ import annotations
@@ -95,16 +97,17 @@ def main(argv: list[str] | None = None) -> int:
               f"one model evaluation {np.median(evals) * 1e3:.2f} ms); effects "
               f"{list(d.effect_names)}, EI {d.EI_before / EI_TRUE - 1:+.2%} → "
               f"{d.EI_after / EI_TRUE - 1:+.2%}")
-    cases = [("the demo's passage", _demo_passage)]
+    cases = [("the demo's passage", _demo_passage, False),
+             ("the demo's passage placed from the response", _demo_passage, True)]
     if args.long:
-        cases.insert(0, ("8 sensors × 60 s × 1 kHz", _long_record))
-    for label, make in cases:
+        cases.insert(0, ("8 sensors × 60 s × 1 kHz", _long_record, False))
+    for label, make, entry_free in cases:
         site, t, channels, EI_true = make()
         ident = identify_passage(site, t, channels)
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            d = diagnose(site, t, channels, ident)
+            d = diagnose(site, t, channels, ident, entry_free=entry_free)
             times.append(time.perf_counter() - t0)
         print(f"{label} ({len(t)} samples): diagnosis {np.median(times):.3f} s; effects "
               f"{list(d.effect_names)}, EI {d.EI_before / EI_true - 1:+.3%} → "

@@ -34,8 +34,9 @@ def test_gradient_matrix_is_the_time_gradient():
                                rtol=1e-12, atol=1e-12)
 
 
-def test_delayed_is_numpy_interp_of_the_shifted_times():
-    """Lags of any size and sign, whole samples and fractions, beyond the record's length."""
+def test_delayed_is_linear_interpolation_of_the_record_zero_outside_it():
+    """Lags of any size and sign, whole samples and fractions, beyond the record's length:
+    numpy.interp of the record with a zero sample added at each end."""
     rng = np.random.default_rng(4)
     for _ in range(2000):
         n = int(rng.integers(1, 60))
@@ -44,10 +45,9 @@ def test_delayed_is_numpy_interp_of_the_shifted_times():
         q = int(rng.integers(-n - 3, n + 3)) if rng.random() < 0.3 else rng.uniform(-1.5, 1.5) * n
         lag = q * dx
         pos = np.arange(n) - lag / dx  # each sample's time t − lag, in samples
-        ref = np.interp(pos, np.arange(n), x, left=0.0, right=0.0)
-        # where t − lag is within rounding of the first or the last sample, either is right
-        keep = (np.abs(pos) > 1e-9) & (np.abs(pos - (n - 1)) > 1e-9)
-        np.testing.assert_allclose(delayed(x, lag, dx)[keep], ref[keep], rtol=0, atol=1e-12)
+        ref = np.interp(pos, np.arange(-1, n + 1), np.concatenate([[0.0], x, [0.0]]),
+                        left=0.0, right=0.0)
+        np.testing.assert_allclose(delayed(x, lag, dx), ref, rtol=0, atol=1e-12)
 
 
 def test_full_rate_parts_rescaled_from_another_EI_are_the_computed_ones():
@@ -178,8 +178,9 @@ def test_moved_tracks_read_on_a_coarse_grid_match_every_sample():
     """At 1 kHz a moved track (speed_profile, other_traffic) is computed on every m-th sample
     (m = 9 here) and read through T folded with the cubic interpolation: against every sample,
     0.0007 and 0.0012 σ apart on the W₀ rows, 0.028 and 0.013 σ on the time rows (bounded
-    here at 0.005 and 0.05 σ); the start grid's columns 2·10⁻⁵ of their size apart. Tracks on
-    the beam at the record's ends are read at every sample: no difference."""
+    here at 0.005 and 0.05 σ); the start grid's columns 2·10⁻⁵ of their size apart (5·10⁻⁵
+    for a node cut by the record's end). Moved tracks on the beam at the record's ends are read
+    at every sample: no difference."""
     from pipeline.sim.scenario import SimulationOptions
 
     site = parse_site(site_toml(spans=(20.0, 24.0), sensors=(8.0, 30.0)), "<coarse>")
@@ -207,8 +208,11 @@ def test_moved_tracks_read_on_a_coarse_grid_match_every_sample():
     assert set(worst) == {"speed_profile", "other_traffic"}
     assert ro._coarse is not None  # the folded matrices were used
     U, _, _ = p.fields(p.base_state(p.EI0))
+    # a shift, off the grid, cut by the record's start, cut by its end (a shift and off it):
+    # the cut ones too are read on the coarse grid, through coarse samples beyond the ends
     nodes = [(p.window.start - 0.4, 10.0), (p.window.start + 0.2, 15.0),
-             (p.window.start + 0.2013, 15.0), (p.t[0] - 0.5, 20.0)]  # a shift, off the grid, cut
+             (p.window.start + 0.2013, 15.0), (p.t[0] - 0.5, 20.0), (p.t[-1] - 1.0, 20.0),
+             (p.t[-1] - 0.7003, 20.0)]
     coarse = grid_columns(p, nodes, U)
     ro.coarse_step = 1
     exact = grid_columns(p, nodes, U)
@@ -247,3 +251,19 @@ def test_a_model_and_its_readout_are_freed_without_the_cyclic_collector():
         assert model() is None
     finally:
         gc.enable()
+
+
+def test_a_model_pickles_and_copies_without_its_readout_and_reads_the_same():
+    """The campaign sends each passage's model to its joint fit pickled; the readout (a weak
+    reference back, and a cache) is made again on the other side."""
+    import copy
+    import pickle
+
+    p = next(_passages())
+    st = p.base_state(1.02 * p.EI0)
+    want = p.residual_vector(st)
+    for other in (pickle.loads(pickle.dumps(p)), copy.copy(p), copy.deepcopy(p)):
+        assert other._readout is None
+        np.testing.assert_allclose(other.residual_vector(other.base_state(1.02 * p.EI0)), want,
+                                   rtol=0, atol=1e-9)
+        assert other.readout.p.t is other.t  # its own readout, on its own model

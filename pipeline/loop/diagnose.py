@@ -58,7 +58,8 @@ from pipeline.identify.deck import spanning_gauges, width_weights
 from pipeline.identify.record import Identification
 from pipeline.loop.effects import GAIN_NOTE, Effect, EntryTime, gauge_lines, library
 from pipeline.loop.fit import Coordinates, ModelFit, fit_model
-from pipeline.loop.forward import ForwardModel, ModelState
+from pipeline.loop.forward import ForwardModel
+from pipeline.loop.model_state import ModelState
 from pipeline.loop.residuals import shape_of
 
 DELTA_BIC = 10.0

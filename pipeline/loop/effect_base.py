@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.loop.forward import ForwardModel, ModelState
+from pipeline.loop.forward import ForwardModel
+from pipeline.loop.model_state import ModelState
 
 MAX_DERIVED = 16  # load paths kept per passage by derived()
 MIN_QUIET_SAMPLES = 3  # decimated residual samples of quiet record needed on each side for a drift

@@ -1,7 +1,7 @@
 """The effect library: what a real passage has that the declared model lacks (docs/method.md §7.3).
 
 Each effect is a small object with its name, its parameters (initial values and bounds), how it
-changes the forward model (:meth:`Effect.apply` on a :class:`~pipeline.loop.forward.ModelState`),
+changes the forward model (:meth:`Effect.apply` on a :class:`~pipeline.loop.model_state.ModelState`),
 when it is identifiable at all from the passage at hand (:meth:`Effect.identifiable`), and a grid
 of starting points for the least-squares fit (:meth:`Effect.starts`). The numerical
 identifiability (rank and condition of the Jacobian) is checked by the diagnosis after the fit.

@@ -12,7 +12,8 @@ import numpy as np
 import scipy.optimize
 
 from pipeline.loop.effect_base import Effect, Param
-from pipeline.loop.forward import ForwardModel, ModelState
+from pipeline.loop.forward import ForwardModel
+from pipeline.loop.model_state import ModelState
 from pipeline.loop.residuals import Residuals, summarize
 
 COND_LIMIT = 1.0e4

@@ -27,9 +27,7 @@ Units: SI (m, N, s, N m²); strain sensors read strain (1).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
-from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -42,12 +40,16 @@ from pipeline.identify.record import Identification, load_times, response_channe
 from pipeline.loop.banded_stiffness import BandedStiffness
 from pipeline.loop.free_vibration import measured_f1
 from pipeline.loop.load_paths import (
+    PART_EXPONENTS,
     load_paths,
+    parts_key,
     same_tracks,
+    scales_with_EI,
     structure_key,
     track_arrays,
     tracks_key,
 )
+from pipeline.loop.model_state import ModelState, PredictionParts
 from pipeline.loop.readout import Readout, delayed, time_gradient
 from pipeline.loop.zero_phase import filtfilt, noise_gain
 from pipeline.sim.tracks import AxleTrack
@@ -70,28 +72,6 @@ MIN_ELEMENTS = 40
 N_DAMPING_MODES = 3
 
 
-@dataclass
-class ModelState:
-    """Everything an effect may change, built fresh from the passage for each evaluation.
-
-    EI: reference flexural rigidity, N m² (the sound stiffness); el_factor: per-element factor on
-    the relative EI (stiffness loss); k_v, k_r: per support, N/m and N m/rad (None: rigid
-    vertically / free to rotate; k_r = ∞: clamped); tracks: load paths; lag (s) per sensor;
-    drift_free: fit a linear drift per sensor besides the offset (effect baseline_drift);
-    share: per-sensor factor on the response, the sensor's share of the load relative to its
-    gauge line (effect load_distribution; None = 1).
-    """
-
-    EI: float
-    el_factor: np.ndarray
-    k_v: list
-    k_r: list
-    tracks: list[AxleTrack]
-    lag: np.ndarray
-    drift_free: bool = False
-    share: np.ndarray | None = None
-
-
 def lowpass_sos(f_c: float, rate_hz: float) -> np.ndarray:
     """Butterworth low-pass (second-order sections), cut-off f_c (Hz)."""
     return scipy.signal.butter(LP_ORDER, min(f_c, 0.45 * rate_hz), btype="lowpass",
@@ -101,15 +81,6 @@ def lowpass_sos(f_c: float, rate_hz: float) -> np.ndarray:
 def lowpass(sos: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Zero-phase filter along axis 0 (applied to measurement and prediction alike)."""
     return filtfilt(sos, x)
-
-
-class PredictionParts(NamedTuple):
-    """A prediction (n_t, n_s) and its terms: total = quasi_static + inertia + damping."""
-
-    total: np.ndarray
-    quasi_static: np.ndarray
-    inertia: np.ndarray
-    damping: np.ndarray
 
 
 @dataclass
@@ -257,6 +228,14 @@ class ForwardModel:
             self._readout = Readout(self)
         return self._readout
 
+    def __getstate__(self) -> dict:
+        """Pickled and copied without the readout: it refers to its model weakly (a proxy,
+        which pickle would follow into a second, half-built model) and is a cache of T and
+        its folded matrices, tens of MB at 1 kHz, made again on first use."""
+        state = self.__dict__.copy()
+        state["_readout"] = None
+        return state
+
     @property
     def n_sensors(self) -> int:
         return len(self.sensors)
@@ -364,18 +343,14 @@ class ForwardModel:
         return parts
 
     def _scaled_parts(self, state: ModelState):
-        """The structural parts, from those of the same structure at another EI where the
-        supports are rigid or clamped (no spring): K then scales with EI, so with a = EI_ref/EI
-        the fields scale as U ∝ a and V = K⁻¹MU ∝ a², ω³ ∝ a^(−3/2), and
-
-            quasi-static ∝ a,   inertia ∝ a²,   damping ∝ a^(3/2)
-
-        exactly (the strain gauges' end-moment term ∝ 1/EI_el ∝ a). A fit that moves EI
+        """The structural parts, from those of the same structure at another EI where it
+        :func:`~pipeline.loop.load_paths.scales_with_EI`: with a = EI_ref/EI the quasi-static
+        part scales as a, the inertia as a² and the damping as a^(3/2), exactly (the strain
+        gauges' end-moment term ∝ 1/EI_el ∝ a; ``PART_EXPONENTS``). A fit that moves EI
         alone (a lag fit, the entry time) then needs the full-rate prediction once."""
-        if any(kv is not None for kv in state.k_v) or \
-                any(kr is not None and not math.isinf(kr) for kr in state.k_r):
+        if not scales_with_EI(state):
             return self._compute_structural_parts(state)
-        key = ("scaled",) + structure_key(state)[1:]
+        key = parts_key(state)
         hit = self._parts.get(key)
         if hit is None or not same_tracks(hit[0], state.tracks):
             parts = self._compute_structural_parts(state)
@@ -384,9 +359,8 @@ class ForwardModel:
                 self._parts.pop(next(iter(self._parts)))
             self._parts[key] = (track_arrays(state.tracks), (state.EI, parts[:3]))
             return parts
-        EI_ref, (qs, acc, damp) = hit[1]
-        a = EI_ref / state.EI
-        qs, acc, damp = a * qs, (a * a) * acc, (a * math.sqrt(a)) * damp
+        EI_ref, ref = hit[1]
+        qs, acc, damp = ((EI_ref / state.EI) ** e * x for e, x in zip(PART_EXPONENTS, ref))
         r = qs - acc - damp
         for x in (qs, acc, damp, r):
             x.flags.writeable = False

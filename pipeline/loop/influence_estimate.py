@@ -26,7 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.loop.forward import ForwardModel, ModelState
+from pipeline.loop.forward import ForwardModel
+from pipeline.loop.model_state import ModelState
 from pipeline.structure.beam import hermite_shape
 from pipeline.structure.influence import clamped_end_moment
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from pipeline.core.config import SiteConfig
@@ -57,3 +59,22 @@ def structure_key(state) -> tuple:
     paths: what the structural prediction depends on before each sensor's lag and share."""
     return (state.EI, state.el_factor.tobytes(), tuple(state.k_v), tuple(state.k_r),
             tracks_key(state.tracks))
+
+
+#: How the structural parts (quasi-static, inertia, damping) scale with EI where K ∝ EI:
+#: U = K⁻¹Q ∝ EI⁻¹, V = K⁻¹MU ∝ EI⁻², and the damping term's 1/ω³ ∝ EI^(−3/2).
+PART_EXPONENTS = np.array([1.0, 2.0, 1.5])
+
+
+def scales_with_EI(state) -> bool:
+    """True when the stiffness matrix is proportional to EI: every support rigid vertically and
+    free or clamped in rotation (a spring's stiffness does not scale)."""
+    return all(kv is None for kv in state.k_v) and \
+        all(kr is None or math.isinf(kr) for kr in state.k_r)
+
+
+def parts_key(state) -> tuple:
+    """The cache key of what the structural parts depend on up to their scaling with EI:
+    :func:`structure_key` without EI where the structure :func:`scales_with_EI`."""
+    key = structure_key(state)
+    return ("scaled",) + key[1:] if scales_with_EI(state) else key

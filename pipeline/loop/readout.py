@@ -27,8 +27,10 @@ the cubic-convolution interpolation C from those samples to all (Keys, a = −½
 quadratics): T C, T G C and T G² C, built once. The interpolation's error is of order (h·f)³
 for content at f, with h = m/rate, and T low-passes it further: far below the model-error
 floor (tests/test_loop_readout.py measures it in σ units on a 1 kHz record).
-A time lag (effect time_lag) shifts the full-rate prediction by interpolation, which does not
-commute with the low-pass at the record's ends: a state with a lag is evaluated at full rate.
+A time lag (effect time_lag, the entry time) shifts the full-rate prediction by linear
+interpolation, which does not commute with the low-pass at the record's ends: a state with a
+lag is filtered at full rate, per sensor and whole-sample shift of the prediction's three parts,
+each kept and mixed for any lag within that sample and rescaled for any EI (:meth:`_lagged`).
 So is every state when T does not pay or does not fit: when (1 + n_td)·n_dof exceeds
 ``READ_RATIO``·n_t (a residual grid nearly as fine as the record, where reading the fields
 costs more than filtering the prediction) or T would hold more than ``MAX_READ_ENTRIES``.
@@ -43,7 +45,15 @@ from dataclasses import replace
 import numpy as np
 import scipy.sparse
 
-from pipeline.loop.load_paths import same_tracks, structure_key, track_arrays, tracks_key
+from pipeline.loop.load_paths import (
+    PART_EXPONENTS,
+    parts_key,
+    same_tracks,
+    scales_with_EI,
+    structure_key,
+    track_arrays,
+    tracks_key,
+)
 from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
 from pipeline.structure.beam import path_response, path_shapes
 from pipeline.structure.influence import clamped_end_moment
@@ -57,17 +67,21 @@ MAX_READ_ENTRIES = 12_500_000
 ROW_CHUNK = 64
 #: Structures whose read predictions are kept (finite differences in shares reuse one).
 MAX_STRUCTURES = 8
+#: Shifts kept per sensor and structure for lagged states (a fit's lags settle in a few).
+MAX_SHIFTS = 16
 #: A moved track is computed on a coarse grid of at least this rate (Hz) ...
 COARSE_MIN_HZ = 100.0
 #: ... and at least this many times the low-pass cut-off f_c.
 COARSE_PER_FC = 50.0
 
 
-def cubic_interpolation(n: int, m: int) -> scipy.sparse.csr_matrix:
+def cubic_interpolation(n: int, m: int, outside: bool = False) -> scipy.sparse.csr_matrix:
     """(n, n_c) matrix C of cubic-convolution interpolation (Keys, a = −½) from the samples
     0, m, 2m, … to the samples 0 … n − 1: row t holds the weights of the four coarse samples
     around t (those before 0 or past the record dropped: a moved track is read this way only
-    where it is off the beam near the record's ends, so they stand for zeros)."""
+    where it is off the beam near the record's ends, so they stand for zeros). ``outside``:
+    kept instead, as (n, n_c + 3) with the coarse samples −1 … n_c + 1 (column j + 1 for j),
+    for a load path known beyond the record."""
     n_c = (n - 1) // m + 1
     t = np.arange(n)
     j = t // m
@@ -77,8 +91,11 @@ def cubic_interpolation(n: int, m: int) -> scipy.sparse.csr_matrix:
                   ((-1.5 * x + 2.0) * x + 0.5) * x,          # at 1 − x
                   (0.5 * x - 0.5) * x * x], axis=1)          # at 2 − x
     cols = j[:, None] + np.arange(-1, 3)[None, :]
-    keep = (cols >= 0) & (cols < n_c)
     rows = np.broadcast_to(t[:, None], cols.shape)
+    if outside:
+        return scipy.sparse.csr_matrix((w.ravel(), (rows.ravel(), cols.ravel() + 1)),
+                                       shape=(n, n_c + 3))
+    keep = (cols >= 0) & (cols < n_c)
     return scipy.sparse.csr_matrix((w[keep], (rows[keep], cols[keep])), shape=(n, n_c))
 
 
@@ -92,25 +109,33 @@ def time_gradient(f: np.ndarray, dx: float) -> np.ndarray:
     return out
 
 
-def delayed(x: np.ndarray, lag: float, dx: float) -> np.ndarray:
-    """x(t − lag) on a uniform grid of step dx by linear interpolation, zero where t − lag falls
-    outside the record: ``numpy.interp(t − lag, t, x, left=0, right=0)`` (to rounding), as two
-    shifted copies, without the search for each sample's interval."""
+def shifted(x: np.ndarray, k: int) -> np.ndarray:
+    """x delayed by k samples (k of either sign), zeros shifted in: S_k x, S_k x[j] = x[j − k]."""
     n = len(x)
+    out = np.zeros_like(x)
+    if k >= 0:
+        out[k:] = x[:max(n - k, 0)]
+    elif -k < n:
+        out[:n + k] = x[-k:]
+    return out
+
+
+def delayed(x: np.ndarray, lag: float, dx: float) -> np.ndarray:
+    """x(t − lag) on a uniform grid of step dx, by linear interpolation between the samples of x
+    taken as zero outside the record: with k = ⌊lag/dx⌋ and α = lag/dx − k,
+
+        delayed = (1 − α) S_k x + α S_{k+1} x          (:func:`shifted`)
+
+    (numpy.interp(t − lag, t, x, left=0, right=0) but for the one sample at each end whose time
+    t − lag falls less than a sample outside the record: interpolated towards zero there, not
+    cut to it). Linear in x and in α: the readout filters the two shifts once and mixes them."""
     q = lag / dx
     k = math.floor(q)
     a = q - k
-    out = np.zeros_like(x)
-    for shift, w in ((k, 1.0 - a), (k + 1, a)):  # out[j] += w·x[j − shift]
-        if w == 0.0 or abs(shift) >= n:
-            continue
-        if shift >= 0:
-            out[shift:] += w * x[:n - shift]
-        else:
-            out[:n + shift] += w * x[-shift:]
-    # samples whose time t − lag lies before the first sample or after the last one
-    out[:min(max(math.ceil(q), 0), n)] = 0.0
-    out[min(max(math.floor(n - 1 + q) + 1, 0), n):] = 0.0
+    out = shifted(x, k)
+    if a:
+        out *= 1.0 - a
+        out += a * shifted(x, k + 1)
     return out
 
 
@@ -146,11 +171,13 @@ class Readout:
         self._tracks: dict = {}
         self._sums: dict = {}
         self._structures: dict = {}
+        self._shifts: dict = {}  # _shift_entry
         self._shapes: dict = {}  # _shapes_of
         #: Coarse step (samples) for moved tracks; 1 computes them at every sample.
         rate = 1.0 / p.dt
         self.coarse_step = max(1, int(rate / max(COARSE_MIN_HZ, COARSE_PER_FC * p.f_c) + 1e-9))
         self._coarse: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._coarse_outside: np.ndarray | None = None
         # The passage's own load paths (the arrays stay referenced by p.tracks).
         self._own = {(id(tr.s), id(tr.P)) for tr in p.tracks}
 
@@ -183,6 +210,19 @@ class Readout:
             self._coarse = tuple(np.ascontiguousarray(X.T @ Tt) for X in (C, GC,
                                                                           self._G @ GC))
         return self._coarse
+
+    @property
+    def coarse_outside(self) -> np.ndarray:
+        """(T C)ᵀ with the coarse samples −1 … n_c + 1, (n_c + 3, 1 + n_td) (row j + 1 for
+        coarse sample j): :attr:`coarse`'s first matrix and the rows of the three coarse
+        samples beyond the record's ends, for a load path known there (the start grid's)."""
+        if self._coarse_outside is None:
+            Tt, c0 = self.Tt, self.coarse[0]
+            n_c = c0.shape[0]
+            C = cubic_interpolation(len(self.p.t), self.coarse_step, outside=True)
+            ends = np.asarray(C[:, [0, n_c + 1, n_c + 2]].T @ Tt)
+            self._coarse_outside = np.vstack([ends[:1], c0, ends[1:]])
+        return self._coarse_outside
 
     def _track(self, track) -> tuple[np.ndarray, ...]:
         """(T O, T G² O, T G O Φ, T(P m) per gauge) of one track at unit η."""
@@ -245,36 +285,77 @@ class Readout:
                 self._structures.pop(next(iter(self._structures)))
             hit = (track_arrays(state.tracks), {})
             self._structures[key] = hit
-        cols = hit[1]
         if self.covers(state):
+            cols = hit[1]
             r = cols.get("fields")
             if r is None:
                 r = cols["fields"] = self._structural(state)
         else:
-            r = self._full_rate(state, cols)
+            r = self._lagged(state)
         return r * state.share[None, :] if state.share is not None else r
 
-    def _full_rate(self, state, cols: dict) -> np.ndarray:
-        """The read of the full-rate prediction with each sensor's lag, from ``cols`` (per
-        (sensor, lag), for this structure and these tracks) where it holds them."""
+    def _lagged(self, state) -> np.ndarray:
+        """T r of a state read at full rate (a lag, or T not in use), each sensor's column from
+        the filtered parts of its shifted prediction. With the lag τ = (k + α)·dt the lagged
+        prediction is (1 − α) S_k r + α S_{k+1} r (:func:`delayed`), and T and the shifts are
+        linear, so
+
+            column i = Σ_m c_m EI^(−e_m) [(1 − α) R_m(i, k) + α R_m(i, k + 1)],
+
+        m over the parts (quasi-static, inertia, damping: c = +1, −1, −1), e_m their exponents
+        in EI (``PART_EXPONENTS`` where the structure scales with EI, else 0 and EI in the
+        key), R_m(i, k) = EI^(e_m) T S_k part_m(i) filtered once per (sensor, shift) and kept.
+        A lag fit's finite differences in a lag stay within a sample interval, its steps in EI
+        rescale, and the lags settle within a sample or two: a minute at 1 kHz filters 17
+        (sensor, shift) pairs for a whole lag fit instead of a column per evaluation."""
         p = self.p
-        want = [(i, float(lag)) for i, lag in enumerate(state.lag)]
-        missing = [i for i, k in enumerate(want) if k not in cols]
+        entry = self._shift_entry(state)
+        e = PART_EXPONENTS if scales_with_EI(state) else np.zeros(3)
+        want = []
+        for i, lag in enumerate(state.lag):
+            q = float(lag) / p.dt
+            k = math.floor(q)
+            want.append((i, k, q - k))
+        need = {(i, j) for i, k, a in want for j in ((k, k + 1) if a else (k,))}
+        missing = sorted(need - entry.keys())
         if missing:
-            r = p._structural_parts(state)[3]
-            block = np.empty((len(p.t), len(missing)))
-            for j, i in enumerate(missing):
-                lag = state.lag[i]
-                block[:, j] = delayed(r[:, i], lag, p.dt) if lag else r[:, i]
-            # W₀ by einsum, not BLAS: a threaded gemv over n_t samples spin-waits on a busy
-            # machine (README, "What is in the way": 28 ms instead of 5 µs).
-            read = np.vstack([np.einsum("t,tk->k", p.weights, block),
-                              filtfilt(p.sos, block)[p.td_index]])
-            if len(cols) > 4 * p.n_sensors:
-                cols.clear()  # a lag fit adds n_s columns per step: keep the latest only
-            for j, i in enumerate(missing):
-                cols[want[i]] = read[:, j]
-        return np.stack([cols[k] for k in want], axis=1)
+            if len(entry) + len(missing) > MAX_SHIFTS * p.n_sensors:
+                entry.clear()  # lags that wander over many samples: keep the latest only
+                missing = sorted(need)
+            self._filter_shifts(state, e, entry, missing)
+        c = np.array([1.0, -1.0, -1.0]) * state.EI ** -e
+        out = np.empty((1 + p.n_td, p.n_sensors))
+        for i, k, a in want:
+            R = entry[(i, k)] if not a else (1.0 - a) * entry[(i, k)] + a * entry[(i, k + 1)]
+            out[:, i] = c @ R
+        return out
+
+    def _shift_entry(self, state) -> dict:
+        """The kept R(i, k) of this state's structure and load paths (up to EI's scale)."""
+        key = parts_key(state)
+        hit = self._shifts.get(key)
+        if hit is None or not same_tracks(hit[0], state.tracks):
+            if len(self._shifts) >= MAX_STRUCTURES:
+                self._shifts.pop(next(iter(self._shifts)))
+            hit = self._shifts[key] = (track_arrays(state.tracks), {})
+        return hit[1]
+
+    def _filter_shifts(self, state, e: np.ndarray, entry: dict, missing: list) -> None:
+        """R(i, k) (3, 1 + n_td) of each missing (sensor, shift): the W₀ weights and the
+        zero-phase low-pass on the residual grid of the three parts, shifted and scaled."""
+        p = self.p
+        parts = p._structural_parts(state)[:3]
+        scale = state.EI ** e
+        block = np.empty((len(p.t), 3 * len(missing)))
+        for j, (i, k) in enumerate(missing):
+            for m in range(3):
+                block[:, 3 * j + m] = scale[m] * shifted(parts[m][:, i], k)
+        # W₀ by einsum, not BLAS: a threaded gemv over n_t samples spin-waits on a busy
+        # machine (README, "What is in the way": 28 ms instead of 5 µs).
+        read = np.vstack([np.einsum("t,tk->k", p.weights, block),
+                          filtfilt(p.sos, block)[p.td_index]])
+        for j, key in enumerate(missing):
+            entry[key] = read[:, 3 * j:3 * j + 3].T
 
     def _structural(self, state) -> np.ndarray:
         p = self.p

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.stats
 
-from pipeline.loop.forward import ForwardModel, ModelState
+from pipeline.loop.forward import ForwardModel
+from pipeline.loop.model_state import ModelState
 
 #: One-sided level of the χ² test for a significant residual.
 SIGNIFICANCE = 1e-3

@@ -45,14 +45,16 @@ def _grid_reads(p, nodes: list[tuple[float, float]], U: np.ndarray):
     grid (every sample, or every m-th with the readout's coarse step m) are time shifts of one
     response: it is evaluated once per speed, on the read grid (extended beyond the record) of
     a whole crossing, and each node reads its shifted rows; any other node is evaluated on its
-    own, on the read grid, or at every sample when its crossing is cut by the record's ends."""
+    own, on the read grid. A crossing the record's ends cut is read on the coarse grid too,
+    through the coarse samples beyond them (its path is known there)."""
     ends = p.beam.nodes[[0, -1]]
     ro = p.readout
     m = ro.coarse_step
-    # With a coarse step, a crossing inside the record is read on every m-th sample through
-    # T C (pipeline/loop/readout.py); one cut by the record's ends, at every sample through T.
-    read_t = ro.coarse[0] if m > 1 else ro.Tt
-    t0, dt, n_t = float(p.t[0]), p.dt, len(p.t)
+    # With a coarse step, every crossing is read on every m-th sample through T C
+    # (pipeline/loop/readout.py), with the coarse samples beyond the record's ends: a grid
+    # node's path is known there. Row j + off of read_t is read-grid sample j.
+    read_t, off = (ro.coarse_outside, 1) if m > 1 else (ro.Tt, 0)
+    t0, dt = float(p.t[0]), p.dt
     by_speed: dict[float, list[tuple[int, float]]] = {}
     for g, (te, v) in enumerate(nodes):
         by_speed.setdefault(v, []).append((g, te))
@@ -69,21 +71,15 @@ def _grid_reads(p, nodes: list[tuple[float, float]], U: np.ndarray):
             if not len(on):
                 continue
             k = (te - te0) / (m * dt)
-            inside = on[0] >= 2 * m and on[-1] + 3 * m <= n_t - 1
-            if m > 1 and not inside or abs(k - round(k)) > 1e-6:
-                if m > 1 and inside:  # on the read grid, but not a shift of the first node
-                    j = np.arange(on[0] // m - 1, on[-1] // m + 3)
-                    r = path_response(p.beam, v * (t0 + j * m * dt - te), np.ones(len(j)), U)
-                    yield g, r.T @ read_t[j[0]:j[-1] + 1]
-                else:
-                    a, b = on[0], on[-1] + 1
-                    yield g, path_response(p.beam, v * (p.t[a:b] - te), np.ones(b - a),
-                                           U).T @ ro.Tt[a:b]
+            if abs(k - round(k)) > 1e-6:  # not a shift of the first node: on its own
+                j = np.arange(on[0] // m - 1, on[-1] // m + 3) if m > 1 else on
+                r = path_response(p.beam, v * (t0 + j * m * dt - te), np.ones(len(j)), U)
+                yield g, r.T @ read_t[j[0] + off:j[-1] + 1 + off]
                 continue
             a, b = j0 + round(k), j1 + round(k)
-            lo, hi = max(a, 0), min(b, len(read_t))
+            lo, hi = max(a, -off), min(b, len(read_t) - off)
             if hi > lo:
-                yield g, base[lo - a:hi - a].T @ read_t[lo:hi]
+                yield g, base[lo - a:hi - a].T @ read_t[lo + off:hi + off]
 
 
 def _on_beam(t: np.ndarray, v: float, te: float, ends: np.ndarray) -> np.ndarray:
