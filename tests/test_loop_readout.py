@@ -151,6 +151,29 @@ def test_cached_columns_follow_one_lag_and_the_shares():
         assert np.abs(p.residual_vector(st) - plain).max() < 1e-7
 
 
+def test_lagged_reads_kept_per_shift_follow_EI_the_lags_and_a_spring():
+    """A lag fit's path: one EI (the prediction's shifts filtered), a second EI (the parts'
+    shifts filtered and rescaled from then on), lags within and across sample intervals, and a
+    spring (no scaling with EI): each read is what the plain computation gives."""
+    lib = {e.name: e for e in library()}
+    for p in _passages():
+        n_lag = len(lib["time_lag"].params(p))
+        steps = [(1.00, 0.3), (1.05, 0.3), (1.05, 0.3 + 1e-6), (0.97, 1.7), (0.97, -2.2),
+                 (1.00, 0.3)]
+        for spring in (False, True):
+            for f_EI, lag_samples in steps:
+                st = p.base_state(f_EI * p.EI0)
+                if spring:
+                    lib["rotational_restraint"].apply(p, st, np.array(
+                        [q.init for q in lib["rotational_restraint"].params(p)]))
+                lags = lag_samples * p.dt * np.linspace(0.5, 1.5, n_lag)
+                lib["time_lag"].apply(p, st, lags)
+                plain = p.residual_from_prediction(p.predict(st), st.drift_free)
+                assert np.abs(p.residual_vector(st) - plain).max() < 1e-7, (spring, f_EI)
+        entries = [e for _, e in p.readout._shifts.values()]
+        assert any(e["parts"] for e in entries) and any(e["totals"] for e in entries)
+
+
 def test_a_readout_that_does_not_pay_reads_every_state_at_full_rate():
     p = next(_passages())
     p.readout.usable = False  # as for a residual grid nearly as fine as the record

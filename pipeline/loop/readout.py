@@ -296,66 +296,84 @@ class Readout:
 
     def _lagged(self, state) -> np.ndarray:
         """T r of a state read at full rate (a lag, or T not in use), each sensor's column from
-        the filtered parts of its shifted prediction. With the lag τ = (k + α)·dt the lagged
-        prediction is (1 − α) S_k r + α S_{k+1} r (:func:`delayed`), and T and the shifts are
-        linear, so
+        filtered shifts of its prediction. With the lag τ = (k + α)·dt the lagged prediction is
+        (1 − α) S_k r + α S_{k+1} r (:func:`delayed`), and T and the shifts are linear, so
 
-            column i = Σ_m c_m EI^(−e_m) [(1 − α) R_m(i, k) + α R_m(i, k + 1)],
+            column i = (1 − α) R(i, k) + α R(i, k + 1),   R(i, k) = T S_k r_i,
 
-        m over the parts (quasi-static, inertia, damping: c = +1, −1, −1), e_m their exponents
-        in EI (``PART_EXPONENTS`` where the structure scales with EI, else 0 and EI in the
-        key), R_m(i, k) = EI^(e_m) T S_k part_m(i) filtered once per (sensor, shift) and kept.
-        A lag fit's finite differences in a lag stay within a sample interval, its steps in EI
-        rescale, and the lags settle within a sample or two: a minute at 1 kHz filters 17
-        (sensor, shift) pairs for a whole lag fit instead of a column per evaluation."""
+        each R filtered once per structure and kept: a finite difference in a lag stays within
+        a sample interval and reads no new column. Where the structure scales with EI, and a
+        second EI of it is asked for, R is kept per part instead, R_m(i, k) = EI^(e_m) T S_k
+        part_m(i) (quasi-static, inertia, damping; ``PART_EXPONENTS``), and
+
+            R(i, k) = Σ_m c_m EI^(−e_m) R_m(i, k),   c = (+1, −1, −1),
+
+        for any EI: a lag fit (or the entry time) then filters a few (sensor, shift) pairs in
+        all (17 on a minute at 1 kHz), not a column per sensor and evaluation."""
         p = self.p
         entry = self._shift_entry(state)
-        e = PART_EXPONENTS if scales_with_EI(state) else np.zeros(3)
+        split = scales_with_EI(state) and state.EI != entry["EI"]
+        parts, totals = entry["parts"], entry["totals"]
         want = []
         for i, lag in enumerate(state.lag):
             q = float(lag) / p.dt
             k = math.floor(q)
             want.append((i, k, q - k))
         need = {(i, j) for i, k, a in want for j in ((k, k + 1) if a else (k,))}
-        missing = sorted(need - entry.keys())
+        missing = sorted(ik for ik in need if ik not in parts and (state.EI, *ik) not in totals)
         if missing:
-            if len(entry) + len(missing) > MAX_SHIFTS * p.n_sensors:
-                entry.clear()  # lags that wander over many samples: keep the latest only
+            if len(parts) + len(totals) + len(missing) > MAX_SHIFTS * p.n_sensors:
+                parts.clear()  # lags that wander over many samples: keep the latest only
+                totals.clear()
                 missing = sorted(need)
-            self._filter_shifts(state, e, entry, missing)
-        c = np.array([1.0, -1.0, -1.0]) * state.EI ** -e
+            self._filter_shifts(state, split, parts, totals, missing)
+        c = np.array([1.0, -1.0, -1.0]) * state.EI ** -PART_EXPONENTS
+
+        def read(i: int, k: int) -> np.ndarray:
+            R = parts.get((i, k))
+            return c @ R if R is not None else totals[(state.EI, i, k)]
+
         out = np.empty((1 + p.n_td, p.n_sensors))
         for i, k, a in want:
-            R = entry[(i, k)] if not a else (1.0 - a) * entry[(i, k)] + a * entry[(i, k + 1)]
-            out[:, i] = c @ R
+            out[:, i] = read(i, k) if not a else (1.0 - a) * read(i, k) + a * read(i, k + 1)
         return out
 
     def _shift_entry(self, state) -> dict:
-        """The kept R(i, k) of this state's structure and load paths (up to EI's scale)."""
+        """The kept reads of shifts for this state's structure and load paths (up to EI's
+        scale where it scales with EI): ``totals`` per (EI, sensor, shift), ``parts`` per
+        (sensor, shift), and the EI first asked for."""
         key = parts_key(state)
         hit = self._shifts.get(key)
         if hit is None or not same_tracks(hit[0], state.tracks):
             if len(self._shifts) >= MAX_STRUCTURES:
                 self._shifts.pop(next(iter(self._shifts)))
-            hit = self._shifts[key] = (track_arrays(state.tracks), {})
+            hit = self._shifts[key] = (track_arrays(state.tracks),
+                                       {"EI": state.EI, "parts": {}, "totals": {}})
         return hit[1]
 
-    def _filter_shifts(self, state, e: np.ndarray, entry: dict, missing: list) -> None:
-        """R(i, k) (3, 1 + n_td) of each missing (sensor, shift): the W₀ weights and the
-        zero-phase low-pass on the residual grid of the three parts, shifted and scaled."""
+    def _filter_shifts(self, state, split: bool, parts: dict, totals: dict,
+                       missing: list) -> None:
+        """The W₀ weights and the zero-phase low-pass on the residual grid of each missing
+        (sensor, shift): of the three parts scaled by EI^(e_m) into ``parts`` (3, 1 + n_td)
+        when ``split``, else of the prediction into ``totals`` (1 + n_td,)."""
         p = self.p
-        parts = p._structural_parts(state)[:3]
-        scale = state.EI ** e
-        block = np.empty((len(p.t), 3 * len(missing)))
+        qs, acc, damp, r = p._structural_parts(state)
+        arrays = (qs, acc, damp) if split else (r,)
+        scale = state.EI ** PART_EXPONENTS if split else np.ones(1)
+        width = len(arrays)
+        block = np.empty((len(p.t), width * len(missing)))
         for j, (i, k) in enumerate(missing):
-            for m in range(3):
-                block[:, 3 * j + m] = scale[m] * shifted(parts[m][:, i], k)
+            for m, x in enumerate(arrays):
+                block[:, width * j + m] = scale[m] * shifted(x[:, i], k)
         # W₀ by einsum, not BLAS: a threaded gemv over n_t samples spin-waits on a busy
         # machine (README, "What is in the way": 28 ms instead of 5 µs).
         read = np.vstack([np.einsum("t,tk->k", p.weights, block),
                           filtfilt(p.sos, block)[p.td_index]])
-        for j, key in enumerate(missing):
-            entry[key] = read[:, 3 * j:3 * j + 3].T
+        for j, (i, k) in enumerate(missing):
+            if split:
+                parts[(i, k)] = read[:, 3 * j:3 * j + 3].T
+            else:
+                totals[(state.EI, i, k)] = read[:, j]
 
     def _structural(self, state) -> np.ndarray:
         p = self.p
