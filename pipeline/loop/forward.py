@@ -41,6 +41,7 @@ from pipeline.loop.banded_stiffness import BandedStiffness
 from pipeline.loop.free_vibration import measured_f1
 from pipeline.loop.load_paths import (
     PART_EXPONENTS,
+    kept,
     load_paths,
     parts_key,
     same_tracks,
@@ -332,15 +333,8 @@ class ForwardModel:
         for the last few structures and load paths: a finite-difference Jacobian perturbs the
         lag and share parameters one at a time around one structure, and those need no new
         solve. The cache holds the tracks' arrays, so an ``id`` cannot be reused while cached."""
-        key = structure_key(state)
-        hit = self._parts.get(key)
-        if hit is not None and same_tracks(hit[0], state.tracks):
-            return hit[1]
-        parts = self._scaled_parts(state)
-        if len(self._parts) >= 8:
-            self._parts.pop(next(iter(self._parts)))
-        self._parts[key] = (track_arrays(state.tracks), parts)
-        return parts
+        return kept(self._parts, structure_key(state), state.tracks,
+                    lambda: self._scaled_parts(state), 8)
 
     def _scaled_parts(self, state: ModelState):
         """The structural parts, from those of the same structure at another EI where it
@@ -354,11 +348,9 @@ class ForwardModel:
         hit = self._parts.get(key)
         if hit is None or not same_tracks(hit[0], state.tracks):
             parts = self._compute_structural_parts(state)
-            self._parts.pop(key, None)
-            if len(self._parts) >= 8:
-                self._parts.pop(next(iter(self._parts)))
-            self._parts[key] = (track_arrays(state.tracks), (state.EI, parts[:3]))
+            kept(self._parts, key, state.tracks, lambda: (state.EI, parts[:3]), 8)
             return parts
+        self._parts[key] = self._parts.pop(key)  # the most recently used: evicted last
         EI_ref, ref = hit[1]
         qs, acc, damp = ((EI_ref / state.EI) ** e * x for e, x in zip(PART_EXPONENTS, ref))
         r = qs - acc - damp

@@ -54,6 +54,20 @@ def same_tracks(arrays, tracks) -> bool:
     return all(a is tr.s and b is tr.P for (a, b), tr in zip(arrays, tracks))
 
 
+def kept(cache: dict, key, tracks, make, limit: int):
+    """``make()`` kept in ``cache`` under ``key`` for these load paths (a hit confirmed by
+    :func:`same_tracks`), at most ``limit`` entries: the oldest one goes first."""
+    hit = cache.get(key)
+    if hit is not None and same_tracks(hit[0], tracks):
+        return hit[1]
+    cache.pop(key, None)
+    if len(cache) >= limit:
+        cache.pop(next(iter(cache)))
+    value = make()
+    cache[key] = (track_arrays(tracks), value)
+    return value
+
+
 def structure_key(state) -> tuple:
     """The cache key of a model state's structure (EI, element factors, springs) and load
     paths: what the structural prediction depends on before each sensor's lag and share."""

@@ -29,8 +29,9 @@ for content at f, with h = m/rate, and T low-passes it further: far below the mo
 floor (tests/test_loop_readout.py measures it in σ units on a 1 kHz record).
 A time lag (effect time_lag, the entry time) shifts the full-rate prediction by linear
 interpolation, which does not commute with the low-pass at the record's ends: a state with a
-lag is filtered at full rate, per sensor and whole-sample shift of the prediction's three parts,
-each kept and mixed for any lag within that sample and rescaled for any EI (:meth:`_lagged`).
+lag is filtered at full rate, per sensor and whole-sample shift of the prediction, each kept
+and mixed for any lag within that sample (and kept per part, rescaled for any EI, once a
+structure is asked for at a second EI: :meth:`Readout._lagged`).
 So is every state when T does not pay or does not fit: when (1 + n_td)·n_dof exceeds
 ``READ_RATIO``·n_t (a residual grid nearly as fine as the record, where reading the fields
 costs more than filtering the prediction) or T would hold more than ``MAX_READ_ENTRIES``.
@@ -47,11 +48,10 @@ import scipy.sparse
 
 from pipeline.loop.load_paths import (
     PART_EXPONENTS,
+    kept,
     parts_key,
-    same_tracks,
     scales_with_EI,
     structure_key,
-    track_arrays,
     tracks_key,
 )
 from pipeline.loop.zero_phase import filtfilt, filtfilt_rows
@@ -248,18 +248,14 @@ class Readout:
 
     def _summed(self, tracks) -> tuple[np.ndarray, ...]:
         """Σ η_k of the tracks' read operators, kept for the last few track sets."""
-        key = tracks_key(tracks)
-        hit = self._sums.get(key)
-        if hit is not None and same_tracks(hit[0], tracks):
-            return hit[1]
-        total = None
-        for tr in tracks:
-            part = [tr.eta * a for a in self._track(tr)]
-            total = part if total is None else [a + b for a, b in zip(total, part)]
-        if len(self._sums) >= MAX_STRUCTURES:
-            self._sums.pop(next(iter(self._sums)))
-        self._sums[key] = (track_arrays(tracks), tuple(total))
-        return self._sums[key][1]
+        def total():
+            out = None
+            for tr in tracks:
+                part = [tr.eta * a for a in self._track(tr)]
+                out = part if out is None else [a + b for a, b in zip(out, part)]
+            return tuple(out)
+
+        return kept(self._sums, tracks_key(tracks), tracks, total, MAX_STRUCTURES)
 
     def covers(self, state) -> bool:
         """Whether the state is read from the fields: T is usable and the state has no lag.
@@ -275,23 +271,13 @@ class Readout:
     def read(self, state) -> np.ndarray:
         """T r of the state, (1 + n_td, n_s): row 0 the predicted W₀, then the low-passed
         prediction on the residual grid. From the fields for a state this :meth:`covers`, else
-        from the full-rate prediction, one sensor's column at a time: each column depends on
-        the structure, the tracks and that sensor's lag only, and the share scales it (T is
-        linear), so a finite difference in one lag or in the shares reads one column or none."""
-        key = structure_key(state)
-        hit = self._structures.get(key)
-        if hit is None or not same_tracks(hit[0], state.tracks):
-            if len(self._structures) >= MAX_STRUCTURES:
-                self._structures.pop(next(iter(self._structures)))
-            hit = (track_arrays(state.tracks), {})
-            self._structures[key] = hit
-        if self.covers(state):
-            cols = hit[1]
-            r = cols.get("fields")
-            if r is None:
-                r = cols["fields"] = self._structural(state)
-        else:
-            r = self._lagged(state)
+        from the full-rate prediction, one sensor's column at a time (:meth:`_lagged`): each
+        column depends on the structure, the tracks and that sensor's lag only, and the share
+        scales it (T is linear), so a finite difference in one lag or in the shares reads no
+        new column."""
+        r = kept(self._structures, structure_key(state), state.tracks,
+                 lambda: self._structural(state), MAX_STRUCTURES) if self.covers(state) \
+            else self._lagged(state)
         return r * state.share[None, :] if state.share is not None else r
 
     def _lagged(self, state) -> np.ndarray:
@@ -342,14 +328,8 @@ class Readout:
         """The kept reads of shifts for this state's structure and load paths (up to EI's
         scale where it scales with EI): ``totals`` per (EI, sensor, shift), ``parts`` per
         (sensor, shift), and the EI first asked for."""
-        key = parts_key(state)
-        hit = self._shifts.get(key)
-        if hit is None or not same_tracks(hit[0], state.tracks):
-            if len(self._shifts) >= MAX_STRUCTURES:
-                self._shifts.pop(next(iter(self._shifts)))
-            hit = self._shifts[key] = (track_arrays(state.tracks),
-                                       {"EI": state.EI, "parts": {}, "totals": {}})
-        return hit[1]
+        return kept(self._shifts, parts_key(state), state.tracks,
+                    lambda: {"EI": state.EI, "parts": {}, "totals": {}}, MAX_STRUCTURES)
 
     def _filter_shifts(self, state, split: bool, parts: dict, totals: dict,
                        missing: list) -> None:
