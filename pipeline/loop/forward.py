@@ -345,22 +345,24 @@ class ForwardModel:
         if not scales_with_EI(state):
             return self._compute_structural_parts(state)
         key = parts_key(state)
-        hit = self._parts.get(key)
-        if hit is None or not same_tracks(hit[0], state.tracks):
-            parts = self._compute_structural_parts(state)
-            kept(self._parts, key, state.tracks, lambda: (state.EI, parts[:3]), 8)
-            return parts
+        EI_ref, ref = kept(self._parts, key, state.tracks,
+                           lambda: (state.EI, self._compute_structural_parts(state)[:3]), 8)
         self._parts[key] = self._parts.pop(key)  # the most recently used: evicted last
-        EI_ref, ref = hit[1]
         qs, acc, damp = ((EI_ref / state.EI) ** e * x for e, x in zip(PART_EXPONENTS, ref))
         r = qs - acc - damp
         for x in (qs, acc, damp, r):
             x.flags.writeable = False
         return qs, acc, damp, r
 
+    def damping_map(self, EI: float) -> np.ndarray:
+        """diag(2ζ/ω³) Ψᵀ at reference EI (N m²), (n_modes, n_s): the modal loads' time
+        derivative times this is the first-order damping term of the prediction (ω scales
+        as √(EI/EI0))."""
+        omega = self.modes_omega * np.sqrt(EI / self.EI0)
+        return (2.0 * self.zeta / omega**3)[:, None] * self._psi.T
+
     def _compute_structural_parts(self, state: ModelState):
         U, V, EI_el = self.fields(state)
-        omega = self.modes_omega * np.sqrt(state.EI / self.EI0)
         n_s = self.n_sensors
         stacked = np.concatenate([U, V, self.modes_shapes], axis=1)
         out = self._along_tracks(state.tracks, stacked)
@@ -376,7 +378,7 @@ class ForwardModel:
                         tr, ce)
         dt = self.dt
         acc = time_gradient(time_gradient(inert, dt), dt)
-        damp = time_gradient(pm, dt) @ ((2.0 * self.zeta / omega**3)[:, None] * self._psi.T)
+        damp = time_gradient(pm, dt) @ self.damping_map(state.EI)
         r = qs - acc - damp
         for a in (qs, acc, damp, r):
             a.flags.writeable = False

@@ -204,11 +204,7 @@ class Readout:
     def coarse(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """((T C)ᵀ, (T G C)ᵀ, (T G² C)ᵀ), each (n_c, 1 + n_td), built on first use."""
         if self._coarse is None:
-            Tt = self.Tt
-            C = cubic_interpolation(len(self.p.t), self.coarse_step)
-            GC = self._G @ C
-            self._coarse = tuple(np.ascontiguousarray(X.T @ Tt) for X in (C, GC,
-                                                                          self._G @ GC))
+            self._fold_coarse()
         return self._coarse
 
     @property
@@ -216,13 +212,19 @@ class Readout:
         """(T C)ᵀ with the coarse samples −1 … n_c + 1, (n_c + 3, 1 + n_td) (row j + 1 for
         coarse sample j): :attr:`coarse`'s first matrix and the rows of the three coarse
         samples beyond the record's ends, for a load path known there (the start grid's)."""
-        if self._coarse_outside is None:
-            Tt, c0 = self.Tt, self.coarse[0]
-            n_c = c0.shape[0]
-            C = cubic_interpolation(len(self.p.t), self.coarse_step, outside=True)
-            ends = np.asarray(C[:, [0, n_c + 1, n_c + 2]].T @ Tt)
-            self._coarse_outside = np.vstack([ends[:1], c0, ends[1:]])
+        if self._coarse is None:
+            self._fold_coarse()
         return self._coarse_outside
+
+    def _fold_coarse(self) -> None:
+        """T folded with the interpolation from the coarse samples, once for both: C is the
+        interpolation with the samples beyond the record (C_out) without its outer columns."""
+        Tt = self.Tt
+        C_out = cubic_interpolation(len(self.p.t), self.coarse_step, outside=True)
+        self._coarse_outside = np.ascontiguousarray(C_out.T @ Tt)
+        GC = self._G @ C_out[:, 1:-2]
+        self._coarse = (self._coarse_outside[1:-2],
+                        *(np.ascontiguousarray(X.T @ Tt) for X in (GC, self._G @ GC)))
 
     def _track(self, track) -> tuple[np.ndarray, ...]:
         """(T O, T G² O, T G O Φ, T(P m) per gauge) of one track at unit η."""
@@ -306,7 +308,8 @@ class Readout:
             k = math.floor(q)
             want.append((i, k, q - k))
         need = {(i, j) for i, k, a in want for j in ((k, k + 1) if a else (k,))}
-        missing = sorted(ik for ik in need if ik not in parts and (state.EI, *ik) not in totals)
+        # totals hold the first EI's reads: a second EI reads parts only
+        missing = sorted(ik for ik in need if ik not in parts and (split or ik not in totals))
         if missing:
             if len(parts) + len(totals) + len(missing) > MAX_SHIFTS * p.n_sensors:
                 parts.clear()  # lags that wander over many samples: keep the latest only
@@ -317,7 +320,7 @@ class Readout:
 
         def read(i: int, k: int) -> np.ndarray:
             R = parts.get((i, k))
-            return c @ R if R is not None else totals[(state.EI, i, k)]
+            return c @ R if R is not None else totals[(i, k)]
 
         out = np.empty((1 + p.n_td, p.n_sensors))
         for i, k, a in want:
@@ -326,8 +329,8 @@ class Readout:
 
     def _shift_entry(self, state) -> dict:
         """The kept reads of shifts for this state's structure and load paths (up to EI's
-        scale where it scales with EI): ``totals`` per (EI, sensor, shift), ``parts`` per
-        (sensor, shift), and the EI first asked for."""
+        scale where it scales with EI): ``totals`` per (sensor, shift) at the EI first asked
+        for, ``parts`` per (sensor, shift) for any EI, and that first EI."""
         return kept(self._shifts, parts_key(state), state.tracks,
                     lambda: {"EI": state.EI, "parts": {}, "totals": {}}, MAX_STRUCTURES)
 
@@ -353,13 +356,12 @@ class Readout:
             if split:
                 parts[(i, k)] = read[:, 3 * j:3 * j + 3].T
             else:
-                totals[(state.EI, i, k)] = read[:, j]
+                totals[(i, k)] = read[:, j]
 
     def _structural(self, state) -> np.ndarray:
         p = self.p
         U, V, EI_el = p.fields(state)
-        omega = p.modes_omega * math.sqrt(state.EI / p.EI0)
-        damp = (2.0 * p.zeta / omega**3)[:, None] * p._psi.T  # (n_modes, n_s)
+        damp = p.damping_map(state.EI)
         own = [tr for tr in state.tracks if self.own(tr)]
         r = np.zeros((1 + p.n_td, p.n_sensors))
         if own:
