@@ -3,7 +3,8 @@ order the live pipeline received them), through the same :class:`PassagePipeline
 
 Since the streaming stages do not depend on how the stream was cut and the identification is the
 same function, re-identifying a log reproduces the results it holds; :func:`compare_results`
-says by how much (it should be zero).
+says by how much: zero on the machine that recorded it, rounding on another
+(:data:`REPRODUCED_RTOL`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,12 @@ from replay.reader import foreign_topics, open_log
 
 #: Result fields compared between a log and its re-identification.
 COMPARED = ("EI", "EI_std")
+#: Largest relative difference of a reproduced result. On another CPU, or another build of
+#: numpy and its BLAS, the same arithmetic is rounded differently (numpy runs its loops on the
+#: SIMD extensions the CPU has, and sums in their order): the golden log, recorded on one
+#: machine of this workplace, came back 1.05e-15 apart on another. 1e-12 is a thousand times
+#: that and still 10⁹ times below the σ of any passage; a different result is far above it.
+REPRODUCED_RTOL = 1e-12
 #: The kinds of message a re-identification reads.
 READ_KINDS = ("raw", "frame", "event", "result")
 
@@ -78,6 +85,18 @@ def reidentify(path: str, site: SiteConfig | None = None, *,
             if progress is not None and n % 5000 == 0:
                 progress(n, total)
     return Reidentification(site, pipe.results, logged, n, pipe.series)
+
+
+def reproduced(diff: float) -> bool:
+    """Whether a :func:`compare_results` difference is a reproduction (up to rounding)."""
+    return diff <= REPRODUCED_RTOL
+
+
+def describe_reproduction(diff: float) -> str:
+    """``yes``, ``yes (to rounding: …)`` or ``no (…)`` for a :func:`compare_results` figure."""
+    if diff == 0:
+        return "yes"
+    return f"{'yes (to rounding: ' if reproduced(diff) else 'no ('}max rel. diff {diff:.3g})"
 
 
 def compare_results(new: list[dict], logged: list[dict]) -> float:

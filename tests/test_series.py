@@ -10,9 +10,11 @@ import re
 from datetime import UTC, datetime
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pipeline.app.cli import main
+from replay.reidentify import REPRODUCED_RTOL
 from tests.support.campaign import write_campaign
 from tests.support.scenarios import EI_TRUE
 
@@ -126,7 +128,9 @@ def test_a_series_of_logged_passages(tmp_path, capsys):
     js = json.loads(out.read_text())
     expected = [r for r in json.loads((ROOT / "recordings/demo-golden.expected.json")
                                       .read_text()) if r["stage"] == "identify"]
-    assert [p["EI"] for p in js["passages"]] == [r["EI"] for r in expected]
+    # The golden log was recorded on another machine: the same to rounding.
+    np.testing.assert_allclose([p["EI"] for p in js["passages"]], [r["EI"] for r in expected],
+                               rtol=REPRODUCED_RTOL, atol=0)
     assert [p["passage"] for p in js["passages"]] == [1, 2, 3]
     # Each passage's time is its window's onset, on the recording's (UTC) clock.
     days = [datetime.fromtimestamp(r["window_ns"]["onset"] / 1e9, tz=UTC).strftime("%Y-%m-%dT")

@@ -82,7 +82,7 @@ def _identify_log(args) -> int:
     from pipeline.app.summary import format_result_line
     from pipeline.core.config import load_site
     from pipeline.core.errors import ConfigError
-    from replay.reidentify import compare_results, reidentify
+    from replay.reidentify import compare_results, describe_reproduction, reidentify
 
     unused = [opt for opt, given in (("--window", args.window), ("--tail", args.tail),
                                      ("--report", args.report)) if given]
@@ -96,7 +96,7 @@ def _identify_log(args) -> int:
     diff = compare_results(re.results, re.logged)
     if re.logged:
         print(f"{len(re.results)} passage(s) re-identified from {re.messages} messages; logged "
-              f"results reproduced: {'yes' if diff == 0 else f'no (max rel. diff {diff:.3g})'}")
+              f"results reproduced: {describe_reproduction(diff)}")
     if args.json:
         Path(args.json).write_text(json.dumps(re.results, indent=2) + "\n")
     status = _reproduced_status(re.logged, diff)
@@ -107,7 +107,9 @@ def _identify_log(args) -> int:
 def _reproduced_status(logged: list, diff: float) -> int:
     """Exit status of a re-identification: 1 when the log's own results are not reproduced
     (a different software version, a damaged log, a site file that is not the recorded one)."""
-    if logged and diff != 0:
+    from replay.reidentify import reproduced
+
+    if logged and not reproduced(diff):
         print("bridgeid: the logged results were not reproduced", file=sys.stderr)
         return 1
     return 0
@@ -116,7 +118,7 @@ def _reproduced_status(logged: list, diff: float) -> int:
 def _cmd_replay(args) -> int:
     from pipeline.app.summary import format_result_line
     from pipeline.core.config import load_site
-    from replay.reidentify import compare_results, reidentify
+    from replay.reidentify import compare_results, describe_reproduction, reidentify
 
     _refuse_unused_replay_options(args)
     site = load_site(args.config) if args.config else None
@@ -130,7 +132,7 @@ def _cmd_replay(args) -> int:
         print(file=sys.stderr)
         diff = compare_results(re.results, re.logged)
         print(f"replayed {re.messages} messages in-process: {len(re.results)} passage(s); "
-              f"logged results reproduced: {'yes' if diff == 0 else f'no ({diff:.3g})'}")
+              f"logged results reproduced: {describe_reproduction(diff)}")
         return _reproduced_status(re.logged, diff)
     from pipeline.app.live import command_line_settings
     from pipeline.core.errors import DeviceError
