@@ -23,13 +23,15 @@ What the base class does for every adapter:
 Time base (integer ns):
 
 * ``time_source="device"``: the protocol carries a device clock (µs counter, wraps at 2**32, see
-  :class:`DeviceClock`). The first device time seen after ``open()`` is mapped onto host time
-  (``time.time_ns()`` at arrival); the mapping is emitted as
+  :class:`DeviceClock`). The first device time seen after ``open()`` is placed on host time
+  (``time.time_ns()``), serial: by the least latency of the first quarter second of reads
+  (``acquire/arrival_anchor.py``); the mapping is emitted as
   ``Event(kind="clock_map", data={"device_ns", "host_ns", "time_source": "device"})``.
 * ``time_source="host"``: the device streams at the declared ``rate_hz``; sample ``i`` (counted
   from the first sample after ``open()``) gets ``t0 + round(i * 1e9 / rate_hz)``, ``t0`` anchored
-  on the host arrival time of the last sample of the first read (serial: see
-  ``acquire/serial_adapter.py``; CAN: each frame's receive time); the mapping is emitted as
+  on host arrival times (serial: each read's last sample, the least latency of the first quarter
+  second of reads, see ``acquire/serial_adapter.py``; CAN: the first frame's receive time, which
+  socketcan's kernel stamps); the mapping is emitted as
   ``Event(kind="clock_map", data={"sample_index": 0, "host_ns": t0, "rate_hz": ...,
   "time_source": "host"})``. ``stats.host_lag_ns`` tracks arrival time minus assigned time of the
   latest sample, which grows if the declared rate is slower than the device's real rate.
@@ -179,7 +181,8 @@ class BlockAssembler:
 
 
 class DeviceClock:
-    """Unwraps a device's counter (uint32 µs by default, ``bits`` wide) and maps it onto host time.
+    """Unwraps a device's counter (uint32 µs by default, ``bits`` wide); where it lies on the host
+    clock is :class:`~acquire.arrival_anchor.ArrivalAnchor`'s business.
 
     ``unwrap(counts)`` turns raw counter values (in stream order) into a monotonic int64 µs count:
     each step is taken modulo 2**32 and read as signed, so wraps (every 71.6 min) are followed and
@@ -191,13 +194,11 @@ class DeviceClock:
         self.modulus = 1 << bits
         self._last_raw: int | None = None
         self._last_us = 0
-        self.offset_ns: int | None = None  # host_ns - device_ns, fixed at the first mapping
 
     def reset(self) -> None:
-        """Forget the counter and the mapping (after a reconnect the device may have restarted)."""
+        """Forget the counter (after a reconnect the device may have restarted)."""
         self._last_raw = None
         self._last_us = 0
-        self.offset_ns = None
 
     def unwrap(self, counts: np.ndarray) -> np.ndarray:
         """Raw counter values (any int dtype) -> unwrapped counts (int64), e.g. µs."""
@@ -215,10 +216,6 @@ class DeviceClock:
         out = self._last_us + np.cumsum(step)
         self._last_raw, self._last_us = int(raw[-1]), int(out[-1])
         return out
-
-    def map(self, device_ns: int, host_ns: int) -> None:
-        """Fix ``host = device + offset`` from one simultaneous reading."""
-        self.offset_ns = int(host_ns) - int(device_ns)
 
 
 @dataclass

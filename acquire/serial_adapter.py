@@ -8,20 +8,26 @@ byte by byte and caps a port near 14 k lines/s.
 
 Time base (see ``acquire/adapter.py``):
 
-* ``plain_ts``, ``binary`` and ``ascii`` with a ``timestamp_group`` carry a device clock: ``time_source="device"``. The last sample
-  of the first read after ``open()`` is mapped onto the host arrival time of that read.
+* ``plain_ts``, ``binary`` and ``ascii`` with a ``timestamp_group`` carry a device clock: ``time_source="device"``. A sample's
+  device axis ``d`` is its clock reading less the first one's, and it is stamped ``T + d``.
 * ``keyence``, ``plain``, ``frame`` and ``optoncdt`` do not: ``time_source="host"``; sample slot ``i`` of a head is at
-  ``t0 + i / rate_hz``. ``t0`` is anchored on the *last* sample of the first read: it arrived
-  with that read, while the read's earlier samples waited in the port's buffer, by as long as
-  the host took to come round (a busy host reads late and many samples at once). So
-  ``t0 = arrival − (k − 1) / rate_hz`` for a first read ending at slot ``k − 1``; anchoring on
-  the first sample put the whole wait into every time stamp, a lag against the other devices
-  that the closed loop then found as ``time_lag``. A rejected line whose head
-  is known (saturated, alarm, non-finite) still occupies its head's slot, so the time base does not
-  slip; on a one-channel device so does a malformed line. On a multi-head device a malformed line
-  cannot be given a head and occupies no slot (the rejected event records it). A frame
-  protocol's ``sync``/``checksum`` reject occupies ceil(bytes / frame length) slots: the time
-  base assumes the junk replaced frames (a dropped byte costs exactly one).
+  ``T + i / rate_hz`` (``d = i / rate_hz``).
+
+``T`` is the host time of the device's first sample, anchored on the *last* sample of each read:
+it arrived with that read, while the read's earlier samples waited in the port's buffer, by as
+long as the host took to come round (a busy host reads late and many samples at once). So a read
+ending at ``d`` that arrived at ``a`` bounds ``T ≤ a − d`` (anchoring on a read's first sample put
+the whole wait into every time stamp, a lag against the other devices that the closed loop then
+found as ``time_lag``). Even the last sample of a read came some time after it was taken, so
+``T`` is the least bound over the reads of the first quarter second
+(``acquire/arrival_anchor.py``): the samples of that quarter second are held, then stamped once
+``T`` is fixed.
+
+A rejected line whose head is known (saturated, alarm, non-finite) still occupies its head's
+slot, so the time base does not slip; on a one-channel device so does a malformed line. On a
+multi-head device a malformed line cannot be given a head and occupies no slot (the rejected
+event records it). A frame protocol's ``sync``/``checksum`` reject occupies ceil(bytes / frame
+length) slots: the time base assumes the junk replaced frames (a dropped byte costs exactly one).
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import time
 import numpy as np
 
 from acquire.adapter import Adapter, DeviceClock
+from acquire.arrival_anchor import ArrivalAnchor
 from acquire.serial_ascii import AsciiParser
 from acquire.serial_frames import FrameParser
 from acquire.serial_protocols import Conversion, Parser, ParseResult, make_parser
@@ -79,7 +86,11 @@ class SerialAdapter(Adapter):
         self._head_channel = {ch.head: ch.name for ch in spec.channels}
         self._ser: serial.Serial | None = None
         self._clock = DeviceClock()
-        self._t0: int | None = None  # host-time anchor, ns
+        self._anchor = ArrivalAnchor(self._host_seconds_per_second())
+        self._mapped = False  # clock_map emitted for this connection
+        self._device_origin: int | None = None  # device clock of the first sample, ns
+        # runs read before the anchor is fixed: (channel, values, device axis ns, arrival ns)
+        self._held: list[tuple[str, np.ndarray, np.ndarray, int]] = []
         self._next_slot = {ch.name: 0 for ch in spec.channels}
         self.port_opened = ""  # device actually opened last (symlinks resolved)
 
@@ -96,7 +107,10 @@ class SerialAdapter(Adapter):
     def _on_open(self) -> None:
         self._parser.reset()
         self._clock.reset()
-        self._t0 = None
+        self._anchor.reset()
+        self._mapped = False
+        self._device_origin = None
+        self._held = []
         self._next_slot = {name: 0 for name in self._next_slot}
         self._reset_timers()
 
@@ -106,6 +120,9 @@ class SerialAdapter(Adapter):
                 self._drain()
             # Only now is a partial last line truncated: the device stopped in mid-line.
             self._process(self._parser.flush(), time.time_ns())
+            # A run shorter than the anchor's span: its samples go out on the reads so far.
+            self._anchor.fix()
+            self._release_held(time.time_ns())
         finally:
             ser, self._ser = self._ser, None
             if ser is not None:
@@ -126,6 +143,7 @@ class SerialAdapter(Adapter):
         assert ser is not None
         ready, _, _ = select.select([ser.fileno()], [], [], timeout)
         if not ready:
+            self._release_held(time.time_ns())  # the anchor's span may have passed meanwhile
             return
         chunks: list[bytes] = []
         total = 0
@@ -161,16 +179,12 @@ class SerialAdapter(Adapter):
         if res.values.size == 0:
             return
         dev_ns = self._clock.unwrap(res.device_times) * 1000
-        if self._clock.offset_ns is None:
-            self._clock.map(int(dev_ns[-1]), arrival_ns)
-            self._emit(Event(kind="clock_map", time_ns=arrival_ns, source=self.id,
-                             data={"device_ns": int(dev_ns[-1]), "host_ns": arrival_ns,
-                                   "time_source": "device"}))
-        host_ns = dev_ns + self._clock.offset_ns
-        for head, name in self._head_channel.items():
-            m = res.heads == head
-            if m.any():
-                self._emit_timed(name, res.values[m], host_ns[m])
+        if self._device_origin is None:
+            self._device_origin = int(dev_ns[0])
+        d_ns = dev_ns - self._device_origin
+        runs = [(name, res.values[m], d_ns[m]) for head, name in self._head_channel.items()
+                if (m := res.heads == head).any()]
+        self._deliver(runs, int(d_ns[-1]), arrival_ns)
 
     def _process_host_time(self, res: ParseResult, arrival_ns: int,
                            one_channel: str | None) -> None:
@@ -201,19 +215,38 @@ class SerialAdapter(Adapter):
             slots = base + np.arange(pos.size) + np.searchsorted(rej_idx, pos, side="right")
             self._next_slot[name] = base + pos.size + rej_idx.size
             timed.append((name, pos, slots))
-        if self._t0 is None:
-            last_slot = max(self._next_slot.values()) - 1
-            self._t0 = arrival_ns - round(last_slot * period * self._host_seconds_per_second())
-            self._emit(Event(kind="clock_map", time_ns=self._t0, source=self.id,
-                             data={"sample_index": 0, "host_ns": self._t0,
-                                   "rate_hz": self.spec.rate_hz, "time_source": "host",
-                                   "anchor": {"sample_index": last_slot,
-                                              "arrival_ns": arrival_ns}}))
-        for name, pos, slots in timed:
-            if pos.size:
-                t_ns = self._t0 + np.round(slots * period).astype(np.int64)
-                self._emit_timed(name, res.values[pos], t_ns)
-                self.stats.host_lag_ns = arrival_ns - int(t_ns[-1])
+        last_slot = max(self._next_slot.values()) - 1
+        runs = [(name, res.values[pos], np.round(slots * period).astype(np.int64))
+                for name, pos, slots in timed if pos.size]
+        self._deliver(runs, round(last_slot * period), arrival_ns)
+
+    def _deliver(self, runs: list[tuple[str, np.ndarray, np.ndarray]], last_ns: int,
+                 arrival_ns: int) -> None:
+        """One read's runs (channel, values, device axis ns), its last sample at ``last_ns``
+        on the device's axis: offered to the anchor, then stamped (held until it is fixed)."""
+        self._anchor.offer(last_ns, arrival_ns)
+        self._held.extend((name, v, d, arrival_ns) for name, v, d in runs)
+        self._release_held(arrival_ns)
+
+    def _release_held(self, now_ns: int) -> None:
+        """Once the anchor is fixed, emit its clock_map (once) and the held runs at ``T + d``."""
+        anchor = self._anchor
+        if not anchor.settle(now_ns) or anchor.host_ns is None:
+            return
+        T = anchor.host_ns
+        if not self._mapped:
+            self._mapped = True
+            data = ({"device_ns": self._device_origin, "host_ns": T, "time_source": "device"}
+                    if self._time_source() == "device" else
+                    {"sample_index": 0, "host_ns": T, "rate_hz": self.spec.rate_hz,
+                     "time_source": "host"})
+            data["anchor"] = anchor.describe()
+            self._emit(Event(kind="clock_map", time_ns=T, source=self.id, data=data))
+        held, self._held = self._held, []
+        for name, values, d_ns, arrival in held:
+            t_ns = T + d_ns
+            self._emit_timed(name, values, t_ns)
+            self.stats.host_lag_ns = arrival - int(t_ns[-1])
 
     def _host_seconds_per_second(self) -> float:
         """Host time per second of the device's own time base: 1 for a real device, which

@@ -3,7 +3,11 @@
 ``SimulatedSerialSensor`` opens ``os.openpty()``, puts the slave in raw mode and exposes its path
 (``port_path``) for :class:`~acquire.serial_adapter.SerialAdapter` to open like a USB-serial
 device. A writer thread sends the protocol's encoding of the SI values it was given, as fast as
-the pty accepts (``pace=None``) or paced at ``pace`` × real time. ``close()`` closes the master:
+the pty accepts (``pace=None``) or paced at ``pace`` × real time: sample ``i`` leaves at
+``i / (rate_hz · pace)`` s of host time after the start (``started_ns``, wall clock), when it is
+taken, plus a delay (a USB-serial bridge's latency timer, a busy device): seeded uniform in [0,
+``latency_s``], or each sample's own where ``latency_s`` is a sequence; in order (the line is a
+FIFO: a sample waits for the one before it). ``close()`` closes the master:
 to the adapter that is exactly an unplugged device (its read raises ``SerialException``, later
 ``OSError(EIO)``). The master fd is non-inheritable (``os.openpty`` default); a process that forks
 a child while a sensor is open must close the master copy in the child, or the hang-up is never
@@ -260,6 +264,8 @@ class SimulatedSerialSensor(SimulatedDevice):
 the device's description); pace: None = as fast as possible, else × real time; scale, offset:
     raw -> SI of the device (per column or one for all); decimals: decimals sent (text);
     start_us: device counter of sample 0; faults: ``{row: kind}``, kinds in the module docstring;
+    latency_s, seed: the paced samples' delays (host s, a bound or one per sample, see the
+    module docstring) and the seed of a bound's draws;
     wait_for_open: once started, send nothing until a reader has opened the port (for a
     process that opens it by path, e.g. ``bridgeid live``, whose open would flush what came
     before).
@@ -271,7 +277,8 @@ the device's description); pace: None = as fast as possible, else × real time; 
                  decimals: int = 4, start_us: int = 0,
                  faults: Mapping[int, str] | None = None,
                  fmt: AsciiFormat | FrameFormat | None = None,
-                 wait_for_open: bool = False) -> None:
+                 wait_for_open: bool = False, latency_s: float | Sequence[float] = 0.0,
+                 seed: int = 0) -> None:
         v = np.asarray(values, dtype=np.float64)
         if v.ndim == 1:
             v = v[:, None]
@@ -292,6 +299,18 @@ the device's description); pace: None = as fast as possible, else × real time; 
             v, rate_hz, protocol, self.heads, _per_column(scale, k, "scale"),
             _per_column(offset, k, "offset"), decimals, start_us, faults, fmt)
         self.n_samples = v.shape[0]
+        if np.ndim(latency_s) == 0:
+            delay = np.random.default_rng(seed).uniform(0.0, float(latency_s), self.n_samples)
+        else:
+            delay = np.asarray(latency_s, dtype=np.float64)
+            if delay.shape != (self.n_samples,):
+                raise ValueError(f"latency_s: expected {self.n_samples} delays, got {delay.shape}")
+        if not np.all(delay >= 0):
+            raise ValueError("latency_s must be >= 0")
+        if pace is not None:
+            taken = np.arange(self.n_samples) / (self.rate_hz * pace)
+            self._leaves_s = np.maximum.accumulate(taken + delay)  # host s after the start
+        self.started_ns: int | None = None  # wall-clock time of the start (sample 0 taken)
         self._master, self._slave, self.port_path = open_raw_pty()
         self.wait_for_open = wait_for_open
         if wait_for_open:
@@ -327,17 +346,16 @@ the device's description); pace: None = as fast as possible, else × real time; 
             t_start = self._wait_for_start()
             if t_start is None:
                 return
+            self.started_ns = time.time_ns() - round((time.monotonic() - t_start) * 1e9)
             while self.bytes_written < total and not self._stop.is_set():
                 limit = total
                 if self.pace is not None:
-                    due = int((time.monotonic() - t_start) * self.rate_hz * self.pace)
-                    if due <= 0:
-                        self._stop.wait(0.5 / (self.rate_hz * self.pace))
-                        continue
-                    limit = int(self._ends[min(due, self.n_samples) - 1])
+                    now = time.monotonic() - t_start
+                    due = int(np.searchsorted(self._leaves_s, now, side="right"))
+                    limit = int(self._ends[due - 1]) if due else 0
                     if limit <= self.bytes_written:
                         # pacing: wait for the next sample's time (not synchronisation)
-                        self._stop.wait(min(0.01, 1.0 / (self.rate_hz * self.pace)))
+                        self._stop.wait(min(0.01, max(0.0, self._leaves_s[due] - now)))
                         continue
                 _, writable, _ = select.select([], [self._master], [], 0.05)
                 if not writable:

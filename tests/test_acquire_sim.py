@@ -11,6 +11,7 @@ import uuid
 import numpy as np
 import pytest
 
+from acquire.arrival_anchor import ArrivalAnchor
 from acquire.axle_detector import AxleTracker, Detector
 from acquire.node import AcquisitionNode
 from acquire.registry import make_adapter
@@ -94,16 +95,52 @@ def test_paced_sensor_delivers_everything():
     np.testing.assert_allclose(got.values("w:s1"), vals, atol=0.5e-7)
 
 
+def _read_all(ad: SerialAdapter, n: int, timeout: float = 10.0) -> tuple[list, list[int]]:
+    """Poll ``ad`` until it has emitted ``n`` samples: its items and the host lags seen."""
+    deadline = time.monotonic() + timeout
+    items, lags = [], []
+    while ad.stats.samples_ok < n and time.monotonic() < deadline:
+        before = ad.stats.samples_ok
+        items += ad.poll(0.05)
+        if ad.stats.samples_ok > before:
+            lags.append(ad.stats.host_lag_ns)
+    return items, lags
+
+
+def _clock_maps(items: list) -> list[Event]:
+    return [e for e in items if isinstance(e, Event) and e.kind == "clock_map"]
+
+
+def test_arrival_anchor_takes_the_least_bound_of_its_span():
+    """Reads of a device paced 20× (h = 1/20 host s per device s) with seeded latencies ≥ 0:
+    the anchor is the least ``a − d·h`` over the first 0.25 host s, later reads change nothing;
+    a device sending as fast as the host takes it (h = 0) is anchored on its first read."""
+    rng = np.random.default_rng(3)
+    T, h = 1_000_000_000, 1 / 20
+    d = np.arange(0, 20_000_000_000, 5_000_000)  # device ns of each read's last sample
+    late = T + np.round(d * h).astype(np.int64) + rng.integers(20_000, 2_000_000, d.size)
+    arrivals = np.maximum.accumulate(late)  # reads come in order
+    anchor = ArrivalAnchor(h)
+    for di, ai in zip(d, arrivals):
+        anchor.offer(int(di), int(ai))
+    in_span = arrivals - arrivals[0] < 0.25e9
+    assert anchor.fixed and anchor.reads == int(in_span.sum()) + 1
+    assert anchor.host_ns == int(np.min((arrivals - np.round(d * h))[in_span]))
+    assert 0 < anchor.host_ns - T < 300_000 < arrivals[0] - T
+    fast = ArrivalAnchor(0.0)
+    fast.offer(5_000_000, 7)
+    assert fast.fixed and fast.host_ns == 7
+
+
 def test_late_first_read_does_not_delay_the_time_base():
     """A host that reads a real-time sensor late gets many samples in its first read; they were
-    sent over the time it was away. The time base is anchored on the read's last sample, so no
-    sample is stamped later than it arrived (anchored on the first, every stamp of the run was
+    sent over the time it was away. Each read's last sample bounds the time base, so no sample
+    is stamped later than it arrived (anchored on the first sample, every stamp of the run was
     late by the whole wait: 60 samples = 120 ms here)."""
     rate, n_late = 500.0, 60
     sim = SimulatedSerialSensor(np.zeros(400), rate, "plain", pace=1.0)
     spec = DeviceSpec(id="p", kind="serial", rate_hz=rate, protocol="plain",
                       channels=(ChannelSpec("w:s1", scale=1e-3),), port=sim.port_path)
-    lags, items = [], []
     try:
         ad = SerialAdapter(spec)
         ad.open()
@@ -112,21 +149,78 @@ def test_late_first_read_does_not_delay_the_time_base():
         line = len(b"0.000000000\r\n")  # at least this many bytes per sample
         while sim.bytes_written < n_late * line and time.monotonic() < deadline:
             time.sleep(0.002)  # the host is busy elsewhere: the scenario, not synchronisation
-        while ad.stats.samples_ok < 400 and time.monotonic() < deadline:
-            before = ad.stats.samples_ok
-            items += ad.poll(0.05)
-            if ad.stats.samples_ok > before:
-                lags.append(ad.stats.host_lag_ns)
+        items, lags = _read_all(ad, 400)
         ad.close()
     finally:
         sim.close()
-    maps = [e for e in items + ad.drain() if isinstance(e, Event) and e.kind == "clock_map"]
+    maps = _clock_maps(items + ad.drain())
     assert ad.stats.samples_ok == 400 and len(lags) > 5
-    assert lags[0] == 0  # the first read's last sample is stamped at its arrival
-    # Later reads: each last sample stamped no later than its arrival, less the first read's
-    # own latency (a few periods at most on a busy machine).
+    assert len(maps) == 1
+    T = maps[0].data["host_ns"]
+    # The device took sample 0 at started_ns; the time base is within half a period of it,
+    # and the read it rests on came at least as late as its last sample's stamp.
+    assert abs(T - sim.started_ns) < 0.5e9 / rate, (T - sim.started_ns) / 1e6
+    anchor = maps[0].data["anchor"]
+    assert anchor["arrival_ns"] - T >= anchor["device_ns"] and anchor["reads"] > 1
+    # Later reads: each last sample stamped no later than its arrival, less the anchor's own
+    # latency (a few periods at most on a busy machine).
     assert min(lags) > -3e9 / rate, [lag / 1e6 for lag in lags]
-    assert len(maps) == 1 and maps[0].data["anchor"]["sample_index"] >= n_late - 1
+
+
+@pytest.mark.parametrize("protocol", ["plain", "plain_ts"])
+def test_a_late_first_burst_does_not_delay_the_time_base(protocol):
+    """A USB-serial bridge that holds the device's first 50 samples 30 ms (its latency timer
+    at start-up): the first read's last sample came 30 ms after it was taken, and a time base
+    anchored on that read alone was 30 ms late for the whole run (15 samples at 500 Hz), a lag
+    against every other device. The time base is the least bound over the reads of its first
+    quarter second, which the samples on schedule after the burst pin to the device's start.
+    With a device clock (``plain_ts``) the same holds for the clock's offset."""
+    rate, n = 500.0, 400
+    delay = np.zeros(n)
+    delay[:50] = 0.030
+    values = np.linspace(-1e-3, 1e-3, n)
+    sim = SimulatedSerialSensor(values, rate, protocol, pace=1.0, latency_s=delay, decimals=6)
+    spec = DeviceSpec(id="p", kind="serial", rate_hz=rate, protocol=protocol,
+                      channels=(ChannelSpec("w:s1", scale=1e-3),), port=sim.port_path)
+    try:
+        ad = SerialAdapter(spec)
+        ad.open()
+        sim.start()
+        items, _ = _read_all(ad, n)
+        ad.close()
+    finally:
+        sim.close()
+    items += ad.drain()
+    maps = _clock_maps(items)
+    assert ad.stats.samples_ok == n and len(maps) == 1, ad.stats
+    T = maps[0].data["host_ns"]
+    assert abs(T - sim.started_ns) < 0.5e9 / rate, (T - sim.started_ns) / 1e6
+    blocks = [b for b in items if isinstance(b, SampleBlock)]
+    assert blocks[0].start_ns == T and not [e for e in items if getattr(e, "kind", "") == "gap"]
+    np.testing.assert_allclose(np.concatenate([b.values for b in blocks]), values, atol=1e-9)
+
+
+def test_a_run_shorter_than_the_anchor_span_loses_nothing():
+    """A device closed before the anchor's quarter second has passed: its held samples go out
+    on the reads so far, stamped, and counted."""
+    rate, n = 1000.0, 50
+    sim = SimulatedSerialSensor(np.zeros(n), rate, "plain", pace=1.0)
+    spec = DeviceSpec(id="p", kind="serial", rate_hz=rate, protocol="plain",
+                      channels=(ChannelSpec("w:s1", scale=1e-3),), port=sim.port_path)
+    try:
+        ad = SerialAdapter(spec)
+        ad.open()
+        sim.start()
+        assert sim.wait_done(5.0)
+        items = ad.poll(0.05)  # the reads; the anchor's span has not passed
+        held = ad.stats.samples_ok
+        ad.close()
+    finally:
+        sim.close()
+    items += ad.drain()
+    assert held < n and ad.stats.samples_ok == n
+    assert sum(b.values.size for b in items if isinstance(b, SampleBlock)) == n
+    assert len(_clock_maps(items)) == 1
 
 
 def _repoint(link: str, target: str) -> None:

@@ -54,17 +54,13 @@ def test_e2e_identifies_every_passage_within_tolerance(e2e):
     results = [r for r in child.results if r["stage"] == "identify"]
     assert [r["status"] for r in results] == ["ok", "ok"], results
     loop = [r for r in child.results if r["stage"] == "diagnosis"]
-    # The loop ran on each passage. The simulated site has no undeclared effect; the axle
-    # detectors report each hit at the sample nearest its arrival (±2.5 ms at 200 Hz), so at
-    # most a time lag that small may be added, nothing else.
+    # The loop ran on each passage. The simulated site has no undeclared effect, and the two
+    # devices' time bases agree (the serial laser's within its reads' least latency, tens of µs,
+    # of the CAN node's): the loop adds nothing. A first-read anchor left them 0.4–1.8 ms apart,
+    # which the loop found as time_lag or speed_profile.
     assert len(loop) == 2
     for d in loop:
-        assert not d["unexplained"], d
-        for e in d["effects"]:
-            # ... or, the same timing error seen as a slightly different speed.
-            assert e["name"] in ("time_lag", "speed_profile"), d["effects"]
-            if e["name"] == "time_lag":
-                assert all(abs(v) < 0.02 for v in e["params"].values()), e
+        assert not d["unexplained"] and d["effects"] == [], d
         assert abs(d["EI_after"] / series.recording.EI - 1) < 5e-3
     for r in results:
         err = r["EI"] - series.recording.EI
@@ -89,6 +85,23 @@ def test_e2e_every_published_block_is_logged(e2e):
         # Sequence numbers complete: 0..n−1, each once, n = blocks published.
         assert sorted(seqs[ch]) == list(range(published)), ch
     assert child.summary["received"]["raw"] == sum(counters.blocks.values())
+
+
+def test_e2e_time_bases_of_the_two_devices_agree(e2e):
+    """Both simulated devices take sample 0 at the simulated world's start. The CAN node's frames
+    carry their times (virtual bus, as socketcan's kernel stamps); the serial laser has no clock
+    and is anchored on its reads' arrivals, the least of their latencies: tens of µs here. A
+    tenth of the 5 ms sample period is the bound, well below what the loop could see."""
+    *_, logs = e2e
+    maps = {}
+    with open_log(logs[0]) as log:
+        for m in log.messages():
+            if isinstance(m.decoded, Event) and m.decoded.kind == "clock_map":
+                maps.setdefault(m.decoded.source, m.decoded.data)
+    laser, node = maps["laser4"], maps["can-node"]
+    assert laser["time_source"] == node["time_source"] == "host"
+    assert 0 <= laser["host_ns"] - node["host_ns"] < 0.5e6, (laser, node)
+    assert laser["anchor"]["reads"] > 10
 
 
 def test_replay_reproduces_logged_results(e2e):
