@@ -25,6 +25,7 @@ from pipeline.stream.identifier import PassagePipeline, passage_arrays
 from pipeline.stream.windows import assemble_passages
 from replay.reader import open_log
 from replay.reidentify import compare_results, reidentify
+from tests.support.streamed_demo import demo_site, stream
 
 T0_NS = 1_760_000_000_000_000_000
 
@@ -70,6 +71,19 @@ def test_e2e_identifies_every_passage_within_tolerance(e2e):
         # The axle detectors measured the speed (declared 5.5556 m/s).
         assert abs(r["vehicles"][0]["speed"] - 5.5556) < 0.05
         assert len(r["per_sensor"]) == 2
+
+
+def test_the_demo_shows_three_passages_within_two_sigma():
+    """``make demo``'s own seed (pipeline/sites/demo.toml), streamed in-process: three passages,
+    each within 2 reported σ of the simulated EI. One seed is one draw (the demo's coverage over
+    200 seeds is in ``python -m benchmarks demo_coverage``); this holds the demo to the draw
+    its configuration states."""
+    site = demo_site()
+    series = passage_series(site)
+    results = [r for r in stream(site, series).results if r["stage"] == "identify"]
+    assert [r["status"] for r in results] == ["ok"] * 3
+    z = [(r["EI"] - series.recording.EI) / r["EI_std"] for r in results]
+    assert all(abs(v) < 2 for v in z), z
 
 
 def test_e2e_every_published_block_is_logged(e2e):

@@ -80,7 +80,7 @@ def test_the_terminal_line_shows_the_series_fit():
              {"label": "passage 2", "EI": 1.21e10, "EI_std": 8e6}]}}
     line = format_result_line(r, truth=1.2e10)
     assert line.endswith("\n    series: rotational_restraint shared by the last 2 passages; "
-                         "EI joint 1.21000e+10 ± 8.00e+06 (truth +0.833%)"), line
+                         "EI joint 1.21000e+10 ± 8.00e+06 (truth +0.833%, +12.50σ)"), line
     assert "series:" not in format_result_line({**r, "campaign": None})
 
 

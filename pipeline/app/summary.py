@@ -61,7 +61,7 @@ def format_result_line(r: dict, truth: float | None = None) -> str:
         return f"{head} — {r.get('reason', '')}"
     if r.get("stage") == "diagnosis":
         effects = ", ".join(e["name"] for e in r.get("effects", [])) or "none"
-        err = f"  (truth {r['EI_after'] / truth - 1:+.3%})" if truth else ""
+        err = f"  {_against(r['EI_after'], r['EI_std'], truth)}" if truth else ""
         tr = r.get("environmental_trend") or {}
         trend = (f"; trend over the series: {tr['covariate']}, EI_ref = {tr['EI_ref']:.5e}"
                  if tr.get("significant") else "")
@@ -71,12 +71,18 @@ def format_result_line(r: dict, truth: float | None = None) -> str:
                 + ("  UNEXPLAINED residual" if r.get("unexplained") else "") + trend
                 + _campaign_line(r, truth))
     vs = ", ".join(f"{v['id']} {v['speed'] * 3.6:.1f} km/h" for v in r.get("vehicles", []))
-    err = f"  (truth {r['EI'] / truth - 1:+.3%})" if truth else ""
+    err = f"  {_against(r['EI'], r['EI_std'], truth)}" if truth else ""
     lat = f"  latency {r['latency_ms']:.1f} ms" if r.get("latency_ms") is not None else ""
     found = "".join(f"\n    finding: {f['text']}" for f in r.get("findings", []))
     found += "".join(f"\n    WARNING: {w}" for w in r.get("warnings", []))
     return (f"{head}  EI = {r['EI']:.5e} ± {r['EI_std']:.2e} N m²{err}  "
             f"window {r['window']['end'] - r['window']['start']:.1f} s  {vs}{lat}{found}")
+
+
+def _against(EI: float, EI_std: float, truth: float) -> str:
+    """A simulated passage's error: relative, and in its reported standard uncertainty."""
+    z = f", {(EI - truth) / EI_std:+.2f}σ" if EI_std > 0 else ""
+    return f"(truth {EI / truth - 1:+.3%}{z})"
 
 
 def _campaign_line(r: dict, truth: float | None) -> str:
@@ -88,7 +94,7 @@ def _campaign_line(r: dict, truth: float | None) -> str:
     mine = [p for p in cf["passages"] if p["label"] == f"passage {r.get('passage')}"]
     ei = ""
     if mine:
-        err = f" (truth {mine[0]['EI'] / truth - 1:+.3%})" if truth else ""
+        err = f" {_against(mine[0]['EI'], mine[0]['EI_std'], truth)}" if truth else ""
         ei = f"; EI joint {mine[0]['EI']:.5e} ± {mine[0]['EI_std']:.2e}{err}"
     return (f"\n    series: {', '.join(cf['shared_effects'])} shared by the last "
             f"{len(cf['passages'])} passages{ei}")
