@@ -17,7 +17,8 @@ loop then finds (``time_lag``, or the same misfit read as ``speed_profile``).
 So the adapter holds its first samples for :data:`ANCHOR_SPAN_S` of host time after the first
 read, offering each read here; then ``T`` is fixed (stamps must not move once published) and
 the held samples go out stamped ``T + d``. A run shorter than that (a close, a fault) releases
-them with the estimate so far: nothing is lost.
+them with the estimate so far: nothing is lost. A device whose clock runs fast by ε against its
+declared rate makes the later reads' bounds early by up to ε × the span: 25 µs at 100 ppm.
 """
 
 from __future__ import annotations

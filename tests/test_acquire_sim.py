@@ -107,6 +107,15 @@ def _read_all(ad: SerialAdapter, n: int, timeout: float = 10.0) -> tuple[list, l
     return items, lags
 
 
+def _real_time_sensor(values: np.ndarray, rate: float, protocol: str = "plain",
+                      **options) -> tuple[SimulatedSerialSensor, DeviceSpec]:
+    """A one-channel simulated sensor sending in real time, and the spec that reads it."""
+    sim = SimulatedSerialSensor(values, rate, protocol, pace=1.0, **options)
+    spec = DeviceSpec(id="p", kind="serial", rate_hz=rate, protocol=protocol,
+                      channels=(ChannelSpec("w:s1", scale=1e-3),), port=sim.port_path)
+    return sim, spec
+
+
 def _clock_maps(items: list) -> list[Event]:
     return [e for e in items if isinstance(e, Event) and e.kind == "clock_map"]
 
@@ -138,9 +147,7 @@ def test_late_first_read_does_not_delay_the_time_base():
     is stamped later than it arrived (anchored on the first sample, every stamp of the run was
     late by the whole wait: 60 samples = 120 ms here)."""
     rate, n_late = 500.0, 60
-    sim = SimulatedSerialSensor(np.zeros(400), rate, "plain", pace=1.0)
-    spec = DeviceSpec(id="p", kind="serial", rate_hz=rate, protocol="plain",
-                      channels=(ChannelSpec("w:s1", scale=1e-3),), port=sim.port_path)
+    sim, spec = _real_time_sensor(np.zeros(400), rate)
     try:
         ad = SerialAdapter(spec)
         ad.open()
@@ -179,9 +186,7 @@ def test_a_late_first_burst_does_not_delay_the_time_base(protocol):
     delay = np.zeros(n)
     delay[:50] = 0.030
     values = np.linspace(-1e-3, 1e-3, n)
-    sim = SimulatedSerialSensor(values, rate, protocol, pace=1.0, latency_s=delay, decimals=6)
-    spec = DeviceSpec(id="p", kind="serial", rate_hz=rate, protocol=protocol,
-                      channels=(ChannelSpec("w:s1", scale=1e-3),), port=sim.port_path)
+    sim, spec = _real_time_sensor(values, rate, protocol, latency_s=delay, decimals=6)
     try:
         ad = SerialAdapter(spec)
         ad.open()
@@ -204,9 +209,7 @@ def test_a_run_shorter_than_the_anchor_span_loses_nothing():
     """A device closed before the anchor's quarter second has passed: its held samples go out
     on the reads so far, stamped, and counted."""
     rate, n = 1000.0, 50
-    sim = SimulatedSerialSensor(np.zeros(n), rate, "plain", pace=1.0)
-    spec = DeviceSpec(id="p", kind="serial", rate_hz=rate, protocol="plain",
-                      channels=(ChannelSpec("w:s1", scale=1e-3),), port=sim.port_path)
+    sim, spec = _real_time_sensor(np.zeros(n), rate)
     try:
         ad = SerialAdapter(spec)
         ad.open()
