@@ -20,12 +20,15 @@ from replay.reader import foreign_topics, open_log
 
 #: Result fields compared between a log and its re-identification.
 COMPARED = ("EI", "EI_std")
-#: Largest relative difference of a reproduced result. On another CPU, or another build of
-#: numpy and its BLAS, the same arithmetic is rounded differently (numpy runs its loops on the
-#: SIMD extensions the CPU has, and sums in their order): the golden log, recorded on one
-#: machine of this workplace, came back 1.05e-15 apart on another. 1e-12 is a thousand times
-#: that and still 10⁹ times below the σ of any passage; a different result is far above it.
-REPRODUCED_RTOL = 1e-12
+#: Largest relative difference of a reproduced result, per stage. On another CPU the same
+#: arithmetic is rounded differently: OpenBLAS picks its kernels by CPU (the golden log came back
+#: 1.05e-15 apart with this machine's, and exactly with ``OPENBLAS_CORETYPE=SkylakeX``). An
+#: identification is linear algebra: 1e-12 is a thousand times that rounding and 10⁹ times below
+#: any σ. The loop's fits stop within their tolerance (xtol 1e-7) and its σ comes from a
+#: finite-difference Jacobian, which magnify the last bit: a log whose loop fitted a time_lag
+#: came back 1.5e-11 apart in EI and up to 1.5e-8 in EI_std across three OpenBLAS kernels, so a
+#: diagnosis is reproduced within 1e-6. Unknown stages take the identification's tolerance.
+REPRODUCED_RTOL = {"identify": 1e-12, "diagnosis": 1e-6}
 #: The kinds of message a re-identification reads.
 READ_KINDS = ("raw", "frame", "event", "result")
 
@@ -87,38 +90,49 @@ def reidentify(path: str, site: SiteConfig | None = None, *,
     return Reidentification(site, pipe.results, logged, n, pipe.series)
 
 
-def reproduced(diff: float) -> bool:
-    """Whether a :func:`compare_results` difference is a reproduction (up to rounding)."""
-    return diff <= REPRODUCED_RTOL
+def reproduced(diffs: dict[str, float]) -> bool:
+    """Whether :func:`compare_stages` differences are a reproduction (up to rounding)."""
+    strict = REPRODUCED_RTOL["identify"]
+    return all(d <= REPRODUCED_RTOL.get(stage, strict) for stage, d in diffs.items())
 
 
-def describe_reproduction(diff: float) -> str:
-    """``yes``, ``yes (to rounding: …)`` or ``no (…)`` for a :func:`compare_results` figure."""
-    if diff == 0:
+def describe_reproduction(diffs: dict[str, float]) -> str:
+    """``yes``, ``yes (to rounding: …)`` or ``no (…)`` for :func:`compare_stages` figures."""
+    if not any(diffs.values()):
         return "yes"
-    return f"{'yes (to rounding: ' if reproduced(diff) else 'no ('}max rel. diff {diff:.3g})"
+    detail = ", ".join(f"{stage} {d:.3g}" for stage, d in diffs.items() if d)
+    return f"{'yes (to rounding: ' if reproduced(diffs) else 'no ('}max rel. diff {detail})"
 
 
 def compare_results(new: list[dict], logged: list[dict]) -> float:
     """Largest relative difference of EI and EI_std between matching passages (0 = identical);
     inf when the passages differ in number or status."""
+    return max(compare_stages(new, logged).values(), default=0.0)
+
+
+def compare_stages(new: list[dict], logged: list[dict]) -> dict[str, float]:
+    """:func:`compare_results` per stage (``identify``, ``diagnosis``), for
+    :func:`reproduced`; ``{"passages": inf}`` when they differ in number or status."""
+    differ = {"passages": float("inf")}
     if len(new) != len(logged):
-        return float("inf")
+        return differ
 
     def key(r):
         return (r.get("passage", 0), r.get("stage", ""))
 
     # Match by passage and stage: live diagnoses run on a worker, so a passage's diagnosis may
     # be logged after the next passage's identification.
-    worst = 0.0
+    worst: dict[str, float] = {}
     for a, b in zip(sorted(new, key=key), sorted(logged, key=key)):
-        if a.get("status") != b.get("status"):
-            return float("inf")
-        for key in COMPARED:
-            x, y = a.get(key), b.get(key)
+        if a.get("status") != b.get("status") or a.get("stage") != b.get("stage"):
+            return differ
+        stage = str(a.get("stage", ""))
+        worst.setdefault(stage, 0.0)
+        for field in COMPARED:
+            x, y = a.get(field), b.get(field)
             if x is None and y is None:
                 continue
             if x is None or y is None:
-                return float("inf")
-            worst = max(worst, abs(x - y) / max(abs(y), 1e-300))
+                return differ
+            worst[stage] = max(worst[stage], abs(x - y) / max(abs(y), 1e-300))
     return worst

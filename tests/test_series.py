@@ -130,7 +130,7 @@ def test_a_series_of_logged_passages(tmp_path, capsys):
                                       .read_text()) if r["stage"] == "identify"]
     # The golden log was recorded on another machine: the same to rounding.
     np.testing.assert_allclose([p["EI"] for p in js["passages"]], [r["EI"] for r in expected],
-                               rtol=REPRODUCED_RTOL, atol=0)
+                               rtol=REPRODUCED_RTOL["identify"], atol=0)
     assert [p["passage"] for p in js["passages"]] == [1, 2, 3]
     # Each passage's time is its window's onset, on the recording's (UTC) clock.
     days = [datetime.fromtimestamp(r["window_ns"]["onset"] / 1e9, tz=UTC).strftime("%Y-%m-%dT")

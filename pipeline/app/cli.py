@@ -82,7 +82,7 @@ def _identify_log(args) -> int:
     from pipeline.app.summary import format_result_line
     from pipeline.core.config import load_site
     from pipeline.core.errors import ConfigError
-    from replay.reidentify import compare_results, describe_reproduction, reidentify
+    from replay.reidentify import compare_stages, describe_reproduction, reidentify
 
     unused = [opt for opt, given in (("--window", args.window), ("--tail", args.tail),
                                      ("--report", args.report)) if given]
@@ -93,7 +93,7 @@ def _identify_log(args) -> int:
     site = load_site(args.config) if args.config else None
     re = reidentify(args.data, site, on_result=lambda r: print(format_result_line(r)),
                     diagnose=args.diagnose)
-    diff = compare_results(re.results, re.logged)
+    diff = compare_stages(re.results, re.logged)
     if re.logged:
         print(f"{len(re.results)} passage(s) re-identified from {re.messages} messages; logged "
               f"results reproduced: {describe_reproduction(diff)}")
@@ -104,7 +104,7 @@ def _identify_log(args) -> int:
     return status or warned
 
 
-def _reproduced_status(logged: list, diff: float) -> int:
+def _reproduced_status(logged: list, diff: dict[str, float]) -> int:
     """Exit status of a re-identification: 1 when the log's own results are not reproduced
     (a different software version, a damaged log, a site file that is not the recorded one)."""
     from replay.reidentify import reproduced
@@ -118,7 +118,7 @@ def _reproduced_status(logged: list, diff: float) -> int:
 def _cmd_replay(args) -> int:
     from pipeline.app.summary import format_result_line
     from pipeline.core.config import load_site
-    from replay.reidentify import compare_results, describe_reproduction, reidentify
+    from replay.reidentify import compare_stages, describe_reproduction, reidentify
 
     _refuse_unused_replay_options(args)
     site = load_site(args.config) if args.config else None
@@ -130,7 +130,7 @@ def _cmd_replay(args) -> int:
         re = reidentify(args.log, site, on_result=lambda r: print(format_result_line(r)),
                         progress=progress, diagnose=args.diagnose is not False)
         print(file=sys.stderr)
-        diff = compare_results(re.results, re.logged)
+        diff = compare_stages(re.results, re.logged)
         print(f"replayed {re.messages} messages in-process: {len(re.results)} passage(s); "
               f"logged results reproduced: {describe_reproduction(diff)}")
         return _reproduced_status(re.logged, diff)
