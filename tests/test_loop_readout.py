@@ -290,3 +290,25 @@ def test_a_model_pickles_and_copies_without_its_readout_and_reads_the_same():
         np.testing.assert_allclose(other.residual_vector(other.base_state(1.02 * p.EI0)), want,
                                    rtol=0, atol=1e-9)
         assert other.readout.p.t is other.t  # its own readout, on its own model
+
+
+def test_lagged_states_of_new_structures_read_from_the_fields_are_the_plain_ones():
+    """A fit of springs or a weakened segment makes a new structure at every evaluation: with a
+    lag (time_lag, the entry time) such a state is read from the fields through T's columns
+    shifted by whole samples, T S_k O. Lags of both signs, within and across samples (up to
+    7 samples), on both passages (the strain gauges' end-moment term included): each read as
+    the plain computation gives it, and through that path."""
+    lib = {e.name: e for e in library()}
+    for p in _passages():
+        n_lag = len(lib["time_lag"].params(p))
+        for name in ("support_springs", "rotational_restraint", "stiffness_loss"):
+            for f_EI, lag_samples in ((1.0, 0.4), (1.02, 0.4 + 1e-6), (0.98, -3.6), (1.0, 7.2)):
+                st = p.base_state(f_EI * p.EI0)
+                vals = [q.init * 1.3 if q.log else q.init + 0.37 * q.scale
+                        for q in lib[name].params(p)]
+                lib[name].apply(p, st, np.array(vals))
+                lib["time_lag"].apply(p, st, lag_samples * p.dt * np.linspace(0.5, 1.5, n_lag))
+                assert p.readout._lag_from_fields(st), name
+                plain = p.residual_from_prediction(p.predict(st), st.drift_free)
+                assert np.abs(p.residual_vector(st) - plain).max() < 1e-7, (name, lag_samples)
+        assert p.readout._shifted_tracks

@@ -27,11 +27,14 @@ the cubic-convolution interpolation C from those samples to all (Keys, a = −½
 quadratics): T C, T G C and T G² C, built once. The interpolation's error is of order (h·f)³
 for content at f, with h = m/rate, and T low-passes it further: far below the model-error
 floor (tests/test_loop_readout.py measures it in σ units on a 1 kHz record).
-A time lag (effect time_lag, the entry time) shifts the full-rate prediction by linear
-interpolation, which does not commute with the low-pass at the record's ends: a state with a
-lag is filtered at full rate, per sensor and whole-sample shift of the prediction, each kept
-and mixed for any lag within that sample (and kept per part, rescaled for any EI, once a
-structure is asked for at a second EI: :meth:`Readout._lagged`).
+A time lag (effect time_lag, the entry time) shifts the prediction by linear interpolation
+between whole-sample shifts S_k (zeros shifted in: :func:`delayed`), and T S_k is T's columns
+shifted. A lagged state whose structure is new at every evaluation (a spring, a weakened
+segment: :meth:`Readout._lag_from_fields`) and whose tracks are the passage's own is read from
+the fields through T S_k O_k, one set of read operators per whole-sample shift. Any other
+lagged state is filtered at full rate, per sensor and whole-sample shift of the prediction,
+each kept and mixed for any lag within that sample (and kept per part, rescaled for any EI,
+once a structure is asked for at a second EI: :meth:`Readout._lagged`).
 So is every state when T does not pay or does not fit: when (1 + n_td)·n_dof exceeds
 ``READ_RATIO``·n_t (a residual grid nearly as fine as the record, where reading the fields
 costs more than filtering the prediction) or T would hold more than ``MAX_READ_ENTRIES``.
@@ -169,6 +172,7 @@ class Readout:
         self._Tt: np.ndarray | None = None  # Tᵀ, (n_t, 1 + n_td), C-contiguous
         self._G: scipy.sparse.csr_matrix | None = None
         self._tracks: dict = {}
+        self._shifted_tracks: dict = {}  # _track with a shift
         self._sums: dict = {}
         self._structures: dict = {}
         self._shifts: dict = {}  # _shift_entry
@@ -226,38 +230,48 @@ class Readout:
         self._coarse = (self._coarse_outside[1:-2],
                         *(np.ascontiguousarray(X.T @ Tt) for X in (GC, self._G @ GC)))
 
-    def _track(self, track) -> tuple[np.ndarray, ...]:
-        """(T O, T G² O, T G O Φ, T(P m) per gauge) of one track at unit η."""
-        key = (id(track.s), id(track.P))
-        hit = self._tracks.get(key)
+    def _track(self, track, shift: int = 0) -> tuple[np.ndarray, ...]:
+        """(T S O, T S G² O, T S G O Φ, T S (P m) per gauge) of one track at unit η, S the
+        shift by ``shift`` samples (T S: T's columns shifted); the unshifted ones kept for
+        good, the shifted ones for the last ``MAX_SHIFTS`` per track."""
+        key = (id(track.s), id(track.P), shift)
+        cache = self._tracks if not shift else self._shifted_tracks
+        hit = cache.get(key)
         if hit is not None and hit[0] is track.s and hit[1] is track.P:
             return hit[2]
         p = self.p
         Tt = self.Tt
         op = p.operator(replace(track, eta=1.0))
         G_op = self._G @ op
-        read = [self._apply(op), self._apply(self._G @ G_op), self._apply(G_op) @ p.modes_shapes]
+        ops = [op, self._G @ G_op, G_op]
+        if shift:
+            S = scipy.sparse.eye(len(p.t), len(p.t), k=-shift, format="csr")  # (S x)[j] = x[j − k]
+            ops = [S @ X for X in ops]
+        read = [self._apply(ops[0]), self._apply(ops[1]), self._apply(ops[2]) @ p.modes_shapes]
         corr = np.zeros((Tt.shape[1], p.n_sensors))
         P = np.broadcast_to(track.P, track.s.shape)
         for i, ce in enumerate(p.corr_el):
             if ce is not None:
-                m = P * p._end_moment(track, ce)
+                m = shifted(P * p._end_moment(track, ce), shift)
                 nz = np.nonzero(m)[0]
                 corr[:, i] = m[nz] @ Tt[nz]
         read.append(corr)
-        self._tracks[key] = (track.s, track.P, tuple(read))
-        return self._tracks[key][2]
+        if shift and len(cache) >= MAX_SHIFTS * max(1, len(self._own)):
+            cache.pop(next(iter(cache)))
+        cache[key] = (track.s, track.P, tuple(read))
+        return cache[key][2]
 
-    def _summed(self, tracks) -> tuple[np.ndarray, ...]:
-        """Σ η_k of the tracks' read operators, kept for the last few track sets."""
+    def _summed(self, tracks, shift: int = 0) -> tuple[np.ndarray, ...]:
+        """Σ η_k of the tracks' read operators (shifted by ``shift`` samples), kept for the last
+        few track sets and shifts."""
         def total():
             out = None
             for tr in tracks:
-                part = [tr.eta * a for a in self._track(tr)]
+                part = [tr.eta * a for a in self._track(tr, shift)]
                 out = part if out is None else [a + b for a, b in zip(out, part)]
             return tuple(out)
 
-        return kept(self._sums, tracks_key(tracks), tracks, total, MAX_STRUCTURES)
+        return kept(self._sums, (tracks_key(tracks), shift), tracks, total, MAX_STRUCTURES)
 
     def covers(self, state) -> bool:
         """Whether the state is read from the fields: T is usable and the state has no lag.
@@ -277,10 +291,47 @@ class Readout:
         column depends on the structure, the tracks and that sensor's lag only, and the share
         scales it (T is linear), so a finite difference in one lag or in the shares reads no
         new column."""
-        r = kept(self._structures, structure_key(state), state.tracks,
-                 lambda: self._structural(state), MAX_STRUCTURES) if self.covers(state) \
-            else self._lagged(state)
+        if self.covers(state):
+            r = kept(self._structures, structure_key(state), state.tracks,
+                     lambda: self._structural(state), MAX_STRUCTURES)
+        elif self._lag_from_fields(state):
+            r = self._lagged_fields(state)
+        else:
+            r = self._lagged(state)
         return r * state.share[None, :] if state.share is not None else r
+
+    def _lag_from_fields(self, state) -> bool:
+        """Whether a lagged state is read from the fields through T S_k (module docstring):
+        its structure cannot be rescaled from another EI's (a spring, element factors: a fit
+        of them makes a new structure at every evaluation, which the full-rate path filters
+        anew each time) and every track is the passage's own. T S_k O costs a product with T
+        per shift, once; the full-rate path costs a filter pass per structure."""
+        rescalable = scales_with_EI(state) and bool(np.all(state.el_factor == 1.0))
+        return self.usable and not rescalable and all(self.own(tr) for tr in state.tracks)
+
+    def _lagged_fields(self, state) -> np.ndarray:
+        """T r of a lagged state from the fields: column i = (1 − α) R_k[:, i] + α R_{k+1}[:, i]
+        with R_k = T S_k r read as :meth:`_structural` reads T r (``shift`` k), kept per
+        structure and shift (a finite difference in a lag stays within its sample)."""
+        p = self.p
+        want = self._lag_samples(state)
+        shifts = sorted({j for _, k, a in want for j in ((k, k + 1) if a else (k,))})
+        R = {k: kept(self._structures, (structure_key(state), k), state.tracks,
+                     lambda k=k: self._structural(state, k), MAX_STRUCTURES)
+             for k in shifts}
+        out = np.empty((1 + p.n_td, p.n_sensors))
+        for i, k, a in want:
+            out[:, i] = R[k][:, i] if not a else (1.0 - a) * R[k][:, i] + a * R[k + 1][:, i]
+        return out
+
+    def _lag_samples(self, state) -> list[tuple[int, int, float]]:
+        """(sensor, k, α) of each sensor's lag τ = (k + α)·dt, k whole and 0 ≤ α < 1."""
+        out = []
+        for i, lag in enumerate(state.lag):
+            q = float(lag) / self.p.dt
+            k = math.floor(q)
+            out.append((i, k, q - k))
+        return out
 
     def _lagged(self, state) -> np.ndarray:
         """T r of a state read at full rate (a lag, or T not in use), each sensor's column from
@@ -302,11 +353,7 @@ class Readout:
         entry = self._shift_entry(state)
         split = scales_with_EI(state) and state.EI != entry["EI"]
         parts, totals = entry["parts"], entry["totals"]
-        want = []
-        for i, lag in enumerate(state.lag):
-            q = float(lag) / p.dt
-            k = math.floor(q)
-            want.append((i, k, q - k))
+        want = self._lag_samples(state)
         need = {(i, j) for i, k, a in want for j in ((k, k + 1) if a else (k,))}
         # totals hold the first EI's reads: a second EI reads parts only
         missing = sorted(ik for ik in need if ik not in parts and (split or ik not in totals))
@@ -358,14 +405,17 @@ class Readout:
             else:
                 totals[(i, k)] = read[:, j]
 
-    def _structural(self, state) -> np.ndarray:
+    def _structural(self, state, shift: int = 0) -> np.ndarray:
+        """T S_k r of the state's structure and tracks before lags and shares (k = ``shift``,
+        own tracks only where k ≠ 0; S_0 = 1)."""
         p = self.p
         U, V, EI_el = p.fields(state)
         damp = p.damping_map(state.EI)
         own = [tr for tr in state.tracks if self.own(tr)]
+        assert not shift or len(own) == len(state.tracks)
         r = np.zeros((1 + p.n_td, p.n_sensors))
         if own:
-            read_op, read_acc, read_damp, corr = self._summed(own)
+            read_op, read_acc, read_damp, corr = self._summed(own, shift)
             qs = read_op @ U
             for i, ce in enumerate(p.corr_el):
                 if ce is not None:
