@@ -231,7 +231,7 @@ class SerialAdapter(Adapter):
     def _release_held(self, now_ns: int) -> None:
         """Once the anchor is fixed, emit its clock_map (once) and the held runs at ``T + d``."""
         anchor = self._anchor
-        if not anchor.settle(now_ns) or anchor.host_ns is None:
+        if not anchor.settle(now_ns):  # fixed only once a read was offered: T is known
             return
         T = anchor.host_ns
         if not self._mapped:

@@ -313,16 +313,12 @@ class Readout:
         """T r of a lagged state from the fields: column i = (1 − α) R_k[:, i] + α R_{k+1}[:, i]
         with R_k = T S_k r read as :meth:`_structural` reads T r (``shift`` k), kept per
         structure and shift (a finite difference in a lag stays within its sample)."""
-        p = self.p
         want = self._lag_samples(state)
         shifts = sorted({j for _, k, a in want for j in ((k, k + 1) if a else (k,))})
         R = {k: kept(self._structures, (structure_key(state), k), state.tracks,
                      lambda k=k: self._structural(state, k), MAX_STRUCTURES)
              for k in shifts}
-        out = np.empty((1 + p.n_td, p.n_sensors))
-        for i, k, a in want:
-            out[:, i] = R[k][:, i] if not a else (1.0 - a) * R[k][:, i] + a * R[k + 1][:, i]
-        return out
+        return self._mixed(want, lambda i, k: R[k][:, i])
 
     def _lag_samples(self, state) -> list[tuple[int, int, float]]:
         """(sensor, k, α) of each sensor's lag τ = (k + α)·dt, k whole and 0 ≤ α < 1."""
@@ -331,6 +327,14 @@ class Readout:
             q = float(lag) / self.p.dt
             k = math.floor(q)
             out.append((i, k, q - k))
+        return out
+
+    def _mixed(self, want, read) -> np.ndarray:
+        """Each sensor's lagged column, (1 − α) read(i, k) + α read(i, k + 1) for its
+        (i, k, α) of :meth:`_lag_samples` (read(i, k): T S_k r of sensor i)."""
+        out = np.empty((1 + self.p.n_td, self.p.n_sensors))
+        for i, k, a in want:
+            out[:, i] = read(i, k) if not a else (1.0 - a) * read(i, k) + a * read(i, k + 1)
         return out
 
     def _lagged(self, state) -> np.ndarray:
@@ -369,10 +373,7 @@ class Readout:
             R = parts.get((i, k))
             return c @ R if R is not None else totals[(i, k)]
 
-        out = np.empty((1 + p.n_td, p.n_sensors))
-        for i, k, a in want:
-            out[:, i] = read(i, k) if not a else (1.0 - a) * read(i, k) + a * read(i, k + 1)
-        return out
+        return self._mixed(want, read)
 
     def _shift_entry(self, state) -> dict:
         """The kept reads of shifts for this state's structure and load paths (up to EI's
