@@ -30,7 +30,7 @@ Time base (integer ns):
 * ``time_source="host"``: the device streams at the declared ``rate_hz``; sample ``i`` (counted
   from the first sample after ``open()``) gets ``t0 + round(i * 1e9 / rate_hz)``, ``t0`` anchored
   on host arrival times (serial: each read's last sample, the least latency of the first quarter
-  second of reads, see ``acquire/serial_adapter.py``; CAN: the first frame's receive time, which
+  second of reads, see ``acquire/serial/adapter.py``; CAN: the first frame's receive time, which
   socketcan's kernel stamps); the mapping is emitted as
   ``Event(kind="clock_map", data={"sample_index": 0, "host_ns": t0, "rate_hz": ...,
   "time_source": "host"})``. ``stats.host_lag_ns`` tracks arrival time minus assigned time of the
@@ -50,7 +50,7 @@ from pipeline.core.block import Event, SampleBlock
 from pipeline.core.errors import DeviceError
 
 if TYPE_CHECKING:
-    from pipeline.core.devices import DeviceSpec
+    from pipeline.core.site.devices import DeviceSpec
 
 #: Exceptions a device raises when it faults (unplugged, I/O error). ``serial.SerialException``
 #: subclasses ``OSError``; ``can.CanError`` is added lazily so this module does not need python-can.

@@ -11,17 +11,17 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 from acquire.adapter import Adapter
-from pipeline.core.devices import DeviceSpec
 from pipeline.core.errors import ConfigError, DeviceError
+from pipeline.core.site.devices import DeviceSpec
 
 if TYPE_CHECKING:
     import numpy as np
 
 _REGISTRY: dict[str, str] = {
-    "serial": "acquire.serial_adapter:SerialAdapter",
-    "can": "acquire.can_adapter:CanAdapter",
-    "sim_serial": "acquire.sim_serial:SimSerialAdapter",
-    "sim_can": "acquire.sim_can:SimCanAdapter",
+    "serial": "acquire.serial.adapter:SerialAdapter",
+    "can": "acquire.can.adapter:CanAdapter",
+    "sim_serial": "acquire.serial.simulated:SimSerialAdapter",
+    "sim_can": "acquire.can.simulated:SimCanAdapter",
 }
 
 

@@ -31,9 +31,9 @@ from acquire.device_status import DeviceHealth, alarm_s
 from acquire.node import AcquisitionNode
 from acquire.registry import make_adapter
 from pipeline.core.block import Event, FrameBlock, SampleBlock
-from pipeline.core.config import SiteConfig
-from pipeline.core.devices import DeviceSpec
 from pipeline.core.errors import ConfigError
+from pipeline.core.site.config import SiteConfig
+from pipeline.core.site.devices import DeviceSpec
 from pipeline.core.transport import Publisher
 
 log = logging.getLogger(__name__)

@@ -16,12 +16,12 @@ import uuid
 
 import numpy as np
 
-from acquire.can_adapter import CanAdapter
-from acquire.serial_adapter import SerialAdapter
-from acquire.serial_protocols import Conversion, make_parser
-from acquire.sim_can import SimulatedCanNode
-from acquire.sim_serial import SimulatedSerialSensor, encode_samples
-from pipeline.core.devices import ChannelSpec, DeviceSpec
+from acquire.can.adapter import CanAdapter
+from acquire.can.simulated import SimulatedCanNode
+from acquire.serial.adapter import SerialAdapter
+from acquire.serial.protocols import Conversion, make_parser
+from acquire.serial.simulated import SimulatedSerialSensor, encode_samples
+from pipeline.core.site.devices import ChannelSpec, DeviceSpec
 from tests.support.adapters import collect
 
 

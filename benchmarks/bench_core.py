@@ -12,8 +12,8 @@ import time
 
 import numpy as np
 
-from pipeline.core.config import parse_site
-from pipeline.identify.record import identify_passage
+from pipeline.core.site.config import parse_site
+from pipeline.identification.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 from pipeline.structure.beam import StaticSolver, build_beam
 from pipeline.structure.influence import SensorSpec, influence_lines

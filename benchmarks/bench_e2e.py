@@ -114,7 +114,7 @@ def cpu_seconds(pid: int) -> float:
 
 
 def _pipeline_child(config: Path, port: int, log_dir: Path, timeout: float):
-    from pipeline.app.live import PipelineChild
+    from pipeline.app.supervise import PipelineChild
 
     child = PipelineChild(str(config), f"tcp/127.0.0.1:{port}", log_dir=str(log_dir),
                           passages=None, timeout=timeout)
@@ -423,7 +423,7 @@ def _steps(spec: str) -> list[tuple[int, float] | None]:
 def latency_publisher_main(args: argparse.Namespace) -> int:
     """Latency publisher (child): the demo site's simulated passages as blocks and vehicle
     events, paced; records when each block was sent and when each result arrived."""
-    from pipeline.core.config import load_site
+    from pipeline.core.site.config import load_site
     from pipeline.sim.streams import passage_series
 
     site = load_site(args.config)
@@ -600,8 +600,8 @@ def write_replay_log(directory: Path, minutes: float, passage: dict[str, np.ndar
     """A ``minutes`` long 16-channel 1 kHz log of 1000-sample blocks: seeded noise, and the
     simulated ``passage`` (channel -> samples) every 5 min from minute 2; with ``frames`` each
     second's 16 blocks are one device frame (``bridgeid.FrameBlock``). Returns its path."""
-    from pipeline import __version__
     from pipeline.core.block import FrameBlock
+    from pipeline.core.version import __version__
     from pipeline.service.recorder import LoggingSettings, McapRecorder
 
     names = [f"w:s{i}" for i in range(REPLAY_CHANNELS)]
@@ -645,7 +645,7 @@ def replay_child_main(args: argparse.Namespace) -> int:
         import tracemalloc
 
         tracemalloc.start()
-    from pipeline.core.config import parse_site
+    from pipeline.core.site.config import parse_site
     from pipeline.core.threads import configure_blas_threads
     from pipeline.stream.identifier import PassagePipeline
     from replay.reader import open_log
@@ -693,7 +693,7 @@ def _replay_run(path: Path, tracemalloc: bool, diagnose: bool) -> dict:
 
 
 def bench_replay(args: argparse.Namespace) -> None:
-    from pipeline.core.config import parse_site
+    from pipeline.core.site.config import parse_site
     from pipeline.sim.scenario import simulate_site
 
     print(f"== c. replay: {REPLAY_CHANNELS} channels x {REPLAY_RATE:.0f} Hz logs (1000-sample "

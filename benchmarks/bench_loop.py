@@ -19,8 +19,8 @@ import time
 
 import numpy as np
 
-from pipeline.core.config import parse_site
-from pipeline.identify.record import identify_passage
+from pipeline.core.site.config import parse_site
+from pipeline.identification.record import identify_passage
 from pipeline.loop.diagnose import diagnose
 from pipeline.loop.forward import ForwardModel
 from pipeline.sim.scenario import simulate_site

@@ -15,8 +15,8 @@ import numpy as np
 
 from pipeline.core.block import SampleBlock
 from pipeline.stream.align import ChannelAligner
-from pipeline.stream.detect import DecayDetector
-from pipeline.stream.detect_types import DetectParams
+from pipeline.stream.detect.detector import DecayDetector
+from pipeline.stream.detect.types import DetectParams
 from pipeline.stream.integrator import RunningIntegrator
 from tests.support.oracles import FullScanAligner
 from tests.support.synth import SynthPassage, synth_record

@@ -22,8 +22,8 @@ import time
 import numpy as np
 
 from pipeline.core.block import SampleBlock
-from pipeline.core.config import parse_site
-from pipeline.core.live_view_settings import LiveViewRequest
+from pipeline.core.site.config import parse_site
+from pipeline.core.site.live_view import LiveViewRequest
 from pipeline.core.transport import Received, free_port, loopback_settings
 from pipeline.service.live_view import LiveView
 from pipeline.service.process import PipelineService

@@ -139,7 +139,7 @@ def where_time_goes(channels: int, n: int, rate_hz: float, frames: int = 40) -> 
     buffers) on the bench site once the aligner is in lockstep (the first frame, row by row, in
     ms), the MCAP write (zstd)."""
     from benchmarks.bench_e2e import bench_site_text
-    from pipeline.core.config import parse_site
+    from pipeline.core.site.config import parse_site
     from pipeline.stream.identifier import PassagePipeline
 
     site = parse_site(bench_site_text("limits", channels, rate_hz), "<bench>")

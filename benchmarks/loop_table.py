@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.identify.record import identify_passage
+from pipeline.identification.record import identify_passage
 from pipeline.loop.diagnose import diagnose
 from tests.support.scenarios import SCENARIOS, simulate
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from pipeline.core.config import SiteConfig, parse_site
 from pipeline.core.errors import LogError
+from pipeline.core.site.config import SiteConfig, parse_site
 from pipeline.stream.identifier import PassagePipeline
 from pipeline.stream.live_series import LiveSeries
 from replay.reader import foreign_topics, open_log

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import pytest
 
-from pipeline.core.config import SiteConfig, parse_site
+from pipeline.core.site.config import SiteConfig, parse_site
 from pipeline.core.threads import configure_blas_threads
 
 # The suite computes in-process what the bridgeid commands compute in their own processes (for

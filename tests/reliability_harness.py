@@ -18,9 +18,9 @@ from mcap.stream_reader import StreamReader
 
 from acquire.adapter import Adapter
 from acquire.service import AcquisitionService
-from pipeline.app.live import PipelineChild
+from pipeline.app.supervise import PipelineChild
 from pipeline.core import wire
-from pipeline.core.config import SiteConfig, parse_site
+from pipeline.core.site.config import SiteConfig, parse_site
 from pipeline.core.transport import ZenohSettings, free_port
 from pipeline.service.recorder import LoggingSettings, McapRecorder
 

@@ -12,10 +12,10 @@ import can
 import numpy as np
 import pytest
 
-from acquire.can_adapter import CanAdapter, can_frame_bytes
-from acquire.sim_can import DEMO_CHANNELS, SimulatedCanNode, slcan_line
+from acquire.can.adapter import CanAdapter, can_frame_bytes
+from acquire.can.simulated import DEMO_CHANNELS, SimulatedCanNode, slcan_line
 from pipeline.core.dbc import BRIDGEID_DBC, load_dbc
-from pipeline.core.devices import ChannelSpec, DeviceSpec
+from pipeline.core.site.devices import ChannelSpec, DeviceSpec
 from tests.support.adapters import collect, no_leaks
 from tests.support.slcan_device import demo_signals
 

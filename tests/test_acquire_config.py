@@ -8,15 +8,15 @@ from pathlib import Path
 import pytest
 
 from acquire import registry
-from acquire.can_adapter import CanAdapter
+from acquire.can.adapter import CanAdapter
 from acquire.registry import make_adapter
-from acquire.serial_adapter import SerialAdapter
-from pipeline.core.devices import (
+from acquire.serial.adapter import SerialAdapter
+from pipeline.core.errors import ConfigError, DeviceError
+from pipeline.core.site.devices import (
     DEFAULT_DBC,
     load_devices_toml,
     parse_devices,
 )
-from pipeline.core.errors import ConfigError, DeviceError
 
 GOOD = """
 [[devices]]

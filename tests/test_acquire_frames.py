@@ -14,8 +14,8 @@ from acquire.framing import group_frames
 from acquire.node import AcquisitionNode
 from acquire.registry import make_adapter
 from pipeline.core.block import Event, FrameBlock, SampleBlock
-from pipeline.core.devices import parse_devices
 from pipeline.core.errors import ConfigError
+from pipeline.core.site.devices import parse_devices
 from tests.support.adapters import no_leaks
 
 T0 = 1_700_000_000_000_000_000

@@ -9,16 +9,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from acquire.serial_adapter import SerialAdapter
-from acquire.serial_protocols import (
+from acquire.serial.adapter import SerialAdapter
+from acquire.serial.protocols import (
     Conversion,
     ParseResult,
     crc8,
     encode_frame,
     make_parser,
 )
-from acquire.sim_serial import SimulatedSerialSensor, encode_samples
-from pipeline.core.devices import ChannelSpec, DeviceSpec
+from acquire.serial.simulated import SimulatedSerialSensor, encode_samples
+from pipeline.core.site.devices import ChannelSpec, DeviceSpec
 from tests.support.adapters import collect, no_leaks
 
 

@@ -15,10 +15,10 @@ from acquire.arrival_anchor import ArrivalAnchor
 from acquire.axle_detector import AxleTracker, Detector
 from acquire.node import AcquisitionNode
 from acquire.registry import make_adapter
-from acquire.serial_adapter import SerialAdapter
-from acquire.sim_serial import SimulatedSerialSensor
+from acquire.serial.adapter import SerialAdapter
+from acquire.serial.simulated import SimulatedSerialSensor
 from pipeline.core.block import Event, SampleBlock
-from pipeline.core.devices import ChannelSpec, DeviceSpec, parse_devices
+from pipeline.core.site.devices import ChannelSpec, DeviceSpec, parse_devices
 from tests.support.adapters import collect, no_leaks
 
 

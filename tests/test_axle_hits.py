@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from pipeline.app.cli import main
-from pipeline.core.config import Axle, AxleDetector, Vehicle, parse_site
 from pipeline.core.csvdata import read_csv, write_csv
 from pipeline.core.errors import DataError
-from pipeline.identify.axle_hits import hit_times, measure_vehicle, measure_vehicles
+from pipeline.core.site.config import Axle, AxleDetector, Vehicle, parse_site
+from pipeline.identification.axle_hits import hit_times, measure_vehicle, measure_vehicles
 from pipeline.sim.streams import axle_hit_flags
 from pipeline.sim.tracks import vehicle_tracks
 from tests.support.campaign import campaign_site_toml, write_campaign

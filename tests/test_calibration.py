@@ -1,4 +1,4 @@
-"""The sensors' calibration uncertainty (``gain_std`` per sensor, pipeline/identify/
+"""The sensors' calibration uncertainty (``gain_std`` per sensor, pipeline/identification/
 calibration.py): declared, it is in EI's σ and the σ stays honest when the gains really are
 off; it is reported apart, and a series adds it to EI at the reference as a systematic term
 instead of averaging it down."""
@@ -8,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.core.config import parse_site
 from pipeline.core.errors import ConfigError
-from pipeline.identify.record import identify_passage
+from pipeline.core.site.config import parse_site
+from pipeline.identification.record import identify_passage
 from pipeline.loop.series import SeriesPoint, fit_series
 from pipeline.sim.scenario import SensorErrors, SimulationOptions, simulate_site
 from tests.support.scenarios import EI_TRUE, NOISE, RATE, site_toml

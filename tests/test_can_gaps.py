@@ -10,11 +10,11 @@ import can
 import numpy as np
 import pytest
 
-from acquire.can_adapter import CanAdapter
-from acquire.sim_can import SimCanAdapter, SimulatedCanNode
+from acquire.can.adapter import CanAdapter
+from acquire.can.simulated import SimCanAdapter, SimulatedCanNode
 from pipeline.core.dbc import load_dbc
-from pipeline.core.devices import parse_devices
 from pipeline.core.errors import ConfigError
+from pipeline.core.site.devices import parse_devices
 from tests.support.adapters import Collected, collect, no_leaks
 
 RATE = 1000.0

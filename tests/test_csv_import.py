@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 from pipeline.app.cli import main as cli_main
-from pipeline.core.config import parse_site
 from pipeline.core.csvdata import read_csv, write_csv
 from pipeline.core.errors import ConfigError, DataError
-from pipeline.identify.record import identify_passage
+from pipeline.core.site.config import parse_site
+from pipeline.identification.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 
 SITE = """

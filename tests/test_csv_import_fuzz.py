@@ -14,7 +14,7 @@ import numpy as np
 
 from pipeline.core.csvimport.reader import parse_bytes
 from pipeline.core.errors import ConfigError, DataError
-from pipeline.core.import_settings import ColumnSpec, ImportSettings
+from pipeline.core.site.imports import ColumnSpec, ImportSettings
 
 N_INPUTS = 10_000
 SEED = 20261215

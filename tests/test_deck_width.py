@@ -1,6 +1,6 @@
 """A wide deck with a gauge line across it: each gauge carries its own share of the lorry, so
 one sensor alone gives EI/η; the width integral of the line gives the deck's EI
-(pipeline/identify/deck.py), and the loop names the distribution (effect load_distribution)."""
+(pipeline/identification/deck.py), and the loop names the distribution (effect load_distribution)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.core.config import parse_site
 from pipeline.core.errors import ConfigError
-from pipeline.identify.deck import width_weights
-from pipeline.identify.record import identify_passage
+from pipeline.core.site.config import parse_site
+from pipeline.identification.deck import width_weights
+from pipeline.identification.record import identify_passage
 from pipeline.loop.diagnose import diagnose
 from pipeline.sim.scenario import SensorErrors, SimulationOptions, simulate_site
 from tests.support.scenarios import EI_TRUE, MASS, NOISE, SPAN

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from pipeline.app.cli import main
-from pipeline.app.live import run_with_child_pipeline
+from pipeline.app.supervise import run_with_child_pipeline
 from pipeline.core.block import Event, SampleBlock
-from pipeline.core.config import parse_site
 from pipeline.core.csvdata import write_csv
+from pipeline.core.site.config import parse_site
 from pipeline.sim.scenario import SimulationOptions
 from pipeline.sim.streams import passage_series
 from pipeline.stream.identifier import PassagePipeline, passage_arrays

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core.config import parse_site
+from pipeline.core.site.config import parse_site
 from pipeline.core.transport import free_port
 from pipeline.sim.streams import passage_series
 from pipeline.stream.decimate import decimate

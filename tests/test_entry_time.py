@@ -1,5 +1,5 @@
 """Vehicles placed from the response when no axle detector times them
-(pipeline/identify/entry_time.py): a stream of three lorry passages over a span without axle
+(pipeline/identification/entry_time.py): a stream of three lorry passages over a span without axle
 detectors, and the entry time each identification placed its vehicle at, against the simulated
 one. Placed at the detected onset instead, the lorry was 80–90 ms late here (the closed loop then
 reported a time_lag of 80 ms on every sensor). The closed loop then fits the entry time in its
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from pipeline.core.block import SampleBlock
-from pipeline.core.config import parse_site
-from pipeline.identify.entry_time import entry_from_response
+from pipeline.core.site.config import parse_site
+from pipeline.identification.entry_time import entry_from_response
 from pipeline.sim.streams import passage_series
 from pipeline.stream.identifier import PassagePipeline
 from tests.support.scenarios import site_toml

@@ -17,7 +17,7 @@ from reliability_harness import site_text
 
 from acquire.axle_detector import AxleTracker, Detector
 from pipeline.core.block import Event, SampleBlock
-from pipeline.core.config import parse_site
+from pipeline.core.site.config import parse_site
 from pipeline.sim.streams import passage_series
 from pipeline.stream.identifier import PassagePipeline
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from pipeline.core.errors import BridgeidError
-from pipeline.identify.record import identify_passage
+from pipeline.identification.record import identify_passage
 from pipeline.loop.campaign import (
     CampaignPassage,
     campaign_passage,

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from pipeline.app.summary import format_identification
-from pipeline.core.config import parse_site
-from pipeline.identify.record import identify_passage
+from pipeline.core.site.config import parse_site
+from pipeline.identification.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 
 SITE = """

@@ -351,7 +351,7 @@ def _fixed_width_csv(path: Path, t0_ticks: int, tick_exp: int, columns: dict[str
 @pytest.fixture(scope="module")
 def long_record(tmp_path_factory) -> Path:
     """The good site's passage at 100 kHz: 5 000 000 rows (50 s), 1e-5 m noise, in nm."""
-    from pipeline.core.config import parse_site
+    from pipeline.core.site.config import parse_site
     from pipeline.sim.scenario import SimulationOptions, simulate_site
 
     d = tmp_path_factory.mktemp("long-record")
@@ -394,9 +394,9 @@ def test_a_running_pipeline_rejects_hostile_events_and_identifies_the_next_passa
     import signal
     from dataclasses import replace
 
-    from pipeline.app.live import PipelineChild
+    from pipeline.app.supervise import PipelineChild
     from pipeline.core.block import Event
-    from pipeline.core.config import parse_site
+    from pipeline.core.site.config import parse_site
     from pipeline.core.transport import Publisher, ZenohSettings, free_port
     from pipeline.sim.streams import passage_series
 

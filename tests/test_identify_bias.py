@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from conftest import make_site, vehicle
 
-from pipeline.identify.estimate import BIAS_CORRECTION_MIN_REL, single_ei
-from pipeline.identify.record import identify_passage
+from pipeline.identification.estimate import BIAS_CORRECTION_MIN_REL, single_ei
+from pipeline.identification.record import identify_passage
 from pipeline.sim.scenario import SensorErrors, SimulationOptions, simulate_site
 
 EI_TRUE = 5.0e8

@@ -18,8 +18,8 @@ import pytest
 from conftest import make_site, vehicle
 
 from pipeline.core.errors import DataError
-from pipeline.identify.integrals import Window
-from pipeline.identify.record import identify_passage
+from pipeline.identification.integrals import Window
+from pipeline.identification.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 
 EI_TRUE, MASS = 5.0e8, 3.0e4

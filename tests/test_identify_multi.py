@@ -14,14 +14,14 @@ import pytest
 from conftest import make_site, vehicle
 
 from pipeline.core.errors import IdentifiabilityError
-from pipeline.identify.estimate import (
+from pipeline.identification.estimate import (
     Parameter,
     apply_parameters,
     fit_parameters,
     log_jacobian,
     predict_integrals,
 )
-from pipeline.identify.record import identify_passage
+from pipeline.identification.record import identify_passage
 from pipeline.sim.scenario import SensorErrors, SimulationOptions, simulate_site
 from pipeline.structure.beam import Support, build_beam, consistent_load, uniform_load
 from pipeline.structure.influence import SensorSpec

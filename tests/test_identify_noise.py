@@ -15,8 +15,8 @@ import pytest
 from conftest import make_site, vehicle
 
 from pipeline.core.errors import IdentifiabilityError
-from pipeline.identify.integrals import fit_baseline
-from pipeline.identify.record import identify_passage
+from pipeline.identification.integrals import fit_baseline
+from pipeline.identification.record import identify_passage
 from pipeline.sim.scenario import SensorErrors, SimulationOptions, simulate_site
 
 EI_TRUE = 5.0e8
@@ -119,7 +119,7 @@ def test_noise_model_alone_on_ar1_noise(corr_time):
     coverage of an estimated σ falls below 95 % (as with Student's t at few degrees of freedom)."""
     from scipy.signal import lfilter
 
-    from pipeline.identify.integrals import Window, integrate_channel, window_weights
+    from pipeline.identification.integrals import Window, integrate_channel, window_weights
 
     rate = 100.0
     dt = 1.0 / rate

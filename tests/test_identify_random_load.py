@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from conftest import make_site, vehicle
 
-from pipeline.identify.estimate import load_autocorrelation, second_moment_ei
-from pipeline.identify.integrals import Window, window_weights
-from pipeline.identify.record import identify_passage
+from pipeline.identification.estimate import load_autocorrelation, second_moment_ei
+from pipeline.identification.integrals import Window, window_weights
+from pipeline.identification.record import identify_passage
 from pipeline.sim.dynamics import choose_modes, simulate_response
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 from pipeline.sim.tracks import AxleTrack, braking_position, random_load_factor

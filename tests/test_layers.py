@@ -6,11 +6,12 @@ dependency, only a hidden one. The layers, lowest first (README, "Layers"):
 
 0 base       pipeline.core (errors, blocks and events, wire schema, transport, site file, CSV)
 1 structure  pipeline.structure (FE beam, influence lines, the site's FE model)
-2 science    pipeline.identify, pipeline.sim (static-substitute identification; the simulator)
+2 science    pipeline.identification, pipeline.sim (static-substitute identification; the simulator)
 3 loop       pipeline.loop (forward model, residuals, effect library, diagnosis)
 4 streaming  pipeline.stream (alignment, integrators, decay detection, streaming identifier)
 5 services   acquire, pipeline.service, replay (acquisition, pipeline process + MCAP, replay)
 6 app        pipeline.app (the command line and the runs it composes)
+7 face       pipeline (the package's __init__: the names a Python user imports, loaded lazily)
 """
 
 from __future__ import annotations
@@ -24,13 +25,14 @@ PACKAGES = ("acquire", "pipeline", "replay")
 
 #: (layer, unit prefixes); a module belongs to the longest matching prefix.
 LAYERS: tuple[tuple[int, tuple[str, ...]], ...] = (
-    (0, ("pipeline", "pipeline.core", "pipeline.sites")),
+    (0, ("pipeline.core", "pipeline.sites")),
     (1, ("pipeline.structure",)),
-    (2, ("pipeline.identify", "pipeline.sim")),
+    (2, ("pipeline.identification", "pipeline.sim")),
     (3, ("pipeline.loop",)),
     (4, ("pipeline.stream",)),
     (5, ("acquire", "pipeline.service", "replay")),
     (6, ("pipeline.app",)),
+    (7, ("pipeline",)),
 )
 
 
@@ -66,6 +68,10 @@ def imports(mods: dict[str, Path]) -> dict[str, set[str]]:
                     target = target.rpartition(".")[0]
                 if target and target != name:
                     edges[name].add(target)
+    # The face imports its names lazily (by module name, on first use): still dependencies.
+    import pipeline
+
+    edges["pipeline"] |= set(pipeline._FACE.values())
     return edges
 
 
@@ -138,5 +144,5 @@ def test_no_cycle_between_packages():
 
 def test_the_checker_sees_an_upward_import_and_a_cycle():
     """The checks above can fail: an upward edge and a two-module cycle are found."""
-    assert unit_of("pipeline.core.config")[0] < unit_of("pipeline.stream.detect")[0]
+    assert unit_of("pipeline.core.site.config")[0] < unit_of("pipeline.stream.detect.detector")[0]
     assert cycles({"a": {"b"}, "b": {"a"}, "c": {"a"}}) == [["a", "b"]]

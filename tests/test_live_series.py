@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.core.config import parse_site
-from pipeline.identify.record import identify_passage
+from pipeline.core.site.config import parse_site
+from pipeline.identification.record import identify_passage
 from pipeline.loop.diagnose import diagnose
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 from pipeline.stream.live_series import LiveSeries

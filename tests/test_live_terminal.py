@@ -217,7 +217,7 @@ def test_all_rejected_for_5_s_is_an_error_a_good_sample_clears_it():
 
 
 def test_alarm_window_covers_two_blocks_of_a_slow_device():
-    from pipeline.core.devices import ChannelSpec, DeviceSpec
+    from pipeline.core.site.devices import ChannelSpec, DeviceSpec
 
     def spec(rate: float, block: int) -> DeviceSpec:
         return DeviceSpec(id="d", kind="can", rate_hz=rate, block_size=block,
@@ -279,7 +279,7 @@ def test_acquisition_status_on_the_status_topic_and_in_the_log_at_once_on_a_faul
     regular status (status_every = 30 s)."""
     from acquire.service import AcquisitionService
     from pipeline.core import transport as tr
-    from pipeline.core.config import parse_site
+    from pipeline.core.site.config import parse_site
     from pipeline.core.wire import decode_json
 
     site = parse_site(SITE + DEVICE.format(port=tmp_path / "ttyUSB-gone"), "site.toml")

@@ -27,9 +27,9 @@ import pytest
 from pipeline.app.cli import main
 from pipeline.app.view import child_view_args
 from pipeline.core.block import Event, SampleBlock
-from pipeline.core.config import parse_site
 from pipeline.core.errors import ConfigError
-from pipeline.core.live_view_settings import (
+from pipeline.core.site.config import parse_site
+from pipeline.core.site.live_view import (
     DEFAULT_VIEW_PORT,
     LiveViewRequest,
     parse_live_view,

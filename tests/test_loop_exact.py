@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse
 
-from pipeline.core.config import parse_site
-from pipeline.identify.record import identify_passage
+from pipeline.core.site.config import parse_site
+from pipeline.identification.record import identify_passage
 from pipeline.loop.effects import _accelerated, library
 from pipeline.loop.forward import ForwardModel
 from pipeline.sim.scenario import simulate_site

@@ -6,8 +6,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from pipeline.core.config import parse_site
-from pipeline.identify.record import identify_passage
+from pipeline.core.site.config import parse_site
+from pipeline.identification.record import identify_passage
 from pipeline.loop.diagnose import diagnose
 from pipeline.loop.forward import ForwardModel
 from pipeline.loop.residuals import residuals

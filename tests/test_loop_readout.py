@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.core.config import parse_site
-from pipeline.identify.record import identify_passage
+from pipeline.core.site.config import parse_site
+from pipeline.identification.record import identify_passage
 from pipeline.loop.effects import library
 from pipeline.loop.forward import ForwardModel, lowpass_sos
 from pipeline.loop.readout import ROW_CHUNK, delayed, gradient_matrix, time_gradient

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.identify.record import identify_passage
+from pipeline.identification.record import identify_passage
 from pipeline.loop.diagnose import diagnose
 from pipeline.loop.trend import fit_environmental_trend, linearity_check
 from tests.support.scenarios import (

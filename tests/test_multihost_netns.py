@@ -29,7 +29,7 @@ from pathlib import Path
 import pytest
 
 import pipeline.sites
-from pipeline.core.config import load_site
+from pipeline.core.site.config import load_site
 from replay.reader import open_log
 
 DEMO = Path(pipeline.sites.__file__).parent / "demo.toml"

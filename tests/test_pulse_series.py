@@ -1,5 +1,5 @@
 """A hammer series: three blows of a drop weight in one record, each identified on its own and
-combined by inverse variance (pipeline/identify/pulse_series.py).
+combined by inverse variance (pipeline/identification/pulse_series.py).
 
 The record is the superposition of three simulated blows 16 s apart on a linear structure (the
 simulator makes one pulse per record; superposition is exact for the linear beam), with the
@@ -15,7 +15,7 @@ import pytest
 from conftest import make_site
 
 from pipeline.core.errors import DataError
-from pipeline.identify.pulse_series import identify_pulse_series
+from pipeline.identification.pulse_series import identify_pulse_series
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 
 L = 20.0

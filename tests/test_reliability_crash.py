@@ -25,9 +25,9 @@ from pathlib import Path
 import pytest
 from reliability_harness import SHORT_SPAN, Run, logged_blocks, read_messages, specs_of
 
-from acquire.sim_serial import SimSerialAdapter
+from acquire.serial.simulated import SimSerialAdapter
 from pipeline.app.cli import main
-from pipeline.core.config import parse_site
+from pipeline.core.site.config import parse_site
 from pipeline.sim.streams import passage_series
 from replay.reader import open_log
 

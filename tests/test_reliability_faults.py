@@ -30,10 +30,10 @@ from reliability_harness import (
     specs_of,
 )
 
-from acquire.sim_can import SimCanAdapter
-from acquire.sim_serial import SimSerialAdapter
+from acquire.can.simulated import SimCanAdapter
+from acquire.serial.simulated import SimSerialAdapter
 from pipeline.core.block import SampleBlock
-from pipeline.core.config import parse_site
+from pipeline.core.site.config import parse_site
 from pipeline.sim.streams import passage_series
 
 RANGER = """
@@ -175,7 +175,7 @@ def test_every_fault_kind_counted_logged_with_raw_bytes_and_survived(tmp_path: P
 def test_time_jumps_are_gaps_never_bridged(protocol: str) -> None:
     """A device clock glitch ahead or back starts a new run with a gap event; no block spans it
     and no block overlaps the one before."""
-    from pipeline.core.devices import ChannelSpec, DeviceSpec
+    from pipeline.core.site.devices import ChannelSpec, DeviceSpec
     from tests.support.adapters import collect
 
     n = 1000
@@ -212,8 +212,8 @@ def test_unplug_replug_mid_passage_end_to_end(tmp_path: Path) -> None:
     2 s of the device's return, passage 2 is rejected with the reason, 1 and 3 identified."""
     from reliability_harness import SHORT_SPAN
 
-    from acquire.serial_adapter import SerialAdapter
-    from acquire.sim_serial import SimulatedSerialSensor
+    from acquire.serial.adapter import SerialAdapter
+    from acquire.serial.simulated import SimulatedSerialSensor
 
     site = parse_site(SHORT_SPAN, "<short span>")
     series = passage_series(site)

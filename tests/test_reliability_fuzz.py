@@ -2,7 +2,7 @@
 
 Parsers fuzzed: the serial line protocols (``keyence``, ``plain``, ``plain_ts``), the binary
 framed protocol, the CAN frame decode path (frames on a python-can virtual bus into the real
-:class:`~acquire.can_adapter.CanAdapter`), ``wire.decode_block`` / ``decode_event`` /
+:class:`~acquire.can.adapter.CanAdapter`), ``wire.decode_block`` / ``decode_event`` /
 ``decode_json``, the site TOML parser with the validators of its ``[[devices]]``, ``[zenoh]`` and
 ``[logging]`` tables, and the CSV reader.
 
@@ -26,14 +26,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from acquire.can_adapter import CanAdapter
-from acquire.serial_protocols import FRAME_LEN, Conversion, encode_frame, make_parser
+from acquire.can.adapter import CanAdapter
+from acquire.serial.protocols import FRAME_LEN, Conversion, encode_frame, make_parser
 from pipeline.core import wire
 from pipeline.core.block import Event, SampleBlock
-from pipeline.core.config import parse_site
 from pipeline.core.csvdata import read_csv
-from pipeline.core.devices import ChannelSpec, DeviceSpec
 from pipeline.core.errors import ConfigError, DataError
+from pipeline.core.site.config import parse_site
+from pipeline.core.site.devices import ChannelSpec, DeviceSpec
 
 MIN_INPUTS = 10_000
 FUZZ = settings(max_examples=1_000, derandomize=True, database=None, deadline=None,

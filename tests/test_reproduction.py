@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.app.live import run_with_child_pipeline
-from pipeline.core.config import parse_site
-from pipeline.core.simulation_settings import SensorErrors
+from pipeline.app.supervise import run_with_child_pipeline
+from pipeline.core.site.config import parse_site
+from pipeline.core.site.simulation import SensorErrors
 from pipeline.sim.streams import passage_series
 from replay.reader import open_log
 from replay.reidentify import REPRODUCED_RTOL, compare_stages, reproduced

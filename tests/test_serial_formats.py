@@ -8,12 +8,12 @@ import tomllib
 import numpy as np
 import pytest
 
-from acquire.serial_ascii import AsciiParser
-from acquire.serial_frames import FrameParser, checksum_of, encode_frames
-from acquire.serial_protocols import Conversion, ParseResult
-from pipeline.core.devices import parse_devices
+from acquire.serial.ascii import AsciiParser
+from acquire.serial.frames import FrameParser, checksum_of, encode_frames
+from acquire.serial.protocols import Conversion, ParseResult
 from pipeline.core.errors import ConfigError
-from pipeline.core.serial_formats import AsciiFormat, optoncdt, parse_ascii
+from pipeline.core.site.devices import parse_devices
+from pipeline.core.site.serial_formats import AsciiFormat, optoncdt, parse_ascii
 
 UNIT_RX = r"([-+]?\d+(?:[.,]\d+)?)\s*mm"
 
@@ -143,7 +143,7 @@ CRC_FRAME = {"length": 8, "sync": [0xAA, 0x55], "checksum": "crc16_modbus",
 
 
 def _frame_spec(frame: dict, channels: int = 2):
-    from pipeline.core.serial_formats import parse_frame
+    from pipeline.core.site.serial_formats import parse_frame
 
     return parse_frame(frame, "t.toml", "devices[0].frame")
 
@@ -305,9 +305,9 @@ def test_can_channel_unit_from_the_dbc_signal():
 
 def test_pty_ascii_with_device_time_is_device_timed():
     """An ascii device with a timestamp group runs on its own clock (s → µs), like plain_ts."""
-    from acquire.serial_adapter import SerialAdapter
-    from acquire.sim_serial import SimulatedSerialSensor
-    from pipeline.core.devices import ChannelSpec, DeviceSpec
+    from acquire.serial.adapter import SerialAdapter
+    from acquire.serial.simulated import SimulatedSerialSensor
+    from pipeline.core.site.devices import ChannelSpec, DeviceSpec
     from tests.support.adapters import collect, no_leaks
 
     fmt = parse_ascii({"pattern": r"(\S+)\s+t=(\S+)", "timestamp_group": 2,

@@ -9,10 +9,10 @@ import time
 import numpy as np
 import pytest
 
-from acquire.serial_ascii import AsciiParser
-from acquire.serial_frames import FrameParser, encode_frames
-from acquire.serial_protocols import Conversion, ParseResult
-from pipeline.core.serial_formats import optoncdt, parse_ascii, parse_frame, record_end
+from acquire.serial.ascii import AsciiParser
+from acquire.serial.frames import FrameParser, encode_frames
+from acquire.serial.protocols import Conversion, ParseResult
+from pipeline.core.site.serial_formats import optoncdt, parse_ascii, parse_frame, record_end
 
 N_INPUTS = 10_000
 CONVS = {0: Conversion(1e-3, lo=-1.0, hi=1.0), 1: Conversion()}

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 from reliability_harness import SHORT_SPAN, Run, logged_blocks, logged_events
 
-from acquire.sim_serial import SimSerialAdapter, SimulatedSerialSensor
-from pipeline.core.config import parse_site
+from acquire.serial.simulated import SimSerialAdapter, SimulatedSerialSensor
+from pipeline.core.site.config import parse_site
 
 N = 1500
 DEVICES = r"""

@@ -212,7 +212,7 @@ def _restrained_log(d: Path) -> tuple[Path, Path, float]:
     """A log of three passages over a span declared pinned whose ends are restrained, streamed
     as 50-sample blocks into an MCAP log the way the pipeline logs them; its site file."""
     from pipeline.core.block import SampleBlock
-    from pipeline.core.config import parse_site
+    from pipeline.core.site.config import parse_site
     from pipeline.service.recorder import LoggingSettings, McapRecorder
     from pipeline.sim.streams import passage_series
     from tests.support.scenarios import SPAN, site_toml

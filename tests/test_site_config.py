@@ -6,11 +6,11 @@ from __future__ import annotations
 import pytest
 
 from pipeline.app.cli import main
-from pipeline.core.config import parse_site
-from pipeline.core.devices import DeviceSpec
 from pipeline.core.errors import ConfigError
-from pipeline.core.logging_settings import LoggingSettings
-from pipeline.core.simulation_settings import SimulationOptions
+from pipeline.core.site.config import parse_site
+from pipeline.core.site.devices import DeviceSpec
+from pipeline.core.site.logs import LoggingSettings
+from pipeline.core.site.simulation import SimulationOptions
 from pipeline.core.transport import ZenohSettings
 
 CAN_DEVICE = """

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from pipeline.core.errors import ConfigError, DataError
-from pipeline.stream.detect import DecayDetector, _runs, detect_passages
-from pipeline.stream.detect_types import AxleEvent, DetectParams
+from pipeline.stream.detect.detector import DecayDetector, _runs, detect_passages
+from pipeline.stream.detect.types import AxleEvent, DetectParams
 from tests.support.oracles import detect_passages_reference
 from tests.support.synth import SynthPassage, synth_record
 

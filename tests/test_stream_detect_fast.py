@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from pipeline.core.errors import DataError
-from pipeline.stream.detect import DecayDetector
-from pipeline.stream.detect_cf import first_run_reaching, onset_bounds, runs
-from pipeline.stream.detect_types import AxleEvent, DetectParams
-from pipeline.stream.reference import ChunkStats, reference_stats
+from pipeline.stream.detect.characteristic import first_run_reaching, onset_bounds, runs
+from pipeline.stream.detect.detector import DecayDetector
+from pipeline.stream.detect.reference import ChunkStats, reference_stats
+from pipeline.stream.detect.types import AxleEvent, DetectParams
 from pipeline.stream.ring import RingBuffer
 from tests.support.oracles import detect_passages_reference
 from tests.support.synth import SynthPassage, synth_record

@@ -2,7 +2,7 @@
 
 passage_site identifies each passage with the speed the detectors measured; the declared speed
 and axle spacing are compared with the measured ones and a discrepancy beyond 3σ and 0.5 % is a
-finding in the passage's result (the form of pipeline/identify/findings.py;
+finding in the passage's result (the form of pipeline/identification/findings.py;
 pipeline/stream/declared.py). The demo's bridge and detectors, two passages, in-process (no
 Zenoh): the same simulated stream goes to a pipeline whose site file declares the truth, to one
 that declares the speed 10 % low and to one that declares the axles 10 % closer.

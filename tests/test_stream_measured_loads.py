@@ -1,6 +1,6 @@
 """Measured axle loads and positions in the stream: a site whose devices stream ``F:<axle>``
 and ``x:<vehicle>`` channels has them aligned with the responses and used by the streaming
-identification as by ``bridgeid identify`` on a record (pipeline/identify/loads.py), while the
+identification as by ``bridgeid identify`` on a record (pipeline/identification/loads.py), while the
 detector watches the responses only (a position channel never decays)."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 from conftest import site_text, vehicle
 
 from pipeline.core.block import SampleBlock
-from pipeline.core.config import parse_site
+from pipeline.core.site.config import parse_site
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 from pipeline.stream.identifier import PassagePipeline, measured_load_channels
 

@@ -8,8 +8,8 @@ import pytest
 from pipeline.core.block import SampleBlock
 from pipeline.core.errors import DataError
 from pipeline.stream.align import AlignedFrame, ChannelAligner, Gap
-from pipeline.stream.detect import detect_passages
-from pipeline.stream.detect_types import AxleEvent, DetectParams, SampleCounts
+from pipeline.stream.detect.detector import detect_passages
+from pipeline.stream.detect.types import AxleEvent, DetectParams, SampleCounts
 from pipeline.stream.integrator import integrate
 from pipeline.stream.windows import PassageAssembler, assemble_passages
 from tests.support.oracles import FullScanAligner

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from conftest import make_site, rel_err
 
-from pipeline.identify.integrals import window_weights
-from pipeline.identify.record import identify_passage
+from pipeline.identification.integrals import window_weights
+from pipeline.identification.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 from pipeline.structure import simple_span as ss
 from pipeline.structure.beam import build_beam

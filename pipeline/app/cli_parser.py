@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from pipeline import __version__
+from pipeline.core.version import __version__
 
 
 def _add_config(p: argparse.ArgumentParser, required: bool = True) -> None:

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.core.config import SiteConfig
 from pipeline.core.errors import ConfigError
+from pipeline.core.site.config import SiteConfig
 
 COLUMNS = ("file", "start", "vehicle", "T")
 REQUIRED = ("file", "start", "vehicle")

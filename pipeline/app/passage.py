@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.core.config import SiteConfig
-from pipeline.identify.axle_hits import AxleHitMeasurement, measure_vehicles
-from pipeline.identify.integrals import Window
-from pipeline.identify.record import Identification, identify_passage
+from pipeline.core.site.config import SiteConfig
+from pipeline.identification.axle_hits import AxleHitMeasurement, measure_vehicles
+from pipeline.identification.integrals import Window
+from pipeline.identification.record import Identification, identify_passage
 from pipeline.loop.diagnose import Diagnosis
 
 

@@ -26,7 +26,7 @@ def run_router(settings: ZenohSettings, stop: threading.Event | None = None) -> 
     """Open a router session from ``settings`` and hold it until ``stop`` is set or
     SIGTERM/SIGINT comes (when called from the main thread): 0 when ``stop`` ended it, else
     128 + the signal's number."""
-    from pipeline.app.live import StopSignals
+    from pipeline.app.supervise import StopSignals
 
     with StopSignals() as signals:
         stop = stop or signals.event
@@ -38,3 +38,7 @@ def run_router(settings: ZenohSettings, stop: threading.Event | None = None) -> 
         finally:
             session.close()
     return signals.exit_status("router", None) or 0
+
+
+def run(args) -> int:
+    return run_router(router_settings(args.listen, args.connect))

@@ -23,8 +23,8 @@ from pathlib import Path
 
 from pipeline.app.manifest import ManifestRow, read_manifest
 from pipeline.app.series_worker import SeriesJob, failed_job, init_worker, run_job
-from pipeline.core.config import SiteConfig, load_site
 from pipeline.core.errors import ConfigError
+from pipeline.core.site.config import SiteConfig, load_site
 from pipeline.loop.series import SeriesFit, SeriesPoint, fit_series
 
 IDENTIFIED = ("ok", "timed_out")
@@ -245,3 +245,9 @@ def _plain(x):
         return float(x)
     except (TypeError, ValueError):
         return str(x)
+
+
+def run(args) -> int:
+    return run_series(args.manifest, args.config, json_out=args.json, report=args.report,
+                      diagnose=args.diagnose, workers=args.workers, scheduler=args.scheduler,
+                      T_ref=args.T_ref)

@@ -82,8 +82,8 @@ def _csv_passage(job: SeriesJob) -> dict:
     import numpy as np
 
     from pipeline.app.passage import analyse
-    from pipeline.core.config import parse_site
     from pipeline.core.csvdata import read_csv
+    from pipeline.core.site.config import parse_site
 
     site = parse_site(job.site_text, job.site_path, check_files=False)
     site = replace(site, vehicles=tuple(v for v in site.vehicles if v.id == job.vehicle))
@@ -113,7 +113,7 @@ def _csv_passage(job: SeriesJob) -> dict:
 def _log_passages(job: SeriesJob) -> list[dict]:
     from dataclasses import replace
 
-    from pipeline.core.config import parse_site
+    from pipeline.core.site.config import parse_site
     from pipeline.stream.live_series import LiveSeries
     from replay.reidentify import log_site, reidentify
 

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.app.live import run_with_child_pipeline
-from pipeline.core.config import parse_site
+from pipeline.app.supervise import run_with_child_pipeline
+from pipeline.core.site.config import parse_site
 from pipeline.sim.streams import passage_series
 from replay.reader import open_log
 
@@ -156,3 +156,7 @@ def run_soak(minutes: float | None, passages: int, pace: float | None, diagnose:
               f"{r.rss_mb[-1]:.1f} MB over {len(r.rss_mb)} samples; growth (last quarter − "
               f"second quarter, medians) {r.rss_growth_mb:+.1f} MB")
     return 0 if r.identified == r.passages and r.seq_complete else 1
+
+
+def run(args) -> int:
+    return run_soak(args.minutes, args.passages, args.pace, args.diagnose)

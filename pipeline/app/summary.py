@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from pipeline.core.config import SiteConfig
-from pipeline.identify.record import Identification
+from pipeline.core.site.config import SiteConfig
+from pipeline.identification.record import Identification
 
 
 def format_identification(site: SiteConfig, res: Identification, source: str = "") -> str:

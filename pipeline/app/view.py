@@ -1,6 +1,6 @@
 """The live view in the pipeline process, as the commands start it and talk about it.
 
-``bridgeid live`` and ``bridgeid demo`` resolve the view (:func:`~pipeline.core.live_view_settings.
+``bridgeid live`` and ``bridgeid demo`` resolve the view (:func:`~pipeline.core.site.live_view.
 resolve_live_view`) and hand it to their pipeline child as ``--foxglove-port N`` (with
 ``--foxglove-if-free`` for their default port). The child serves it before it opens its log and
 tells the parent on stdout: ``VIEW <url>``, ``VIEW-OFF <why>`` (the default port was taken: the
@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from pipeline.core.config import SiteConfig
-from pipeline.core.live_view_settings import LiveViewRequest
+from pipeline.core.site.config import SiteConfig
+from pipeline.core.site.live_view import LiveViewRequest
 
 VIEW_FAILED = object()  # start_view's answer when the parent has been told (ERROR line)
 LAYOUT = "docs/foxglove-layout.json"

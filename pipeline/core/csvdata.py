@@ -9,7 +9,7 @@ flag (an ``[[axle_detectors]]`` id; a run of non-zero samples is one axle on it)
 DAQ exports are read too (:mod:`pipeline.core.csvimport`): the encoding, line ends, delimiter,
 decimal comma, preamble, units row and units in the names are detected; the time column may be
 ``t``/``time``/``Time`` (``time_ms``, ``t [ms]``) in any position; other names are mapped by the
-site file's ``[import]`` (:mod:`pipeline.core.import_settings`) and unknown columns are ignored
+site file's ``[import]`` (:mod:`pipeline.core.site.imports`) and unknown columns are ignored
 with a note. Every value must be a finite number written as a plain decimal (``-1.5``,
 ``2e-3``; not Python's ``1_0`` or hex floats, which ``float()`` would take): a NaN, an empty
 cell or text is an error naming the file, the row (line number in the file) and the column.
@@ -25,7 +25,7 @@ import numpy as np
 from pipeline.core.csvimport.columns import PREFIXES
 from pipeline.core.csvimport.reader import read_record
 from pipeline.core.csvimport.record import Record
-from pipeline.core.import_settings import ImportSettings
+from pipeline.core.site.imports import ImportSettings
 
 __all__ = ["PREFIXES", "Record", "read_csv", "write_csv"]
 

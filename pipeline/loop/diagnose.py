@@ -53,9 +53,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.core.config import SiteConfig
-from pipeline.identify.deck import spanning_gauges, width_weights
-from pipeline.identify.record import Identification
+from pipeline.core.site.config import SiteConfig
+from pipeline.identification.deck import spanning_gauges, width_weights
+from pipeline.identification.record import Identification
 from pipeline.loop.effects import GAIN_NOTE, Effect, EntryTime, gauge_lines, library
 from pipeline.loop.fit import Coordinates, ModelFit, fit_model
 from pipeline.loop.forward import ForwardModel
@@ -99,6 +99,10 @@ class Diagnosis:
     notes: list[str] = field(default_factory=list)
     passage: ForwardModel | None = None
     n_base: int = 0  # effects of the base model (the entry time placed from the response)
+
+    def summary(self) -> str:
+        """The diagnosis in words, as ``bridgeid identify`` prints it."""
+        return format_diagnosis(self)
 
     @property
     def effect_names(self) -> tuple[str, ...]:

@@ -294,7 +294,7 @@ def entry_is_free(p) -> bool:
 class EntryTime(Effect):
     """The shift δ (s) of the declared vehicles' entry time, in the *base* model when no axle
     detector or position channel timed it and it was placed from the response (the matched
-    filter of :mod:`pipeline.identify.entry_time`, or the onset): a common shift of every
+    filter of :mod:`pipeline.identification.entry_time`, or the onset): a common shift of every
     load path is reading(t) = r(t − δ) on every sensor. Not a missing effect — the time the
     data give for an entry nothing else measured — so it is never searched, and its value and
     σ are reported beside EI."""

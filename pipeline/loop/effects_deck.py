@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from pipeline.identify.deck import cross_sections
+from pipeline.identification.deck import cross_sections
 from pipeline.loop.effect_base import Effect, Param
 from pipeline.loop.forward import ForwardModel
 
@@ -37,7 +37,7 @@ class ClampedEnds(Effect):
 
 
 def gauge_lines(p: ForwardModel) -> list[list[int]]:
-    """Sensors that share one cross-section (:func:`pipeline.identify.deck.cross_sections`):
+    """Sensors that share one cross-section (:func:`pipeline.identification.deck.cross_sections`):
     the gauge lines across the width, as lists of sensor indices, ≥ 2 each."""
     return [g for g in cross_sections(p.sensors, p.site.structure.length) if len(g) >= 2]
 

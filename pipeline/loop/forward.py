@@ -34,9 +34,9 @@ import scipy.linalg
 import scipy.signal
 import scipy.sparse
 
-from pipeline.core.config import SiteConfig
-from pipeline.identify.integrals import Window, fit_baseline, window_weights
-from pipeline.identify.record import Identification, load_times, response_channels
+from pipeline.core.site.config import SiteConfig
+from pipeline.identification.integrals import Window, fit_baseline, window_weights
+from pipeline.identification.record import Identification, load_times, response_channels
 from pipeline.loop.banded_stiffness import BandedStiffness
 from pipeline.loop.free_vibration import measured_f1
 from pipeline.loop.load_paths import (

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from pipeline.core.config import SiteConfig
+from pipeline.core.site.config import SiteConfig
 from pipeline.sim.tracks import AxleTrack
 
 

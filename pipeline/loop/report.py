@@ -25,7 +25,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from pipeline.identify.record import Identification
+from pipeline.identification.record import Identification
 from pipeline.loop.diagnose import DELTA_BIC, Diagnosis
 from pipeline.loop.influence_estimate import measured_influence_lines
 

@@ -79,7 +79,7 @@ def fit_series(points: list[SeriesPoint], *, T_ref: float = T_REF_DEFAULT) -> Se
 
     # The sensors' calibration is the same in every passage: the trend is fitted to the
     # noise part of each σ, and the calibration part added to EI_ref as a systematic term
-    # (pipeline/identify/calibration.py), not divided by √n.
+    # (pipeline/identification/calibration.py), not divided by √n.
     sd = np.array([p.EI_std for p in points])
     cal = np.array([p.EI_std_calibration for p in points])
     combined = fit(np.array([p.EI for p in points]),

@@ -44,10 +44,10 @@ import numpy as np
 
 from pipeline.core import wire
 from pipeline.core.block import Event, FrameBlock, SampleBlock
-from pipeline.core.config import SiteConfig
-from pipeline.core.devices import UNITS_BY_PREFIX
 from pipeline.core.errors import BridgeidError
-from pipeline.core.live_view_settings import LiveViewRequest
+from pipeline.core.site.config import SiteConfig
+from pipeline.core.site.devices import UNITS_BY_PREFIX
+from pipeline.core.site.live_view import LiveViewRequest
 from pipeline.stream.decimate import Decimator
 from pipeline.stream.identifier import site_channels
 from pipeline.stream.load_track import LoadTrack

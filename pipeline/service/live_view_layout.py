@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 
-from pipeline.core.config import SiteConfig
+from pipeline.core.site.config import SiteConfig
 from pipeline.service.live_view import PREFIX, channel_topic
 from pipeline.stream.identifier import site_channels
 

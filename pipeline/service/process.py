@@ -33,10 +33,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Self
 
-from pipeline import __version__
 from pipeline.core import wire
 from pipeline.core.block import Event
-from pipeline.core.config import SiteConfig
+from pipeline.core.site.config import SiteConfig
 from pipeline.core.transport import (
     Publisher,
     Received,
@@ -45,6 +44,7 @@ from pipeline.core.transport import (
     connected,
     open_session,
 )
+from pipeline.core.version import __version__
 from pipeline.service.live_view import LiveView
 from pipeline.service.log_writer import LogWriter
 from pipeline.service.recorder import LoggingSettings, McapRecorder

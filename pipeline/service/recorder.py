@@ -39,7 +39,7 @@ from mcap.writer import CompressionType, Writer
 from pipeline.core import topics, wire, wire_frame
 from pipeline.core.block import Event, FrameBlock, SampleBlock
 from pipeline.core.errors import LogError
-from pipeline.core.logging_settings import LoggingSettings, parse_logging
+from pipeline.core.site.logs import LoggingSettings, parse_logging
 
 __all__ = [
     "CONFIG_ATTACHMENT",

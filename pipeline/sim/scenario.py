@@ -11,8 +11,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import scipy.signal
 
-from pipeline.core.config import SiteConfig, Vehicle
-from pipeline.core.simulation_settings import SensorErrors, SimulationOptions, parse_simulation
+from pipeline.core.site.config import SiteConfig, Vehicle
+from pipeline.core.site.simulation import SensorErrors, SimulationOptions, parse_simulation
 from pipeline.sim.dynamics import Response, simulate_response
 from pipeline.sim.tracks import AxleTrack, random_load_factor, vehicle_tracks
 from pipeline.structure.site_model import site_beam

@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pipeline.core.config import SiteConfig, Vehicle
+from pipeline.core.site.config import SiteConfig, Vehicle
 from pipeline.sim.scenario import Recording, SimulationOptions, simulate_site
 from pipeline.sim.tracks import AxleTrack
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.signal
 
-from pipeline.core.config import Vehicle
+from pipeline.core.site.config import Vehicle
 
 
 @dataclass(frozen=True)

@@ -47,7 +47,7 @@ from pipeline.core.block import FrameBlock, SampleBlock
 from pipeline.core.errors import DataError
 from pipeline.stream._grid import sample_time_ns
 from pipeline.stream.align_state import Round, _Channel, _Lockstep
-from pipeline.stream.detect_input import row_selector
+from pipeline.stream.detect.stacking import row_selector
 
 
 class Rows(Mapping):

@@ -3,7 +3,7 @@
 :meth:`PassagePipeline.passage_site <pipeline.stream.identifier.PassagePipeline.passage_site>`
 replaces a declared vehicle's speed and entry time with those its axle detectors measured before
 the passage is identified, so the identification itself never sees the declared values. Here
-the two are compared, as ``pipeline/identify/findings.py`` compares a measured track with the
+the two are compared, as ``pipeline/identification/findings.py`` compares a measured track with the
 site file: a discrepancy beyond ``K_SIGMA`` standard uncertainties of the measured value and
 beyond ``DECLARED_REL`` of the declared one is a finding.
 
@@ -24,8 +24,8 @@ from __future__ import annotations
 import math
 
 from pipeline.core.block import Event
-from pipeline.core.config import Vehicle
-from pipeline.identify.findings import DECLARED_REL, K_SIGMA, Finding
+from pipeline.core.site.config import Vehicle
+from pipeline.identification.findings import DECLARED_REL, K_SIGMA, Finding
 
 
 def match_vehicle_events(declared: tuple[Vehicle, ...], events: list[Event]) -> dict[str, Event]:

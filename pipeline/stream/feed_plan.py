@@ -7,9 +7,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from pipeline.core.config import SiteConfig
-from pipeline.identify.record import fundamental_frequency
-from pipeline.stream.detect_types import DetectParams
+from pipeline.core.site.config import SiteConfig
+from pipeline.identification.record import fundamental_frequency
+from pipeline.stream.detect.types import DetectParams
 
 __all__ = ["FramePlan", "PassageCounters", "detect_params", "frame_plan", "measured_load_channels",
            "site_channels"]
@@ -40,7 +40,7 @@ def site_channels(site: SiteConfig) -> list[str]:
 def measured_load_channels(site: SiteConfig) -> list[str]:
     """The measured loads and positions a site's devices stream: ``F:<axle id>`` of a vehicle's
     axle, ``x:<vehicle id>``, a pulse's force channel — the channels identification reads by
-    these names (pipeline/identify/loads.py). Only those a device declares: the aligner waits
+    these names (pipeline/identification/loads.py). Only those a device declares: the aligner waits
     for every channel it is given, and a channel no device sends would hold every passage."""
     named = [f"F:{a.id}" for v in site.vehicles for a in v.axles]
     named += [f"x:{v.id}" for v in site.vehicles] + [p.channel for p in site.pulses]

@@ -2,7 +2,7 @@
 
 Blocks of every channel are aligned on a common grid (:class:`ChannelAligner`), passages are
 cut by the onset/decay detector (:class:`PassageAssembler`), and every completed passage is handed
-to :func:`~pipeline.identify.record.identify_passage` together with the window the detector
+to :func:`~pipeline.identification.record.identify_passage` together with the window the detector
 found. The live pipeline, replay and ``bridgeid identify LOG.mcap`` all run this class, so they
 give the same results on the same samples; the streaming stages themselves are chunk-invariant.
 
@@ -16,7 +16,7 @@ mean of a ``T:`` temperature channel when one is streamed, else against the time
 Vehicle timing: a ``vehicle`` event (from axle detectors: entry time and measured speed) moves
 the site's declared vehicles to that entry time and speed; without one, the declared vehicles
 keep their declared speeds and are placed where their quasi-static response best matches the
-measured one (:mod:`pipeline.identify.entry_time`), before the detected onset (only the
+measured one (:mod:`pipeline.identification.entry_time`), before the detected onset (only the
 time-domain shape depends on the entry time; W₀ and hence EI do not).
 """
 
@@ -30,15 +30,15 @@ from dataclasses import replace
 import numpy as np
 
 from pipeline.core.block import Event, FrameBlock, SampleBlock
-from pipeline.core.config import SiteConfig
 from pipeline.core.errors import BridgeidError
 from pipeline.core.event_limits import event_problem
-from pipeline.identify.entry_time import entry_from_response
-from pipeline.identify.integrals import Window
-from pipeline.identify.record import identify_passage
+from pipeline.core.site.config import SiteConfig
+from pipeline.identification.entry_time import entry_from_response
+from pipeline.identification.integrals import Window
+from pipeline.identification.record import identify_passage
 from pipeline.stream.align import ChannelAligner, Gap
 from pipeline.stream.declared import detector_findings, match_vehicle_events
-from pipeline.stream.detect_types import AxleEvent, DetectParams
+from pipeline.stream.detect.types import AxleEvent, DetectParams
 from pipeline.stream.diagnosis_worker import DiagnosisWorker
 from pipeline.stream.feed_plan import (
     FramePlan,
@@ -289,7 +289,7 @@ class PassagePipeline:
             anchor = events[0].data["entry_time_ns"] - cp.t0_ns
         else:
             # No axle detector: when the response says the vehicles entered (a matched filter
-            # on their declared loads, pipeline/identify/entry_time.py), else at the onset.
+            # on their declared loads, pipeline/identification/entry_time.py), else at the onset.
             entry = entry_from_response(self.site, cp.rate_hz, cp.channels, cp.n_pre,
                                         round((cp.window.onset_ns - cp.t0_ns) * cp.rate_hz / 1e9))
             anchor = (cp.window.onset_ns - cp.t0_ns if entry is None else round(entry * 1e9))

@@ -23,7 +23,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from pipeline.core.block import Event
-from pipeline.core.config import SiteConfig
+from pipeline.core.site.config import SiteConfig
 
 KEEP_VEHICLES = 16
 

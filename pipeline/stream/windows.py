@@ -4,7 +4,7 @@ What is implemented
 -------------------
 :class:`PassageAssembler` keeps the last few seconds of every channel (bounded: ``pre_s`` +
 ``lead_s`` + ``min_on_s`` + ``late_s`` while idle: an axle event up to ``late_s`` late still starts
-its passage at its own sample), runs the :class:`~pipeline.stream.detect.DecayDetector`,
+its passage at its own sample), runs the :class:`~pipeline.stream.detect.detector.DecayDetector`,
 buffers a passage from its window start, keeps a live running ∫y dt per channel for a status
 display, and when the detector fires returns a :class:`CompletedPassage` holding the very samples
 an offline run on the same record would cut: ``pre_s`` of quiet data before the window start
@@ -29,8 +29,8 @@ import numpy as np
 from pipeline.core.errors import DataError
 from pipeline.stream._grid import index_at_or_after, sample_time_ns
 from pipeline.stream.align import AlignedFrame, Gap
-from pipeline.stream.detect import DecayDetector, detect_passages
-from pipeline.stream.detect_types import AxleEvent, DetectParams, PassageWindow, SampleCounts
+from pipeline.stream.detect.detector import DecayDetector, detect_passages
+from pipeline.stream.detect.types import AxleEvent, DetectParams, PassageWindow, SampleCounts
 from pipeline.stream.integrator import IntegralResult, RunningIntegrator, integrate
 
 

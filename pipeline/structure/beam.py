@@ -20,8 +20,8 @@ import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 
-from pipeline.core.config import Support
 from pipeline.core.errors import ConfigError
+from pipeline.core.site.config import Support
 
 #: Half-bandwidth of K in node order (w₀, θ₀, w₁, θ₁, …): an element couples 4 consecutive dofs.
 _HALF_BAND = 3

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.core.config import SensorSpec
+from pipeline.core.site.config import SensorSpec
 from pipeline.structure.beam import Beam, StaticSolver, hermite_shape, uniform_load
 
 

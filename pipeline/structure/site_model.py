@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 
-from pipeline.core.config import SiteConfig, Structure
+from pipeline.core.site.config import SiteConfig, Structure
 from pipeline.structure.beam import Beam, build_beam
 
 

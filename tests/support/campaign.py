@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core.config import parse_site
 from pipeline.core.csvdata import write_csv
+from pipeline.core.site.config import parse_site
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 from pipeline.sim.streams import axle_hit_flags
 from tests.support.scenarios import EI_TRUE, NOISE, RATE, site_toml

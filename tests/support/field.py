@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core.config import SiteConfig, Vehicle, parse_site
+from pipeline.core.site.config import SiteConfig, Vehicle, parse_site
 from pipeline.sim.dynamics import choose_modes, simulate_response
 from pipeline.sim.tracks import vehicle_tracks
 from pipeline.structure.site_model import site_beam

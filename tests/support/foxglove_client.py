@@ -111,8 +111,8 @@ def run_watched(site, text: str, signals, log_dir, port: int, **run_kw):
     closed once the child's server stopped)."""
     import queue
 
-    from pipeline.app.live import run_with_child_pipeline
-    from pipeline.core.live_view_settings import LiveViewRequest
+    from pipeline.app.supervise import run_with_child_pipeline
+    from pipeline.core.site.live_view import LiveViewRequest
 
     children: queue.Queue = queue.Queue()
     outcome: dict = {}

@@ -13,8 +13,8 @@ from pipeline.core.errors import DataError
 from pipeline.core.wire import BlockMessage
 from pipeline.stream._grid import index_at_or_after, sample_time_ns
 from pipeline.stream.align import ChannelAligner
-from pipeline.stream.detect import reference_stats, split_channels
-from pipeline.stream.detect_types import (
+from pipeline.stream.detect.detector import reference_stats, split_channels
+from pipeline.stream.detect.types import (
     CLIP,
     QMAX,
     SCALE,

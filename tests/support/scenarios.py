@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pipeline.core.config import SiteConfig, Vehicle, parse_site
+from pipeline.core.site.config import SiteConfig, Vehicle, parse_site
 from pipeline.sim.scenario import Recording, SensorErrors, SimulationOptions, simulate_site
 from pipeline.sim.tracks import braking_position
 

@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 
-from acquire.sim_can import DEMO_CHANNELS, SlcanPtyNode, encode_frames
+from acquire.can.simulated import DEMO_CHANNELS, SlcanPtyNode, encode_frames
 
 
 def demo_signals(n: int, rate_hz: float, seed: int) -> dict[str, np.ndarray]:

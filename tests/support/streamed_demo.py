@@ -12,7 +12,7 @@ import numpy as np
 
 from acquire.axle_detector import site_tracker
 from pipeline.core.block import Event, FrameBlock, SampleBlock
-from pipeline.core.config import SiteConfig, parse_site
+from pipeline.core.site.config import SiteConfig, parse_site
 from pipeline.sim.streams import PassageSeries
 from pipeline.stream.identifier import PassagePipeline
 

@@ -14,8 +14,8 @@ from __future__ import annotations
 from dataclasses import replace
 
 from pipeline.app.demo import seed_site_text
-from pipeline.core.config import Axle, Vehicle, parse_site
-from pipeline.identify.record import identify_passage
+from pipeline.core.site.config import Axle, Vehicle, parse_site
+from pipeline.identification.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 
 TERMS = (1, 2, 4, 6, 10, 20, 50)

@@ -20,7 +20,7 @@ import re
 from dataclasses import dataclass
 
 from pipeline.core.errors import DataError
-from pipeline.core.import_settings import ColumnSpec, ImportSettings
+from pipeline.core.site.imports import ColumnSpec, ImportSettings
 from pipeline.core.units import IDENTITY, LinearUnit, convert, kind_of
 
 PREFIXES = {"w": "displacement (m)", "e": "strain (1)", "F": "force (N)", "x": "position (m)",

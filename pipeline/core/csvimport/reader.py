@@ -30,7 +30,7 @@ from pipeline.core.csvimport import sniff as sn
 from pipeline.core.csvimport.columns import Column, ColumnPlan, plan
 from pipeline.core.csvimport.record import Record
 from pipeline.core.errors import DataError
-from pipeline.core.import_settings import ImportSettings
+from pipeline.core.site.imports import ImportSettings
 
 FIELD_LIMIT = 131_072  # characters in one field (the csv module's default limit)
 #: Largest CSV record read: 512 MiB, about 12 million rows of three channels. Measured: a

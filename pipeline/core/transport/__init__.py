@@ -56,6 +56,16 @@ query then reaches the caches at once instead of after ``history_wait_s``.
 
 from __future__ import annotations
 
+from pipeline.core.site.transport import (
+    DEFAULT_HISTORY_S,
+    AuthSettings,
+    TlsSettings,
+    ZenohSettings,
+    free_port,
+    loopback_settings,
+    parse_history,
+    parse_zenoh,
+)
 from pipeline.core.transport.keys import (
     KEY_ROOT,
     chunk_to_name,
@@ -66,16 +76,6 @@ from pipeline.core.transport.keys import (
 )
 from pipeline.core.transport.publisher import Publisher, cache_depth
 from pipeline.core.transport.session import connected, make_config, open_session, wait_connected
-from pipeline.core.transport.settings import (
-    DEFAULT_HISTORY_S,
-    AuthSettings,
-    TlsSettings,
-    ZenohSettings,
-    free_port,
-    loopback_settings,
-    parse_history,
-    parse_zenoh,
-)
 from pipeline.core.transport.subscriber import Received, Subscriber, SubscriberStats
 
 __all__ = [

@@ -12,9 +12,9 @@ from pipeline.core import history as hist
 from pipeline.core import topics, wire, wire_frame
 from pipeline.core.block import Event, FrameBlock, SampleBlock
 from pipeline.core.errors import DataError
+from pipeline.core.site.transport import DEFAULT_HISTORY_S, ZenohSettings
 from pipeline.core.transport.keys import key_for, site_prefix
 from pipeline.core.transport.session import _SessionUser, _wait_matching
-from pipeline.core.transport.settings import DEFAULT_HISTORY_S, ZenohSettings
 
 
 def cache_depth(kind: str, history_s: float, block_s: float | None = None) -> int:

@@ -11,7 +11,7 @@ from typing import Any, Self
 import zenoh
 
 from pipeline.core.errors import ConfigError
-from pipeline.core.transport.settings import ZenohSettings, _read_password
+from pipeline.core.site.transport import ZenohSettings, _read_password
 
 
 def make_config(settings: ZenohSettings) -> zenoh.Config:

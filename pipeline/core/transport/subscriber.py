@@ -14,9 +14,9 @@ from pipeline.core import history as hist
 from pipeline.core import topics
 from pipeline.core.byte_queue import ByteBoundedQueue
 from pipeline.core.errors import DataError
+from pipeline.core.site.transport import ZenohSettings
 from pipeline.core.transport.keys import parse_key, site_prefix
 from pipeline.core.transport.session import _SessionUser, _wait_matching
-from pipeline.core.transport.settings import ZenohSettings
 
 
 class Received(NamedTuple):

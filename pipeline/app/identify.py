@@ -1,0 +1,69 @@
+"""``bridgeid identify RECORD``: a CSV record or an MCAP log identified (and the loop closed)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pipeline.app.outcome import reproduced_status, warned_status
+
+
+def run(args) -> int:
+    from pipeline.app.passage import analyse
+    from pipeline.core.csvdata import read_csv
+    from pipeline.core.errors import ConfigError, DataError, IdentifiabilityError
+    from pipeline.core.site.config import load_site
+    from pipeline.identification.integrals import Window
+
+    if str(args.data).endswith(".mcap"):
+        return _identify_log(args)
+    if args.config is None:
+        raise ConfigError("identify needs --config SITE.toml for a CSV record")
+    site = load_site(args.config)
+    rec = read_csv(args.data, site.imports)
+    for note in rec.notes:
+        print(f"note: {note}")
+    window = Window(args.window[0], args.window[1], args.tail) if args.window else None
+    # Axle hits (h: columns) give the vehicles' speeds and entry times, for the identification
+    # and the loop alike.
+    try:
+        done = analyse(site, rec.t, rec.channels, window=window,
+                       diagnose=bool(args.diagnose or args.report))
+    except (DataError, IdentifiabilityError) as exc:
+        # A record no bridge can have, or one the site does not fit: name the record.
+        raise type(exc)(f"{args.data}: {exc}") from exc
+    print(done.text(source=args.data))
+    report = done.to_json()
+    if args.report:
+        from pipeline.loop.report import write_report
+
+        print(f"report: {write_report(done.diag, done.ident, args.report, title=args.data)}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    return warned_status(args, done.ident.warnings)
+
+
+def _identify_log(args) -> int:
+    from pipeline.app.summary import format_result_line
+    from pipeline.core.errors import ConfigError
+    from pipeline.core.site.config import load_site
+    from replay.reidentify import compare_stages, describe_reproduction, reidentify
+
+    unused = [opt for opt, given in (("--window", args.window), ("--tail", args.tail),
+                                     ("--report", args.report)) if given]
+    if unused:
+        raise ConfigError(f"identify {args.data}: {', '.join(unused)} apply to a CSV record, "
+                          "not to a log (its passages are found and identified as when it was "
+                          "recorded)")
+    site = load_site(args.config) if args.config else None
+    re = reidentify(args.data, site, on_result=lambda r: print(format_result_line(r)),
+                    diagnose=args.diagnose)
+    diff = compare_stages(re.results, re.logged)
+    if re.logged:
+        print(f"{len(re.results)} passage(s) re-identified from {re.messages} messages; logged "
+              f"results reproduced: {describe_reproduction(diff)}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(re.results, indent=2) + "\n")
+    status = reproduced_status(re.logged, diff)
+    warned = warned_status(args, [w for r in re.results for w in r.get("warnings", [])])
+    return status or warned

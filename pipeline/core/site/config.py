@@ -1,0 +1,423 @@
+"""Site configuration: one validated place (TOML read with tomllib).
+
+Unknown keys, missing keys, wrong types and impossible values are errors that name the file, the
+key path (``vehicles[0].axles[1].load``) and the reason. Units are SI throughout: m, N, kg/m, N m²,
+N/m, N m/rad, s, m/s.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pipeline.core.errors import ConfigError
+from pipeline.core.event_limits import MAX_SPEED_MS
+from pipeline.core.site.devices import DeviceSpec, parse_devices
+from pipeline.core.site.identify import IdentifyOptions, parse_identify
+from pipeline.core.site.imports import ImportSettings, parse_import
+from pipeline.core.site.live_view import LiveViewSettings, parse_live_view
+from pipeline.core.site.logs import LoggingSettings, parse_logging
+from pipeline.core.site.simulation import SimulationOptions, parse_simulation
+from pipeline.core.site.table import NUM, Table, in_range, numbers
+from pipeline.core.site.transport import ZenohSettings, parse_zenoh
+
+
+@dataclass(frozen=True)
+class Axle:
+    id: str
+    load: float  # N, static axle load
+    offset: float  # m behind the front axle
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    id: str
+    speed: float  # m/s, declared
+    entry_time: float  # s, front axle at x = 0
+    lateral_factor: float  # η, share of the load carried by the modelled girder
+    axles: tuple[Axle, ...]
+    y: float | None = None  # m across the deck: the lane the vehicle used
+
+    @property
+    def total_load(self) -> float:
+        return sum(a.load for a in self.axles)
+
+    @property
+    def length(self) -> float:
+        return max(a.offset for a in self.axles)
+
+
+@dataclass(frozen=True)
+class Pulse:
+    id: str
+    x: float  # m
+    channel: str  # e.g. "F:hammer"
+
+
+@dataclass(frozen=True)
+class AxleDetector:
+    """An axle detector (pressure tube, piezo strip) at x (m; negative = before the bridge).
+
+    id: the detector number as the axle events carry it (``data["detector"]``)."""
+
+    id: str
+    x: float
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A segment with its own EI (haunch, repair, known damage): x_start..x_end (m), EI (N m²)."""
+
+    x_start: float
+    x_end: float
+    EI: float
+
+
+@dataclass(frozen=True)
+class Structure:
+    spans: tuple[float, ...]
+    mass_per_length: float
+    EI_design: float | None
+    supports: tuple[Support, ...]
+    damping_ratio: float = 0.02
+    elements_per_span: int = 20
+    segments: tuple[Segment, ...] = ()
+    width: float | None = None  # m, the deck's width (for gauge lines across it)
+
+    @property
+    def length(self) -> float:
+        return float(sum(self.spans))
+
+    @property
+    def span_ends(self) -> list[float]:
+        out = [0.0]
+        for s in self.spans:
+            out.append(out[-1] + s)
+        return out
+
+
+@dataclass(frozen=True)
+class Support:
+    """A support at x (m).
+
+    k_v: vertical stiffness, N/m; ``None`` means rigid (deflection fixed to zero).
+    k_r: rotational stiffness, N m/rad; ``None`` means free to rotate (a pin).
+    """
+
+    x: float
+    k_v: float | None = None
+    k_r: float | None = None
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """A sensor on the structure.
+
+    quantity: ``"displacement"`` (m, positive downward) or ``"strain"`` (1, tension positive).
+    z: for strain, distance below the neutral axis, m (bottom-flange gauges have z > 0).
+    y: across the deck, m from one edge (0 ≤ y ≤ structure.width); None: not given.
+    gain_std: relative standard uncertainty of the sensor's calibration (a gauge factor's
+    tolerance, a laser's scale), 1; the same in every passage (pipeline/identification/calibration.py).
+    """
+
+    id: str
+    x: float
+    quantity: str = "displacement"
+    z: float = 0.0
+    y: float | None = None
+    gain_std: float = 0.0
+
+    @property
+    def channel(self) -> str:
+        """The sensor's channel name: ``w:<id>`` (displacement) or ``e:<id>`` (strain)."""
+        return ("w:" if self.quantity == "displacement" else "e:") + self.id
+
+
+@dataclass(frozen=True)
+class SiteConfig:
+    path: str
+    name: str
+    structure: Structure
+    sensors: tuple[SensorSpec, ...]
+    vehicles: tuple[Vehicle, ...]
+    pulses: tuple[Pulse, ...]
+    identify: IdentifyOptions
+    devices: tuple[DeviceSpec, ...] = ()
+    axle_detectors: tuple[AxleDetector, ...] = ()
+    zenoh: ZenohSettings | None = None  # None: no [zenoh] table (each command has its default)
+    logging: LoggingSettings = field(default_factory=LoggingSettings)
+    simulation: SimulationOptions = field(default_factory=SimulationOptions)
+    text: str = ""
+    imports: ImportSettings = field(default_factory=ImportSettings)  # [import]: CSV columns
+    live_view: LiveViewSettings | None = None  # [live_view]: the Foxglove view (None: not given)
+
+    def sensor(self, sensor_id: str) -> SensorSpec:
+        for s in self.sensors:
+            if s.id == sensor_id:
+                return s
+        raise ConfigError(f"{self.path}: no sensor {sensor_id!r}")
+
+
+def load_site(path: str | Path) -> SiteConfig:
+    """Read and validate a site TOML file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
+    return parse_site(text, str(path))
+
+
+# Limits on a site file, checked before any work (a hostile or mistyped file must not take the
+# machine): its size, the dots in one key, and physical ranges (SI) of the structure.
+MAX_SITE_BYTES = 4 * 2**20
+MAX_KEY_PARTS = 64
+MAX_SPANS = 200
+SPAN_RANGE_M = (0.5, 2000.0)
+MAX_ELEMENTS_PER_SPAN = 500
+MAX_ELEMENTS = 5000
+MASS_RANGE = (1.0, 1.0e7)  # kg/m
+EI_RANGE = (1.0e3, 1.0e16)  # N m²
+AXLE_LOAD_RANGE = (1.0, 1.0e7)  # N: a hand cart to 1000 t on one axle
+SPEED_RANGE = (0.01, MAX_SPEED_MS)  # m/s; the upper bound is a measured vehicle event's
+TIME_RANGE_S = 1.0e6  # |entry_time| (s from the record start): 11 days
+LATERAL_RANGE = (1e-3, 10.0)  # η
+_KEY_PART = re.compile(r"^\s*\[{0,2}([A-Za-z0-9_.\s-]*)")
+
+
+def _check_text(text: str, where: str) -> None:
+    """Size and key-length limits, before the TOML parser (which would spend gigabytes on a
+    dotted key of 20 000 parts)."""
+    if len(text) > MAX_SITE_BYTES:
+        raise ConfigError(f"{where}: {len(text)} characters; a site file has at most "
+                          f"{MAX_SITE_BYTES} (is this the right file?)")
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if line.count(".") > MAX_KEY_PARTS:
+            m = _KEY_PART.match(line)
+            if m and m[1].count(".") >= MAX_KEY_PARTS:
+                raise ConfigError(f"{where}: line {lineno}: a key of more than "
+                                  f"{MAX_KEY_PARTS} dotted parts")
+
+
+def parse_site(text: str, where: str = "<site config>", *, check_files: bool = True) -> SiteConfig:
+    """Validate a site TOML text, every section of it; ``where`` names it in errors.
+    check_files: files the site names (DBC, TLS, passwords) must exist; off for a site file
+    stored in a log, which is read back on machines that do not hold them."""
+    _check_text(text, where)
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not valid TOML: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(f"{where}: not valid TOML: arrays or tables nested too deeply") from None
+    top = Table(raw, where, "")
+    name = _site_name(top, where)
+    structure = _structure(top, where)
+    ends = structure.span_ends
+    ids = _Ids()
+    sensors = _sensors(top, ends, ids, structure.width)
+    vehicles = _vehicles(top, ids, structure.width)
+    pulses = _pulses(top, ends, ids)
+    ident = parse_identify(raw, top, where, len(ends))
+    detectors = _axle_detectors(top, ends)
+    # Every other section, validated now whichever command reads the file (a typo in [zenoh]
+    # is reported by `identify` too), into typed settings.
+    devices = tuple(parse_devices(top.get("devices", list, []), where, check_files=check_files))
+    zenoh = (parse_zenoh(top.get("zenoh", dict), where, check_files=check_files,
+                         endpoints_required=False) if "zenoh" in raw else None)
+    logging = parse_logging(top.get("logging", dict, {}), where)
+    simulation = parse_simulation(top.get("simulation", dict, {}), where)
+    imports = parse_import(top.get("import", dict, {}), where)
+    live_view = (parse_live_view(top.get("live_view", dict), where)
+                 if "live_view" in raw else None)
+    top.done()
+    return SiteConfig(where, name, structure, sensors, vehicles, pulses, ident, devices,
+                      detectors, zenoh, logging, simulation, text, imports, live_view)
+
+
+class _Ids:
+    """Ids of sensors, vehicles, axles and pulses share one name space: each is unique and key-safe."""
+
+    def __init__(self) -> None:
+        self.seen: set[str] = set()
+
+    def claim(self, t: Table, ident: str) -> None:
+        if ident in self.seen:
+            t.fail(t.key("id"), f"duplicate id {ident!r}")
+        if not ident or any(c in ident for c in ":/*$?# "):
+            t.fail(t.key("id"), f"must be non-empty without : / * $ ? # or spaces, got {ident!r}")
+        self.seen.add(ident)
+
+
+def _site_name(top: Table, where: str) -> str:
+    site = Table(top.get("site", dict), where, "site")
+    name = site.get("name", str)
+    if not name or any(c in name for c in "/*$?# ") or not name.isprintable():
+        site.fail("site.name", f"must be a non-empty key-safe name (printable, no / * $ ? # or "
+                  f"spaces), got {name!r}")
+    site.done()
+    return name
+
+
+def _structure(top: Table, where: str) -> Structure:
+    st = Table(top.get("structure", dict), where, "structure")
+    spans = numbers(st, "spans", positive=True)
+    if not spans:
+        st.fail("structure.spans", "needs at least one span")
+    if len(spans) > MAX_SPANS:
+        st.fail("structure.spans", f"{len(spans)} spans; at most {MAX_SPANS}")
+    for i, span in enumerate(spans):
+        in_range(st, f"structure.spans[{i}]", span, SPAN_RANGE_M, "m")
+    mass = st.get("mass_per_length", NUM, positive=True)
+    in_range(st, "structure.mass_per_length", mass, MASS_RANGE, "kg/m")
+    EI_design = st.get("EI_design", NUM, None, positive=True)
+    if EI_design is not None:
+        in_range(st, "structure.EI_design", EI_design, EI_RANGE, "N m²")
+    damping = st.get("damping_ratio", NUM, 0.02, nonneg=True)
+    if damping >= 1:
+        st.fail("structure.damping_ratio", f"must be < 1 (a fraction of critical), got {damping}")
+    eps = st.get("elements_per_span", int, 20, positive=True)
+    if eps > MAX_ELEMENTS_PER_SPAN or eps * len(spans) > MAX_ELEMENTS:
+        st.fail("structure.elements_per_span", f"{eps} per span × {len(spans)} spans; at most "
+                f"{MAX_ELEMENTS_PER_SPAN} per span and {MAX_ELEMENTS} in all")
+    ends = [0.0]
+    for s in spans:
+        ends.append(ends[-1] + s)
+    supports = []
+    sup_tables = st.list_of_tables("supports")
+    if sup_tables and len(sup_tables) != len(ends):
+        st.fail("structure.supports", f"{len(spans)} spans need {len(ends)} supports (one per "
+                f"span end), got {len(sup_tables)}")
+    for i, t in enumerate(sup_tables):
+        x = t.get("x", NUM)
+        if abs(x - ends[i]) > 1e-6 * max(1.0, ends[-1]):
+            if any(abs(x - e) < 1e-9 for j, e in enumerate(ends) if j != i) or (
+                    i > 0 and abs(x - supports[-1].x) < 1e-9):
+                t.fail(t.key("x"), f"two supports at x = {x} m")
+            t.fail(t.key("x"), f"support {i} must sit at span end x = {ends[i]} m, got {x} m")
+        kind = t.get("kind", str, "pin")
+        if kind not in ("pin", "spring"):
+            t.fail(t.key("kind"), f"expected 'pin' or 'spring', got {kind!r}")
+        k_v = t.get("k_v", NUM, None, positive=True)
+        if kind == "spring" and k_v is None:
+            t.fail(t.key("k_v"), "a 'spring' support needs k_v (N/m)")
+        if kind == "pin" and k_v is not None:
+            t.fail(t.key("k_v"), "a 'pin' support is rigid; use kind = 'spring' to give k_v")
+        k_r = t.get("k_r", NUM, None, positive=True)
+        t.done()
+        supports.append(Support(float(ends[i]), k_v, k_r))
+    if not supports:
+        supports = [Support(float(x)) for x in ends]
+    width = st.get("width", NUM, None, positive=True)
+    if width is not None:
+        in_range(st, "structure.width", width, (0.1, 200.0), "m")
+    segments = []
+    for t in st.list_of_tables("segments"):
+        a = t.get("x_start", NUM)
+        b = t.get("x_end", NUM)
+        if not (0 <= a < b <= ends[-1]):
+            t.fail(t.key("x_end"), f"segment must satisfy 0 ≤ x_start < x_end ≤ {ends[-1]} m, "
+                   f"got [{a}, {b}]")
+        seg_EI = t.get("EI", NUM, positive=True)
+        in_range(t, t.key("EI"), seg_EI, EI_RANGE, "N m²")
+        segments.append(Segment(a, b, seg_EI))
+        t.done()
+    st.done()
+    return Structure(spans, mass, EI_design, tuple(supports), damping, eps, tuple(segments),
+                     width)
+
+
+def _sensors(top: Table, ends: list[float], ids: _Ids,
+             width: float | None) -> tuple[SensorSpec, ...]:
+    sensors = []
+    for t in top.list_of_tables("sensors", required=True):
+        sid = t.get("id", str)
+        ids.claim(t, sid)
+        x = t.get("x", NUM)
+        if not 0 <= x <= ends[-1]:
+            t.fail(t.key("x"), f"sensor outside the structure [0, {ends[-1]}] m: x = {x} m")
+        q = t.get("quantity", str, "displacement")
+        if q not in ("displacement", "strain"):
+            t.fail(t.key("quantity"), f"expected 'displacement' or 'strain', got {q!r}")
+        z = t.get("z", NUM, None)
+        if q == "strain" and (z is None or z == 0):
+            t.fail(t.key("z"), "a strain gauge needs z ≠ 0 (m below the neutral axis)")
+        y = _across(t, width)
+        gain_std = t.get("gain_std", NUM, 0.0, nonneg=True)
+        if gain_std >= 0.5:
+            t.fail(t.key("gain_std"), f"a relative calibration uncertainty below 0.5 (e.g. 0.01 "
+                                      f"for 1 %), got {gain_std}")
+        t.done()
+        sensors.append(SensorSpec(sid, x, q, z or 0.0, y, gain_std))
+    return tuple(sensors)
+
+
+def _across(t: Table, width: float | None) -> float | None:
+    """The optional ``y`` of a table: its position across the deck (m, 0 … width)."""
+    y = t.get("y", NUM, None)
+    if y is not None and width is None:
+        t.fail(t.key("y"), "a position across the deck needs structure.width (m)")
+    if y is not None and not 0 <= y <= width:
+        t.fail(t.key("y"), f"outside the deck's width [0, {width}] m: y = {y} m")
+    return y
+
+
+def _vehicles(top: Table, ids: _Ids, width: float | None) -> tuple[Vehicle, ...]:
+    vehicles = []
+    for t in top.list_of_tables("vehicles"):
+        vid = t.get("id", str)
+        ids.claim(t, vid)
+        speed = t.get("speed", NUM, positive=True)
+        in_range(t, t.key("speed"), speed, SPEED_RANGE, "m/s")
+        entry = t.get("entry_time", NUM)
+        in_range(t, t.key("entry_time"), entry, (-TIME_RANGE_S, TIME_RANGE_S), "s")
+        eta = t.get("lateral_factor", NUM, 1.0, positive=True)
+        in_range(t, t.key("lateral_factor"), eta, LATERAL_RANGE, "")
+        y = _across(t, width)
+        axles = []
+        for a in t.list_of_tables("axles", required=True):
+            aid = a.get("id", str)
+            ids.claim(a, aid)
+            load = a.get("load", NUM, positive=True)
+            in_range(a, a.key("load"), load, AXLE_LOAD_RANGE, "N")
+            off = a.get("offset", NUM, 0.0, nonneg=True)
+            in_range(a, a.key("offset"), off, (0.0, SPAN_RANGE_M[1]), "m")
+            a.done()
+            axles.append(Axle(aid, load, off))
+        if not axles:
+            t.fail(t.key("axles"), "a vehicle needs at least one axle")
+        t.done()
+        vehicles.append(Vehicle(vid, speed, entry, eta, tuple(axles), y))
+    return tuple(vehicles)
+
+
+def _pulses(top: Table, ends: list[float], ids: _Ids) -> tuple[Pulse, ...]:
+    pulses = []
+    for t in top.list_of_tables("pulses"):
+        pid = t.get("id", str)
+        ids.claim(t, pid)
+        x = t.get("x", NUM)
+        if not 0 <= x <= ends[-1]:
+            t.fail(t.key("x"), f"pulse outside the structure [0, {ends[-1]}] m: x = {x} m")
+        ch = t.get("channel", str, f"F:{pid}")
+        if not ch.startswith("F:"):
+            t.fail(t.key("channel"), f"a pulse's channel is a force channel 'F:<id>', got {ch!r}")
+        t.done()
+        pulses.append(Pulse(pid, x, ch))
+    return tuple(pulses)
+
+
+def _axle_detectors(top: Table, ends: list[float]) -> tuple[AxleDetector, ...]:
+    detectors = []
+    for t in top.list_of_tables("axle_detectors"):
+        det_id = t.get("id", (str, int))
+        x = t.get("x", NUM)
+        if x > ends[-1]:
+            t.fail(t.key("x"), f"an axle detector must lie before the bridge end ({ends[-1]} m)")
+        t.done()
+        detectors.append(AxleDetector(str(det_id), x))
+    if len({d.id for d in detectors}) != len(detectors):
+        top.fail("axle_detectors", "duplicate detector id")
+    return tuple(detectors)
