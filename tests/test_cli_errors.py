@@ -143,7 +143,7 @@ TOML_CASES = {
         lambda: _edit(_good_toml(), "spans = [10.0, 12.0]", "spans = [" + "10.0, " * 10**5 + "]"),
         r"structure\.spans: 100000 spans; at most 200"),
     "a 6 MB file": (lambda: _good_toml() + "# " + "x" * 6_000_000 + "\n",
-                    r"6000\d+ characters; a site file has at most 4194304"),
+                    r"6000\d+ bytes; a site file has at most 4194304"),
     "tiny span": (
         lambda: _edit(_good_toml(), "spans = [10.0, 12.0]", "spans = [10.0, 1e-300]"),
         r"structure\.spans\[1\]: 1e-300 m is outside the physical range"),

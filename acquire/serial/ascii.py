@@ -7,7 +7,10 @@ concatenated result.
 
 Per record: no full match of the pattern → one ``"malformed"`` reject with the record's bytes
 (head unknown); a record longer than ``max_line`` bytes → ``"overlong"`` (its first
-``max_line`` bytes), which also bounds the regex's work on one record. Then per value group
+``max_line`` bytes), which also bounds the regex's work on one record: ``max_line`` is at most
+``MAX_ASCII_LINE`` (1024) bytes here, and patterns that backtrack exponentially (nested
+quantifiers) are refused when the site file is read (``serial_formats.backtracking_risk``), so
+no line can hang the acquisition. Then per value group
 (head j): a number → a candidate value (converted and range-checked like every protocol);
 ``nan``/``inf`` → ``"nonfinite"``; other text → ``"malformed"``, each with head j. A bad
 timestamp group rejects the whole record (``"malformed"`` / ``"nonfinite"``, head unknown).
@@ -21,7 +24,8 @@ import re
 from collections.abc import Mapping
 
 from acquire.serial.protocols import Conversion, Parser, ParseResult, Reject
-from pipeline.core.site.serial_formats import AsciiFormat, number_pattern, record_end
+from pipeline.core.site.serial_formats import (MAX_ASCII_LINE, AsciiFormat, number_pattern,
+                                               record_end)
 
 _NONFIN = re.compile(rb"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 _MAX_T_S = 2.0**62 / 1e6  # a device time beyond this does not fit int64 µs
@@ -35,6 +39,9 @@ class AsciiParser(Parser):
 
     def __init__(self, fmt: AsciiFormat, conversions: Mapping[int, Conversion],
                  max_line: int = 256) -> None:
+        if max_line > MAX_ASCII_LINE:
+            # the bound on the regular expression's work per record (serial_formats)
+            raise ValueError(f"max_line {max_line}: at most {MAX_ASCII_LINE} bytes for ascii")
         super().__init__(conversions, max_line)
         self.fmt = fmt
         self.has_device_time = fmt.timestamp_group is not None

@@ -19,6 +19,7 @@ time without an offset or a T that is not a number is an error naming the manife
 
 from __future__ import annotations
 
+import io
 import math
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -27,9 +28,12 @@ from pathlib import Path
 import pandas as pd
 
 from pipeline.core.errors import ConfigError
+from pipeline.core.files import read_bytes_limited
 from pipeline.core.site.config import SiteConfig
 
 COLUMNS = ("file", "start", "vehicle", "T")
+#: Largest manifest read, bytes: a row is a file name and a time, so about 400 000 rows.
+MAX_MANIFEST_BYTES = 32 * 2**20
 REQUIRED = ("file", "start", "vehicle")
 
 
@@ -53,9 +57,12 @@ class ManifestRow:
 def read_manifest(path: str | Path, site: SiteConfig) -> list[ManifestRow]:
     """Read and validate a manifest against the site (module docstring)."""
     path = Path(path)
+    if not path.exists() and not path.is_symlink():
+        raise ConfigError(f"{path}: no such manifest")
+    data = read_bytes_limited(path, MAX_MANIFEST_BYTES, "a campaign manifest")
     try:
-        frame = pd.read_csv(path, dtype=str, keep_default_na=False, skip_blank_lines=False,
-                            skipinitialspace=True, encoding="utf-8-sig")
+        frame = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False,
+                            skip_blank_lines=False, skipinitialspace=True, encoding="utf-8-sig")
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such manifest") from None
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError,

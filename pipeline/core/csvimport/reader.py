@@ -30,6 +30,7 @@ from pipeline.core.csvimport import sniff as sn
 from pipeline.core.csvimport.columns import Column, ColumnPlan, plan
 from pipeline.core.csvimport.record import Record
 from pipeline.core.errors import DataError
+from pipeline.core.files import read_bytes_limited
 from pipeline.core.site.imports import ImportSettings
 
 FIELD_LIMIT = 131_072  # characters in one field (the csv module's default limit)
@@ -44,15 +45,10 @@ def read_record(path: str | Path, settings: ImportSettings | None = None) -> Rec
     """Read and validate a CSV record (module doc); DataError/ConfigError name file, row,
     column."""
     path = Path(path)
-    try:
-        size = path.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise DataError(f"{path}: {size} bytes; a CSV record has at most {MAX_FILE_BYTES} "
-                            "(reading takes about 6 times its size in memory): cut it to the "
-                            "passage")
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise DataError(f"{path}: cannot read: {exc.strerror}") from exc
+    raw = read_bytes_limited(path, MAX_FILE_BYTES, "a CSV record", DataError,
+                             hint="reading takes about 6 times its size in memory: cut it to "
+                                  "the passage")
+    size = len(raw)
     try:
         return parse_bytes(raw, str(path), settings)
     except MemoryError:

@@ -6,15 +6,25 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+from pipeline.core.files import read_bytes_limited
+
 #: the shipped database: displacement sensors, truck axle loads, axle detector
 BRIDGEID_DBC = str(Path(__file__).with_name("bridgeid.dbc"))
+
+
+#: Largest DBC file read, bytes: a vehicle network's whole database is a few hundred KiB.
+MAX_DBC_BYTES = 16 * 2**20
 
 
 @lru_cache(maxsize=16)
 def _load(path: str, mtime_ns: int):
     import cantools
 
-    return cantools.database.load_file(path, database_format="dbc", strict=True)
+    # Read here, bounded (pipeline.core.files), rather than by cantools.load_file, which reads
+    # any file whole; decoded as load_file does (cp1252, errors replaced, universal newlines).
+    raw = read_bytes_limited(path, MAX_DBC_BYTES, "a DBC file")
+    text = raw.decode("cp1252", errors="replace").replace("\r\n", "\n").replace("\r", "\n")
+    return cantools.database.load_string(text, database_format="dbc", strict=True)
 
 
 def load_dbc(path: str | Path = BRIDGEID_DBC):

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from pipeline.core.errors import ConfigError
 from pipeline.core.event_limits import MAX_SPEED_MS
+from pipeline.core.files import read_text_limited
 from pipeline.core.site.devices import DeviceSpec, parse_devices
 from pipeline.core.site.identify import IdentifyOptions, parse_identify
 from pipeline.core.site.imports import ImportSettings, parse_import
@@ -22,6 +23,7 @@ from pipeline.core.site.logs import LoggingSettings, parse_logging
 from pipeline.core.site.simulation import SimulationOptions, parse_simulation
 from pipeline.core.site.table import NUM, Table, in_range, numbers
 from pipeline.core.site.transport import ZenohSettings, parse_zenoh
+from pipeline.core.text import id_error
 
 
 @dataclass(frozen=True)
@@ -163,10 +165,9 @@ class SiteConfig:
 def load_site(path: str | Path) -> SiteConfig:
     """Read and validate a site TOML file."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
+    # The size is checked from the open file before reading (a 1 GiB file is not read to be
+    # refused); a FIFO, a device or a directory is refused by name.
+    text = read_text_limited(path, MAX_SITE_BYTES, "a site file")
     return parse_site(text, str(path))
 
 
@@ -248,12 +249,16 @@ class _Ids:
             t.fail(t.key("id"), f"duplicate id {ident!r}")
         if not ident or any(c in ident for c in ":/*$?# "):
             t.fail(t.key("id"), f"must be non-empty without : / * $ ? # or spaces, got {ident!r}")
+        if why := id_error(ident):
+            t.fail(t.key("id"), why)
         self.seen.add(ident)
 
 
 def _site_name(top: Table, where: str) -> str:
     site = Table(top.get("site", dict), where, "site")
     name = site.get("name", str)
+    if why := id_error(name):
+        site.fail("site.name", why)
     if not name or any(c in name for c in "/*$?# ") or not name.isprintable():
         site.fail("site.name", f"must be a non-empty key-safe name (printable, no / * $ ? # or "
                   f"spaces), got {name!r}")
@@ -404,6 +409,8 @@ def _pulses(top: Table, ends: list[float], ids: _Ids) -> tuple[Pulse, ...]:
         ch = t.get("channel", str, f"F:{pid}")
         if not ch.startswith("F:"):
             t.fail(t.key("channel"), f"a pulse's channel is a force channel 'F:<id>', got {ch!r}")
+        if why := id_error(ch):
+            t.fail(t.key("channel"), why)
         t.done()
         pulses.append(Pulse(pid, x, ch))
     return tuple(pulses)
@@ -413,6 +420,8 @@ def _axle_detectors(top: Table, ends: list[float]) -> tuple[AxleDetector, ...]:
     detectors = []
     for t in top.list_of_tables("axle_detectors"):
         det_id = t.get("id", (str, int))
+        if why := id_error(str(det_id)):
+            t.fail(t.key("id"), why)
         x = t.get("x", NUM)
         if x > ends[-1]:
             t.fail(t.key("x"), f"an axle detector must lie before the bridge end ({ends[-1]} m)")

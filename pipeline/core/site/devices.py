@@ -72,7 +72,12 @@ import pipeline.core.site.can_timing as can_timing  # noqa: PLR0402
 import pipeline.core.site.serial_formats as serial_formats  # noqa: PLR0402
 from pipeline.core.dbc import BRIDGEID_DBC
 from pipeline.core.errors import ConfigError
+from pipeline.core.files import read_text_limited
 from pipeline.core.site.channel_units import DeviceUnit, channel_unit, dbc_units, no_device_unit
+from pipeline.core.text import id_error
+
+#: Largest devices file read, bytes (the limit of a site file).
+MAX_DEVICES_BYTES = 4 * 2**20
 
 KINDS = ("serial", "can", "sim_serial", "sim_can")
 PROTOCOLS = ("keyence", "plain", "plain_ts", "binary", "ascii", "frame", "optoncdt")
@@ -267,6 +272,8 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
     dev_id = ctx.get(item, "id", path, str)
     if not dev_id.strip():
         raise ctx.fail(f"{path}.id", "must not be empty")
+    if why := id_error(dev_id):
+        raise ctx.fail(f"{path}.id", why)
     rate = ctx.number(item, "rate_hz", path, positive=True)
     block_size = ctx.get(item, "block_size", path, int, 100)
     if block_size < 1:
@@ -294,6 +301,10 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
         kw["max_line"] = ctx.get(item, "max_line", path, int, 256)
         if kw["max_line"] < 8:
             raise ctx.fail(f"{path}.max_line", f"must be >= 8, got {kw['max_line']}")
+        if protocol == "ascii" and kw["max_line"] > serial_formats.MAX_ASCII_LINE:
+            # the longest record the pattern is run on: see serial_formats.MAX_ASCII_LINE
+            raise ctx.fail(f"{path}.max_line", f"at most {serial_formats.MAX_ASCII_LINE} bytes "
+                                               f"for protocol 'ascii', got {kw['max_line']}")
     else:
         default_if = "virtual" if kind == "sim_can" else ...
         default_ch = f"bridgeid-{dev_id}" if kind == "sim_can" else ...
@@ -304,7 +315,7 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
         dbc_path = Path(dbc)
         if not dbc_path.is_absolute():
             dbc_path = Path(where).parent / dbc_path
-        if check_files and not dbc_path.is_file():
+        if check_files and not dbc_path.exists():
             raise ctx.fail(f"{path}.dbc", f"DBC file {str(dbc_path)!r} not found")
         kw["dbc"] = str(dbc_path)
         opts = ctx.get(item, "bus_options", path, dict, {})
@@ -427,10 +438,7 @@ def load_devices_toml(path: str | Path) -> list[DeviceSpec]:
 
     p = Path(path)
     try:
-        with p.open("rb") as f:
-            doc = tomllib.load(f)
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc}") from exc
+        doc = tomllib.loads(read_text_limited(p, MAX_DEVICES_BYTES, "a devices file"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: invalid TOML: {exc}") from exc
     return parse_devices(doc.get("devices", []), str(p))

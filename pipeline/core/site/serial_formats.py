@@ -61,6 +61,8 @@ from __future__ import annotations
 
 import math
 import re
+import re._constants as sre  # the parsed-expression tree backtracking_risk walks
+import re._parser as sre_parse
 from dataclasses import dataclass
 from typing import Any
 
@@ -189,6 +191,74 @@ def number_pattern(decimal: str) -> re.Pattern:
     return re.compile(_NUMBER[decimal].encode("ascii"))
 
 
+#: Longest record the ascii protocol hands to its regular expression, bytes (``max_line`` may
+#: not exceed it). Patterns with nested quantifiers are refused (:func:`backtracking_risk`);
+#: what is left is at worst polynomial: three unbounded quantifiers over the same characters in
+#: a row (``\d*\d*\d*x``) take 0.02 s on a 256-byte line, 0.9 s on 1024 bytes and 54 s on 4096
+#: (measured, CPython 3.11), so a record is cut at 1024.
+MAX_ASCII_LINE = 1024
+
+_REPEATS = frozenset({sre.MAX_REPEAT, sre.MIN_REPEAT})
+
+
+def backtracking_risk(pattern: str) -> str:
+    r"""Why ``pattern`` could hang the acquisition on one line (``""`` when it cannot).
+
+    Checked on the parsed expression (``re._parser``, the tree ``re.compile`` builds), not on
+    its text: a repeat that can match more than once (``*``, ``+``, ``{2,}``) around a group
+    that itself holds such a repeat (``(\d+)+``, ``(?:\d+\s*)*``), or around an alternation
+    whose branches do not start with distinct literal characters (``(?:a|ab)*``), can try
+    exponentially many ways to split a line that almost matches: catastrophic backtracking.
+    A possessive repeat (``*+``, ``++``) or an atomic group (``(?>...)``) never gives back
+    what it matched, so what is inside it is not counted. ``?`` (at most once) is harmless.
+    The check is structural and errs on the safe side: it refuses some patterns that would
+    run fast, never one that backtracks exponentially through nesting; the line length bound
+    (:data:`MAX_ASCII_LINE`) covers the polynomial cases it lets through."""
+    try:
+        tree = sre_parse.parse(pattern)
+    except re.error:
+        return ""  # reported as an invalid expression by the caller
+
+    def walk(items, inside: bool) -> str:
+        for op, av in items:
+            if op in _REPEATS:
+                many = av[1] > 1
+                if many and inside:
+                    return ("a quantified group contains a quantifier (as in (\\d+)+): a line "
+                            "that almost matches takes exponential time (catastrophic "
+                            "backtracking); drop the inner or the outer quantifier, or make "
+                            "the outer one possessive (*+, ++)")
+                why = walk(av[2], inside or many)
+            elif op == sre.POSSESSIVE_REPEAT:
+                why = walk(av[2], False)
+            elif op == sre.ATOMIC_GROUP:
+                why = walk(av, False)
+            elif op == sre.SUBPATTERN:
+                why = walk(av[3], inside)
+            elif op == sre.BRANCH:
+                firsts = [alt[0] if len(alt) else None for alt in av[1]]
+                distinct = (all(f is not None and f[0] == sre.LITERAL for f in firsts)
+                            and len({f[1] for f in firsts}) == len(firsts))
+                if inside and not distinct:
+                    return ("a quantified group holds alternatives that can match the same "
+                            "text (as in (a|ab)*): a line that almost matches takes "
+                            "exponential time (catastrophic backtracking); start each "
+                            "alternative with a different character, or make the repeat "
+                            "possessive (*+, ++)")
+                why = next((w for alt in av[1] if (w := walk(alt, inside))), "")
+            elif op in (sre.ASSERT, sre.ASSERT_NOT):
+                why = walk(av[1], inside)
+            elif op == sre.GROUPREF_EXISTS:
+                why = walk(av[1], inside) or (walk(av[2], inside) if av[2] else "")
+            else:
+                why = ""
+            if why:
+                return why
+        return ""
+
+    return walk(tree, False)
+
+
 def parse_ascii(item: dict[str, Any], where: str, path: str, n_channels: int,
                 simulated: bool) -> AsciiFormat:
     """Validate the ``ascii`` keys of a device table (unknown keys are checked by the caller)."""
@@ -198,6 +268,8 @@ def parse_ascii(item: dict[str, Any], where: str, path: str, n_channels: int,
         rx = re.compile(pattern.encode("utf-8"))
     except re.error as exc:
         t.fail(t.key("pattern"), f"not a valid regular expression: {exc}")
+    if why := backtracking_risk(pattern):
+        t.fail(t.key("pattern"), why)
     decimal = t.get("decimal", str, ".")
     if decimal not in _NUMBER:
         t.fail(t.key("decimal"), f'must be "." or ",", got {decimal!r}')

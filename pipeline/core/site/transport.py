@@ -10,7 +10,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from pipeline.core.errors import ConfigError
+from pipeline.core.files import open_regular, read_text_limited
 
+#: Largest key, certificate, dictionary or password file, bytes (a PEM chain is a few KiB).
+MAX_SECRET_BYTES = 1 * 2**20
 _MODES = ("peer", "client", "router")
 _PROTOCOLS = ("tcp", "udp", "tls", "quic")
 DEFAULT_HISTORY_S = 60.0
@@ -176,8 +179,18 @@ def _file_key(table: dict, key: str, where: str, section: str, required: bool,
         return ""
     path = value if os.path.isabs(value) or where.startswith("<") else \
         os.path.join(os.path.dirname(os.path.abspath(where)), value)
-    if check_files and not os.path.isfile(path):
+    if check_files and not os.path.exists(path):
         raise ConfigError(f"{where}: {section}.{key}: no such file {value!r}")
+    if check_files:
+        # zenoh reads these itself, whole: the same bounds as a file bridgeid reads.
+        try:
+            fd, size = open_regular(path, f"a {section}.{key} file")
+            os.close(fd)
+            if size > MAX_SECRET_BYTES:
+                raise ConfigError(f"{path}: {size} bytes; a key, certificate or password "
+                                  f"file has at most {MAX_SECRET_BYTES}")
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {section}.{key}: {exc}") from None
     return path
 
 
@@ -221,10 +234,10 @@ def _parse_auth(table: Any, where: str, check_files: bool = True) -> AuthSetting
 
 def _read_password(path: str) -> str:
     try:
-        with open(path, encoding="utf-8") as f:
-            password = f.readline().rstrip("\r\n")
-    except OSError as exc:
-        raise ConfigError(f"zenoh.auth.password_file: cannot read {path}: {exc}") from exc
+        text = read_text_limited(path, MAX_SECRET_BYTES, "a password file")
+    except ConfigError as exc:
+        raise ConfigError(f"zenoh.auth.password_file: {exc}") from None
+    password = text.split("\n", 1)[0].rstrip("\r\n")
     if not password:
         raise ConfigError(f"zenoh.auth.password_file: {path} holds no password")
     return password
