@@ -31,6 +31,8 @@ from mcap.summary import Summary
 
 from pipeline.core.block import SampleBlock
 from pipeline.core.errors import DataError, LogError
+from pipeline.core.files import open_regular
+from pipeline.core.text import shown
 from pipeline.core.topics import TOPICS, parse_mcap_topic
 from pipeline.service.recorder import CONFIG_ATTACHMENT, METADATA_NAME
 from replay.chunks import chunk_messages, file_order
@@ -43,6 +45,7 @@ __all__ = [
     "LogMetadata",
     "PassageArrays",
     "TopicInfo",
+    "describe_contents",
     "foreign_topics",
     "load_passage_arrays",
     "open_log",
@@ -168,15 +171,32 @@ def foreign_topics(metadata: LogMetadata, kinds: Iterable[str]) -> list[str]:
     return out
 
 
+def describe_contents(metadata: LogMetadata, most: int = 4) -> str:
+    """What a log holds, for a message refusing it: its message count and its first ``most``
+    topics with schema, encoding and count, names escaped (:func:`pipeline.core.text.shown`):
+    another program wrote them."""
+    infos = sorted(metadata.topics.values(), key=lambda i: (-i.count, i.topic))
+    if not infos:
+        return f"{metadata.message_count} messages and no channels"
+    listed = ", ".join(f"{shown(repr(i.topic))} (schema {shown(repr(i.schema_name))}, "
+                       f"encoding {shown(repr(i.message_encoding))}, {i.count} messages)"
+                       for i in infos[:most])
+    more = f" and {len(infos) - most} more" if len(infos) > most else ""
+    return f"{metadata.message_count} messages on {len(infos)} topic(s): {listed}{more}"
+
+
 class LogFile:
     """An open MCAP log (use :func:`open_log`). A context manager; iterate :meth:`messages`."""
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
-        try:
-            self._file: IO[bytes] = open(self.path, "rb")  # noqa: SIM115 - closed in close()
-        except OSError as exc:
-            raise LogError(f"cannot open MCAP log {self.path}: {exc}") from exc
+        # A FIFO, a device (a symlink to /dev/zero) or a directory is refused by name, before
+        # the reader blocks on it or seeks through it.
+        fd, size = open_regular(self.path, "an MCAP log", LogError)
+        self._file: IO[bytes] = os.fdopen(fd, "rb")
+        if size == 0:
+            self._file.close()
+            raise LogError(f"{self.path}: empty file (0 bytes), not an MCAP log")
         try:
             # Chunk CRCs are checked: a flipped bit in an uncompressed chunk would otherwise
             # reach the decoder (or, worse, decode into wrong samples).

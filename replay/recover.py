@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import mmap
 import os
+import re
 import struct
 import zlib
 from dataclasses import dataclass
@@ -20,15 +21,61 @@ from pathlib import Path
 
 from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import make_reader
-from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
+from mcap.data_stream import ReadDataStream
+from mcap.records import (Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata,
+                          Schema)
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from pipeline.core.errors import LogError
+from pipeline.core.files import open_regular
+from pipeline.core.text import shown
 
 __all__ = ["RecoverReport", "exit_status", "recover"]
 
 CHUNK_OPCODE = 0x06
+_MAGIC = b"\x89MCAP0\r\n"
+#: A record's start as a resynchronising scan looks for it: an opcode of the data section,
+#: then a length below 2^48 (its two high bytes zero); overlapping, hence the lookahead.
+_CANDIDATE = re.compile(rb"(?=[\x01-\x0f][\x00-\xff]{6}\x00\x00)", re.DOTALL)
+#: opcode -> the reader of a top-level record's fields
+_READERS = {0x03: Schema.read, 0x04: Channel.read, 0x06: Chunk.read, 0x09: Attachment.read,
+            0x0C: Metadata.read, 0x0F: DataEnd.read}
+
+
+class _Unreadable(McapError):
+    """A record whose fields read but whose content does not (a chunk that does not
+    decompress, an attachment whose CRC fails)."""
+
+
+def _attachment_crc_ok(raw: bytes) -> bool:
+    """Whether an attachment record's bytes (opcode to CRC) carry a CRC that checks (0: none
+    written)."""
+    (crc,) = struct.unpack_from("<I", raw, len(raw) - 4)
+    return crc == 0 or crc == zlib.crc32(raw[9:-4])
+
+
+def _valid_record(mm, p: int, end: int, *, allow_message: bool) -> bool:
+    """Whether the bytes ``mm[p:end]`` are one whole, intact top-level record (see
+    :meth:`_Copy._next_record`)."""
+    opcode, length = mm[p], end - p - 9
+    if opcode == 0x05:
+        return allow_message and length >= 22  # channel id, sequence, two times
+    read = _READERS.get(opcode)
+    if read is None:
+        return opcode in (0x07, 0x08, 0x0A, 0x0B, 0x0D, 0x0E, 0x02)  # index and summary
+    stream = ReadDataStream(io.BytesIO(mm[p + 9:end]))
+    try:
+        rec = read(stream)
+        if stream.count != length:
+            return False
+        if isinstance(rec, Chunk):
+            breakup_chunk(rec, validate_crc=True)
+        elif isinstance(rec, Attachment):
+            return _attachment_crc_ok(mm[p:end])
+    except Exception:  # noqa: BLE001 - not a record here
+        return False
+    return True
 
 
 @dataclass(frozen=True)
@@ -77,6 +124,8 @@ _DAMAGE = (McapError, ValueError, zlib.error, EOFError, UnicodeDecodeError, Memo
 
 def _why(exc: Exception) -> str:
     """A reading error as the report names it (``struct.error``: a record cut inside)."""
+    if isinstance(exc, _Unreadable):
+        return str(exc)[:200]
     name = "struct.error" if isinstance(exc, struct.error) else type(exc).__name__
     return f"{name}: {exc}"[:200]
 
@@ -89,9 +138,12 @@ def recover(broken_path: str | os.PathLike, fixed_path: str | os.PathLike, *,
             compression: CompressionType = CompressionType.ZSTD) -> RecoverReport:
     """Copy every complete, intact record of ``broken_path`` into a new ``fixed_path``.
 
-    A damaged record (a chunk whose CRC or compression fails) is skipped by its own length field and reading resynchronises on the next record, so every
-    intact chunk after it is kept; reading ends at the end of the data, at a record that runs
-    past the end (the cut of a killed writer) or at a length field that cannot be followed.
+    A damaged record (a chunk whose CRC fails or whose data do not decompress as its
+    compression says, an attachment whose CRC fails) is skipped by its own length field when
+    that lands on a record; a length field that cannot be followed (a metadata record claiming
+    1 GiB) is skipped by resynchronising on the next valid record (:meth:`_Copy._next_record`),
+    so every intact record after it -- messages, metadata, attachments -- is kept. Reading ends
+    at the end of the data or at a record that runs past the end (the cut of a killed writer).
     A message whose channel record was lost is declared from the input's summary when that is
     intact; otherwise it is dropped and counted (``orphaned``).
     ``fixed_path`` must not exist (nothing is ever written over, the input least of all); the
@@ -101,13 +153,17 @@ def recover(broken_path: str | os.PathLike, fixed_path: str | os.PathLike, *,
     if fixed.exists() or broken.resolve() == fixed.resolve():
         raise LogError(f"recover: output {fixed} exists (recover never writes over a file, "
                        "the input least of all): give a new name")
-    try:
-        src = open(broken, "rb")  # noqa: SIM115 - closed below
-    except OSError as exc:
-        raise LogError(f"recover: cannot open {broken}: {exc}") from exc
+    # A FIFO or a device is refused by name (a FIFO would block the open, /dev/zero never end).
+    fd, _ = open_regular(broken, "an MCAP log to recover", LogError)
+    src = os.fdopen(fd, "rb")
     tmp = fixed.with_name(f".{fixed.name}.recovering-{os.getpid()}")
     try:
-        with src, open(tmp, "xb") as dst:
+        dst = open(tmp, "xb")  # noqa: SIM115 - closed below
+    except OSError as exc:
+        src.close()
+        raise LogError(f"recover: cannot write {fixed}: {exc.strerror}") from None
+    try:
+        with src, dst:
             copy = _Copy(src, Writer(dst, compression=compression), broken)
             copy.run()
         if not copy.started:
@@ -154,6 +210,7 @@ class _Copy:
         self.good_end = 0  # end of the last record read whole
         self.damaged: list[tuple[int, int, str]] = []
         self.orphaned = 0
+        self.chunked = False  # a chunk was read: messages live in chunks, never bare
         self.summary = _readable_summary(src, self.size)
         self.src.seek(0)
 
@@ -166,6 +223,9 @@ class _Copy:
                 for record in reader.records:
                     if isinstance(record, Chunk):
                         self._copy_chunk(record)
+                    elif isinstance(record, Attachment) and not self._intact_attachment():
+                        raise _Unreadable(f"attachment {shown(repr(record.name))} at byte offset "
+                                          f"{self.good_end}: its CRC does not check")
                     else:
                         self._copy(record)
                     # Only top-level records are yielded (chunks whole), so the position after
@@ -201,7 +261,7 @@ class _Copy:
         length = int.from_bytes(head[1:9], "little") if len(head) == 9 else -1
         after = self.good_end + 9 + length
         if not (0 <= length and after < self.size and self._opcode_at(after)):
-            after = self._next_intact_chunk(self.good_end + 1)
+            after = self._next_record(self.good_end + 1)
         if after is None:
             self.error = reason
             return False
@@ -214,7 +274,14 @@ class _Copy:
         """Copy the records of a chunk whose CRC checks. Reading resumes where the chunk ends
         by its record length: a damaged data length inside it made the reader read on past
         that end (the data decompress by their own frame, so its records are intact)."""
-        records = breakup_chunk(chunk, validate_crc=True)
+        try:
+            records = breakup_chunk(chunk, validate_crc=True)
+        except Exception as exc:  # noqa: BLE001 - any codec's error: this chunk is damaged
+            # A chunk labelled lz4 that holds zstd makes lz4 raise a bare RuntimeError; whatever
+            # the codec raises, the chunk is reported by its offset and skipped.
+            raise _Unreadable(f"chunk at byte offset {self.good_end} (compression "
+                              f"{chunk.compression!r}) does not decompress: {_why(exc)}") from exc
+        self.chunked = True
         read_to = self.src.tell()
         self.src.seek(self.good_end)
         head = self.src.read(9)
@@ -222,6 +289,15 @@ class _Copy:
                       if len(head) == 9 and head[0] == CHUNK_OPCODE else read_to)
         for record in records:
             self._copy(record)
+
+    def _intact_attachment(self) -> bool:
+        """Whether the attachment just read (from ``good_end`` to here) has a CRC that checks:
+        the mcap reader does not check it."""
+        here = self.src.tell()
+        self.src.seek(self.good_end)
+        raw = self.src.read(here - self.good_end)
+        self.src.seek(here)
+        return _attachment_crc_ok(raw)
 
     def _fits(self, offset: int) -> bool:
         """Whether the record at ``offset`` ends inside the file by its own length (so a read
@@ -235,25 +311,26 @@ class _Copy:
         b = self.src.read(1)
         return len(b) == 1 and 0x01 <= b[0] <= 0x10
 
-    def _next_intact_chunk(self, start: int) -> int | None:
-        """Offset of the first chunk record at or after ``start`` whose CRC checks (a length
-        field that cannot be followed: resynchronise on the record structure)."""
+    def _next_record(self, start: int) -> int | None:
+        """Offset of the first valid record at or after ``start`` (a length field that cannot
+        be followed: resynchronise on the record structure), or None.
+
+        A candidate is an opcode of a data-section record followed by a length that ends inside
+        the file on another opcode (or on the closing magic); it is valid when its fields parse
+        to exactly that length and, for a chunk or an attachment, its CRC checks (a chunk must
+        also decompress). In a chunked file a bare message record is never a candidate: the
+        records inside a damaged uncompressed chunk look like messages but are not checked by
+        any CRC, so they are skipped with their chunk."""
         with mmap.mmap(self.src.fileno(), 0, access=mmap.ACCESS_READ) as mm:
-            p = mm.find(b"\x06", start)
-            while p != -1:
+            for m in _CANDIDATE.finditer(mm, start):
+                p = m.start()
                 length = int.from_bytes(mm[p + 1:p + 9], "little")
                 end = p + 9 + length
-                lands = end == self.size or (end < self.size and 0x01 <= mm[end] <= 0x10)
-                if 40 <= length and lands:
-                    try:
-                        rec = next(iter(StreamReader(io.BytesIO(mm[p:end]), skip_magic=True,
-                                                     emit_chunks=True).records))
-                        if isinstance(rec, Chunk):
-                            breakup_chunk(rec, validate_crc=True)
-                            return p
-                    except Exception:  # noqa: BLE001, S110 - not a chunk here: look further
-                        pass
-                p = mm.find(b"\x06", p + 1)
+                if end > self.size or not (end == self.size or 0x01 <= mm[end] <= 0x0F
+                                          or mm[end:end + 8] == _MAGIC):
+                    continue
+                if _valid_record(mm, p, end, allow_message=not self.chunked):
+                    return p
         return None
 
     def _copy(self, record) -> None:

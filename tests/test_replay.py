@@ -302,17 +302,18 @@ def test_recover_skips_a_damaged_chunk_and_keeps_every_intact_one_after_it(tmp_p
     start, length = chunks[2]
     if damage == "bit flip":
         data[start + length // 2] ^= 0x40  # inside the compressed records: the CRC fails
-    else:  # the chunk record's own length: it cannot be followed, the next chunk is found
+    else:  # the chunk record's own length: it cannot be followed, the next record is found
         data[start + 1: start + 9] = (2**40).to_bytes(8, "little")
     broken = tmp_path / "broken.mcap"
     broken.write_bytes(bytes(data))
     fixed = tmp_path / "fixed.mcap"
     report = recover(broken, fixed)
     assert len(report.damaged) == 1 and report.damaged[0][0] == start
-    # skipped: that chunk by its own length, or (length unusable) up to the next intact chunk
+    # skipped: that chunk by its own length, or (length unusable) up to the next valid record,
+    # its message index: the chunk's bytes either way
     skipped = report.damaged[0][1]
     assert report.bytes_lost == skipped
-    assert skipped == (length if damage == "bit flip" else chunks[3][0] - start)
+    assert skipped == length
     kept = _seqs_in(fixed)
     assert len(kept) == report.messages and 0 < len(kept) < 400
     lost = sorted(set(range(400)) - set(kept))

@@ -64,6 +64,6 @@ def _identify_log(args) -> int:
               f"results reproduced: {describe_reproduction(diff)}")
     if args.json:
         Path(args.json).write_text(json.dumps(re.results, indent=2) + "\n")
-    status = reproduced_status(re.logged, diff)
+    status = reproduced_status(re.logged, diff, re.results, re.backwards)
     warned = warned_status(args, [w for r in re.results for w in r.get("warnings", [])])
     return status or warned

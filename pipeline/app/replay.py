@@ -26,14 +26,16 @@ def run(args) -> int:
         diff = compare_stages(re.results, re.logged)
         print(f"replayed {re.messages} messages in-process: {len(re.results)} passage(s); "
               f"logged results reproduced: {describe_reproduction(diff)}")
-        return reproduced_status(re.logged, diff)
+        return reproduced_status(re.logged, diff, re.results, re.backwards)
     from pipeline.app.endpoints import command_line_settings
     from pipeline.core.errors import DeviceError
     from pipeline.core.transport import Publisher
     from replay.player import Player
     from replay.reader import open_log
-    from replay.reidentify import log_site
+    from replay.reidentify import log_site, require_bridgeid
 
+    with open_log(args.log) as log:
+        require_bridgeid(log.metadata)  # a log of another program republishes nothing
     site = log_site(args.log, site)
     with open_log(args.log) as log:
         # (kind, key chunk) of the first sample topic: a channel's blocks or a device's frames

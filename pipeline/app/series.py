@@ -28,6 +28,8 @@ from pipeline.core.site.config import SiteConfig, load_site
 from pipeline.loop.series import SeriesFit, SeriesPoint, fit_series
 
 IDENTIFIED = ("ok", "timed_out")
+#: Exit status of a series of which no passage was identified.
+EXIT_NONE_IDENTIFIED = 1
 
 
 def jobs_of(rows: list[ManifestRow], site: SiteConfig, diagnose: bool) -> list[SeriesJob]:
@@ -203,7 +205,8 @@ def format_series(passages: list[dict], fit: SeriesFit) -> str:
 def run_series(manifest: str, config: str, *, json_out: str | None = None,
                report: str | None = None, diagnose: bool = True, workers: int | None = None,
                scheduler: str | None = None, T_ref: float = 20.0) -> int:
-    """The ``bridgeid series`` command (module docstring); exit status 0."""
+    """The ``bridgeid series`` command (module docstring); exit status 0, or
+    :data:`EXIT_NONE_IDENTIFIED` when no passage was identified."""
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers {workers}: need at least 1")
     site = load_site(config)
@@ -236,6 +239,11 @@ def run_series(manifest: str, config: str, *, json_out: str | None = None,
         md = write_series_report(points, times, fit, report, title=str(manifest), failed=failed,
                                  campaign=extra)
         print(f"report: {md}")
+    if not points:
+        # A campaign of which nothing was identified is a failure, whatever the reasons.
+        print(f"bridgeid: series: none of the {len(passages)} passage(s) of {manifest} was "
+              "identified (reasons above)", file=sys.stderr)
+        return EXIT_NONE_IDENTIFIED
     return 0
 
 

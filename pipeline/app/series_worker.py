@@ -161,4 +161,5 @@ def _log_passages(job: SeriesJob) -> list[dict]:
             row[CAMPAIGN_KEY] = pickle.dumps(replace(member, label=f"row {job.line} passage "
                                                                    f"{number}"))
         out.append(row)
-    return out or [_failed(job, "no passage found in the log")]
+    why = f" ({re.backwards})" if re.backwards else ""
+    return out or [_failed(job, f"no passage found in the log{why}")]
