@@ -52,8 +52,12 @@ def test_an_id_with_a_bidirectional_control_is_refused_by_key(where):
     with pytest.raises(ConfigError) as err:
         parse_site(text.replace(old, new, 1), "demo.toml", check_files=False)
     msg = str(err.value)
-    assert f"demo.toml: {key}: must be printable text without control, format or " \
-           "bidirectional characters; '" in msg and "' holds U+" in msg
+    if where == "site":  # the site name's own check (printable, key-safe) comes first
+        assert "demo.toml: site.name: must be a non-empty key-safe name (printable" in msg
+        assert "\\u202a" in msg
+    else:
+        assert f"demo.toml: {key}: must be printable text without control, format or " \
+               "bidirectional characters; '" in msg and "' holds U+" in msg
     assert not any(unsafe_char(c) for c in msg)  # the message itself is safe to print
 
 

@@ -28,7 +28,7 @@ from pathlib import Path
 import pandas as pd
 
 from pipeline.core.errors import ConfigError
-from pipeline.core.files import read_bytes_limited
+from pipeline.core.files import read_text_limited
 from pipeline.core.site.config import SiteConfig
 
 COLUMNS = ("file", "start", "vehicle", "T")
@@ -59,10 +59,12 @@ def read_manifest(path: str | Path, site: SiteConfig) -> list[ManifestRow]:
     path = Path(path)
     if not path.exists() and not path.is_symlink():
         raise ConfigError(f"{path}: no such manifest")
-    data = read_bytes_limited(path, MAX_MANIFEST_BYTES, "a campaign manifest")
+    # utf-8-sig: a BOM is allowed; other bytes that are not UTF-8 are named by line and offset
+    text = read_text_limited(path, MAX_MANIFEST_BYTES, "a campaign manifest",
+                             encoding="utf-8-sig")
     try:
-        frame = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False,
-                            skip_blank_lines=False, skipinitialspace=True, encoding="utf-8-sig")
+        frame = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False,
+                            skip_blank_lines=False, skipinitialspace=True)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such manifest") from None
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError,

@@ -115,6 +115,10 @@ def read_text_limited(path: str | os.PathLike, limit: int, what: str,
     try:
         return data.decode(encoding)
     except UnicodeDecodeError as exc:
+        name = {"utf-8": "UTF-8", "utf-8-sig": "UTF-8"}.get(encoding, encoding)
+        if data[:2] in (b"\xff\xfe", b"\xfe\xff"):
+            raise error(f"{Path(path)}: UTF-16 text (it starts with a UTF-16 byte-order mark); "
+                        f"{what} must be {name}: save it as {name}") from None
         line = data.count(b"\n", 0, exc.start) + 1
         raise error(f"{Path(path)}: line {line}: byte {data[exc.start]:#04x} at offset "
-                    f"{exc.start} is not {encoding} text ({what} must be {encoding})") from None
+                    f"{exc.start} is not {name} text ({what} must be {name})") from None

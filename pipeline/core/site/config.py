@@ -191,6 +191,9 @@ _KEY_PART = re.compile(r"^\s*\[{0,2}([A-Za-z0-9_.\s-]*)")
 def _check_text(text: str, where: str) -> None:
     """Size and key-length limits, before the TOML parser (which would spend gigabytes on a
     dotted key of 20 000 parts)."""
+    if text.startswith("\ufeff"):
+        raise ConfigError(f"{where}: starts with a byte-order mark (U+FEFF), which TOML does not "
+                          "allow: save it as UTF-8 without BOM")
     if len(text) > MAX_SITE_BYTES:
         raise ConfigError(f"{where}: {len(text)} characters; a site file has at most "
                           f"{MAX_SITE_BYTES} (is this the right file?)")
@@ -257,11 +260,11 @@ class _Ids:
 def _site_name(top: Table, where: str) -> str:
     site = Table(top.get("site", dict), where, "site")
     name = site.get("name", str)
-    if why := id_error(name):
-        site.fail("site.name", why)
     if not name or any(c in name for c in "/*$?# ") or not name.isprintable():
         site.fail("site.name", f"must be a non-empty key-safe name (printable, no / * $ ? # or "
                   f"spaces), got {name!r}")
+    if why := id_error(name):
+        site.fail("site.name", why)
     site.done()
     return name
 
