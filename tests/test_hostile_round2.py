@@ -1,7 +1,8 @@
 """The second round of hostile inputs (issue #28): files that are not files (FIFOs, symlinks to
 /dev/zero, directories, symlink loops), odd encodings, empty and channel-less logs, logged
 results of NaN and inf, terminal escapes in a log, a stored site file with a bidirectional
-control, recover from a FIFO and into a missing folder.
+control, recover from a FIFO and into a missing folder, 100 000 sensors in a site file within
+its size limit, a manifest row whose file name holds U+202E.
 
 Each probe is a command line, all run in one subprocess under ``RLIMIT_AS`` = 2 GiB
 (tests/support/cli_batch.py, as tests/test_hostile_inputs.py): a clear error (exit 2, one line
@@ -111,6 +112,16 @@ def _probes(d: Path) -> list[tuple[str, list[str], int, str]]:
                                     'user = "u"\npassword_file = "/dev/zero"\n')
     probe("password_file = /dev/zero", ["identify", g, "--config", "site_pw.toml"], 2,
           "zenoh.auth.password_file: /dev/zero: a character device")
+    at = demo.index("[[vehicles]]")
+    (d / "site_many.toml").write_text(demo[:at] + "".join(
+        f'[[sensors]]\nid = "z{i}"\nx = 10.0\n' for i in range(100_000)) + demo[at:])
+    probe("100 000 sensors in 3.4 MB", ["simulate", "--config", "site_many.toml", "--csv",
+                                        "many.csv"], 2,
+          "site_many.toml: sensors: 100002 tables; at most 1000")
+    (d / "rec\u202e.mcap").write_bytes(b"")
+    (d / "m_rtl.csv").write_text("file,start,vehicle\nrec\u202e.mcap,,\n")
+    probe("manifest row named with U+202E", ["series", "m_rtl.csv", "--config", site], 1,
+          "none of the 1 passage(s) of m_rtl.csv was identified")
     os.mkfifo(d / "log_fifo.mcap")
     probe("log is a FIFO", ["identify", "log_fifo.mcap"], 2,
           "log_fifo.mcap: a FIFO (named pipe), expected an MCAP log")
@@ -178,7 +189,8 @@ NAMES = ["site file is a FIFO", "site file -> /dev/zero", "site file is a direct
          "empty log", "valid MCAP without channels", "manifest -> /dev/zero",
          "manifest in UTF-16", "CSV record is a FIFO", "recover from a FIFO",
          "recover into a missing folder", "logged EI = NaN", "logged EI = inf",
-         "terminal escapes in a logged result", "stored site file with U+202E"]
+         "terminal escapes in a logged result", "stored site file with U+202E",
+         "100 000 sensors in 3.4 MB", "manifest row named with U+202E"]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -193,6 +205,8 @@ def test_round_two_probe(outcomes, name):
         assert needle in lines[0], (name, needle, lines[0])
     else:  # not reproduced: the reason among the lines
         assert any(needle in ln for ln in lines), (name, needle, lines)
+    if name == "manifest row named with U+202E":
+        assert "rec\\u202e.mcap" in r["out"] and "empty file (0 bytes)" in r["out"], r["out"]
     # whatever the log held, nothing reaches the terminal raw
     assert not any(c in err + r["out"] for c in "\x1b\x07\u202e"), (name, err)
 

@@ -25,6 +25,7 @@ from pipeline.app.manifest import ManifestRow, read_manifest
 from pipeline.app.series_worker import SeriesJob, failed_job, init_worker, run_job
 from pipeline.core.errors import ConfigError
 from pipeline.core.site.config import SiteConfig, load_site
+from pipeline.core.text import shown
 from pipeline.loop.series import SeriesFit, SeriesPoint, fit_series
 
 IDENTIFIED = ("ok", "timed_out")
@@ -176,10 +177,11 @@ def format_series(passages: list[dict], fit: SeriesFit) -> str:
     lines = [(f"{'row':>4} {'file':<18} {'time (UTC)':<20} {'veh':<5} {'v [m/s]':>8} "
              f"{'T [°C]':>7} {'EI [N m²]':>12} {'± EI':>9}  status")]
     for p in passages:
-        head = f"{p['line']:>4} {Path(p['file']).name[-18:]:<18} "
+        # names from the manifest and reasons quoting a log are escaped (pipeline.core.text)
+        head = f"{p['line']:>4} {shown(Path(p['file']).name[-18:]):<18} "
         if p.get("status") not in IDENTIFIED:
             lines.append(head + f"{'':<20} {p.get('vehicle') or '':<5} {'':>8} {'':>7} "
-                         f"{'':>12} {'':>9}  FAILED: {p.get('reason')}")
+                         f"{'':>12} {'':>9}  FAILED: {shown(str(p.get('reason')))}")
             continue
         v = p.get("speed")
         T = p.get("T")

@@ -185,6 +185,12 @@ AXLE_LOAD_RANGE = (1.0, 1.0e7)  # N: a hand cart to 1000 t on one axle
 SPEED_RANGE = (0.01, MAX_SPEED_MS)  # m/s; the upper bound is a measured vehicle event's
 TIME_RANGE_S = 1.0e6  # |entry_time| (s from the record start): 11 days
 LATERAL_RANGE = (1e-3, 10.0)  # η
+# Counts of tables: 100 000 sensors fit in 3.4 MB of site file and made `simulate` run out of
+# 2 GiB (one response array per sensor); a monitored bridge has tens of sensors, a few hundred
+# at most.
+MAX_SENSORS = 1000  # sensors, and pulses
+MAX_VEHICLES = 1000
+MAX_AXLES = 64  # per vehicle
 _KEY_PART = re.compile(r"^\s*\[{0,2}([A-Za-z0-9_.\s-]*)")
 
 
@@ -255,6 +261,14 @@ class _Ids:
         if why := id_error(ident):
             t.fail(t.key("id"), why)
         self.seen.add(ident)
+
+
+def _at_most(t: Table, name: str, limit: int, required: bool = False) -> list[Table]:
+    """The array of tables ``name``, refused (naming the key) when it has more than ``limit``."""
+    tables = t.list_of_tables(name, required=required)
+    if len(tables) > limit:
+        t.fail(t.key(name), f"{len(tables)} tables; at most {limit}")
+    return tables
 
 
 def _site_name(top: Table, where: str) -> str:
@@ -340,7 +354,7 @@ def _structure(top: Table, where: str) -> Structure:
 def _sensors(top: Table, ends: list[float], ids: _Ids,
              width: float | None) -> tuple[SensorSpec, ...]:
     sensors = []
-    for t in top.list_of_tables("sensors", required=True):
+    for t in _at_most(top, "sensors", MAX_SENSORS, required=True):
         sid = t.get("id", str)
         ids.claim(t, sid)
         x = t.get("x", NUM)
@@ -374,7 +388,7 @@ def _across(t: Table, width: float | None) -> float | None:
 
 def _vehicles(top: Table, ids: _Ids, width: float | None) -> tuple[Vehicle, ...]:
     vehicles = []
-    for t in top.list_of_tables("vehicles"):
+    for t in _at_most(top, "vehicles", MAX_VEHICLES):
         vid = t.get("id", str)
         ids.claim(t, vid)
         speed = t.get("speed", NUM, positive=True)
@@ -385,7 +399,7 @@ def _vehicles(top: Table, ids: _Ids, width: float | None) -> tuple[Vehicle, ...]
         in_range(t, t.key("lateral_factor"), eta, LATERAL_RANGE, "")
         y = _across(t, width)
         axles = []
-        for a in t.list_of_tables("axles", required=True):
+        for a in _at_most(t, "axles", MAX_AXLES, required=True):
             aid = a.get("id", str)
             ids.claim(a, aid)
             load = a.get("load", NUM, positive=True)
@@ -403,7 +417,7 @@ def _vehicles(top: Table, ids: _Ids, width: float | None) -> tuple[Vehicle, ...]
 
 def _pulses(top: Table, ends: list[float], ids: _Ids) -> tuple[Pulse, ...]:
     pulses = []
-    for t in top.list_of_tables("pulses"):
+    for t in _at_most(top, "pulses", MAX_SENSORS):
         pid = t.get("id", str)
         ids.claim(t, pid)
         x = t.get("x", NUM)
