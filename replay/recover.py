@@ -112,8 +112,9 @@ class RecoverReport:
         tail = "" if self.complete or not self.error else f"; reading ended: {self.error}"
         of = (f" of {self.expected} ({self.lost_messages} lost)"
               if self.expected is not None else "")
-        return (f"recovered {self.messages}{of} messages on {self.channels} topics into "
-                f"{fixed}; {self.bytes_lost} bytes not recovered{skipped}{orphans}{tail}")
+        # the reasons quote the damaged file: escaped (pipeline.core.text)
+        return shown(f"recovered {self.messages}{of} messages on {self.channels} topics into "
+                     f"{fixed}; {self.bytes_lost} bytes not recovered{skipped}{orphans}{tail}")
 
 
 # Reading errors that mean "this record is damaged" (not "the file ends here"). struct.error:

@@ -220,3 +220,10 @@ def test_recover_skips_an_attachment_whose_crc_fails(recorded, tmp_path):
     rep = recover(bad, tmp_path / "fixed.mcap")
     assert [d[0] for d in rep.damaged] == [att] and "its CRC does not check" in rep.damaged[0][2]
     assert _contents(tmp_path / "fixed.mcap") == (BLOCKS, [], [METADATA_NAME])
+
+
+def test_a_log_of_no_passage_says_so(recorded, capsys):
+    # bridgeid's own log of noise: nothing to identify, and the command says it found nothing
+    assert cli_main(["identify", str(recorded)]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == (
+        f"0 passage(s) re-identified from {BLOCKS} messages; the log holds no results to compare")

@@ -62,6 +62,9 @@ def _identify_log(args) -> int:
     if re.logged:
         print(f"{len(re.results)} passage(s) re-identified from {re.messages} messages; logged "
               f"results reproduced: {describe_reproduction(diff)}")
+    else:  # said, not left silent: a log of no passage is not one of passages identified
+        print(f"{len(re.results)} passage(s) re-identified from {re.messages} messages; the log "
+              "holds no results to compare")
     if args.json:
         Path(args.json).write_text(json.dumps(re.results, indent=2) + "\n")
     status = reproduced_status(re.logged, diff, re.results, re.backwards)
