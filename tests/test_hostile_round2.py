@@ -2,7 +2,8 @@
 /dev/zero, directories, symlink loops), odd encodings, empty and channel-less logs, logged
 results of NaN and inf, terminal escapes in a log, a stored site file with a bidirectional
 control, recover from a FIFO and into a missing folder, 100 000 sensors in a site file within
-its size limit, a manifest row whose file name holds U+202E.
+its size limit, a manifest row whose file name holds U+202E, simulated records and device
+blocks of absurd size (a rate of 10^7 Hz, 10^12 s before the passage, blocks of 10^12 samples).
 
 Each probe is a command line, all run in one subprocess under ``RLIMIT_AS`` = 2 GiB
 (tests/support/cli_batch.py, as tests/test_hostile_inputs.py): a clear error (exit 2, one line
@@ -118,6 +119,19 @@ def _probes(d: Path) -> list[tuple[str, list[str], int, str]]:
     probe("100 000 sensors in 3.4 MB", ["simulate", "--config", "site_many.toml", "--csv",
                                         "many.csv"], 2,
           "site_many.toml: sensors: 100002 tables; at most 1000")
+    for name, old, new, needle in [
+            ("simulation rate_hz = 1e7", "[simulation]\nrate_hz = 200.0",
+             "[simulation]\nrate_hz = 1.0e7", "simulation: a record of 9.75e+08 samples"),
+            ("simulation pre = 1e12 s", "pre = 14.0", "pre = 1.0e12",
+             "simulation: a record of 2e+14 samples"),
+            ("device block_size = 1e12", "block_size = 50", "block_size = 1000000000000",
+             "devices[0].block_size: 1000000000000 samples = 5e+09 s at 200 Hz"),
+            ("device rate_hz = 1e300", "rate_hz = 200.0\nblock_size = 50",
+             "rate_hz = 1e300\nblock_size = 50", "devices[0].rate_hz: 1e+300 Hz; at most")]:
+        assert old in demo, old
+        file = name.replace(" ", "_").replace("=", "") + ".toml"
+        (d / file).write_text(demo.replace(old, new, 1))
+        probe(name, ["simulate", "--config", file, "--csv", "x.csv"], 2, f"{file}: {needle}")
     (d / "rec\u202e.mcap").write_bytes(b"")
     (d / "m_rtl.csv").write_text("file,start,vehicle\nrec\u202e.mcap,,\n")
     probe("manifest row named with U+202E", ["series", "m_rtl.csv", "--config", site], 1,
@@ -190,7 +204,9 @@ NAMES = ["site file is a FIFO", "site file -> /dev/zero", "site file is a direct
          "manifest in UTF-16", "CSV record is a FIFO", "recover from a FIFO",
          "recover into a missing folder", "logged EI = NaN", "logged EI = inf",
          "terminal escapes in a logged result", "stored site file with U+202E",
-         "100 000 sensors in 3.4 MB", "manifest row named with U+202E"]
+         "100 000 sensors in 3.4 MB", "manifest row named with U+202E",
+         "simulation rate_hz = 1e7", "simulation pre = 1e12 s", "device block_size = 1e12",
+         "device rate_hz = 1e300"]
 
 
 @pytest.mark.parametrize("name", NAMES)

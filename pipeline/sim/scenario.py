@@ -11,6 +11,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import scipy.signal
 
+from pipeline.core.errors import ConfigError
 from pipeline.core.site.config import SiteConfig, Vehicle
 from pipeline.core.site.simulation import SensorErrors, SimulationOptions, parse_simulation
 from pipeline.sim.dynamics import Response, simulate_response
@@ -31,6 +32,11 @@ class Recording:
     @property
     def rate_hz(self) -> float:
         return 1.0 / float(self.t[1] - self.t[0])
+
+
+#: Longest simulated record, samples per channel: 80 MB a channel (a passage at 200 Hz is
+#: about 10^4). 10^7 Hz made `simulate` ask for 7.27 GiB before this bound.
+MAX_SIM_SAMPLES = 10**7
 
 
 def half_sine_pulse(t: np.ndarray, t0: float, duration: float, peak: float) -> np.ndarray:
@@ -76,6 +82,12 @@ def simulate_site(site: SiteConfig, opts: SimulationOptions | None = None, *,
     f1_est = (np.pi / (2 * max(site.structure.spans) ** 2)) * np.sqrt(EI / m_total)
     tail = opts.tail if opts.tail is not None else 12.0 / max(f1_est, 1e-3) + 6.0 / max(
         zeta * 2 * np.pi * f1_est, 1e-3) * (zeta > 0)
+    n = (opts.pre + t_end + tail) * opts.rate_hz
+    if not n <= MAX_SIM_SAMPLES:  # checked before the arrays are made
+        raise ConfigError(f"{site.path}: simulation: a record of {n:.3g} samples per channel "
+                          f"(simulation.pre = {opts.pre:g} s + {t_end + tail:.4g} s of passage "
+                          f"and tail, at simulation.rate_hz = {opts.rate_hz:g} Hz); at most "
+                          f"{MAX_SIM_SAMPLES}")
     t = np.arange(-opts.pre, t_end + tail, 1.0 / opts.rate_hz)
     tracks: list[AxleTrack] = []
     for v in vehicles:

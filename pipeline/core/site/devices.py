@@ -76,6 +76,9 @@ from pipeline.core.files import read_text_limited
 from pipeline.core.site.channel_units import DeviceUnit, channel_unit, dbc_units, no_device_unit
 from pipeline.core.text import id_error
 
+#: Fastest device, Hz, and the longest block, s (samples are held until a block is full).
+MAX_RATE_HZ = 1.0e6
+MAX_BLOCK_S = 60.0
 #: Largest devices file read, bytes (the limit of a site file).
 MAX_DEVICES_BYTES = 4 * 2**20
 
@@ -278,6 +281,13 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
     block_size = ctx.get(item, "block_size", path, int, 100)
     if block_size < 1:
         raise ctx.fail(f"{path}.block_size", f"must be >= 1, got {block_size}")
+    if rate > MAX_RATE_HZ:
+        raise ctx.fail(f"{path}.rate_hz", f"{rate:g} Hz; at most {MAX_RATE_HZ:g} Hz")
+    if block_size > MAX_BLOCK_S * rate:
+        # samples are held until a block is full: a block of 10^12 never came, memory grew
+        raise ctx.fail(f"{path}.block_size", f"{block_size} samples = {block_size / rate:.3g} s "
+                                             f"at {rate:g} Hz; a block spans at most "
+                                             f"{MAX_BLOCK_S:g} s")
     family = "serial" if kind in ("serial", "sim_serial") else "can"
     kw: dict[str, Any] = {"frames": ctx.get(item, "frames", path, bool, False)}
     if kind in ("sim_serial", "sim_can"):
