@@ -64,9 +64,11 @@ def foreign(tmp_path_factory) -> Path:
     return path
 
 
-@pytest.mark.parametrize("command", ["identify", "replay"])
+@pytest.mark.parametrize("command", [["identify"], ["replay"], ["replay", "--to",
+                                                                "tcp/127.0.0.1:9"]])
 def test_a_log_of_another_program_is_refused_naming_what_it_holds(foreign, command, capsys):
-    assert cli_main([command, str(foreign), "--config", str(DEMO_SITE)]) == 2
+    # (--to: refused before any session is opened, so the port is never tried)
+    assert cli_main([command[0], str(foreign), *command[1:], "--config", str(DEMO_SITE)]) == 2
     line = _err_line(capsys)
     assert str(foreign) in line and "not a bridgeid log" in line
     assert "11 messages on 2 topic(s)" in line and "'/imu' (schema 'imu.Reading'" in line
