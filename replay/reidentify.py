@@ -63,9 +63,10 @@ def require_bridgeid(metadata: LogMetadata) -> None:
     Raises
     ------
     LogError : a topic named as bridgeid's whose schema or encoding is not
-        (:func:`replay.reader.foreign_topics`), or no topic of a sample kind (``/raw/<channel>`` as ``bridgeid.SampleBlock``,
-        ``/frame/<device>``) with bridgeid's schema and encoding; the message says what the
-        file holds instead (:func:`replay.reader.describe_contents`).
+        (:func:`replay.reader.foreign_topics`), or no topic of a sample kind
+        (``/raw/<channel>`` as ``bridgeid.SampleBlock``, ``/frame/<device>``) with bridgeid's
+        schema and encoding; the message says what the file holds instead
+        (:func:`replay.reader.describe_contents`).
     """
     foreign = foreign_topics(metadata, READ_KINDS)
     if foreign:
