@@ -1,42 +1,33 @@
 """When the declared vehicles entered, from the response itself (no axle detector, no position
 channel): the shift of their quasi-static response that best matches the measured one.
 
-Why: a stream without axle detectors knows from the data only when the response rose above the
-noise (the onset), which is later than the entry by however long the vehicle took to move the
-sensors that far — half a second for a lorry on a short span. W₀, and so EI, do not depend on
-the entry time, but the time-domain shape does: placed at the onset, the vehicle is still on the
-structure when the response has decayed (the identification refuses the window), and the
-closed loop sees the misplacement as a ``time_lag``.
+W₀, and so EI, do not depend on the entry time, but the time-domain shape does: a vehicle placed
+at the response's onset (later than its entry) is still on the structure when the response has
+decayed, and the closed loop would see the misplacement as a ``time_lag``.
 
-The estimate (a matched filter, as a B-WIM system times a vehicle without axle detectors): with
-the declared axle loads P_a, lateral factors η, speeds v and relative entry times, the
+The estimate is a matched filter, as a B-WIM system times a vehicle without axle detectors.
+With the declared axle loads P_a, lateral factors η_a, speeds v_a and axle offsets d_a, the
 quasi-static response of sensor j to vehicles entering at t = 0 is the template
 
-    p_j(t) = Σ_a η_a P_a · G_j(v_a (t − τ_a) − d_a)      (G_j: influence line, d_a: axle offset)
+    p_j(t) = Σ_a η_a P_a · G_j(v_a (t − τ_a) − d_a)      (G_j: influence line)
 
 and the entry time T maximises Σ_j ⟨y_j, p_j(· − T)⟩² / (‖p_j‖² σ_j²): each sensor's amplitude
-is fitted freely (least squares, so a gauge's own share, gain or a wrong EI do not bias the
-time), the correlation weighs each sensor by its noise σ_j. Computed for every shift at once by
-FFT correlation on block means of the record down to MATCH_RATE_HZ (the template cached per
-site and rate), refined between shifts by a parabola through the peak. The search
-runs over the entries that put the vehicle on the structure at the onset.
+is free (a gauge's share, gain or a wrong EI do not bias the time) and each sensor is weighed by
+its noise σ_j. The correlation is taken for every shift at once by FFT on block means of the
+record at MATCH_RATE_HZ and refined by a parabola through the peak, over the entries that put
+the vehicle on the structure at the onset.
 
-The measured response is dynamic, the quasi-static template is not: matched as they are, the
-free vibration the vehicle sets off (it starts at the entry and rings after it, so it does not
-cancel) and the damping's lag placed the vehicle 4.2 ms late on a 24 m span at f₁ = 3.9 Hz
-(ζ = 2 %, 15 m/s). So, when the site declares its design EI (which gives f₁): the record is
-low-passed at FC_RATIO·f₁ (zero-phase Butterworth, which moves nothing in time) before the
-match, and the template carries the first-order damping correction of the closed loop's
-forward model (pipeline/loop/forward.py),
+The measured response is dynamic and the template is not: the free vibration set off at the
+entry and the damping's lag would place the vehicle late. So, when the site declares its design
+EI (which gives f₁), the record is low-passed at FC_RATIO·f₁ (zero-phase) before the match, and
+the template carries the first-order damping correction of the closed loop's forward model
+(:mod:`pipeline.loop.forward`)
 
     p_j(t) −= Σ_n ψ_jn (2ζ/ω_n³) ṗ_n(t)        (ψ_jn: sensor j's reading of mode n,
-                                                 p_n = φ_nᵀ f(t): the modal load, N_MODES modes)
+                                                 p_n = φ_nᵀ f(t): the modal load)
 
-On that span the vehicle is then placed 0.03–0.07 ms late without noise and within −0.15 to
-+0.20 ms with 50 µm of noise at 100 Hz (three seeds, three passages each); on four other
-noise-free spans and speeds within 0.07 ms, and 0.85 ms on a 40 m span at f₁ = 1.4 Hz
-(``tests/test_entry_time.py``). Without a design EI, f₁ is unknown and the plain template is
-matched.
+Without a design EI the plain template is matched. How close the estimate comes is measured in
+``tests/test_entry_time.py``.
 """
 
 from __future__ import annotations
@@ -150,9 +141,27 @@ def _block_means(y: np.ndarray, q: int) -> np.ndarray:
 
 def entry_from_response(site: SiteConfig, rate_hz: float, channels: dict[str, np.ndarray],
                         n_pre: int, onset: int) -> float | None:
-    """Entry time of the first declared vehicle, s from the first sample of ``channels``
-    (response arrays, one rate; ``n_pre`` quiet samples before the window, the onset at sample
-    ``onset``); None when no sensor's template and record overlap (nothing to match)."""
+    """The entry time of the first declared vehicle, matched from the response.
+
+    Parameters
+    ----------
+    site : SiteConfig
+        The site with its declared vehicles (loads, speeds, lanes).
+    rate_hz : float
+        The sample rate of ``channels``, Hz.
+    channels : dict of str to ndarray
+        Response channels (``w:``/``e:``, SI units), one rate.
+    n_pre : int
+        Quiet samples before the passage (the noise σ of each sensor is taken there).
+    onset : int
+        The sample at which the response rose above the noise.
+
+    Returns
+    -------
+    float or None
+        s from the first sample of ``channels``; None when no sensor's template and the
+        record overlap (nothing to match).
+    """
     if not site.vehicles:
         return None
     q = max(1, int(rate_hz // MATCH_RATE_HZ))

@@ -5,39 +5,33 @@ r (n_t, n_s) through one linear map of time only,
 
     T r = [ w·r ; LP(r)[td] ]                  (1 + n_td, n_s)
 
-(w the identification's window weights: the predicted W₀; LP the zero-phase low-pass and td
-the decimated residual grid). The prediction is linear in the tracks' operators,
+(w: the identification's window weights, giving the predicted W₀; LP: the zero-phase low-pass;
+td: the decimated residual grid). The prediction is linear in the tracks' operators,
 
     r = Σ_k η_k [ O_k U + z (P_k m_k)/EI_e − G² O_k V − (G O_k Φ) diag(2ζ/ω³) Ψᵀ ]
 
-(O_k the sparse (n_t, n_dof) operator of track k for unit η, U = K⁻¹Q and V = K⁻¹MU the fields,
-Φ the damping modes, Ψ = QᵀΦ, G the time derivative of ``numpy.gradient``, m_k the clamped-end
-moment of a strain gauge's element along the track), so T can be applied to each track's
-operators once: T O_k, T G² O_k and T G O_k Φ, each (1 + n_td, ·). A model evaluation is then a
-factorisation, the solves and products of (1 + n_td)-row matrices with the fields: its cost no
-longer grows with the record's length n_t, and it is the same prediction to rounding, the
-full-rate W₀ included (tests/test_loop_readout.py checks it against the plain computation).
+(O_k: the sparse (n_t, n_dof) operator of track k for unit η; U = K⁻¹Q and V = K⁻¹MU: the
+fields; Φ: the damping modes, Ψ = QᵀΦ; G: the time derivative of ``numpy.gradient``; m_k: the
+clamped-end moment of a strain gauge's element along the track). So T is applied to each track's
+operators once (T O_k, T G² O_k, T G O_k Φ), and a model evaluation costs a factorisation, the
+solves and products of (1 + n_td)-row matrices: not the record's length n_t, and the same
+prediction to rounding (``tests/test_loop_readout.py``).
 
-The rows of LP at td come from the filter's adjoint (:func:`pipeline.loop.zero_phase.filtfilt_rows`).
-A track the fit moves (speed_profile, other_traffic) is new at every evaluation: its part is
-computed on the samples where its axle is on the beam and read there, T's columns over that
-range. On a record sampled far above what T keeps (``COARSE_PER_FC``·f_c, at least
-``COARSE_MIN_HZ``), it is computed on every m-th sample only, and read through T folded with
-the cubic-convolution interpolation C from those samples to all (Keys, a = −½: exact for
-quadratics): T C, T G C and T G² C, built once. The interpolation's error is of order (h·f)³
-for content at f, with h = m/rate, and T low-passes it further: far below the model-error
-floor (tests/test_loop_readout.py measures it in σ units on a 1 kHz record).
-A time lag (effect time_lag, the entry time) shifts the prediction by linear interpolation
-between whole-sample shifts S_k (zeros shifted in: :func:`delayed`), and T S_k is T's columns
-shifted. A lagged state whose structure is new at every evaluation (a spring, a weakened
-segment: :meth:`Readout._lag_from_fields`) and whose tracks are the passage's own is read from
-the fields through T S_k O_k, one set of read operators per whole-sample shift. Any other
-lagged state is filtered at full rate, per sensor and whole-sample shift of the prediction,
-each kept and mixed for any lag within that sample (and kept per part, rescaled for any EI,
-once a structure is asked for at a second EI: :meth:`Readout._lagged`).
-So is every state when T does not pay or does not fit: when (1 + n_td)·n_dof exceeds
-``READ_RATIO``·n_t (a residual grid nearly as fine as the record, where reading the fields
-costs more than filtering the prediction) or T would hold more than ``MAX_READ_ENTRIES``.
+How each kind of state is read:
+
+- the passage's own load paths: through their cached T·O (:meth:`Readout.read`);
+- a track the fit moves (speed_profile, other_traffic), new at every evaluation: computed where
+  its axle is on the beam and read through T's columns there; on a record sampled far above
+  what T keeps (``COARSE_PER_FC``·f_c, at least ``COARSE_MIN_HZ``) on every m-th sample only,
+  read through T folded with cubic-convolution interpolation C (Keys, a = −½; error of order
+  (h·f)³, low-passed further by T);
+- a time lag (time_lag, the entry time): linear interpolation between whole-sample shifts S_k
+  (:func:`delayed`), T S_k being T's columns shifted. A lagged state whose structure is new at
+  every evaluation (a spring, a weakened segment) is read from the fields through T S_k O_k;
+  any other lagged state is filtered at full rate per sensor and whole-sample shift, kept and
+  mixed for any lag within the sample and rescaled for any EI (:meth:`Readout._lagged`);
+- every state, when T does not pay or does not fit ((1 + n_td)·n_dof over ``READ_RATIO``·n_t,
+  or more than ``MAX_READ_ENTRIES`` entries): the full-rate prediction, filtered.
 """
 
 from __future__ import annotations
@@ -285,12 +279,26 @@ class Readout:
         return (id(track.s), id(track.P)) in self._own
 
     def read(self, state) -> np.ndarray:
-        """T r of the state, (1 + n_td, n_s): row 0 the predicted W₀, then the low-passed
-        prediction on the residual grid. From the fields for a state this :meth:`covers`, else
-        from the full-rate prediction, one sensor's column at a time (:meth:`_lagged`): each
-        column depends on the structure, the tracks and that sensor's lag only, and the share
-        scales it (T is linear), so a finite difference in one lag or in the shares reads no
-        new column."""
+        """The read prediction T r of a model state.
+
+        Parameters
+        ----------
+        state : ModelState
+            The structure, tracks, lags and shares of one evaluation of the fit.
+
+        Returns
+        -------
+        ndarray, shape (1 + n_td, n_s)
+            Row 0 the predicted W₀ (m·s or strain·s per sensor), then the low-passed
+            prediction on the residual grid.
+
+        Notes
+        -----
+        From the fields for a state this :meth:`covers`, else from the full-rate prediction
+        one sensor's column at a time (:meth:`_lagged`): a column depends on the structure,
+        the tracks and that sensor's lag only, and the share scales it (T is linear), so a
+        finite difference in one lag or in the shares reads no new column.
+        """
         if self.covers(state):
             r = kept(self._structures, structure_key(state), state.tracks,
                      lambda: self._structural(state), MAX_STRUCTURES)

@@ -58,13 +58,30 @@ RECENT_EVENTS = 64  # axle hits and vehicle events kept
 
 
 class PassagePipeline:
-    """Blocks and events in, result dicts out (via ``on_result``).
+    """Blocks and events in, one result dict per passage and stage out (via ``on_result``).
 
-    channels: the channels to align; default the site's response channels plus any ``F:``/``x:``
-    channel named by the site's vehicles. Blocks of other channels are counted and ignored.
-    keep_results: keep only the last this many result dicts in :attr:`results` (a live pipeline
-    runs for days; every result went to ``on_result`` already); None keeps all (replay).
-    series: the series the diagnosed passages join (default a :class:`LiveSeries` of its own).
+    Parameters
+    ----------
+    site : SiteConfig
+        The bridge, its sensors and the declared vehicles.
+    on_result : callable, optional
+        Called with each result dict (``stage`` "identify" or "diagnose", ``status``, ``EI``
+        and ``EI_std`` in N·m², ...), in the thread that fed the block (or the diagnosis
+        worker's, with ``diagnose_async``).
+    channels : list of str, optional
+        The channels to align; default the site's response channels plus any ``F:``/``x:``
+        channel named by the site's vehicles. Blocks of other channels are counted and ignored.
+    params : DetectParams, optional
+        The decay detector's parameters; default from the site.
+    diagnose : bool
+        Close the loop on every identified passage.
+    diagnose_async : bool
+        Close it on a worker thread (the live pipeline) rather than in line (replay, tests).
+    keep_results : int, optional
+        Keep only the last this many result dicts in :attr:`results` (a live pipeline runs for
+        days; every result went to ``on_result`` already); None keeps all (replay).
+    series : LiveSeries, optional
+        The series the diagnosed passages join (default one of its own).
     """
 
     def __init__(self, site: SiteConfig, *, on_result: Callable[[dict], None] | None = None,
