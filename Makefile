@@ -23,7 +23,7 @@ demo: $(VENV)/.installed
 test: $(VENV)/.installed-test
 	$(BIN)/python -m pytest
 
-bench: $(VENV)/.installed
+bench: $(VENV)/.installed-test  # the benchmarks use tests/support (the view's client needs websockets)
 	$(BIN)/python -m benchmarks $(BENCH)
 
 clean:

@@ -1,14 +1,22 @@
 """``python -m benchmarks [NAME ...]`` (``make bench``): run the named benchmarks, or all of them,
-one after another in this process's interpreter, each printing its own figures.
+one after another in this process's interpreter, each printing its own figures, and write what
+they printed to ``benchmarks/RESULTS.md`` (``benchmarks/results.py``).
 
 Each benchmark is also a module of its own (``python -m benchmarks.bench_stream --help``) with
-options for sizes and repeats; this runner uses their defaults.
+options for sizes and repeats; this runner uses their defaults. A benchmark that fails (an
+exception, a non-zero status) has that recorded in its section, and the runner goes on with the
+next; its exit status is then 1. ``RESULTS.md`` is rewritten after each benchmark, so an
+interrupted run keeps the sections it finished.
 """
 
 from __future__ import annotations
 
 import importlib
 import sys
+import time
+import traceback
+
+from benchmarks import results
 
 #: name -> module; the order puts the short ones first.
 BENCHMARKS = {
@@ -24,6 +32,28 @@ BENCHMARKS = {
 }
 
 
+def run_one(name: str) -> results.Run:
+    module_name = BENCHMARKS[name]
+    started, load, machine = results._now(), results.describe_load(), results.machine()
+    print(f"== {name} ({module_name})", flush=True)
+    t0 = time.perf_counter()
+    with results.CapturedStdout() as captured:
+        try:
+            module = importlib.import_module(module_name)
+            code = module.main([])
+            status = "ok" if not code else f"exit status {code}"
+        except KeyboardInterrupt:
+            raise
+        except SystemExit as exc:
+            status = "ok" if exc.code in (None, 0) else f"exit status {exc.code}"
+        except BaseException as exc:  # noqa: BLE001 - recorded in its section, then the next
+            print(traceback.format_exc(), end="", flush=True)
+            status = f"failed: {type(exc).__name__}: {exc}".splitlines()[0]
+        sys.stdout.flush()
+    return results.Run(name, module_name, started, time.perf_counter() - t0, status,
+                       captured.text, machine, load)
+
+
 def main(argv: list[str]) -> int:
     names = argv or list(BENCHMARKS)
     unknown = [n for n in names if n not in BENCHMARKS]
@@ -31,13 +61,15 @@ def main(argv: list[str]) -> int:
         print(f"unknown benchmark(s) {', '.join(unknown)}; choose from {', '.join(BENCHMARKS)}",
               file=sys.stderr)
         return 2
+    failed = []
     for name in names:
-        print(f"== {name} ({BENCHMARKS[name]})", flush=True)
-        module = importlib.import_module(BENCHMARKS[name])
-        status = module.main([])
-        if status:
-            return status
-    return 0
+        run = run_one(name)
+        if run.status != "ok":
+            failed.append(name)
+            print(f"benchmarks: {name}: {run.status}", file=sys.stderr)
+        results.write(results.RESULTS, list(BENCHMARKS), {name: results.section(run)})
+    print(f"benchmarks: wrote {results.RESULTS}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
