@@ -51,7 +51,7 @@ def run_one(name: str) -> results.Run:
             status = f"failed: {type(exc).__name__}: {exc}".splitlines()[0]
         sys.stdout.flush()
     return results.Run(name, module_name, started, time.perf_counter() - t0, status,
-                       captured.text, machine, load)
+                       captured.text, machine, load, results.describe_load())
 
 
 def main(argv: list[str]) -> int:

@@ -131,7 +131,8 @@ class Run:
     status: str        # "ok", "exit status N", or the exception's one line
     output: str
     machine: str
-    load: str
+    load: str          # load averages (1, 5, 15 min) at the start
+    load_end: str = ""  # and at the end: other work on a shared machine moves the figures
 
 
 def _fence(text: str) -> str:
@@ -146,7 +147,9 @@ def section(run: Run) -> str:
             f"## {run.name}\n\n"
             f"- command: `python -m {run.module}`\n"
             f"- run: {run.started}, {run.seconds:.1f} s, {run.status}\n"
-            f"- machine: {run.machine}; load average at start {run.load}\n\n"
+            f"- machine: {run.machine}\n"
+            f"- load average (1, 5, 15 min): {run.load} at the start"
+            + (f", {run.load_end} at the end" if run.load_end else "") + "\n\n"
             f"{fence}text\n{output}\n{fence}\n"
             f"<!-- /bench:{run.name} -->\n")
 
