@@ -29,6 +29,7 @@ BENCHMARKS = {
     "e2e": "benchmarks.bench_e2e",
     "view": "benchmarks.bench_view",
     "demo_coverage": "benchmarks.bench_demo_coverage",
+    "loop_table": "benchmarks.loop_table",
 }
 
 
