@@ -1,5 +1,5 @@
 """Streaming stages: alignment (align), running integrals (integrator), baseline and noise
-(baseline), passage detection (detect, detect_types), window assembly (windows) and the
+(baseline), passage detection (the detect package), window assembly (windows) and the
 streaming identifier that runs them block by block (identifier).
 
 Each stage is an object owning explicit state (``update(...) -> self`` and named results) with a

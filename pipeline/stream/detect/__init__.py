@@ -8,8 +8,7 @@ reference, and has a plain batch twin that the tests hold it to.
 Modules: :mod:`.detector` (the streaming :class:`DecayDetector` and the batch
 :func:`detect_passages`), :mod:`.types` (parameters, axle events, passage windows),
 :mod:`.reference` and :mod:`.reference_store` (the quiet reference), :mod:`.characteristic`
-(the characteristic functions), :mod:`.blocks` (how each block is taken) and :mod:`.stacking`
-(frames to stacked arrays).
+(the characteristic functions) and :mod:`.stacking` (frames to stacked arrays).
 """
 
 from pipeline.stream.detect.detector import DecayDetector, detect_passages

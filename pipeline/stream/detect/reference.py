@@ -58,7 +58,7 @@ class Reference:
 
     ``mu``/``sig`` are None until computed (:meth:`pipeline.stream.detect.detector.DecayDetector`
     computes them from its ring when needed); ``lo``/``hi`` are the per-channel calm bounds,
-    certified ones before, exact ones (detect_cf.onset_bounds) after. ``until``: start of the
+    certified ones before, exact ones (characteristic.onset_bounds) after. ``until``: start of the
     next reference taken (None while none is).
     """
 
