@@ -117,7 +117,7 @@ TOML_CASES = {
         r"vehicles\[0\]\.axles\[1\]\.load: missing required key"),
     "wrong type": (
         lambda: _edit(_good_toml(), "speed = 10.0", 'speed = "fast"'),
-        r"vehicles\[0\]\.speed: expected an integer or a number, got str 'fast'"),
+        r"vehicles\[0\]\.speed: expected a number in m/s, got str 'fast'"),
     "wrong type (bool)": (
         lambda: _edit(_good_toml(), "elements_per_span = 8", "elements_per_span = true"),
         r"structure\.elements_per_span: expected an integer, got a boolean"),

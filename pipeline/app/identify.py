@@ -21,7 +21,7 @@ def run(args) -> int:
         raise ConfigError("identify needs --config SITE.toml for a CSV record")
     site = load_site(args.config)
     rec = read_csv(args.data, site.imports)
-    for note in rec.notes:
+    for note in (*site.notes, *rec.notes):
         print(f"note: {note}")
     window = Window(args.window[0], args.window[1], args.tail) if args.window else None
     # Axle hits (h: columns) give the vehicles' speeds and entry times, for the identification

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import re
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from pipeline.core.errors import ConfigError
@@ -20,7 +20,8 @@ from pipeline.core.site.imports import ImportSettings, parse_import
 from pipeline.core.site.live_view import LiveViewSettings, parse_live_view
 from pipeline.core.site.logs import LoggingSettings, parse_logging
 from pipeline.core.site.simulation import SimulationOptions, parse_simulation
-from pipeline.core.site.table import NUM, Table, in_range, numbers
+from pipeline.core.site.schema import NUM, Key, collect_notes, declare
+from pipeline.core.site.table import Table, in_range, numbers
 from pipeline.core.site.transport import ZenohSettings, parse_zenoh
 
 
@@ -152,6 +153,8 @@ class SiteConfig:
     text: str = ""
     imports: ImportSettings = field(default_factory=ImportSettings)  # [import]: CSV columns
     live_view: LiveViewSettings | None = None  # [live_view]: the Foxglove view (None: not given)
+    #: what the reader tells the user: quantities written with a unit, read in SI
+    notes: tuple[str, ...] = field(default=(), compare=False)
 
     def sensor(self, sensor_id: str) -> SensorSpec:
         for s in self.sensors:
@@ -185,6 +188,118 @@ SPEED_RANGE = (0.01, MAX_SPEED_MS)  # m/s; the upper bound is a measured vehicle
 TIME_RANGE_S = 1.0e6  # |entry_time| (s from the record start): 11 days
 LATERAL_RANGE = (1e-3, 10.0)  # η
 _KEY_PART = re.compile(r"^\s*\[{0,2}([A-Za-z0-9_.\s-]*)")
+#: A road vehicle faster than this (m/s, 180 km/h) is a speed written in km/h, unless the site
+#: file says so with the unit ("72 m/s").
+ROAD_SPEED_MS = 50.0
+WIDTH_RANGE_M = (0.1, 200.0)
+
+# ---- the schema of the tables read here ------------------------------------------------------
+
+TOP = declare(
+    "", "The site file's top-level tables; `[site]`, `[structure]` and at least one "
+    "`[[sensors]]` are required, the rest optional.",
+    Key("site", dict, doc="the site's name"),
+    Key("structure", dict, doc="the beam model: spans, mass, supports"),
+    Key("sensors", list, doc="the sensors on the structure ([[sensors]])"),
+    Key("vehicles", list, [], doc="declared vehicle passages ([[vehicles]])"),
+    Key("pulses", list, [], doc="force pulses: hammer, drop weight ([[pulses]])"),
+    Key("axle_detectors", list, [], doc="pressure tubes, piezo strips ([[axle_detectors]])"),
+    Key("identify", dict, {}, doc="what to identify and the window rules"),
+    Key("devices", list, [], doc="acquisition devices ([[devices]])"),
+    Key("zenoh", dict, None, doc="the Zenoh transport (none: each command's default)"),
+    Key("logging", dict, {}, doc="the MCAP logs"),
+    Key("simulation", dict, {}, doc="how the simulator runs a test on the site"),
+    Key("import", dict, {}, doc="how a DAQ export's columns map to channels"),
+    Key("live_view", dict, None, doc="the Foxglove live view (none: the command's default)"),
+)
+SITE = declare(
+    "site", "The site.",
+    Key("name", str, doc="key-safe name (printable, no / * $ ? # or spaces), used in topics "
+        "and log names"),
+)
+STRUCTURE = declare(
+    "structure", "The beam model of the bridge (one girder): a continuous beam over its spans.",
+    Key("spans", list, unit="m", range=SPAN_RANGE_M, positive=True,
+        doc=f"span lengths, 1 to {MAX_SPANS}"),
+    Key("mass_per_length", NUM, unit="kg/m", range=MASS_RANGE, positive=True,
+        doc="mass per unit length"),
+    Key("EI_design", NUM, None, "N*m^2", range=EI_RANGE, positive=True,
+        doc="design flexural stiffness (the reference of warnings and the model's ratios)"),
+    Key("damping_ratio", NUM, 0.02, nonneg=True, doc="modal damping ratio, < 1"),
+    Key("elements_per_span", int, 20, positive=True,
+        doc=f"finite elements per span (≤ {MAX_ELEMENTS_PER_SPAN}, ≤ {MAX_ELEMENTS} in all)"),
+    Key("width", NUM, None, "m", range=WIDTH_RANGE_M, positive=True,
+        doc="deck width (needed by any position y across the deck)"),
+    Key("supports", list, [], default_doc="a pin at every span end",
+        doc="one support per span end ([[structure.supports]])"),
+    Key("segments", list, [], doc="segments with their own EI ([[structure.segments]])"),
+)
+SUPPORT = declare(
+    "structure.supports", "A support at a span end; all or none of the span ends are given.",
+    Key("x", NUM, unit="m", doc="position; must be the span end's"),
+    Key("kind", str, "pin", choices=("pin", "spring"),
+        doc="`pin`: rigid vertically; `spring`: vertical spring k_v"),
+    Key("k_v", NUM, None, "N/m", positive=True, doc="vertical stiffness (kind = 'spring' only)"),
+    Key("k_r", NUM, None, "N*m/rad", positive=True,
+        doc="rotational stiffness (none: free to rotate)"),
+    array=True,
+)
+SEGMENT = declare(
+    "structure.segments", "A segment with its own EI (haunch, repair, known damage).",
+    Key("x_start", NUM, unit="m", doc="start, 0 ≤ x_start < x_end"),
+    Key("x_end", NUM, unit="m", doc="end, ≤ the structure's length"),
+    Key("EI", NUM, unit="N*m^2", range=EI_RANGE, positive=True, doc="flexural stiffness"),
+    array=True,
+)
+SENSOR = declare(
+    "sensors", "A sensor on the structure; its channel is `w:<id>` (displacement) or "
+    "`e:<id>` (strain).",
+    Key("id", str, doc="unique id (shared name space with vehicles, axles, pulses)"),
+    Key("x", NUM, unit="m", doc="position along the structure, 0 … length"),
+    Key("quantity", str, "displacement", choices=("displacement", "strain"),
+        doc="displacement (m, positive downward) or strain (1, tension positive)"),
+    Key("z", NUM, None, "m", default_doc="0 (a strain gauge needs z ≠ 0)",
+        doc="strain: distance below the neutral axis"),
+    Key("y", NUM, None, "m", doc="across the deck, 0 … structure.width"),
+    Key("gain_std", NUM, 0.0, nonneg=True,
+        doc="relative standard uncertainty of the calibration, < 0.5 (0.01 = 1 %)"),
+    array=True,
+)
+VEHICLE = declare(
+    "vehicles", "A declared vehicle passage (the loads the identification integrates).",
+    Key("id", str, doc="unique id"),
+    Key("speed", NUM, unit="m/s", range=SPEED_RANGE, positive=True,
+        doc=f"declared speed; above {ROAD_SPEED_MS:g} m/s only written with its unit "
+        "(\"72 m/s\")"),
+    Key("entry_time", NUM, unit="s", range=(-TIME_RANGE_S, TIME_RANGE_S),
+        doc="time the front axle is at x = 0, from the record start"),
+    Key("lateral_factor", NUM, 1.0, range=LATERAL_RANGE, positive=True,
+        doc="η, the share of the load carried by the modelled girder"),
+    Key("y", NUM, None, "m", doc="the lane: position across the deck"),
+    Key("axles", list, doc="the axles ([[vehicles.axles]]), at least one"),
+    array=True,
+)
+AXLE = declare(
+    "vehicles.axles", "An axle of a vehicle.",
+    Key("id", str, doc="unique id"),
+    Key("load", NUM, unit="N", range=AXLE_LOAD_RANGE, positive=True, doc="static axle load"),
+    Key("offset", NUM, 0.0, "m", range=(0.0, SPAN_RANGE_M[1]), nonneg=True,
+        doc="distance behind the front axle"),
+    array=True,
+)
+PULSE = declare(
+    "pulses", "A force pulse (hammer, drop weight) measured on a force channel.",
+    Key("id", str, doc="unique id"),
+    Key("x", NUM, unit="m", doc="where it acts, 0 … length"),
+    Key("channel", str, None, default_doc="`F:<id>`", doc="its force channel, `F:<name>`"),
+    array=True,
+)
+AXLE_DETECTOR = declare(
+    "axle_detectors", "An axle detector (pressure tube, piezo strip).",
+    Key("id", (str, int), doc="the detector number as the axle events carry it"),
+    Key("x", NUM, unit="m", doc="position (negative: before the bridge), ≤ the bridge end"),
+    array=True,
+)
 
 
 def _check_text(text: str, where: str) -> None:
@@ -212,6 +327,12 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
         raise ConfigError(f"{where}: not valid TOML: {exc}") from exc
     except RecursionError:
         raise ConfigError(f"{where}: not valid TOML: arrays or tables nested too deeply") from None
+    with collect_notes() as notes:
+        site = _parse(raw, text, where, check_files)
+    return replace(site, notes=tuple(notes))
+
+
+def _parse(raw: dict, text: str, where: str, check_files: bool) -> SiteConfig:
     top = Table(raw, where, "")
     name = _site_name(top, where)
     structure = _structure(top, where)
@@ -233,8 +354,10 @@ def parse_site(text: str, where: str = "<site config>", *, check_files: bool = T
     live_view = (parse_live_view(top.get("live_view", dict), where)
                  if "live_view" in raw else None)
     top.done()
-    return SiteConfig(where, name, structure, sensors, vehicles, pulses, ident, devices,
-                      detectors, zenoh, logging, simulation, text, imports, live_view)
+    return SiteConfig(path=where, name=name, structure=structure, sensors=sensors,
+                      vehicles=vehicles, pulses=pulses, identify=ident, devices=devices,
+                      axle_detectors=detectors, zenoh=zenoh, logging=logging,
+                      simulation=simulation, text=text, imports=imports, live_view=live_view)
 
 
 class _Ids:
@@ -253,7 +376,7 @@ class _Ids:
 
 def _site_name(top: Table, where: str) -> str:
     site = Table(top.get("site", dict), where, "site")
-    name = site.get("name", str)
+    name = site.get("name")
     if not name or any(c in name for c in "/*$?# ") or not name.isprintable():
         site.fail("site.name", f"must be a non-empty key-safe name (printable, no / * $ ? # or "
                   f"spaces), got {name!r}")
@@ -268,17 +391,12 @@ def _structure(top: Table, where: str) -> Structure:
         st.fail("structure.spans", "needs at least one span")
     if len(spans) > MAX_SPANS:
         st.fail("structure.spans", f"{len(spans)} spans; at most {MAX_SPANS}")
-    for i, span in enumerate(spans):
-        in_range(st, f"structure.spans[{i}]", span, SPAN_RANGE_M, "m")
-    mass = st.get("mass_per_length", NUM, positive=True)
-    in_range(st, "structure.mass_per_length", mass, MASS_RANGE, "kg/m")
-    EI_design = st.get("EI_design", NUM, None, positive=True)
-    if EI_design is not None:
-        in_range(st, "structure.EI_design", EI_design, EI_RANGE, "N m²")
-    damping = st.get("damping_ratio", NUM, 0.02, nonneg=True)
+    mass = st.get("mass_per_length")
+    EI_design = st.get("EI_design")
+    damping = st.get("damping_ratio")
     if damping >= 1:
         st.fail("structure.damping_ratio", f"must be < 1 (a fraction of critical), got {damping}")
-    eps = st.get("elements_per_span", int, 20, positive=True)
+    eps = st.get("elements_per_span")
     if eps > MAX_ELEMENTS_PER_SPAN or eps * len(spans) > MAX_ELEMENTS:
         st.fail("structure.elements_per_span", f"{eps} per span × {len(spans)} spans; at most "
                 f"{MAX_ELEMENTS_PER_SPAN} per span and {MAX_ELEMENTS} in all")
@@ -291,72 +409,66 @@ def _structure(top: Table, where: str) -> Structure:
         st.fail("structure.supports", f"{len(spans)} spans need {len(ends)} supports (one per "
                 f"span end), got {len(sup_tables)}")
     for i, t in enumerate(sup_tables):
-        x = t.get("x", NUM)
+        x = t.get("x")
         if abs(x - ends[i]) > 1e-6 * max(1.0, ends[-1]):
             if any(abs(x - e) < 1e-9 for j, e in enumerate(ends) if j != i) or (
                     i > 0 and abs(x - supports[-1].x) < 1e-9):
                 t.fail(t.key("x"), f"two supports at x = {x} m")
             t.fail(t.key("x"), f"support {i} must sit at span end x = {ends[i]} m, got {x} m")
-        kind = t.get("kind", str, "pin")
-        if kind not in ("pin", "spring"):
-            t.fail(t.key("kind"), f"expected 'pin' or 'spring', got {kind!r}")
-        k_v = t.get("k_v", NUM, None, positive=True)
+        kind = t.get("kind")
+        k_v = t.get("k_v")
         if kind == "spring" and k_v is None:
             t.fail(t.key("k_v"), "a 'spring' support needs k_v (N/m)")
         if kind == "pin" and k_v is not None:
             t.fail(t.key("k_v"), "a 'pin' support is rigid; use kind = 'spring' to give k_v")
-        k_r = t.get("k_r", NUM, None, positive=True)
+        k_r = t.get("k_r")
         t.done()
-        supports.append(Support(float(ends[i]), k_v, k_r))
+        supports.append(Support(x=float(ends[i]), k_v=k_v, k_r=k_r))
     if not supports:
-        supports = [Support(float(x)) for x in ends]
-    width = st.get("width", NUM, None, positive=True)
-    if width is not None:
-        in_range(st, "structure.width", width, (0.1, 200.0), "m")
+        supports = [Support(x=float(x)) for x in ends]
+    width = st.get("width")
     segments = []
     for t in st.list_of_tables("segments"):
-        a = t.get("x_start", NUM)
-        b = t.get("x_end", NUM)
+        a = t.get("x_start")
+        b = t.get("x_end")
         if not (0 <= a < b <= ends[-1]):
             t.fail(t.key("x_end"), f"segment must satisfy 0 ≤ x_start < x_end ≤ {ends[-1]} m, "
                    f"got [{a}, {b}]")
-        seg_EI = t.get("EI", NUM, positive=True)
-        in_range(t, t.key("EI"), seg_EI, EI_RANGE, "N m²")
-        segments.append(Segment(a, b, seg_EI))
+        seg_EI = t.get("EI")
+        segments.append(Segment(x_start=a, x_end=b, EI=seg_EI))
         t.done()
     st.done()
-    return Structure(spans, mass, EI_design, tuple(supports), damping, eps, tuple(segments),
-                     width)
+    return Structure(spans=spans, mass_per_length=mass, EI_design=EI_design,
+                     supports=tuple(supports), damping_ratio=damping, elements_per_span=eps,
+                     segments=tuple(segments), width=width)
 
 
 def _sensors(top: Table, ends: list[float], ids: _Ids,
              width: float | None) -> tuple[SensorSpec, ...]:
     sensors = []
     for t in top.list_of_tables("sensors", required=True):
-        sid = t.get("id", str)
+        sid = t.get("id")
         ids.claim(t, sid)
-        x = t.get("x", NUM)
+        x = t.get("x")
         if not 0 <= x <= ends[-1]:
             t.fail(t.key("x"), f"sensor outside the structure [0, {ends[-1]}] m: x = {x} m")
-        q = t.get("quantity", str, "displacement")
-        if q not in ("displacement", "strain"):
-            t.fail(t.key("quantity"), f"expected 'displacement' or 'strain', got {q!r}")
-        z = t.get("z", NUM, None)
+        q = t.get("quantity")
+        z = t.get("z")
         if q == "strain" and (z is None or z == 0):
             t.fail(t.key("z"), "a strain gauge needs z ≠ 0 (m below the neutral axis)")
         y = _across(t, width)
-        gain_std = t.get("gain_std", NUM, 0.0, nonneg=True)
+        gain_std = t.get("gain_std")
         if gain_std >= 0.5:
             t.fail(t.key("gain_std"), f"a relative calibration uncertainty below 0.5 (e.g. 0.01 "
                                       f"for 1 %), got {gain_std}")
         t.done()
-        sensors.append(SensorSpec(sid, x, q, z or 0.0, y, gain_std))
+        sensors.append(SensorSpec(id=sid, x=x, quantity=q, z=z or 0.0, y=y, gain_std=gain_std))
     return tuple(sensors)
 
 
 def _across(t: Table, width: float | None) -> float | None:
     """The optional ``y`` of a table: its position across the deck (m, 0 … width)."""
-    y = t.get("y", NUM, None)
+    y = t.get("y")
     if y is not None and width is None:
         t.fail(t.key("y"), "a position across the deck needs structure.width (m)")
     if y is not None and not 0 <= y <= width:
@@ -367,57 +479,64 @@ def _across(t: Table, width: float | None) -> float | None:
 def _vehicles(top: Table, ids: _Ids, width: float | None) -> tuple[Vehicle, ...]:
     vehicles = []
     for t in top.list_of_tables("vehicles"):
-        vid = t.get("id", str)
+        vid = t.get("id")
         ids.claim(t, vid)
-        speed = t.get("speed", NUM, positive=True)
-        in_range(t, t.key("speed"), speed, SPEED_RANGE, "m/s")
-        entry = t.get("entry_time", NUM)
-        in_range(t, t.key("entry_time"), entry, (-TIME_RANGE_S, TIME_RANGE_S), "s")
-        eta = t.get("lateral_factor", NUM, 1.0, positive=True)
-        in_range(t, t.key("lateral_factor"), eta, LATERAL_RANGE, "")
+        _plain_speed(t)
+        speed = t.get("speed")
+        entry = t.get("entry_time")
+        eta = t.get("lateral_factor")
         y = _across(t, width)
         axles = []
         for a in t.list_of_tables("axles", required=True):
-            aid = a.get("id", str)
+            aid = a.get("id")
             ids.claim(a, aid)
-            load = a.get("load", NUM, positive=True)
-            in_range(a, a.key("load"), load, AXLE_LOAD_RANGE, "N")
-            off = a.get("offset", NUM, 0.0, nonneg=True)
-            in_range(a, a.key("offset"), off, (0.0, SPAN_RANGE_M[1]), "m")
+            load = a.get("load")
+            off = a.get("offset")
             a.done()
-            axles.append(Axle(aid, load, off))
+            axles.append(Axle(id=aid, load=load, offset=off))
         if not axles:
             t.fail(t.key("axles"), "a vehicle needs at least one axle")
         t.done()
-        vehicles.append(Vehicle(vid, speed, entry, eta, tuple(axles), y))
+        vehicles.append(Vehicle(id=vid, speed=speed, entry_time=entry, lateral_factor=eta,
+                                axles=tuple(axles), y=y))
     return tuple(vehicles)
+
+
+def _plain_speed(t: Table) -> None:
+    """A plain number above :data:`ROAD_SPEED_MS` is a speed in km/h: say how to write it."""
+    speed = t.raw.get("speed")
+    if isinstance(speed, NUM) and not isinstance(speed, bool) and ROAD_SPEED_MS < speed < 1e4:
+        t.fail(t.key("speed"), f"{speed:g} m/s ({speed * 3.6:.0f} km/h) is implausible for a "
+               f"road vehicle; that looks like km/h: write \"{speed:g} km/h\" or "
+               f"{speed / 3.6:.1f} (m/s); a vehicle truly that fast is written with its unit, "
+               f"\"{speed:g} m/s\"")
 
 
 def _pulses(top: Table, ends: list[float], ids: _Ids) -> tuple[Pulse, ...]:
     pulses = []
     for t in top.list_of_tables("pulses"):
-        pid = t.get("id", str)
+        pid = t.get("id")
         ids.claim(t, pid)
-        x = t.get("x", NUM)
+        x = t.get("x")
         if not 0 <= x <= ends[-1]:
             t.fail(t.key("x"), f"pulse outside the structure [0, {ends[-1]}] m: x = {x} m")
         ch = t.get("channel", str, f"F:{pid}")
         if not ch.startswith("F:"):
             t.fail(t.key("channel"), f"a pulse's channel is a force channel 'F:<id>', got {ch!r}")
         t.done()
-        pulses.append(Pulse(pid, x, ch))
+        pulses.append(Pulse(id=pid, x=x, channel=ch))
     return tuple(pulses)
 
 
 def _axle_detectors(top: Table, ends: list[float]) -> tuple[AxleDetector, ...]:
     detectors = []
     for t in top.list_of_tables("axle_detectors"):
-        det_id = t.get("id", (str, int))
-        x = t.get("x", NUM)
+        det_id = t.get("id")
+        x = t.get("x")
         if x > ends[-1]:
             t.fail(t.key("x"), f"an axle detector must lie before the bridge end ({ends[-1]} m)")
         t.done()
-        detectors.append(AxleDetector(str(det_id), x))
+        detectors.append(AxleDetector(id=str(det_id), x=x))
     if len({d.id for d in detectors}) != len(detectors):
         top.fail("axle_detectors", "duplicate detector id")
     return tuple(detectors)
