@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pipeline.core.site.table import NUM, Table
+from pipeline.core.site.schema import NUM, Key, declare
+from pipeline.core.site.table import Table
 
 
 @dataclass(frozen=True)
@@ -21,25 +22,32 @@ class IdentifyOptions:
     max_duration: float = 600.0  # s, a passage longer than this times out
 
 
+IDENTIFY = declare(
+    "identify", "What to identify, and the rules that find a passage's window.",
+    Key("parameters", list, ("EI",), doc="EI, EI_span (one per span), EI_segment, eta, "
+        "k_v:<support index>, k_r:<support index>"),
+    Key("pre_window", NUM, 4.0, "s", positive=True, doc="quiet data before onset (baseline)"),
+    Key("onset_k", NUM, 6.0, positive=True, doc="onset when |y − baseline| > onset_k·σ"),
+    Key("decay_k", NUM, 3.0, positive=True, doc="decayed when the envelope < decay_k·σ …"),
+    Key("hold_periods", NUM, 5.0, positive=True, doc="… for this many fundamental periods"),
+    Key("max_duration", NUM, 600.0, "s", positive=True,
+        doc="a passage longer than this times out"),
+)
+
+
 def parse_identify(raw: dict, top: Table, where: str, n_supports: int) -> IdentifyOptions:
     """The ``[identify]`` table of a site file (defaults when absent); ``n_supports`` bounds
     the support indices of ``k_v:<i>``/``k_r:<i>``."""
     ident = IdentifyOptions()
     if "identify" in raw:
         t = Table(top.get("identify", dict), where, "identify")
-        params = t.get("parameters", list, ["EI"])
-        for i, p in enumerate(params):
+        values = {k.name: t.get(k.name) for k in IDENTIFY.keys}
+        for i, p in enumerate(values["parameters"]):
             if not isinstance(p, str) or not _valid_parameter(p, n_supports):
                 t.fail(f"identify.parameters[{i}]", f"unknown parameter {p!r} (expected EI, "
                        f"EI_span, EI_segment, eta, k_v:<support index>, k_r:<support index>)")
-        ident = IdentifyOptions(
-            tuple(params),
-            t.get("pre_window", NUM, 4.0, positive=True),
-            t.get("onset_k", NUM, 6.0, positive=True),
-            t.get("decay_k", NUM, 3.0, positive=True),
-            t.get("hold_periods", NUM, 5.0, positive=True),
-            t.get("max_duration", NUM, 600.0, positive=True),
-        )
+        values["parameters"] = tuple(values["parameters"])
+        ident = IdentifyOptions(**values)
         t.done()
     top.seen.add("identify")
     return ident

@@ -26,7 +26,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from pipeline.core.site.table import NUM, Table
+from pipeline.core.site.schema import NUM, Key, declare
+from pipeline.core.site.table import Table
 
 #: Channel prefixes a column may be mapped to (see pipeline.core.csvdata).
 CHANNEL_PREFIXES = ("w", "e", "F", "x", "T", "h")
@@ -57,20 +58,47 @@ class ImportSettings:
     columns: dict[str, ColumnSpec] = field(default_factory=dict)
 
 
+IMPORT = declare(
+    "import", "How a DAQ export's columns map to bridgeid's channels (a CSV whose column "
+    "names are bridgeid's own needs none).",
+    Key("time", (str, int), None, default_doc="the column called t/time",
+        doc="the time column: its name, or its 1-based index in a headerless file"),
+    Key("time_unit", str, None, default_doc="s", doc="the time column's unit where the file "
+        "does not say (any unit pint reads)"),
+    Key("columns", dict, {}, doc="column name (or 1-based index) → its channel"),
+)
+COLUMNS = declare(
+    "import.columns", "Column name, or 1-based column index (`\"3\"`) in a file without a "
+    "row of names, → a table `{ channel, unit, scale, mass_as_force }`:",
+    open="a column of the file",
+)
+COLUMN = declare(
+    "import.columns.<column>", "One column of the file.",
+    Key("channel", str, doc="the channel it carries: " + ", ".join(
+        p + ":<id>" for p in CHANNEL_PREFIXES)),
+    Key("unit", str, None, doc="its unit (any unit pint reads)"),
+    Key("scale", NUM, None, doc="calibration factor, internal unit per unit written; finite, "
+        "non-zero"),
+    Key("mass_as_force", bool, False, doc="a force column in a mass unit (t, kg) is read as "
+        "that mass's weight"),
+)
+
+
 def parse_import(table: dict, where: str) -> ImportSettings:
     """Validate a TOML ``[import]`` table; ConfigError ``<file>: import.<key>: <why>``."""
     t = Table(table, where, "import")
-    time = t.get("time", (str, int), None)
+    time = t.get("time")
     if isinstance(time, int) and time < 1:
         t.fail("import.time", f"a column index is 1-based, got {time}")
     if isinstance(time, str) and not time.strip():
         t.fail("import.time", "expected a column name or a 1-based index, got ''")
-    time_unit = t.get("time_unit", str, None)
-    cols = Table(t.get("columns", dict, {}), where, "import.columns")
+    time_unit = t.get("time_unit")
+    cols = Table(t.get("columns"), where, "import.columns")
     columns: dict[str, ColumnSpec] = {}
     channels: dict[str, str] = {}
     for key in cols.raw:
-        spec = _column(Table(cols.get(key, dict), where, f"import.columns.{_quoted(key)}"), key)
+        spec = _column(Table(cols.get(key, dict), where, f"import.columns.{_quoted(key)}",
+                             COLUMN), key)
         if spec.channel in channels:
             cols.fail(f"import.columns.{_quoted(key)}.channel", f"channel {spec.channel!r} is "
                       f"already given to column {channels[spec.channel]!r}")
@@ -83,26 +111,27 @@ def parse_import(table: dict, where: str) -> ImportSettings:
         t.fail("import.time", f"column {str(time)!r} is also mapped in import.columns")
     cols.done()
     t.done()
-    return ImportSettings(time, time_unit, columns)
+    return ImportSettings(time=time, time_unit=time_unit, columns=columns)
 
 
 def _column(t: Table, key: str) -> ColumnSpec:
     if not key.strip():
         t.fail(t.path, "a column name must not be empty")
-    channel = t.get("channel", str)
+    channel = t.get("channel")
     prefix, sep, ident = channel.partition(":")
     if not sep or prefix not in CHANNEL_PREFIXES or not ident or any(c in ident for c in "/*$?# "):
         t.fail(t.key("channel"), f"expected a channel name {', '.join(p + ':<id>' for p in CHANNEL_PREFIXES)}, got {channel!r}")
-    unit = t.get("unit", str, None)
-    scale = t.get("scale", NUM, None)
+    unit = t.get("unit")
+    scale = t.get("scale")
     if scale is not None and (scale == 0 or not math.isfinite(scale)):
         t.fail(t.key("scale"), f"must be a finite non-zero number, got {scale}")
-    mass_as_force = t.get("mass_as_force", bool, False)
+    mass_as_force = t.get("mass_as_force")
     if mass_as_force and prefix != "F":
         t.fail(t.key("mass_as_force"), f"only a force channel (F:) reads a mass as its weight, "
                f"not {channel!r}")
     t.done()
-    return ColumnSpec(channel, unit, None if scale is None else float(scale), mass_as_force)
+    return ColumnSpec(channel=channel, unit=unit, scale=None if scale is None else float(scale),
+                      mass_as_force=mass_as_force)
 
 
 def _quoted(key: str) -> str:

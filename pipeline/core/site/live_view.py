@@ -21,7 +21,8 @@ from __future__ import annotations
 import ipaddress
 from dataclasses import dataclass
 
-from pipeline.core.site.table import NUM, Table
+from pipeline.core.site.schema import NUM, Key, declare
+from pipeline.core.site.table import Table
 
 #: Foxglove's usual WebSocket port, used when neither the command line nor the site says
 DEFAULT_VIEW_PORT = 8765
@@ -57,6 +58,18 @@ class LiveViewRequest:
     required: bool
 
 
+LIVE_VIEW = declare(
+    "live_view", "Where the Foxglove live view is served (loopback unless `remote = true`).",
+    Key("host", str, "127.0.0.1", doc="interface address or 'localhost'; never a wildcard"),
+    Key("port", int, None, nonneg=True, default_doc="the command's (8765 for live and demo)",
+        doc="TCP port, 0..65535 (0: no view)"),
+    Key("remote", bool, False, doc="serving on a non-loopback host is meant"),
+    Key("max_rate_hz", NUM, DEFAULT_MAX_RATE_HZ, "Hz", positive=True,
+        doc=f"highest rate of a plotted channel, {MAX_RATE_RANGE_HZ[0]:g} … "
+        f"{MAX_RATE_RANGE_HZ[1]:g}"),
+)
+
+
 def is_loopback(host: str) -> bool:
     """True for ``localhost`` and loopback addresses (127.0.0.0/8, ::1)."""
     if host == "localhost":
@@ -71,9 +84,8 @@ def parse_live_view(table: dict, where: str) -> LiveViewSettings:
     """Validate a TOML ``[live_view]`` table (keys ``host``, ``port``, ``remote``,
     ``max_rate_hz``); ConfigError ``<file>: live_view.<key>: <why>``."""
     t = Table(table, where, "live_view")
-    d = LiveViewSettings()
-    host = t.get("host", str, d.host)
-    remote = t.get("remote", bool, d.remote)
+    host = t.get("host")
+    remote = t.get("remote")
     if host in _WILDCARD_HOSTS:
         t.fail("live_view.host", f"give an explicit interface address, not a wildcard "
                f"({host!r})")
@@ -85,10 +97,10 @@ def parse_live_view(table: dict, where: str) -> LiveViewSettings:
         if not remote:
             t.fail("live_view.host", f"{host!r} is not a loopback address; serving the live "
                    "view on another interface needs 'remote = true' in [live_view]")
-    port = t.get("port", int, None, nonneg=True)
+    port = t.get("port")
     if port is not None and port > 65535:
         t.fail("live_view.port", f"must be 0..65535 (0: no view), got {port}")
-    rate = t.get("max_rate_hz", NUM, d.max_rate_hz, positive=True)
+    rate = t.get("max_rate_hz")
     if not MAX_RATE_RANGE_HZ[0] <= rate <= MAX_RATE_RANGE_HZ[1]:
         t.fail("live_view.max_rate_hz", f"{rate:g} Hz is outside [{MAX_RATE_RANGE_HZ[0]:g}, "
                f"{MAX_RATE_RANGE_HZ[1]:g}] Hz")

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pipeline.core.site.table import NUM, Table
+from pipeline.core.site.schema import NUM, Key, declare
+from pipeline.core.site.table import Table
 
 #: MCAP chunk compressions the recorder offers
 COMPRESSIONS = ("lz4", "none", "zstd")
@@ -32,24 +33,29 @@ class LoggingSettings:
     fsync: bool = True
 
 
+LOGGING = declare(
+    "logging", "Where and how the MCAP logs are written.",
+    Key("directory", str, "logs", doc="where log files go (relative: to the command's base)"),
+    Key("rotate_bytes", int, 1 << 30, "byte", nonneg=True,
+        doc="start a new file past this size (0: never)"),
+    Key("rotate_seconds", NUM, 3600.0, "s", nonneg=True,
+        doc="start a new file after this age (0: never)"),
+    Key("flush_interval_s", NUM, 1.0, "s", nonneg=True,
+        doc="longest time data stay in memory (0: flush on every message)"),
+    Key("compression", str, "zstd", choices=COMPRESSIONS, doc="MCAP chunk compression"),
+    Key("chunk_size", int, 1 << 20, "byte", nonneg=True,
+        doc="uncompressed chunk size, ≥ 1024"),
+    Key("fsync", bool, True, doc="fsync after each flush (survives a power loss)"),
+)
+
+
 def parse_logging(table: dict, where: str) -> LoggingSettings:
     """Validate a TOML ``[logging]`` table; ConfigError names ``where`` and the key."""
     t = Table(table, where, "logging")
-    d = LoggingSettings()
-    directory = t.get("directory", str, d.directory)
-    if not directory:
+    values = {k.name: t.get(k.name) for k in LOGGING.keys}
+    if not values["directory"]:
         t.fail("logging.directory", "expected a path string, got ''")
-    compression = t.get("compression", str, d.compression)
-    if compression not in COMPRESSIONS:
-        t.fail("logging.compression", f"expected one of {list(COMPRESSIONS)}, got {compression!r}")
-    chunk_size = t.get("chunk_size", int, d.chunk_size, nonneg=True)
-    if chunk_size < 1024:
-        t.fail("logging.chunk_size", f"expected >= 1024 bytes, got {chunk_size}")
-    settings = LoggingSettings(
-        directory=directory, rotate_bytes=t.get("rotate_bytes", int, d.rotate_bytes, nonneg=True),
-        rotate_seconds=t.get("rotate_seconds", NUM, d.rotate_seconds, nonneg=True),
-        flush_interval_s=t.get("flush_interval_s", NUM, d.flush_interval_s,
-                               nonneg=True),
-        compression=compression, chunk_size=chunk_size, fsync=t.get("fsync", bool, d.fsync))
+    if values["chunk_size"] < 1024:
+        t.fail("logging.chunk_size", f"expected >= 1024 bytes, got {values['chunk_size']}")
     t.done()
-    return settings
+    return LoggingSettings(**values)

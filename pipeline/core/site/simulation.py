@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from pipeline.core.site.table import NUM, Table
+from pipeline.core.site.schema import NUM, Key, declare
+from pipeline.core.site.table import Table
 
 
 @dataclass(frozen=True)
@@ -48,28 +49,38 @@ class SimulationOptions:
     sensor_errors: dict = field(default_factory=dict)  # sensor id -> SensorErrors
 
 
+SIMULATION = declare(
+    "simulation", "How the simulator (`bridgeid simulate`, `demo`, `soak`) runs a test on the "
+    "site.",
+    Key("EI", NUM, None, "N*m^2", positive=True, default_doc="structure.EI_design",
+        doc="true flexural stiffness"),
+    Key("rate_hz", NUM, 200.0, "Hz", positive=True, doc="sample rate"),
+    Key("pre", NUM, 5.0, "s", positive=True, doc="quiet data before the first load"),
+    Key("tail", NUM, None, "s", positive=True, default_doc="12 fundamental periods",
+        doc="data after the last load leaves"),
+    Key("damping_ratio", NUM, None, nonneg=True, default_doc="structure.damping_ratio",
+        doc="modal damping ratio"),
+    Key("noise_std", NUM, 0.0, "m", nonneg=True, doc="displacement noise, standard deviation"),
+    Key("strain_noise_std", NUM, 0.0, nonneg=True, doc="strain noise, standard deviation (1)"),
+    Key("force_noise_std", NUM, 0.0, "N", nonneg=True, doc="force noise, standard deviation"),
+    Key("load_rel_std", NUM, 0.0, nonneg=True, doc="random dynamic axle load, relative std"),
+    Key("measure_axle_loads", bool, False,
+        doc="write F:<axle> channels (instrumented truck, WIM)"),
+    Key("measure_positions", bool, False, doc="write x:<vehicle> channels"),
+    Key("pulse_peak", NUM, 20000.0, "N", positive=True, doc="half-sine pulse peak"),
+    Key("pulse_duration", NUM, 0.02, "s", positive=True, doc="pulse duration"),
+    Key("pulse_time", NUM, 1.0, "s", nonneg=True, doc="pulse time after `pre`"),
+    Key("seed", int, 0, doc="random seed"),
+    Key("passages", int, 1, positive=True, doc="repeat the site's vehicles this many times"),
+    Key("interval", NUM, 60.0, "s", positive=True, doc="time between repeated passages"),
+    Key("pace", NUM, None, positive=True, default_doc="as fast as possible",
+        doc="simulated devices: × real time"),
+)
+
+
 def parse_simulation(table: dict, where: str) -> SimulationOptions:
     """Validate a ``[simulation]`` table."""
     t = Table(table, where, "simulation")
-    opts = SimulationOptions(
-        EI=t.get("EI", NUM, None, positive=True),
-        rate_hz=t.get("rate_hz", NUM, 200.0, positive=True),
-        pre=t.get("pre", NUM, 5.0, positive=True),
-        tail=t.get("tail", NUM, None, positive=True),
-        damping_ratio=t.get("damping_ratio", NUM, None, nonneg=True),
-        noise_std=t.get("noise_std", NUM, 0.0, nonneg=True),
-        strain_noise_std=t.get("strain_noise_std", NUM, 0.0, nonneg=True),
-        force_noise_std=t.get("force_noise_std", NUM, 0.0, nonneg=True),
-        load_rel_std=t.get("load_rel_std", NUM, 0.0, nonneg=True),
-        measure_axle_loads=t.get("measure_axle_loads", bool, False),
-        measure_positions=t.get("measure_positions", bool, False),
-        pulse_peak=t.get("pulse_peak", NUM, 20000.0, positive=True),
-        pulse_duration=t.get("pulse_duration", NUM, 0.02, positive=True),
-        pulse_time=t.get("pulse_time", NUM, 1.0, nonneg=True),
-        seed=t.get("seed", int, 0),
-        passages=t.get("passages", int, 1, positive=True),
-        interval=t.get("interval", NUM, 60.0, positive=True),
-        pace=t.get("pace", NUM, None, positive=True),
-    )
+    opts = SimulationOptions(**{k.name: t.get(k.name) for k in SIMULATION.keys})
     t.done()
     return opts
