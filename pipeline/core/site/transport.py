@@ -10,6 +10,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from pipeline.core.errors import ConfigError
+from pipeline.core.site.schema import NUM, Key, declare
+from pipeline.core.site.table import Table
 
 _MODES = ("peer", "client", "router")
 _PROTOCOLS = ("tcp", "udp", "tls", "quic")
@@ -76,6 +78,35 @@ class ZenohSettings:
     history_s: float = DEFAULT_HISTORY_S
 
 
+ZENOH = declare(
+    "zenoh", "The Zenoh transport between acquisition and pipeline. Every endpoint is "
+    "`<proto>/<host>:<port>` with an explicit host (no `0.0.0.0` or `[::]`) and port; "
+    "protocols " + ", ".join(_PROTOCOLS) + ". A client needs `connect`, a router `listen`, "
+    "a peer one of them (or the command line's).",
+    Key("mode", str, "peer", choices=_MODES, doc="the node's role"),
+    Key("listen", list, (), doc="endpoints to listen on, e.g. [\"tcp/127.0.0.1:7447\"]"),
+    Key("connect", list, (), doc="endpoints to connect to"),
+    Key("history_s", NUM, DEFAULT_HISTORY_S, "s", range=(0.0, MAX_HISTORY_S),
+        doc="messages each publisher keeps for a late or restarted subscriber (0: none)"),
+    Key("tls", dict, None, doc="TLS ([zenoh.tls]), needed by tls/ and quic/ endpoints"),
+    Key("auth", dict, None, doc="user/password authentication ([zenoh.auth])"),
+)
+TLS = declare(
+    "zenoh.tls", "PEM files of TLS (a relative path is relative to the site file).",
+    Key("root_ca", str, doc="CA certificate that signed the peers' certificates"),
+    Key("certificate", str, "", doc="this node's certificate (to listen on tls/; with mutual)"),
+    Key("private_key", str, "", doc="this node's private key (with certificate)"),
+    Key("mutual", bool, False, doc="mutual TLS: present the certificate when connecting too"),
+)
+AUTH = declare(
+    "zenoh.auth", "User/password authentication; the password is never in the site file.",
+    Key("user", str, doc="the name this node presents (non-empty, no ':')"),
+    Key("password_file", str, doc="file whose first line is its password"),
+    Key("dictionary_file", str, "", doc="a listening node: file of accepted 'user:password' "
+        "lines"),
+)
+
+
 def _check_endpoint(ep: Any, where: str, key: str) -> str:
     if not isinstance(ep, str):
         raise ConfigError(f"{where}: zenoh.{key}: endpoint must be a string, got {ep!r}")
@@ -106,23 +137,14 @@ def parse_zenoh(table: dict, where: str, *, check_files: bool = True,
     ConfigError naming ``where`` and the key. A client needs ``connect``; a router needs
     ``listen``; a peer needs at least one of them.
     """
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: zenoh: must be a table, got {type(table).__name__}")
-    allowed = {"mode", "listen", "connect", "tls", "auth", "history_s"}
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ConfigError(f"{where}: zenoh.{unknown[0]}: unknown key "
-                          f"(allowed: {sorted(allowed)})")
-    mode = table.get("mode", "peer")
-    if mode not in _MODES:
-        raise ConfigError(f"{where}: zenoh.mode: expected one of {list(_MODES)}, got {mode!r}")
+    t = Table(table, where, "zenoh")
+    mode = t.get("mode")
     lists: dict[str, tuple[str, ...]] = {}
     for key in ("listen", "connect"):
         value = table.get(key, [])
         if not isinstance(value, list):
-            raise ConfigError(f"{where}: zenoh.{key}: expected a list of endpoints, "
-                              f"got {value!r}")
-        lists[key] = tuple(_check_endpoint(ep, where, key) for ep in value)
+            t.fail(f"zenoh.{key}", f"expected a list of endpoints, got {value!r}")
+        lists[key] = tuple(_check_endpoint(ep, where, key) for ep in t.get(key))
     if endpoints_required:
         check_endpoints(mode, lists["listen"], lists["connect"], where)
     tls = _parse_tls(table["tls"], where, check_files) if "tls" in table else None
@@ -145,13 +167,11 @@ def parse_zenoh(table: dict, where: str, *, check_files: bool = True,
 def parse_history(table: dict, where: str) -> float:
     """``history_s`` of a ``[zenoh]`` table (seconds, 0 ≤ h ≤ 3600; default 60)."""
     value = table.get("history_s", DEFAULT_HISTORY_S)
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{where}: zenoh.history_s: expected a number of seconds, "
-                          f"got {value!r}")
-    if not 0.0 <= float(value) <= MAX_HISTORY_S:
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and \
+            not 0.0 <= float(value) <= MAX_HISTORY_S:
         raise ConfigError(f"{where}: zenoh.history_s: must be between 0 and "
                           f"{MAX_HISTORY_S:g} s, got {value!r}")
-    return float(value)
+    return float(Table({"history_s": value}, where, "zenoh").get("history_s"))
 
 
 def check_endpoints(mode: str, listen: tuple[str, ...], connect: tuple[str, ...],
@@ -182,16 +202,7 @@ def _file_key(table: dict, key: str, where: str, section: str, required: bool,
 
 
 def _parse_tls(table: Any, where: str, check_files: bool = True) -> TlsSettings:
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: zenoh.tls: must be a table, got {type(table).__name__}")
-    allowed = {"root_ca", "certificate", "private_key", "mutual"}
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ConfigError(f"{where}: zenoh.tls.{unknown[0]}: unknown key "
-                          f"(allowed: {sorted(allowed)})")
-    mutual = table.get("mutual", False)
-    if not isinstance(mutual, bool):
-        raise ConfigError(f"{where}: zenoh.tls.mutual: expected true or false, got {mutual!r}")
+    mutual = Table(table, where, "zenoh.tls").get("mutual")
     cert = _file_key(table, "certificate", where, "zenoh.tls", mutual, check_files)
     key = _file_key(table, "private_key", where, "zenoh.tls", mutual or bool(cert), check_files)
     if key and not cert:
@@ -201,13 +212,7 @@ def _parse_tls(table: Any, where: str, check_files: bool = True) -> TlsSettings:
 
 
 def _parse_auth(table: Any, where: str, check_files: bool = True) -> AuthSettings:
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: zenoh.auth: must be a table, got {type(table).__name__}")
-    allowed = {"user", "password_file", "dictionary_file"}
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ConfigError(f"{where}: zenoh.auth.{unknown[0]}: unknown key "
-                          f"(allowed: {sorted(allowed)})")
+    Table(table, where, "zenoh.auth")  # known keys only
     user = table.get("user", "")
     if not isinstance(user, str) or not user or ":" in user:
         raise ConfigError(f"{where}: zenoh.auth.user: expected a non-empty name without ':', "
