@@ -87,7 +87,7 @@ def test_load_devices_toml_names_the_file(tmp_path):
     with pytest.raises(ConfigError) as err:
         load_devices_toml(p)
     msg = str(err.value)
-    assert str(p) in msg and "devices[0].channels[0].scale" in msg and "expected number" in msg
+    assert str(p) in msg and "devices[0].channels[0].scale" in msg and "expected a number" in msg
     p.write_text("[[devices]\n")
     with pytest.raises(ConfigError, match="invalid TOML"):
         load_devices_toml(p)
@@ -96,10 +96,10 @@ def test_load_devices_toml_names_the_file(tmp_path):
 @pytest.mark.parametrize("old, new, key, reason", [
     ('baudrate = 115200', 'baudrate = 115200\nparity = "N"', "devices[0].parity", "unknown key"),
     ('head = 1', 'head = 1\ngain = 2', "devices[0].channels[1].gain", "unknown key"),
-    ('rate_hz = 1000.0', 'rate_hz = "fast"', "devices[0].rate_hz", "expected number"),
+    ('rate_hz = 1000.0', 'rate_hz = "fast"', "devices[0].rate_hz", "expected a number"),
     ('rate_hz = 1000.0', 'rate_hz = -1.0', "devices[0].rate_hz", "must be > 0"),
     ('rate_hz = 1000.0', '', "devices[0].rate_hz", "missing required key"),
-    ('block_size = 100', 'block_size = true', "devices[0].block_size", "expected int"),
+    ('block_size = 100', 'block_size = true', "devices[0].block_size", "expected an integer"),
     ('protocol = "keyence"', 'protocol = "modbus"', "devices[0].protocol", "unknown protocol"),
     ('kind = "serial"', 'kind = "usb"', "devices[0].kind", "unknown kind"),
     ('range = [-0.5, 0.5]', 'range = [0.5, -0.5]', "devices[0].channels[0].range", "lo < hi"),
@@ -110,7 +110,7 @@ def test_load_devices_toml_names_the_file(tmp_path):
     ('message = "LOAD_T1A"', 'message = "NOPE"', "devices[1].channels[1].message",
      "no message"),
     ('channel = "can0"', '', "devices[1].channel", "missing required key"),
-    ('bitrate = 500000', 'bitrate = 5e5', "devices[1].bitrate", "expected int"),
+    ('bitrate = 500000', 'bitrate = 5e5', "devices[1].bitrate", "expected an integer"),
     ('bitrate = 500000', 'bitrate = 500000\ndbc = "missing.dbc"', "devices[1].dbc",
      "not found"),
     ('id = "can0"', 'id = "laser4"', "devices[1].id", "duplicate device id"),

@@ -2,8 +2,8 @@
 ``period_ms`` per sample message (one value per message, none on event messages), agreeing with
 the DBC through :func:`pipeline.core.dbc.message_timing` — the rule the CAN adapter applies.
 
-``ctx`` is the device validator's error builder (``ctx.fail(key_path, reason)`` returns the
-ConfigError to raise); ``channels`` the device's ChannelSpecs.
+``ctx`` is the device's :class:`~pipeline.core.site.table.Table` (``ctx.error(key_path,
+reason)`` returns the ConfigError to raise); ``channels`` the device's ChannelSpecs.
 """
 
 from __future__ import annotations
@@ -20,11 +20,11 @@ def check_timing_keys(ctx: Any, channels: Sequence[Any], path: str) -> None:
             if value in ("", None):
                 continue
             if ch.is_event:
-                raise ctx.fail(f"{path}.channels[{j}].{key}", "event messages are sent when "
+                raise ctx.error(f"{path}.channels[{j}].{key}", "event messages are sent when "
                                "they happen: no counter or period to check")
             first = stated.setdefault((ch.message, key), (value, j))
             if first[0] != value:
-                raise ctx.fail(f"{path}.channels[{j}].{key}",
+                raise ctx.error(f"{path}.channels[{j}].{key}",
                                f"message {ch.message!r} has {key} {first[0]!r} "
                                f"(channels[{first[1]}]), not {value!r}")
 
@@ -43,4 +43,4 @@ def check_timing(ctx: Any, db: Any, channels: Sequence[Any], path: str,
         except TimingError as exc:
             j = next((j for j, ch in own if exc.key != "message"
                       and getattr(ch, exc.key) not in ("", None)), own[0][0])
-            raise ctx.fail(f"{path}.channels[{j}].{exc.key}", str(exc)) from None
+            raise ctx.error(f"{path}.channels[{j}].{exc.key}", str(exc)) from None

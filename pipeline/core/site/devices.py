@@ -73,13 +73,11 @@ import pipeline.core.site.serial_formats as serial_formats  # noqa: PLR0402
 from pipeline.core.dbc import BRIDGEID_DBC
 from pipeline.core.errors import ConfigError
 from pipeline.core.site.channel_units import DeviceUnit, channel_unit, dbc_units, no_device_unit
+from pipeline.core.site.schema import NUM, Key, declare
+from pipeline.core.site.table import Table
 
 KINDS = ("serial", "can", "sim_serial", "sim_can")
 PROTOCOLS = ("keyence", "plain", "plain_ts", "binary", "ascii", "frame", "optoncdt")
-#: device keys of one serial protocol only
-_PROTOCOL_KEYS = {"pattern": "ascii", "decimal": "ascii", "timestamp_group": "ascii",
-                  "terminator": "ascii", "sim_format": "ascii", "frame": "frame",
-                  "measuring_range_mm": "optoncdt"}
 DEFAULT_DBC = BRIDGEID_DBC
 
 #: SI unit by channel quantity prefix (the part before ":").
@@ -171,62 +169,77 @@ class DeviceSpec:
         raise KeyError(name)
 
 
-# ---- validation -----------------------------------------------------------------------------
+# ---- schema ---------------------------------------------------------------------------------
 
-_COMMON = {"id", "kind", "rate_hz", "block_size", "frames", "channels"}
-_DEVICE_KEYS = {
-    "serial": _COMMON | {"port", "baudrate", "protocol", "max_line"} | set(_PROTOCOL_KEYS),
-    "sim_serial": _COMMON | {"baudrate", "protocol", "max_line", "pace"} | set(_PROTOCOL_KEYS),
-    "can": _COMMON | {"interface", "channel", "bitrate", "dbc", "bus_options"},
-    "sim_can": _COMMON | {"interface", "channel", "bitrate", "dbc", "bus_options", "pace"},
-}
-_CHANNEL_KEYS = {
-    "serial": {"name", "scale", "offset", "range", "units", "unit", "head"},
-    "can": {"name", "scale", "offset", "range", "units", "unit", "message", "signal",
-            "counter", "period_ms"},
-}
+_SERIAL, _CAN, _SIM = ("serial", "sim_serial"), ("can", "sim_can"), ("sim_serial", "sim_can")
 
+DEVICE = declare(
+    "devices", "An acquisition device: its `kind` says which keys it takes (serial: a "
+    "sensor on a serial port; can: DBC-decoded CAN frames; sim_serial / sim_can: simulated "
+    "devices speaking the same protocols on a pty / python-can's virtual bus).",
+    Key("id", str, doc="unique device id"),
+    Key("kind", str, choices=KINDS, doc="the adapter kind"),
+    Key("rate_hz", NUM, unit="Hz", positive=True, doc="declared sample rate"),
+    Key("block_size", int, 100, doc="samples per block, ≥ 1"),
+    Key("frames", bool, False, doc="publish the channels' blocks of one time as one frame"),
+    Key("channels", list, doc="the channels it feeds ([[devices.channels]]), at least one"),
+    Key("port", str, when=("serial",), doc="serial port path, opened at every (re)open"),
+    Key("baudrate", int, 115200, "bit/s", when=_SERIAL, doc="serial speed, ≥ 1"),
+    Key("protocol", str, choices=PROTOCOLS, when=_SERIAL, doc="keyence | plain | plain_ts | "
+        "binary (built in), ascii | frame (described here), optoncdt (preset)"),
+    Key("max_line", int, 256, "byte", when=_SERIAL, doc="longest line read, ≥ 8"),
+    Key("pattern", str, when=_SERIAL, requires=("protocol", "ascii"),
+        doc="regular expression of one record; value group k feeds head k"),
+    Key("decimal", str, ".", when=_SERIAL, requires=("protocol", "ascii"),
+        doc="decimal separator, '.' or ','"),
+    Key("timestamp_group", int, None, when=_SERIAL, requires=("protocol", "ascii"),
+        doc="group of a device time field, in s"),
+    Key("terminator", str, "", when=_SERIAL, requires=("protocol", "ascii"),
+        doc="one punctuation byte ending a record besides CR / LF"),
+    Key("sim_format", str, "", when=_SERIAL, requires=("protocol", "ascii"),
+        doc="what a simulated device prints, e.g. '{0} mm\\r\\n' (sim_serial: required)"),
+    Key("frame", dict, when=_SERIAL, requires=("protocol", "frame"),
+        doc="the binary frame ([devices.frame])"),
+    Key("measuring_range_mm", NUM, unit="mm", positive=True, when=_SERIAL,
+        requires=("protocol", "optoncdt"), doc="the optoNCDT's measuring range"),
+    Key("interface", str, when=_CAN, default_doc="required (can); 'virtual' (sim_can)",
+        doc="python-can interface: socketcan | virtual | slcan | …"),
+    Key("channel", str, when=_CAN, default_doc="required (can); 'bridgeid-<id>' (sim_can)",
+        doc="python-can channel"),
+    Key("bitrate", int, None, "bit/s", when=_CAN, doc="CAN bit rate"),
+    Key("dbc", str, DEFAULT_DBC, when=_CAN, default_doc="the shipped bridgeid.dbc",
+        doc="DBC file (relative: to the site file)"),
+    Key("bus_options", dict, {}, when=_CAN, doc="passed as-is to can.Bus (strings, numbers, "
+        "booleans)"),
+    Key("pace", NUM, None, positive=True, when=_SIM, default_doc="as fast as possible",
+        doc="× real time"),
+    array=True, variant="kind",
+)
+BUS_OPTIONS = declare("devices.bus_options", "Keyword arguments of `can.Bus`.",
+                      open="a can.Bus keyword argument")
+CHANNEL = declare(
+    "devices.channels", "A channel a device feeds: `si = raw · scale + offset` (raw in "
+    "`unit`, converted to the channel family's SI unit). `axle:<x>` channels are events.",
+    Key("name", str, doc="channel name '<quantity>:<id>' (e.g. 'w:s4')"),
+    Key("scale", NUM, 1.0, doc="raw → SI factor; non-zero (with a unit of the family: must "
+        "agree with it)"),
+    Key("offset", NUM, 0.0, doc="added after the conversion, in the channel's SI unit"),
+    Key("range", list, None, doc="[lo, hi] in SI; a value outside is rejected as saturated"),
+    Key("unit", str, "", default_doc="the preset's or DBC signal's unit",
+        doc="the unit the device sends (any unit pint reads)"),
+    Key("units", str, "", doc="older spelling: the family's SI label, or read as unit"),
+    Key("head", int, 0, when=("serial",), doc="head / value group / frame field, 0..255"),
+    Key("message", str, when=("can",), doc="DBC message name"),
+    Key("signal", str, when=("can",), doc="DBC signal name"),
+    Key("counter", str, "", when=("can",), default_doc="a signal named Counter",
+        doc="the signal counting the message's frames"),
+    Key("period_ms", NUM, None, "ms", positive=True, when=("can",),
+        default_doc="the DBC's GenMsgCycleTime", doc="the message's period, without a counter"),
+    array=True, variant="family",
+)
 
-class _Ctx:
-    """Builds error messages naming the file and the key path."""
-
-    def __init__(self, where: str) -> None:
-        self.where = where
-
-    def fail(self, path: str, reason: str) -> ConfigError:
-        return ConfigError(f"{self.where}: {path}: {reason}")
-
-    def get(self, table: Mapping[str, Any], key: str, path: str, kind: type | tuple[type, ...],
-            default: Any = ..., what: str = "") -> Any:
-        if key not in table:
-            if default is ...:
-                raise self.fail(f"{path}.{key}", "missing required key")
-            return default
-        value = table[key]
-        kinds = kind if isinstance(kind, tuple) else (kind,)
-        # bool is an int subclass; a flag where a number belongs is an error, not 1/0.
-        if isinstance(value, bool) and bool not in kinds or not isinstance(value, kinds):
-            name = what or " or ".join(k.__name__ for k in kinds)
-            raise self.fail(f"{path}.{key}", f"expected {name}, got {type(value).__name__} "
-                                             f"{value!r}")
-        return value
-
-    def number(self, table: Mapping[str, Any], key: str, path: str, default: Any = ...,
-               positive: bool = False) -> float:
-        value = self.get(table, key, path, (int, float), default, what="number")
-        if value is None:
-            return value
-        value = float(value)
-        if not math.isfinite(value):
-            raise self.fail(f"{path}.{key}", f"must be finite, got {value!r}")
-        if positive and not value > 0:
-            raise self.fail(f"{path}.{key}", f"must be > 0, got {value!r}")
-        return value
-
-    def unknown(self, table: Mapping[str, Any], allowed: set[str], path: str) -> None:
-        extra = sorted(set(table) - allowed)
-        if extra:
-            raise self.fail(f"{path}.{extra[0]}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+#: device keys of one serial protocol only
+_PROTOCOL_KEYS = {k.name: k.requires[1] for k in DEVICE.keys if k.requires}
 
 
 def parse_devices(items: Sequence[Mapping[str, Any]], where: str, *,
@@ -234,95 +247,87 @@ def parse_devices(items: Sequence[Mapping[str, Any]], where: str, *,
     """Validate a parsed TOML ``[[devices]]`` list; ``where`` (the file) prefixes every error.
     check_files: a CAN device's DBC must exist and hold its messages and signals (off for a
     site file stored in a log, read on another machine)."""
-    ctx = _Ctx(where)
     if not isinstance(items, Sequence) or isinstance(items, (str, bytes)):
-        raise ctx.fail("devices", f"expected an array of tables, got {type(items).__name__}")
+        raise ConfigError(f"{where}: devices: expected an array of tables, got "
+                          f"{type(items).__name__}")
     specs: list[DeviceSpec] = []
     seen_ids: dict[str, int] = {}
     seen_channels: dict[str, str] = {}
     for i, item in enumerate(items):
         path = f"devices[{i}]"
-        if not isinstance(item, Mapping):
-            raise ctx.fail(path, f"expected a table, got {type(item).__name__}")
-        spec = _parse_device(ctx, item, path, where, check_files)
+        t = Table(item, where, path)
+        spec = _parse_device(t, item, path, where, check_files)
         if spec.id in seen_ids:
-            raise ctx.fail(f"{path}.id", f"duplicate device id {spec.id!r} "
-                                         f"(also devices[{seen_ids[spec.id]}])")
+            t.fail(f"{path}.id", f"duplicate device id {spec.id!r} "
+                                 f"(also devices[{seen_ids[spec.id]}])")
         seen_ids[spec.id] = i
         for ch in spec.channels:
             if ch.name in seen_channels:
-                raise ctx.fail(f"{path}.channels", f"channel {ch.name!r} is also fed by device "
-                                                   f"{seen_channels[ch.name]!r}")
+                t.fail(f"{path}.channels", f"channel {ch.name!r} is also fed by device "
+                                           f"{seen_channels[ch.name]!r}")
             seen_channels[ch.name] = spec.id
         specs.append(spec)
     return specs
 
 
-def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
+def _parse_device(t: Table, item: Mapping[str, Any], path: str, where: str,
                   check_files: bool = True) -> DeviceSpec:
-    kind = ctx.get(item, "kind", path, str)
-    if kind not in KINDS:
-        raise ctx.fail(f"{path}.kind", f"unknown kind {kind!r} (expected one of {', '.join(KINDS)})")
-    ctx.unknown(item, _DEVICE_KEYS[kind], path)
-    dev_id = ctx.get(item, "id", path, str)
+    kind = t.get("kind")
+    t.done(variant=kind)
+    dev_id = t.get("id")
     if not dev_id.strip():
-        raise ctx.fail(f"{path}.id", "must not be empty")
-    rate = ctx.number(item, "rate_hz", path, positive=True)
-    block_size = ctx.get(item, "block_size", path, int, 100)
+        t.fail(f"{path}.id", "must not be empty")
+    rate = t.get("rate_hz")
+    block_size = t.get("block_size")
     if block_size < 1:
-        raise ctx.fail(f"{path}.block_size", f"must be >= 1, got {block_size}")
-    family = "serial" if kind in ("serial", "sim_serial") else "can"
-    kw: dict[str, Any] = {"frames": ctx.get(item, "frames", path, bool, False)}
-    if kind in ("sim_serial", "sim_can"):
-        pace = ctx.number(item, "pace", path, None, positive=True)
-        kw["pace"] = pace
+        t.fail(f"{path}.block_size", f"must be >= 1, got {block_size}")
+    family = "serial" if kind in _SERIAL else "can"
+    kw: dict[str, Any] = {"frames": t.get("frames")}
+    if kind in _SIM:
+        kw["pace"] = t.get("pace")
     if family == "serial":
         if kind == "serial":
-            kw["port"] = ctx.get(item, "port", path, str)
-        kw["baudrate"] = ctx.get(item, "baudrate", path, int, 115200)
+            kw["port"] = t.get("port")
+        kw["baudrate"] = t.get("baudrate")
         if kw["baudrate"] < 1:
-            raise ctx.fail(f"{path}.baudrate", f"must be >= 1, got {kw['baudrate']}")
-        protocol = ctx.get(item, "protocol", path, str)
-        if protocol not in PROTOCOLS:
-            raise ctx.fail(f"{path}.protocol", f"unknown protocol {protocol!r} "
-                                               f"(expected one of {', '.join(PROTOCOLS)})")
+            t.fail(f"{path}.baudrate", f"must be >= 1, got {kw['baudrate']}")
+        protocol = t.get("protocol")
         kw["protocol"] = protocol
         for key, proto in _PROTOCOL_KEYS.items():
             if key in item and proto != protocol:
-                raise ctx.fail(f"{path}.{key}", f"only for protocol {proto!r} (this device: "
-                                                f"{protocol!r})")
-        kw["max_line"] = ctx.get(item, "max_line", path, int, 256)
+                t.fail(f"{path}.{key}", f"only for protocol {proto!r} (this device: "
+                                        f"{protocol!r})")
+        kw["max_line"] = t.get("max_line")
         if kw["max_line"] < 8:
-            raise ctx.fail(f"{path}.max_line", f"must be >= 8, got {kw['max_line']}")
+            t.fail(f"{path}.max_line", f"must be >= 8, got {kw['max_line']}")
     else:
-        default_if = "virtual" if kind == "sim_can" else ...
-        default_ch = f"bridgeid-{dev_id}" if kind == "sim_can" else ...
-        kw["interface"] = ctx.get(item, "interface", path, str, default_if)
-        kw["can_channel"] = ctx.get(item, "channel", path, str, default_ch)
-        kw["bitrate"] = ctx.get(item, "bitrate", path, int, None)
-        dbc = ctx.get(item, "dbc", path, str, DEFAULT_DBC)
-        dbc_path = Path(dbc)
+        sim = kind == "sim_can"
+        kw["interface"] = t.get("interface", default="virtual" if sim else ...)
+        kw["can_channel"] = t.get("channel", default=f"bridgeid-{dev_id}" if sim else ...)
+        kw["bitrate"] = t.get("bitrate")
+        dbc_path = Path(t.get("dbc"))
         if not dbc_path.is_absolute():
             dbc_path = Path(where).parent / dbc_path
         if check_files and not dbc_path.is_file():
-            raise ctx.fail(f"{path}.dbc", f"DBC file {str(dbc_path)!r} not found")
+            t.fail(f"{path}.dbc", f"DBC file {str(dbc_path)!r} not found")
         kw["dbc"] = str(dbc_path)
-        opts = ctx.get(item, "bus_options", path, dict, {})
+        opts = t.get("bus_options")
         for key, value in opts.items():
             if not isinstance(value, (str, int, float, bool)):
-                raise ctx.fail(f"{path}.bus_options.{key}", "expected a string, number or bool, "
-                                                            f"got {type(value).__name__}")
+                t.fail(f"{path}.bus_options.{key}", "expected a string, number or bool, "
+                                                    f"got {type(value).__name__}")
         kw["bus_options"] = dict(opts)
-    raw_channels = ctx.get(item, "channels", path, list, what="array of tables")
+    raw_channels = t.get("channels")
     if not raw_channels:
-        raise ctx.fail(f"{path}.channels", "needs at least one channel")
+        t.fail(f"{path}.channels", "needs at least one channel")
     default_unit = _default_unit(family, kw, check_files)
-    channels = tuple(_parse_channel(ctx, c, f"{path}.channels[{j}]", family, default_unit)
+    channels = tuple(_parse_channel(Table(c, where, f"{path}.channels[{j}]"), c, family,
+                                    default_unit)
                      for j, c in enumerate(raw_channels))
     if family == "serial":
         kw["serial_format"] = serial_formats.device_format(
             item, where, path, kw["protocol"], [ch.head for ch in channels], kind == "sim_serial")
-    _check_channels(ctx, channels, path, family, kw.get("protocol", ""),
+    _check_channels(t, channels, path, family, kw.get("protocol", ""),
                     kw.get("dbc", "") if check_files else "", rate)
     return DeviceSpec(id=dev_id, kind=kind, rate_hz=rate, block_size=block_size,
                       channels=channels, **kw)
@@ -335,69 +340,67 @@ def _default_unit(family: str, kw: Mapping[str, Any], check_files: bool) -> Devi
     return dbc_units(kw["dbc"]) if check_files else no_device_unit
 
 
-def _parse_channel(ctx: _Ctx, item: Any, path: str, family: str,
+def _parse_channel(t: Table, item: Mapping[str, Any], family: str,
                    default_unit: DeviceUnit) -> ChannelSpec:
-    if not isinstance(item, Mapping):
-        raise ctx.fail(path, f"expected a table, got {type(item).__name__}")
-    ctx.unknown(item, _CHANNEL_KEYS[family], path)
-    name = ctx.get(item, "name", path, str)
+    t.done(variant=family)
+    path = t.path
+    name = t.get("name")
     if not _CHANNEL_RE.match(name):
-        raise ctx.fail(f"{path}.name", f"channel name {name!r} is not '<quantity>:<id>' "
-                                       "(e.g. 'w:s4')")
-    scale = ctx.number(item, "scale", path, 1.0)
+        t.fail(f"{path}.name", f"channel name {name!r} is not '<quantity>:<id>' (e.g. 'w:s4')")
+    scale = t.get("scale")
     if scale == 0.0:
-        raise ctx.fail(f"{path}.scale", "must not be 0")
-    offset = ctx.number(item, "offset", path, 0.0)
+        t.fail(f"{path}.scale", "must not be 0")
+    offset = t.get("offset")
     rng = None
     if "range" in item:
         r = item["range"]
         if (not isinstance(r, list) or len(r) != 2
                 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in r)):
-            raise ctx.fail(f"{path}.range", f"expected [lo, hi] numbers, got {r!r}")
+            t.fail(f"{path}.range", f"expected [lo, hi] numbers, got {r!r}")
         lo, hi = float(r[0]), float(r[1])
         if not lo < hi:
-            raise ctx.fail(f"{path}.range", f"needs lo < hi, got {r!r}")
+            t.fail(f"{path}.range", f"needs lo < hi, got {r!r}")
         rng = (lo, hi)
     if not name.startswith("axle:"):
-        cu = channel_unit(item, ctx.where, path, name, UNITS_BY_PREFIX.get(name.split(":")[0], ""),
+        cu = channel_unit(item, t.where, path, name, UNITS_BY_PREFIX.get(name.split(":")[0], ""),
                           scale if "scale" in item else None, offset, default_unit)
         scale, offset, label, unit = cu.scale, cu.offset, cu.label, cu.unit
     else:
-        label, unit = ctx.get(item, "units", path, str, ""), ""
+        label, unit = t.get("units"), ""
     kw: dict[str, Any] = {}
     if family == "serial":
-        head = ctx.get(item, "head", path, int, 0)
+        head = t.get("head")
         if not 0 <= head <= 255:
-            raise ctx.fail(f"{path}.head", f"must be 0..255, got {head}")
+            t.fail(f"{path}.head", f"must be 0..255, got {head}")
         kw["head"] = head
     else:
-        kw["message"] = ctx.get(item, "message", path, str)
-        kw["signal"] = ctx.get(item, "signal", path, str)
-        kw["counter"] = ctx.get(item, "counter", path, str, "")
-        kw["period_ms"] = ctx.number(item, "period_ms", path, None, positive=True)
+        kw["message"] = t.get("message")
+        kw["signal"] = t.get("signal")
+        kw["counter"] = t.get("counter")
+        kw["period_ms"] = t.get("period_ms")
     return ChannelSpec(name=name, scale=scale, offset=offset, range=rng, units=label, unit=unit,
                        **kw)
 
 
-def _check_channels(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str, family: str,
+def _check_channels(ctx: Table, channels: tuple[ChannelSpec, ...], path: str, family: str,
                     protocol: str, dbc: str, rate_hz: float) -> None:
     names: dict[str, int] = {}
     for j, ch in enumerate(channels):
         if ch.name in names:
-            raise ctx.fail(f"{path}.channels[{j}].name", f"duplicate channel {ch.name!r}")
+            raise ctx.error(f"{path}.channels[{j}].name", f"duplicate channel {ch.name!r}")
         names[ch.name] = j
     if family == "serial":
         heads: dict[int, int] = {}
         for j, ch in enumerate(channels):
             if ch.is_event:
-                raise ctx.fail(f"{path}.channels[{j}].name", "serial devices feed sample "
+                raise ctx.error(f"{path}.channels[{j}].name", "serial devices feed sample "
                                                              "channels only")
             if ch.head in heads:
-                raise ctx.fail(f"{path}.channels[{j}].head", f"head {ch.head} already used by "
+                raise ctx.error(f"{path}.channels[{j}].head", f"head {ch.head} already used by "
                                                              f"channels[{heads[ch.head]}]")
             heads[ch.head] = j
         if protocol in ("plain", "plain_ts") and len(channels) != 1:
-            raise ctx.fail(f"{path}.channels", f"protocol {protocol!r} carries one channel, "
+            raise ctx.error(f"{path}.channels", f"protocol {protocol!r} carries one channel, "
                                                f"got {len(channels)}")
         return
     can_timing.check_timing_keys(ctx, channels, path)
@@ -408,15 +411,15 @@ def _check_channels(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str, fam
     try:
         db = load_dbc(dbc)
     except Exception as exc:  # cantools raises its own parse errors
-        raise ctx.fail(f"{path}.dbc", f"cannot load DBC {dbc!r}: {exc}") from exc
+        raise ctx.error(f"{path}.dbc", f"cannot load DBC {dbc!r}: {exc}") from exc
     for j, ch in enumerate(channels):
         try:
             msg = db.get_message_by_name(ch.message)
         except KeyError:
-            raise ctx.fail(f"{path}.channels[{j}].message",
+            raise ctx.error(f"{path}.channels[{j}].message",
                            f"no message {ch.message!r} in {dbc}") from None
         if ch.signal not in {s.name for s in msg.signals}:
-            raise ctx.fail(f"{path}.channels[{j}].signal",
+            raise ctx.error(f"{path}.channels[{j}].signal",
                            f"no signal {ch.signal!r} in message {ch.message!r} of {dbc}")
     can_timing.check_timing(ctx, db, channels, path, rate_hz)
 

@@ -209,6 +209,16 @@ def unknown_key(name: str, allowed: list[str], header: str) -> str:
     return f"unknown key{hint} (allowed in {header}: {listing})"
 
 
+def unknown_choice(name: str, value: Any, choices: tuple) -> str:
+    """The reason for a value not allowed: the closest allowed one and the allowed values."""
+    listing = ", ".join(map(repr, choices))
+    if not isinstance(value, str):
+        return f"expected one of {listing}, got {value!r}"
+    close = difflib.get_close_matches(value, [str(c) for c in choices], n=1, cutoff=0.6)
+    hint = f"; did you mean {close[0]!r}?" if close else ""
+    return f"unknown {name} {value!r}{hint} (expected one of {listing})"
+
+
 # ---- quantities written with their unit -----------------------------------------------------
 
 #: Notes for the user collected while a site file is read (a quantity converted to SI)

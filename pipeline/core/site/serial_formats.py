@@ -64,7 +64,8 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
-from pipeline.core.site.table import NUM, Table
+from pipeline.core.site.schema import NUM, Key, declare
+from pipeline.core.site.table import Table
 
 CHECKSUMS = {"none": 0, "xor": 1, "sum8": 1, "crc8": 1, "crc16_modbus": 2}
 PRESETS = ("optoncdt",)
@@ -72,6 +73,29 @@ PRESETS = ("optoncdt",)
 OPTONCDT_MAX = 65520
 _NUMBER = {".": r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?",
            ",": r"[+-]?(?:\d+(?:,\d*)?|,\d+)(?:[eE][+-]?\d+)?"}
+
+
+FRAME = declare(
+    "devices.frame", "A fixed-length binary frame (`protocol = \"frame\"`); it needs sync "
+    "bytes, flag bits or a checksum to find its start.",
+    Key("length", int, unit="byte", doc="bytes per frame, 1..256"),
+    Key("sync", list, [], doc="bytes at the frame's start, 0..255 each"),
+    Key("flag_mask", int, 0, doc="high bits of every byte that are flags: 0, 0x80, 0xC0, 0xE0, "
+        "0xF0"),
+    Key("flags", list, [], doc="per byte, the flag bits it must carry (with flag_mask)"),
+    Key("checksum", str, "none", choices=tuple(CHECKSUMS), doc="in the last byte(s)"),
+    Key("checksum_start", int, None, default_doc="after sync", doc="first byte covered"),
+    Key("fields", list, doc="the fields ([[devices.frame.fields]]); field k feeds head k"),
+)
+FIELD = declare(
+    "devices.frame.fields", "One integer field of a frame.",
+    Key("offset", int, unit="byte", doc="byte offset in the frame"),
+    Key("width", int, unit="byte", doc="bytes (≤ 48 data bits)"),
+    Key("signed", bool, False, doc="two's complement over the field's data bits"),
+    Key("byte_order", str, "little", doc="'little' or 'big'"),
+    Key("error_above", NUM, None, doc="raw values above are device error codes (alarm)"),
+    array=True,
+)
 
 
 @dataclass(frozen=True)
@@ -193,15 +217,15 @@ def parse_ascii(item: dict[str, Any], where: str, path: str, n_channels: int,
                 simulated: bool) -> AsciiFormat:
     """Validate the ``ascii`` keys of a device table (unknown keys are checked by the caller)."""
     t = Table(item, where, path)
-    pattern = t.get("pattern", str)
+    pattern = t.get("pattern")
     try:
         rx = re.compile(pattern.encode("utf-8"))
     except re.error as exc:
         t.fail(t.key("pattern"), f"not a valid regular expression: {exc}")
-    decimal = t.get("decimal", str, ".")
+    decimal = t.get("decimal")
     if decimal not in _NUMBER:
         t.fail(t.key("decimal"), f'must be "." or ",", got {decimal!r}')
-    ts = t.get("timestamp_group", int, None)
+    ts = t.get("timestamp_group")
     n = rx.groups
     if ts is not None and not 1 <= ts <= n:
         t.fail(t.key("timestamp_group"), f"must be a group of the pattern (1..{n}), got {ts}")
@@ -211,11 +235,12 @@ def parse_ascii(item: dict[str, Any], where: str, path: str, n_channels: int,
                                  f"timestamp_group) for {n_channels} channel(s); each value "
                                  "group feeds the channel with head = its index (0-based); "
                                  "write (?:...) for a group that is not a value")
-    term = t.get("terminator", str, "")
+    term = t.get("terminator")
     if term and (len(term.encode("utf-8")) > 1 or term.isalnum() or term in ".,+-"):
         t.fail(t.key("terminator"), f"must be one punctuation byte such as ';', got {term!r}")
-    sim_format = t.get("sim_format", str, "")
-    fmt = AsciiFormat(pattern, decimal, ts, term, sim_format, n)
+    sim_format = t.get("sim_format")
+    fmt = AsciiFormat(pattern=pattern, decimal=decimal, timestamp_group=ts, terminator=term,
+                      sim_format=sim_format, n_groups=n)
     if simulated and not sim_format:
         t.fail(t.key("sim_format"), "missing required key (what the simulated device prints, "
                                     "e.g. '{0} mm\\r\\n')")
@@ -249,11 +274,11 @@ def _check_sim_format(t: Table, fmt: AsciiFormat, rx: re.Pattern) -> None:
 def parse_frame(raw: Any, where: str, path: str) -> FrameFormat:
     """Validate a ``[devices.frame]`` table into a :class:`FrameFormat`."""
     t = Table(raw, where, path)
-    length = t.get("length", int)
+    length = t.get("length")
     if not 1 <= length <= 256:
         t.fail(t.key("length"), f"must be 1..256 bytes, got {length}")
     sync = bytes(_bytes(t, "sync", []))
-    flag_mask = t.get("flag_mask", int, 0)
+    flag_mask = t.get("flag_mask")
     if flag_mask not in (0, 0x80, 0xC0, 0xE0, 0xF0):
         t.fail(t.key("flag_mask"), f"must be the high bits of a byte (0, 0x80, 0xC0, 0xE0, "
                                    f"0xF0), got {flag_mask:#x}")
@@ -265,10 +290,7 @@ def parse_frame(raw: Any, where: str, path: str) -> FrameFormat:
     for i, f in enumerate(flags):
         if f & ~flag_mask:
             t.fail(f"{t.key('flags')}[{i}]", f"{f:#x} has bits outside flag_mask {flag_mask:#x}")
-    checksum = t.get("checksum", str, "none")
-    if checksum not in CHECKSUMS:
-        t.fail(t.key("checksum"), f"unknown checksum {checksum!r} (expected one of "
-                                  f"{', '.join(CHECKSUMS)})")
+    checksum = t.get("checksum")
     ck_width = CHECKSUMS[checksum]
     start = t.get("checksum_start", int, len(sync))
     body_end = length - ck_width
@@ -289,7 +311,8 @@ def parse_frame(raw: Any, where: str, path: str) -> FrameFormat:
                 t.fail(f"{t.key('fields')}[{k}].offset", f"byte {b} is also in fields[{used[b]}]")
             used[b] = k
     t.done()
-    return FrameFormat(length, fields, sync, flag_mask, flags, checksum, start)
+    return FrameFormat(length=length, fields=fields, sync=sync, flag_mask=flag_mask,
+                       flags=flags, checksum=checksum, checksum_start=start)
 
 
 def _bytes(t: Table, key: str, default: list) -> list[int]:
@@ -301,18 +324,19 @@ def _bytes(t: Table, key: str, default: list) -> list[int]:
 
 
 def _field(t: Table, lo: int, hi: int, bits: int) -> FrameField:
-    offset = t.get("offset", int)
-    width = t.get("width", int)
+    offset = t.get("offset")
+    width = t.get("width")
     if width < 1 or width * bits > 48:
         t.fail(t.key("width"), f"must be 1..{48 // bits} bytes ({bits} data bits each), "
                                f"got {width}")
     if offset < lo or offset + width > hi:
         t.fail(t.key("offset"), f"bytes {offset}..{offset + width - 1} are outside the data "
                                 f"bytes {lo}..{hi - 1} (between sync and checksum)")
-    signed = t.get("signed", bool, False)
-    order = t.get("byte_order", str, "little")
+    signed = t.get("signed")
+    order = t.get("byte_order")
     if order not in ("little", "big"):
         t.fail(t.key("byte_order"), f'must be "little" or "big", got {order!r}')
-    err = t.get("error_above", NUM, None)
+    err = t.get("error_above")
     t.done()
-    return FrameField(offset, width, signed, order, None if err is None else int(err))
+    return FrameField(offset=offset, width=width, signed=signed, byte_order=order,
+                      error_above=None if err is None else int(err))

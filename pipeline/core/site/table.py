@@ -18,6 +18,7 @@ from pipeline.core.site.schema import (
     note,
     quantity,
     spec_for,
+    unknown_choice,
     unknown_key,
 )
 
@@ -107,8 +108,7 @@ class Table:
                 in_range(self, self.key(name), value, decl.range, unit)
             value = float(value) if float in kinds else value
         if decl is not None and decl.choices and value not in decl.choices:
-            self.fail(self.key(name), f"expected one of {', '.join(map(repr, decl.choices))}, "
-                      f"got {value!r}")
+            self.fail(self.key(name), unknown_choice(name, value, decl.choices))
         return value
 
     def given_as_quantity(self, name: str) -> bool:
