@@ -95,3 +95,78 @@ def test_a_site_without_units_has_no_notes_and_its_values_are_unchanged():
     assert site.notes == ()
     assert site.vehicles[0].speed == 50.0 and isinstance(site.vehicles[0].speed, float)
     assert site.structure.supports[0].x == 0.0 and site.structure.damping_ratio == 0.02
+
+
+# ---- the schema itself and the reference page -----------------------------------------------
+
+def test_the_committed_reference_page_is_the_schema_s():
+    from pathlib import Path
+
+    from pipeline.core.site.reference import render
+
+    page = Path(__file__).resolve().parents[1] / "docs" / "site-file.md"
+    assert page.read_text(encoding="utf-8") == render(), (
+        "docs/site-file.md is stale: python -m pipeline.core.site.reference > docs/site-file.md")
+
+
+def test_the_reference_command_writes_the_page(capsys):
+    from pipeline.core.site.reference import main, render
+
+    assert main() == 0
+    out = capsys.readouterr().out
+    assert out == render()
+    for header in ("## Top level", "## `[[vehicles.axles]]`", "## `[[devices]]`",
+                   "## `[zenoh.tls]`", "## `[import.columns.<column>]`", "## `[simulation]`"):
+        assert header in out
+    assert "| `speed` | number | m/s | **required** | [0.01, 100]; > 0 |" in out
+
+
+def test_every_declared_unit_is_one_pint_reads():
+    from pipeline.core.site.schema import SCHEMA, quantity
+
+    for spec in SCHEMA.values():
+        for k in spec.keys:
+            if k.unit:
+                assert quantity(f"1 {k.unit}", k.unit) == pytest.approx(1.0), (spec.name, k)
+
+
+@pytest.mark.parametrize("table, settings", [
+    ("logging", "pipeline.core.site.logs:LoggingSettings"),
+    ("simulation", "pipeline.core.site.simulation:SimulationOptions"),
+    ("identify", "pipeline.core.site.identify:IdentifyOptions"),
+    ("live_view", "pipeline.core.site.live_view:LiveViewSettings"),
+    ("import", "pipeline.core.site.imports:ImportSettings"),
+    ("zenoh", "pipeline.core.site.transport:ZenohSettings"),
+    ("structure", "pipeline.core.site.config:Structure"),
+    ("sensors", "pipeline.core.site.config:SensorSpec"),
+    ("devices", "pipeline.core.site.devices:DeviceSpec"),
+    ("devices.frame.fields", "pipeline.core.site.serial_formats:FrameField"),
+])
+def test_declared_defaults_are_the_settings_defaults(table, settings):
+    import dataclasses
+    import importlib
+
+    from pipeline.core.site.schema import REQUIRED, SCHEMA
+
+    module, name = settings.split(":")
+    cls = getattr(importlib.import_module(module), name)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    defaults = {n: (f.default if f.default is not dataclasses.MISSING else f.default_factory())
+                for n, f in fields.items() if f.default is not dataclasses.MISSING
+                or f.default_factory is not dataclasses.MISSING}
+    compared = 0
+    for k in SCHEMA[table].keys:
+        if k.name in defaults and k.default is not REQUIRED and k.default is not None:
+            want = defaults[k.name]
+            got = tuple(k.default) if isinstance(want, tuple) else k.default
+            assert got == want, (table, k.name)
+            compared += 1
+    assert compared >= 1
+
+
+def test_a_key_read_but_not_declared_is_a_programming_error():
+    from pipeline.core.site.schema import SchemaError
+    from pipeline.core.site.table import Table
+
+    with pytest.raises(SchemaError, match="'timezone' of \\[import\\] is read but not declared"):
+        Table({}, "site.toml", "import").get("timezone", str, None)
