@@ -141,7 +141,7 @@ class Run:
         return child
 
     def start_acquisition(self) -> AcquisitionService:
-        self.acq = AcquisitionService(self.site, ZenohSettings("peer", (), (self.listen,)),
+        self.acq = AcquisitionService(self.site, ZenohSettings(mode="peer", connect=(self.listen,)),
                                       adapters=self.adapters, recorder=self.recorder)
         first = self.acq.specs[0].channels[0].name
         assert self.acq.publisher.wait_for_subscribers("raw", first, timeout=20.0)

@@ -25,8 +25,9 @@ DT = 1.0 / RATE
 
 
 def _vehicle(offsets, speed=13.7, entry=1.23) -> Vehicle:
-    return Vehicle("T", speed, entry, 1.0,
-                   tuple(Axle(f"a{k}", 1e5, o) for k, o in enumerate(offsets)))
+    return Vehicle(id="T", speed=speed, entry_time=entry, lateral_factor=1.0,
+                   axles=tuple(Axle(id=f"a{k}", load=1e5, offset=o)
+                               for k, o in enumerate(offsets)))
 
 
 def _hits(vehicle: Vehicle, xs, phase: float = 0.0) -> np.ndarray:

@@ -418,7 +418,7 @@ def test_a_running_pipeline_rejects_hostile_events_and_identifies_the_next_passa
                      data={"speed": 5.0, "entry_time_ns": 10**40})]
     try:
         assert child.ready.wait(60.0), child.lines[-5:]
-        with Publisher(ZenohSettings("peer", (), (listen,)), site.name) as pub:
+        with Publisher(ZenohSettings(mode="peer", connect=(listen,)), site.name) as pub:
             assert pub.wait_for_subscribers("raw", "w:s1", timeout=20.0)
             block = 25
             blocks = [SampleBlock("w:s1", t0_ns + round(i * 1e9 / rate), rate, w[i:i + block],

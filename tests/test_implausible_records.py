@@ -114,3 +114,25 @@ def test_a_vehicle_declared_outside_the_record_is_named(passage):
     late = replace(site, vehicles=(replace(site.vehicles[0], entry_time=1000.0),))
     with pytest.raises(DataError, match=r"from 1000 s .* outside the record \(-3 … "):
         identify_passage(late, t, ch)
+
+
+def test_a_speed_in_km_h_is_not_taken_for_a_reversed_channel():
+    """On the seed's five-span bridge, 20 km/h written as 20 (m/s) places the window so that
+    the integral over it has the wrong sign: the advice is the speed, not a negative scale,
+    which is kept for a record that really is reversed."""
+    from pathlib import Path
+
+    import pipeline
+
+    text = (Path(pipeline.__file__).parent / "sites" / "a2_span4.toml").read_text()
+    assert text.count("speed = 5.5556") == 2
+    site = parse_site(text, "a2.toml")
+    rec = simulate_site(site, SimulationOptions(rate_hz=100.0, pre=5.0, noise_std=2e-5, seed=1))
+    ch = dict(rec.channels)
+    wrong = parse_site(text.replace("speed = 5.5556", "speed = 20.0"), "a2.toml")
+    with pytest.raises(IdentifiabilityError, match="opposite sign") as err:
+        identify_passage(wrong, rec.t, ch)
+    assert "speed" in str(err.value) and "negative scale" not in str(err.value)
+    with pytest.raises(IdentifiabilityError, match="opposite sign") as err:
+        identify_passage(site, rec.t, {**ch, "w:s4": -np.asarray(ch["w:s4"])})
+    assert "a reversed channel needs a negative scale" in str(err.value)

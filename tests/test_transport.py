@@ -29,8 +29,8 @@ WHERE = "sites/a9.toml"
 def test_parse_zenoh_valid() -> None:
     s = tr.parse_zenoh({"mode": "peer", "listen": ["tcp/127.0.0.1:7447"],
                         "connect": ["tcp/127.0.0.1:7448", "tcp/[::1]:7449"]}, WHERE)
-    assert s == tr.ZenohSettings("peer", ("tcp/127.0.0.1:7447",),
-                                 ("tcp/127.0.0.1:7448", "tcp/[::1]:7449"))
+    assert s == tr.ZenohSettings(mode="peer", listen=("tcp/127.0.0.1:7447",),
+                                 connect=("tcp/127.0.0.1:7448", "tcp/[::1]:7449"))
     c = tr.parse_zenoh({"mode": "client", "connect": ["tcp/10.1.2.3:7447"]}, WHERE)
     assert c.mode == "client" and c.listen == ()
 

@@ -28,4 +28,4 @@ def pipeline_settings(site: SiteConfig, listen: list[str] | None,
     if site.zenoh is not None:
         check_endpoints(site.zenoh.mode, site.zenoh.listen, site.zenoh.connect, site.path)
         return site.zenoh
-    return ZenohSettings("peer", ("tcp/127.0.0.1:7447",), ())
+    return ZenohSettings(mode="peer", listen=("tcp/127.0.0.1:7447",))

@@ -193,7 +193,7 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
             # The child has read its site file: remove the folder now, so a parent killed
             # later (SIGKILL runs no `finally`) leaves nothing behind in the temp directory.
             shutil.rmtree(tmp, ignore_errors=True)
-            acq = AcquisitionService(site, ZenohSettings("peer", (), (listen,)),
+            acq = AcquisitionService(site, ZenohSettings(mode="peer", connect=(listen,)),
                                      adapters=adapters, on_status=on_status)
             try:
                 first = acq.specs[0].channels[0].name

@@ -7,7 +7,7 @@ suspects (``bridgeid identify --strict`` makes a warning exit 3). docs/method.md
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -53,12 +53,16 @@ def check_physical_range(t: np.ndarray, channels: dict[str, np.ndarray]) -> None
 
 
 def check_load_is_seen(names: list[str], W: np.ndarray, W_std: np.ndarray,
-                       A: np.ndarray) -> None:
+                       A: np.ndarray,
+                       reversed_records: Callable[[], Sequence[bool]] | None = None) -> None:
     """The response integrals must show the load: Wᵢ = Aᵢ·c with the flexibility c = 1/EI
     significantly > 0 (weighted least squares, σ_Wᵢ), and 1/c a stiffness a bridge can have
     (:data:`PLAUSIBLE_EI`; the design value is :func:`plausibility_warnings`' concern).
     Raises IdentifiabilityError when the channels are flat, carry only noise, respond with the
-    opposite sign of the model's, or by orders of magnitude more or less than any bridge."""
+    opposite sign of the model's, or by orders of magnitude more or less than any bridge.
+    reversed_records: called only for responses of the wrong sign: per channel, whether the
+    record itself points against the model (only then is a reversed channel, a negative scale,
+    the advice; else the declared passage)."""
     listing = ", ".join(f"{n}: W0 = {w:.4g} ± {s:.2g}" for n, w, s in zip(names, W, W_std))
     if not np.any(W):
         raise IdentifiabilityError(f"every response channel is zero over the window ({listing}): "
@@ -75,6 +79,12 @@ def check_load_is_seen(names: list[str], W: np.ndarray, W_std: np.ndarray,
         raise IdentifiabilityError(
             f"the response integrals are not distinguishable from their noise ({listing}; "
             f"1/EI = {c:.3g} ± {c_std:.2g}): the load is not seen in this window")
+    if c < 0 and reversed_records is not None and not any(reversed_records()):
+        raise IdentifiabilityError(
+            f"the measured response integrals have the opposite sign of the model's for this "
+            f"load ({listing}), yet every record moves in the model's direction: the window "
+            "placed by the declared passage misses the load -- check the vehicles' speed (m/s; "
+            "a speed in km/h is written with its unit, speed = \"20 km/h\") and entry_time")
     if c < 0:
         raise IdentifiabilityError(
             f"the measured response has the opposite sign of the model's for this load "

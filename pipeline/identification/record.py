@@ -181,6 +181,20 @@ def _build_parameters(site: SiteConfig, beam) -> list[Parameter]:
     return out
 
 
+def _records_reversed(beam, lines, responses, channels, quiet) -> list[bool]:
+    """Per response channel: does the record's largest excursion from its quiet baseline point
+    against the largest response of its influence line? A reversed channel does; a record
+    whose declared passage is misplaced (a speed in km/h read as m/s) does not."""
+    xs = np.linspace(float(beam.nodes[0]), float(beam.nodes[-1]), 401)
+    out = []
+    for ln, (_, name) in zip(lines, responses):
+        il = ln(beam, xs)
+        y = np.asarray(channels[name], dtype=float)
+        d = y - float(np.median(y[quiet]))
+        out.append(bool(np.sign(d[np.argmax(np.abs(d))]) == -np.sign(il[np.argmax(np.abs(il))])))
+    return out
+
+
 def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
                      window: Window | None = None,
                      modal_terms: tuple[int, ...] = MODAL_TERMS) -> Identification:
@@ -230,7 +244,9 @@ def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
                   for ln in lines])
     A_std = load_uncertainty(beam, lines, histories, pulse_std, w, t, quiet, channels)
 
-    check_load_is_seen([name for _, name in responses], W, W_std, A)
+    check_load_is_seen([name for _, name in responses], W, W_std, A,
+                       reversed_records=lambda: _records_reversed(beam, lines, responses,
+                                                                  channels, quiet))
 
     rigid = all(s.k_v is None and s.k_r is None for s in site.structure.supports)
     EI, EI_std, chi2, dof, method, params, bias = _estimate(site, beam, sensors, loads, A, A_std,

@@ -158,8 +158,9 @@ def field_passage(seed: int, *, lane: int | None = None, other_rate: float = 0.1
     other = bool(rng.uniform() < other_rate)
     if other:
         other_lane = LANES[1] if lane_y == LANES[0] else LANES[0]
-        v2 = Vehicle("X", float(rng.uniform(12.0, 22.0)), float(rng.uniform(-0.2, 0.6)), 1.0,
-                     tuple(replace(a, id=f"X{a.id}") for a in true.vehicles[0].axles[:2]))
+        v2 = Vehicle(id="X", speed=float(rng.uniform(12.0, 22.0)),
+                     entry_time=float(rng.uniform(-0.2, 0.6)), lateral_factor=1.0,
+                     axles=tuple(replace(a, id=f"X{a.id}") for a in true.vehicles[0].axles[:2]))
         total = total + response(v2, other_lane)
     gauge_factor = GAUGE_FACTORS
     offset = rng.normal(0.0, 5e-6, len(y))

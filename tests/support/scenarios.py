@@ -137,10 +137,11 @@ def simulate(name: str, seed: int) -> Scenario:
         opts = _opts(seed, sensor_errors={"s2": SensorErrors(noise_std=NOISE, lag=lag)})
     elif name == "other_traffic":
         v = declared.vehicles[0]
-        extra = Vehicle("X", float(rng.uniform(10.0, 20.0)), float(v.entry_time
-                                                                   + rng.uniform(0.8, 2.5)),
-                        1.0, (replace(v.axles[0], id="Xa1", load=float(rng.uniform(0.8e5,
-                                                                                   1.2e5))),))
+        speed = float(rng.uniform(10.0, 20.0))  # drawn in this order: the scenarios' seeds
+        entry = float(v.entry_time + rng.uniform(0.8, 2.5))
+        load = float(rng.uniform(0.8e5, 1.2e5))
+        extra = Vehicle(id="X", speed=speed, entry_time=entry, lateral_factor=1.0,
+                        axles=(replace(v.axles[0], id="Xa1", load=load),))
         kw["vehicles"] = [v, extra]
     else:
         raise KeyError(f"unknown scenario {name!r}")

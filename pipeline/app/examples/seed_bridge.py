@@ -23,10 +23,12 @@ TERMS = (1, 2, 4, 6, 10, 20, 50)
 
 def trucks(speed_kmh: float, arrangement: str) -> list[Vehicle]:
     v = speed_kmh / 3.6
-    axles = lambda p: (Axle(f"{p}a1", 152000.0, 0.0), Axle(f"{p}a2", 257000.0, 4.5))
+    axles = lambda p: (Axle(id=f"{p}a1", load=152000.0, offset=0.0),  # noqa: E731
+                       Axle(id=f"{p}a2", load=257000.0, offset=4.5))
     second_entry = 5.0 + (33.0 / v if arrangement == "one behind the other" else 0.0)
-    return [Vehicle("T1", v, 5.0, 1.0, axles("T1")), Vehicle("T2", v, second_entry, 1.0,
-                                                                axles("T2"))]
+    return [Vehicle(id="T1", speed=v, entry_time=5.0, lateral_factor=1.0, axles=axles("T1")),
+            Vehicle(id="T2", speed=v, entry_time=second_entry, lateral_factor=1.0,
+                    axles=axles("T2"))]
 
 
 def run(noise_std: float = 0.0, seed: int = 0) -> list[dict]:

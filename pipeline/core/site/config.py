@@ -136,7 +136,7 @@ class SensorSpec:
         return ("w:" if self.quantity == "displacement" else "e:") + self.id
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class SiteConfig:
     path: str
     name: str
