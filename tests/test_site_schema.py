@@ -170,3 +170,25 @@ def test_a_key_read_but_not_declared_is_a_programming_error():
 
     with pytest.raises(SchemaError, match="'timezone' of \\[import\\] is read but not declared"):
         Table({}, "site.toml", "import").get("timezone", str, None)
+
+
+def test_identify_echoes_a_quantity_written_with_its_unit(tmp_path, capsys):
+    from pipeline.app.cli import main
+    from pipeline.core.csvdata import write_csv
+    from pipeline.sim.scenario import SimulationOptions, simulate_site
+
+    rec = simulate_site(_site("10.0", "100000.0"),
+                        SimulationOptions(rate_hz=100.0, pre=3.0, noise_std=1e-6, seed=3))
+    write_csv(tmp_path / "rec.csv", rec.t, dict(rec.channels))
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(SITE.format(speed='"36 km/h"', load='"100 kN"'))
+    capsys.readouterr()
+    assert main(["identify", str(tmp_path / "rec.csv"), "--config", str(cfg)]) == 0
+    out = capsys.readouterr().out
+    assert f"note: {cfg}: vehicles[0].speed = '36 km/h' read as 10 m/s" in out
+    assert f"note: {cfg}: vehicles[0].axles[0].load = '100 kN' read as 100000 N" in out
+    cfg.write_text(SITE.format(speed='"36 kN"', load="1e5"))
+    assert main(["identify", str(tmp_path / "rec.csv"), "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"bridgeid: error: {cfg}: vehicles[0].speed: expected a number in m/s")
+    assert "Traceback" not in err

@@ -13,7 +13,11 @@ from __future__ import annotations
 import json
 import signal
 
-from pipeline.app.status_lines import format_device_lines, to_terminal
+from pipeline.app.status_lines import (
+    format_device_lines,
+    print_site_notes,
+    to_terminal,
+)
 from pipeline.app.supervise import StopSignals, run_with_child_pipeline
 from pipeline.core.errors import BridgeidError
 from pipeline.core.site.config import load_site
@@ -28,6 +32,7 @@ def run_live(config: str, log_dir: str, timeout: float | None,
     the whole run (one line each), else 0. foxglove_port: the live view's port (None: the
     site's ``[live_view]``, else 8765 if free; 0: none)."""
     site = load_site(config)  # every [[devices]] problem, DBCs checked, before anything runs
+    print_site_notes(site)
     if any(d.kind.startswith("sim_") for d in site.devices):
         raise BridgeidError(f"{config}: devices: live runs real devices; this file has "
                             "simulated ones (use `bridgeid demo` or `bridgeid simulate`)")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 
 from pipeline.app.outcome import reproduced_status
+from pipeline.app.status_lines import print_site_notes
 
 
 def run(args) -> int:
@@ -15,6 +16,7 @@ def run(args) -> int:
 
     _refuse_unused_replay_options(args)
     site = load_site(args.config) if args.config else None
+    print_site_notes(site)
     if args.to is None:
         def progress(n, total):
             print(f"\rreplay: {n}/{total} messages ({n / max(total, 1):.0%})", end="",

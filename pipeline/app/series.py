@@ -23,6 +23,7 @@ from pathlib import Path
 
 from pipeline.app.manifest import ManifestRow, read_manifest
 from pipeline.app.series_worker import SeriesJob, failed_job, init_worker, run_job
+from pipeline.app.status_lines import print_site_notes
 from pipeline.core.errors import ConfigError
 from pipeline.core.site.config import SiteConfig, load_site
 from pipeline.loop.series import SeriesFit, SeriesPoint, fit_series
@@ -207,6 +208,7 @@ def run_series(manifest: str, config: str, *, json_out: str | None = None,
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers {workers}: need at least 1")
     site = load_site(config)
+    print_site_notes(site)
     rows = read_manifest(manifest, site)
     passages = run_passages(jobs_of(rows, site, diagnose), workers=workers, scheduler=scheduler)
     campaign = joint_fit(passages)

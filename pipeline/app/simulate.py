@@ -16,6 +16,7 @@ import numpy as np
 
 from acquire.can.simulated import SlcanPtyNode, encode_frames
 from acquire.serial.simulated import SimulatedSerialSensor
+from pipeline.app.status_lines import print_site_notes
 from pipeline.core.errors import ConfigError
 from pipeline.core.site.config import SiteConfig
 from pipeline.sim.scenario import SimulationOptions
@@ -86,6 +87,7 @@ def run(args) -> int:
     from pipeline.sim.scenario import simulate_site
 
     site = load_site(args.config)
+    print_site_notes(site)
     opts = site.simulation
     if args.seed is not None:
         opts = replace(opts, seed=args.seed)

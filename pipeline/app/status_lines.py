@@ -7,6 +7,13 @@ import sys
 from pathlib import Path
 
 
+def print_site_notes(site) -> None:
+    """The site file's notes (quantities written with a unit, read in SI), one line each on
+    stderr."""
+    for note in getattr(site, "notes", ()):
+        print(f"note: {note}", file=sys.stderr)
+
+
 def format_status_line(st: dict) -> str:
     """One terminal line of the pipeline's status."""
     chans = "  ".join(f"{ch} {c['rate_hz']:.0f}/s" for ch, c in sorted(st["channels"].items()))

@@ -23,7 +23,7 @@ TERMS = (1, 2, 4, 6, 10, 20, 50)
 
 def trucks(speed_kmh: float, arrangement: str) -> list[Vehicle]:
     v = speed_kmh / 3.6
-    axles = lambda p: (Axle(id=f"{p}a1", load=152000.0, offset=0.0),  # noqa: E731
+    axles = lambda p: (Axle(id=f"{p}a1", load=152000.0, offset=0.0),
                        Axle(id=f"{p}a2", load=257000.0, offset=4.5))
     second_entry = 5.0 + (33.0 / v if arrangement == "one behind the other" else 0.0)
     return [Vehicle(id="T1", speed=v, entry_time=5.0, lateral_factor=1.0, axles=axles("T1")),

@@ -19,9 +19,9 @@ from pipeline.core.site.identify import IdentifyOptions, parse_identify
 from pipeline.core.site.imports import ImportSettings, parse_import
 from pipeline.core.site.live_view import LiveViewSettings, parse_live_view
 from pipeline.core.site.logs import LoggingSettings, parse_logging
-from pipeline.core.site.simulation import SimulationOptions, parse_simulation
 from pipeline.core.site.schema import NUM, Key, collect_notes, declare
-from pipeline.core.site.table import Table, in_range, numbers
+from pipeline.core.site.simulation import SimulationOptions, parse_simulation
+from pipeline.core.site.table import Table, numbers
 from pipeline.core.site.transport import ZenohSettings, parse_zenoh
 
 

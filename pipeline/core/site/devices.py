@@ -60,7 +60,6 @@ Every error is a :class:`~pipeline.core.errors.ConfigError` naming the file (``w
 
 from __future__ import annotations
 
-import math
 import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
