@@ -89,7 +89,7 @@ def test_load_devices_toml_names_the_file(tmp_path):
     msg = str(err.value)
     assert str(p) in msg and "devices[0].channels[0].scale" in msg and "expected a number" in msg
     p.write_text("[[devices]\n")
-    with pytest.raises(ConfigError, match="invalid TOML"):
+    with pytest.raises(ConfigError, match="not valid TOML"):
         load_devices_toml(p)
 
 

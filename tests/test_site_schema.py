@@ -192,3 +192,11 @@ def test_identify_echoes_a_quantity_written_with_its_unit(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith(f"bridgeid: error: {cfg}: vehicles[0].speed: expected a number in m/s")
     assert "Traceback" not in err
+
+
+def test_an_integer_key_takes_a_whole_quantity():
+    site = _site(extra='[logging]\nrotate_bytes = "1 GiB"\nchunk_size = "64 KiB"\n')
+    assert site.logging.rotate_bytes == 2**30 and isinstance(site.logging.rotate_bytes, int)
+    assert site.logging.chunk_size == 65536
+    with pytest.raises(ConfigError, match=r"logging\.chunk_size: expected an integer, got float"):
+        _site(extra='[logging]\nchunk_size = "2.0005 kB"\n')

@@ -7,8 +7,6 @@ N/m, N m/rad, s, m/s.
 
 from __future__ import annotations
 
-import re
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -21,7 +19,14 @@ from pipeline.core.site.live_view import LiveViewSettings, parse_live_view
 from pipeline.core.site.logs import LoggingSettings, parse_logging
 from pipeline.core.site.schema import NUM, Key, collect_notes, declare
 from pipeline.core.site.simulation import SimulationOptions, parse_simulation
-from pipeline.core.site.table import Table, numbers
+from pipeline.core.site.table import (  # noqa: F401 - the limits are part of this face
+    MAX_KEY_PARTS,
+    MAX_SITE_BYTES,
+    Table,
+    numbers,
+    read_text,
+    read_toml,
+)
 from pipeline.core.site.transport import ZenohSettings, parse_zenoh
 
 
@@ -165,18 +170,11 @@ class SiteConfig:
 
 def load_site(path: str | Path) -> SiteConfig:
     """Read and validate a site TOML file."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
-    return parse_site(text, str(path))
+    return parse_site(read_text(path), str(path))
 
 
 # Limits on a site file, checked before any work (a hostile or mistyped file must not take the
-# machine): its size, the dots in one key, and physical ranges (SI) of the structure.
-MAX_SITE_BYTES = 4 * 2**20
-MAX_KEY_PARTS = 64
+# machine): its size and the dots in one key (table.py), and physical ranges (SI).
 MAX_SPANS = 200
 SPAN_RANGE_M = (0.5, 2000.0)
 MAX_ELEMENTS_PER_SPAN = 500
@@ -187,7 +185,6 @@ AXLE_LOAD_RANGE = (1.0, 1.0e7)  # N: a hand cart to 1000 t on one axle
 SPEED_RANGE = (0.01, MAX_SPEED_MS)  # m/s; the upper bound is a measured vehicle event's
 TIME_RANGE_S = 1.0e6  # |entry_time| (s from the record start): 11 days
 LATERAL_RANGE = (1e-3, 10.0)  # η
-_KEY_PART = re.compile(r"^\s*\[{0,2}([A-Za-z0-9_.\s-]*)")
 #: A road vehicle faster than this (m/s, 180 km/h) is a speed written in km/h, unless the site
 #: file says so with the unit ("72 m/s").
 ROAD_SPEED_MS = 50.0
@@ -302,31 +299,11 @@ AXLE_DETECTOR = declare(
 )
 
 
-def _check_text(text: str, where: str) -> None:
-    """Size and key-length limits, before the TOML parser (which would spend gigabytes on a
-    dotted key of 20 000 parts)."""
-    if len(text) > MAX_SITE_BYTES:
-        raise ConfigError(f"{where}: {len(text)} characters; a site file has at most "
-                          f"{MAX_SITE_BYTES} (is this the right file?)")
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        if line.count(".") > MAX_KEY_PARTS:
-            m = _KEY_PART.match(line)
-            if m and m[1].count(".") >= MAX_KEY_PARTS:
-                raise ConfigError(f"{where}: line {lineno}: a key of more than "
-                                  f"{MAX_KEY_PARTS} dotted parts")
-
-
 def parse_site(text: str, where: str = "<site config>", *, check_files: bool = True) -> SiteConfig:
     """Validate a site TOML text, every section of it; ``where`` names it in errors.
     check_files: files the site names (DBC, TLS, passwords) must exist; off for a site file
     stored in a log, which is read back on machines that do not hold them."""
-    _check_text(text, where)
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{where}: not valid TOML: {exc}") from exc
-    except RecursionError:
-        raise ConfigError(f"{where}: not valid TOML: arrays or tables nested too deeply") from None
+    raw = read_toml(text, where)
     with collect_notes() as notes:
         site = _parse(raw, text, where, check_files)
     return replace(site, notes=tuple(notes))

@@ -73,7 +73,7 @@ from pipeline.core.dbc import BRIDGEID_DBC
 from pipeline.core.errors import ConfigError
 from pipeline.core.site.channel_units import DeviceUnit, channel_unit, dbc_units, no_device_unit
 from pipeline.core.site.schema import NUM, Key, declare
-from pipeline.core.site.table import Table
+from pipeline.core.site.table import Table, read_text, read_toml
 
 KINDS = ("serial", "can", "sim_serial", "sim_can")
 PROTOCOLS = ("keyence", "plain", "plain_ts", "binary", "ascii", "frame", "optoncdt")
@@ -424,16 +424,7 @@ def _check_channels(ctx: Table, channels: tuple[ChannelSpec, ...], path: str, fa
 
 
 def load_devices_toml(path: str | Path) -> list[DeviceSpec]:
-    """Read ``[[devices]]`` from a TOML file (convenience for tools and tests)."""
-    import tomllib
-
-    p = Path(path)
-    try:
-        with p.open("rb") as f:
-            doc = tomllib.load(f)
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: invalid TOML: {exc}") from exc
-    return parse_devices(doc.get("devices", []), str(p))
-
+    """Read ``[[devices]]`` from a TOML file (convenience for tools and tests), by the site
+    file's reader (:func:`~pipeline.core.site.table.read_toml`)."""
+    raw = read_toml(read_text(path), str(path))
+    return parse_devices(raw.get("devices", []), str(path))

@@ -6,6 +6,9 @@ ranges, allowed values, quantities written with a unit). Every error is a Config
 from __future__ import annotations
 
 import math
+import re
+import tomllib
+from pathlib import Path
 from typing import Any
 
 from pipeline.core.errors import ConfigError
@@ -22,9 +25,46 @@ from pipeline.core.site.schema import (
     unknown_key,
 )
 
-__all__ = ["NUM", "Table", "in_range", "numbers"]
+__all__ = ["NUM", "Table", "in_range", "numbers", "read_text", "read_toml"]
 
 _UNSET: Any = object()
+MAX_SITE_BYTES = 4 * 2**20
+MAX_KEY_PARTS = 64
+_KEY_PART = re.compile(r"^\s*\[{0,2}([A-Za-z0-9_.\s-]*)")
+
+
+def read_text(path: str | Path) -> str:
+    """A site file's text (ConfigError ``<file>: cannot read: <why>``)."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
+
+
+def read_toml(text: str, where: str) -> dict:
+    """The TOML document of a site file's text, within the size and key limits (ConfigError
+    ``<where>: not valid TOML: <why>``)."""
+    _check_text(text, where)
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not valid TOML: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(f"{where}: not valid TOML: arrays or tables nested too deeply") from None
+
+
+def _check_text(text: str, where: str) -> None:
+    """Size and key-length limits, before the TOML parser (which would spend gigabytes on a
+    dotted key of 20 000 parts)."""
+    if len(text) > MAX_SITE_BYTES:
+        raise ConfigError(f"{where}: {len(text)} characters; a site file has at most "
+                          f"{MAX_SITE_BYTES} (is this the right file?)")
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if line.count(".") > MAX_KEY_PARTS:
+            m = _KEY_PART.match(line)
+            if m and m[1].count(".") >= MAX_KEY_PARTS:
+                raise ConfigError(f"{where}: line {lineno}: a key of more than "
+                                  f"{MAX_KEY_PARTS} dotted parts")
 
 
 class Table:
@@ -125,6 +165,8 @@ class Table:
         if isinstance(value, str):
             self.fail(self.key(name), f"expected {_expected(decl.kinds, decl.unit_text())}, "
                       f"got str {text!r} ({value})")
+        if float not in decl.kinds and float(value).is_integer():
+            value = int(value)  # "1 GiB", "500 kbit/s": a whole number of bytes, of bit/s
         note(f"{self.where}: {self.key(name)} = {text!r} read as {value:.6g} {decl.unit_text()}")
         return value
 
