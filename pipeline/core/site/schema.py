@@ -144,10 +144,12 @@ class TableSpec:
             raise SchemaError(f"key {name!r} of [{self.name}] is read but not declared in its "
                               "schema (pipeline/core/site/schema.py)") from None
 
-    def allowed(self, variant: str | None = None) -> list[str]:
-        """The keys a table of this variant takes (every key when ``variant`` is None)."""
+    def allowed(self, variant: str | None = None, raw: dict | None = None) -> list[str]:
+        """The keys a table of this variant takes (every key when ``variant`` is None); with
+        ``raw``, only those whose ``requires`` it meets (a serial protocol's own keys)."""
         return [k.name for k in self.keys
-                if variant is None or not k.when or variant in k.when]
+                if (variant is None or not k.when or variant in k.when)
+                and (raw is None or k.requires is None or raw.get(k.requires[0]) == k.requires[1])]
 
     @property
     def header(self) -> str:
@@ -203,7 +205,7 @@ def unit_text(unit: str) -> str:
 
 def unknown_key(name: str, allowed: list[str], header: str) -> str:
     """The reason for an unknown key: the closest allowed key and the table's keys."""
-    close = difflib.get_close_matches(name, allowed, n=1, cutoff=0.6)
+    close = difflib.get_close_matches(name, allowed, n=1, cutoff=0.7)
     hint = f"; did you mean {close[0]!r}?" if close else ""
     listing = ", ".join(allowed) if allowed else "none"
     return f"unknown key{hint} (allowed in {header}: {listing})"
@@ -214,7 +216,7 @@ def unknown_choice(name: str, value: Any, choices: tuple) -> str:
     listing = ", ".join(map(repr, choices))
     if not isinstance(value, str):
         return f"expected one of {listing}, got {value!r}"
-    close = difflib.get_close_matches(value, [str(c) for c in choices], n=1, cutoff=0.6)
+    close = difflib.get_close_matches(value, [str(c) for c in choices], n=1, cutoff=0.7)
     hint = f"; did you mean {close[0]!r}?" if close else ""
     return f"unknown {name} {value!r}{hint} (expected one of {listing})"
 

@@ -189,8 +189,8 @@ class Table:
             allowed = self.spec.allowed(variant)
             unknown = sorted(set(self.raw) - set(allowed))
             if unknown:
-                self.fail(self.key(unknown[0]), unknown_key(unknown[0], allowed,
-                                                            self._header(variant)))
+                self.fail(self.key(unknown[0]), unknown_key(
+                    unknown[0], self.spec.allowed(variant, self.raw), self._header(variant)))
             return
         unknown = sorted(set(self.raw) - self.seen) if check_read else []
         if unknown:
