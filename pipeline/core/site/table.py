@@ -151,10 +151,6 @@ class Table:
             self.fail(self.key(name), unknown_choice(name, value, decl.choices))
         return value
 
-    def given_as_quantity(self, name: str) -> bool:
-        """The key was written as a string with its unit (``speed = "20 km/h"``)."""
-        return isinstance(self.raw.get(name), str)
-
     def _decl(self, name: str) -> Key | None:
         if self.spec is None or self.spec.open:
             return None
