@@ -21,6 +21,7 @@ import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Self
 
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
 
@@ -29,7 +30,7 @@ _SECTION = re.compile(r"<!-- bench:(?P<name>[A-Za-z0-9_]+) -->\n(?P<body>.*?)<!-
 
 
 def _now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+    return _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
 def _cpu_model() -> str:
@@ -80,7 +81,7 @@ def machine() -> str:
 class CapturedStdout:
     """Tee fd 1 into a buffer while the block runs (Python's and child processes' output)."""
 
-    def __enter__(self) -> "CapturedStdout":
+    def __enter__(self) -> Self:
         sys.stdout.flush()
         self._saved = os.dup(1)
         self._read, write = os.pipe()

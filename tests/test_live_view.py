@@ -278,8 +278,8 @@ def _with_view(table: str) -> str:
     ('host = "bridge-laptop"\nremote = true', ("<s>: live_view.host: expected an IP address or "
                                               "'localhost', got 'bridge-laptop'")),
     ("port = 70000", "<s>: live_view.port: must be 0..65535 (0: no view), got 70000"),
-    ("prot = 8765", "<s>: live_view.prot: unknown key; did you mean 'port'? (allowed in "
-                     "[live_view]: host, port, remote, max_rate_hz)"),
+    ("prot = 8765", ("<s>: live_view.prot: unknown key; did you mean 'port'? (allowed in "
+                     "[live_view]: host, port, remote, max_rate_hz)")),
     ("max_rate_hz = 0.1", "<s>: live_view.max_rate_hz: 0.1 Hz is outside [1, 1000] Hz"),
 ])
 def test_live_view_table_errors_name_the_key(table, message) -> None:
