@@ -22,6 +22,7 @@ _REGISTRY: dict[str, str] = {
     "can": "acquire.can.adapter:CanAdapter",
     "sim_serial": "acquire.serial.simulated:SimSerialAdapter",
     "sim_can": "acquire.can.simulated:SimCanAdapter",
+    "modbus": "acquire.modbus.adapter:ModbusAdapter",
 }
 
 

@@ -69,12 +69,13 @@ from typing import Any
 
 # Imported by module name, not from the package: the package's face imports this module.
 import pipeline.core.site.can_timing as can_timing  # noqa: PLR0402
+import pipeline.core.site.modbus as modbus  # noqa: PLR0402
 import pipeline.core.site.serial_formats as serial_formats  # noqa: PLR0402
 from pipeline.core.dbc import BRIDGEID_DBC
 from pipeline.core.errors import ConfigError
 from pipeline.core.site.channel_units import DeviceUnit, channel_unit, dbc_units, no_device_unit
 
-KINDS = ("serial", "can", "sim_serial", "sim_can")
+KINDS = ("serial", "can", "sim_serial", "sim_can", *modbus.KINDS)
 PROTOCOLS = ("keyence", "plain", "plain_ts", "binary", "ascii", "frame", "optoncdt")
 #: device keys of one serial protocol only
 _PROTOCOL_KEYS = {"pattern": "ascii", "decimal": "ascii", "timestamp_group": "ascii",
@@ -156,6 +157,7 @@ class DeviceSpec:
     bus_options: Mapping[str, Any] = field(default_factory=dict)
     pace: float | None = None
     serial_format: serial_formats.AsciiFormat | serial_formats.FrameFormat | None = None
+    modbus: modbus.ModbusSettings | None = None  # kind "modbus" (pipeline/core/site/modbus.py)
 
     def resolve_port(self) -> str:
         """The port path to open now (calls ``port`` if it is a callable)."""
@@ -179,11 +181,13 @@ _DEVICE_KEYS = {
     "sim_serial": _COMMON | {"baudrate", "protocol", "max_line", "pace"} | set(_PROTOCOL_KEYS),
     "can": _COMMON | {"interface", "channel", "bitrate", "dbc", "bus_options"},
     "sim_can": _COMMON | {"interface", "channel", "bitrate", "dbc", "bus_options", "pace"},
+    "modbus": modbus.DEVICE_KEYS,
 }
 _CHANNEL_KEYS = {
     "serial": {"name", "scale", "offset", "range", "units", "unit", "head"},
     "can": {"name", "scale", "offset", "range", "units", "unit", "message", "signal",
             "counter", "period_ms"},
+    "modbus": {"name", "scale", "offset", "range", "units", "unit"} | modbus.CHANNEL_KEYS,
 }
 
 
@@ -267,16 +271,19 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
     dev_id = ctx.get(item, "id", path, str)
     if not dev_id.strip():
         raise ctx.fail(f"{path}.id", "must not be empty")
-    rate = ctx.number(item, "rate_hz", path, positive=True)
+    rate = ctx.number(item, "poll_hz" if kind in modbus.KINDS else "rate_hz", path, positive=True)
     block_size = ctx.get(item, "block_size", path, int, 100)
     if block_size < 1:
         raise ctx.fail(f"{path}.block_size", f"must be >= 1, got {block_size}")
-    family = "serial" if kind in ("serial", "sim_serial") else "can"
+    family = ("serial" if kind in ("serial", "sim_serial") else
+              "modbus" if kind in modbus.KINDS else "can")
     kw: dict[str, Any] = {"frames": ctx.get(item, "frames", path, bool, False)}
     if kind in ("sim_serial", "sim_can"):
         pace = ctx.number(item, "pace", path, None, positive=True)
         kw["pace"] = pace
-    if family == "serial":
+    if family == "modbus":
+        pass  # its keys are read with its channels' registers, below
+    elif family == "serial":
         if kind == "serial":
             kw["port"] = ctx.get(item, "port", path, str)
         kw["baudrate"] = ctx.get(item, "baudrate", path, int, 115200)
@@ -319,6 +326,8 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
     default_unit = _default_unit(family, kw, check_files)
     channels = tuple(_parse_channel(ctx, c, f"{path}.channels[{j}]", family, default_unit)
                      for j, c in enumerate(raw_channels))
+    if family == "modbus":
+        kw.update(modbus.device_keywords(ctx, item, path, raw_channels))
     if family == "serial":
         kw["serial_format"] = serial_formats.device_format(
             item, where, path, kw["protocol"], [ch.head for ch in channels], kind == "sim_serial")
@@ -332,6 +341,8 @@ def _default_unit(family: str, kw: Mapping[str, Any], check_files: bool) -> Devi
     """The unit a device sends when a channel declares none: a preset's, a DBC signal's."""
     if family == "serial":
         return serial_formats.preset_unit(kw["protocol"])
+    if family == "modbus":
+        return no_device_unit
     return dbc_units(kw["dbc"]) if check_files else no_device_unit
 
 
@@ -370,7 +381,7 @@ def _parse_channel(ctx: _Ctx, item: Any, path: str, family: str,
         if not 0 <= head <= 255:
             raise ctx.fail(f"{path}.head", f"must be 0..255, got {head}")
         kw["head"] = head
-    else:
+    elif family == "can":
         kw["message"] = ctx.get(item, "message", path, str)
         kw["signal"] = ctx.get(item, "signal", path, str)
         kw["counter"] = ctx.get(item, "counter", path, str, "")
@@ -400,6 +411,8 @@ def _check_channels(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str, fam
             raise ctx.fail(f"{path}.channels", f"protocol {protocol!r} carries one channel, "
                                                f"got {len(channels)}")
         return
+    if family == "modbus":
+        return  # its registers are checked with its keys (pipeline/core/site/modbus.py)
     can_timing.check_timing_keys(ctx, channels, path)
     if not dbc:
         return  # DBC not checked (check_files off)
