@@ -147,6 +147,8 @@ def _add_run_commands(sub) -> None:
     p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
                    help="close the loop after each passage (default on)")
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)  # stop when it is gone
+    # from live/demo: the user's site file that --config is a copy of (its paths resolve there)
+    p.add_argument("--site-path", help=argparse.SUPPRESS)
     _add_foxglove(p, default="[live_view] port, else none")
     # from live/demo: their default port, served only if free (pipeline/app/view.py)
     p.add_argument("--foxglove-if-free", action="store_true", help=argparse.SUPPRESS)

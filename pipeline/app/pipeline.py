@@ -117,7 +117,7 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
 def run(args) -> int:
     from pipeline.app.endpoints import pipeline_settings
 
-    site = load_site(args.config)
+    site = load_site(args.config, where=args.site_path)
     return run_pipeline(site, pipeline_settings(site, args.listen, args.connect),
                         log_dir=args.log_dir, passages=args.passages, timeout=args.timeout,
                         json_lines=args.json_lines, diagnose=args.diagnose,

@@ -40,7 +40,8 @@ class PipelineChild:
 
     def __init__(self, config_path: str, listen: str, *, log_dir: str | None,
                  passages: int | None, timeout: float, on_result=None,
-                 diagnose: bool = True, view: LiveViewRequest | None = None) -> None:
+                 diagnose: bool = True, view: LiveViewRequest | None = None,
+                 site_path: str | None = None) -> None:
         from pipeline.app.view import child_view_args
 
         cmd = [sys.executable, "-m", "pipeline.app.cli", "pipeline", "--config", config_path,
@@ -48,6 +49,8 @@ class PipelineChild:
                "--parent-pid", str(os.getpid()), *child_view_args(view)]
         if not diagnose:
             cmd.append("--no-diagnose")
+        if site_path is not None:  # config_path is a copy: its relative paths mean site_path's
+            cmd += ["--site-path", site_path]
         self.diagnose = diagnose
         if log_dir is not None:
             cmd += ["--log-dir", log_dir]
@@ -143,6 +146,12 @@ class StopSignals:
         return 128 + self.signum
 
 
+def _file_origin(where: str) -> str | None:
+    """The absolute path of the site file a site was read from (None: an embedded text, named
+    ``<...>``): the child's copy resolves its relative paths (dbc, eds, TLS) against it."""
+    return None if not where or where.startswith("<") else os.path.abspath(where)
+
+
 def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                             log_dir: str | None, passages: int | None, timeout: float,
                             on_result=None, port: int | None = None, on_child=None,
@@ -171,7 +180,7 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
         cfg.write_text(config_text, encoding="utf-8")
         child = PipelineChild(str(cfg), listen, log_dir=log_dir, passages=passages,
                               timeout=timeout, on_result=on_result, diagnose=diagnose,
-                              view=view)
+                              view=view, site_path=_file_origin(site.path))
         if on_child is not None:
             on_child(child)
         stop = stop or threading.Event()

@@ -160,14 +160,19 @@ class SiteConfig:
         raise ConfigError(f"{self.path}: no sensor {sensor_id!r}")
 
 
-def load_site(path: str | Path) -> SiteConfig:
-    """Read and validate a site TOML file."""
+def load_site(path: str | Path, where: str | None = None) -> SiteConfig:
+    """Read and validate a site TOML file.
+
+    where: the site file the text stands for (default ``path``): errors name it and the paths
+    in it (dbc, eds, TLS files) resolve against its folder, so a copy of the user's file
+    (``live`` hands its child one in a temporary folder) reads like the file itself.
+    """
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
-    return parse_site(text, str(path))
+    return parse_site(text, where or str(path))
 
 
 # Limits on a site file, checked before any work (a hostile or mistyped file must not take the

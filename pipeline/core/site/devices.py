@@ -74,6 +74,7 @@ import pipeline.core.site.serial_formats as serial_formats  # noqa: PLR0402
 from pipeline.core.dbc import BRIDGEID_DBC
 from pipeline.core.errors import ConfigError
 from pipeline.core.site.channel_units import DeviceUnit, channel_unit, dbc_units, no_device_unit
+from pipeline.core.site.paths import site_relative
 
 KINDS = ("serial", "can", "sim_serial", "sim_can", *modbus.KINDS)
 PROTOCOLS = ("keyence", "plain", "plain_ts", "binary", "ascii", "frame", "optoncdt")
@@ -308,9 +309,7 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
         kw["can_channel"] = ctx.get(item, "channel", path, str, default_ch)
         kw["bitrate"] = ctx.get(item, "bitrate", path, int, None)
         dbc = ctx.get(item, "dbc", path, str, DEFAULT_DBC)
-        dbc_path = Path(dbc)
-        if not dbc_path.is_absolute():
-            dbc_path = Path(where).parent / dbc_path
+        dbc_path = Path(site_relative(dbc, where))
         if check_files and not dbc_path.is_file():
             raise ctx.fail(f"{path}.dbc", f"DBC file {str(dbc_path)!r} not found")
         kw["dbc"] = str(dbc_path)
