@@ -23,6 +23,7 @@ _REGISTRY: dict[str, str] = {
     "sim_serial": "acquire.serial.simulated:SimSerialAdapter",
     "sim_can": "acquire.can.simulated:SimCanAdapter",
     "modbus": "acquire.modbus.adapter:ModbusAdapter",
+    "canopen": "acquire.canopen.adapter:CanopenAdapter",
 }
 
 

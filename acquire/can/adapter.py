@@ -38,6 +38,12 @@ the time of the sample frame received just before it (its host receive time when
 no sample message). Events and samples then share one clock even when a simulated node runs
 faster than real time, and a field bus gives the same within one sample period.
 
+J1939 (a message of a J1939 DBC, ``VFrameFormat`` J1939PG, or every extended message of a
+device with ``j1939 = true``): frames are matched on the 18-bit parameter group number of the
+29-bit id, ``(id >> 8) & 0x3FFFF`` with the destination byte cleared for PDU1 formats (PF <
+240), so the same PGN from any source address, at any priority, decodes as the message.
+An exact id match goes first.
+
 Rejected frames (counted and emitted as ``rejected`` events; ``raw`` is the frame as a Linux
 ``struct can_frame``: u32 can_id little-endian with the EFF/RTR/ERR flag bits, u8 dlc, 3 pad
 bytes, 8 data bytes): ``unknown_id`` (not a mapped DBC message), ``error_frame``,
@@ -71,6 +77,13 @@ MAX_FRAMES_PER_POLL = 50_000
 #: is a gap (see the module docstring)
 GAP_PERIODS = 1.5
 _EFF, _RTR, _ERR = 0x80000000, 0x40000000, 0x20000000
+
+
+def j1939_pgn(can_id: int) -> int:
+    """The parameter group number of a 29-bit J1939 id: without priority and source address,
+    and for PDU1 formats (PF < 240) without the destination address (SAE J1939-21)."""
+    pgn = (can_id >> 8) & 0x3FFFF
+    return pgn & 0x3FF00 if (pgn >> 8) & 0xFF < 240 else pgn
 
 
 def can_frame_bytes(msg: can.Message) -> bytes:
@@ -139,22 +152,29 @@ class CanAdapter(Adapter):
 
     def __init__(self, spec: DeviceSpec) -> None:
         super().__init__(spec)
-        self.db = load_dbc(spec.dbc)
+        self.db = self._database()
         self._maps: dict[tuple[int, bool], _MessageMap] = {}
+        self._pgn_maps: dict[int, _MessageMap] = {}  # J1939: by PGN, any source address
         for name in dict.fromkeys(ch.message for ch in spec.channels):
             msg = self.db.get_message_by_name(name)
             own = [ch for ch in spec.channels if ch.message == name]
             samples = [ch for ch in own if not ch.is_event]
             timing = self._timing(msg, samples) if samples else None
             clock = DeviceClock(timing.counter_bits) if timing and timing.counter else None
-            self._maps[(msg.frame_id, bool(msg.is_extended_frame))] = _MessageMap(
+            mm = self._maps[(msg.frame_id, bool(msg.is_extended_frame))] = _MessageMap(
                 msg, samples, [ch for ch in own if ch.is_event], timing, clock)
+            if msg.is_extended_frame and (spec.j1939 or msg.protocol == "j1939"):
+                self._pgn_maps[j1939_pgn(msg.frame_id)] = mm
         self._bus: can.BusABC | None = None
         # The first message with samples times the events (see _event_time).
         self._ref_map = next((m for m in self._maps.values() if m.samples), None)
         self._ref_t: np.ndarray | None = None
         self._ref_last_ns: int | None = None  # time of the last reference sample frame
         self._ref_prev_ns: int | None = None  # ... as it was before the current poll
+
+    def _database(self):
+        """The cantools database the frames are decoded with: the device's DBC."""
+        return load_dbc(self.spec.dbc)
 
     def _timing(self, msg, samples: list[ChannelSpec]) -> MessageTiming:
         counter = next((ch.counter for ch in samples if ch.counter), "")
@@ -232,6 +252,8 @@ class CanAdapter(Adapter):
             self._emit_reject("error_frame", can_frame_bytes(msg), "", t_ns)
             return
         mm = maps.get((msg.arbitration_id, bool(msg.is_extended_id)))
+        if mm is None and msg.is_extended_id and self._pgn_maps:
+            mm = self._pgn_maps.get(j1939_pgn(msg.arbitration_id))
         if mm is None:
             self._emit_reject("unknown_id", can_frame_bytes(msg), "", t_ns,
                               can_id=msg.arbitration_id)

@@ -116,6 +116,25 @@ def encode_frames(signals: Mapping[str, np.ndarray], channels: Sequence[ChannelS
     return frames
 
 
+def readdressed(frames: Sequence[can.Message], source_address: int,
+                priority: int | None = None) -> list[can.Message]:
+    """The extended frames of ``frames`` as a J1939 node at ``source_address`` (0..253) sends
+    them: the low byte of each 29-bit id replaced, and the priority (bits 26..28) when given."""
+    if not 0 <= source_address <= 253:
+        raise ValueError(f"J1939 source addresses are 0..253, got {source_address}")
+    out = []
+    for m in frames:
+        can_id = m.arbitration_id
+        if m.is_extended_id and not m.is_error_frame:
+            can_id = (can_id & ~0xFF) | source_address
+            if priority is not None:
+                can_id = (can_id & ~(0x7 << 26)) | (priority & 0x7) << 26
+        out.append(can.Message(arbitration_id=can_id, is_extended_id=m.is_extended_id,
+                               is_error_frame=m.is_error_frame, timestamp=m.timestamp,
+                               data=m.data))
+    return out
+
+
 class SimulatedCanNode(SimulatedDevice):
     """Sends DBC-encoded frames of ``signals`` (channel -> SI array) on a python-can bus.
 
@@ -293,5 +312,6 @@ __all__ = [
     "SimulatedCanNode",
     "SlcanPtyNode",
     "encode_frames",
+    "readdressed",
     "slcan_line",
 ]

@@ -69,6 +69,7 @@ from typing import Any
 
 # Imported by module name, not from the package: the package's face imports this module.
 import pipeline.core.site.can_timing as can_timing  # noqa: PLR0402
+import pipeline.core.site.canopen as canopen_keys  # noqa: PLR0402
 import pipeline.core.site.modbus as modbus  # noqa: PLR0402
 import pipeline.core.site.serial_formats as serial_formats  # noqa: PLR0402
 from pipeline.core.dbc import BRIDGEID_DBC
@@ -76,7 +77,7 @@ from pipeline.core.errors import ConfigError
 from pipeline.core.site.channel_units import DeviceUnit, channel_unit, dbc_units, no_device_unit
 from pipeline.core.site.paths import site_relative
 
-KINDS = ("serial", "can", "sim_serial", "sim_can", *modbus.KINDS)
+KINDS = ("serial", "can", "sim_serial", "sim_can", *modbus.KINDS, *canopen_keys.KINDS)
 PROTOCOLS = ("keyence", "plain", "plain_ts", "binary", "ascii", "frame", "optoncdt")
 #: device keys of one serial protocol only
 _PROTOCOL_KEYS = {"pattern": "ascii", "decimal": "ascii", "timestamp_group": "ascii",
@@ -159,6 +160,8 @@ class DeviceSpec:
     pace: float | None = None
     serial_format: serial_formats.AsciiFormat | serial_formats.FrameFormat | None = None
     modbus: modbus.ModbusSettings | None = None  # kind "modbus" (pipeline/core/site/modbus.py)
+    canopen: canopen_keys.CanopenSettings | None = None  # kind "canopen" (.../site/canopen.py)
+    j1939: bool = False  # CAN: extended messages matched on their PGN, any source address
 
     def resolve_port(self) -> str:
         """The port path to open now (calls ``port`` if it is a callable)."""
@@ -180,15 +183,18 @@ _COMMON = {"id", "kind", "rate_hz", "block_size", "frames", "channels"}
 _DEVICE_KEYS = {
     "serial": _COMMON | {"port", "baudrate", "protocol", "max_line"} | set(_PROTOCOL_KEYS),
     "sim_serial": _COMMON | {"baudrate", "protocol", "max_line", "pace"} | set(_PROTOCOL_KEYS),
-    "can": _COMMON | {"interface", "channel", "bitrate", "dbc", "bus_options"},
-    "sim_can": _COMMON | {"interface", "channel", "bitrate", "dbc", "bus_options", "pace"},
+    "can": _COMMON | {"interface", "channel", "bitrate", "dbc", "bus_options", "j1939"},
+    "sim_can": _COMMON | {"interface", "channel", "bitrate", "dbc", "bus_options", "pace",
+                          "j1939"},
     "modbus": modbus.DEVICE_KEYS,
+    "canopen": canopen_keys.DEVICE_KEYS,
 }
 _CHANNEL_KEYS = {
     "serial": {"name", "scale", "offset", "range", "units", "unit", "head"},
     "can": {"name", "scale", "offset", "range", "units", "unit", "message", "signal",
             "counter", "period_ms"},
     "modbus": {"name", "scale", "offset", "range", "units", "unit"} | modbus.CHANNEL_KEYS,
+    "canopen": canopen_keys.CHANNEL_KEYS,
 }
 
 
@@ -277,7 +283,8 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
     if block_size < 1:
         raise ctx.fail(f"{path}.block_size", f"must be >= 1, got {block_size}")
     family = ("serial" if kind in ("serial", "sim_serial") else
-              "modbus" if kind in modbus.KINDS else "can")
+              "modbus" if kind in modbus.KINDS else
+              "canopen" if kind in canopen_keys.KINDS else "can")
     kw: dict[str, Any] = {"frames": ctx.get(item, "frames", path, bool, False)}
     if kind in ("sim_serial", "sim_can"):
         pace = ctx.number(item, "pace", path, None, positive=True)
@@ -308,6 +315,10 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
         kw["interface"] = ctx.get(item, "interface", path, str, default_if)
         kw["can_channel"] = ctx.get(item, "channel", path, str, default_ch)
         kw["bitrate"] = ctx.get(item, "bitrate", path, int, None)
+        if family == "canopen":
+            kw.update(canopen_keys.device_keywords(ctx, item, path, where, check_files))
+        else:
+            kw["j1939"] = ctx.get(item, "j1939", path, bool, False)
         dbc = ctx.get(item, "dbc", path, str, DEFAULT_DBC)
         dbc_path = Path(site_relative(dbc, where))
         if check_files and not dbc_path.is_file():
@@ -327,6 +338,8 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
                      for j, c in enumerate(raw_channels))
     if family == "modbus":
         kw.update(modbus.device_keywords(ctx, item, path, raw_channels))
+    if family == "canopen":
+        channels = canopen_keys.resolve(ctx, channels, kw["canopen"], path, rate, check_files)
     if family == "serial":
         kw["serial_format"] = serial_formats.device_format(
             item, where, path, kw["protocol"], [ch.head for ch in channels], kind == "sim_serial")
@@ -340,7 +353,7 @@ def _default_unit(family: str, kw: Mapping[str, Any], check_files: bool) -> Devi
     """The unit a device sends when a channel declares none: a preset's, a DBC signal's."""
     if family == "serial":
         return serial_formats.preset_unit(kw["protocol"])
-    if family == "modbus":
+    if family in ("modbus", "canopen"):
         return no_device_unit
     return dbc_units(kw["dbc"]) if check_files else no_device_unit
 
@@ -380,6 +393,8 @@ def _parse_channel(ctx: _Ctx, item: Any, path: str, family: str,
         if not 0 <= head <= 255:
             raise ctx.fail(f"{path}.head", f"must be 0..255, got {head}")
         kw["head"] = head
+    elif family == "canopen":
+        kw.update(canopen_keys.channel_keywords(ctx, item, path))
     elif family == "can":
         kw["message"] = ctx.get(item, "message", path, str)
         kw["signal"] = ctx.get(item, "signal", path, str)
@@ -410,8 +425,8 @@ def _check_channels(ctx: _Ctx, channels: tuple[ChannelSpec, ...], path: str, fam
             raise ctx.fail(f"{path}.channels", f"protocol {protocol!r} carries one channel, "
                                                f"got {len(channels)}")
         return
-    if family == "modbus":
-        return  # its registers are checked with its keys (pipeline/core/site/modbus.py)
+    if family in ("modbus", "canopen"):
+        return  # checked with their keys (pipeline/core/site/modbus.py, canopen.py)
     can_timing.check_timing_keys(ctx, channels, path)
     if not dbc:
         return  # DBC not checked (check_files off)
