@@ -30,8 +30,10 @@ Time base (integer ns):
 * ``time_source="host"``: the device streams at the declared ``rate_hz``; sample ``i`` (counted
   from the first sample after ``open()``) gets ``t0 + round(i * 1e9 / rate_hz)``, ``t0`` anchored
   on host arrival times (serial: each read's last sample, the least latency of the first quarter
-  second of reads, see ``acquire/serial/adapter.py``; CAN: the first frame's receive time, which
-  socketcan's kernel stamps); the mapping is emitted as
+  second of reads, see ``acquire/serial/adapter.py``; Modbus: each poll's answer, likewise;
+  CAN: the first frame's receive time, which socketcan's kernel stamps, and on a host-stamped
+  transport such as slcan the least latency of the first quarter second of frames); the
+  mapping is emitted as
   ``Event(kind="clock_map", data={"sample_index": 0, "host_ns": t0, "rate_hz": ...,
   "time_source": "host"})``. ``stats.host_lag_ns`` tracks arrival time minus assigned time of the
   latest sample, which grows if the declared rate is slower than the device's real rate.

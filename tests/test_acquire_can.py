@@ -6,6 +6,7 @@ import itertools
 import struct
 import subprocess
 import sys
+import time
 import uuid
 
 import can
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from acquire.can.adapter import CanAdapter, can_frame_bytes
-from acquire.can.simulated import DEMO_CHANNELS, SimulatedCanNode, slcan_line
+from acquire.can.simulated import DEMO_CHANNELS, SimulatedCanNode, encode_frames, slcan_line
 from pipeline.core.dbc import BRIDGEID_DBC, load_dbc
 from pipeline.core.site.devices import ChannelSpec, DeviceSpec
 from tests.support.adapters import collect, no_leaks
@@ -147,3 +148,42 @@ def test_slcan_across_processes():
         assert [b.seq for b in blocks] == list(range(len(blocks)))
         np.testing.assert_allclose(got.values(name), sig[name], rtol=0, atol=0.5e-7 * 1.001)
     assert ad.stats.lines_or_frames_rejected == {"unknown_id": 1}
+
+
+def test_host_stamped_slcan_is_anchored_on_the_least_latency_not_its_first_read():
+    """python-can stamps an slcan frame when the host reads it. A host that comes round late
+    at the start reads the first frames in one burst, all stamped late: anchored on the first
+    frame, every time stamp of the run would carry that delay; the least-latency anchor
+    (acquire/arrival_anchor.py) rests on the frames that came on time."""
+    from dataclasses import replace
+
+    from acquire.can.simulated import SlcanPtyNode
+
+    n, rate, period = 100, 100.0, 10_000_000
+    sig = demo_signals(n, rate, 3)
+    node = SlcanPtyNode(encode_frames(sig, DEMO_CHANNELS[:1], rate_hz=rate), rate, pace=1.0)
+    try:
+        spec = replace(_spec(node.port_path, DEMO_CHANNELS[:1], block=10, interface="slcan",
+                             options={"sleep_after_open": 0.0}), rate_hz=rate)
+        ad = CanAdapter(spec)
+        before_open = time.time_ns()
+        ad.open()  # the node starts sending on the host's "O"
+        # the host is busy elsewhere while the first 20 frames (200 ms) wait in the pty
+        deadline = time.monotonic() + 10.0
+        while node.sent < 20 and time.monotonic() < deadline:
+            node.done.wait(0.01)  # polling the sender's count, not standing in for it
+        first_poll = time.time_ns()  # every frame of the burst is stamped after this
+        got = collect(ad, n, timeout=20.0)
+    finally:
+        node.close()
+    assert ad.stats.rejected_total == 0 and got.values("w:s1").size == n
+    np.testing.assert_allclose(got.values("w:s1"), sig["w:s1"], rtol=0, atol=0.5e-7 * 1.001)
+    (cmap,) = [e.data for e in got.kind("clock_map")]
+    T = cmap["host_ns"]
+    assert cmap["anchor"]["device_ns"] >= 20 * period  # a frame after the burst holds it
+    assert first_poll - before_open >= 19 * period
+    # never before the node could send sample 0 (it paces one period ahead), and not on the
+    # burst's late stamps: anchored on the first read, T would be >= first_poll
+    assert before_open - 2 * period <= T < first_poll - 10 * period
+    assert got.channel("w:s1")[0].start_ns == T
+    assert [b.seq for b in got.channel("w:s1")] == list(range(n // 10))

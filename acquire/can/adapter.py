@@ -28,6 +28,14 @@ the mapping is emitted as a ``clock_map`` event with ``message``). The index com
   Stalls that straddle more than that (a host-stamped transport on a loaded host) can still
   make a false gap: use a counter there.
 
+Where index ``k0`` lies (``t0``): socketcan's kernel stamps a frame on arrival, so the first
+frame's stamp is its time. A transport that python-can stamps when the host reads it from a
+serial line (:data:`HOST_STAMPED`: slcan, serial, ...) puts the host's read delay into that
+stamp -- a host busy at the start reads the first frames in one late burst. There ``t0`` is the
+least ``t_i - (k_i - k0) / rate_hz`` over the frames of the first quarter second
+(``acquire/arrival_anchor.py``, as the serial adapter), whose samples are held until it is
+fixed; the clock_map then carries the ``anchor``.
+
 Either way lost frames leave their indices unused: the samples after them keep their times,
 the block is cut and a ``gap`` event (``missing`` = frames lost) is emitted and counted
 (``stats.gaps``); nothing is bridged.
@@ -61,6 +69,7 @@ import numpy as np
 from cantools.database.errors import DecodeError
 
 from acquire.adapter import Adapter, DeviceClock
+from acquire.arrival_anchor import ArrivalAnchor
 from pipeline.core.block import Event
 from pipeline.core.dbc import MessageTiming, TimingError, load_dbc, message_timing
 from pipeline.core.errors import ConfigError
@@ -77,6 +86,9 @@ MAX_FRAMES_PER_POLL = 50_000
 #: is a gap (see the module docstring)
 GAP_PERIODS = 1.5
 _EFF, _RTR, _ERR = 0x80000000, 0x40000000, 0x20000000
+#: python-can interfaces that stamp a frame when the host reads it from a serial line (not
+#: the kernel or the adapter on arrival): their time base is the least-latency anchor
+HOST_STAMPED = frozenset({"slcan", "serial", "robotell", "seeedstudio"})
 
 
 def j1939_pgn(can_id: int) -> int:
@@ -112,6 +124,8 @@ class _MessageMap:
     last_k: int = -1  # without counter: index and receive time of the last frame
     last_ns: int | None = None
     held: list[tuple[int, dict, bytes]] = field(default_factory=list)  # for the next poll
+    anchor: ArrivalAnchor | None = None  # host-stamped transports: where index k0 lies
+    pending: list = field(default_factory=list)  # (frames, arrival, k) until it is fixed
 
     def hold_late_tail(self, restored: int) -> None:
         """Without counter: keep a poll's last frame for the next poll when it came late (a gap
@@ -163,6 +177,8 @@ class CanAdapter(Adapter):
             clock = DeviceClock(timing.counter_bits) if timing and timing.counter else None
             mm = self._maps[(msg.frame_id, bool(msg.is_extended_frame))] = _MessageMap(
                 msg, samples, [ch for ch in own if ch.is_event], timing, clock)
+            if samples and spec.interface in HOST_STAMPED:
+                mm.anchor = ArrivalAnchor(1.0)
             if msg.is_extended_frame and (spec.j1939 or msg.protocol == "j1939"):
                 self._pgn_maps[j1939_pgn(msg.frame_id)] = mm
         self._bus: can.BusABC | None = None
@@ -200,12 +216,16 @@ class CanAdapter(Adapter):
             if mm.counter is not None:
                 mm.counter.reset()
             mm.t0, mm.k0, mm.last_k, mm.last_ns, mm.held = None, 0, -1, None, []
+            mm.pending = []
+            if mm.anchor is not None:
+                mm.anchor.reset()
         self._ref_last_ns = self._ref_prev_ns = None
         self._reset_timers()
 
     def _close_device(self) -> None:
         self._restore_held()
         self._flush_all()  # a frame held for the next poll is a sample that arrived
+        self._flush_pending()
         bus, self._bus = self._bus, None
         if bus is not None:
             bus.shutdown()
@@ -305,12 +325,68 @@ class CanAdapter(Adapter):
             k = mm.counter.unwrap(np.array([f[1][name] for f in frames], dtype=np.int64))
         else:
             k = mm.frame_index(arrival)
+        if mm.anchor is not None and mm.t0 is None:
+            # host-stamped: the frames wait until the least-latency anchor is fixed
+            mm.pending.append((frames, arrival, k))
+            if not self._offer_anchor(mm, arrival, k):
+                return
+            pending, mm.pending = mm.pending, []
+            frames = [f for fs, _, _ in pending for f in fs]
+            arrival = np.concatenate([a for _, a, _ in pending])
+            k = np.concatenate([kk for _, _, kk in pending])
         if mm.t0 is None:
             mm.t0, mm.k0 = int(arrival[0]), int(k[0])
             self._emit(Event(kind="clock_map", time_ns=mm.t0, source=self.id,
                              data={"sample_index": mm.k0, "host_ns": mm.t0,
                                    "rate_hz": self.spec.rate_hz, "time_source": "host",
                                    "message": mm.message.name}))
+        self._emit_frames(mm, frames, arrival, k)
+
+    def _offer_anchor(self, mm: _MessageMap, arrival: np.ndarray, k: np.ndarray) -> bool:
+        """Offer a host-stamped message's frames to its anchor; once fixed, its ``(k0, t0)``
+        is the first frame's index and the least-latency time of it. True once fixed."""
+        anchor = mm.anchor
+        assert anchor is not None
+        period = 1e9 / self.spec.rate_hz
+        if not anchor.reads:
+            mm.k0 = int(k[0])
+        for d, a in zip(np.round((k - mm.k0) * period).astype(np.int64).tolist(),
+                        arrival.tolist(), strict=True):
+            anchor.offer(d, a)
+            if anchor.fixed:
+                break
+        if not anchor.fixed:
+            return False
+        self._anchor_fixed(mm)
+        return True
+
+    def _anchor_fixed(self, mm: _MessageMap) -> None:
+        anchor = mm.anchor
+        assert anchor is not None and anchor.host_ns is not None
+        mm.t0 = anchor.host_ns
+        self._emit(Event(kind="clock_map", time_ns=mm.t0, source=self.id,
+                         data={"sample_index": mm.k0, "host_ns": mm.t0,
+                               "rate_hz": self.spec.rate_hz, "time_source": "host",
+                               "message": mm.message.name, "anchor": anchor.describe()}))
+
+    def _flush_pending(self) -> None:
+        """A host-stamped message's frames held for its anchor, out on the frames so far
+        (the device is closing)."""
+        for mm in self._maps.values():
+            if mm.anchor is None or not mm.pending:
+                continue
+            pending, mm.pending = mm.pending, []
+            frames = [f for fs, _, _ in pending for f in fs]
+            arrival = np.concatenate([a for _, a, _ in pending])
+            k = np.concatenate([kk for _, _, kk in pending])
+            if mm.t0 is None:
+                mm.anchor.fix()
+                self._anchor_fixed(mm)
+            self._emit_frames(mm, frames, arrival, k)
+
+    def _emit_frames(self, mm: _MessageMap, frames: list, arrival: np.ndarray,
+                     k: np.ndarray) -> None:
+        """The samples of a message's frames, stamped ``t0 + (k - k0) / rate_hz``."""
         period = 1e9 / self.spec.rate_hz
         t = mm.t0 + np.round((k - mm.k0) * period).astype(np.int64)
         self.stats.host_lag_ns = int(arrival[-1] - t[-1])
