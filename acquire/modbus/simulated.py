@@ -8,9 +8,10 @@ adapter), and changes them as the signal goes on:
   run is exact whatever the host's timing. A poll is the requests of
   :func:`~pipeline.core.site.modbus.read_plan`; its first request moves to the next sample.
   After the last sample every read is answered with exception 4 (device failure).
-* ``advance="time"`` (``bridgeid simulate``): sample ``floor(t · rate_hz · pace)`` with ``t``
-  the time since the first request, as a sensor sampling on its own clock; after the last
-  sample the registers hold it.
+* ``advance="time"`` (``bridgeid simulate``): sample ``floor(t · rate_hz · pace + 1/2)`` with
+  ``t`` the time since the first request, as a sensor sampling on its own clock (the half
+  keeps a poll that comes a little early or late on its own sample); after the last sample
+  the registers hold it.
 
 ``faults={k: "exception"}``: poll ``k`` is answered with exception 6 (device busy) and its
 sample is lost. RTU: the server opens one end of a null-modem pair of ptys (two ptys whose
@@ -188,7 +189,8 @@ class SimulatedModbusSlave:
                 self._k += 1
             else:
                 now = time.monotonic()
-                self._t0 = now if self._t0 is None else self._t0
+                if self._t0 is None:  # half a period early: a poll's jitter keeps its sample
+                    self._t0 = now - 0.5 / (self.spec.rate_hz * self.pace)
                 self._k = min(self.n - 1, int((now - self._t0) * self.spec.rate_hz * self.pace))
             if self._k >= self.n - 1:
                 self.done.set()

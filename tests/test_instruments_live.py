@@ -1,0 +1,148 @@
+"""A Modbus RTU slave on a pty and a CANopen node on python-can's virtual bus, named by the site
+file alone (kind "modbus" with its port, kind "canopen" with an EDS beside the file), through
+the path of ``bridgeid live`` (:func:`~pipeline.app.supervise.run_with_child_pipeline`: the
+acquisition here, the pipeline in its own process over Zenoh on loopback): a passage
+identified and logged to MCAP.
+
+The simulated devices are the product's own: pymodbus's server serving the site's simulated
+passage in real time (``advance="time"``), the canopen package's LocalNode sending its TPDOs.
+The node's DCF sets its TPDO event timer to 20 ms, so both devices run at 50 Hz."""
+
+from __future__ import annotations
+
+import uuid
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+from reliability_harness import SHORT_SPAN, logged_blocks, read_messages
+
+from acquire.canopen.simulated import NODE_EDS, SimulatedCanopenNode
+from acquire.modbus.simulated import SimulatedModbusSlave
+from pipeline.app.supervise import run_with_child_pipeline
+from pipeline.core.site.config import load_site
+from pipeline.core.transport import free_port
+from pipeline.sim.streams import passage_series
+
+DEVICES = """
+[[sensors]]
+id = "s2"
+x = 4.0
+quantity = "displacement"
+
+[[devices]]
+id = "logger"
+kind = "modbus"
+port = "{port}"                 # Modbus RTU
+baudrate = 115200
+unit = 7
+poll_hz = 50.0
+block_size = 10
+[[devices.channels]]
+name = "w:s1"
+address = 100
+data_type = "float32"
+unit = "mm"
+
+[[devices]]
+id = "node5"
+kind = "canopen"
+interface = "virtual"
+channel = "{bus}"
+eds = "nodes/node5.dcf"          # beside the site file
+node_id = 5
+rate_hz = 50.0
+block_size = 10
+[[devices.channels]]
+name = "w:s2"
+object = "Displacement 1"
+unit = "mm"
+"""
+TAIL = """
+[identify]
+pre_window = 1.0
+
+[simulation]
+rate_hz = 50.0
+pre = 2.0
+noise_std = 2.0e-6
+passages = 1
+interval = 5.0
+seed = 3
+
+[logging]
+flush_interval_s = 0.2
+fsync = false
+"""
+
+
+def _site_text(port: str, bus: str) -> str:
+    head = SHORT_SPAN[:SHORT_SPAN.index("[[devices]]")]
+    return head + DEVICES.format(port=port, bus=bus) + TAIL
+
+
+def _dcf(path: Path) -> None:
+    """The shipped EDS as a DCF whose TPDO1 event timer is configured to 20 ms."""
+    text = Path(NODE_EDS).read_text()
+    section = text.index("[1800sub5]")
+    end = text.index("\n\n", section)
+    text = (text[:section] + text[section:end] + "\nParameterValue=20" + text[end:])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def test_modbus_on_a_pty_and_canopen_identify_a_passage_into_mcap(tmp_path: Path) -> None:
+    bus = f"bridgeid-live-{uuid.uuid4().hex}"
+    _dcf(tmp_path / "nodes" / "node5.dcf")
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(_site_text("/dev/null", bus))  # the slave needs the spec, the site its port
+    site = load_site(cfg)
+    specs = {s.id: s for s in site.devices}
+    series = passage_series(site, site.simulation)
+    slave = SimulatedModbusSlave(specs["logger"], {"w:s1": series.signals["w:s1"]},
+                                 advance="time")
+    node = SimulatedCanopenNode(specs["node5"], {"w:s2": series.signals["w:s2"]}, pace=1.0)
+    try:
+        cfg.write_text(_site_text(slave.port_path, bus))
+        site = load_site(cfg)  # from here on, the site file alone
+        log_dir = tmp_path / "logs"
+        child, counters = run_with_child_pipeline(
+            site, site.text, log_dir=str(log_dir), passages=1, timeout=90.0,
+            port=free_port(), diagnose=False, on_acquiring=node.start)
+        child.proc.stdout.close()
+    finally:
+        node.close()
+        slave.close()
+    results = [r for r in child.results if r.get("stage") != "diagnosis"]
+    assert [r["status"] for r in results] == ["ok"], results
+    assert abs(results[0]["EI"] / series.recording.EI - 1) < 2e-2, results[0]
+    assert counters is not None
+    health = {dev: h.snapshot() for dev, h in counters.devices.items()}
+    assert all(h["samples"] > 100 and h["faults"] == 0 for h in health.values()), health
+    assert slave.polls > 100
+    # the pipeline's MCAP log holds both devices' blocks, numbered without a hole, in SI
+    logs = sorted(log_dir.glob("*.mcap"))
+    blocks = logged_blocks(logs)
+    per_channel = Counter(b.channel for b in blocks)
+    assert set(per_channel) == {"w:s1", "w:s2"}
+    for ch in per_channel:
+        mine = sorted(b.seq for b in blocks if b.channel == ch)
+        assert mine == list(range(len(mine)))
+        assert {b.units for b in blocks if b.channel == ch} == {"m"}
+        assert {b.rate_hz for b in blocks if b.channel == ch} == {50.0}
+    w1 = np.concatenate([b.values for b in sorted((b for b in blocks if b.channel == "w:s1"),
+                                                  key=lambda b: b.seq)])
+    assert np.max(np.abs(w1)) > 0.5 * np.max(np.abs(series.signals["w:s1"]))  # the passage
+    topics = {t for p in logs for t, _, _ in read_messages(p)}
+    assert any("result" in t for t in topics), topics
+    print(f"\nINSTRUMENTS LIVE: EI {results[0]['EI']:.4e} vs {series.recording.EI:.4e} N m²; "
+          f"blocks {dict(per_channel)}; modbus polls {slave.polls}; "
+          f"devices {[(d, h['samples'], h['rejected']) for d, h in health.items()]}")
+
+
+def test_the_dcf_parameter_value_sets_the_tpdo_period(tmp_path: Path) -> None:
+    from pipeline.core.eds import tpdo_database
+
+    _dcf(tmp_path / "node5.dcf")
+    periods = {m.name: m.cycle_time for m in tpdo_database(tmp_path / "node5.dcf", 5).messages}
+    assert periods == {"TxPDO1_node5": 20, "TxPDO2_node5": 10}
