@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import uuid
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -146,3 +147,49 @@ def test_the_dcf_parameter_value_sets_the_tpdo_period(tmp_path: Path) -> None:
     _dcf(tmp_path / "node5.dcf")
     periods = {m.name: m.cycle_time for m in tpdo_database(tmp_path / "node5.dcf", 5).messages}
     assert periods == {"TxPDO1_node5": 20, "TxPDO2_node5": 10}
+
+
+def test_simulate_serves_modbus_and_canopen_devices_for_a_rehearsal(tmp_path: Path, capsys):
+    """`bridgeid simulate` starts a Modbus RTU slave on a pty and the CANopen node as an slcan
+    adapter on a pty, and prints where; the real adapters read the simulated passage there."""
+    import re
+    import threading
+
+    from acquire.canopen.adapter import CanopenAdapter
+    from acquire.modbus.adapter import ModbusAdapter
+    from pipeline.app.simulate import rehearse
+    from tests.support.adapters import collect
+
+    _dcf(tmp_path / "nodes" / "node5.dcf")
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(_site_text("/dev/null", "unused"))
+    site = load_site(cfg)
+    stop = threading.Event()
+    done: list[int] = []
+    runner = threading.Thread(target=lambda: done.append(
+        rehearse(site, site.simulation, pace=1.0, stop=stop)))
+    runner.start()
+    try:
+        printed = ""
+        while "passage(s)" not in printed and runner.is_alive():
+            stop.wait(0.05)  # polling the printed lines of the other thread
+            printed += capsys.readouterr().out
+        modbus = re.search(r'logger: Modbus RTU slave 7 at 50 Hz on (\S+)  \(set port = "\1"\)',
+                           printed)
+        slcan = re.search(r'node5: CANopen node 5 \(slcan\) at 50 Hz on (\S+)', printed)
+        assert modbus and slcan, printed
+        specs = {s.id: s for s in site.devices}
+        logger = ModbusAdapter(replace(specs["logger"], port=modbus.group(1)))
+        logger.open()
+        got = collect(logger, 20, timeout=10.0)
+        assert got.values("w:s1").size >= 19 and logger.stats.rejected_total == 0
+        node = CanopenAdapter(replace(specs["node5"], interface="slcan",
+                                      can_channel=slcan.group(1),
+                                      bus_options={"sleep_after_open": 0.0}))
+        node.open()
+        got = collect(node, 20, timeout=10.0)
+        assert got.values("w:s2").size >= 20 and node.stats.rejected_total == 0
+    finally:
+        stop.set()
+        runner.join(30.0)
+    assert done == [0]

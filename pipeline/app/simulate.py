@@ -1,9 +1,12 @@
 """``bridgeid simulate --config SITE.toml``: simulated devices standing in for a site's real ones.
 
 For every serial device a simulated sensor speaks the device's protocol on a new pty; for every
-CAN device a simulated node presents itself as an slcan adapter on a pty. The paths are printed
-so the site file can point ``port`` (serial) or ``interface = "slcan"``, ``channel`` (CAN) at them
-and ``bridgeid live`` can be rehearsed without hardware. The signals are the site's simulated
+CAN device a simulated node presents itself as an slcan adapter on a pty (a CANopen node sends
+its TPDOs, encoded from its EDS by the canopen package); for every Modbus device pymodbus's own
+server is the slave, RTU on a pty or TCP on 127.0.0.1. The paths (ports) are printed so the
+site file can point ``port`` (serial, Modbus RTU), ``host``/``port`` (Modbus TCP) or
+``interface = "slcan"``, ``channel`` (CAN) at them and ``bridgeid live`` can be rehearsed
+without hardware. The signals are the site's simulated
 passages (:func:`~pipeline.sim.streams.passage_series`).
 """
 
@@ -57,6 +60,17 @@ def _run_devices(site: SiteConfig, opts: SimulationOptions, pace: float,
                     fmt=spec.serial_format).start()
                 print(f"{spec.id}: serial {spec.protocol} at {spec.rate_hz:g} Hz on "
                       f"{dev.port_path}  (set port = \"{dev.port_path}\")", flush=True)
+            elif spec.kind == "modbus":
+                dev = _modbus_slave(spec, series.signals, pace)
+            elif spec.kind == "canopen":
+                from acquire.canopen.simulated import tpdo_frames
+
+                frames = tpdo_frames(spec, series.signals)
+                per_sample = max(1, len({ch.message for ch in spec.channels}))
+                dev = SlcanPtyNode(frames, spec.rate_hz, pace, per_sample=per_sample)
+                print(f"{spec.id}: CANopen node {spec.canopen.node_id} (slcan) at "
+                      f"{spec.rate_hz:g} Hz on {dev.port_path}  (set interface = \"slcan\", "
+                      f"channel = \"{dev.port_path}\")", flush=True)
             else:
                 frames = encode_frames(series.signals, spec.channels, spec.dbc)
                 per_sample = max(1, len({ch.message for ch in spec.channels if not ch.is_event}))
@@ -76,6 +90,23 @@ def _run_devices(site: SiteConfig, opts: SimulationOptions, pace: float,
         for d in running:
             d.close()
     return 0
+
+
+def _modbus_slave(spec, signals, pace: float):  # type: ignore[no-untyped-def]
+    """pymodbus's server as the slave of a modbus device, sampling the passage on its clock."""
+    from acquire.modbus.simulated import SimulatedModbusSlave
+
+    slave = SimulatedModbusSlave(spec, {ch.name: signals[ch.name] for ch in spec.channels},
+                                 advance="time", pace=pace)
+    unit = spec.modbus.unit
+    if slave.transport == "tcp":
+        print(f"{spec.id}: Modbus TCP slave {unit} at {spec.rate_hz:g} Hz on 127.0.0.1:"
+              f"{slave.tcp_port}  (set host = \"127.0.0.1\", port = {slave.tcp_port})",
+              flush=True)
+    else:
+        print(f"{spec.id}: Modbus RTU slave {unit} at {spec.rate_hz:g} Hz on {slave.port_path}  "
+              f"(set port = \"{slave.port_path}\")", flush=True)
+    return slave
 
 
 def run(args) -> int:
