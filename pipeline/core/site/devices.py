@@ -4,7 +4,8 @@ Example (serial laser, Keyence-style ASCII)::
 
     [[devices]]
     id = "laser4"
-    kind = "serial"            # serial | can | sim_serial | sim_can
+    kind = "serial"            # serial | can | sim_serial | sim_can | modbus | canopen
+                               # (modbus, canopen, j1939: docs/instruments.md)
     port = "/dev/serial/by-id/usb-KEYENCE-if00"   # opened by path at every (re)open
     baudrate = 115200
     protocol = "keyence"       # keyence | plain | plain_ts | binary  (acquire/serial/protocols.py)
