@@ -15,7 +15,7 @@ from acquire.registry import make_adapter
 from pipeline.core.errors import ConfigError, DeviceError
 from pipeline.core.site.devices import parse_devices
 from pipeline.core.site.modbus import DATA_TYPES, Register, decode, encode, read_plan
-from tests.support.adapters import collect, no_leaks
+from tests.support.adapters import Collected, collect, no_leaks
 
 
 @pytest.fixture(autouse=True)
@@ -212,3 +212,48 @@ def test_register_words_of_the_simulated_slave_match_the_spec():
     # w:s1 = 1 mm as float32, low word first; w:s2 = -2 µm in int16; e:g1 = 7 µm/m
     assert rows == [{("holding", 10): 0, ("holding", 11): 0x3F80, ("input", 0): 0xFFFE,
                      ("holding", 12): 0, ("holding", 13): 7}]
+
+
+def test_a_slave_that_goes_away_is_a_fault_and_what_was_read_is_kept():
+    n = 1000
+    spec = _spec(poll_hz=100.0)
+    sig = _signals(n)
+    slave = SimulatedModbusSlave(spec, sig)
+    ad = ModbusAdapter(_connected(spec, slave))
+    ad.open()
+    got = Collected()
+    try:
+        while ad.polls < 10:
+            got.add(ad.poll(0.05))
+    finally:
+        slave.close()  # the server closes its connections
+    with pytest.raises(DeviceError, match=r"device 'logger': ConnectionError: 127\.0\.0\.1:"):
+        for _ in range(20):
+            got.add(ad.poll(0.05))
+    assert ad.stats.faults == 1
+    ad.close()  # the acquisition loop closes a faulted device: the held polls come out
+    got.add(ad.drain())
+    np.testing.assert_allclose(got.values("w:s1"), sig["w:s1"][:ad.polls - 1], rtol=0,
+                               atol=1e-9)
+    with pytest.raises(DeviceError, match="cannot open: cannot connect to 127.0.0.1:"):
+        ad.open()  # nobody listens any more: the loop retries later
+
+
+def test_timeouts_reach_the_device_health_with_the_request_as_example():
+    from acquire.device_status import DeviceHealth
+
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen(4)
+        spec = _spec(poll_hz=50.0, timeout_s=0.05)
+        ad = ModbusAdapter(replace(spec, modbus=replace(spec.modbus,
+                                                        tcp_port=silent.getsockname()[1])))
+        ad.open()
+        got = collect(ad, 3, timeout=10.0)
+    health = DeviceHealth(kind="modbus")
+    for e in got.events:
+        health.add(e, now=0.0)
+    snap = health.snapshot(now=1.0)
+    assert snap["state"] == "warn" and snap["samples"] == 0
+    assert snap["rejected"]["timeout"]["example"] == "03 00 0a 00 04"
+    assert health.snapshot(now=10.0)["state"] == "error"  # every poll rejected for > 5 s
