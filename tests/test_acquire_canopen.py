@@ -211,3 +211,18 @@ def test_frames_readdressed_keep_data_and_time():
         (f.data, f.timestamp, f.arbitration_id) for f in frames]  # standard ids: untouched
     with pytest.raises(ValueError, match="0..253"):
         readdressed(frames, 254)
+
+
+def test_a_site_read_without_its_files_is_resolved_by_the_adapter():
+    """A site stored in a log is read back with check_files off: the objects stay as written
+    until the adapter reads the EDS; a rate the TPDO contradicts is then named with the EDS."""
+    spec = parse_devices([_device("x")], "log.mcap (stored)", check_files=False)[0]
+    assert [c.signal for c in spec.channels] == ["Displacement 1", "0x2001", "Strain 1"]
+    ad = CanopenAdapter(spec)
+    assert [c.signal for c in ad.spec.channels] == ["Displacement 1", "Displacement 2",
+                                                     "Strain 1"]
+    bad = parse_devices([_device("x", rate_hz=200.0)], "log.mcap (stored)",
+                        check_files=False)[0]
+    with pytest.raises(ConfigError, match=r"device 'node5': .*bridgeid_node\.eds: .*period 10 "
+                                          r"ms"):
+        CanopenAdapter(bad)

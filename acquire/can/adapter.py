@@ -198,7 +198,8 @@ class CanAdapter(Adapter):
         try:
             return message_timing(msg, self.spec.rate_hz, counter, period)
         except TimingError as exc:  # a site file read with check_files off
-            raise ConfigError(f"device {self.id!r}: {self.spec.dbc}: {exc}") from None
+            source = self.spec.canopen.eds if self.spec.canopen is not None else self.spec.dbc
+            raise ConfigError(f"device {self.id!r}: {source}: {exc}") from None
 
     def _open_device(self) -> None:
         kwargs = dict(self.spec.bus_options)
