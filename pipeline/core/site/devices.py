@@ -290,9 +290,7 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
     if kind in ("sim_serial", "sim_can"):
         pace = ctx.number(item, "pace", path, None, positive=True)
         kw["pace"] = pace
-    if family == "modbus":
-        pass  # its keys are read with its channels' registers, below
-    elif family == "serial":
+    if family == "serial":
         if kind == "serial":
             kw["port"] = ctx.get(item, "port", path, str)
         kw["baudrate"] = ctx.get(item, "baudrate", path, int, 115200)
@@ -310,7 +308,7 @@ def _parse_device(ctx: _Ctx, item: Mapping[str, Any], path: str, where: str,
         kw["max_line"] = ctx.get(item, "max_line", path, int, 256)
         if kw["max_line"] < 8:
             raise ctx.fail(f"{path}.max_line", f"must be >= 8, got {kw['max_line']}")
-    else:
+    elif family in ("can", "canopen"):  # modbus: its keys are read with its registers
         default_if = "virtual" if kind == "sim_can" else ...
         default_ch = f"bridgeid-{dev_id}" if kind == "sim_can" else ...
         kw["interface"] = ctx.get(item, "interface", path, str, default_if)
