@@ -71,3 +71,12 @@ def test_live_from_another_directory_finds_the_dbc_beside_the_site_file(tmp_path
     # nothing was sent on the bus: exit 1 with the device's line, after a run that started
     assert proc.returncode == 1, proc.stderr
     assert "device 'node' delivered no valid sample" in proc.stderr
+
+
+def test_simulate_from_another_directory_reads_the_site_with_its_dbc(tmp_path, monkeypatch):
+    from pipeline.app.cli import main
+
+    elsewhere = _site_dir(tmp_path, "simulate")
+    monkeypatch.chdir(elsewhere)
+    assert main(["simulate", "--config", "../site/site.toml", "--csv", "record.csv"]) == 0
+    assert (elsewhere / "record.csv").stat().st_size > 0
