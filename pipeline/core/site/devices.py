@@ -4,7 +4,8 @@ Example (serial laser, Keyence-style ASCII)::
 
     [[devices]]
     id = "laser4"
-    kind = "serial"            # serial | can | sim_serial | sim_can
+    kind = "serial"            # serial | can | sim_serial | sim_can | modbus | canopen
+                               # (modbus, canopen, j1939: docs/instruments.md)
     port = "/dev/serial/by-id/usb-KEYENCE-if00"   # opened by path at every (re)open
     baudrate = 115200
     protocol = "keyence"       # keyence | plain | plain_ts | binary  (acquire/serial/protocols.py)
@@ -68,14 +69,17 @@ from typing import Any
 
 # Imported by module name, not from the package: the package's face imports this module.
 import pipeline.core.site.can_timing as can_timing  # noqa: PLR0402
+import pipeline.core.site.canopen as canopen_keys  # noqa: PLR0402
+import pipeline.core.site.modbus as modbus  # noqa: PLR0402
 import pipeline.core.site.serial_formats as serial_formats  # noqa: PLR0402
 from pipeline.core.dbc import BRIDGEID_DBC
 from pipeline.core.errors import ConfigError
 from pipeline.core.site.channel_units import DeviceUnit, channel_unit, dbc_units, no_device_unit
+from pipeline.core.site.paths import site_relative
 from pipeline.core.site.schema import NUM, Key, declare
 from pipeline.core.site.table import Table, read_text, read_toml
 
-KINDS = ("serial", "can", "sim_serial", "sim_can")
+KINDS = ("serial", "can", "sim_serial", "sim_can", *modbus.KINDS, *canopen_keys.KINDS)
 PROTOCOLS = ("keyence", "plain", "plain_ts", "binary", "ascii", "frame", "optoncdt")
 DEFAULT_DBC = BRIDGEID_DBC
 
@@ -153,6 +157,9 @@ class DeviceSpec:
     bus_options: Mapping[str, Any] = field(default_factory=dict)
     pace: float | None = None
     serial_format: serial_formats.AsciiFormat | serial_formats.FrameFormat | None = None
+    modbus: modbus.ModbusSettings | None = None  # kind "modbus" (pipeline/core/site/modbus.py)
+    canopen: canopen_keys.CanopenSettings | None = None  # kind "canopen" (.../site/canopen.py)
+    j1939: bool = False  # CAN: extended messages matched on their PGN, any source address
 
     def resolve_port(self) -> str:
         """The port path to open now (calls ``port`` if it is a callable)."""
@@ -171,6 +178,9 @@ class DeviceSpec:
 # ---- schema ---------------------------------------------------------------------------------
 
 _SERIAL, _CAN, _SIM = ("serial", "sim_serial"), ("can", "sim_can"), ("sim_serial", "sim_can")
+_MODBUS, _CANOPEN = tuple(modbus.KINDS), tuple(canopen_keys.KINDS)
+#: kinds with a declared sample rate (a Modbus device is polled at poll_hz)
+_RATED = (*_SERIAL, *_CAN, *_CANOPEN)
 
 DEVICE = declare(
     "devices", "An acquisition device: its `kind` says which keys it takes (serial: a "
@@ -178,12 +188,24 @@ DEVICE = declare(
     "devices speaking the same protocols on a pty / python-can's virtual bus).",
     Key("id", str, doc="unique device id"),
     Key("kind", str, choices=KINDS, doc="the adapter kind"),
-    Key("rate_hz", NUM, unit="Hz", positive=True, doc="declared sample rate"),
+    Key("rate_hz", NUM, unit="Hz", positive=True, when=_RATED, doc="declared sample rate"),
+    Key("poll_hz", NUM, unit="Hz", positive=True, when=_MODBUS,
+        doc="polls per second: one sample of every channel per poll"),
     Key("block_size", int, 100, doc="samples per block, ≥ 1"),
     Key("frames", bool, False, doc="publish the channels' blocks of one time as one frame"),
     Key("channels", list, doc="the channels it feeds ([[devices.channels]]), at least one"),
-    Key("port", str, when=("serial",), doc="serial port path, opened at every (re)open"),
-    Key("baudrate", int, 115200, "bit/s", when=_SERIAL, doc="serial speed, ≥ 1"),
+    Key("port", (str, int), when=("serial", *_MODBUS),
+        default_doc="required (serial, Modbus RTU); 502 (Modbus TCP)",
+        doc="serial port path, opened at every (re)open; a Modbus TCP device: the TCP port"),
+    Key("host", str, None, when=_MODBUS, default_doc="none: Modbus RTU on `port`",
+        doc="Modbus TCP host (an address on the slave's network)"),
+    Key("unit", int, 1, when=_MODBUS, doc="the Modbus slave (unit) id, 0..247"),
+    Key("timeout_s", NUM, 0.5, "s", positive=True, when=_MODBUS,
+        doc="a request not answered within it is a rejected poll (timeout)"),
+    Key("parity", str, "N", choices=modbus.PARITIES, when=_MODBUS, doc="Modbus RTU parity"),
+    Key("stopbits", int, 1, choices=(1, 2), when=_MODBUS, doc="Modbus RTU stop bits"),
+    Key("baudrate", int, 115200, "bit/s", when=(*_SERIAL, *_MODBUS),
+        default_doc="115200 (serial); 19200 (Modbus RTU)", doc="serial speed, ≥ 1"),
     Key("protocol", str, choices=PROTOCOLS, when=_SERIAL, doc="keyence | plain | plain_ts | "
         "binary (built in), ascii | frame (described here), optoncdt (preset)"),
     Key("max_line", int, 256, "byte", when=_SERIAL, doc="longest line read, ≥ 8"),
@@ -201,14 +223,19 @@ DEVICE = declare(
         doc="the binary frame ([devices.frame])"),
     Key("measuring_range_mm", NUM, unit="mm", positive=True, when=_SERIAL,
         requires=("protocol", "optoncdt"), doc="the optoNCDT's measuring range"),
-    Key("interface", str, when=_CAN, default_doc="required (can); 'virtual' (sim_can)",
+    Key("interface", str, when=(*_CAN, *_CANOPEN), default_doc="required (can); 'virtual' (sim_can)",
         doc="python-can interface: socketcan | virtual | slcan | …"),
-    Key("channel", str, when=_CAN, default_doc="required (can); 'bridgeid-<id>' (sim_can)",
+    Key("channel", str, when=(*_CAN, *_CANOPEN), default_doc="required (can); 'bridgeid-<id>' (sim_can)",
         doc="python-can channel"),
-    Key("bitrate", int, None, "bit/s", when=_CAN, doc="CAN bit rate"),
+    Key("bitrate", int, None, "bit/s", when=(*_CAN, *_CANOPEN), doc="CAN bit rate"),
+    Key("j1939", bool, False, when=_CAN, doc="match every extended message on its J1939 "
+        "parameter group (PGN), from any source address"),
+    Key("eds", str, when=_CANOPEN, doc="the node's EDS or DCF file (relative: to the site "
+        "file); its TPDO mapping says which frames carry which objects"),
+    Key("node_id", int, when=_CANOPEN, doc="the CANopen node id, 1..127"),
     Key("dbc", str, DEFAULT_DBC, when=_CAN, default_doc="the shipped bridgeid.dbc",
         doc="DBC file (relative: to the site file)"),
-    Key("bus_options", dict, {}, when=_CAN, doc="passed as-is to can.Bus (strings, numbers, "
+    Key("bus_options", dict, {}, when=(*_CAN, *_CANOPEN), doc="passed as-is to can.Bus (strings, numbers, "
         "booleans)"),
     Key("pace", NUM, None, positive=True, when=_SIM, default_doc="as fast as possible",
         doc="× real time"),
@@ -229,16 +256,51 @@ CHANNEL = declare(
     Key("units", str, "", doc="older spelling: the family's SI label, or read as unit"),
     Key("head", int, 0, when=("serial",), doc="head / value group / frame field, 0..255"),
     Key("message", str, when=("can",), doc="DBC message name"),
+    Key("object", str, when=("canopen",), doc="the object sent in a TPDO: its EDS name or "
+        "'0xINDEX:SUB'"),
+    Key("address", int, when=("modbus",), doc="the first register (0-based), 0..65535"),
+    Key("register", str, "holding", choices=modbus.REGISTERS, when=("modbus",),
+        doc="the register table read (function 0x03 / 0x04)"),
+    Key("data_type", str, "uint16", choices=tuple(modbus.DATA_TYPES), when=("modbus",),
+        doc="how its registers make the number"),
+    Key("word_order", str, "big", choices=modbus.ORDERS, when=("modbus",),
+        doc="register order of a 32/64-bit number (big: most significant first)"),
+    Key("byte_order", str, "big", choices=modbus.ORDERS, when=("modbus",),
+        doc="byte order within a register"),
     Key("signal", str, when=("can",), doc="DBC signal name"),
-    Key("counter", str, "", when=("can",), default_doc="a signal named Counter",
+    Key("counter", str, "", when=("can", "canopen"), default_doc="a signal named Counter",
         doc="the signal counting the message's frames"),
-    Key("period_ms", NUM, None, "ms", positive=True, when=("can",),
+    Key("period_ms", NUM, None, "ms", positive=True, when=("can", "canopen"),
         default_doc="the DBC's GenMsgCycleTime", doc="the message's period, without a counter"),
     array=True, variant="family",
 )
 
 #: device keys of one serial protocol only
 _PROTOCOL_KEYS = {k.name: k.requires[1] for k in DEVICE.keys if k.requires}
+
+
+class _Keys:
+    """The key reader the Modbus and CANopen modules take (:mod:`.modbus`, :mod:`.canopen`):
+    ``get``/``number`` of any table of a device by its key path, through that table's schema
+    (the keys are declared above), and ``fail``/``error`` that name the file and the key."""
+
+    def __init__(self, t: Table) -> None:
+        self._t = t
+        self.where = t.where
+
+    def get(self, item: Mapping[str, Any], key: str, path: str, kind=None, default=...,
+            what: str = "") -> Any:
+        return Table(item, self.where, path).get(key, kind, default)
+
+    def number(self, item: Mapping[str, Any], key: str, path: str, default=...,
+               positive: bool = False) -> float | None:
+        value = Table(item, self.where, path).get(key, NUM, default, positive=positive)
+        return None if value is None else float(value)
+
+    def error(self, key: str, why: str) -> ConfigError:
+        return self._t.error(key, why)
+
+    fail = error
 
 
 def parse_devices(items: Sequence[Mapping[str, Any]], where: str, *,
@@ -276,17 +338,18 @@ def _parse_device(t: Table, item: Mapping[str, Any], path: str, where: str,
     dev_id = t.get("id")
     if not dev_id.strip():
         t.fail(f"{path}.id", "must not be empty")
-    rate = t.get("rate_hz")
+    rate = t.get("poll_hz" if kind in _MODBUS else "rate_hz")
     block_size = t.get("block_size")
     if block_size < 1:
         t.fail(f"{path}.block_size", f"must be >= 1, got {block_size}")
-    family = "serial" if kind in _SERIAL else "can"
+    family = ("serial" if kind in _SERIAL else "modbus" if kind in _MODBUS else
+              "canopen" if kind in _CANOPEN else "can")
     kw: dict[str, Any] = {"frames": t.get("frames")}
     if kind in _SIM:
         kw["pace"] = t.get("pace")
     if family == "serial":
         if kind == "serial":
-            kw["port"] = t.get("port")
+            kw["port"] = t.get("port", str)
         kw["baudrate"] = t.get("baudrate")
         if kw["baudrate"] < 1:
             t.fail(f"{path}.baudrate", f"must be >= 1, got {kw['baudrate']}")
@@ -299,14 +362,16 @@ def _parse_device(t: Table, item: Mapping[str, Any], path: str, where: str,
         kw["max_line"] = t.get("max_line")
         if kw["max_line"] < 8:
             t.fail(f"{path}.max_line", f"must be >= 8, got {kw['max_line']}")
-    else:
+    elif family in ("can", "canopen"):  # modbus: its keys are read with its registers
         sim = kind == "sim_can"
         kw["interface"] = t.get("interface", default="virtual" if sim else ...)
         kw["can_channel"] = t.get("channel", default=f"bridgeid-{dev_id}" if sim else ...)
         kw["bitrate"] = t.get("bitrate")
-        dbc_path = Path(t.get("dbc"))
-        if not dbc_path.is_absolute():
-            dbc_path = Path(where).parent / dbc_path
+        if family == "canopen":
+            kw.update(canopen_keys.device_keywords(_Keys(t), item, path, where, check_files))
+        else:
+            kw["j1939"] = t.get("j1939")
+        dbc_path = Path(site_relative(t.get("dbc"), where))
         if check_files and not dbc_path.is_file():
             t.fail(f"{path}.dbc", f"DBC file {str(dbc_path)!r} not found")
         kw["dbc"] = str(dbc_path)
@@ -323,6 +388,11 @@ def _parse_device(t: Table, item: Mapping[str, Any], path: str, where: str,
     channels = tuple(_parse_channel(Table(c, where, f"{path}.channels[{j}]"), c, family,
                                     default_unit)
                      for j, c in enumerate(raw_channels))
+    if family == "modbus":
+        kw.update(modbus.device_keywords(_Keys(t), item, path, raw_channels))
+    if family == "canopen":
+        channels = canopen_keys.resolve(_Keys(t), channels, kw["canopen"], path, rate,
+                                        check_files)
     if family == "serial":
         kw["serial_format"] = serial_formats.device_format(
             item, where, path, kw["protocol"], [ch.head for ch in channels], kind == "sim_serial")
@@ -336,6 +406,8 @@ def _default_unit(family: str, kw: Mapping[str, Any], check_files: bool) -> Devi
     """The unit a device sends when a channel declares none: a preset's, a DBC signal's."""
     if family == "serial":
         return serial_formats.preset_unit(kw["protocol"])
+    if family in ("modbus", "canopen"):
+        return no_device_unit
     return dbc_units(kw["dbc"]) if check_files else no_device_unit
 
 
@@ -372,7 +444,9 @@ def _parse_channel(t: Table, item: Mapping[str, Any], family: str,
         if not 0 <= head <= 255:
             t.fail(f"{path}.head", f"must be 0..255, got {head}")
         kw["head"] = head
-    else:
+    elif family == "canopen":
+        kw.update(canopen_keys.channel_keywords(_Keys(t), item, t.path))
+    elif family == "can":
         kw["message"] = t.get("message")
         kw["signal"] = t.get("signal")
         kw["counter"] = t.get("counter")
@@ -402,6 +476,8 @@ def _check_channels(ctx: Table, channels: tuple[ChannelSpec, ...], path: str, fa
             raise ctx.error(f"{path}.channels", f"protocol {protocol!r} carries one channel, "
                                                f"got {len(channels)}")
         return
+    if family in ("modbus", "canopen"):
+        return  # checked with their keys (pipeline/core/site/modbus.py, canopen.py)
     can_timing.check_timing_keys(ctx, channels, path)
     if not dbc:
         return  # DBC not checked (check_files off)
