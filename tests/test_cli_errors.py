@@ -75,8 +75,8 @@ def _set_line(lines: list[str], lineno: int, col: int, value: str) -> list[str]:
                                                r"increase \(previous row has 0.14 s\)")),
     (lambda ls: _set_line(ls, 15, 0, "0.265"), (r"row 15, column 't': step 0\.025\d* s "
                                                 r"differs from the sample interval 0\.02\d* s")),
-    (lambda ls: _set_line(ls, 1, 2, "q:m2"), r"row 1, column 3: 'q:m2' is not a channel name"),
-    # a plain name (m2) is a DAQ's extra column, ignored with a note; no time column is an error
+    # a plain name (m2) or an unknown prefix (q:m2) is a DAQ's extra column, ignored with a
+    # note (tests/test_daq_formats.py); no time column is an error
     (lambda ls: _set_line(ls, 1, 0, "tick"), r"row 1, column 1: no time column"),
     (lambda ls: _set_line(ls, 1, 2, "time"), r"two time columns, 't' and 'time'"),
     (lambda ls: ls[:20] + [ls[20] + ",1.0"] + ls[21:], r"row 21: 5 values, header has 4"),

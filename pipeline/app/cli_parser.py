@@ -62,8 +62,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_offline_commands(sub) -> None:
     """Commands on records and logs: identify, simulate, replay, recover."""
-    p = sub.add_parser("identify", help="identify EI from a recorded passage (CSV or MCAP)")
-    p.add_argument("data", metavar="DATA", help="CSV record or MCAP log")
+    p = sub.add_parser("identify", help="identify EI from a recorded passage (a record in any "
+                       "DAQ format, or an MCAP log)")
+    p.add_argument("data", metavar="DATA", nargs="*",
+                   help="the passage's record(s): CSV, TOA5, TDMS, MDF4, Parquet, Arrow, HDF5 "
+                        "(several files are merged on their time stamps; default: the site's "
+                        "[import] files), or one MCAP log")
     _add_config(p, required=False)
     p.add_argument("--json", metavar="OUT", help="write the JSON report here")
     p.add_argument("--window", nargs=2, type=float, metavar=("START", "END"),

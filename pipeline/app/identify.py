@@ -1,4 +1,5 @@
-"""``bridgeid identify RECORD``: a CSV record or an MCAP log identified (and the loop closed)."""
+"""``bridgeid identify RECORD…``: a record (any DAQ format, one file or several) or an MCAP log
+identified (and the loop closed)."""
 
 from __future__ import annotations
 
@@ -10,17 +11,26 @@ from pipeline.app.outcome import reproduced_status, warned_status
 
 def run(args) -> int:
     from pipeline.app.passage import analyse
-    from pipeline.core.csvdata import read_csv
+    from pipeline.core.daqfiles import read_record
     from pipeline.core.errors import ConfigError, DataError, IdentifiabilityError
     from pipeline.core.site.config import load_site
+    from pipeline.core.timestamps import iso
     from pipeline.identification.integrals import Window
 
-    if str(args.data).endswith(".mcap"):
+    data = [str(d) for d in args.data]
+    logs = [d for d in data if d.endswith(".mcap")]
+    if logs:
+        if len(data) > 1:
+            raise ConfigError(f"identify {' '.join(data)}: an MCAP log is identified alone "
+                              f"(it holds its own passages), not with other records")
+        args.data = data[0]
         return _identify_log(args)
     if args.config is None:
-        raise ConfigError("identify needs --config SITE.toml for a CSV record")
+        raise ConfigError("identify needs --config SITE.toml for a record")
     site = load_site(args.config)
-    rec = read_csv(args.data, site.imports)
+    data = _records(data, site.imports.files, args.config)
+    source = " + ".join(data)
+    rec = read_record(data, site.imports)
     for note in rec.notes:
         print(f"note: {note}")
     window = Window(args.window[0], args.window[1], args.tail) if args.window else None
@@ -31,16 +41,37 @@ def run(args) -> int:
                        diagnose=bool(args.diagnose or args.report))
     except (DataError, IdentifiabilityError) as exc:
         # A record no bridge can have, or one the site does not fit: name the record.
-        raise type(exc)(f"{args.data}: {exc}") from exc
-    print(done.text(source=args.data))
+        raise type(exc)(f"{source}: {exc}") from exc
+    print(done.text(source=source))
     report = done.to_json()
+    if rec.start is not None:
+        # The instant of the record's t = 0, as a campaign's results carry theirs.
+        report["time"] = iso(rec.start)
+        print(f"record start: {report['time']} (t = 0)")
     if args.report:
         from pipeline.loop.report import write_report
 
-        print(f"report: {write_report(done.diag, done.ident, args.report, title=args.data)}")
+        print(f"report: {write_report(done.diag, done.ident, args.report, title=source)}")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
     return warned_status(args, done.ident.warnings)
+
+
+def _records(data: list[str], files: tuple[str, ...], config: str) -> list[str]:
+    """The records named on the command line, else the site's ``[import] files`` (relative to
+    the site file)."""
+    from pipeline.core.errors import ConfigError
+
+    if data and files:
+        raise ConfigError(f"{config}: import.files names the records, and so does the command "
+                          f"line ({' '.join(data)}): give them in one place")
+    if data:
+        return data
+    if not files:
+        raise ConfigError("identify needs a record: DATA on the command line, or "
+                          f"import.files in {config}")
+    here = Path(config).parent
+    return [str(here / f) for f in files]
 
 
 def _identify_log(args) -> int:

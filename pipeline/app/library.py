@@ -8,10 +8,11 @@ They are re-exported by the package's face, :mod:`pipeline`.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline.app.passage import PassageAnalysis, analyse
-from pipeline.core.csvdata import Record, read_csv, write_csv
+from pipeline.core.csvdata import Record, write_csv
 from pipeline.core.errors import DataError
 from pipeline.core.site.config import SiteConfig
 from pipeline.identification.integrals import Window
@@ -20,13 +21,16 @@ from pipeline.loop.diagnose import Diagnosis
 from pipeline.sim.scenario import Recording, simulate_site
 
 
-def read_record(path: str | Path, site: SiteConfig | None = None) -> Record:
-    """Read a recorded passage (bridgeid's CSV or a DAQ export) into SI channels.
+def read_record(path: str | Path | Sequence[str | Path],
+                site: SiteConfig | None = None) -> Record:
+    """Read a recorded passage (bridgeid's CSV, a DAQ's text export, TOA5, TDMS, MDF4,
+    Parquet, Arrow or HDF5) into SI channels.
 
     Parameters
     ----------
-    path : str or Path
-        The record.
+    path : str or Path, or a sequence of them
+        The record; several files of one passage are merged on their time stamps
+        (docs/daq-files.md).
     site : SiteConfig, optional
         The site whose ``[import]`` table maps a DAQ export's columns; None: bridgeid's own
         column names only.
@@ -34,15 +38,17 @@ def read_record(path: str | Path, site: SiteConfig | None = None) -> Record:
     Returns
     -------
     Record
-        ``t`` (s from the first sample), ``channels`` (SI units) and ``notes`` (what was read
-        from where, columns ignored).
+        ``t`` (s), ``channels`` (SI units), ``notes`` (what was read from where, columns
+        ignored) and ``start`` (the instant of t = 0, UTC, where the file says it).
 
     Raises
     ------
     DataError
         A file that is not a record, naming the file, row and column.
     """
-    return read_csv(path, site.imports if site is not None else None)
+    from pipeline.core.daqfiles import read_record as read_any
+
+    return read_any(path, site.imports if site is not None else None)
 
 
 def identify(site: SiteConfig, record: Record, *,

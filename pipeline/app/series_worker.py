@@ -82,12 +82,12 @@ def _csv_passage(job: SeriesJob) -> dict:
     import numpy as np
 
     from pipeline.app.passage import analyse
-    from pipeline.core.csvdata import read_csv
+    from pipeline.core.daqfiles import read_record
     from pipeline.core.site.config import parse_site
 
     site = parse_site(job.site_text, job.site_path, check_files=False)
     site = replace(site, vehicles=tuple(v for v in site.vehicles if v.id == job.vehicle))
-    rec = read_csv(job.file, site.imports)  # the campaign's DAQ export, as identify reads it
+    rec = read_record(job.file, site.imports)  # the campaign's DAQ file, as identify reads it
     done = analyse(site, rec.t, rec.channels, diagnose=job.diagnose)
     T, source = job.T, "manifest" if job.T is not None else None
     temps = sorted(ch for ch in rec.channels if ch.startswith("T:"))

@@ -10,8 +10,9 @@ none says it, the values are in the internal unit (s, m, 1, N, °C) as in bridge
 Columns: the time column is ``import.time`` or the one column named ``t``/``time``/``Time``
 (with a unit suffix or bracket); a column mapped in ``[import.columns]`` carries the channel
 given there; a column named ``<prefix>:<id>`` with a known prefix carries that channel; a name
-with another prefix (``q:m2``) is an error (it claims to be a channel); any other column
-(``Temperature``, ``Accel_1``) is ignored and named in a note.
+with another prefix (``a:acc1``, an accelerometer bridgeid does not use) and any other column
+(``Temperature``, ``Accel_1``) are ignored and named in a note. A time column of ISO-8601 time
+stamps (``2026-12-25T10:00:00.005Z``) is read as text (:mod:`pipeline.core.timestamps`).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 
 from pipeline.core.errors import DataError
 from pipeline.core.site.imports import ColumnSpec, ImportSettings
+from pipeline.core.timestamps import looks_like_stamp
 from pipeline.core.units import IDENTITY, LinearUnit, convert, kind_of
 
 PREFIXES = {"w": "displacement (m)", "e": "strain (1)", "F": "force (N)", "x": "position (m)",
@@ -41,9 +43,13 @@ class Column:
 
 @dataclass(frozen=True)
 class ColumnPlan:
+    """The time column, the channel columns and notes; ``time_text``: the time column holds
+    ISO-8601 time stamps (its unit map is then the identity)."""
+
     time: Column
     channels: list[Column]
     notes: list[str]
+    time_text: bool = False
 
 
 @dataclass(frozen=True)
@@ -63,8 +69,12 @@ def _split_name(cell: str) -> _Name:
 
 
 def plan(path: str, names: list[str] | None, units: list[str] | None, ncol: int,
-         settings: ImportSettings | None) -> ColumnPlan:
-    """The columns to read (see module doc). Raises DataError/ConfigError naming the column."""
+         settings: ImportSettings | None, first_row: list[str] | None = None,
+         units_from: str = "the units row") -> ColumnPlan:
+    """The columns to read (see module doc). Raises DataError/ConfigError naming the column.
+
+    ``first_row``: the first data row's cells, to tell a time stamp column; ``units_from``:
+    where ``units`` came from, for messages (a binary file's metadata)."""
     settings = settings or ImportSettings()
     split = [_split_name(c) for c in names] if names is not None else None
     keys = _keys(path, split, ncol, settings)
@@ -73,7 +83,7 @@ def plan(path: str, names: list[str] | None, units: list[str] | None, ncol: int,
         raise DataError(f"{path}: column {_label(split, time_j)!r}: claimed twice: it is the "
                         "time column and is mapped in [import.columns]")
     notes, out, seen = [], [], {}
-    ignored = []
+    ignored, unknown = [], []
     for j in range(ncol):
         label = _label(split, j)
         spec = keys.get(j)
@@ -81,25 +91,37 @@ def plan(path: str, names: list[str] | None, units: list[str] | None, ncol: int,
             continue
         if spec is not None:
             channel = spec.channel
-        elif split and _is_channel(path, split[j].base, j):
+        elif split and _is_channel(split[j].base):
             channel, spec = split[j].base, None
         else:
-            ignored.append(label)
+            (unknown if split and ":" in split[j].base else ignored).append(label)
             continue
         if channel in seen:
             raise DataError(f"{path}: column {label!r}: channel {channel!r} is already read "
                             f"from column {seen[channel]!r}")
         seen[channel] = label
-        out.append(Column(j, label, channel, _unit(path, j, label, channel, split, units, spec)))
+        out.append(Column(j, label, channel,
+                          _unit(path, j, label, channel, split, units, spec, units_from)))
     if ignored:
         notes.append(f"{path}: ignored column(s) that are not channels: "
                      f"{', '.join(repr(c) for c in ignored)} (map them in [import.columns] "
                      "to read them)")
+    if unknown:
+        notes.append(f"{path}: ignored column(s) with a prefix bridgeid does not read: "
+                     f"{', '.join(repr(c) for c in unknown)} (its channels are "
+                     f"{', '.join(p + ':<id>' for p in PREFIXES)})")
     tlabel = _label(split, time_j)
-    time = Column(time_j, tlabel, "t",
-                  _unit(path, time_j, tlabel, "t", split, units,
-                        ColumnSpec("t", settings.time_unit)))
-    return ColumnPlan(time, out, notes)
+    text = first_row is not None and time_j < len(first_row) and looks_like_stamp(
+        first_row[time_j])
+    if text:
+        if settings.time_unit is not None:
+            raise DataError(f"{path}: column {tlabel!r}: time stamps, but the site's "
+                            "import.time_unit says they are numbers: drop time_unit")
+        tunit = IDENTITY
+    else:
+        tunit = _unit(path, time_j, tlabel, "t", split, units,
+                      ColumnSpec("t", settings.time_unit), units_from)
+    return ColumnPlan(Column(time_j, tlabel, "t", tunit), out, notes, text)
 
 
 def _label(split: list[_Name] | None, j: int) -> str:
@@ -153,24 +175,20 @@ def _time_column(path: str, split: list[_Name] | None, ncol: int,
     return hits[0]
 
 
-def _is_channel(path: str, base: str, j: int) -> bool:
+def _is_channel(base: str) -> bool:
     prefix, sep, ident = base.partition(":")
-    if not sep:
-        return False
-    if prefix not in PREFIXES or not ident:
-        raise DataError(f"{path}: row 1, column {j + 1}: {base!r} is not a channel name "
-                        f"(expected one of {', '.join(p + ':<id>' for p in PREFIXES)})")
-    return True
+    return bool(sep) and prefix in PREFIXES and bool(ident)
 
 
 def _unit(path: str, j: int, label: str, channel: str, split: list[_Name] | None,
-          units: list[str] | None, spec: ColumnSpec | None) -> LinearUnit:
+          units: list[str] | None, spec: ColumnSpec | None,
+          units_from: str = "the units row") -> LinearUnit:
     """The column's unit map; every place that states a unit must agree."""
     kind = kind_of(channel)
     what = f"{path}: column {label!r}"
     said = []
     if units is not None and units[j].strip("[]() "):
-        said.append(("the units row", units[j].strip("[]() ")))
+        said.append((units_from, units[j].strip("[]() ")))
     if split is not None and split[j].unit:
         said.append(("its name", split[j].unit))
     declared = spec.unit if spec is not None else None

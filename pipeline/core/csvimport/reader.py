@@ -21,22 +21,26 @@ import csv
 import io
 import re
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from pipeline.core.csvimport import sniff as sn
+from pipeline.core.csvimport import toa5
 from pipeline.core.csvimport.columns import Column, ColumnPlan, plan
 from pipeline.core.csvimport.record import Record
 from pipeline.core.errors import DataError
 from pipeline.core.site.imports import ImportSettings
+from pipeline.core.timestamps import from_excel_days, from_stamps, iso, looks_like_excel_days
 
 FIELD_LIMIT = 131_072  # characters in one field (the csv module's default limit)
 #: Largest CSV record read: 512 MiB, about 12 million rows of three channels. Measured: a
 #: 208 MB file of 5 million rows peaks at 1.18 GB resident while it is read.
 MAX_FILE_BYTES = 512 * 2**20
 _STRICT = {mark: re.compile(r"\s*" + rx + r"\s*") for mark, rx in sn.NUMBER_PATTERN.items()}
+_COMMENT = re.compile(r"(?m)^[ \t]*#[^\r\n]*")
 _NONFINITE = {"nan", "inf", "-inf", "+inf", "infinity", "-infinity", "+infinity"}
 
 
@@ -63,16 +67,58 @@ def parse_bytes(raw: bytes, path: str, settings: ImportSettings | None = None) -
     """:func:`read_record` on a file's bytes; ``path`` names it in messages and the record."""
     if not raw.strip():
         raise DataError(f"{path}: empty file, expected a header row")
+    settings = settings or ImportSettings()
     decoded = sn.decode(raw, path)
-    layout = sn.sniff(decoded.text, path)
-    cols = plan(path, layout.names, layout.units, layout.ncol, settings)
+    extra = []
+    if toa5.is_toa5(decoded.text):
+        layout, note = toa5.layout(decoded.text, path)
+        extra.append(note)
+        if settings.time is None:
+            settings = replace(settings, time="TIMESTAMP")
+    else:
+        layout = sn.sniff(decoded.text, path)
     body = decoded.text[layout.offset:].rstrip(" \t\r\n")
-    used = [cols.time, *cols.channels]
+    end = sn.LINE_END.search(body)
+    first_row = sn.cells(body[:end.start() if end else len(body)], layout.delimiter,
+                         layout.delimiter != "ws")
+    cols = plan(path, layout.names, layout.units, layout.ncol, settings, first_row)
+    if "#" in body and _COMMENT.search(body):
+        # A comment line becomes a blank line: skipped, and line numbers stay the file's.
+        n = len(_COMMENT.findall(body))
+        body = _COMMENT.sub("", body).rstrip(" \t\r\n")
+        extra.append(f"{path}: skipped {n} comment line(s) ('#') among the data")
+    used = list(cols.channels) if cols.time_text else [cols.time, *cols.channels]
     values, lines = _parse(path, body, layout, used, _long_line(raw))
-    t = cols.time.unit.apply(values[:, 0])
+    start, where = None, f"{path}: column {cols.time.name!r}"
+    if cols.time_text:
+        stamps = _text_column(body, layout, cols.time.index)[lines - (layout.data_line + 1)]
+        t, start, zoned = from_stamps(stamps, where, lines, settings.timezone)
+        extra.append(f"{path}: time from the ISO-8601 time stamps of column {cols.time.name!r} "
+                     + ("(with their zone offset)" if zoned else
+                        f"(zone-less, read in {settings.timezone} from import.timezone)")
+                     + f", starting {iso(start)}")
+        values = np.column_stack([np.zeros(len(t)), values])  # time's place, as below
+    elif settings.time_format == "excel_days":
+        t, start = from_excel_days(values[:, 0], where, settings.timezone)
+        extra.append(f"{path}: time from Excel serial days in column {cols.time.name!r} "
+                     f"(import.time_format, zone {settings.timezone}), starting {iso(start)}, "
+                     "rounded to whole µs")
+    else:
+        t = cols.time.unit.apply(values[:, 0])
+        if not cols.time.unit.unit and looks_like_excel_days(t):
+            raise DataError(f"{where}: {float(t[0])!r} with a step of {float(t[1] - t[0]):.3g} "
+                            "s looks like Excel serial days read as seconds: set "
+                            "import.time_format = \"excel_days\" (and import.timezone)")
     _check_time(path, t, lines, cols.time.name)
     channels = {c.channel: c.unit.apply(values[:, k + 1]) for k, c in enumerate(cols.channels)}
-    return Record(path, t, channels, _notes(path, decoded, layout, cols))
+    return Record(path, t, channels, _notes(path, decoded, layout, cols) + extra, start)
+
+
+def _text_column(body: str, layout: sn.Layout, j: int) -> np.ndarray:
+    """Column j's cells as text, one per line of the body (blank lines included)."""
+    df = pd.read_csv(io.StringIO(body), dtype=str, names=range(layout.ncol + 1),
+                     **_options(layout))
+    return df[j].to_numpy(dtype=object)
 
 
 def _notes(path: str, decoded: sn.Decoded, layout: sn.Layout, cols: ColumnPlan) -> list[str]:

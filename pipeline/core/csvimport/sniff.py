@@ -16,11 +16,15 @@ units, such as ``s``, ``mm``, ``[µm/m]``, ``°C``); anything
 further up is a preamble (title, comments, DAQ settings) and is skipped. No row of the data's
 width above the data: a headerless file, whose columns the site's ``[import]`` must describe.
 A delimiter after the last value of every row (``1;2;``) is a trailing delimiter, not a column.
+A file with quoted cells may also be comma-separated with a decimal comma (``"-5,0","6,9e-06"``):
+in a file with quotes every reading splits at delimiters outside quotes only (as the parser
+does), and this one is tried last.
 """
 
 from __future__ import annotations
 
 import codecs
+import csv
 import re
 from dataclasses import dataclass
 
@@ -79,7 +83,8 @@ def decode(raw: bytes, path: str) -> Decoded:
     if nul >= 0:
         row = len(LINE_END.findall(text, 0, nul)) + 1
         raise DataError(f"{path}: row {row}: a NUL character: not a text export (UTF-16 without "
-                        "its byte-order mark? export as UTF-8)")
+                        "its byte-order mark? export as UTF-8), nor a binary file bridgeid reads "
+                        "(TDMS, MDF4, Parquet, Arrow, HDF5, told by their first bytes)")
     return Decoded(text, encoding)
 
 
@@ -98,9 +103,21 @@ class Layout:
     skipped: int  # preamble lines above the names (or above the data)
 
 
-def cells(line: str, delimiter: str) -> list[str]:
-    """A line's cells for sniffing (quotes and surrounding blanks removed)."""
-    parts = line.split() if delimiter == "ws" else line.split(delimiter)
+#: The reading of a comma-separated file whose quoted cells hold a decimal comma.
+QUOTED_COMMA = (",", ",")
+
+
+def cells(line: str, delimiter: str, quoted: bool = False) -> list[str]:
+    """A line's cells for sniffing (quotes and surrounding blanks removed); ``quoted``: split
+    only at delimiters outside double quotes."""
+    parts = None
+    if quoted and '"' in line:
+        try:
+            parts = next(csv.reader([line], delimiter=delimiter), [])
+        except csv.Error:  # a field over the csv module's limit: the reader names it
+            parts = None
+    if parts is None:
+        parts = line.split() if delimiter == "ws" else line.split(delimiter)
     return [p.strip().strip('"').strip() for p in parts]
 
 
@@ -118,11 +135,11 @@ def _width(row: list[str], trailing: bool) -> int:
     return len(row) - 1 if trailing and row and row[-1] == "" else len(row)
 
 
-def _score(lines: list[str], delimiter: str, decimal: str):
+def _score(lines: list[str], delimiter: str, decimal: str, quoted: bool = False):
     """(Σ numbers − other cells over the rows of numbers of the commonest width, width,
     trailing, first such row) or None. Subtracting the other cells makes ``0,5;1,5`` read
     as two numbers under ';' rather than three cells (one of them '5;1') under ','."""
-    rows = [cells(ln, delimiter) if ln.strip() else None for ln in lines]
+    rows = [cells(ln, delimiter, quoted) if ln.strip() else None for ln in lines]
     data = [(i, r) for i, r in enumerate(rows) if r is not None and _is_data(r, decimal)]
     if not data:
         return None
@@ -152,8 +169,9 @@ def sniff(text: str, path: str) -> Layout:
     if len(head) < len(text) and len(lines) > 1:
         lines = lines[:-1]  # cut mid-line by the head's size
     best, pick = None, None
-    for delimiter, decimal in CANDIDATES:
-        s = _score(lines, delimiter, decimal)
+    quotes = any('"' in ln for ln in lines)
+    for delimiter, decimal in CANDIDATES + ((QUOTED_COMMA,) if quotes else ()):
+        s = _score(lines, delimiter, decimal, quotes and delimiter != "ws")
         if s is not None and (best is None or s[:2] > best[:2]):
             best, pick = s, (delimiter, decimal)
     if best is None:
@@ -167,7 +185,7 @@ def sniff(text: str, path: str) -> Layout:
     skipped = len(above)
 
     def fits(i: int) -> list[str] | None:
-        row = cells(lines[i], delimiter)
+        row = cells(lines[i], delimiter, quotes and delimiter != "ws")
         while len(row) > ncol and row[-1] == "":
             row = row[:-1]
         return row if len(row) == ncol else None

@@ -19,17 +19,27 @@ the unit's own factor. ``mass_as_force`` reads a mass unit (``t``, ``kg``) in a 
 that mass's weight under standard gravity; ``tf`` / ``kgf`` are forces by themselves and need
 no flag. The reader checks the mapping against the file (a name not in the file, a channel
 given twice, a unit that contradicts the file's units row are errors naming the column).
+
+Time stamps and several files (docs/daq-files.md)::
+
+    timezone = "Europe/Berlin"   # the zone of zone-less time stamps (an IANA name, zoneinfo)
+    time_format = "excel_days"   # the time column holds Excel serial days (default "seconds")
+    files = ["disp.csv", "axles.tdms"]   # one passage in several files (relative to the site)
+    start_together = true        # files without absolute times start at the same instant
 """
 
 from __future__ import annotations
 
 import math
+import zoneinfo
 from dataclasses import dataclass, field
 
 from pipeline.core.site.table import NUM, Table
 
 #: Channel prefixes a column may be mapped to (see pipeline.core.csvdata).
 CHANNEL_PREFIXES = ("w", "e", "F", "x", "T", "h")
+#: What the time column's numbers are: seconds (in ``time_unit``) or Excel serial days.
+TIME_FORMATS = ("seconds", "excel_days")
 
 
 @dataclass(frozen=True)
@@ -50,11 +60,19 @@ class ImportSettings:
     column called ``t``/``time`` (any case, optionally with a unit suffix such as ``time_ms``).
     time_unit: the time column's unit where the file does not say (default s).
     columns: column name (or index as a string) → its channel and unit.
+    timezone: IANA zone of zone-less time stamps (ISO-8601 without offset, TOA5, Excel days).
+    time_format: ``"seconds"`` or ``"excel_days"`` (days since 1899-12-30 in ``timezone``).
+    files: the records of one passage, relative to the site file (empty: the command's).
+    start_together: files without absolute times start at the same instant.
     """
 
     time: str | int | None = None
     time_unit: str | None = None
     columns: dict[str, ColumnSpec] = field(default_factory=dict)
+    timezone: str | None = None
+    time_format: str = "seconds"
+    files: tuple[str, ...] = ()
+    start_together: bool = False
 
 
 def parse_import(table: dict, where: str) -> ImportSettings:
@@ -82,8 +100,27 @@ def parse_import(table: dict, where: str) -> ImportSettings:
     if time is not None and str(time) in columns:
         t.fail("import.time", f"column {str(time)!r} is also mapped in import.columns")
     cols.done()
+    timezone = t.get("timezone", str, None)
+    if timezone is not None:
+        try:
+            zoneinfo.ZoneInfo(timezone)
+        except (zoneinfo.ZoneInfoNotFoundError, ValueError):
+            t.fail("import.timezone", f"not a time zone (an IANA name such as "
+                   f"'Europe/Berlin' or 'UTC'): {timezone!r}")
+    time_format = t.get("time_format", str, "seconds")
+    if time_format not in TIME_FORMATS:
+        t.fail("import.time_format", f"expected one of {', '.join(TIME_FORMATS)}, got "
+               f"{time_format!r}")
+    if time_format == "excel_days" and time_unit is not None:
+        t.fail("import.time_unit", "Excel serial days carry their own unit (days): drop "
+               "time_unit or time_format")
+    files = t.get("files", list, [])
+    if any(not isinstance(f, str) or not f.strip() for f in files):
+        t.fail("import.files", f"expected a list of file names, got {files!r}")
+    start_together = t.get("start_together", bool, False)
     t.done()
-    return ImportSettings(time, time_unit, columns)
+    return ImportSettings(time, time_unit, columns, timezone, time_format, tuple(files),
+                          start_together)
 
 
 def _column(t: Table, key: str) -> ColumnSpec:
