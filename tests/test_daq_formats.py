@@ -166,6 +166,28 @@ def test_hdf5_written_by_h5py(passage):
     assert "attribute dt" in text and "attribute start_time" in text
 
 
+def test_import_columns_map_a_binary_file_as_a_csv(passage):
+    import h5py
+
+    _, t, ch, _, d = passage
+    path = d / "daq_names.h5"
+    with h5py.File(path, "w") as f:
+        f.attrs["sample_rate"] = RATE
+        f.attrs["start_time"] = START.isoformat()
+        f.create_dataset("Weg_1", data=ch["w:s1"] * 1e3).attrs["unit"] = "mm"
+        f.create_dataset("DMS_3", data=ch["e:g2"] / 2e-5)  # volts; the site gives the scale
+    table = {"columns": {"Weg_1": {"channel": "w:s1", "unit": "mm"},
+                         "DMS_3": {"channel": "e:g2", "unit": "V", "scale": 2e-5}}}
+    _check(passage, read_any(path, parse_import(table, "site.toml")), units=("sample_rate",))
+    table["columns"]["Weg_1"]["unit"] = "m"
+    with pytest.raises(DataError, match=r"daq_names\.h5 \(HDF5 /\): column 'Weg_1': the file's "
+                                        r"metadata says 'mm' but the site's \[import\] says 'm'"):
+        read_any(path, parse_import(table, "site.toml"))
+    table["columns"]["Wegg"] = table["columns"].pop("Weg_1")
+    with pytest.raises(DataError, match=r"import\.columns\.'Wegg': no column 'Wegg' in the file"):
+        read_any(path, parse_import(table, "site.toml"))
+
+
 def _toa5(t, ch, start_local: datetime) -> str:
     lines = ['"TOA5","bridge","CR1000X","1234","CR1000X.Std.07","CPU:bridge.CR1X","1","Fast"',
              '"TIMESTAMP","RECORD","w:s1","e:g2","Batt_V"', '"TS","RN","mm","µm/m","V"',
@@ -188,6 +210,34 @@ def test_toa5_with_its_timestamp_and_record_columns(passage):
     imports = parse_import({"timezone": BERLIN}, "site.toml")
     text = _check(passage, read_any(path, imports))
     assert "TOA5" in text and "'RECORD'" in text and "Europe/Berlin" in text
+
+
+def test_tob1_binary_records_under_a_text_header(passage):
+    # No library writes TOB1; numpy writes its records as the logger does (little-endian,
+    # FP2 big-endian), under the five quoted header lines.
+    from pipeline.core.daqfiles.binary import fp2
+
+    _, t, ch, _, d = passage
+    local = START.astimezone(ZoneInfo(BERLIN)).replace(tzinfo=None)
+    ns = (np.datetime64(local, "ns") - np.datetime64("1990-01-01", "ns")).astype(np.int64) \
+        + np.round(t * 1e9).astype(np.int64)
+    rec = np.zeros(len(t), dtype=[("s", "<u4"), ("n", "<u4"), ("r", "<u4"), ("w", "<f8"),
+                                  ("e", "<f8"), ("v", ">u2")])
+    rec["s"], rec["n"], rec["r"] = ns // 10**9, ns % 10**9, np.arange(len(t))
+    rec["w"], rec["e"], rec["v"] = ch["w:s1"] * 1e3, ch["e:g2"] * 1e6, (1 << 13) | 126  # 12.6
+    head = ['"TOB1","bridge","CR1000X","1234","OS","CPU:b.CR1X","1","Fast"',
+            '"SECONDS","NANOSECONDS","RECORD","w:s1","e:g2","Batt_V"',
+            '"SECONDS","NANOSECONDS","RN","mm","µm/m","V"', '"","","","Smp","Smp","Smp"',
+            '"ULONG","ULONG","ULONG","IEEE8","IEEE8","FP2"']
+    path = d / "passage_tob1.dat"
+    path.write_bytes("\r\n".join(head).encode("utf-8") + b"\r\n" + rec.tobytes())
+    text = _check(passage, read_any(path, ImportSettings(timezone=BERLIN)))
+    assert "TOB1" in text and "'RECORD'" in text and "'Batt_V'" in text
+    raw = np.array([(1 << 13) | 126, 0x8000 | (3 << 13) | 5, 8191, 0x8000 | 8191, 8190],
+                   dtype=np.uint16)
+    got = fp2(raw)
+    assert got[0] == 12.6 and got[1] == -0.005 and got[2] == np.inf and got[3] == -np.inf
+    assert np.isnan(got[4])
 
 
 def test_iso_time_stamps_with_and_without_a_zone(passage):

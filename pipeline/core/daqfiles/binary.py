@@ -242,12 +242,90 @@ def read_hdf5(path: str) -> list[Grid]:
     return [grid]
 
 
+#: TOB1 field types → numpy dtypes (Campbell Scientific: little-endian, but FP2 big-endian).
+TOB1_TYPES = {"IEEE4": "<f4", "IEEE8": "<f8", "IEEE4L": "<f4", "IEEE8L": "<f8", "ULONG": "<u4",
+              "LONG": "<i4", "UINT4": "<u4", "INT4": "<i4", "UINT2": "<u2", "INT2": "<i2",
+              "SHORT": "<i2", "USHORT": "<u2", "BOOL": "u1", "BOOL4": "<u4", "FP2": ">u2",
+              "IEEE4B": ">f4", "IEEE8B": ">f8", "UINT4B": ">u4", "INT4B": ">i4"}
+_TOB1_EPOCH = np.datetime64("1990-01-01T00:00:00", "ns")  # the loggers' clock origin
+
+
+def fp2(raw: np.ndarray) -> np.ndarray:
+    """Campbell FP2 (big-endian uint16: sign, 2-bit decimal exponent, 13-bit mantissa) → float:
+    (−1)^s · m / 10^e; the mantissas 8190 and 8191 at exponent 0 are NaN and ±inf."""
+    raw = np.asarray(raw, dtype=np.uint16)
+    sign = np.where(raw & 0x8000, -1.0, 1.0)
+    exp = (raw >> 13) & 0x3
+    mant = (raw & 0x1FFF).astype(np.float64)
+    out = sign * mant / 10.0 ** exp
+    special = exp == 0
+    out[special & (mant == 8191)] = sign[special & (mant == 8191)] * np.inf
+    out[special & (mant == 8190)] = np.nan
+    return out
+
+
+def read_tob1(path: str) -> list[Grid]:
+    """A Campbell Scientific TOB1 file: five quoted header lines (file, names, units,
+    processing, types) and fixed-size binary records; time from ``SECONDS`` and
+    ``NANOSECONDS`` (since 1990-01-01 on the logger's clock, a local time: see
+    ``[import] timezone``); ``RECORD`` is a counter, not a channel."""
+    import csv
+
+    with open(path, "rb") as fh:
+        raw = fh.read()
+    pos, lines = 0, []
+    for _ in range(5):
+        end = raw.find(b"\n", pos)
+        if end < 0:
+            raise DataError(f"{path}: a TOB1 file needs 5 header lines (file, names, units, "
+                            f"processing, types), got {len(lines)}")
+        line = raw[pos:end].rstrip(b"\r")
+        try:
+            lines.append(line.decode("utf-8"))
+        except UnicodeDecodeError:  # a Windows logger program's °C, µm/m
+            lines.append(line.decode("cp1252", "replace"))
+        pos = end + 1
+    env, names, units, _, types = (next(csv.reader([ln])) for ln in lines)
+    if not len(names) == len(units) == len(types):
+        raise DataError(f"{path}: TOB1 header: {len(names)} names, {len(units)} units, "
+                        f"{len(types)} types")
+    unknown = [ty for ty in types if ty not in TOB1_TYPES]
+    if unknown:
+        raise DataError(f"{path}: TOB1 field type {unknown[0]!r} is not read (known: "
+                        f"{', '.join(TOB1_TYPES)})")
+    dtype = np.dtype([(f"f{k}", TOB1_TYPES[ty]) for k, ty in enumerate(types)])
+    body = raw[pos:]
+    if len(body) % dtype.itemsize:
+        raise DataError(f"{path}: {len(body)} bytes of records is not a whole number of "
+                        f"{dtype.itemsize}-byte records (a truncated file?)")
+    rec = np.frombuffer(body, dtype=dtype)
+    grid = Grid(f"{path} (TOB1, table {env[-1]!r})", [], [], [], zoned=False)
+    if "SECONDS" not in names:
+        raise DataError(f"{path}: a TOB1 table without SECONDS (and NANOSECONDS): no time")
+    secs = rec[f"f{names.index('SECONDS')}"].astype(np.int64)
+    nanos = (rec[f"f{names.index('NANOSECONDS')}"].astype(np.int64) if "NANOSECONDS" in names
+             else np.zeros_like(secs))
+    grid.add("t", "", _TOB1_EPOCH + (secs * 1_000_000_000 + nanos).astype("timedelta64[ns]"))
+    for k, (name, unit, ty) in enumerate(zip(names, units, types)):
+        if name in ("SECONDS", "NANOSECONDS"):
+            continue
+        col = rec[f"f{k}"]
+        grid.add(name, unit, fp2(col) if ty == "FP2" else col)
+    said = ", ".join(f"{n!r} in {u} ({ty})" for n, u, ty in zip(names, units, types)
+                     if u and n not in ("SECONDS", "NANOSECONDS", "RECORD"))
+    grid.notes.append(f"{grid.where}: names, units and types from its header ({said}); time "
+                      "from SECONDS + NANOSECONDS since 1990-01-01 (logger clock)")
+    return [grid]
+
+
 def read_binary(path: str, fmt: str) -> list[Grid]:
     """The grids of a binary file of format ``fmt`` (:func:`pipeline.core.daqfiles.detect`)."""
     if fmt == "tdms":
         return read_tdms(path)
     if fmt == "mdf":
         return read_mdf(path)
+    if fmt == "tob1":
+        return read_tob1(path)
     if fmt in ("parquet", "arrow"):
         return read_arrow(path, fmt)
     return read_hdf5(path)

@@ -2,7 +2,8 @@
 
 Magic numbers: TDMS ``TDSm`` (a segment's lead-in tag; the ``.tdms_index`` beside it starts
 ``TDSh``), ASAM MDF ``MDF     `` (``UnFinMF `` while the logger still writes it), Parquet
-``PAR1``, Arrow IPC / Feather v2 ``ARROW1``, HDF5 ``\\x89HDF\\r\\n\\x1a\\n``. Anything else is text
+``PAR1``, Arrow IPC / Feather v2 ``ARROW1``, HDF5 ``\\x89HDF\\r\\n\\x1a\\n``, Campbell TOB1
+``"TOB1"`` (a text header over binary records). Anything else is text
 (a CSV, a logger's TOA5), read by :mod:`pipeline.core.csvimport`.
 """
 
@@ -19,9 +20,11 @@ BINARY = {
     "parquet": (b"PAR1", "pyarrow", "pyarrow"),
     "arrow": (b"ARROW1", "pyarrow", "pyarrow"),
     "hdf5": (b"\x89HDF\r\n\x1a\n", "h5py", "h5py"),
+    "tob1": (b'"TOB1"', "numpy", "numpy"),
 }
 _NAMES = {"tdms": "NI TDMS", "mdf": "ASAM MDF", "parquet": "Apache Parquet",
-          "arrow": "Apache Arrow IPC (Feather)", "hdf5": "HDF5"}
+          "arrow": "Apache Arrow IPC (Feather)", "hdf5": "HDF5",
+          "tob1": "Campbell Scientific TOB1"}
 _BY_SUFFIX = {".tdms": "tdms", ".mf4": "mdf", ".mdf": "mdf", ".dat": None, ".parquet": "parquet",
               ".pq": "parquet", ".feather": "arrow", ".arrow": "arrow", ".h5": "hdf5",
               ".hdf5": "hdf5", ".hdf": "hdf5"}

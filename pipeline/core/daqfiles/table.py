@@ -37,8 +37,9 @@ def grid_record(grid: Grid, settings: ImportSettings, path: str) -> Record:
     what = f"{where}: column {cols.time.name!r}"
     if np.issubdtype(tcol.dtype, np.datetime64):
         t, start = from_datetime64(tcol, what, settings.timezone, grid.zoned)
-        notes.append(f"{where}: time from the time stamps of column {cols.time.name!r}, "
-                     f"starting {iso(start)}")
+        zone = "UTC" if grid.zoned else f"{settings.timezone} (import.timezone)"
+        notes.append(f"{where}: time from the time stamps of column {cols.time.name!r} in "
+                     f"{zone}, starting {iso(start)}")
     elif settings.time_format == "excel_days":
         t, start = from_excel_days(tcol.astype(np.float64), what, settings.timezone)
     else:
