@@ -284,7 +284,8 @@ def test_excel_serial_days(passage):
 def test_binary_format_errors_name_the_file_and_the_package(passage, tmp_path, monkeypatch):
     bad = tmp_path / "cut.tdms"
     bad.write_bytes(b"TDSm" + b"\x00" * 20)
-    with pytest.raises(DataError, match=r"cut\.tdms: (not a readable TDMS file|a TDMS file without channels)"):
+    with pytest.raises(DataError, match=r"cut\.tdms: (not a readable TDMS file|a TDMS file "
+                                        r"without channels)"):
         read_any(bad)
     fake = tmp_path / "fake.parquet"
     fake.write_bytes(b"\x00\x01garbage\x00")
@@ -301,8 +302,9 @@ def test_binary_format_errors_name_the_file_and_the_package(passage, tmp_path, m
 
 def test_small_ones_unknown_prefix_comments_quoted_decimal_comma(passage, tmp_path):
     _, t, ch, _, _ = passage
-    rows = ["t,w:s1,a:acc1,e:g2"] + [f"{float(t[i])!r},{float(ch['w:s1'][i])!r},0.5,{float(ch['e:g2'][i])!r}"
-                                     for i in range(len(t))]
+    rows = ["t,w:s1,a:acc1,e:g2"] + [
+        f"{float(t[i])!r},{float(ch['w:s1'][i])!r},0.5,{float(ch['e:g2'][i])!r}"
+        for i in range(len(t))]
     rows.insert(40, "# operator: lorry stopped on the shoulder")
     rows.insert(41, "   # another")
     rows.append("# end of export")
@@ -374,11 +376,14 @@ def test_two_files_two_rates_merge_on_their_time_stamps(two_rates, capsys):
     text = "\n".join(merged.notes)
     print("\n" + text)
     assert "time 0 at -0.300000 s" in text  # the TDMS starts 0.3 s before the CSV: said
-    assert "placed at their own edge times" in text
+    assert "at their own edge times (resolution 0.001 s" in text
     assert merged.start == START + timedelta(seconds=0.3)
-    # each hit lands on the first 200 Hz sample at or after its 1 kHz arrival estimate
+    # each hit keeps its 1 kHz arrival estimate, and its flag rises on the first 200 Hz sample
+    # at or after it
     fine = axle_hit_flags(rec.t, rec.tracks, DETECTORS[0][1])
     rise = (rec.t - rec.t[0])[np.flatnonzero(np.diff(fine) > 0) + 1] - 0.0005 - 0.3
+    times, dt = merged.hits["h:1"]
+    assert dt == pytest.approx(0.001) and np.allclose(times, rise, rtol=0, atol=1e-9)
     got = merged.t[np.flatnonzero(np.diff(merged.channels["h:1"]) > 0) + 1]
     assert len(got) == len(rise) and np.all((got >= rise) & (got < rise + 0.005 + 1e-9))
     # and the passage identifies from the pair as from the 1 kHz record alone
@@ -389,8 +394,17 @@ def test_two_files_two_rates_merge_on_their_time_stamps(two_rates, capsys):
     assert js["time"] == "2026-12-25T09:30:00.425000Z"
     alone = identify_passage(site, rec.t, rec.channels)
     assert abs(js["EI"] / alone.EI - 1) < 0.02, js["EI"] / alone.EI
-    speed = js["axle_hits"][0]["speed"]
-    assert abs(speed / site.vehicles[0].speed - 1) < 0.02
+    hit = js["axle_hits"][0]
+    speed = hit["speed"]
+    assert abs(speed / site.vehicles[0].speed - 1) < 0.002
+    # measured at the detectors' 1 kHz, as from the 1 kHz record alone (not at 200 Hz)
+    from pipeline.identification.axle_hits import measure_vehicles
+
+    fine_hits = {f"h:{i}": axle_hit_flags(rec.t, rec.tracks, x) for i, x in DETECTORS}
+    alone_hits = measure_vehicles(site, rec.t, {**rec.channels, **fine_hits})
+    assert speed == pytest.approx(alone_hits.vehicles[0].fit.speed, rel=1e-12)
+    assert hit["speed_std"] == pytest.approx(alone_hits.vehicles[0].fit.speed_std, rel=1e-9)
+    assert hit["sample_interval"] == pytest.approx(0.001)
     print(f"\nmerged 200 Hz + 1 kHz: EI {js['EI']:.6e}, 1 kHz alone {alone.EI:.6e}, "
           f"speed {speed:.4f} m/s")
     assert "record start: 2026-12-25T09:30:00.425000Z" in capsys.readouterr().out
@@ -410,6 +424,11 @@ def test_files_without_absolute_times_need_start_together(two_rates, tmp_path, c
     capsys.readouterr()
     assert main(["identify", str(disp), "--config", str(site), "--no-diagnose"]) == 2
     assert "import.files names the records, and so does" in capsys.readouterr().err
+    assert main(["identify", "--config", str(site_path)]) == 2
+    assert "identify needs a record: DATA on the command line, or import.files" in (
+        capsys.readouterr().err)
+    assert main(["identify", str(disp), str(d / "x.mcap"), "--config", str(site)]) == 2
+    assert "an MCAP log is identified alone" in capsys.readouterr().err
 
 
 def test_a_continuous_channel_at_another_rate_is_resampled_with_an_anti_alias_filter(

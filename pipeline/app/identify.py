@@ -38,7 +38,7 @@ def run(args) -> int:
     # and the loop alike.
     try:
         done = analyse(site, rec.t, rec.channels, window=window,
-                       diagnose=bool(args.diagnose or args.report))
+                       diagnose=bool(args.diagnose or args.report), hit_times=rec.hits)
     except (DataError, IdentifiabilityError) as exc:
         # A record no bridge can have, or one the site does not fit: name the record.
         raise type(exc)(f"{source}: {exc}") from exc

@@ -76,7 +76,8 @@ def identify(site: SiteConfig, record: Record, *,
         A record no bridge can have, or one the site's parameters cannot be identified from.
     """
     win = Window(window[0], window[1]) if window is not None else None
-    return analyse(site, record.t, record.channels, window=win, diagnose=False)
+    return analyse(site, record.t, record.channels, window=win, diagnose=False,
+                   hit_times=record.hits)
 
 
 def diagnose(site: SiteConfig, record: Record,

@@ -67,9 +67,11 @@ class PassageAnalysis:
 
 
 def analyse(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
-            window: Window | None = None, diagnose: bool = True) -> PassageAnalysis:
-    """Measure the vehicles from axle hits (if any), identify, and close the loop."""
-    hits = measure_vehicles(site, t, channels)
+            window: Window | None = None, diagnose: bool = True,
+            hit_times: dict[str, tuple[np.ndarray, float]] | None = None) -> PassageAnalysis:
+    """Measure the vehicles from axle hits (if any), identify, and close the loop;
+    ``hit_times``: a record's hits at their own edge times (``Record.hits``)."""
+    hits = measure_vehicles(site, t, channels, hit_times)
     if hits is not None:
         site = hits.site
     ident = identify_passage(site, t, channels, window=window)

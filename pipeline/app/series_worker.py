@@ -88,7 +88,7 @@ def _csv_passage(job: SeriesJob) -> dict:
     site = parse_site(job.site_text, job.site_path, check_files=False)
     site = replace(site, vehicles=tuple(v for v in site.vehicles if v.id == job.vehicle))
     rec = read_record(job.file, site.imports)  # the campaign's DAQ file, as identify reads it
-    done = analyse(site, rec.t, rec.channels, diagnose=job.diagnose)
+    done = analyse(site, rec.t, rec.channels, diagnose=job.diagnose, hit_times=rec.hits)
     T, source = job.T, "manifest" if job.T is not None else None
     temps = sorted(ch for ch in rec.channels if ch.startswith("T:"))
     if T is None and temps:

@@ -266,10 +266,16 @@ def measure_vehicle(vehicle: Vehicle, detectors: list[AxleDetector], times: np.n
                            dt, tuple(notes))
 
 
-def measure_vehicles(site: SiteConfig, t: np.ndarray,
-                     channels: dict[str, np.ndarray]) -> AxleHitMeasurement | None:
+def measure_vehicles(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
+                     hits: dict[str, tuple[np.ndarray, float]] | None = None
+                     ) -> AxleHitMeasurement | None:
     """The site's vehicles measured from the record's ``h:`` columns (None without any), and
-    the site with their speeds and entry times replaced by the measured ones."""
+    the site with their speeds and entry times replaced by the measured ones.
+
+    ``hits``: channel → (arrival times in s on t, the detector's own sample interval in s),
+    for a detector recorded on a finer grid than t (:mod:`pipeline.core.daqfiles.merge`);
+    its flags in ``channels`` are then not used, and Δt of the fit is the coarsest detector's.
+    """
     names = sorted(ch for ch in channels if ch.startswith(PREFIX))
     if not names:
         return None
@@ -285,7 +291,12 @@ def measure_vehicles(site: SiteConfig, t: np.ndarray,
     t = np.asarray(t, dtype=float)
     dt = float(t[1] - t[0])
     detectors = sorted((by_id[ch[len(PREFIX):]] for ch in names), key=lambda d: d.x)
-    hits = {d.id: hit_times(t, channels[PREFIX + d.id], PREFIX + d.id) for d in detectors}
+    given = hits or {}
+    if given:
+        dt = max(given[PREFIX + d.id][1] if PREFIX + d.id in given else dt for d in detectors)
+    hits = {d.id: (np.asarray(given[PREFIX + d.id][0], dtype=float) if PREFIX + d.id in given
+                   else hit_times(t, channels[PREFIX + d.id], PREFIX + d.id))
+            for d in detectors}
     vehicles = sorted(site.vehicles, key=lambda v: v.entry_time)
     n_axles = sum(len(v.axles) for v in vehicles)
     for d in detectors:

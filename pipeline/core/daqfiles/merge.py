@@ -10,10 +10,12 @@ Continuous channels of another rate are resampled to the response rate by
 :func:`scipy.signal.resample_poly` (a polyphase FIR with a Kaiser-window anti-alias filter, the
 rate ratio as a fraction), then shifted to the response grid by linear interpolation over the
 fraction of a sample between the grids; a channel on the response grid itself is copied.
-Axle hits (``h:``) are events, not signals: each run of non-zero samples is placed at its own
-edge times (the leading edge's arrival t[i] − Δt/2, as :mod:`pipeline.identification.axle_hits`
-estimates it) on the response grid, high from the first sample at or after the arrival until
-the trailing edge and at least one sample; a hit outside the merged span is an error.
+Axle hits (``h:``) are events, not signals: each run of non-zero samples keeps its own edge
+time (the leading edge's arrival t[i] − Δt/2 on its own grid, as
+:mod:`pipeline.identification.axle_hits` estimates it), carried in :attr:`Record.hits` with its
+Δt so the speed is measured at the detector's resolution; the ``h:`` flags are drawn on the
+response grid, high from the first sample at or after the arrival until the trailing edge and at
+least one sample. A hit outside the merged span is an error.
 Every offset, cut and resampling is stated in the notes.
 """
 
@@ -32,10 +34,6 @@ from pipeline.core.site.imports import ImportSettings
 HIT = "h:"
 RESPONSE = ("w:", "e:")
 _ON_GRID = 1e-6  # of a sample: a record this close to the response grid is on it
-
-
-def _rate(rec: Record) -> float:
-    return 1.0 / float(np.median(np.diff(rec.t)))
 
 
 def _offsets(records: list[Record], ref: int, settings: ImportSettings) -> tuple[list[float], str]:
@@ -93,16 +91,16 @@ def merge(records: list[Record], settings: ImportSettings) -> Record:
         cut += [f"{float(t[-1]):.6g} … {float(base.t[-1]):.6g} s"] if not keep[-1] else []
         notes.append(f"{base.path}: cut to the span every record covers, {float(t[0]):.6g} … "
                      f"{float(t[-1]):.6g} s (dropped {' and '.join(cut)})")
-    channels = {}
+    channels, hits = {}, {}
     for r, off in zip(records, offs):
         for ch, values in r.channels.items():
             if r is base:
                 channels[ch] = values[keep]
             elif ch.startswith(HIT):
-                channels[ch] = _place_hits(r, ch, values, off, t, notes)
+                channels[ch], hits[ch] = _place_hits(r, ch, values, off, t, notes)
             else:
                 channels[ch] = _resample(r, ch, values, off, t, notes)
-    return Record(" + ".join(r.path for r in records), t, channels, notes, base.start)
+    return Record(" + ".join(r.path for r in records), t, channels, notes, base.start, hits)
 
 
 def _resample(rec: Record, ch: str, values: np.ndarray, off: float, t: np.ndarray,
@@ -152,10 +150,10 @@ def _place_hits(rec: Record, ch: str, values: np.ndarray, off: float, t: np.ndar
                             f"merged record ({float(t[0]):.6g} … {float(t[-1]):.6g} s)")
         j = max(i + 1, int(np.searchsorted(t, b - _ON_GRID * dt)))
         out[i:j] = 1.0
-    notes.append(f"{rec.path}: channel {ch}: {len(arrive)} axle hit(s) placed at their own edge "
-                 f"times on the {1 / dt:g} Hz grid (not resampled; their resolution is now "
-                 f"{dt:g} s, was {src_dt:g} s)")
-    return out
+    notes.append(f"{rec.path}: channel {ch}: {len(arrive)} axle hit(s) at their own edge "
+                 f"times (resolution {src_dt:g} s, measured so), shown on the {1 / dt:g} Hz "
+                 "grid from the first sample at or after each (not resampled)")
+    return out, (arrive, src_dt)
 
 
 def subset(settings: ImportSettings, names: list[str] | None) -> ImportSettings:
