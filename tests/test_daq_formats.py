@@ -446,3 +446,27 @@ def test_a_continuous_channel_at_another_rate_is_resampled_with_an_anti_alias_fi
     assert err < 0.02, err  # the 230 Hz part is filtered out, not folded to 30 Hz
     assert "resample_poly (up 1, down 5" in "\n".join(merged.notes)
 
+
+
+def test_truncated_binary_files_are_errors_naming_the_file(passage, tmp_path):
+    """Each format's file cut short at a few places: a DataError naming it, never a short
+    record read in silence nor a traceback from the format's library (npTDMS reads what it can
+    of a cut file and only logs it; asammdf's half-built reader complains from __del__)."""
+    _, _, _, _, d = passage
+    names = ("passage.tdms", "passage.mf4", "passage.parquet", "passage.feather", "passage.h5",
+             "passage_tob1.dat")
+    if not all((d / n).exists() for n in names):  # run alone: write them as the tests above do
+        for write in (test_tdms_written_by_nptdms, test_mdf4_written_by_asammdf,
+                      lambda p: test_parquet_and_feather_written_by_pyarrow(p, "parquet"),
+                      lambda p: test_parquet_and_feather_written_by_pyarrow(p, "feather"),
+                      test_hdf5_written_by_h5py, test_tob1_binary_records_under_a_text_header):
+            write(passage)
+    files = [d / n for n in names]
+    for src in files:
+        raw = src.read_bytes()
+        for frac in (0.02, 0.3, 0.7, 0.97):
+            cut = tmp_path / f"cut_{src.name}"
+            cut.write_bytes(raw[:max(16, int(len(raw) * frac))])
+            with pytest.raises(DataError) as info:  # never read short in silence
+                read_any(cut, ImportSettings(timezone=BERLIN))
+            assert str(cut) in str(info.value), (src.name, frac, info.value)

@@ -13,6 +13,9 @@ every grid's ``notes`` say what was read from where. The columns are then mapped
 
 from __future__ import annotations
 
+import gc
+import logging
+import sys
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 
@@ -44,6 +47,17 @@ class Grid:
         self.columns.insert(at, np.asarray(values))
 
 
+class _Caught(logging.Handler):
+    """Keeps the warnings a library logs while it reads a file."""
+
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+
 def _text(value) -> str:
     if isinstance(value, bytes):
         return value.decode("utf-8", "replace")
@@ -64,10 +78,18 @@ def _datetime64(value) -> datetime:
 def read_tdms(path: str) -> list[Grid]:
     """A TDMS file's channels, one grid per (``wf_increment``, length, ``wf_start_time``)."""
     nptdms = require("tdms", path)
+    # npTDMS reads what it can of a cut file and only logs it: such a file is refused here.
+    caught = _Caught()
+    log = logging.getLogger("nptdms")
+    log.addHandler(caught)
     try:
         f = nptdms.TdmsFile.read(path)
     except Exception as exc:  # npTDMS raises ValueError/KeyError/struct.error on a bad file
         raise DataError(f"{path}: not a readable TDMS file: {type(exc).__name__}: {exc}") from exc
+    finally:
+        log.removeHandler(caught)
+    if caught.messages:
+        raise DataError(f"{path}: a truncated or damaged TDMS file ({caught.messages[0]})")
     chans = [(g.name, c) for g in f.groups() for c in g.channels()]
     if not chans:
         raise DataError(f"{path}: a TDMS file without channels")
@@ -84,7 +106,11 @@ def read_tdms(path: str) -> list[Grid]:
         dt = float(p["wf_increment"])
         start = _datetime64(p["wf_start_time"]) if "wf_start_time" in p else None
         offset = float(p.get("wf_start_offset", 0.0))
-        key = (dt, len(c), start, offset)
+        key = (dt, start, offset)
+        if key in grids and len(c) != len(grids[key].columns[0]):
+            raise DataError(f"{path}: channel {name!r}: {len(c)} samples, "
+                            f"{grids[key].names[1]!r} on the same time base has "
+                            f"{len(grids[key].columns[0])} (a truncated file?)")
         if key not in grids:
             grid = Grid(f"{path} (TDMS, {1 / dt:g} Hz)", [], [], [], start)
             grid.add("t", "s", offset + np.arange(len(c)) * dt)
@@ -104,10 +130,20 @@ def read_mdf(path: str) -> list[Grid]:
     """An MDF4 file's channel groups, each with its master channel as time (s from the header's
     start time)."""
     asammdf = require("mdf", path)
+    why = None
+    # asammdf's half-built object complains from __del__ when a bad file is refused: let it be
+    # collected here, quietly, so that the user sees the one error below.
+    hook, sys.unraisablehook = sys.unraisablehook, lambda _: None
     try:
-        mdf = asammdf.MDF(path)
-    except Exception as exc:  # asammdf raises many types on a bad file
-        raise DataError(f"{path}: not a readable MDF file: {type(exc).__name__}: {exc}") from exc
+        try:
+            mdf = asammdf.MDF(path)
+        except Exception as exc:  # asammdf raises many types on a bad file
+            why = f"{type(exc).__name__}: {exc}"
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+    if why is not None:
+        raise DataError(f"{path}: not a readable MDF file: {why}")
     try:
         start = _utc(mdf.header.start_time)
         out = []
