@@ -470,3 +470,33 @@ def test_truncated_binary_files_are_errors_naming_the_file(passage, tmp_path):
             with pytest.raises(DataError) as info:  # never read short in silence
                 read_any(cut, ImportSettings(timezone=BERLIN))
             assert str(cut) in str(info.value), (src.name, frac, info.value)
+
+
+def test_same_rate_files_on_one_grid_are_copied_and_a_late_file_cuts_the_span(passage,
+                                                                              tmp_path):
+    _, t, ch, _, _ = passage
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    write_csv(a, t, {"w:s1": ch["w:s1"]})
+    write_csv(b, t[100:] - t[100], {"e:g2": ch["e:g2"][100:]})  # starts 100 samples = 0.5 s later
+    merged = read_any([a, b], ImportSettings(start_together=True))
+    # start_together puts b's t = 0 at a's t = 0: b ends 0.5 s before a, which is cut there;
+    # both are copied (same rate, on one grid), not resampled
+    n = len(t) - 100
+    assert np.array_equal(merged.channels["w:s1"], ch["w:s1"][:n])
+    assert np.array_equal(merged.channels["e:g2"], ch["e:g2"][100:])
+    text = "\n".join(merged.notes)
+    assert "cut to the span every record covers" in text and "dropped" in text, text
+    # with absolute times b is placed 0.5 s later, and a's first 0.5 s are cut: said
+    def stamped(path, tt, name, values, lead):
+        rows = ["time," + name] + [
+            (START + timedelta(seconds=float(x) + lead)).isoformat().replace("+00:00", "Z")
+            + f",{float(v)!r}" for x, v in zip(tt, values)]
+        path.write_text("\n".join(rows) + "\n")
+    stamped(a, t, "w:s1", ch["w:s1"], 0.0)
+    stamped(b, t[100:] - t[100], "e:g2", ch["e:g2"][100:], 0.5)
+    merged = read_any([a, b])
+    assert merged.t[0] == pytest.approx(0.5) and merged.start == START
+    assert np.array_equal(merged.channels["w:s1"], ch["w:s1"][100:])
+    assert np.array_equal(merged.channels["e:g2"], ch["e:g2"][100:])
+    text = "\n".join(merged.notes)
+    assert "time 0 at +0.500000 s" in text and "(dropped 0 … 0.5 s)" in text, text

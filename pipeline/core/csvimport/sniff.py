@@ -29,6 +29,7 @@ import re
 from dataclasses import dataclass
 
 from pipeline.core.errors import DataError
+from pipeline.core.timestamps import STAMP
 
 HEAD_LINES = 256
 HEAD_CHARS = 1 << 20
@@ -122,13 +123,15 @@ def cells(line: str, delimiter: str, quoted: bool = False) -> list[str]:
 
 
 def _is_data(row: list[str], decimal: str) -> bool:
-    """A row of numbers: more than half its cells numbers (or a NaN or empty cell the reader
-    will refuse by name), one at least. A DAQ's text column (``OK``) does not hide a data row;
+    """A row of numbers: more than half its cells numbers, time stamps (or a NaN or empty cell
+    the reader will refuse by name), one number at least. A DAQ's text column (``OK``) does not hide a data row;
     a preamble line ``Sample rate<tab>200`` is not one."""
     rx = NUMBER[decimal]
     numbers = sum(1 for c in row if len(c) <= MAX_SNIFF_CELL and rx.fullmatch(c))
     missing = sum(1 for c in row if c in _MISSING)
-    return numbers >= 1 and 2 * (numbers + missing) > len(row)
+    # A time stamp counts as a number (``2026-12-25T10:00:00Z,1.5`` is a row of data).
+    stamps = sum(1 for c in row if len(c) <= MAX_SNIFF_CELL and STAMP.match(c)) if numbers else 0
+    return numbers >= 1 and 2 * (numbers + missing + stamps) > len(row)
 
 
 def _width(row: list[str], trailing: bool) -> int:
