@@ -500,3 +500,44 @@ def test_same_rate_files_on_one_grid_are_copied_and_a_late_file_cuts_the_span(pa
     assert np.array_equal(merged.channels["e:g2"], ch["e:g2"][100:])
     text = "\n".join(merged.notes)
     assert "time 0 at +0.500000 s" in text and "(dropped 0 … 0.5 s)" in text, text
+
+
+def test_a_campaign_row_may_be_any_format(tmp_path, capsys):
+    """bridgeid series reads a manifest's files as identify does: the same passages as Parquet
+    and TDMS give the CSVs' EI to the last bit."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from nptdms import ChannelObject, GroupObject, RootObject, TdmsWriter
+
+    from tests.support.campaign import write_campaign
+
+    site, manifest, truth = write_campaign(tmp_path, 3, seed=4)
+    rows = manifest.read_text().splitlines()
+    for k, (p, fmt) in enumerate(zip(truth, ("parquet", "tdms"))):
+        rec = read_csv(tmp_path / p.file)
+        path = tmp_path / f"{Path(p.file).stem}.{fmt}"
+        names = list(rec.channels)
+        if fmt == "parquet":
+            fields = [pa.field("t", pa.float64(), metadata={"unit": "s"})] + [
+                pa.field(n, pa.float64()) for n in names]
+            pq.write_table(pa.table([rec.t] + [rec.channels[n] for n in names],
+                                    schema=pa.schema(fields)), path)
+        else:
+            dt = float(rec.t[1] - rec.t[0])
+            props = {"wf_increment": dt, "wf_start_offset": float(rec.t[0])}
+            with TdmsWriter(path) as w:
+                w.write_segment([RootObject(), GroupObject("g")] + [
+                    ChannelObject("g", n, rec.channels[n], properties=props) for n in names])
+        rows[k + 1] = rows[k + 1].replace(p.file, path.name)
+    converted = tmp_path / "converted.csv"
+    converted.write_text("\n".join(rows) + "\n")
+    out_csv, out_any = tmp_path / "csv.json", tmp_path / "any.json"
+    for m, out in ((manifest, out_csv), (converted, out_any)):
+        assert main(["series", str(m), "--config", str(site), "--json", str(out),
+                     "--workers", "1", "--no-diagnose"]) == 0
+    a = json.loads(out_csv.read_text())["passages"]
+    b = json.loads(out_any.read_text())["passages"]
+    assert [p["file"] for p in b][:2] == ["p000.parquet", "p001.tdms"]
+    assert all(p["status"] == "ok" for p in a + b)
+    for pa_, pb in zip(a, b):
+        assert abs(pb["EI"] / pa_["EI"] - 1) < 1e-6, (pa_["file"], pb["file"])

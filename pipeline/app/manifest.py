@@ -1,11 +1,12 @@
-"""A campaign's manifest: one passage (a CSV record) or one MCAP log per row.
+"""A campaign's manifest: one passage (a record in any DAQ format) or one MCAP log per row.
 
 Format (CSV, UTF-8 with or without a BOM, a header row; read with pandas, every cell as text so
 nothing is guessed):
 
-- ``file`` (required): the record, relative to the manifest's folder; ``.csv`` is one passage,
-  ``.mcap`` a log whose passages are re-identified as when it was recorded (its own site and
-  absolute times);
+- ``file`` (required): the record, relative to the manifest's folder; ``.mcap`` is a log whose
+  passages are re-identified as when it was recorded (its own site and absolute times), any
+  other file one passage in any format ``bridgeid identify`` reads (CSV, TOA5, TDMS, MDF4,
+  Parquet, HDF5, …: docs/daq-files.md);
 - ``start``: ISO 8601 time of the CSV file's t = 0 with its UTC offset (``2026-06-01T08:00:00Z``,
   ``…+02:00``): passages are put on one clock (UTC) for the time of day; empty for a log;
 - ``vehicle``: the ``[[vehicles]]`` id of the site that crossed (the site is restricted to it);
@@ -106,8 +107,6 @@ def _row(path: Path, line: int, cells: dict[str, str], site: SiteConfig) -> Mani
                 fail(col, "leave it empty for an MCAP log: its passages carry their own "
                      "times and vehicles")
         return ManifestRow(line, file, name, None, None, T)
-    if file.suffix.lower() != ".csv":
-        fail("file", f"{name!r}: expected a .csv record or an .mcap log")
     start = _start(cells["start"], lambda why: fail("start", why))
     vid = cells["vehicle"]
     known = [v.id for v in site.vehicles]
