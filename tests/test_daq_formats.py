@@ -269,9 +269,10 @@ def test_excel_serial_days(passage):
                             "site.toml")
     rec = read_any(path, settings)
     assert abs((rec.start - START).total_seconds()) < 1e-6
-    assert np.abs(rec.t - t).max() < 2e-6  # float64 days resolve ≈ 0.6 µs; rounded to 1 µs
+    # float64 days resolve ≈ 0.6 µs; rounded to whole µs, the 5 ms grid comes back exactly
+    assert np.abs(rec.t - t).max() < 1e-9
     got = identify_passage(site, rec.t, rec.channels).EI
-    assert abs(got / ei - 1) < 1e-4, got / ei - 1
+    assert abs(got / ei - 1) < 1e-6, got / ei - 1
     with pytest.raises(DataError, match=r"excel\.csv: column 'Date': .*looks like Excel serial "
                                         r"days read as seconds: set import\.time_format"):
         read_any(path, ImportSettings(time="Date"))
