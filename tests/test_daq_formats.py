@@ -449,7 +449,7 @@ def test_a_continuous_channel_at_another_rate_is_resampled_with_an_anti_alias_fi
 
 
 
-def test_truncated_binary_files_are_errors_naming_the_file(passage, tmp_path):
+def test_truncated_binary_files_are_errors_naming_the_file(passage, tmp_path, capsys):
     """Each format's file cut short at a few places: a DataError naming it, never a short
     record read in silence nor a traceback from the format's library (npTDMS reads what it can
     of a cut file and only logs it; asammdf's half-built reader complains from __del__)."""
@@ -471,6 +471,13 @@ def test_truncated_binary_files_are_errors_naming_the_file(passage, tmp_path):
             with pytest.raises(DataError) as info:  # never read short in silence
                 read_any(cut, ImportSettings(timezone=BERLIN))
             assert str(cut) in str(info.value), (src.name, frac, info.value)
+    # on the command line: one line, no library's log or traceback around it
+    site = tmp_path / "site.toml"
+    site.write_text(SITE)
+    capsys.readouterr()
+    assert main(["identify", str(tmp_path / "cut_passage.tdms"), "--config", str(site)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bridgeid: error: ") and err.count("\n") == 1, err
 
 
 def test_same_rate_files_on_one_grid_are_copied_and_a_late_file_cuts_the_span(passage,

@@ -79,15 +79,23 @@ def read_tdms(path: str) -> list[Grid]:
     """A TDMS file's channels, one grid per (``wf_increment``, length, ``wf_start_time``)."""
     nptdms = require("tdms", path)
     # npTDMS reads what it can of a cut file and only logs it: such a file is refused here.
+    # Its own console handler would print them above the one error: quiet while reading.
     caught = _Caught()
     log = logging.getLogger("nptdms")
     log.addHandler(caught)
+    console = getattr(getattr(nptdms, "log", None), "log_manager", None)
+    console = getattr(console, "console_handler", None)
+    level = console.level if console is not None else None
+    if console is not None:
+        console.setLevel(logging.CRITICAL + 1)
     try:
         f = nptdms.TdmsFile.read(path)
     except Exception as exc:  # npTDMS raises ValueError/KeyError/struct.error on a bad file
         raise DataError(f"{path}: not a readable TDMS file: {type(exc).__name__}: {exc}") from exc
     finally:
         log.removeHandler(caught)
+        if console is not None:
+            console.setLevel(level)
     if caught.messages:
         raise DataError(f"{path}: a truncated or damaged TDMS file ({caught.messages[0]})")
     chans = [(g.name, c) for g in f.groups() for c in g.channels()]
