@@ -530,9 +530,13 @@ def test_a_campaign_row_may_be_any_format(tmp_path, capsys):
                 pa.field(n, pa.float64()) for n in names]
             pq.write_table(pa.table([rec.t] + [rec.channels[n] for n in names],
                                     schema=pa.schema(fields)), path)
-        else:
+        else:  # with its own start: the manifest's start column is left empty
             dt = float(rec.t[1] - rec.t[0])
-            props = {"wf_increment": dt, "wf_start_offset": float(rec.t[0])}
+            start = datetime.fromisoformat(rows[k + 1].split(",")[1]).replace(tzinfo=None)
+            props = {"wf_increment": dt, "wf_start_offset": float(rec.t[0]),
+                     "wf_start_time": np.datetime64(start, "us")}
+            rows[k + 1] = ",".join(c if j != 1 else "" for j, c in
+                                   enumerate(rows[k + 1].split(",")))
             with TdmsWriter(path) as w:
                 w.write_segment([RootObject(), GroupObject("g")] + [
                     ChannelObject("g", n, rec.channels[n], properties=props) for n in names])
@@ -549,3 +553,11 @@ def test_a_campaign_row_may_be_any_format(tmp_path, capsys):
     assert all(p["status"] == "ok" for p in a + b)
     for pa_, pb in zip(a, b):
         assert abs(pb["EI"] / pa_["EI"] - 1) < 1e-6, (pa_["file"], pb["file"])
+        assert pb["time"] == pa_["time"] and pb["start"] == pa_["start"]  # TDMS: its own
+    # a record without a start of its own and an empty start column: that row fails, saying so
+    rows[1] = ",".join(c if j != 1 else "" for j, c in enumerate(rows[1].split(",")))
+    converted.write_text("\n".join(rows) + "\n")
+    assert main(["series", str(converted), "--config", str(site), "--json", str(out_any),
+                 "--workers", "1", "--no-diagnose"]) == 0
+    first = json.loads(out_any.read_text())["passages"][0]
+    assert first["status"] == "failed" and "manifest's start column" in first["reason"]

@@ -7,8 +7,10 @@ nothing is guessed):
   passages are re-identified as when it was recorded (its own site and absolute times), any
   other file one passage in any format ``bridgeid identify`` reads (CSV, TOA5, TDMS, MDF4,
   Parquet, HDF5, …: docs/daq-files.md);
-- ``start``: ISO 8601 time of the CSV file's t = 0 with its UTC offset (``2026-06-01T08:00:00Z``,
-  ``…+02:00``): passages are put on one clock (UTC) for the time of day; empty for a log;
+- ``start``: ISO 8601 time of the record's t = 0 with its UTC offset (``2026-06-01T08:00:00Z``,
+  ``…+02:00``): passages are put on one clock (UTC) for the time of day; empty for a log, and
+  may be empty for a record that carries its own start (time stamps, TDMS ``wf_start_time``,
+  an MDF header: the row fails, saying so, if it does not);
 - ``vehicle``: the ``[[vehicles]]`` id of the site that crossed (the site is restricted to it);
   empty for a log;
 - ``T`` (optional column): air temperature, °C; empty: the mean of the record's ``T:`` channels.
@@ -107,7 +109,8 @@ def _row(path: Path, line: int, cells: dict[str, str], site: SiteConfig) -> Mani
                 fail(col, "leave it empty for an MCAP log: its passages carry their own "
                      "times and vehicles")
         return ManifestRow(line, file, name, None, None, T)
-    start = _start(cells["start"], lambda why: fail("start", why))
+    # Empty: the record's own start (time stamps, a TDMS wf_start_time), read by the worker.
+    start = _start(cells["start"], lambda why: fail("start", why)) if cells["start"] else None
     vid = cells["vehicle"]
     known = [v.id for v in site.vehicles]
     if vid not in known:

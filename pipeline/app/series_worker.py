@@ -88,6 +88,9 @@ def _csv_passage(job: SeriesJob) -> dict:
     site = parse_site(job.site_text, job.site_path, check_files=False)
     site = replace(site, vehicles=tuple(v for v in site.vehicles if v.id == job.vehicle))
     rec = read_record(job.file, site.imports)  # the campaign's DAQ file, as identify reads it
+    if job.start is None and rec.start is None:
+        return _failed(job, "no start time: give it in the manifest's start column (the "
+                       "record has no time stamps of its own)")
     done = analyse(site, rec.t, rec.channels, diagnose=job.diagnose, hit_times=rec.hits)
     T, source = job.T, "manifest" if job.T is not None else None
     temps = sorted(ch for ch in rec.channels if ch.startswith("T:"))
@@ -95,9 +98,12 @@ def _csv_passage(job: SeriesJob) -> dict:
         T = float(np.mean([np.mean(rec.channels[ch]) for ch in temps]))
         source = "mean of " + ", ".join(temps)
     vehicle = done.site.vehicles[0]
-    moment = datetime.fromisoformat(job.start) + timedelta(seconds=vehicle.entry_time)
+    origin = datetime.fromisoformat(job.start) if job.start is not None else rec.start
+    moment = origin + timedelta(seconds=vehicle.entry_time)
     out = {**_head(job), "status": "ok", **_when(moment), "T": T, "T_source": source,
            "speed": vehicle.speed, "entry_time": vehicle.entry_time, **done.to_json()}
+    if job.start is None:
+        out["start"] = origin.isoformat().replace("+00:00", "Z")  # the record's own
     if done.diag is not None:
         # The passage's model and fit for the campaign's joint fit, pickled: it goes back to
         # the parent through the pool or Dask and is taken out before anything is written.
