@@ -100,11 +100,11 @@ def test_read_plan_asks_each_table_once_when_the_span_fits():
 
 @pytest.mark.parametrize(("change", "message"), [
     ({"channels": [{"name": "w:s1", "address": 1, "data_type": "float16"}]},
-     "site.toml: devices[0].channels[0].data_type: unknown data_type 'float16'; did you mean "
-     "'float64'? (expected one of 'int16', 'uint16'"),
+     ("site.toml: devices[0].channels[0].data_type: unknown data_type 'float16'; did you mean "
+     "'float64'? (expected one of 'int16', 'uint16'")),
     ({"channels": [{"name": "w:s1", "address": 1, "register": "coil"}]},
-     "devices[0].channels[0].register: unknown register 'coil' (expected one of 'holding', "
-     "'input')"),
+     ("devices[0].channels[0].register: unknown register 'coil' (expected one of 'holding', "
+     "'input')")),
     ({"channels": [{"name": "w:s1", "data_type": "int16"}]},
      "devices[0].channels[0].address: missing required key"),
     ({"channels": [{"name": "w:s1", "address": 4, "data_type": "float32"},

@@ -64,7 +64,7 @@ def test_live_from_another_directory_finds_the_dbc_beside_the_site_file(tmp_path
     proc = subprocess.run(
         [sys.executable, "-m", "pipeline.app.cli", "live", "--config", "../site/site.toml",
          "--log-dir", "logs", "--timeout", "2", "--foxglove-port", "0"],
-        cwd=elsewhere, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True,
+        check=False, cwd=elsewhere, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True,
         text=True, timeout=120)
     assert "not found" not in proc.stderr, proc.stderr
     assert "bridgeid live: acquiring from node (can)" in proc.stderr, proc.stderr

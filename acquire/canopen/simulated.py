@@ -69,7 +69,7 @@ def tpdo_frames(spec: DeviceSpec, signals: Mapping[str, np.ndarray], *,
                 integer = var.od.data_type not in odt.FLOAT_TYPES
                 if var.name in cols:
                     v = cols[var.name][i]
-                    var.raw = int(round(v)) if integer else float(v)
+                    var.raw = round(v) if integer else float(v)
                 elif var.name in counters:
                     var.raw = (start_counter + i) % (1 << var.length)
                 else:

@@ -28,6 +28,7 @@ import select
 import threading
 import time
 from collections.abc import Mapping
+from typing import Self
 
 import numpy as np
 from pymodbus import FramerType
@@ -167,7 +168,7 @@ class SimulatedModbusSlave:
 
         try:
             self._loop.run_until_complete(start())
-        except BaseException as exc:  # reported by __init__
+        except BaseException as exc:  # noqa: BLE001 - reported by __init__
             self._error = exc
             self._ready.set()
             return
@@ -212,7 +213,7 @@ class SimulatedModbusSlave:
             fut = asyncio.run_coroutine_threadsafe(self._server.shutdown(), self._loop)
             try:
                 fut.result(5.0)
-            except Exception:  # noqa: BLE001 - a server already gone is closed
+            except Exception:  # noqa: BLE001, S110 - a server already gone is closed
                 pass
             self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(5.0)
@@ -220,7 +221,7 @@ class SimulatedModbusSlave:
             self._modem.close()
         self.done.set()
 
-    def __enter__(self) -> SimulatedModbusSlave:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -1,13 +1,16 @@
-"""A campaign's manifest: one passage (a CSV record) or one MCAP log per row.
+"""A campaign's manifest: one passage (a record in any DAQ format) or one MCAP log per row.
 
 Format (CSV, UTF-8 with or without a BOM, a header row; read with pandas, every cell as text so
 nothing is guessed):
 
-- ``file`` (required): the record, relative to the manifest's folder; ``.csv`` is one passage,
-  ``.mcap`` a log whose passages are re-identified as when it was recorded (its own site and
-  absolute times);
-- ``start``: ISO 8601 time of the CSV file's t = 0 with its UTC offset (``2026-06-01T08:00:00Z``,
-  ``…+02:00``): passages are put on one clock (UTC) for the time of day; empty for a log;
+- ``file`` (required): the record, relative to the manifest's folder; ``.mcap`` is a log whose
+  passages are re-identified as when it was recorded (its own site and absolute times), any
+  other file one passage in any format ``bridgeid identify`` reads (CSV, TOA5, TDMS, MDF4,
+  Parquet, HDF5, …: docs/daq-files.md);
+- ``start``: ISO 8601 time of the record's t = 0 with its UTC offset (``2026-06-01T08:00:00Z``,
+  ``…+02:00``): passages are put on one clock (UTC) for the time of day; empty for a log, and
+  may be empty for a record that carries its own start (time stamps, TDMS ``wf_start_time``,
+  an MDF header: the row fails, saying so, if it does not);
 - ``vehicle``: the ``[[vehicles]]`` id of the site that crossed (the site is restricted to it);
   empty for a log;
 - ``T`` (optional column): air temperature, °C; empty: the mean of the record's ``T:`` channels.
@@ -106,9 +109,8 @@ def _row(path: Path, line: int, cells: dict[str, str], site: SiteConfig) -> Mani
                 fail(col, "leave it empty for an MCAP log: its passages carry their own "
                      "times and vehicles")
         return ManifestRow(line, file, name, None, None, T)
-    if file.suffix.lower() != ".csv":
-        fail("file", f"{name!r}: expected a .csv record or an .mcap log")
-    start = _start(cells["start"], lambda why: fail("start", why))
+    # Empty: the record's own start (time stamps, a TDMS wf_start_time), read by the worker.
+    start = _start(cells["start"], lambda why: fail("start", why)) if cells["start"] else None
     vid = cells["vehicle"]
     known = [v.id for v in site.vehicles]
     if vid not in known:

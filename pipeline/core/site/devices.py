@@ -69,7 +69,7 @@ from typing import Any
 
 # Imported by module name, not from the package: the package's face imports this module.
 import pipeline.core.site.can_timing as can_timing  # noqa: PLR0402
-import pipeline.core.site.canopen as canopen_keys  # noqa: PLR0402
+import pipeline.core.site.canopen as canopen_keys
 import pipeline.core.site.modbus as modbus  # noqa: PLR0402
 import pipeline.core.site.serial_formats as serial_formats  # noqa: PLR0402
 from pipeline.core.dbc import BRIDGEID_DBC
