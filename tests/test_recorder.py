@@ -16,7 +16,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from pipeline.core import wire
 from pipeline.core.block import Event, SampleBlock
-from pipeline.core.errors import ConfigError, LogError
+from pipeline.core.errors import ConfigError, LogError, LogSpaceError
 from pipeline.service.recorder import LoggingSettings, McapRecorder, parse_logging
 from replay.recover import recover
 from tests.support.full_disk import FullAfter
@@ -220,7 +220,9 @@ def test_disk_full_on_a_real_tiny_tmpfs(tmp_path) -> None:
     if not _try_mount_tmpfs(mnt, "128k"):
         pytest.skip("cannot mount a tmpfs here (needs root); the simulated test covers ENOSPC")
     try:
-        settings = LoggingSettings(flush_interval_s=0.0, chunk_size=8192, fsync=True)
+        # no floor, and no room for the reserve: ENOSPC leaves a file without its footer
+        settings = LoggingSettings(flush_interval_s=0.0, chunk_size=8192, fsync=True,
+                                   min_free_bytes=0)
         rec = McapRecorder(mnt, "a9", CONFIG, "0.1.0", settings)
         exc = _fill_until_full(rec, 100_000)
         assert "disk full" in str(exc)
@@ -230,3 +232,68 @@ def test_disk_full_on_a_real_tiny_tmpfs(tmp_path) -> None:
         assert flushed > 10 and report.messages >= flushed
     finally:
         subprocess.run(["umount", str(mnt)], check=True)
+
+
+@pytest.fixture
+def tmpfs_4m(tmp_path):
+    """A 4 MiB tmpfs of its own (root only: skipped, saying why, where it cannot be mounted)."""
+    mnt = tmp_path / f"fs-{uuid.uuid4().hex[:8]}"
+    mnt.mkdir()
+    if not _try_mount_tmpfs(mnt, "4m"):
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    yield mnt
+    subprocess.run(["umount", str(mnt)], check=True)
+
+
+def _closed_messages(path: Path) -> int:
+    with open(path, "rb") as f:  # the seeking reader: needs the footer and summary
+        return sum(1 for _ in make_reader(f).iter_messages())
+
+
+def test_enospc_uses_the_reserve_and_closes_a_valid_file(tmpfs_4m) -> None:
+    # no floor: the disk really fills; the reserve takes the last write and the footer
+    settings = LoggingSettings(flush_interval_s=0.0, chunk_size=8192, fsync=False,
+                               min_free_bytes=0, rotate_bytes=1 << 20)
+    rec = McapRecorder(tmpfs_4m, "a9", CONFIG, "0.1.0", settings)
+    exc = _fill_until_full(rec, 100_000)
+    assert isinstance(exc, LogSpaceError) and "disk full" in str(exc)
+    assert f"{rec.messages_written} messages" in str(exc) and "closed and readable" in str(exc)
+    rec.close()
+    assert rec.messages_written > 1000
+    assert len(rec.files) > 1  # rotated at 1 MiB, each file closed, the last one too
+    assert sum(_closed_messages(f) for f in rec.files) == rec.messages_written
+    assert not list(tmpfs_4m.glob(".bridgeid-space-reserve*"))  # given back
+
+
+def test_free_space_floor_stops_the_log_closed_before_the_disk_fills(tmpfs_4m) -> None:
+    settings = LoggingSettings(flush_interval_s=0.0, chunk_size=8192, fsync=False,
+                               min_free_bytes=2 << 20)
+    rec = McapRecorder(tmpfs_4m, "a9", CONFIG, "0.1.0", settings)
+    import pipeline.service.recorder as recorder_mod
+
+    # the floor is looked at once per SPACE_CHECK_S of the monotonic clock: check every write
+    old, recorder_mod.SPACE_CHECK_S = recorder_mod.SPACE_CHECK_S, 0.0
+    try:
+        exc = _fill_until_full(rec, 100_000)
+    finally:
+        recorder_mod.SPACE_CHECK_S = old
+    assert isinstance(exc, LogSpaceError) and "below the floor of 2.0 MiB" in str(exc)
+    free = os.statvfs(tmpfs_4m).f_bavail * os.statvfs(tmpfs_4m).f_frsize
+    assert free > 1 << 20  # stopped near the floor, far from ENOSPC
+    with pytest.raises(LogSpaceError, match="below the floor"):
+        rec.write_event(Event("axle", 1))
+    rec.close()
+    assert _closed_messages(rec.files[0]) == rec.messages_written > 100
+
+
+def test_check_log_directory_names_the_folder_and_the_cause(tmp_path) -> None:
+    from pipeline.service.recorder import check_log_directory
+
+    assert check_log_directory(tmp_path / "a" / "b", 0).is_dir()
+    with pytest.raises(LogSpaceError, match=r"/proc/bridgeid-x cannot be created"):
+        check_log_directory("/proc/bridgeid-x", 0)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(LogSpaceError, match="is not a directory"):
+        check_log_directory(tmp_path / "file", 0)
+    with pytest.raises(LogSpaceError, match=r"free, below the floor of .* min_free_bytes"):
+        check_log_directory(tmp_path, 1 << 62)

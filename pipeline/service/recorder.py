@@ -18,16 +18,28 @@ Rotation: a new file when the current one reaches ``rotate_bytes`` (checked on t
 written; the file may exceed it by at most one chunk and the summary) or is ``rotate_seconds``
 old. File names: ``<site>_<UTC YYYYmmddTHHMMSS.ffffffZ>_<index 0000>.mcap``.
 
-Disk full (or any OSError while writing): :class:`LogError` naming the file, the recorder stops
-(later writes raise LogError), and the data of every flush before the failure stays readable
-(through ``replay.recover``, since the footer could not be written).
+Disk full is a planned state. The free space of the log's filesystem is checked at most every
+:data:`SPACE_CHECK_S` (``shutil.disk_usage``, not per message); below ``[logging]
+min_free_bytes`` the recorder writes the current file's footer and stops. A space reserve
+(:data:`RESERVE_NAME`, about two chunks, allocated beside the logs when the recorder starts) is
+given back when a write meets ENOSPC anyway (the disk was filled faster than the check, by
+something else): the write is retried into the freed space, the footer written after it, so the
+file is closed and readable either way. Both raise :class:`LogSpaceError` (the live commands
+exit with status 4) saying how much was kept and where. Any other OSError while writing (or
+ENOSPC with the reserve spent): LogSpaceError naming the file, the recorder stops (later writes
+raise it), and the data of every flush before the failure stays readable (through
+``replay.recover``, since the footer could not be written).
 """
 
 from __future__ import annotations
 
 import datetime as _dt
 import errno
+import io
+import logging
 import os
+import shutil
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -38,7 +50,7 @@ from mcap.writer import CompressionType, Writer
 
 from pipeline.core import topics, wire, wire_frame
 from pipeline.core.block import Event, FrameBlock, SampleBlock
-from pipeline.core.errors import LogError
+from pipeline.core.errors import LogError, LogSpaceError
 from pipeline.core.site.logs import LoggingSettings, parse_logging
 
 __all__ = [
@@ -47,8 +59,11 @@ __all__ = [
     "PROFILE",
     "LoggingSettings",
     "McapRecorder",
+    "check_log_directory",
     "parse_logging",
 ]
+
+log = logging.getLogger(__name__)
 
 PROFILE = "bridgeid"
 METADATA_NAME = "bridgeid"
@@ -57,9 +72,113 @@ COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
 
 
-def _open_exclusive(path: Path) -> IO[bytes]:
-    # "x": never overwrite an existing log. The recorder owns and closes the handle.
-    return open(path, "xb")
+SPACE_CHECK_S = 1.0  # free space is looked at this often while writing, s
+RESERVE_NAME = ".bridgeid-space-reserve"  # + the process id, in the log folder
+_MiB = 1 << 20
+#: the reserve: two chunks (the open one and the one being written) and room for the summary,
+#: which grows by up to about this much per chunk of a file (measured ≈ 750 B with 8 KiB chunks)
+SUMMARY_BYTES_PER_CHUNK = 1 << 10
+RESERVE_SUMMARY_RANGE = (256 << 10, 16 << 20)  # bytes, the least and the most kept for it
+
+
+def reserve_bytes(settings: LoggingSettings) -> int:
+    """Bytes the recorder keeps in reserve for a file's last write and footer."""
+    chunks = (settings.rotate_bytes or 1 << 40) // settings.chunk_size + 1
+    lo, hi = RESERVE_SUMMARY_RANGE
+    return 2 * settings.chunk_size + min(max(chunks * SUMMARY_BYTES_PER_CHUNK, lo), hi)
+
+
+def _mib(n: int) -> str:
+    return f"{n / _MiB:.1f} MiB"
+
+
+def check_log_directory(directory: str | os.PathLike, min_free_bytes: int) -> Path:
+    """Make sure a live run can log to ``directory`` before anything starts: it exists or is
+    created, a file can be created in it, and its filesystem has at least ``min_free_bytes``
+    (bytes) free.
+
+    Returns
+    -------
+    Path
+        The directory.
+
+    Raises
+    ------
+    LogSpaceError
+        One line naming the directory, what failed and what to do (exit status 4).
+    """
+    path = Path(directory)
+    hint = "choose another --log-dir"
+    if path.exists() and not path.is_dir():
+        raise LogSpaceError(f"log directory {path} is not a directory; {hint}")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise LogSpaceError(f"log directory {path} cannot be created: "
+                            f"{exc.strerror or exc}; {hint}") from exc
+    try:
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise LogSpaceError(f"log directory {path} is not writable: "
+                            f"{exc.strerror or exc}; {hint}") from exc
+    free = shutil.disk_usage(path).free
+    if free < min_free_bytes:
+        raise LogSpaceError(f"log directory {path} has {_mib(free)} free, below the floor of "
+                            f"{_mib(min_free_bytes)} ([logging] min_free_bytes); free space "
+                            f"there or {hint}")
+    return path
+
+
+class _Reserve:
+    """Bytes allocated beside the logs, given back when a write meets a full disk, so that the
+    write and the file's footer still fit."""
+
+    def __init__(self, directory: Path, size: int) -> None:
+        self.path = directory / f"{RESERVE_NAME}-{os.getpid()}"
+        self.size = size
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        try:
+            os.posix_fallocate(fd, 0, size)
+        except OSError:
+            os.close(fd)
+            self.release()
+            raise
+        os.close(fd)
+
+    def release(self) -> bool:
+        """Delete the reserve; True when it was still there."""
+        try:
+            self.path.unlink()
+        except FileNotFoundError:
+            return False
+        return True
+
+
+class _ReservedFile(io.FileIO):
+    """A log file whose write retries once into the reserve's space when the disk is full; it
+    then sets :attr:`hit_full` so that the recorder closes the file and stops. The retry is at
+    the raw level (below the buffer), so no byte is lost or written twice."""
+
+    def __init__(self, path: Path, reserve: _Reserve | None) -> None:
+        super().__init__(path, "xb")  # "x": never overwrite an existing log
+        self.reserve = reserve
+        self.hit_full = False
+
+    def write(self, data) -> int:
+        try:
+            return super().write(data)
+        except OSError as exc:
+            if exc.errno != errno.ENOSPC or self.reserve is None or not self.reserve.release():
+                raise
+            self.hit_full = True
+            return super().write(data)
+
+
+def _open_exclusive(path: Path, reserve: _Reserve | None = None) -> IO[bytes]:
+    # The recorder owns and closes the handle; the buffer sized as open() sizes it.
+    raw = _ReservedFile(path, reserve)
+    return io.BufferedWriter(raw, max(io.DEFAULT_BUFFER_SIZE, os.fstat(raw.fileno()).st_blksize))
 
 
 def _utc_stamp(ns: int) -> str:
@@ -117,7 +236,18 @@ class McapRecorder:
         self.messages_written = 0
         self.messages_flushed = 0
         """Messages known to be in the OS (or on disk with fsync) at the last flush."""
+        self._space_checked = 0.0  # monotonic time free space was last looked at
+        self._raw: _ReservedFile | None = None  # the file under the buffer, when it is ours
         self.directory.mkdir(parents=True, exist_ok=True)
+        self._reserve: _Reserve | None = None
+        if opener is None:
+            size = reserve_bytes(self.settings)
+            try:
+                self._reserve = _Reserve(self.directory, size)
+            except OSError as exc:  # a disk this small fills without a clean stop
+                log.warning("log directory %s: no room for a %s reserve (%s): a full disk "
+                            "will leave the file without its footer", self.directory,
+                            _mib(size), exc.strerror or exc)
         with self._lock:
             self._open_new_file()
         self._flusher: threading.Thread | None = None
@@ -156,14 +286,56 @@ class McapRecorder:
                 f.close()
             except OSError:
                 pass  # the buffered tail cannot be written either; it is the lost part
-        raise LogError(reason) from exc
+        self._drop_reserve()
+        raise LogSpaceError(reason) from exc
+
+    def _drop_reserve(self) -> None:
+        if self._reserve is not None:
+            self._reserve.release()
+
+    def _kept(self) -> str:
+        """How much the log holds and where: for the line that says why it stopped."""
+        size = sum(p.stat().st_size for p in self.files if p.exists())
+        last = self.files[-1] if self.files else self.directory
+        return (f"{self.messages_written} messages ({_mib(size)}) kept in {len(self.files)} "
+                f"file(s), the last {last}, closed and readable")
+
+    def _stop_full(self, why: str) -> None:
+        """Write the current file's footer and stop: the disk is full or below the floor."""
+        self._finish_file()  # if even the footer does not fit, _fail says what is readable
+        self._failed = f"log stopped: {why}; {self._kept()}; free space there and restart"
+        self._stopped.set()
+        self._drop_reserve()
+        raise LogSpaceError(self._failed)
+
+    def _check_space(self, now: float) -> None:
+        """Stop cleanly when a write met a full disk (the reserve was used) or, looked at every
+        SPACE_CHECK_S, free space is below ``min_free_bytes``."""
+        if self._raw is not None and self._raw.hit_full:
+            self._stop_full(f"disk full in {self.directory}")
+        floor = self.settings.min_free_bytes
+        if floor and now - self._space_checked >= SPACE_CHECK_S:
+            self._space_checked = now
+            try:
+                free = shutil.disk_usage(self.directory).free
+            except OSError:
+                return  # not knowable now; a write will tell
+            if self._reserve is not None and self._reserve.path.exists():
+                free += self._reserve.size  # ours to give back: part of this log's room
+            if free < floor:
+                self._stop_full(f"{_mib(free)} free in {self.directory}, below the floor of "
+                                f"{_mib(floor)} ([logging] min_free_bytes)")
 
     def _open_new_file(self) -> None:
         now = self._clock_ns()
         name = f"{self.site_name}_{_utc_stamp(now)}_{self._index:04d}.mcap"
         path = self.directory / name
         self._path = path
-        self._file = self._guard("creating", lambda: self._opener(path))
+        if self._reserve is not None:
+            self._file = self._guard("creating", lambda: _open_exclusive(path, self._reserve))
+            self._raw = self._file.raw  # type: ignore[attr-defined]
+        else:
+            self._file = self._guard("creating", lambda: self._opener(path))
         s = self.settings
         self._writer = Writer(self._file, chunk_size=s.chunk_size,
                               compression=COMPRESSION[s.compression])
@@ -216,7 +388,7 @@ class McapRecorder:
 
     def _check_running(self) -> None:
         if self._failed:
-            raise LogError(self._failed)
+            raise LogSpaceError(self._failed)
         if self._writer is None:
             raise LogError(f"recorder of site {self.site_name!r} is closed")
 
@@ -259,6 +431,8 @@ class McapRecorder:
                 elif self._unflushed:
                     try:
                         self._flush_locked()
+                        if self._raw is not None and self._raw.hit_full:
+                            self._stop_full(f"disk full in {self.directory}")
                     except LogError:
                         return  # the reason is kept in self._failed for the next call
 
@@ -315,6 +489,7 @@ class McapRecorder:
             self._unflushed += 1
             if now - self._last_flush >= s.flush_interval_s:
                 self._flush_locked()
+            self._check_space(now)
 
     def _tell(self) -> int:
         assert self._file is not None
@@ -369,9 +544,12 @@ class McapRecorder:
         if self._flusher is not None and self._flusher is not threading.current_thread():
             self._flusher.join()
         with self._lock:
-            if self._writer is not None and not self._failed:
-                self._finish_file()
-            self._path = None
+            try:
+                if self._writer is not None and not self._failed:
+                    self._finish_file()
+            finally:
+                self._path = None
+                self._drop_reserve()
 
     def __enter__(self) -> Self:
         return self

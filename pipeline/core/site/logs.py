@@ -8,6 +8,8 @@ from pipeline.core.site.table import NUM, Table
 
 #: MCAP chunk compressions the recorder offers
 COMPRESSIONS = ("lz4", "none", "zstd")
+#: the default free-space floor of the log's filesystem, bytes (200 MiB)
+DEFAULT_MIN_FREE_BYTES = 200 << 20
 
 
 @dataclass(frozen=True)
@@ -21,6 +23,8 @@ class LoggingSettings:
     compression: ``zstd`` | ``lz4`` | ``none``.
     chunk_size: uncompressed chunk size, bytes.
     fsync: fsync after each flush (protects against power loss, not only process death).
+    min_free_bytes: free space the log's filesystem must keep, bytes: a live run does not start
+        below it and its log stops (closed, valid) when free space falls below it (0 = no floor).
     """
 
     directory: str = "logs"
@@ -30,6 +34,7 @@ class LoggingSettings:
     compression: str = "zstd"
     chunk_size: int = 1 << 20
     fsync: bool = True
+    min_free_bytes: int = DEFAULT_MIN_FREE_BYTES
 
 
 def parse_logging(table: dict, where: str) -> LoggingSettings:
@@ -50,6 +55,7 @@ def parse_logging(table: dict, where: str) -> LoggingSettings:
         rotate_seconds=t.get("rotate_seconds", NUM, d.rotate_seconds, nonneg=True),
         flush_interval_s=t.get("flush_interval_s", NUM, d.flush_interval_s,
                                nonneg=True),
-        compression=compression, chunk_size=chunk_size, fsync=t.get("fsync", bool, d.fsync))
+        compression=compression, chunk_size=chunk_size, fsync=t.get("fsync", bool, d.fsync),
+        min_free_bytes=t.get("min_free_bytes", int, d.min_free_bytes, nonneg=True))
     t.done()
     return settings
