@@ -23,7 +23,7 @@ from acquire.device_status import (
     show_raw,
 )
 from acquire.sim_device import close_fds, open_raw_pty
-from pipeline.app import live
+from pipeline.app import supervise
 from pipeline.app.cli import main
 from pipeline.app.status_lines import format_device_lines
 from pipeline.core.block import Event, SampleBlock
@@ -183,7 +183,8 @@ def test_bad_devices_refused_before_any_child_or_log(tmp_path, monkeypatch, caps
     if replace is not None:
         cfg.write_text(cfg.read_text().replace(*replace))
     started = []
-    monkeypatch.setattr(live.subprocess, "Popen", lambda *a, **k: started.append(a))
+    # the child is started by pipeline.app.supervise (PipelineChild), whichever command runs it
+    monkeypatch.setattr(supervise.subprocess, "Popen", lambda *a, **k: started.append(a))
     logs = tmp_path / "logs"
     assert main(["live", "--config", str(cfg), "--log-dir", str(logs)]) == 2
     err = capsys.readouterr().err.strip()

@@ -23,7 +23,7 @@ def main(argv: list[str] | None = None) -> int:
         return _run(args.command, args)
     except BridgeidError as exc:
         print(f"bridgeid: error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_status
     except KeyboardInterrupt:
         # Ctrl-C where no stop handler is installed: every `finally` has run on the way here
         # (logs closed, children stopped); one line, the shell's exit status for SIGINT.

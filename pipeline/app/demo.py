@@ -8,7 +8,6 @@ and identifies it in-process, without the streaming stack.
 
 from __future__ import annotations
 
-import os
 from importlib import resources
 
 from pipeline.app.summary import format_identification
@@ -56,7 +55,6 @@ def run_demo(log_dir: str = "recordings", timeout: float = 180.0,
           f"km/h, true EI = {series.recording.EI:.6e} N m²")
     print("devices: " + ", ".join(f"{d.id} ({d.kind})" for d in site.devices)
           + "; pipeline in a child process over Zenoh on 127.0.0.1; results as they arrive:")
-    os.makedirs(log_dir, exist_ok=True)
     with StopSignals() as stop:
         child, counters = run_with_child_pipeline(
             site, text, signals=series.signals, log_dir=log_dir, passages=n, timeout=timeout,

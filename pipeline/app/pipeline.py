@@ -10,6 +10,7 @@ import threading
 import time
 
 from pipeline.app.status_lines import format_status_line
+from pipeline.core.errors import BridgeidError, ProcessLostError
 from pipeline.core.site.config import SiteConfig, load_site
 from pipeline.core.site.live_view import LiveViewRequest, resolve_live_view
 from pipeline.core.transport import ZenohSettings
@@ -42,12 +43,37 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
     """The pipeline process (``bridgeid pipeline``). Stops on SIGTERM/SIGINT, after ``timeout``
     s, once ``passages`` results are out and no message has come for ``idle`` s (drained),
     when its output pipe closes, or when ``parent_pid`` is no longer its parent. view: the
-    Foxglove live view to serve (:func:`start_view`), started before anything else."""
+    Foxglove live view to serve (:func:`start_view`), started before anything else.
+
+    A fatal error (the log folder unusable, the disk full, the parent gone) stops everything
+    (the log closed), then says one line and returns its status (:mod:`pipeline.core.exit_status`);
+    with ``json_lines`` the line is ``ERROR <why>`` on stdout, for the parent to report. With
+    ``parent_pid`` an ``ALIVE`` line comes every ``idle`` s: the parent's sign of life."""
+    out = _Lines()
+    try:
+        return _run_pipeline(site, settings, out, log_dir=log_dir, passages=passages,
+                             timeout=timeout, idle=idle, json_lines=json_lines, quiet=quiet,
+                             diagnose=diagnose, parent_pid=parent_pid, view=view)
+    except BridgeidError as exc:
+        if not json_lines:
+            raise
+        out.print(f"ERROR {exc}")
+        if parent_pid is None:  # nobody relays the line: say it where errors go too
+            print(f"bridgeid: error: {exc}", file=sys.stderr)
+        return exc.exit_status
+
+
+def _run_pipeline(site: SiteConfig, settings: ZenohSettings, out: _Lines, *,
+                  log_dir: str | None, passages: int | None, timeout: float | None,
+                  idle: float, json_lines: bool, quiet: bool, diagnose: bool,
+                  parent_pid: int | None, view: LiveViewRequest | None) -> int:
     from pipeline.app.summary import format_result_line
     from pipeline.app.view import VIEW_FAILED, start_view, view_notice
     from pipeline.service.process import PipelineService
+    from pipeline.service.recorder import check_log_directory
 
-    out = _Lines()
+    if log_dir is not None:  # before the view, the session or any file: one line, status 4
+        check_log_directory(log_dir, site.logging.min_free_bytes)
     live_view = start_view(site, view, out.print if json_lines else (
         lambda line: out.print(view_notice(line))), json_lines)
     if live_view is VIEW_FAILED:
@@ -80,19 +106,35 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, on_signal)
     out.print("READY")
+    fatal: BridgeidError | None = None
     try:
         deadline = None if timeout is None else time.monotonic() + timeout
-        while not stop.is_set():
-            svc.run(timeout=idle)
-            if out.gone.is_set() or (parent_pid is not None and os.getppid() != parent_pid):
-                break  # nobody reads us any more, or the parent died: stop, close the log
-            if deadline is not None and time.monotonic() > deadline:
-                break
-            if passages is not None and svc.pipeline.counters.passages >= passages and (
-                    svc.pipeline.pending_diagnoses == 0
-                    and time.monotonic() - svc.last_message_at > idle):
-                break
-        svc.drain()
+        try:
+            while not stop.is_set():
+                svc.run(timeout=idle)
+                if parent_pid is not None:
+                    out.print("ALIVE")
+                if out.gone.is_set() or (parent_pid is not None
+                                         and os.getppid() != parent_pid):
+                    # nobody reads us any more, or the parent died: stop, close the log
+                    fatal = ProcessLostError(
+                        f"pipeline: its parent (pid {parent_pid}) is gone or stopped reading; stopped"
+                        + (f", log closed in {log_dir}" if log_dir else ""))
+                    break
+                if deadline is not None and time.monotonic() > deadline:
+                    break
+                if passages is not None and svc.pipeline.counters.passages >= passages and (
+                        svc.pipeline.pending_diagnoses == 0
+                        and time.monotonic() - svc.last_message_at > idle):
+                    break
+            if svc.log_error is None:
+                svc.drain()  # not after a fatal error: data keep coming, the log is stopped
+        except BridgeidError as exc:
+            fatal = exc
+        # the log stopped (disk full): the service stopped with it; close everything, say so
+        fatal = svc.log_error or fatal
+        if fatal is not None and json_lines:
+            out.print(f"ERROR {fatal}")  # at once: the parent stops the devices meanwhile
         summary = {"results": svc.n_results, "received": svc.received,
                    "blocks": svc.pipeline.counters.blocks,
                    "log": svc.recorder.summary() if svc.recorder else None,
@@ -105,6 +147,12 @@ def run_pipeline(site: SiteConfig, settings: ZenohSettings, *, log_dir: str | No
         if live_view is not None:
             live_view.close()
     out.print("SUMMARY " + json.dumps(summary))
+    if fatal is not None:
+        if not json_lines:
+            raise fatal
+        if parent_pid is None or isinstance(fatal, ProcessLostError):
+            print(f"bridgeid: error: {fatal}", file=sys.stderr)  # nobody relays the line
+        return fatal.exit_status
     if signals and signals[0] == signal.SIGINT:
         # Ctrl-C: the shell's status for it. SIGTERM is how a parent (demo, live) asks its
         # child to stop: a stop as asked, exit 0.

@@ -12,6 +12,14 @@ child to stop (SIGTERM: it drains, writes its log's footer, prints its summary) 
 ``--parent-pid``: if its parent dies without stopping it (SIGKILL), it sees that it has been
 re-parented and stops the same way, so no orphan keeps running and no log is left open. A
 child whose output pipe has closed stops printing and stops.
+
+Failing. Neither process waits forever on the other. The log folder is checked before any
+device opens (:func:`~pipeline.service.recorder.check_log_directory`). The child says
+``ALIVE`` every second; a child silent for :data:`CHILD_SILENT_S` s is killed. A child that
+ends on its own with a fatal error (``ERROR <why>`` and its status, e.g. 4 for a full disk) or
+dies (a signal, a crash) ends the run: the acquisition stops and the parent raises the error of
+that status (:func:`~pipeline.core.errors.error_for_status`), so ``live``/``demo`` exit with it
+after one line (:mod:`pipeline.core.exit_status`).
 """
 
 from __future__ import annotations
@@ -29,10 +37,22 @@ from pathlib import Path
 from typing import Self
 
 from pipeline.app.status_lines import to_terminal
-from pipeline.core.errors import BridgeidError, ConfigError, DeviceError
+from pipeline.core.errors import (
+    BridgeidError,
+    ConfigError,
+    DeviceError,
+    ProcessLostError,
+    error_for_status,
+)
 from pipeline.core.site.config import SiteConfig
 from pipeline.core.site.live_view import LiveViewRequest
 from pipeline.core.transport import ZenohSettings, free_port
+
+
+#: the longest a running pipeline child may print nothing (it says ALIVE each second), s
+CHILD_SILENT_S = 30.0
+#: after its output ends, the longest the child's exit is waited for, s
+CHILD_EXIT_WAIT_S = 10.0
 
 
 class PipelineChild:
@@ -61,7 +81,8 @@ class PipelineChild:
         self.summary: dict | None = None
         self.lines: list[str] = []
         self.view_notice: str | None = None  # the VIEW or VIEW-OFF line (pipeline.app.view)
-        self.error: str | None = None  # why the child refused to start (ERROR line)
+        self.error: str | None = None  # why the child refused to start or stopped (ERROR)
+        self.last_line_at = time.monotonic()  # when the child last said anything
         self._on_result = on_result or (lambda r: None)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -69,7 +90,10 @@ class PipelineChild:
     def _read(self) -> None:
         assert self.proc.stdout is not None
         for line in self.proc.stdout:
+            self.last_line_at = time.monotonic()
             line = line.rstrip("\n")
+            if line == "ALIVE":
+                continue  # a sign of life only
             self.lines.append(line)
             if line == "READY":
                 self.ready.set()
@@ -77,6 +101,7 @@ class PipelineChild:
                 self.view_notice = line
             elif line.startswith("ERROR "):
                 self.error = line[6:]
+                self.changed.set()
             elif line.startswith("RESULT "):
                 r = json.loads(line[7:])
                 self.results.append(r)
@@ -94,6 +119,28 @@ class PipelineChild:
             return sum(1 for r in self.results if r.get("stage") != "diagnosis")
         return sum(1 for r in self.results if r.get("stage") == "diagnosis"
                    or r.get("status") not in ("ok", "timed_out"))
+
+    def silent_for(self) -> float:
+        """Seconds since the child last printed a line."""
+        return time.monotonic() - self.last_line_at
+
+    def failure(self) -> BridgeidError | None:
+        """The error of a child that has ended by itself other than as asked (None while it runs
+        or after a clean end): its own ERROR line with its status, or how it died."""
+        try:
+            rc = self.proc.wait(CHILD_EXIT_WAIT_S) if self.done.is_set() else self.proc.poll()
+        except subprocess.TimeoutExpired:
+            return None
+        if rc is None or rc == 0:
+            return None
+        if self.error:
+            return error_for_status(rc, self.error)
+        if rc < 0:
+            how = f"was killed by {signal.Signals(-rc).name}"
+        else:
+            how = f"failed (exit status {rc})"
+        return ProcessLostError(f"the pipeline process (pid {self.proc.pid}) {how}; the run "
+                                "is stopped (a log it left without a footer: bridgeid recover)")
 
     def stop(self, timeout: float = 30.0) -> int:
         """Ask the child to stop (SIGTERM) unless it has, and wait for it."""
@@ -161,9 +208,13 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
     """
     from acquire.service import AcquisitionService, make_adapters
 
+    from pipeline.service.recorder import check_log_directory
+
     if not site.devices:
         raise ConfigError(f"{site.path}: devices: no [[devices]] to acquire from")
-    adapters = make_adapters(site, list(site.devices), signals)
+    adapters = make_adapters(site, list(site.devices), signals)  # opens nothing
+    if log_dir is not None:  # before any device opens: one line and status 4, nothing started
+        check_log_directory(log_dir, site.logging.min_free_bytes)
     port = port or free_port()
     listen = f"tcp/127.0.0.1:{port}"
     with tempfile.TemporaryDirectory(prefix="bridgeid-", ignore_cleanup_errors=True) as tmp:
@@ -182,7 +233,7 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                 if stop.is_set():
                     return child, None
                 if child.done.is_set() and child.error:
-                    raise BridgeidError(child.error)
+                    raise child.failure() or BridgeidError(child.error)
                 if time.monotonic() > ready_by or child.done.is_set():
                     raise DeviceError("the pipeline process did not start: "
                                       + " | ".join(child.lines[-5:]))
@@ -204,15 +255,23 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
                     on_acquiring()
                 deadline = time.monotonic() + timeout
                 while (time.monotonic() < deadline and not child.done.is_set()
-                       and not stop.is_set()):
+                       and not stop.is_set() and not child.error):
                     if passages is not None and child.finished_passages() >= passages:
                         break
+                    if child.silent_for() > CHILD_SILENT_S:
+                        child.proc.kill()
+                        raise ProcessLostError(
+                            f"the pipeline process (pid {child.proc.pid}) said nothing for "
+                            f"{CHILD_SILENT_S:.0f} s; killed it and stopped the run")
                     child.changed.wait(0.5)
                     child.changed.clear()
             finally:
                 acq.stop()
             if not stop.is_set():
                 child.done.wait(timeout=30.0)  # it drains and stops by itself
+                failure = child.failure()
+                if failure is not None:
+                    raise failure
         finally:
             child.stop()
     return child, acq.counters if acq is not None else None

@@ -35,6 +35,7 @@ from typing import Self
 
 from pipeline.core import wire
 from pipeline.core.block import Event
+from pipeline.core.errors import LogError
 from pipeline.core.site.config import SiteConfig
 from pipeline.core.transport import (
     Publisher,
@@ -97,12 +98,22 @@ class PipelineService:
         self._sender = threading.Thread(target=self._send_loop, name="pipeline-publish",
                                         daemon=True)
         self._sender.start()
+        self.stop_event = threading.Event()
         self.recorder = None
         self._log: LogWriter | None = None
+        self.log_error: LogError | None = None  # why the log stopped (the run stops with it)
         if log_dir is not None:
             settings = logging or site.logging
-            self.recorder = McapRecorder(log_dir, site.name, site.text, __version__, settings,
-                                         on_new_file=self._announce_file)
+            try:
+                self.recorder = McapRecorder(log_dir, site.name, site.text, __version__,
+                                             settings, on_new_file=self._announce_file)
+            except BaseException:
+                # an open session keeps the process from exiting: close what is open
+                self._outbox.put(None)
+                self._sender.join(timeout=10.0)
+                self.publisher.close()
+                self.session.close()
+                raise
             self._log = LogWriter(self.recorder)
         self._on_result = on_result or (lambda r: None)
         self._on_status = on_status
@@ -118,7 +129,6 @@ class PipelineService:
         self.subscriber: Subscriber | None = None
         if not self.history:
             self._subscribe()
-        self.stop_event = threading.Event()
         # The last KEEP_RESULTS result messages (both stages; all were published and logged)
         # and passage latencies: bounded, the service runs for days.
         self.results: deque[dict] = deque(maxlen=KEEP_RESULTS)
@@ -252,7 +262,20 @@ class PipelineService:
 
     def _write(self, kind: str, data: bytes) -> None:
         if self._log is not None:
-            self._log.put(kind, data, log_time_ns=time.time_ns())
+            self._put(kind, data, log_time_ns=time.time_ns())
+
+    def _put(self, kind: str, data: bytes, **kw) -> None:
+        """Queue a message for the log. Once the log has stopped (disk full) it keeps the
+        error in :attr:`log_error` and sets ``stop_event`` instead of raising: it is called
+        from the pipeline's threads (results come from the diagnosis thread too), and the
+        process must stop whole, from its main loop."""
+        if self.log_error is not None:
+            return
+        try:
+            self._log.put(kind, data, **kw)
+        except LogError as exc:
+            self.log_error = exc
+            self.stop_event.set()
 
     def _write_received(self, msg: Received) -> None:
         """Queue a received message for the log, the bytes as received, stamped now; a block's
@@ -261,10 +284,10 @@ class PipelineService:
             return
         d = msg.decoded
         if msg.kind in ("raw", "frame") and d is not None:
-            self._log.put(msg.kind, msg.payload, channel=msg.channel, publish_time_ns=d.start_ns,
-                          log_time_ns=time.time_ns(), sequence=d.seq)
+            self._put(msg.kind, msg.payload, channel=msg.channel, publish_time_ns=d.start_ns,
+                      log_time_ns=time.time_ns(), sequence=d.seq)
         else:
-            self._log.put(msg.kind, msg.payload, channel=msg.channel, log_time_ns=time.time_ns())
+            self._put(msg.kind, msg.payload, channel=msg.channel, log_time_ns=time.time_ns())
 
     def _log_rejected(self) -> None:
         """Log each message the subscriber rejected (not decodable, a foreign key) as a
@@ -366,8 +389,11 @@ class PipelineService:
             self.received[msg.kind] += 1
             n += 1
             self._write_received(msg)
-        if self._log is not None:
-            self._log.wait()
+        if self._log is not None and self.log_error is None:
+            try:
+                self._log.wait()
+            except LogError as exc:
+                self.log_error = exc
         return n
 
     def close(self) -> None:
@@ -376,18 +402,21 @@ class PipelineService:
             return
         self._closed = True
         self.stop_event.set()
-        if self.subscriber is not None:
-            self.subscriber.close()
-        self.pipeline.close()  # the diagnosis in progress gets a few seconds, then is skipped
-        self._outbox.put(None)
-        self._sender.join(timeout=10.0)
-        if self._log is not None:
-            self._log.close()  # what is queued is written first
-        if self.recorder is not None:
-            self.recorder.close()
-            self.recorder = None
-        self.publisher.close()
-        self.session.close()
+        try:
+            if self.subscriber is not None:
+                self.subscriber.close()
+            self.pipeline.close()  # the diagnosis in progress gets a few seconds, then skipped
+            self._outbox.put(None)
+            self._sender.join(timeout=10.0)
+            if self._log is not None:
+                self._log.close()  # what is queued is written first
+            if self.recorder is not None:
+                self.recorder.close()
+                self.recorder = None
+        finally:
+            # whatever failed above: an open session keeps the process from exiting
+            self.publisher.close()
+            self.session.close()
 
     def __enter__(self) -> Self:
         return self
