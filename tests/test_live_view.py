@@ -229,7 +229,9 @@ def test_port_zero_serves_nothing_and_a_port_serves(tmp_path: Path) -> None:
         (off_rc, off_err), (on_rc, on_err) = off.stop(), on.stop()
     assert off_lines == ["READY"] and off_ports == {off.zenoh_port}, (off_lines, off_ports)
     assert on_lines == [f"VIEW ws://127.0.0.1:{port}", "READY"], on_lines
-    assert on_ports == {on.zenoh_port, port}, (on_ports, on.zenoh_port, port)
+    # the view's port is the guard's; the SDK's server behind it has a loopback port of its own
+    assert {on.zenoh_port, port} < on_ports and len(on_ports) == 3, (on_ports, on.zenoh_port,
+                                                                     port)
     assert (off_rc, on_rc) == (0, 0), (off_err[-2000:], on_err[-2000:])
 
 

@@ -141,7 +141,8 @@ def _run_pipeline(site: SiteConfig, settings: ZenohSettings, out: _Lines, *,
                    "latency_ms": list(svc.latencies_ms),
                    "view": None if live_view is None else {
                        "url": live_view.url, "served": live_view.served,
-                       "dropped": live_view.dropped}}
+                       "dropped": live_view.dropped,
+                       "refused": dict(live_view.guard.refused) if live_view.guard else {}}}
     finally:
         svc.close()
         if live_view is not None:

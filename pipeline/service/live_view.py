@@ -31,6 +31,7 @@ take the pipeline's time when the data come faster than a view needs.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
@@ -48,6 +49,7 @@ from pipeline.core.errors import BridgeidError
 from pipeline.core.site.config import SiteConfig
 from pipeline.core.site.devices import UNITS_BY_PREFIX
 from pipeline.core.site.live_view import LiveViewRequest
+from pipeline.service.view_guard import ViewGuard
 from pipeline.stream.decimate import Decimator
 from pipeline.stream.identifier import site_channels
 from pipeline.stream.load_track import LoadTrack
@@ -136,11 +138,14 @@ class LiveView:
 
     def __init__(self, site: SiteConfig, request: LiveViewRequest,
                  server: foxglove.WebSocketServer, context: foxglove.Context, *,
-                 queue_size: int = QUEUE_SIZE, showing: bool = True) -> None:
+                 queue_size: int = QUEUE_SIZE, showing: bool = True,
+                 guard: ViewGuard | None = None) -> None:
         self.site, self.request = site, request
         self.server, self.context = server, context
-        self.url = f"ws://{request.host}:{server.port}"
-        self.port = server.port
+        self.guard = guard  # what clients connect to (None: the SDK's server directly)
+        self.port = guard.port if guard is not None else server.port
+        self.url = f"ws://{request.host}:{self.port}"
+        self._ids: frozenset[int] = frozenset()  # the advertised channels' ids, for the guard
         self.dropped = 0  # items not shown because the view lagged (the pipeline never waits)
         self.served = 0  # messages logged to a channel with a subscriber
         self.shown = 0  # items taken from the queue and shown
@@ -172,18 +177,28 @@ class LiveView:
         address) when that fails. queue_size: items waiting for the view thread; showing:
         start that thread now (else :meth:`show`)."""
         context = foxglove.Context()
-        try:
-            server = foxglove.start_server(name=f"bridgeid {site.name}", host=request.host,
-                                           port=request.port, context=context,
+        try:  # the SDK's server, reached through the guard only: loopback, a port of its own
+            server = foxglove.start_server(name=f"bridgeid {site.name}", host="127.0.0.1",
+                                           port=0, context=context,
                                            message_backlog_size=CLIENT_BACKLOG)
         except RuntimeError as exc:
-            if "in use" in str(exc):
-                raise LiveViewError(f"live view: port {request.port} on {request.host} is in "
-                                    "use") from exc
             why = str(exc).removeprefix("FoxgloveError: ")
             raise LiveViewError(f"live view: cannot serve on {request.host}:{request.port}: "
                                 f"{why}") from exc
-        return cls(site, request, server, context, queue_size=queue_size, showing=showing)
+        views: list[LiveView] = []  # the guard asks the view for its channels' ids
+        try:  # the guard holds the view's port: bounded (pipeline.service.view_guard)
+            guard = ViewGuard(request.host, request.port, server.port,
+                              lambda: views[0]._ids if views else frozenset())
+        except OSError as exc:
+            server.stop()
+            if exc.errno == errno.EADDRINUSE:
+                raise LiveViewError(f"live view: port {request.port} on {request.host} is in "
+                                    "use") from exc
+            raise LiveViewError(f"live view: cannot serve on {request.host}:{request.port}: "
+                                f"{exc.strerror or exc}") from exc
+        views.append(cls(site, request, server, context, queue_size=queue_size,
+                         showing=showing, guard=guard))
+        return views[0]
 
     # -- from the pipeline thread: never blocks ----------------------------------------------
     def _offer(self, item: tuple) -> None:
@@ -277,6 +292,7 @@ class LiveView:
             ch = foxglove.Channel(topic, schema=schema, context=self.context,
                                   metadata={"unit": unit} if unit else None)
             self._channels[topic] = ch
+            self._ids = self._ids | {ch.id()}  # replaced whole: read by the guard's threads
         return ch
 
     def _log(self, ch: foxglove.Channel, msg: dict | bytes, t_ns: int) -> None:
@@ -366,7 +382,9 @@ class LiveView:
             self._thread.join(timeout)
         for ch in self._channels.values():
             ch.close()
-        self.server.stop()
+        self.server.stop()  # it closes its clients' sessions: the guard relays the close
+        if self.guard is not None:
+            self.guard.close()
 
     def __enter__(self) -> Self:
         return self

@@ -104,6 +104,31 @@ class FoxgloveClient:
         self._thread.join(5.0)
 
 
+def hostile_session(url: str) -> None:
+    """Unknown channel ids (10⁵ in one message, then in many small ones) and garbage: the
+    guard drops the connection; each attempt reconnects."""
+    attempts = [
+        [json.dumps({"op": "subscribe", "subscriptions": [
+            {"id": i, "channelId": 10**6 + i} for i in range(100_000)]})],
+        [json.dumps({"op": "subscribe", "subscriptions": [
+            {"id": k * 500 + j, "channelId": 10**6 + k * 500 + j} for j in range(500)]})
+         for k in range(200)],
+        ["not json {{{", b"\x00\x01binary", json.dumps({"op": "advertise"})] * 600,
+    ]
+    for frames in attempts:
+        ws = connect(url, subprotocols=SUBPROTOCOLS, open_timeout=10).__enter__()
+        try:
+            for f in frames:
+                ws.send(f)
+            until = time.monotonic() + 15.0
+            while time.monotonic() < until:  # what the server still sends, until dropped
+                ws.recv(timeout=10)
+        except (ConnectionClosed, TimeoutError, OSError):
+            pass
+        finally:
+            ws.__exit__(None, None, None)
+
+
 def run_watched(site, text: str, signals, log_dir, port: int, **run_kw):
     """A run of acquisition + pipeline child (``run_with_child_pipeline``, ``run_kw`` passed on)
     with the live view on ``port`` and a client connected once the child is READY (before the
