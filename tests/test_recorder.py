@@ -49,6 +49,8 @@ def test_parse_logging_defaults_and_values() -> None:
                        "fsync": False}, WHERE)
     assert (s.rotate_bytes, s.rotate_seconds, s.flush_interval_s, s.compression, s.fsync) == (
         1000000, 60.0, 0.5, "lz4", False)
+    assert LoggingSettings().min_free_bytes == 200 << 20  # the default floor, 200 MiB
+    assert parse_logging({"min_free_bytes": 0}, WHERE).min_free_bytes == 0  # no floor
 
 
 @pytest.mark.parametrize("table,needle", [
@@ -60,6 +62,8 @@ def test_parse_logging_defaults_and_values() -> None:
     ({"chunk_size": 10}, "chunk_size"),
     ({"directory": ""}, "directory"),
     ({"fsync": 1}, "fsync"),
+    ({"min_free_bytes": -1}, "logging.min_free_bytes"),
+    ({"min_free_bytes": 1.5e9}, "logging.min_free_bytes"),
 ])
 def test_parse_logging_errors(table: dict, needle: str) -> None:
     with pytest.raises(ConfigError) as info:

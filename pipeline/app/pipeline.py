@@ -114,13 +114,16 @@ def _run_pipeline(site: SiteConfig, settings: ZenohSettings, out: _Lines, *,
                 svc.run(timeout=idle)
                 if parent_pid is not None:
                     out.print("ALIVE")
-                if out.gone.is_set() or (parent_pid is not None
-                                         and os.getppid() != parent_pid):
-                    # nobody reads us any more, or the parent died: stop, close the log
+                if parent_pid is not None and (out.gone.is_set()
+                                               or os.getppid() != parent_pid):
+                    # the parent died or stopped reading us: stop, close the log, status 5
                     fatal = ProcessLostError(
-                        f"pipeline: its parent (pid {parent_pid}) is gone or stopped reading; stopped"
+                        f"pipeline: its parent (pid {parent_pid}) is gone or stopped "
+                        "reading; stopped"
                         + (f", log closed in {log_dir}" if log_dir else ""))
                     break
+                if out.gone.is_set():
+                    break  # nobody reads us any more (a closed pipe): stop, close the log
                 if deadline is not None and time.monotonic() > deadline:
                     break
                 if passages is not None and svc.pipeline.counters.passages >= passages and (
