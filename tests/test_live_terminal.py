@@ -183,7 +183,6 @@ def test_bad_devices_refused_before_any_child_or_log(tmp_path, monkeypatch, caps
     if replace is not None:
         cfg.write_text(cfg.read_text().replace(*replace))
     started = []
-    # the child is started by pipeline.app.supervise (PipelineChild), whichever command runs it
     monkeypatch.setattr(supervise.subprocess, "Popen", lambda *a, **k: started.append(a))
     logs = tmp_path / "logs"
     assert main(["live", "--config", str(cfg), "--log-dir", str(logs)]) == 2

@@ -63,7 +63,7 @@ def test_parse_logging_defaults_and_values() -> None:
     ({"directory": ""}, "directory"),
     ({"fsync": 1}, "fsync"),
     ({"min_free_bytes": -1}, "logging.min_free_bytes"),
-    ({"min_free_bytes": 1.5e9}, "logging.min_free_bytes"),
+    ({"min_free_bytes": 1.5}, "logging.min_free_bytes"),
 ])
 def test_parse_logging_errors(table: dict, needle: str) -> None:
     with pytest.raises(ConfigError) as info:
