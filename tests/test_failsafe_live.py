@@ -74,8 +74,8 @@ def test_pipeline_log_dir_under_proc_exits_4_at_once(tmp_path: Path) -> None:
     t0 = time.monotonic()
     r = subprocess.run(_cli("pipeline", "--config", str(cfg), "--listen",
                             f"tcp/127.0.0.1:{free_port()}", "--log-dir", log_dir,
-                            "--timeout", "120"), cwd=ROOT, capture_output=True, text=True,
-                       timeout=120)
+                            "--timeout", "120"), check=False, cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
     took = time.monotonic() - t0
     print(f"\npipeline --log-dir under /proc: exit {r.returncode} in {took:.1f} s")
     assert r.returncode == exit_status.LOG_NOT_WRITABLE == 4
@@ -89,7 +89,7 @@ def test_demo_on_a_read_only_mount_exits_4_before_any_device(tmp_path: Path) -> 
     with tmpfs(tmp_path, "1m", read_only=True) as ro:
         t0 = time.monotonic()
         r = subprocess.run(_cli("demo", "--log-dir", str(ro), "--foxglove-port", "0"),
-                           cwd=ROOT, capture_output=True, text=True, timeout=120)
+                           check=False, cwd=ROOT, capture_output=True, text=True, timeout=120)
         took = time.monotonic() - t0
         print(f"\ndemo on a read-only mount: exit {r.returncode} in {took:.1f} s")
         assert r.returncode == 4, r.stderr[-2000:]

@@ -152,7 +152,7 @@ def test_a_client_that_reads_nothing_is_dropped_and_the_others_served(view, monk
                 view.offer_block(SampleBlock("w:s4", seq * 10**10, 200.0, np.zeros(2000), seq,
                                              "m", "sim"))
             # the good client is served all along
-            assert good.wait_for(lambda: len(good.messages.get(topic, [])) >= n0 + 8000, 20)
+            assert good.wait_for(lambda n0=n0: len(good.messages.get(topic, [])) >= n0 + 8000, 20)
         assert view.guard.refused[kind] == 1 and _until(lambda: view.guard.clients == 1)
         assert _served(view, good, 500)
     finally:

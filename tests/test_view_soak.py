@@ -51,7 +51,7 @@ def test_view_under_a_hostile_client_serves_every_fresh_one(tmp_path) -> None:
         while not done.is_set():
             try:
                 hostile_session(url)
-            except Exception:  # noqa: BLE001 - refused (503, closed) while the run ends
+            except Exception:  # noqa: BLE001, S110 - refused (503, closed) while the run ends
                 pass
 
     fresh: list[tuple[bool, str]] = []  # (served, how long it took or why not)
@@ -72,7 +72,7 @@ def test_view_under_a_hostile_client_serves_every_fresh_one(tmp_path) -> None:
                 if running():
                     fresh.append((False, f"not let in: {exc!r}"))
                 return
-            got = c.wait_for(lambda: bool(c.messages.get("/bridgeid/status")), 10)
+            got = c.wait_for(lambda c=c: bool(c.messages.get("/bridgeid/status")), 10)
             took = time.monotonic() - t0
             c.close()
             if got or running():

@@ -48,7 +48,6 @@ from pipeline.core.site.config import SiteConfig
 from pipeline.core.site.live_view import LiveViewRequest
 from pipeline.core.transport import ZenohSettings, free_port
 
-
 #: the longest a running pipeline child may print nothing (it says ALIVE each second), s
 CHILD_SILENT_S = 30.0
 #: after its output ends, the longest the child's exit is waited for, s
@@ -216,7 +215,6 @@ def run_with_child_pipeline(site: SiteConfig, config_text: str, *, signals=None,
     view: the live view the child serves (None: none); its notice goes to stderr.
     """
     from acquire.service import AcquisitionService, make_adapters
-
     from pipeline.service.recorder import check_log_directory
 
     if not site.devices:
