@@ -108,7 +108,7 @@ def _probes(d: Path) -> list[tuple[str, list[str], int, str]]:
     (d / "site_dbc.toml").write_text(demo.replace('interface = "virtual"',
                                                   'interface = "virtual"\ndbc = "zero.dbc"'))
     probe("DBC -> /dev/zero", ["identify", g, "--config", "site_dbc.toml"], 2,
-          "devices[1].dbc: cannot load DBC 'zero.dbc': /dev/zero: a character device")
+          "zero.dbc': /dev/zero: a character device, expected a DBC file")
     (d / "site_pw.toml").write_text(demo + '\n[zenoh]\nmode = "peer"\n[zenoh.auth]\n'
                                     'user = "u"\npassword_file = "/dev/zero"\n')
     probe("password_file = /dev/zero", ["identify", g, "--config", "site_pw.toml"], 2,
@@ -159,7 +159,7 @@ def _probes(d: Path) -> list[tuple[str, list[str], int, str]]:
           "m16.csv: UTF-16 text (it starts with a UTF-16 byte-order mark)")
     os.mkfifo(d / "rec_fifo.csv")
     probe("CSV record is a FIFO", ["identify", "rec_fifo.csv", "--config", site], 2,
-          "rec_fifo.csv: a FIFO (named pipe), expected a CSV record")
+          "rec_fifo.csv: a FIFO (named pipe), expected a record")
     os.mkfifo(d / "broken_fifo.mcap")
     probe("recover from a FIFO", ["recover", "broken_fifo.mcap", "fixed.mcap"], 2,
           "broken_fifo.mcap: a FIFO (named pipe), expected an MCAP log to recover")

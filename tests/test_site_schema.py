@@ -168,8 +168,8 @@ def test_a_key_read_but_not_declared_is_a_programming_error():
     from pipeline.core.site.schema import SchemaError
     from pipeline.core.site.table import Table
 
-    with pytest.raises(SchemaError, match="'timezone' of \\[import\\] is read but not declared"):
-        Table({}, "site.toml", "import").get("timezone", str, None)
+    with pytest.raises(SchemaError, match="'no_such_key' of \\[import\\] is read but not declared"):
+        Table({}, "site.toml", "import").get("no_such_key", str, None)
 
 
 def test_identify_echoes_a_quantity_written_with_its_unit(tmp_path, capsys):

@@ -99,7 +99,19 @@ def read_bytes_limited(path: str | os.PathLike, limit: int, what: str,
             raise error(f"{p}: {size} bytes; {what} has at most {limit} "
                         f"({hint or 'is this the right file?'})")
         try:
-            data = f.read(limit + 1)
+            # size + 1, not limit + 1: read(n) allocates n bytes before reading (512 MiB for
+            # a CSV record of a few kB, a MemoryError under RLIMIT_AS)
+            data = f.read(size + 1)
+            if len(data) > size:  # it grew after the check: read on, in steps, to the limit
+                parts = [data]
+                total = len(data)
+                while total <= limit:
+                    more = f.read(min(2**20, limit + 1 - total))
+                    if not more:
+                        break
+                    parts.append(more)
+                    total += len(more)
+                data = b"".join(parts)
         except OSError as exc:
             raise error(f"{p}: cannot read {what}: {exc.strerror}") from None
     if len(data) > limit:  # it grew after the check

@@ -169,9 +169,28 @@ class SiteConfig:
         raise ConfigError(f"{self.path}: no sensor {sensor_id!r}")
 
 
-def load_site(path: str | Path) -> SiteConfig:
-    """Read and validate a site TOML file."""
-    return parse_site(read_text(path), str(path))
+def load_site(path: str | Path, where: str | None = None) -> SiteConfig:
+    """Read and validate a site TOML file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to read.
+    where : str, optional
+        The site file the text stands for (default ``path``): errors name it and the paths in it
+        (dbc, eds, TLS files) resolve against its folder, so a copy of the user's file (``live``
+        hands its child one in a temporary folder) reads like the file itself.
+
+    Returns
+    -------
+    SiteConfig
+
+    Raises
+    ------
+    ConfigError
+        The file cannot be read, or a key is unknown, missing, of the wrong type or out of range.
+    """
+    return parse_site(read_text(path), where or str(path))
 
 
 # Limits on a site file, checked before any work (a hostile or mistyped file must not take the

@@ -9,6 +9,8 @@ from pipeline.core.site.table import Table
 
 #: MCAP chunk compressions the recorder offers
 COMPRESSIONS = ("lz4", "none", "zstd")
+#: the default free-space floor of the log's filesystem, bytes (200 MiB)
+DEFAULT_MIN_FREE_BYTES = 200 << 20
 
 
 @dataclass(frozen=True)
@@ -22,6 +24,8 @@ class LoggingSettings:
     compression: ``zstd`` | ``lz4`` | ``none``.
     chunk_size: uncompressed chunk size, bytes.
     fsync: fsync after each flush (protects against power loss, not only process death).
+    min_free_bytes: free space the log's filesystem must keep, bytes: a live run does not start
+        below it and its log stops (closed, valid) when free space falls below it (0 = no floor).
     """
 
     directory: str = "logs"
@@ -31,6 +35,7 @@ class LoggingSettings:
     compression: str = "zstd"
     chunk_size: int = 1 << 20
     fsync: bool = True
+    min_free_bytes: int = DEFAULT_MIN_FREE_BYTES
 
 
 LOGGING = declare(
@@ -46,6 +51,9 @@ LOGGING = declare(
     Key("chunk_size", int, 1 << 20, "byte", nonneg=True,
         doc="uncompressed chunk size, ≥ 1024"),
     Key("fsync", bool, True, doc="fsync after each flush (survives a power loss)"),
+    Key("min_free_bytes", int, DEFAULT_MIN_FREE_BYTES, "byte", nonneg=True,
+        doc="free space the log's filesystem keeps: a live run does not start below it, its "
+            "log stops closed when free space falls below it (0: no floor)"),
 )
 
 
