@@ -38,10 +38,13 @@ from pipeline.core.block import Event, SampleBlock
 @dataclass(frozen=True)
 class Detector:
     """An axle detector: ``id`` as it appears in the axle event's ``data["detector"]``; ``x``,
-    m, along the direction of travel."""
+    m, along the direction of travel; ``shift_ns``: taken off each hit's time to make it the
+    arrival's unbiased estimate (half a sample for a detector that fires at the first sample
+    at or after the axle, ``pipeline.identification.axle_hits``)."""
 
     id: str
     x: float
+    shift_ns: int = 0
 
 
 @dataclass
@@ -67,7 +70,8 @@ class AxleTracker:
             raise ValueError(f"detector ids and positions must be distinct, got {dets}")
         if not vehicle_gap_s > 0:
             raise ValueError(f"vehicle_gap_s must be > 0, got {vehicle_gap_s}")
-        self.detectors = [Detector(str(d.id), float(d.x)) for d in dets]
+        self.detectors = [Detector(str(d.id), float(d.x), int(d.shift_ns)) for d in dets]
+        self._shift = {d.id: d.shift_ns for d in self.detectors}
         self._x = {d.id: d.x for d in self.detectors}
         self.x_entry = float(x_entry)
         self.gap_ns = round(vehicle_gap_s * 1e9)
@@ -88,7 +92,8 @@ class AxleTracker:
             return out
         if item.kind == "axle":
             out.extend(self.tick(item.time_ns))
-            self._hit(str(item.data.get("detector")), int(item.time_ns), out)
+            det = str(item.data.get("detector"))
+            self._hit(det, int(item.time_ns) - self._shift.get(det, 0), out)
         else:
             out.extend(self.tick(item.time_ns))
         return out
@@ -201,11 +206,17 @@ class AxleTracker:
 def site_tracker(site) -> AxleTracker | None:
     """The tracker for a site's ``[[axle_detectors]]`` (None without any): hits of one vehicle
     may be apart by the travel time between the outer detectors at the slowest declared
-    speed, so the vehicle gap is 1.5 × that (at least 1 s)."""
+    speed, so the vehicle gap is 1.5 × that (at least 1 s). A detector that fires at the first
+    sample at or after the axle has its hits taken half a sample of the device that sends the
+    hits earlier."""
     if not site.axle_detectors:
         return None
     xs = [d.x for d in site.axle_detectors]
     slowest = min((v.speed for v in site.vehicles), default=1.0)
     gap = max(1.0, 1.5 * (max(xs) - min(xs)) / slowest)
-    return AxleTracker([Detector(d.id, d.x) for d in site.axle_detectors], vehicle_gap_s=gap)
+    rate = next((dev.rate_hz for dev in site.devices
+                 if any(ch.is_event for ch in dev.channels)), None)
+    half = round(0.5e9 / rate) if rate else 0
+    return AxleTracker([Detector(d.id, d.x, half if d.fires == "at_or_after" else 0)
+                        for d in site.axle_detectors], vehicle_gap_s=gap)
 

@@ -12,13 +12,16 @@ import numpy as np
 import pytest
 
 from pipeline.app.cli import main
+from pipeline.app.passage import analyse
 from pipeline.core.csvdata import read_csv, write_csv
-from pipeline.core.errors import DataError
+from pipeline.core.errors import ConfigError, DataError
 from pipeline.core.site.config import Axle, AxleDetector, Vehicle, parse_site
 from pipeline.identification.axle_hits import hit_times, measure_vehicle, measure_vehicles
-from pipeline.sim.streams import axle_hit_flags
+from pipeline.sim.scenario import SimulationOptions, simulate_site
+from pipeline.sim.streams import axle_hit_flags, hit_columns
 from pipeline.sim.tracks import vehicle_tracks
 from tests.support.campaign import campaign_site_toml, write_campaign
+from tests.support.scenarios import EI_TRUE, NOISE
 
 RATE = 100.0
 DT = 1.0 / RATE
@@ -94,11 +97,13 @@ def test_hits_that_do_not_match_the_declared_spacings_are_an_error_naming_the_nu
     msg = str(exc.value)
     print("\n" + msg)
     assert re.search(r"spacings from the front axle (5\.9\d|6\.0\d) m measured, 6\.99 m "
-                     r"declared", msg) and "> the sample interval 10 ms" in msg
-    # One detector, three axles: the ratio of the spacings is checked.
+                     r"declared", msg) and "more than the max(0.5 m, 10%)" in msg
+    assert re.search(r"the spacing of axles 1 and 2 is (5\.9\d|6\.0\d) m measured", msg)
+    # One detector, three axles: the ratio of the spacings is checked (the speed is their scale,
+    # so a spacing 1.5 m short reads as the declared spacings scaled, 1.0 m off).
     with pytest.raises(DataError, match=r"6\.99, 8\.00 m declared"):
         measure_vehicle(_vehicle((0.0, 6.99, 8.0)), dets[1:],
-                        _hits(_vehicle((0.0, 6.01, 8.0)), [-5.0]), DT)
+                        _hits(_vehicle((0.0, 5.5, 8.0)), [-5.0]), DT)
 
 
 def test_bad_h_columns_are_errors_naming_the_channel():
@@ -130,7 +135,8 @@ def test_identify_uses_the_measured_speed_and_entry_time(tmp_path, capsys):
     assert "axle hits: vehicle T: speed" in text and "declared 15 m/s, 1 s" in text
     assert abs(hit["speed"] / p.speed - 1) < 0.01
     assert abs(hit["entry_time"] - p.entry_time) <= 0.5 / RATE + 1e-9
-    assert hit["declared"] == {"speed": 15.0, "entry_time": 1.0, "spacings": [0.0, 4.5]}
+    assert hit["declared"] == {"speed": 15.0, "entry_time": 1.0, "spacings": [0.0, 4.5],
+                               "spacing_std": 0.05}
     assert hit["speed_differs"] and any(f["kind"] == "speed" for f in js["findings"])
     assert abs(js["EI"] / p.EI - 1) < 0.01
     # The same record without its h: columns is identified at the declared 15 m/s: far off.
@@ -142,3 +148,168 @@ def test_identify_uses_the_measured_speed_and_entry_time(tmp_path, capsys):
     declared = json.loads(out.read_text())
     assert declared["axle_hits"] is None
     assert abs(declared["EI"] / p.EI - 1) > 0.03
+
+
+# ---- the geometry as field data is (issue #27) ---------------------------------------------
+
+@pytest.mark.parametrize("fires", ["at_or_after", "nearest"])
+def test_the_hit_time_is_unbiased_for_either_firing_convention(fires):
+    """Arrivals at random phases (and exactly on the grid, as round simulated numbers put
+    them): the simulated detector stamps the declared sample and the reader undoes it."""
+    rng = np.random.default_rng(11)
+    t = np.arange(0.0, 4.0, DT)
+    errs = []
+    for arrival in np.concatenate([rng.uniform(1.0, 3.0, 400), [1.5, 2.0]]):
+        v = _vehicle((0.0,), speed=10.0, entry=float(arrival))
+        flags = axle_hit_flags(t, vehicle_tracks(t, v), 0.0, fires=fires)
+        (hit,) = hit_times(t, flags, "h:1", fires)
+        errs.append(hit - arrival)
+    errs = np.array(errs)
+    print(f"\n{fires}: hit error mean {errs.mean() * 1e3:+.3f} ms, std {errs.std() * 1e3:.3f} ms "
+          f"(Δt/√12 = {DT / np.sqrt(12) * 1e3:.3f} ms), max {np.abs(errs).max() * 1e3:.3f} ms")
+    assert abs(errs.mean()) < 0.1 * DT  # unbiased (the half-sample bias was 0.5 Δt)
+    assert np.abs(errs).max() <= 0.5 * DT + 1e-9
+    assert abs(errs.std() / (DT / np.sqrt(12)) - 1) < 0.1
+    # On the grid: "at or after" fires at that very sample, "nearest" too.
+    flags = axle_hit_flags(t, vehicle_tracks(t, _vehicle((0.0,), 10.0, 2.0)), 0.0, fires=fires)
+    assert t[np.flatnonzero(flags)[0]] == pytest.approx(2.0)
+
+
+def test_the_site_file_declares_the_firing_convention_and_the_spacing_uncertainty():
+    text = campaign_site_toml().replace('x = -5.0\n', 'x = -5.0\nfires = "nearest"\n')
+    site = parse_site(text.replace('entry_time = 1.0\n', 'entry_time = 1.0\nspacing_std = 0.1\n'),
+                      "site.toml")
+    assert [d.fires for d in site.axle_detectors] == ["at_or_after", "nearest"]
+    assert site.vehicles[0].spacing_std == 0.1
+    assert parse_site(campaign_site_toml()).vehicles[0].spacing_std == 0.05
+    with pytest.raises(ConfigError, match=r"site.toml: axle_detectors\[1\]\.fires: expected one "
+                                          r"of 'at_or_after', 'nearest'"):
+        parse_site(text.replace('"nearest"', '"first"'), "site.toml")
+    with pytest.raises(ConfigError, match=r"vehicles\[0\]\.spacing_std"):
+        parse_site(text.replace('entry_time = 1.0\n', 'entry_time = 1.0\nspacing_std = -1\n'),
+                   "site.toml")
+
+
+def test_spacings_a_few_cm_off_are_field_data_and_a_metre_off_is_another_vehicle():
+    """A 5-axle lorry at 512 Hz as the real campaign: declared spacings off by N(0, 5 cm), the
+    hits' measured spacings are used and said; one spacing 1 m off is refused."""
+    rng = np.random.default_rng(27)
+    dets = [AxleDetector("1", -30.0), AxleDetector("2", -5.0)]
+    true_offsets = (0.0, 3.8, 9.8, 11.1, 12.4)
+    dt = 1.0 / 512
+    worst = 0.0
+    for _ in range(30):
+        v = _vehicle(true_offsets, float(rng.uniform(10, 20)), float(rng.uniform(0.5, 2)))
+        declared = _vehicle((0.0, *(o + rng.normal(0, 0.05) for o in true_offsets[1:])),
+                            v.speed, v.entry_time)
+        t = np.arange(-6.0, 6.0, dt) + rng.uniform() * dt
+        tracks = vehicle_tracks(t, v)
+        times = np.array([hit_times(t, axle_hit_flags(t, tracks, d.x), "h") for d in dets])
+        m = measure_vehicle(declared, dets, times, dt)
+        worst = max(worst, max(abs(a - b) for a, b in zip(m.fit.spacings, true_offsets)))
+        assert abs(m.fit.speed / v.speed - 1) < 0.005
+    print(f"\n30 lorries, spacings declared ± 5 cm: measured within {worst * 100:.1f} cm of the "
+          "truth")
+    assert worst < 0.03
+    # The findings say declared against measured when they differ beyond both uncertainties.
+    declared = _vehicle((0.0, 3.8, 9.8 + 0.12, 11.1, 12.4), v.speed, v.entry_time)
+    m = measure_vehicle(declared, dets, times, dt)
+    (spacing,) = [f for f in m.findings() if f.kind == "axle_spacing"]
+    assert spacing.subject == "T axle 3" and abs(spacing.measured - 9.8) < 0.03
+    assert "declared 9.92 ± 0.05 m: the measured spacing is used" in spacing.text
+    with pytest.raises(DataError, match=r"the spacing of axles 2 and 3 is 6\.0\d m measured, "
+                                        r"7\.00 m declared, more than the max\(0\.5 m, 10%\)"):
+        measure_vehicle(_vehicle((0.0, 3.8, 10.8, 11.1, 12.4)), dets, times, dt)
+    with pytest.raises(DataError, match=r"channel h:2: 4 axle hits, but the site's vehicles "
+                                        r"have 5 axles"):
+        site = parse_site(campaign_site_toml(), "site.toml")
+        site = replace(site, vehicles=(replace(declared, entry_time=v.entry_time),))
+        measure_vehicles(site, t, {"h:1": axle_hit_flags(t, tracks, -30.0),
+                                   "h:2": axle_hit_flags(t, tracks[:-1], -5.0)})  # one missed
+
+
+def test_a_speed_change_the_hits_resolve_is_fitted_not_refused():
+    """Three detectors, a lorry slowing by 2 % per 30 m: the old constant-speed check refused it
+    (residual beyond a sample); now x(t) = v₀τ + ½aτ² is fitted and a is a finding."""
+    dets = [AxleDetector("1", -40.0), AxleDetector("2", -20.0), AxleDetector("3", 0.0)]
+    v = replace(_vehicle((0.0, 3.6, 10.8, 12.1), speed=15.0, entry=1.0),
+                acceleration=-0.15)
+    dt = 1.0 / 512
+    t = np.arange(-6.0, 6.0, dt) + 0.37 * dt
+    tracks = vehicle_tracks(t, v)
+    times = np.array([hit_times(t, axle_hit_flags(t, tracks, d.x), "h") for d in dets])
+    m = measure_vehicle(replace(v, acceleration=0.0), dets, times, dt)
+    f = m.fit
+    print(f"\n{m.text()}")
+    assert f.accelerates and abs(f.acceleration + 0.15) < 3 * f.acceleration_std < 0.05
+    assert abs(f.speed - 15.0) < 3 * f.speed_std and abs(f.entry_time - 1.0) < 3e-4
+    assert f.residual_max <= dt
+    assert any(x.kind == "acceleration" for x in m.findings())
+
+
+def _clean_site_text() -> str:
+    """The campaign site with noise in its [simulation]: what `simulate --csv` writes from."""
+    return campaign_site_toml() + f"[simulation]\nnoise_std = {NOISE!r}\n"
+
+
+def test_a_clean_simulated_csv_with_hits_adds_no_effect(tmp_path, capsys):
+    """`simulate --csv` writes h: columns by the detectors' convention; `identify` refines the
+    hits' timing in the base model and adds nothing (it added a time lag of −Δt/2, or a
+    speed profile, when the simulator and the reader disagreed on when a detector fires)."""
+    site = tmp_path / "site.toml"
+    site.write_text(_clean_site_text())
+    added = {}
+    for seed in range(20):
+        csv_path, out = tmp_path / f"clean{seed}.csv", tmp_path / f"clean{seed}.json"
+        assert main(["simulate", "--config", str(site), "--csv", str(csv_path),
+                     "--seed", str(seed)]) == 0
+        assert main(["identify", str(csv_path), "--config", str(site), "--json",
+                     str(out)]) == 0
+        js = json.loads(out.read_text())
+        if seed == 0:
+            assert "the axle hits' timing refined from the response" in capsys.readouterr().out
+        assert set(js["base_params"]) == {"entry_time", "speed_profile"}
+        added[seed] = [e["name"] for e in js["effects"]]
+        assert abs(js["EI"] - EI_TRUE) < 3 * js["EI_std"]
+    capsys.readouterr()
+    print(f"\n20 clean records: effects added {sum(map(bool, added.values()))} "
+          f"({ {k: v for k, v in added.items() if v} })")
+    assert not any(added.values())
+
+
+def test_field_geometry_is_identified_and_another_vehicle_refused():
+    """Declared spacings off by N(0, 5 cm), the speed changing by ±2 % over the passage (too
+    little for two detectors to resolve): identified, EI within 2σ after the loop; a spacing
+    1 m off is refused."""
+    site = parse_site(campaign_site_toml(), "site.toml")
+    v = site.vehicles[0]
+    for seed in (0, 3):
+        rng = np.random.default_rng(seed)
+        speed = float(rng.uniform(12, 18))
+        acc = (1 if seed % 2 else -1) * 0.02 * speed / (60.0 / speed)  # 2 % over 60 m
+        true = replace(v, speed=speed, entry_time=float(rng.uniform(0.8, 1.5)),
+                       acceleration=acc)
+        axles = tuple(replace(a, offset=a.offset + float(rng.normal(0, 0.05))) if a.offset
+                      else a for a in v.axles)
+        declared = replace(site, vehicles=(replace(v, axles=axles),))
+        rec = simulate_site(site, SimulationOptions(rate_hz=200.0, pre=5.0, seed=seed,
+                                                    noise_std=NOISE), vehicles=[true])
+        hits, notes = hit_columns(site, rec)
+        assert not notes
+        done = analyse(declared, rec.t, {**rec.channels, **hits})
+        js = done.to_json()
+        z = (js["EI"] - EI_TRUE) / js["EI_std"]
+        print(f"\nseed {seed}: a {acc:+.3f} m/s², spacing declared {axles[1].offset:.3f} m, "
+              f"measured {done.hits.vehicles[0].fit.spacings[1]:.3f} m (true 4.5); EI before "
+              f"the loop {js['EI_before'] / EI_TRUE - 1:+.2%}, after {z:+.2f}σ "
+              f"(σ {js['EI_std'] / EI_TRUE:.2%})")
+        assert not js["effects"] and not js["unexplained"]
+        assert abs(z) < 2
+        assert abs(done.hits.vehicles[0].fit.spacings[1] - 4.5) < abs(axles[1].offset - 4.5) \
+            or abs(axles[1].offset - 4.5) < 0.03
+    wrong = replace(site, vehicles=(replace(v, axles=(v.axles[0], replace(v.axles[1],
+                                                                           offset=5.5))),))
+    with pytest.raises(DataError, match=r"the spacing of axles 1 and 2 is 4\.\d\d m measured, "
+                                        r"5\.50 m declared"):
+        analyse(wrong, rec.t, {**rec.channels, **hits})
+

@@ -7,7 +7,8 @@ campaign's passages are identified exactly as one would be alone.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -73,6 +74,13 @@ def analyse(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
     if hits is not None:
         site = hits.site
     ident = identify_passage(site, t, channels, window=window)
+    if hits is not None:
+        # W₀ ∝ the time the loads spend on the bridge: the measured timing's uncertainty
+        # enters EI one to one, beside the noise (independent, so in quadrature).
+        rel = hits.EI_rel_std(site.structure.length)
+        ident = replace(ident, EI_std=float(math.hypot(ident.EI_std, ident.EI * rel)),
+                        notes=[*ident.notes, f"EI_std includes the axle hits' timing: "
+                               f"{rel:.2e} relative (the vehicles' speed over the bridge)"])
     diag, notes = None, ()
     if diagnose:
         from pipeline.loop.diagnose import diagnose as close_loop
@@ -82,5 +90,6 @@ def analyse(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
         note = budget_note(len(t))
         notes = (note,) if note else ()
         if not note:
-            diag = close_loop(site, t, channels, ident)
+            diag = close_loop(site, t, channels, ident,
+                              timing=hits.timing() if hits is not None else None)
     return PassageAnalysis(site, hits, ident, diag, notes)

@@ -19,7 +19,7 @@ from acquire.serial.simulated import SimulatedSerialSensor
 from pipeline.core.errors import ConfigError
 from pipeline.core.site.config import SiteConfig
 from pipeline.sim.scenario import SimulationOptions
-from pipeline.sim.streams import passage_series
+from pipeline.sim.streams import hit_columns, passage_series
 
 
 def rehearse(site: SiteConfig, opts: SimulationOptions, *, pace: float = 1.0,
@@ -92,7 +92,11 @@ def run(args) -> int:
     if args.csv is None:
         return rehearse(site, opts, pace=args.pace)
     rec = simulate_site(site, opts)
-    write_csv(args.csv, rec.t, rec.channels)
+    # The site's axle detectors write their hits as h: columns, as a DAQ exports them.
+    hits, notes = hit_columns(site, rec)
+    for note in notes:
+        print(f"note: {note}")
+    write_csv(args.csv, rec.t, {**rec.channels, **hits})
     print(f"wrote {len(rec.t)} samples × {len(rec.channels)} channels to {args.csv} "
           f"(true EI = {rec.EI:.6e} N m²)")
     return 0

@@ -1,40 +1,44 @@
-"""Vehicle speed and entry time from axle-detector hits recorded in a file (``h:<detector>``).
+"""Vehicle speed, speed change, entry time and axle spacings from axle-detector hits recorded in
+a file (``h:<detector>``).
 
 A column ``h:<id>`` holds an ``[[axle_detectors]]`` detector's flag: a run of non-zero samples
-is one axle passing it. A detector triggers when the axle reaches it (the leading edge), which is
-also how the simulated CAN node reports a hit (at the first sample at or after the axle's
-arrival, ``pipeline/sim/streams.py``). So the arrival lies between the last low sample and the
-first high one, and its unbiased estimate is the midpoint:
+is one axle passing it. The detector's ``fires`` says which sample a hit is stamped on:
 
-    t_hit = t[i_first] − Δt/2,        σ_t = Δt/√12   (uniform over one sample interval, Δt s)
+* ``"at_or_after"`` (the default; a threshold trigger): the first sample at or after the axle's
+  arrival, so the arrival lies in (t[i−1], t[i]] and its unbiased estimate is the midpoint
+  t_hit = t[i] − Δt/2;
+* ``"nearest"`` (a detector that timestamps its edge on the DAQ's clock): t_hit = t[i].
 
-The run's length (the tyre's contact) does not matter. Axle k of a vehicle whose front axle is at
-x = 0 at the entry time t₀, moving at constant speed v (slowness p = 1/v), reaches detector d at
-x_d (m) at
+Either way σ_t = Δt/√12 (uniform over one sample interval Δt, s). The run's length (the tyre's
+contact) does not matter. The simulated detectors (``pipeline/sim/streams.py``) stamp hits by
+the same convention.
 
-    t_{d,k} = t₀ + p (x_d + o_k)                                      (o_k: axle k's offset, m)
+The geometry as field data is: axle k sits o_k (m) behind the front axle (o_0 = 0) and the
+front axle moves as x(t) = v₀ (t − t₀) + ½ a (t − t₀)² (x = 0, the bridge entry, at t₀), so
+axle k reaches detector d at x_d (m) at
 
-Two or more detectors measure v without the declared axle spacings, as the live tracker
-(``acquire/axle_detector.py``) does: the per-axle lines of x_d against t_{d,k} share one slope,
+    t_{d,k} = t₀ + τ(x_d + o_k),    τ(u) = 2u / (v₀ + √(v₀² + 2 a u))
 
-    t_{d,k} = τ_k + p x_d          (least squares in τ_0 … τ_{n−1}, p)
+Unknowns t₀, v₀, a and o_1 … o_{n−1}; data: every hit (σ_t) and the declared offsets, each with
+the vehicle's ``spacing_std`` (m; a tape or a weighing sheet, tyres that are not points).
+Weighted least squares (Gauss–Newton; the problem is nearly linear). With one detector the
+speed change is not separable from the spacings and a = 0. With two or more, a is kept only
+when the hits resolve it (|a| > ``K_ACCEL`` σ_a): an unresolved speed change extrapolated over
+the bridge would add its σ to every load position, for nothing. So within the physical
+tolerance the hits win: the passage is identified on the measured spacings and speed profile,
+and a finding says where they differ from the declared ones.
 
-so v = 1/p, the entry time is τ_0 (front axle at x = 0) and the measured spacings are
-o_k = (τ_k − τ_0)/p. One detector needs the declared spacings: t_k = t₀ + p o_k, fitted by least
-squares in (t₀, p) (at least two axles at different offsets).
+σ: the axles of one vehicle cross the sample grid at nearly the same phase (their spacing is
+nearly a whole number of samples more often than not), so their quantisation errors are not
+independent: the covariance is scaled by max(n axles, χ²/dof) (Birge for larger scatter), σ
+that of a single axle's hits.
 
-Both fits give σ from σ_t, or from the residual scatter when that is larger (Birge). The axles
-of one vehicle cross the sample grid at nearly the same phase (their spacing is nearly a whole
-number of samples more often than not), so their quantisation errors are not independent:
-σ_t² is counted once per vehicle, not once per axle (the σ_t part of the covariance is multiplied
-by the number of axles), which makes σ that of a single axle's hits.
-**The declared axles must match the hits**: the model with the declared spacings (second form,
-on every detector) is fitted and a residual beyond one sample interval Δt is an error. Sampling
-alone moves a hit by at most Δt/2, and a least-squares fit of such errors leaves residuals within
-about Δt; a larger one means the axles are not where the site file says (a different vehicle) or
-the vehicle changed speed between the detectors. At 100 Hz and 15 m/s, Δt = 10 ms is 0.15 m of
-axle spacing. With one detector and two axles there is nothing to check (the spacing is the
-scale of the speed): the result says so.
+**What cannot be the declared vehicle is refused**: a detector that counts another number of
+hits, or the spacing of two consecutive axles off the declared one by more than ``SPACING_LIMIT_M``
+or ``SPACING_LIMIT_REL`` of it, whichever is larger (a different lorry, not a tape's error), as
+the hits give it alone (two detectors) or the declared spacings scaled to the hits (one).
+With one detector and two axles there is nothing to check (the spacing is the scale of the
+speed): the result says so.
 
 Hits are matched to the site's vehicles in the order of their declared entry times: the first
 n₁ hits at every detector are the first vehicle's n₁ axles, and so on; every detector must count
@@ -48,19 +52,23 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
-import scipy.linalg
 
 from pipeline.core.errors import DataError
 from pipeline.core.site.config import SPEED_RANGE, AxleDetector, SiteConfig, Vehicle
 from pipeline.identification.findings import DECLARED_REL, K_SIGMA, Finding
 
 PREFIX = "h:"
+SPACING_LIMIT_M = 0.5  # m: beyond it (and SPACING_LIMIT_REL) a spacing is another vehicle's
+SPACING_LIMIT_REL = 0.10
+K_ACCEL = 3.0  # a speed change is kept when the hits resolve it beyond this many σ
+_GN_ITER = 20
 
 
 @dataclass(frozen=True)
 class HitFit:
-    """A least-squares fit of hit times: entry time t₀ (s, front axle at x = 0), speed v (m/s),
-    their σ, the RMS and largest residual (s) and the spacings it implies (m, from the front)."""
+    """A least-squares fit of hit times: entry time t₀ (s, front axle at x = 0), speed v₀ at
+    t₀ (m/s), acceleration a (m/s², 0 when not fitted), their σ, the RMS and largest residual
+    (s), the spacings from the front axle (m) with their σ, and the degrees of freedom."""
 
     entry_time: float
     entry_time_std: float
@@ -70,6 +78,22 @@ class HitFit:
     residual_max: float
     spacings: tuple[float, ...]
     dof: int
+    acceleration: float = 0.0
+    acceleration_std: float = 0.0
+    spacings_std: tuple[float, ...] = ()
+    accelerates: bool = False  # a was kept (resolved by the hits)
+    speed_acceleration_cov: float = 0.0  # m²/s³, cov(v₀, a)
+
+    def crossing_rel_std(self, length: float) -> float:
+        """Relative standard uncertainty of the time the front axle takes over the first
+        ``length`` m of the bridge (W₀ ∝ that time for declared loads: EI's share, 1), from
+        the σ of v₀ and of a (also when a was not resolved and 0 is used)."""
+        tau, R = _travel(np.array([length]), self.speed, self.acceleration)
+        g = np.array([-tau[0] / R[0], -0.5 * tau[0] ** 2 / R[0]])
+        # An unresolved speed change (a = 0 kept) still counts with its σ: the hits allow it.
+        c = np.array([[self.speed_std**2, self.speed_acceleration_cov],
+                      [self.speed_acceleration_cov, self.acceleration_std**2]])
+        return float(math.sqrt(max(float(g @ c @ g), 0.0)) / tau[0])
 
 
 @dataclass(frozen=True)
@@ -85,6 +109,7 @@ class VehicleFromHits:
     declared_spacings: tuple[float, ...]
     sample_interval: float  # s
     notes: tuple[str, ...] = ()
+    spacing_std: float = 0.0  # m, the declared spacings' standard uncertainty
 
     @property
     def speed_differs(self) -> bool:
@@ -96,14 +121,29 @@ class VehicleFromHits:
         return _differs(self.declared_entry_time, self.fit.entry_time, self.fit.entry_time_std,
                         0.5 * self.sample_interval)
 
+    @property
+    def spacing_differences(self) -> list[int]:
+        """Axles (index from the front) whose measured offset differs from the declared one by
+        more than K_SIGMA σ of the measurement and the declared spacing_std."""
+        f = self.fit
+        stds = f.spacings_std or (0.0,) * len(f.spacings)
+        return [k for k in range(1, len(f.spacings))
+                if _differs(self.declared_spacings[k], f.spacings[k], stds[k], self.spacing_std)]
+
     def text(self) -> str:
         f = self.fit
         dets = ", ".join(PREFIX + d for d in self.detectors)
-        return (f"vehicle {self.vehicle}: speed {f.speed:.4f} ± {f.speed_std:.2g} m/s, entry "
-                f"{f.entry_time:.4f} ± {f.entry_time_std:.2g} s from axle hits ({dets}; "
+        acc = (f", acceleration {f.acceleration:+.3f} ± {f.acceleration_std:.2g} m/s²"
+               if f.accelerates else "")
+        sp = ", ".join(f"{o:.3f}" for o in f.spacings[1:])
+        decl = ", ".join(f"{o:.3f}" for o in self.declared_spacings[1:])
+        geometry = f"; spacings {sp} m (declared {decl} m)" if sp else ""
+        return (f"vehicle {self.vehicle}: speed {f.speed:.4f} ± {f.speed_std:.2g} m/s{acc}, "
+                f"entry {f.entry_time:.4f} ± {f.entry_time_std:.2g} s from axle hits ({dets}; "
                 f"{self.method}; residual {f.residual_rms * 1e3:.2f} ms RMS, "
-                f"{f.residual_max * 1e3:.2f} ms max); declared {self.declared_speed:g} m/s, "
-                f"{self.declared_entry_time:g} s: the measured values are used")
+                f"{f.residual_max * 1e3:.2f} ms max){geometry}; declared "
+                f"{self.declared_speed:g} m/s, {self.declared_entry_time:g} s: the measured "
+                "values are used")
 
     def findings(self) -> list[Finding]:
         """Declared against measured, as :mod:`pipeline.identification.findings` reports a track."""
@@ -120,18 +160,37 @@ class VehicleFromHits:
                                f"vehicle {self.vehicle}: entered at {f.entry_time:.3f} ± "
                                f"{f.entry_time_std:.2g} s from axle hits ({src}), declared "
                                f"entry_time {self.declared_entry_time:g} s"))
+        if f.accelerates:
+            out.append(Finding("acceleration", self.vehicle, 0.0, f.acceleration,
+                               f.acceleration_std, "m/s^2",
+                               f"vehicle {self.vehicle}: acceleration {f.acceleration:+.3f} ± "
+                               f"{f.acceleration_std:.2g} m/s² from axle hits ({src}); the site "
+                               "file declares a constant speed: the measured speed profile is "
+                               "used"))
+        for k in self.spacing_differences:
+            sd = f.spacings_std[k] if f.spacings_std else 0.0
+            out.append(Finding("axle_spacing", f"{self.vehicle} axle {k + 1}",
+                               self.declared_spacings[k], f.spacings[k], sd, "m",
+                               f"vehicle {self.vehicle}: axle {k + 1} is {f.spacings[k]:.3f} ± "
+                               f"{sd:.2g} m behind the front axle from axle hits ({src}), "
+                               f"declared {self.declared_spacings[k]:g} ± {self.spacing_std:g} "
+                               "m: the measured spacing is used"))
         return out
 
     def to_json(self) -> dict:
         f = self.fit
         return {"vehicle": self.vehicle, "detectors": list(self.detectors),
                 "method": self.method, "speed": f.speed, "speed_std": f.speed_std,
+                "acceleration": f.acceleration, "acceleration_std": f.acceleration_std,
+                "acceleration_fitted": f.accelerates,
                 "entry_time": f.entry_time, "entry_time_std": f.entry_time_std,
                 "residual_rms": f.residual_rms, "residual_max": f.residual_max,
                 "residual_unit": "s", "dof": f.dof, "spacings": list(f.spacings),
+                "spacings_std": list(f.spacings_std),
                 "declared": {"speed": self.declared_speed,
                              "entry_time": self.declared_entry_time,
-                             "spacings": list(self.declared_spacings)},
+                             "spacings": list(self.declared_spacings),
+                             "spacing_std": self.spacing_std},
                 "speed_differs": self.speed_differs, "entry_time_differs": self.entry_differs,
                 "sample_interval": self.sample_interval, "notes": list(self.notes)}
 
@@ -153,6 +212,20 @@ class AxleHitMeasurement:
         return [f"axle hits: {v.text()}" for v in self.vehicles] + [
             f"note: {n}" for v in self.vehicles for n in v.notes]
 
+    def timing(self) -> dict[str, dict[str, float]]:
+        """Per vehicle, the standard uncertainties the hits leave on its timing (entry time s,
+        the relative one of its time over the bridge): within them the response may not call a
+        speed or timing error a missing effect (:mod:`pipeline.loop.effects`)."""
+        L = self.site.structure.length
+        return {v.vehicle: {"entry_time_std": v.fit.entry_time_std,
+                            "crossing_rel_std": v.fit.crossing_rel_std(L)}
+                for v in self.vehicles}
+
+    def EI_rel_std(self, length: float) -> float:
+        """Relative standard uncertainty of EI from the vehicles' measured timing: the largest
+        over the vehicles of the crossing time's (:meth:`HitFit.crossing_rel_std`)."""
+        return max(v.fit.crossing_rel_std(length) for v in self.vehicles)
+
 
 def _differs(declared: float, measured: float, std: float, precision: float) -> bool:
     """As :mod:`pipeline.identification.findings`: beyond K_SIGMA σ and the declared precision."""
@@ -160,66 +233,99 @@ def _differs(declared: float, measured: float, std: float, precision: float) -> 
     return d > K_SIGMA * std and d > precision
 
 
-def hit_times(t: np.ndarray, flags: np.ndarray, channel: str) -> np.ndarray:
+def hit_times(t: np.ndarray, flags: np.ndarray, channel: str,
+              fires: str = "at_or_after") -> np.ndarray:
     """Arrival times (s) of the runs of non-zero samples in ``flags``: the leading edge's
-    midpoint t[i_first] − Δt/2 (module docstring)."""
+    sample t[i], less Δt/2 for a detector that fires at the first sample at or after the
+    arrival (module docstring)."""
     on = np.asarray(flags) != 0
     if on.size and on[0]:
         raise DataError(f"channel {channel}: a hit is on at the record's first sample "
                         f"(t = {float(t[0]):.6g} s): its arrival is not in the record")
     starts = np.flatnonzero(on[1:] & ~on[:-1]) + 1
     dt = float(t[1] - t[0])
-    return np.asarray(t, dtype=float)[starts] - 0.5 * dt
+    shift = 0.5 * dt if fires == "at_or_after" else 0.0
+    return np.asarray(t, dtype=float)[starts] - shift
 
 
-def _lstsq(A: np.ndarray, y: np.ndarray, sigma_t: float, n_axles: int):
-    """(coefficients, covariance, residuals, dof) with σ² = max(n_axles σ_t², residual
-    scatter²): quantisation counted once per vehicle (module docstring)."""
-    coef, *_ = scipy.linalg.lstsq(A, y)
-    r = y - A @ coef
-    dof = len(y) - A.shape[1]
-    scatter = math.sqrt(float(r @ r) / dof) if dof > 0 else 0.0
-    s = max(sigma_t * math.sqrt(n_axles), scatter)
-    cov = s**2 * np.linalg.inv(A.T @ A)
-    return coef, cov, r, dof
+def _travel(u: np.ndarray, v0: float, a: float) -> tuple[np.ndarray, np.ndarray]:
+    """Time τ (s) to travel u (m) from speed v₀ (m/s) at acceleration a (m/s²), and the speed
+    there R = √(v₀² + 2 a u) (m/s); a stable form of the root of u = v₀τ + ½aτ²."""
+    R = np.sqrt(np.maximum(v0 * v0 + 2.0 * a * u, (0.05 * v0) ** 2))
+    return 2.0 * u / (v0 + R), R
 
 
-def fit_detectors(x: np.ndarray, times: np.ndarray, sigma_t: float) -> HitFit:
-    """Two or more detectors at x (m, shape D) and hit times (s, shape D × n axles):
-    t_{d,k} = τ_k + p x_d (module docstring); no declared spacing is used."""
+def fit_geometry(x: np.ndarray, times: np.ndarray, declared: np.ndarray, spacing_std: float,
+                 sigma_t: float, *, accelerate: bool) -> HitFit:
+    """Hit times (s, D detectors × n axles) at detectors x (m) of a vehicle whose axles are
+    declared at offsets ``declared`` (m, from the front, ± ``spacing_std`` m): t₀, v₀, a (with
+    ``accelerate``) and the offsets by weighted least squares (module docstring). spacing_std
+    0: the offsets are the declared ones; inf: the hits alone give them (two detectors)."""
     D, n = times.shape
-    A = np.zeros((D * n, n + 1))
-    for k in range(n):
-        A[k * D:(k + 1) * D, k] = 1.0
-        A[k * D:(k + 1) * D, n] = x
-    y = times.T.reshape(-1)
-    coef, cov, r, dof = _lstsq(A, y, sigma_t, n)
-    p = float(coef[n])
-    if not p > 0:
-        raise DataError(f"axle hits: the hits run backwards (detector x {list(x)} m hit at "
-                        f"{[round(float(v), 4) for v in times[:, 0]]} s): check the detector "
-                        "positions, which must increase in the direction of travel")
-    spacings = tuple(float((coef[k] - coef[0]) / p) for k in range(n))
-    return HitFit(float(coef[0]), math.sqrt(cov[0, 0]), 1.0 / p, math.sqrt(cov[n, n]) / p**2,
-                  float(np.sqrt(np.mean(r**2))), float(np.max(np.abs(r))), spacings, dof)
-
-
-def fit_with_spacings(x: np.ndarray, times: np.ndarray, offsets: np.ndarray,
-                      sigma_t: float) -> HitFit:
-    """Hit times (s, D × n) at detectors x (m) of axles at the declared offsets (m):
-    t_{d,k} = t₀ + p (x_d + o_k), least squares in (t₀, p)."""
-    u = (x[:, None] + offsets[None, :]).reshape(-1)
+    free_o = n > 1 and spacing_std > 0
+    # Start: constant speed through the mean hit time per detector (front to rear).
+    u0 = (x[:, None] + declared[None, :]).reshape(-1)
     y = times.reshape(-1)
-    A = np.column_stack([np.ones_like(u), u])
-    coef, cov, r, dof = _lstsq(A, y, sigma_t, times.shape[1])
-    p = float(coef[1])
-    if not p > 0:
+    A = np.column_stack([np.ones_like(u0), u0])
+    (c0, p0), *_ = np.linalg.lstsq(A, y, rcond=None)
+    if not p0 > 0:
+        raise DataError("axle hits: the hits do not advance along the vehicle's declared axles "
+                        f"(hit times {[round(float(v), 4) for v in y]} s): check the detector "
+                        "positions, which must increase in the direction of travel")
+    theta = np.concatenate([[c0, 1.0 / p0, 0.0], declared[1:] if free_o else []])
+    n_o = n - 1 if free_o else 0
+    cols = [0, 1] + ([2] if accelerate else []) + list(range(3, 3 + n_o))
+
+    def unpack(th):
+        o = np.concatenate([[0.0], th[3:]]) if free_o else declared
+        return th[0], th[1], th[2], o
+
+    def residual_and_jacobian(th):
+        t0, v0, a, o = unpack(th)
+        u = (x[:, None] + o[None, :]).reshape(-1)
+        tau, R = _travel(u, v0, a)
+        r_hit = (t0 + tau - y) / sigma_t
+        J_hit = np.zeros((D * n, 3 + n_o))
+        J_hit[:, 0] = 1.0
+        J_hit[:, 1] = -tau / R
+        J_hit[:, 2] = -0.5 * tau**2 / R
+        if free_o:
+            k_of = np.tile(np.arange(n), D)
+            for k in range(1, n):
+                J_hit[k_of == k, 2 + k] = 1.0 / R[k_of == k]
+        J_hit /= sigma_t
+        if not free_o or math.isinf(spacing_std):
+            return r_hit, J_hit
+        r_pri = (o[1:] - declared[1:]) / spacing_std
+        J_pri = np.zeros((n_o, 3 + n_o))
+        J_pri[:, 3:] = np.eye(n_o) / spacing_std
+        return np.concatenate([r_hit, r_pri]), np.vstack([J_hit, J_pri])
+
+    for _ in range(_GN_ITER):
+        r, J = residual_and_jacobian(theta)
+        step, *_ = np.linalg.lstsq(J[:, cols], -r, rcond=None)
+        theta[cols] += step
+        if np.all(np.abs(step) <= 1e-12 * (1.0 + np.abs(theta[cols]))):
+            break
+    r, J = residual_and_jacobian(theta)
+    t0, v0, a, o = unpack(theta)
+    if not v0 > 0:
         raise DataError("axle hits: the hits do not advance along the vehicle's declared axles "
                         f"(hit times {[round(float(v), 4) for v in y]} s)")
-    measured = tuple(float((times[:, k].mean() - times[:, 0].mean()) / p)
-                     for k in range(times.shape[1]))
-    return HitFit(float(coef[0]), math.sqrt(cov[0, 0]), 1.0 / p, math.sqrt(cov[1, 1]) / p**2,
-                  float(np.sqrt(np.mean(r**2))), float(np.max(np.abs(r))), measured, dof)
+    Jc = J[:, cols]
+    dof = len(r) - len(cols)
+    chi2 = float(r @ r)
+    scale = max(float(n), chi2 / dof if dof > 0 else 0.0)
+    cov_c = scale * np.linalg.pinv(Jc.T @ Jc)
+    cov = np.zeros((3 + n_o, 3 + n_o))
+    cov[np.ix_(cols, cols)] = cov_c
+    r_hit = r[:D * n] * sigma_t
+    o_std = tuple([0.0] + [math.sqrt(cov[2 + k, 2 + k]) for k in range(1, n)]) if free_o \
+        else (0.0,) * n
+    return HitFit(float(t0), math.sqrt(cov[0, 0]), float(v0), math.sqrt(cov[1, 1]),
+                  float(np.sqrt(np.mean(r_hit**2))), float(np.max(np.abs(r_hit))),
+                  tuple(float(v) for v in o), dof, float(a), math.sqrt(cov[2, 2]), o_std,
+                  accelerate, float(cov[1, 2]))
 
 
 def measure_vehicle(vehicle: Vehicle, detectors: list[AxleDetector], times: np.ndarray,
@@ -231,45 +337,73 @@ def measure_vehicle(vehicle: Vehicle, detectors: list[AxleDetector], times: np.n
     offsets = np.array([a.offset for a in order])
     sigma_t = dt / math.sqrt(12.0)
     notes: list[str] = []
-    check = None
-    if len(offsets) >= 2 and np.ptp(offsets) > 0:
-        check = fit_with_spacings(x, times, offsets, sigma_t)
+    n = len(offsets)
     if len(detectors) >= 2:
-        fit = fit_detectors(x, times, sigma_t)
         method = "two detectors" if len(detectors) == 2 else f"{len(detectors)} detectors"
-    elif check is not None:
-        fit, method = check, "one detector and the declared axle spacings"
-        if check.dof == 0:
-            notes.append(f"vehicle {vehicle.id}: one detector and {len(offsets)} axles: the "
+    elif n >= 2 and np.ptp(offsets) > 0:
+        method = "one detector and the declared axle spacings"
+        if n == 2:
+            notes.append(f"vehicle {vehicle.id}: one detector and {n} axles: the "
                          "speed follows from the declared spacing with nothing to check it "
                          "against (a second detector would)")
     else:
         raise DataError(f"vehicle {vehicle.id}: one axle detector ({PREFIX}{detectors[0].id}) "
                         "and no two axles at different offsets: the speed cannot be measured "
                         "(add a second [[axle_detectors]] or declare the axles)")
-    if check is not None and check.residual_max > dt:
-        meas = ", ".join(f"{s:.2f}" for s in fit.spacings[1:])
+    # Is it the declared vehicle? The spacings the hits give on their own (two detectors), or
+    # the declared ones scaled to the hits (one): the declared spacings' σ is a tape's, not a
+    # different lorry's, so they must not pull the answer to this question.
+    if len(detectors) >= 2:
+        alone = fit_geometry(x, times, offsets, math.inf, sigma_t, accelerate=False).spacings
+    else:
+        scaled = fit_geometry(x, times, offsets, 0.0, sigma_t, accelerate=False)
+        alone = tuple(float(scaled.speed * (times[0, k] - times[0, 0])) for k in range(n))
+    # A spacing is the gap from one axle to the next, as a weighing sheet lists them.
+    gaps_m, gaps_d = np.diff(alone), np.diff(offsets)
+    off = [abs(m - d) > max(SPACING_LIMIT_M, SPACING_LIMIT_REL * d)
+           for m, d in zip(gaps_m, gaps_d)]
+    if any(off):
+        k = off.index(True)
+        meas = ", ".join(f"{s:.2f}" for s in alone[1:])
         decl = ", ".join(f"{o:.2f}" for o in offsets[1:])
         raise DataError(
             f"vehicle {vehicle.id}: the axle hits do not match its declared axles: spacings "
             f"from the front axle {meas} m measured, {decl} m declared (hits "
-            f"{', '.join(PREFIX + d.id for d in detectors)}; largest residual "
-            f"{check.residual_max * 1e3:.1f} ms > the sample interval {dt * 1e3:.3g} ms that "
-            "sampling can explain): is it the declared vehicle, at a "
-            "constant speed?")
+            f"{', '.join(PREFIX + d.id for d in detectors)}; the spacing of axles {k + 1} and "
+            f"{k + 2} is {gaps_m[k]:.2f} m measured, {gaps_d[k]:.2f} m declared, more than the "
+            f"max({SPACING_LIMIT_M:g} m, {SPACING_LIMIT_REL:.0%}) a tape and tyres can "
+            "explain): is it the declared vehicle?")
+    # One detector with two axles: the spacing is the speed's scale, nothing to fit it from.
+    std = vehicle.spacing_std if (len(detectors) >= 2 or n > 2) else 0.0
+    fit = fit_geometry(x, times, offsets, std, sigma_t, accelerate=False)
+    if len(detectors) >= 2 and n >= 2:
+        acc = fit_geometry(x, times, offsets, std, sigma_t, accelerate=True)
+        # kept when resolved; otherwise its σ says what the hits allow (the loop's tolerance)
+        fit = acc if abs(acc.acceleration) > K_ACCEL * acc.acceleration_std else \
+            replace(fit, acceleration_std=acc.acceleration_std)
     lo, hi = SPEED_RANGE
     if not lo <= fit.speed <= hi:
         raise DataError(f"vehicle {vehicle.id}: speed from the axle hits {fit.speed:.4g} m/s is "
                         f"outside [{lo}, {hi}] m/s: check the detector positions")
     return VehicleFromHits(vehicle.id, tuple(d.id for d in detectors), method, fit,
                            vehicle.speed, vehicle.entry_time, tuple(float(o) for o in offsets),
-                           dt, tuple(notes))
+                           dt, tuple(notes), std)
+
+
+def placed_vehicle(vehicle: Vehicle, m: VehicleFromHits) -> Vehicle:
+    """The vehicle on its measured geometry: speed, entry time, speed change, axle offsets."""
+    by_offset = sorted(range(len(vehicle.axles)), key=lambda k: vehicle.axles[k].offset)
+    axles = list(vehicle.axles)
+    for rank, k in enumerate(by_offset):
+        axles[k] = replace(axles[k], offset=m.fit.spacings[rank])
+    return replace(vehicle, speed=m.fit.speed, entry_time=m.fit.entry_time,
+                   acceleration=m.fit.acceleration, axles=tuple(axles))
 
 
 def measure_vehicles(site: SiteConfig, t: np.ndarray,
                      channels: dict[str, np.ndarray]) -> AxleHitMeasurement | None:
     """The site's vehicles measured from the record's ``h:`` columns (None without any), and
-    the site with their speeds and entry times replaced by the measured ones."""
+    the site with those vehicles on their measured geometry (:func:`placed_vehicle`)."""
     names = sorted(ch for ch in channels if ch.startswith(PREFIX))
     if not names:
         return None
@@ -285,7 +419,8 @@ def measure_vehicles(site: SiteConfig, t: np.ndarray,
     t = np.asarray(t, dtype=float)
     dt = float(t[1] - t[0])
     detectors = sorted((by_id[ch[len(PREFIX):]] for ch in names), key=lambda d: d.x)
-    hits = {d.id: hit_times(t, channels[PREFIX + d.id], PREFIX + d.id) for d in detectors}
+    hits = {d.id: hit_times(t, channels[PREFIX + d.id], PREFIX + d.id, d.fires)
+            for d in detectors}
     vehicles = sorted(site.vehicles, key=lambda v: v.entry_time)
     n_axles = sum(len(v.axles) for v in vehicles)
     for d in detectors:
@@ -300,6 +435,6 @@ def measure_vehicles(site: SiteConfig, t: np.ndarray,
         first += n
         m = measure_vehicle(v, detectors, times, dt)
         measured.append(m)
-        placed[v.id] = replace(v, speed=m.fit.speed, entry_time=m.fit.entry_time)
+        placed[v.id] = placed_vehicle(v, m)
     site = replace(site, vehicles=tuple(placed[v.id] for v in site.vehicles))
     return AxleHitMeasurement(site, tuple(measured))

@@ -63,15 +63,15 @@ def passage_histories(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nd
         for a in v.axles:
             load_ch = f"F:{a.id}"
             measured_load = load_ch in channels
-            if not measured_pos and not measured_load:
+            if not measured_pos and not measured_load and v.acceleration == 0.0:
                 out.append(AxleHistory(a.id, None, a.load, v.lateral_factor, v.speed))
                 continue
-            s = channels[pos_ch] - a.offset if measured_pos else v.speed * (
-                t - v.entry_time) - a.offset
+            s = channels[pos_ch] - a.offset if measured_pos else v.position(t) - a.offset
             P = channels[load_ch] if measured_load else a.load
             out.append(AxleHistory(
                 a.id, s, P, v.lateral_factor, None,
-                f"channel {pos_ch}" if measured_pos else "declared speed",
+                f"channel {pos_ch}" if measured_pos else (
+                    "declared speed" if v.acceleration == 0.0 else "speed profile"),
                 f"channel {load_ch}" if measured_load else "declared load"))
     return out
 

@@ -36,7 +36,8 @@ def load_times(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray])
     for v in site.vehicles:
         pos = channels.get(f"x:{v.id}")
         if pos is None:
-            t_in, t_out = v.entry_time, v.entry_time + (L + v.length) / v.speed
+            # a vehicle that a deceleration stops on the structure stays on it (inf)
+            t_in, t_out = v.entry_time, v.time_at(L + v.length)
         else:
             on = (pos >= 0) & (pos - v.length <= L)
             if not np.any(on):

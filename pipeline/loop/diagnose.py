@@ -56,7 +56,14 @@ import numpy as np
 from pipeline.core.site.config import SiteConfig
 from pipeline.identification.deck import spanning_gauges, width_weights
 from pipeline.identification.record import Identification
-from pipeline.loop.effects import GAIN_NOTE, Effect, EntryTime, gauge_lines, library
+from pipeline.loop.effects import (
+    GAIN_NOTE,
+    Effect,
+    EntryTime,
+    SpeedProfile,
+    gauge_lines,
+    library,
+)
 from pipeline.loop.fit import Coordinates, ModelFit, fit_model
 from pipeline.loop.forward import ForwardModel
 from pipeline.loop.model_state import ModelState
@@ -190,18 +197,31 @@ def deck_lines(p: ForwardModel, state: ModelState, EI: float, EI_std: float) -> 
 
 def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
              ident: Identification, *, effects: list[Effect] | None = None,
-             passage: ForwardModel | None = None, entry_free: bool = False) -> Diagnosis:
+             passage: ForwardModel | None = None, entry_free: bool = False,
+             timing: dict[str, dict[str, float]] | None = None) -> Diagnosis:
     """Run the loop of the module docstring on one passage and its core identification.
 
     entry_free: the vehicles were placed from the response (no axle detector, no position
     channel timed them): their entry time is then a parameter of the base model
     (:class:`~pipeline.loop.effects.EntryTime`), so the time the data give for it is not
-    reported as a missing effect (a time lag common to every sensor)."""
+    reported as a missing effect (a time lag common to every sensor).
+    timing: the vehicles were timed by axle hits (:meth:`AxleHitMeasurement.timing`, per
+    vehicle the σ they leave on its entry time, s, and its time over the bridge, relative):
+    sampling leaves their speed and entry time uncertain by more than the response resolves,
+    so both are refined in the base model (:class:`~pipeline.loop.effects.EntryTime` and
+    :class:`~pipeline.loop.effects.SpeedProfile`, reported beside EI, never as effects), and
+    EI is that of the base fit when no effect is added."""
     p = passage or ForwardModel.build(site, t, channels, ident)
     p.meta["entry_free"] = bool(entry_free and site.vehicles
                                 and not any(p.positions_measured.values()))
     lib = library() if effects is None else list(effects)
     base_effects: tuple[Effect, ...] = (EntryTime(),) if p.meta["entry_free"] else ()
+    timed = bool(timing) and bool(site.vehicles) and not p.meta["entry_free"] and \
+        SpeedProfile().identifiable(p)[0]
+    if timed:
+        p.meta["entry_free"] = True  # a lag common to every sensor is the entry's refinement
+        p.meta["hit_timing"] = dict(timing)
+        base_effects = (EntryTime(), SpeedProfile())
     base = fit_model(p, base_effects)
     if site.pulses and not site.vehicles:
         # A pulse test: after the pulse the structure vibrates freely, which the quasi-static
@@ -264,9 +284,11 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
     unexplained = bool(current.residuals.significant)
     shape = shape_of(p, current.state, current.residuals) if unexplained else None
     added = len(current.effects) > n_base
-    EI_after = current.EI if added else float(ident.EI)
+    # Vehicles timed by axle hits: the base fit's EI is on the refined timing.
+    refit = added or timed
+    EI_after = current.EI if refit else float(ident.EI)
     birge = math.sqrt(max(1.0, current.residuals.chi2 / current.residuals.dof))
-    EI_std = (current.EI_std if added else float(ident.EI_std)) * birge
+    EI_std = (current.EI_std if refit else float(ident.EI_std)) * birge
     if unexplained:
         spread = [abs(EI_after - ident.EI)] + [abs(s.EI - EI_after) for s in ident.per_sensor]
         EI_std = max(EI_std, max(spread), 0.01 * EI_after)
@@ -364,7 +386,10 @@ def format_diagnosis(d: Diagnosis) -> str:
         lines.append("  no effect added")
     for name, b in js.get("base_params", {}).items():
         ps = ", ".join(f"{k} = {v:.4g} ± {b['params_std'][k]:.2g}" for k, v in b["params"].items())
-        lines.append(f"  base model {name} (placed from the response): {ps}")
+        timed = d.passage is not None and d.passage.meta.get("hit_timing")
+        how = "the axle hits' timing refined from the response" if timed else \
+            "placed from the response"
+        lines.append(f"  base model {name} ({how}): {ps}")
     for deck in d.deck_after():
         lines.append(f"  deck EI after the loop (gauge line at x = {deck['x']:g} m): "
                      f"{deck['EI']:.6e} ± {deck['EI_std']:.2e} N m²")

@@ -181,7 +181,8 @@ class SpeedProfile(Effect):
     def apply(self, p, state, values):
         for k, v in enumerate(self._vehicles(p)):
             v0 = v.speed + values[2 * k]
-            acc = values[2 * k + 1]
+            # on top of the hits' measured speed change, when they gave one
+            acc = values[2 * k + 1] + v.acceleration
             offsets = tuple(tr.offset for tr in state.tracks if tr.vehicle == v.id)
             pos = iter(derived(p, (self.name, v.id, v0, acc, offsets),
                                partial(self._positions, p, v, v0, acc, offsets)))
@@ -195,6 +196,8 @@ class SpeedProfile(Effect):
 
     def starts(self, p, state, residual):
         n = len(self._vehicles(p))
+        if p.meta.get("hit_timing"):
+            return [np.zeros(2 * n)]  # a refinement of the axle hits' timing: small, from 0
         return [np.tile([0.0, a], n) for a in (0.0, -1.5, 1.0)]
 
 

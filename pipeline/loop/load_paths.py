@@ -23,7 +23,7 @@ def load_paths(site: SiteConfig, t: np.ndarray, channels: dict, quiet: np.ndarra
         pos = channels.get(f"x:{v.id}")
         measured[v.id] = pos is not None
         for a in v.axles:
-            s = (pos - a.offset) if pos is not None else v.speed * (t - v.entry_time) - a.offset
+            s = (pos - a.offset) if pos is not None else v.position(t) - a.offset
             F = channels.get(f"F:{a.id}")
             P = np.asarray(F, float) if F is not None else np.full(len(t), a.load)
             out.append(AxleTrack(a.id, v.id, np.asarray(s, float), P, v.lateral_factor,

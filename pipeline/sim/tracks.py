@@ -28,8 +28,9 @@ class AxleTrack:
 
 
 def constant_speed_position(t: np.ndarray, vehicle: Vehicle) -> np.ndarray:
-    """Front-axle position (m): v·(t − entry_time)."""
-    return vehicle.speed * (t - vehicle.entry_time)
+    """Front-axle position (m): v·(t − entry_time), plus ½ a (t − entry_time)² for a vehicle
+    with an acceleration (:meth:`Vehicle.position`)."""
+    return vehicle.position(t)
 
 
 def braking_position(t: np.ndarray, vehicle: Vehicle, t_brake: float, decel: float,

@@ -7,10 +7,13 @@ N/m, N m/rad, s, m/s.
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from pipeline.core.errors import ConfigError
 from pipeline.core.event_limits import MAX_SPEED_MS
@@ -22,6 +25,10 @@ from pipeline.core.site.logs import LoggingSettings, parse_logging
 from pipeline.core.site.simulation import SimulationOptions, parse_simulation
 from pipeline.core.site.table import NUM, Table, in_range, numbers
 from pipeline.core.site.transport import ZenohSettings, parse_zenoh
+
+
+DETECTOR_FIRES = ("at_or_after", "nearest")
+SPACING_STD = 0.05  # m: a tape or a weighing sheet's axle spacing, tyres not points
 
 
 @dataclass(frozen=True)
@@ -39,6 +46,8 @@ class Vehicle:
     lateral_factor: float  # η, share of the load carried by the modelled girder
     axles: tuple[Axle, ...]
     y: float | None = None  # m across the deck: the lane the vehicle used
+    spacing_std: float = SPACING_STD  # m, standard uncertainty of each declared axle offset
+    acceleration: float = 0.0  # m/s², a linear speed change (measured by axle hits, never declared)
 
     @property
     def total_load(self) -> float:
@@ -47,6 +56,26 @@ class Vehicle:
     @property
     def length(self) -> float:
         return max(a.offset for a in self.axles)
+
+    def position(self, t):
+        """Front-axle position (m) at times t (s): x = v (t − t₀) + ½ a (t − t₀)², held where
+        a deceleration would stop the vehicle (it does not reverse)."""
+        tau = t - self.entry_time
+        if self.acceleration == 0.0:
+            return self.speed * tau
+        a = self.acceleration
+        if a < 0:
+            tau = np.minimum(tau, self.speed / -a)
+        return self.speed * tau + 0.5 * a * tau**2
+
+    def time_at(self, x: float) -> float:
+        """Time (s) the front axle reaches x (m), inf if a deceleration stops it before."""
+        if self.acceleration == 0.0:
+            return self.entry_time + x / self.speed
+        disc = self.speed**2 + 2.0 * self.acceleration * x
+        if disc < 0:
+            return math.inf
+        return self.entry_time + 2.0 * x / (self.speed + math.sqrt(disc))
 
 
 @dataclass(frozen=True)
@@ -64,6 +93,7 @@ class AxleDetector:
 
     id: str
     x: float
+    fires: str = "at_or_after"  # "at_or_after" (a threshold trigger) | "nearest" sample
 
 
 @dataclass(frozen=True)
@@ -376,6 +406,8 @@ def _vehicles(top: Table, ids: _Ids, width: float | None) -> tuple[Vehicle, ...]
         eta = t.get("lateral_factor", NUM, 1.0, positive=True)
         in_range(t, t.key("lateral_factor"), eta, LATERAL_RANGE, "")
         y = _across(t, width)
+        spacing_std = t.get("spacing_std", NUM, SPACING_STD, nonneg=True)
+        in_range(t, t.key("spacing_std"), spacing_std, (0.0, 5.0), "m")
         axles = []
         for a in t.list_of_tables("axles", required=True):
             aid = a.get("id", str)
@@ -389,7 +421,7 @@ def _vehicles(top: Table, ids: _Ids, width: float | None) -> tuple[Vehicle, ...]
         if not axles:
             t.fail(t.key("axles"), "a vehicle needs at least one axle")
         t.done()
-        vehicles.append(Vehicle(vid, speed, entry, eta, tuple(axles), y))
+        vehicles.append(Vehicle(vid, speed, entry, eta, tuple(axles), y, spacing_std))
     return tuple(vehicles)
 
 
@@ -416,8 +448,12 @@ def _axle_detectors(top: Table, ends: list[float]) -> tuple[AxleDetector, ...]:
         x = t.get("x", NUM)
         if x > ends[-1]:
             t.fail(t.key("x"), f"an axle detector must lie before the bridge end ({ends[-1]} m)")
+        fires = t.get("fires", str, DETECTOR_FIRES[0])
+        if fires not in DETECTOR_FIRES:
+            t.fail(t.key("fires"), f"expected one of {', '.join(map(repr, DETECTOR_FIRES))} (the "
+                   f"sample a hit is stamped on), got {fires!r}")
         t.done()
-        detectors.append(AxleDetector(str(det_id), x))
+        detectors.append(AxleDetector(str(det_id), x, fires))
     if len({d.id for d in detectors}) != len(detectors):
         top.fail("axle_detectors", "duplicate detector id")
     return tuple(detectors)
