@@ -133,6 +133,9 @@ def test_identify_uses_the_measured_speed_and_entry_time(tmp_path, capsys):
     hit = js["axle_hits"][0]
     print(f"\ntrue speed {p.speed:.4f} m/s, entry {p.entry_time:.4f} s; {text.splitlines()[-1]}")
     assert "axle hits: vehicle T: speed" in text and "declared 15 m/s, 1 s" in text
+    # The source says what was used: the declared load at the speed the hits measured.
+    assert "load Ta1: declared load, measured speed (axle hits)" in text
+    assert js["load_sources"]["Ta2"] == "declared load, measured speed (axle hits)"
     assert abs(hit["speed"] / p.speed - 1) < 0.01
     assert abs(hit["entry_time"] - p.entry_time) <= 0.5 / RATE + 1e-9
     assert hit["declared"] == {"speed": 15.0, "entry_time": 1.0, "spacings": [0.0, 4.5],
@@ -266,8 +269,12 @@ def test_a_clean_simulated_csv_with_hits_adds_no_effect(tmp_path, capsys):
         assert main(["identify", str(csv_path), "--config", str(site), "--json",
                      str(out)]) == 0
         js = json.loads(out.read_text())
-        if seed == 0:
-            assert "the axle hits' timing refined from the response" in capsys.readouterr().out
+        if seed == 0:  # the terminal's headline is the JSON's EI, before and after said
+            text = capsys.readouterr().out
+            print(text)
+            assert f"EI = {js['EI']:.6e} ± {js['EI_std']:.2e} N m² after the loop" in text
+            assert f"{js['EI_before']:.6e} ± " in text and "before the loop" in text
+            assert "the axle hits' timing refined from the response" in text
         assert set(js["base_params"]) == {"entry_time", "speed_profile"}
         added[seed] = [e["name"] for e in js["effects"]]
         assert abs(js["EI"] - EI_TRUE) < 3 * js["EI_std"]

@@ -68,3 +68,38 @@ def test_rotational_restraint_at_its_bound_becomes_the_clamped_end_model():
     assert all("rotational_restraint" not in o.chosen for o in out)
     assert all(abs(o.err_after) <= max(0.01, 2 * o.std_after) for o in out)
     assert all(abs(o.err_before) > 1.0 for o in out)  # the pinned model is far off
+
+
+def test_an_effect_accepted_in_a_pair_shows_its_own_delta_bic():
+    """A drift on every sensor and a lag on one: neither alone removes 90 % of the excess χ²,
+    the pair does. Each effect's ΔBIC is its own (what it adds beside the other one); the
+    pair's ΔBIC is said beside it, not in its place."""
+    from pipeline.core.site.config import parse_site
+    from pipeline.identification.record import identify_passage
+    from pipeline.loop.diagnose import diagnose, format_diagnosis
+    from pipeline.loop.effects import library
+    from pipeline.sim.scenario import SensorErrors, SimulationOptions, simulate_site
+    from tests.support.scenarios import EI_TRUE, NOISE, RATE, site_toml
+
+    site = parse_site(site_toml(), "site.toml")
+    errs = {s: SensorErrors(noise_std=NOISE, drift=2.5e-5, lag=0.06 if s == "s2" else 0.0)
+            for s in ("s1", "s2", "s3")}
+    rec = simulate_site(site, SimulationOptions(EI=EI_TRUE, rate_hz=RATE, pre=5.0, seed=0,
+                                                sensor_errors=errs))
+    ident = identify_passage(site, rec.t, rec.channels)
+    lib = [e for e in library() if e.name in ("baseline_drift", "time_lag")]
+    d = diagnose(site, rec.t, rec.channels, ident, effects=lib)
+    singles = {c.name: c for c in d.rounds[0]}
+    (pair,) = d.rounds[1]
+    assert pair.name == "baseline_drift+time_lag" and d.effect_names == ("baseline_drift",
+                                                                         "time_lag")
+    js = {e["name"]: e["criterion"] for e in d.to_json()["effects"]}
+    for name, other in (("baseline_drift", "time_lag"), ("time_lag", "baseline_drift")):
+        own = singles[other].fit.bic - d.final.bic
+        assert js[name]["delta_bic"] == pytest.approx(own)
+        assert js[name]["pair_delta_bic"] == pytest.approx(pair.delta_bic)
+    assert js["baseline_drift"]["delta_bic"] != js["time_lag"]["delta_bic"]
+    text = format_diagnosis(d)
+    print("\n" + text)
+    assert (f"effect time_lag (ΔBIC {js['time_lag']['delta_bic']:.1f}; accepted as a pair, "
+            f"ΔBIC {pair.delta_bic:.1f})") in text

@@ -57,7 +57,8 @@ class PassageAnalysis:
         from pipeline.app.summary import format_identification
         from pipeline.loop.diagnose import format_diagnosis
 
-        lines = [format_identification(self.site, self.ident, source=source)]
+        after = (self.diag.EI_after, self.diag.EI_std) if self.diag is not None else None
+        lines = [format_identification(self.site, self.ident, source=source, after=after)]
         if self.hits is not None:
             lines += self.hits.lines()
             lines += [f"finding: {f.text}" for f in self.hits.findings()]
@@ -65,6 +66,23 @@ class PassageAnalysis:
         if self.diag is not None:
             lines.append(format_diagnosis(self.diag))
         return "\n".join(lines)
+
+
+def _measured_sources(site: SiteConfig, sources: dict[str, str],
+                      hits: AxleHitMeasurement) -> dict[str, str]:
+    """The loads' sources with the speed the axle hits measured said as such: the vehicles
+    were placed on the hits' speed (and speed change), not the declared one."""
+    timed = {v.vehicle for v in hits.vehicles}
+    axles = {a.id for v in site.vehicles if v.id in timed for a in v.axles}
+    words = {"declared speed": "measured speed (axle hits)",
+             "speed profile": "measured speed profile (axle hits)"}
+    out = {}
+    for ident, src in sources.items():
+        if ident in axles:
+            load, _, position = src.rpartition(", ")
+            src = f"{load}, {words.get(position, position)}" if load else src
+        out[ident] = src
+    return out
 
 
 def analyse(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
@@ -75,6 +93,8 @@ def analyse(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
         site = hits.site
     ident = identify_passage(site, t, channels, window=window)
     if hits is not None:
+        ident = replace(ident, load_sources=_measured_sources(site, ident.load_sources,
+                                                              hits))
         # W₀ ∝ the time the loads spend on the bridge: the measured timing's uncertainty
         # enters EI one to one, beside the noise (independent, so in quadrature).
         rel = hits.EI_rel_std(site.structure.length)

@@ -96,7 +96,8 @@ def run(args) -> int:
     hits, notes = hit_columns(site, rec)
     for note in notes:
         print(f"note: {note}")
-    write_csv(args.csv, rec.t, {**rec.channels, **hits})
-    print(f"wrote {len(rec.t)} samples × {len(rec.channels)} channels to {args.csv} "
+    columns = {**rec.channels, **hits}
+    write_csv(args.csv, rec.t, columns)
+    print(f"wrote {len(rec.t)} samples × {len(columns)} channels to {args.csv} "
           f"(true EI = {rec.EI:.6e} N m²)")
     return 0

@@ -6,8 +6,15 @@ from pipeline.core.site.config import SiteConfig
 from pipeline.identification.record import Identification
 
 
-def format_identification(site: SiteConfig, res: Identification, source: str = "") -> str:
-    """A plain-text table: the combined EI, every parameter, and one row per sensor."""
+def format_identification(site: SiteConfig, res: Identification, source: str = "",
+                          after: tuple[float, float] | None = None) -> str:
+    """A plain-text table: the combined EI, every parameter, and one row per sensor.
+
+    Parameters
+    ----------
+    after : (EI, σ) in N m² after the closed loop, or None when it was not closed: then the
+        headline is that EI (the JSON's ``EI``) and the identification's is "before the loop".
+    """
     lines = [f"bridgeid — site {site.name}" + (f", data {source}" if source else ""),
              f"method: {res.method}",
              f"window: {res.window.start:.3f} … {res.window.end:.3f} s "
@@ -15,7 +22,12 @@ def format_identification(site: SiteConfig, res: Identification, source: str = "
              + ("  TIMED OUT" if res.window.timed_out else "")]
     design = site.structure.EI_design
     rel = f"  ({res.EI / design - 1:+.2%} vs design)" if design else ""
-    lines.append(f"EI = {res.EI:.6e} ± {res.EI_std:.2e} N m²{rel}")
+    if after is None:
+        lines.append(f"EI = {res.EI:.6e} ± {res.EI_std:.2e} N m²{rel}")
+    else:
+        rel_a = f"  ({after[0] / design - 1:+.2%} vs design)" if design else ""
+        lines.append(f"EI = {after[0]:.6e} ± {after[1]:.2e} N m² after the loop{rel_a}")
+        lines.append(f"     {res.EI:.6e} ± {res.EI_std:.2e} N m² before the loop{rel}")
     if res.bias_correction:
         lines.append(f"bias_correction: {res.bias_correction:+.3e} N m² included in EI "
                      f"({res.bias_correction / (res.EI - res.bias_correction):+.2%}: the "

@@ -106,6 +106,7 @@ class Diagnosis:
     notes: list[str] = field(default_factory=list)
     passage: ForwardModel | None = None
     n_base: int = 0  # effects of the base model (the entry time placed from the response)
+    pair_bic: dict[str, float] = field(default_factory=dict)  # accepted as a pair: its ΔBIC
 
     def summary(self) -> str:
         """The diagnosis in words, as ``bridgeid identify`` prints it."""
@@ -138,9 +139,11 @@ class Diagnosis:
             if k < self.n_base:
                 base[e.name] = {"params": vals, "params_std": stds}
                 continue
+            crit = {"name": "BIC", "delta_bic": self.criteria[e.name], "threshold": DELTA_BIC}
+            if e.name in self.pair_bic:
+                crit["pair_delta_bic"] = self.pair_bic[e.name]
             effects.append({"name": e.name, "params": vals, "params_std": stds,
-                            "criterion": {"name": "BIC", "delta_bic": self.criteria[e.name],
-                                          "threshold": DELTA_BIC}})
+                            "criterion": crit})
         tried = [{"round": i + 1, "name": c.name, "tried": c.tried, "reason": c.reason,
                   "delta_bic": None if not math.isfinite(c.delta_bic) else c.delta_bic,
                   "EI": c.fit.EI if c.fit is not None else None}
@@ -234,6 +237,7 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
     current = base
     rounds: list[list[Candidate]] = []
     criteria: dict[str, float] = {}
+    pair_bic: dict[str, float] = {}  # effect → ΔBIC of the pair it was accepted in
     notes = [GAIN_NOTE]
     for e in lib:
         ok, why = e.identifiable(p)
@@ -273,9 +277,12 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
                 len(current.effects) - n_base + 2 <= MAX_EFFECTS:
             pair = _best_pair(p, current, good[:3])
             if pair is not None:
-                fit, _ = pair
-                criteria[fit.effects[-2].name] = current.bic - fit.bic
-                criteria[fit.effects[-1].name] = current.bic - fit.bic
+                fit, first, second = pair
+                # Each member's own ΔBIC: what it adds to the model with the other one; the
+                # pair's against the current model is the round's candidate.
+                criteria[first.name] = second.fit.bic - fit.bic
+                criteria[second.name] = first.fit.bic - fit.bic
+                pair_bic[first.name] = pair_bic[second.name] = current.bic - fit.bic
                 rounds.append([Candidate("+".join(fit.names[-2:]), True, "pair",
                                          current.bic - fit.bic, fit)])
                 current = fit
@@ -296,7 +303,7 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
                      "σ inflated to the spread of the estimates")
     return Diagnosis(float(ident.EI), float(ident.EI_std), float(EI_after), float(EI_std),
                      not unexplained, base, current, rounds, criteria, unexplained, shape, notes,
-                     p, n_base)
+                     p, n_base, pair_bic)
 
 
 def acceptance_problem(p: ForwardModel, fit: ModelFit, names: tuple[str, ...]) -> str:
@@ -352,6 +359,8 @@ def explains(current: ModelFit, fit: ModelFit) -> bool:
 
 
 def _best_pair(p: ForwardModel, current: ModelFit, top: list[Candidate]):
+    """The best pair of the top single candidates that passes the rules (module docstring,
+    step 5), as (fit, first candidate, second candidate), or None."""
     best = None
     for i in range(len(top)):
         for j in range(i + 1, len(top)):
@@ -365,9 +374,9 @@ def _best_pair(p: ForwardModel, current: ModelFit, top: list[Candidate]):
                 continue
             if not explains(current, fit):
                 continue
-            if best is None or fit.bic < best.bic:
-                best = fit
-    return None if best is None else (best, top)
+            if best is None or fit.bic < best[0].bic:
+                best = (fit, top[i], top[j])
+    return best
 
 
 def format_diagnosis(d: Diagnosis) -> str:
@@ -381,7 +390,10 @@ def format_diagnosis(d: Diagnosis) -> str:
              f"({rel:+.2%})" + ("" if d.EI_reliable else "  UNRELIABLE")]
     for e in js["effects"]:
         ps = ", ".join(f"{k} = {v:.4g}" for k, v in e["params"].items())
-        lines.append(f"  effect {e['name']} (ΔBIC {e['criterion']['delta_bic']:.1f}): {ps}")
+        pair = (f"; accepted as a pair, ΔBIC {e['criterion']['pair_delta_bic']:.1f}"
+                if "pair_delta_bic" in e["criterion"] else "")
+        lines.append(f"  effect {e['name']} (ΔBIC {e['criterion']['delta_bic']:.1f}{pair}): "
+                     f"{ps}")
     if not js["effects"]:
         lines.append("  no effect added")
     for name, b in js.get("base_params", {}).items():

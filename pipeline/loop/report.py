@@ -186,7 +186,9 @@ def _markdown(d: Diagnosis, title: str) -> list[str]:
         for e in js["effects"]:
             ps = ", ".join(f"{k} = {v:.4g} ± {e['params_std'].get(k, 0.0):.2g}"
                            for k, v in e["params"].items())
-            lines.append(f"| {e['name']} | {e['criterion']['delta_bic']:.1f} | {ps} |")
+            pair = (f" (pair {e['criterion']['pair_delta_bic']:.1f})"
+                    if "pair_delta_bic" in e["criterion"] else "")
+            lines.append(f"| {e['name']} | {e['criterion']['delta_bic']:.1f}{pair} | {ps} |")
     else:
         lines.append("none: the declared model explains the passage.")
     if d.unexplained_shape:
