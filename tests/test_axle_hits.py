@@ -320,3 +320,29 @@ def test_field_geometry_is_identified_and_another_vehicle_refused():
                                         r"5\.50 m declared"):
         analyse(wrong, rec.t, {**rec.channels, **hits})
 
+
+def test_one_passage_of_a_campaign_picks_its_vehicle(tmp_path, capsys):
+    """A campaign's site file declares every lorry; `identify --vehicle ID` picks the one that
+    crossed, as `series` does for a manifest row; without it the error says so."""
+    site_path, _, truth = write_campaign(tmp_path, 1, seed=3)
+    lorry = ('[[vehicles]]\nid = "U"\nspeed = 12.0\nentry_time = 1.0\n' + "".join(
+        f'[[vehicles.axles]]\nid = "Ua{k}"\nload = 9e4\noffset = {o!r}\n'
+        for k, o in enumerate((0.0, 3.2, 4.5))))
+    site_path.write_text(site_path.read_text() + lorry)
+    record = str(tmp_path / truth[0].file)
+    out = tmp_path / "one.json"
+    assert main(["identify", record, "--config", str(site_path), "--no-diagnose"]) == 2
+    err = capsys.readouterr().err
+    assert "2 axle hits, but the site's vehicles have 5 axles in all: T (2), U (3)" in err
+    assert "--vehicle ID" in err
+    assert main(["identify", record, "--config", str(site_path), "--vehicle", "T",
+                 "--no-diagnose", "--json", str(out)]) == 0
+    js = json.loads(out.read_text())
+    assert [h["vehicle"] for h in js["axle_hits"]] == ["T"]
+    assert abs(js["EI"] / truth[0].EI - 1) < 0.01
+    capsys.readouterr()
+    assert main(["identify", record, "--config", str(site_path), "--vehicle", "L9",
+                 "--no-diagnose"]) == 2
+    err = capsys.readouterr().err
+    print("\n" + err)
+    assert "--vehicle L9: no [[vehicles]] with that id" in err and "(declared: T, U)" in err

@@ -73,6 +73,9 @@ def _add_offline_commands(sub) -> None:
     p.add_argument("--diagnose", action=argparse.BooleanOptionalAction, default=True,
                    help="close the loop: residuals, effect library, EI before/after (default on)")
     p.add_argument("--report", metavar="DIR", help="write a Markdown report with figures here")
+    p.add_argument("--vehicle", metavar="ID",
+                   help="the [[vehicles]] id that crossed in this CSV record (a campaign's site "
+                        "file declares all its lorries; the site is restricted to this one)")
     p.add_argument("--strict", action="store_true",
                    help="exit 3 when a result carries a plausibility warning (EI more than 10× "
                         "from the design, a W0 the declared loads cannot give)")

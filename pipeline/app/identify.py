@@ -20,6 +20,8 @@ def run(args) -> int:
     if args.config is None:
         raise ConfigError("identify needs --config SITE.toml for a CSV record")
     site = load_site(args.config)
+    if args.vehicle is not None:
+        site = one_vehicle(site, args.vehicle)
     rec = read_csv(args.data, site.imports)
     for note in rec.notes:
         print(f"note: {note}")
@@ -43,6 +45,27 @@ def run(args) -> int:
     return warned_status(args, done.ident.warnings)
 
 
+def one_vehicle(site, vehicle_id: str):
+    """The site restricted to the vehicle ``vehicle_id`` (one passage of a campaign whose site
+    file declares every lorry), as ``bridgeid series`` does for a manifest row.
+
+    Raises
+    ------
+    ConfigError
+        No ``[[vehicles]]`` with that id: the message lists the known ones.
+    """
+    from dataclasses import replace
+
+    from pipeline.core.errors import ConfigError
+
+    chosen = tuple(v for v in site.vehicles if v.id == vehicle_id)
+    if not chosen:
+        known = ", ".join(v.id for v in site.vehicles) or "none"
+        raise ConfigError(f"--vehicle {vehicle_id}: no [[vehicles]] with that id in {site.path} "
+                          f"(declared: {known})")
+    return replace(site, vehicles=chosen)
+
+
 def _identify_log(args) -> int:
     from pipeline.app.summary import format_result_line
     from pipeline.core.errors import ConfigError
@@ -50,7 +73,8 @@ def _identify_log(args) -> int:
     from replay.reidentify import compare_stages, describe_reproduction, reidentify
 
     unused = [opt for opt, given in (("--window", args.window), ("--tail", args.tail),
-                                     ("--report", args.report)) if given]
+                                     ("--report", args.report), ("--vehicle", args.vehicle))
+              if given]
     if unused:
         raise ConfigError(f"identify {args.data}: {', '.join(unused)} apply to a CSV record, "
                           "not to a log (its passages are found and identified as when it was "

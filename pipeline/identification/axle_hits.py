@@ -426,8 +426,11 @@ def measure_vehicles(site: SiteConfig, t: np.ndarray,
     for d in detectors:
         if len(hits[d.id]) != n_axles:
             who = ", ".join(f"{v.id} ({len(v.axles)})" for v in vehicles)
+            # A campaign's site file declares every lorry: one record is one of them.
+            one = ("; a record of one of them: identify --vehicle ID"
+                   if len(vehicles) > 1 else "")
             raise DataError(f"channel {PREFIX}{d.id}: {len(hits[d.id])} axle hits, but the "
-                            f"site's vehicles have {n_axles} axles in all: {who}")
+                            f"site's vehicles have {n_axles} axles in all: {who}{one}")
     measured, placed, first = [], {}, 0
     for v in vehicles:
         n = len(v.axles)
