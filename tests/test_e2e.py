@@ -168,7 +168,8 @@ def test_streaming_equals_offline_identification(tmp_path):
         placed = PassagePipeline(site).passage_site(cp)
         toml = tmp_path / f"site{k}.toml"
         entry = placed.vehicles[0].entry_time
-        toml.write_text(re.sub(r'\[\[axle_detectors\]\]\nid = "\d"\nx = [^\n]*\n', "",
+        detector = r'\[\[axle_detectors\]\]\nid = "\d"\nx = [^\n]*\n(fires = [^\n]*\n)?'
+        toml.write_text(re.sub(detector, "",
                                text.replace("entry_time = 5.0", f"entry_time = {entry!r}")))
         out = tmp_path / f"r{k}.json"
         assert main(["identify", str(csv), "--config", str(toml), "--no-diagnose", "--window",
