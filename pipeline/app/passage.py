@@ -7,7 +7,8 @@ campaign's passages are identified exactly as one would be alone.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -56,7 +57,8 @@ class PassageAnalysis:
         from pipeline.app.summary import format_identification
         from pipeline.loop.diagnose import format_diagnosis
 
-        lines = [format_identification(self.site, self.ident, source=source)]
+        after = (self.diag.EI_after, self.diag.EI_std) if self.diag is not None else None
+        lines = [format_identification(self.site, self.ident, source=source, after=after)]
         if self.hits is not None:
             lines += self.hits.lines()
             lines += [f"finding: {f.text}" for f in self.hits.findings()]
@@ -64,6 +66,23 @@ class PassageAnalysis:
         if self.diag is not None:
             lines.append(format_diagnosis(self.diag))
         return "\n".join(lines)
+
+
+def _measured_sources(site: SiteConfig, sources: dict[str, str],
+                      hits: AxleHitMeasurement) -> dict[str, str]:
+    """The loads' sources with the speed the axle hits measured said as such: the vehicles
+    were placed on the hits' speed (and speed change), not the declared one."""
+    timed = {v.vehicle for v in hits.vehicles}
+    axles = {a.id for v in site.vehicles if v.id in timed for a in v.axles}
+    words = {"declared speed": "measured speed (axle hits)",
+             "speed profile": "measured speed profile (axle hits)"}
+    out = {}
+    for ident, src in sources.items():
+        if ident in axles:
+            load, _, position = src.rpartition(", ")
+            src = f"{load}, {words.get(position, position)}" if load else src
+        out[ident] = src
+    return out
 
 
 def analyse(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
@@ -75,6 +94,15 @@ def analyse(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
     if hits is not None:
         site = hits.site
     ident = identify_passage(site, t, channels, window=window)
+    if hits is not None:
+        ident = replace(ident, load_sources=_measured_sources(site, ident.load_sources,
+                                                              hits))
+        # W₀ ∝ the time the loads spend on the bridge: the measured timing's uncertainty
+        # enters EI one to one, beside the noise (independent, so in quadrature).
+        rel = hits.EI_rel_std(site.structure.length)
+        ident = replace(ident, EI_std=float(math.hypot(ident.EI_std, ident.EI * rel)),
+                        notes=[*ident.notes, (f"EI_std includes the axle hits' timing: "
+                               f"{rel:.2e} relative (the vehicles' speed over the bridge)")])
     diag, notes = None, ()
     if diagnose:
         from pipeline.loop.diagnose import diagnose as close_loop
@@ -84,5 +112,6 @@ def analyse(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
         note = budget_note(len(t))
         notes = (note,) if note else ()
         if not note:
-            diag = close_loop(site, t, channels, ident)
+            diag = close_loop(site, t, channels, ident,
+                              timing=hits.timing() if hits is not None else None)
     return PassageAnalysis(site, hits, ident, diag, notes)
