@@ -186,8 +186,8 @@ def test_the_site_file_declares_the_firing_convention_and_the_spacing_uncertaint
     assert [d.fires for d in site.axle_detectors] == ["at_or_after", "nearest"]
     assert site.vehicles[0].spacing_std == 0.1
     assert parse_site(campaign_site_toml()).vehicles[0].spacing_std == 0.05
-    with pytest.raises(ConfigError, match=r"site.toml: axle_detectors\[1\]\.fires: expected one "
-                                          r"of 'at_or_after', 'nearest'"):
+    with pytest.raises(ConfigError, match=r"site.toml: axle_detectors\[1\]\.fires: unknown fires "
+                                          r"'first' \(expected one of 'at_or_after', 'nearest'\)"):
         parse_site(text.replace('"nearest"', '"first"'), "site.toml")
     with pytest.raises(ConfigError, match=r"vehicles\[0\]\.spacing_std"):
         parse_site(text.replace('entry_time = 1.0\n', 'entry_time = 1.0\nspacing_std = -1\n'),
