@@ -56,7 +56,14 @@ import numpy as np
 from pipeline.core.site.config import SiteConfig
 from pipeline.identification.deck import spanning_gauges, width_weights
 from pipeline.identification.record import Identification
-from pipeline.loop.effects import GAIN_NOTE, Effect, EntryTime, gauge_lines, library
+from pipeline.loop.effects import (
+    GAIN_NOTE,
+    Effect,
+    EntryTime,
+    SpeedProfile,
+    gauge_lines,
+    library,
+)
 from pipeline.loop.fit import Coordinates, ModelFit, fit_model
 from pipeline.loop.forward import ForwardModel
 from pipeline.loop.model_state import ModelState
@@ -99,6 +106,7 @@ class Diagnosis:
     notes: list[str] = field(default_factory=list)
     passage: ForwardModel | None = None
     n_base: int = 0  # effects of the base model (the entry time placed from the response)
+    pair_bic: dict[str, float] = field(default_factory=dict)  # accepted as a pair: its ΔBIC
 
     def summary(self) -> str:
         """The diagnosis in words, as ``bridgeid identify`` prints it."""
@@ -131,9 +139,11 @@ class Diagnosis:
             if k < self.n_base:
                 base[e.name] = {"params": vals, "params_std": stds}
                 continue
+            crit = {"name": "BIC", "delta_bic": self.criteria[e.name], "threshold": DELTA_BIC}
+            if e.name in self.pair_bic:
+                crit["pair_delta_bic"] = self.pair_bic[e.name]
             effects.append({"name": e.name, "params": vals, "params_std": stds,
-                            "criterion": {"name": "BIC", "delta_bic": self.criteria[e.name],
-                                          "threshold": DELTA_BIC}})
+                            "criterion": crit})
         tried = [{"round": i + 1, "name": c.name, "tried": c.tried, "reason": c.reason,
                   "delta_bic": None if not math.isfinite(c.delta_bic) else c.delta_bic,
                   "EI": c.fit.EI if c.fit is not None else None}
@@ -190,18 +200,31 @@ def deck_lines(p: ForwardModel, state: ModelState, EI: float, EI_std: float) -> 
 
 def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
              ident: Identification, *, effects: list[Effect] | None = None,
-             passage: ForwardModel | None = None, entry_free: bool = False) -> Diagnosis:
+             passage: ForwardModel | None = None, entry_free: bool = False,
+             timing: dict[str, dict[str, float]] | None = None) -> Diagnosis:
     """Run the loop of the module docstring on one passage and its core identification.
 
     entry_free: the vehicles were placed from the response (no axle detector, no position
     channel timed them): their entry time is then a parameter of the base model
     (:class:`~pipeline.loop.effects.EntryTime`), so the time the data give for it is not
-    reported as a missing effect (a time lag common to every sensor)."""
+    reported as a missing effect (a time lag common to every sensor).
+    timing: the vehicles were timed by axle hits (:meth:`AxleHitMeasurement.timing`, per
+    vehicle the σ they leave on its entry time, s, and its time over the bridge, relative):
+    sampling leaves their speed and entry time uncertain by more than the response resolves,
+    so both are refined in the base model (:class:`~pipeline.loop.effects.EntryTime` and
+    :class:`~pipeline.loop.effects.SpeedProfile`, reported beside EI, never as effects), and
+    EI is that of the base fit when no effect is added."""
     p = passage or ForwardModel.build(site, t, channels, ident)
     p.meta["entry_free"] = bool(entry_free and site.vehicles
                                 and not any(p.positions_measured.values()))
     lib = library() if effects is None else list(effects)
     base_effects: tuple[Effect, ...] = (EntryTime(),) if p.meta["entry_free"] else ()
+    timed = bool(timing) and bool(site.vehicles) and not p.meta["entry_free"] and \
+        SpeedProfile().identifiable(p)[0]
+    if timed:
+        p.meta["entry_free"] = True  # a lag common to every sensor is the entry's refinement
+        p.meta["hit_timing"] = dict(timing)
+        base_effects = (EntryTime(), SpeedProfile())
     base = fit_model(p, base_effects)
     if site.pulses and not site.vehicles:
         # A pulse test: after the pulse the structure vibrates freely, which the quasi-static
@@ -214,6 +237,7 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
     current = base
     rounds: list[list[Candidate]] = []
     criteria: dict[str, float] = {}
+    pair_bic: dict[str, float] = {}  # effect → ΔBIC of the pair it was accepted in
     notes = [GAIN_NOTE]
     for e in lib:
         ok, why = e.identifiable(p)
@@ -253,9 +277,12 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
                 len(current.effects) - n_base + 2 <= MAX_EFFECTS:
             pair = _best_pair(p, current, good[:3])
             if pair is not None:
-                fit, _ = pair
-                criteria[fit.effects[-2].name] = current.bic - fit.bic
-                criteria[fit.effects[-1].name] = current.bic - fit.bic
+                fit, first, second = pair
+                # Each member's own ΔBIC: what it adds to the model with the other one; the
+                # pair's against the current model is the round's candidate.
+                criteria[first.name] = second.fit.bic - fit.bic
+                criteria[second.name] = first.fit.bic - fit.bic
+                pair_bic[first.name] = pair_bic[second.name] = current.bic - fit.bic
                 rounds.append([Candidate("+".join(fit.names[-2:]), True, "pair",
                                          current.bic - fit.bic, fit)])
                 current = fit
@@ -264,9 +291,11 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
     unexplained = bool(current.residuals.significant)
     shape = shape_of(p, current.state, current.residuals) if unexplained else None
     added = len(current.effects) > n_base
-    EI_after = current.EI if added else float(ident.EI)
+    # Vehicles timed by axle hits: the base fit's EI is on the refined timing.
+    refit = added or timed
+    EI_after = current.EI if refit else float(ident.EI)
     birge = math.sqrt(max(1.0, current.residuals.chi2 / current.residuals.dof))
-    EI_std = (current.EI_std if added else float(ident.EI_std)) * birge
+    EI_std = (current.EI_std if refit else float(ident.EI_std)) * birge
     if unexplained:
         spread = [abs(EI_after - ident.EI)] + [abs(s.EI - EI_after) for s in ident.per_sensor]
         EI_std = max(EI_std, max(spread), 0.01 * EI_after)
@@ -274,7 +303,7 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
                      "σ inflated to the spread of the estimates")
     return Diagnosis(float(ident.EI), float(ident.EI_std), float(EI_after), float(EI_std),
                      not unexplained, base, current, rounds, criteria, unexplained, shape, notes,
-                     p, n_base)
+                     p, n_base, pair_bic)
 
 
 def acceptance_problem(p: ForwardModel, fit: ModelFit, names: tuple[str, ...]) -> str:
@@ -330,6 +359,8 @@ def explains(current: ModelFit, fit: ModelFit) -> bool:
 
 
 def _best_pair(p: ForwardModel, current: ModelFit, top: list[Candidate]):
+    """The best pair of the top single candidates that passes the rules (module docstring,
+    step 5), as (fit, first candidate, second candidate), or None."""
     best = None
     for i in range(len(top)):
         for j in range(i + 1, len(top)):
@@ -343,9 +374,9 @@ def _best_pair(p: ForwardModel, current: ModelFit, top: list[Candidate]):
                 continue
             if not explains(current, fit):
                 continue
-            if best is None or fit.bic < best.bic:
-                best = fit
-    return None if best is None else (best, top)
+            if best is None or fit.bic < best[0].bic:
+                best = (fit, top[i], top[j])
+    return best
 
 
 def format_diagnosis(d: Diagnosis) -> str:
@@ -359,12 +390,18 @@ def format_diagnosis(d: Diagnosis) -> str:
              f"({rel:+.2%})" + ("" if d.EI_reliable else "  UNRELIABLE")]
     for e in js["effects"]:
         ps = ", ".join(f"{k} = {v:.4g}" for k, v in e["params"].items())
-        lines.append(f"  effect {e['name']} (ΔBIC {e['criterion']['delta_bic']:.1f}): {ps}")
+        pair = (f"; accepted as a pair, ΔBIC {e['criterion']['pair_delta_bic']:.1f}"
+                if "pair_delta_bic" in e["criterion"] else "")
+        lines.append(f"  effect {e['name']} (ΔBIC {e['criterion']['delta_bic']:.1f}{pair}): "
+                     f"{ps}")
     if not js["effects"]:
         lines.append("  no effect added")
     for name, b in js.get("base_params", {}).items():
         ps = ", ".join(f"{k} = {v:.4g} ± {b['params_std'][k]:.2g}" for k, v in b["params"].items())
-        lines.append(f"  base model {name} (placed from the response): {ps}")
+        timed = d.passage is not None and d.passage.meta.get("hit_timing")
+        how = "the axle hits' timing refined from the response" if timed else \
+            "placed from the response"
+        lines.append(f"  base model {name} ({how}): {ps}")
     for deck in d.deck_after():
         lines.append(f"  deck EI after the loop (gauge line at x = {deck['x']:g} m): "
                      f"{deck['EI']:.6e} ± {deck['EI_std']:.2e} N m²")

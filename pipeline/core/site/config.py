@@ -7,8 +7,11 @@ N/m, N m/rad, s, m/s.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+
+import numpy as np
 
 from pipeline.core.errors import ConfigError
 from pipeline.core.event_limits import MAX_SPEED_MS
@@ -30,6 +33,9 @@ from pipeline.core.site.table import (  # noqa: F401 - the limits are part of th
 from pipeline.core.site.transport import ZenohSettings, parse_zenoh
 from pipeline.core.text import id_error
 
+DETECTOR_FIRES = ("at_or_after", "nearest")
+SPACING_STD = 0.05  # m: a tape or a weighing sheet's axle spacing, tyres not points
+
 
 @dataclass(frozen=True)
 class Axle:
@@ -46,6 +52,8 @@ class Vehicle:
     lateral_factor: float  # η, share of the load carried by the modelled girder
     axles: tuple[Axle, ...]
     y: float | None = None  # m across the deck: the lane the vehicle used
+    spacing_std: float = SPACING_STD  # m, standard uncertainty of each declared axle offset
+    acceleration: float = 0.0  # m/s², a linear speed change (measured by axle hits, never declared)
 
     @property
     def total_load(self) -> float:
@@ -54,6 +62,26 @@ class Vehicle:
     @property
     def length(self) -> float:
         return max(a.offset for a in self.axles)
+
+    def position(self, t):
+        """Front-axle position (m) at times t (s): x = v (t − t₀) + ½ a (t − t₀)², held where
+        a deceleration would stop the vehicle (it does not reverse)."""
+        tau = t - self.entry_time
+        if self.acceleration == 0.0:
+            return self.speed * tau
+        a = self.acceleration
+        if a < 0:
+            tau = np.minimum(tau, self.speed / -a)
+        return self.speed * tau + 0.5 * a * tau**2
+
+    def time_at(self, x: float) -> float:
+        """Time (s) the front axle reaches x (m), inf if a deceleration stops it before."""
+        if self.acceleration == 0.0:
+            return self.entry_time + x / self.speed
+        disc = self.speed**2 + 2.0 * self.acceleration * x
+        if disc < 0:
+            return math.inf
+        return self.entry_time + 2.0 * x / (self.speed + math.sqrt(disc))
 
 
 @dataclass(frozen=True)
@@ -71,6 +99,7 @@ class AxleDetector:
 
     id: str
     x: float
+    fires: str = "at_or_after"  # "at_or_after" (a threshold trigger) | "nearest" sample
 
 
 @dataclass(frozen=True)
@@ -300,6 +329,9 @@ VEHICLE = declare(
         doc="η, the share of the load carried by the modelled girder"),
     Key("y", NUM, None, "m", doc="the lane: position across the deck"),
     Key("axles", list, doc="the axles ([[vehicles.axles]]), 1 to 64"),
+    Key("spacing_std", NUM, SPACING_STD, "m", range=(0.0, 5.0), nonneg=True,
+        doc="standard uncertainty of each declared axle offset (a tape, a weighing sheet); "
+        "axle hits within it win"),
     array=True,
 )
 AXLE = declare(
@@ -321,6 +353,9 @@ AXLE_DETECTOR = declare(
     "axle_detectors", "An axle detector (pressure tube, piezo strip).",
     Key("id", (str, int), doc="the detector number as the axle events carry it"),
     Key("x", NUM, unit="m", doc="position (negative: before the bridge), ≤ the bridge end"),
+    Key("fires", str, DETECTOR_FIRES[0], choices=DETECTOR_FIRES,
+        doc="the sample a hit is stamped on: the first at or after the axle (a threshold "
+        "trigger), or the nearest"),
     array=True,
 )
 
@@ -501,6 +536,7 @@ def _vehicles(top: Table, ids: _Ids, width: float | None) -> tuple[Vehicle, ...]
         entry = t.get("entry_time")
         eta = t.get("lateral_factor")
         y = _across(t, width)
+        spacing_std = t.get("spacing_std")
         axles = []
         for a in _at_most(t, "axles", MAX_AXLES, required=True):
             aid = a.get("id")
@@ -513,7 +549,7 @@ def _vehicles(top: Table, ids: _Ids, width: float | None) -> tuple[Vehicle, ...]
             t.fail(t.key("axles"), "a vehicle needs at least one axle")
         t.done()
         vehicles.append(Vehicle(id=vid, speed=speed, entry_time=entry, lateral_factor=eta,
-                                axles=tuple(axles), y=y))
+                                axles=tuple(axles), y=y, spacing_std=spacing_std))
     return tuple(vehicles)
 
 
@@ -554,8 +590,9 @@ def _axle_detectors(top: Table, ends: list[float]) -> tuple[AxleDetector, ...]:
         x = t.get("x")
         if x > ends[-1]:
             t.fail(t.key("x"), f"an axle detector must lie before the bridge end ({ends[-1]} m)")
+        fires = t.get("fires")
         t.done()
-        detectors.append(AxleDetector(id=str(det_id), x=x))
+        detectors.append(AxleDetector(id=str(det_id), x=x, fires=fires))
     if len({d.id for d in detectors}) != len(detectors):
         top.fail("axle_detectors", "duplicate detector id")
     return tuple(detectors)
