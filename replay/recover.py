@@ -19,11 +19,20 @@ import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import make_reader
-from mcap.data_stream import ReadDataStream
-from mcap.records import (Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata,
-                          Schema)
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    Schema,
+)
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
@@ -277,7 +286,7 @@ class _Copy:
         that end (the data decompress by their own frame, so its records are intact)."""
         try:
             records = breakup_chunk(chunk, validate_crc=True)
-        except Exception as exc:  # noqa: BLE001 - any codec's error: this chunk is damaged
+        except Exception as exc:
             # A chunk labelled lz4 that holds zstd makes lz4 raise a bare RuntimeError; whatever
             # the codec raises, the chunk is reported by its offset and skipped.
             raise _Unreadable(f"chunk at byte offset {self.good_end} (compression "

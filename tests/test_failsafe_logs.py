@@ -24,8 +24,12 @@ from reliability_harness import SHORT_SPAN
 
 from pipeline.app.cli import main as cli_main
 from pipeline.core.block import SampleBlock
-from pipeline.service.recorder import (CONFIG_ATTACHMENT, METADATA_NAME, LoggingSettings,
-                                       McapRecorder)
+from pipeline.service.recorder import (
+    CONFIG_ATTACHMENT,
+    METADATA_NAME,
+    LoggingSettings,
+    McapRecorder,
+)
 from replay.recover import exit_status, recover
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -211,7 +211,7 @@ NAMES = ["site file is a FIFO", "site file -> /dev/zero", "site file is a direct
 
 @pytest.mark.parametrize("name", NAMES)
 def test_round_two_probe(outcomes, name):
-    (_, argv, rc, needle), r = outcomes[name]
+    (_, _argv, rc, needle), r = outcomes[name]
     err = r["err"]
     assert "Traceback" not in err, (name, err[-1500:])
     assert r["rc"] == rc, (name, r["rc"], err[-1500:])

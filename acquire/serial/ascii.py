@@ -24,8 +24,12 @@ import re
 from collections.abc import Mapping
 
 from acquire.serial.protocols import Conversion, Parser, ParseResult, Reject
-from pipeline.core.site.serial_formats import (MAX_ASCII_LINE, AsciiFormat, number_pattern,
-                                               record_end)
+from pipeline.core.site.serial_formats import (
+    MAX_ASCII_LINE,
+    AsciiFormat,
+    number_pattern,
+    record_end,
+)
 
 _NONFIN = re.compile(rb"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 _MAX_T_S = 2.0**62 / 1e6  # a device time beyond this does not fit int64 µs

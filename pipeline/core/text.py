@@ -43,4 +43,4 @@ def id_error(ident: str) -> str:
     site file gives for a character a terminal would not show as itself."""
     bad = unsafe_char(ident)
     return (f"must be printable text without control, format or bidirectional characters; "
-            f"{ascii(ident)} holds {bad}" if bad else "")
+            f"{ident!a} holds {bad}" if bad else "")
