@@ -21,10 +21,23 @@ from pipeline.loop.diagnose import Diagnosis
 
 @dataclass(frozen=True)
 class PassageAnalysis:
-    """The analysis of one record: ``site`` with the vehicles as measured (the declared site
-    without ``h:`` columns), the hit measurement, the identification and the diagnosis (None
-    when the loop was not closed); notes: why the loop was not run on a long record
-    (:mod:`pipeline.loop.record_budget`)."""
+    """The analysis of one record, as returned by :func:`analyse`.
+
+    Attributes
+    ----------
+    site : SiteConfig
+        The site with the vehicles as the axle hits measured them (the declared site when the
+        record has no ``h:`` columns).
+    hits : AxleHitMeasurement or None
+        The axle-hit measurement; None without ``h:`` columns.
+    ident : Identification
+        The identification (EI in N·m²).
+    diag : Diagnosis or None
+        The closed loop's diagnosis; None when the loop was not run.
+    notes : tuple of str
+        Why the loop was not run on a long record (:mod:`pipeline.loop.record_budget`);
+        empty otherwise.
+    """
 
     site: SiteConfig
     hits: AxleHitMeasurement | None
@@ -34,15 +47,24 @@ class PassageAnalysis:
 
     @property
     def EI(self) -> float:
-        """The passage's EI: after the loop when it was closed, else identified."""
+        """The passage's EI, N·m²: after the loop when it was closed, else as identified."""
         return self.diag.EI_after if self.diag is not None else self.ident.EI
 
     @property
     def EI_std(self) -> float:
+        """The standard uncertainty of :attr:`EI`, N·m²."""
         return self.diag.EI_std if self.diag is not None else self.ident.EI_std
 
     def to_json(self) -> dict:
-        """The identification's keys, the diagnosis's, and ``axle_hits`` (list or null)."""
+        """The JSON report.
+
+        Returns
+        -------
+        dict
+            The identification's keys, the diagnosis's (when the loop was closed),
+            ``axle_hits`` (a list, or None without hits), ``analysis_notes`` (list of str), and
+            ``findings`` with the axle hits' findings appended.
+        """
         out = self.ident.to_json()
         if self.diag is not None:
             out.update(self.diag.to_json())
@@ -53,7 +75,19 @@ class PassageAnalysis:
         return out
 
     def text(self, source: str = "") -> str:
-        """What ``bridgeid identify`` prints."""
+        """The text ``bridgeid identify`` prints.
+
+        Parameters
+        ----------
+        source : str
+            The record's name, shown in the heading.
+
+        Returns
+        -------
+        str
+            The identification summary, the axle hits' lines and findings, the notes, and the
+            diagnosis, one per line.
+        """
         from pipeline.app.summary import format_identification
         from pipeline.loop.diagnose import format_diagnosis
 
@@ -88,8 +122,43 @@ def _measured_sources(site: SiteConfig, sources: dict[str, str],
 def analyse(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
             window: Window | None = None, diagnose: bool = True,
             hit_times: dict[str, tuple[np.ndarray, float]] | None = None) -> PassageAnalysis:
-    """Measure the vehicles from axle hits (if any), identify, and close the loop;
-    ``hit_times``: a record's hits at their own edge times (``Record.hits``)."""
+    """Analyse one recorded passage: measure the vehicles from axle hits (if any), identify,
+    and close the loop.
+
+    When axle hits are present, ``EI_std`` also carries their timing uncertainty, added in
+    quadrature to the noise's.
+
+    Parameters
+    ----------
+    site : SiteConfig
+        The declared site.
+    t : numpy.ndarray
+        Sample times, s, strictly increasing.
+    channels : dict of str to numpy.ndarray
+        The record's columns on ``t`` (``w:`` in m, ``e:`` strain, ``F:`` in N, ``x:`` in m,
+        ``h:`` axle-detector flags).
+    window : Window, optional
+        The integration window, s; default: found in the data
+        (:func:`pipeline.identification.window.find_window`).
+    diagnose : bool
+        Close the loop (:func:`pipeline.loop.diagnose.diagnose`); it is skipped, with a note,
+        for a record over the loop's sample budget.
+    hit_times : dict of str to (numpy.ndarray, float), optional
+        Per ``h:`` channel, the hits' arrival times (s, on ``t``) and the detector's own
+        sample interval (s), for detectors recorded on a finer grid (``Record.hits``).
+
+    Returns
+    -------
+    PassageAnalysis
+
+    Raises
+    ------
+    DataError
+        Axle hits that do not match the declared detectors or vehicles, or a record the
+        identification cannot use (see :func:`identify_passage`).
+    IdentifiabilityError
+        The declared parameters cannot be identified from the record.
+    """
     hits = measure_vehicles(site, t, channels, hit_times)
     if hits is not None:
         site = hits.site

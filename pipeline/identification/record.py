@@ -54,6 +54,28 @@ MODAL_TERMS = (1, 2, 4, 6, 10, 20, 50)
 
 @dataclass(frozen=True)
 class SensorResult:
+    """One sensor's share of an identification.
+
+    Attributes
+    ----------
+    id : str
+        The sensor's id in the site file.
+    x : float
+        The sensor's position, m.
+    quantity : str
+        What it measures (displacement or strain).
+    channel : str
+        The record's column it was read from (``w:…`` or ``e:…``).
+    W0, W0_std : float
+        The response integral ∫w dt, m·s (displacement), or ∫ε dt, s (strain), and its
+        standard uncertainty including the sensor's calibration.
+    A, A_std : float
+        The same integral predicted for EI = 1 N·m² (N·m² · m·s, or N·m² · s), and its
+        standard uncertainty from the loads.
+    EI, EI_std : float
+        This sensor's own EI = A / W₀, N·m², and its standard uncertainty.
+    """
+
     id: str
     x: float
     quantity: str
@@ -68,9 +90,45 @@ class SensorResult:
 
 @dataclass(frozen=True)
 class Identification:
-    """The result of one identification (SI units). ``params`` holds every fitted parameter with
-    its standard uncertainty; ``EI`` is the reference EI (the design EI's scale factor applied
-    to the whole structure, or the first EI group)."""
+    """The result of one identification, as returned by :func:`identify_passage` (SI units).
+
+    Attributes
+    ----------
+    EI, EI_std : float
+        The reference EI, N·m² (the design EI's scale factor applied to the whole structure,
+        or the first EI group), and its standard uncertainty.
+    method : str
+        How it was estimated (closed-form static substitute, or FE least squares with the
+        parameters' names).
+    window : Window
+        The integration window, s.
+    per_sensor : list of SensorResult
+        Every response channel's integral and own EI.
+    modal_series : dict of int to float
+        EI, N·m², from the modal series cut after N modes (empty when not computed).
+    params : dict of str to (float, float, str)
+        Every fitted parameter: (value, standard uncertainty, unit).
+    chi2 : float
+        The weighted least squares' χ².
+    dof : int
+        Its degrees of freedom.
+    notes : list of str
+        What the identification did that the reader should know.
+    load_sources : dict of str to str
+        Per axle or pulse id, where its load and position came from.
+    f1_hz : float
+        The FE model's fundamental frequency used to place the window, Hz.
+    findings : list of Finding
+        Declared versus measured quantities.
+    warnings : list of str
+        Implausible results; empty when plausible.
+    deck : list of DeckLine
+        Gauge lines across the width (empty without).
+    bias_correction : float
+        N·m², included in EI: the second-order correction of 1/c's convexity bias.
+    EI_std_calibration : float
+        N·m², included in EI_std: its share from the sensors' calibration.
+    """
 
     EI: float
     EI_std: float
@@ -97,8 +155,16 @@ class Identification:
     EI_std_calibration: float = 0.0
 
     def to_json(self) -> dict:
-        """The JSON report: EI, EI_std, method, window, per_sensor, modal_series, …, warnings
-        (a list of strings, empty when the result is plausible)."""
+        """The JSON report.
+
+        Returns
+        -------
+        dict
+            EI, EI_std (N·m², with ``EI_unit``), method, window (s), per_sensor,
+            modal_series, params, chi2, dof, f1_hz, load_sources, notes, findings, warnings
+            (a list of str, empty when the result is plausible), and ``deck`` when there
+            are gauge lines.
+        """
         return {
             "EI": self.EI,
             "EI_std": self.EI_std,
@@ -129,8 +195,19 @@ _MODES: dict[tuple[int, int], tuple] = {}
 
 
 def cached_modes(beam, n_modes: int):
-    """eigenmodes(beam, n_modes), remembered for the (cached, immutable) beams of a site: the
-    live pipeline identifies passage after passage on the same model."""
+    """``eigenmodes(beam, n_modes)``, remembered per beam object (the site's beams are cached
+    and immutable).
+
+    Parameters
+    ----------
+    beam : Beam
+    n_modes : int
+
+    Returns
+    -------
+    Modes
+        As :func:`pipeline.structure.beam.eigenmodes` returns them.
+    """
     key = (id(beam), n_modes)
     hit = _MODES.get(key)
     if hit is None or hit[0] is not beam:
@@ -142,7 +219,19 @@ def cached_modes(beam, n_modes: int):
 
 
 def fundamental_frequency(site: SiteConfig, EI: float) -> float:
-    """f₁ (Hz) of the FE model at the given EI."""
+    """The FE model's fundamental frequency.
+
+    Parameters
+    ----------
+    site : SiteConfig
+    EI : float
+        The reference stiffness, N·m².
+
+    Returns
+    -------
+    float
+        f₁, Hz.
+    """
     return float(cached_modes(site_beam(site, EI), 1).frequencies_hz[0])
 
 
@@ -198,10 +287,40 @@ def _records_reversed(beam, lines, responses, channels, quiet) -> list[bool]:
 def identify_passage(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray], *,
                      window: Window | None = None,
                      modal_terms: tuple[int, ...] = MODAL_TERMS) -> Identification:
-    """Identify the site's parameters from one passage (or pulse test) recorded as (t, channels).
+    """Identify the site's parameters from one passage (or pulse test) recorded as
+    (t, channels).
 
-    t: s, strictly increasing; channels: ``w:``/``e:`` responses, optional ``F:`` loads and
-    ``x:`` positions. window: integration window; default :func:`find_window`.
+    EI = A / W₀ per sensor, combined over sensors by weighted least squares
+    (docs/method.md §3.2, §5.4), or the FE least squares over ``identify.parameters`` (§4).
+
+    Parameters
+    ----------
+    site : SiteConfig
+        The site: structure, sensors, vehicles or pulses, identification settings.
+    t : numpy.ndarray
+        Sample times, s, strictly increasing.
+    channels : dict of str to numpy.ndarray
+        Columns on ``t``: ``w:`` displacements (m) and/or ``e:`` strains, optional ``F:``
+        loads (N) and ``x:`` positions (m).
+    window : Window, optional
+        The integration window, s; default: found in the data
+        (:func:`pipeline.identification.window.find_window`).
+    modal_terms : tuple of int
+        The numbers of modes at which to cut the modal-series comparison; ``()`` for none.
+
+    Returns
+    -------
+    Identification
+
+    Raises
+    ------
+    DataError
+        A sample beyond its physical limit, no response channel of a configured sensor,
+        nothing loading the structure, too few quiet samples before the window, or a
+        declared vehicle on the structure outside the window.
+    IdentifiabilityError
+        The response integrals do not show the load (flat, noise only, the wrong sign, an
+        implausible EI), or ``identify.parameters`` has no EI parameter.
     """
     t = np.asarray(t, dtype=float)
     notes: list[str] = []
@@ -332,14 +451,45 @@ def _sensor_result(sen, name: str, ci: ChannelIntegral, a: float, a_sd: float,
 
 
 def beam_with_design_scale(beam, site: SiteConfig):
-    """The relative beam rescaled to the design EI, so fitted EIs start at the design value."""
+    """The relative beam rescaled to the design EI, so fitted EIs start at the design value.
+
+    Parameters
+    ----------
+    beam : Beam
+        The beam at relative stiffness (EI = 1 × the design ratios).
+    site : SiteConfig
+
+    Returns
+    -------
+    Beam
+        The same beam with EI scaled by ``site.structure.EI_design`` (N·m²; 1 when none).
+    """
     return beam.with_EI(beam.EI * (site.structure.EI_design or 1.0))
 
 
 def modal_series(beam, sensors, loads: LoadIntegral, W, W_std, A_std,
                  modal_terms) -> dict[int, float]:
-    """EI from the seed's modal series (eq. 18) cut after N modes, combined over sensors as the
-    exact estimate is, for comparison with the exact influence-line result."""
+    """EI from the seed's modal series (eq. 18) cut after N modes, combined over sensors as
+    the exact estimate is, for comparison with the exact influence-line result.
+
+    Parameters
+    ----------
+    beam : Beam
+        The relative beam (EI = 1 × the design ratios).
+    sensors : list of Sensor
+    loads : LoadIntegral
+        The nodal load integrals R₀ (N·s, N·m·s on rotations) and corrections.
+    W, W_std, A_std : numpy.ndarray
+        Per sensor: response integral (m·s or s), its σ, and the σ of the predicted
+        integral A.
+    modal_terms : iterable of int
+        Numbers of modes N.
+
+    Returns
+    -------
+    dict of int to float
+        N → EI, N·m², for every N not above the beam's number of modes.
+    """
     n_max = max(modal_terms)
     modes = cached_modes(beam, n_max)
     Q, meta = sensor_load_vectors(beam, sensors)

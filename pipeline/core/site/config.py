@@ -39,6 +39,8 @@ SPACING_STD = 0.05  # m: a tape or a weighing sheet's axle spacing, tyres not po
 
 @dataclass(frozen=True)
 class Axle:
+    """One axle of a vehicle: its static load (N) and its offset behind the front axle (m)."""
+
     id: str
     load: float  # N, static axle load
     offset: float  # m behind the front axle
@@ -46,6 +48,12 @@ class Axle:
 
 @dataclass(frozen=True)
 class Vehicle:
+    """A vehicle crossing the structure, front axle at x = 0 at ``entry_time``.
+
+    Units: speed m/s, entry_time s, acceleration m/s², y and spacing_std m; lateral_factor η
+    (dimensionless) is the share of the load carried by the modelled girder.
+    """
+
     id: str
     speed: float  # m/s, declared
     entry_time: float  # s, front axle at x = 0
@@ -57,15 +65,28 @@ class Vehicle:
 
     @property
     def total_load(self) -> float:
+        """The sum of the axles' static loads, N."""
         return sum(a.load for a in self.axles)
 
     @property
     def length(self) -> float:
+        """The rear axle's offset behind the front axle, m."""
         return max(a.offset for a in self.axles)
 
     def position(self, t):
-        """Front-axle position (m) at times t (s): x = v (t − t₀) + ½ a (t − t₀)², held where
-        a deceleration would stop the vehicle (it does not reverse)."""
+        """The front axle's position: x = v (t − t₀) + ½ a (t − t₀)², held where a
+        deceleration would stop the vehicle (it does not reverse).
+
+        Parameters
+        ----------
+        t : float or numpy.ndarray
+            Times, s.
+
+        Returns
+        -------
+        float or numpy.ndarray
+            x, m (negative before the entry).
+        """
         tau = t - self.entry_time
         if self.acceleration == 0.0:
             return self.speed * tau
@@ -75,7 +96,18 @@ class Vehicle:
         return self.speed * tau + 0.5 * a * tau**2
 
     def time_at(self, x: float) -> float:
-        """Time (s) the front axle reaches x (m), inf if a deceleration stops it before."""
+        """The time the front axle reaches a position.
+
+        Parameters
+        ----------
+        x : float
+            Position, m.
+
+        Returns
+        -------
+        float
+            Time, s; ``math.inf`` if a deceleration stops the vehicle before x.
+        """
         if self.acceleration == 0.0:
             return self.entry_time + x / self.speed
         disc = self.speed**2 + 2.0 * self.acceleration * x
@@ -86,6 +118,9 @@ class Vehicle:
 
 @dataclass(frozen=True)
 class Pulse:
+    """A force pulse (hammer, drop weight) at x (m), measured on the force channel
+    ``channel`` (``F:<name>``, N)."""
+
     id: str
     x: float  # m
     channel: str  # e.g. "F:hammer"
@@ -113,6 +148,12 @@ class Segment:
 
 @dataclass(frozen=True)
 class Structure:
+    """The beam model of the structure.
+
+    Units: spans m, mass_per_length kg/m, EI_design N·m² (None: not given), width m (None:
+    not given); damping_ratio ζ (dimensionless); elements_per_span is the FE mesh's density.
+    """
+
     spans: tuple[float, ...]
     mass_per_length: float
     EI_design: float | None
@@ -124,10 +165,12 @@ class Structure:
 
     @property
     def length(self) -> float:
+        """The total length, m."""
         return float(sum(self.spans))
 
     @property
     def span_ends(self) -> list[float]:
+        """The supports' x along the spans, m: 0, then each span's end."""
         out = [0.0]
         for s in self.spans:
             out.append(out[-1] + s)
@@ -173,6 +216,12 @@ class SensorSpec:
 
 @dataclass(frozen=True, kw_only=True)
 class SiteConfig:
+    """A validated site file (:func:`load_site`, :func:`parse_site`), SI units throughout.
+
+    ``path`` is the file the text stands for (errors name it); ``text`` is that text as read;
+    every other field is one section of the file.
+    """
+
     path: str
     name: str
     structure: Structure
@@ -192,6 +241,13 @@ class SiteConfig:
     notes: tuple[str, ...] = field(default=(), compare=False)
 
     def sensor(self, sensor_id: str) -> SensorSpec:
+        """The sensor with this id.
+
+        Raises
+        ------
+        ConfigError
+            No sensor has this id.
+        """
         for s in self.sensors:
             if s.id == sensor_id:
                 return s
@@ -361,9 +417,28 @@ AXLE_DETECTOR = declare(
 
 
 def parse_site(text: str, where: str = "<site config>", *, check_files: bool = True) -> SiteConfig:
-    """Validate a site TOML text, every section of it; ``where`` names it in errors.
-    check_files: files the site names (DBC, TLS, passwords) must exist; off for a site file
-    stored in a log, which is read back on machines that do not hold them."""
+    """Validate a site TOML text, every section of it.
+
+    Parameters
+    ----------
+    text : str
+        The TOML text.
+    where : str
+        The file the text stands for: errors name it, and ``SiteConfig.path`` holds it.
+    check_files : bool
+        Require the files the site names (DBC, TLS, passwords) to exist; off for a site file
+        stored in a log, which is read back on machines that do not hold them.
+
+    Returns
+    -------
+    SiteConfig
+        With ``notes``: the quantities written with a unit and read in SI.
+
+    Raises
+    ------
+    ConfigError
+        The text is not TOML, or a key is unknown, missing, of the wrong type or out of range.
+    """
     raw = read_toml(text, where)
     with collect_notes() as notes:
         site = _parse(raw, text, where, check_files)
