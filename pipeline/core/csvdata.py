@@ -31,12 +31,45 @@ __all__ = ["PREFIXES", "Record", "read_csv", "write_csv"]
 
 
 def read_csv(path: str | Path, settings: ImportSettings | None = None) -> Record:
-    """Read and validate a CSV record; ``settings``: the site's ``[import]`` (column mapping)."""
+    """Read and validate a CSV record, bridgeid's own format or a DAQ export.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV file.
+    settings : ImportSettings, optional
+        The site's ``[import]``: column mapping, units, time column and format.
+
+    Returns
+    -------
+    Record
+        ``t`` (s), ``channels`` (SI units), ``notes`` (what was read and how).
+
+    Raises
+    ------
+    DataError
+        An empty, unreadable or too large file, or a value that is not a finite plain
+        decimal (naming the file, line and column).
+    ConfigError
+        An ``[import]`` setting the file does not fit.
+    """
     return read_record(path, settings)
 
 
 def write_csv(path: str | Path, t: np.ndarray, channels: dict[str, np.ndarray]) -> None:
-    """Write a record in bridgeid's own format (full float precision)."""
+    """Write a record in bridgeid's own format, every value to full float precision (17
+    significant digits).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write (replaced if it exists).
+    t : numpy.ndarray
+        Sample times, s.
+    channels : dict of str to numpy.ndarray
+        Columns on ``t``, named and in the units of the module's format (``w:`` m, ``F:`` N,
+        ...), written in the dict's order after ``t``.
+    """
     names = list(channels)
     data = np.column_stack([t] + [channels[n] for n in names])
     with Path(path).open("w", newline="", encoding="utf-8") as fh:

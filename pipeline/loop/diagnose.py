@@ -23,10 +23,7 @@ Procedure, on the stacked residual vector of :mod:`pipeline.loop.residuals`:
 5. Add the best candidate only when ΔBIC = BIC(current) − BIC(candidate) > ``DELTA_BIC``
    (10: "very strong evidence" on the Kass–Raftery scale) and it is the missing effect, not a
    part-fit: either its residual is no longer significant, or it removes at least
-   ``MIN_SHARE`` of the excess χ² − dof. Measured: every library effect, injected alone,
-   removes 100 % of it (2 seeds each); on an out-of-library sensor gain step the best wrong
-   candidates removed 64–67 %, and were added one after the other before this rule. When no
-   single candidate qualifies but the residual is significant, the pairs of the three best
+   ``MIN_SHARE`` of the excess χ² − dof. When no single candidate qualifies but the residual is significant, the pairs of the three best
    singles are tried (the pair must beat the current model by ``DELTA_BIC``, each single by
    ``DELTA_BIC`` too, and pass the same share rule).
 6. Repeat until nothing significant is left, at most ``MAX_EFFECTS`` effects (the guard against
@@ -90,7 +87,39 @@ class Candidate:
 
 @dataclass
 class Diagnosis:
-    """The closed-loop result of one passage."""
+    """The closed-loop result of one passage, as returned by :func:`diagnose`.
+
+    Attributes
+    ----------
+    EI_before, EI_before_std : float
+        The core identification's EI and σ, N·m².
+    EI_after : float
+        The final model's EI, N·m² (the core's when no effect was added and the vehicles
+        were not timed by axle hits).
+    EI_std : float
+        Its σ, N·m²: the fit σ times the Birge ratio, raised to the spread of the estimates
+        when unexplained.
+    EI_reliable : bool
+        False when the residual stays unexplained.
+    base, final : ModelFit
+        The base model's fit and the final model's.
+    rounds : list of list of Candidate
+        Every candidate tried, round by round.
+    criteria : dict of str to float
+        Per added effect, its ΔBIC.
+    unexplained : bool
+        The final residual is still significant (χ² test at level 10⁻³).
+    unexplained_shape : dict or None
+        The unexplained residual's size and shape; None when explained.
+    notes : list of str
+        What was not identifiable, not accepted, or inflated, and why.
+    passage : ForwardModel or None
+        The forward model the loop fitted.
+    n_base : int
+        The number of effects in the base model (the entry time, the speed profile).
+    pair_bic : dict of str to float
+        Per effect accepted as one of a pair, the pair's ΔBIC.
+    """
 
     EI_before: float
     EI_before_std: float
@@ -109,7 +138,8 @@ class Diagnosis:
     pair_bic: dict[str, float] = field(default_factory=dict)  # accepted as a pair: its ΔBIC
 
     def summary(self) -> str:
-        """The diagnosis in words, as ``bridgeid identify`` prints it."""
+        """The diagnosis in words, as ``bridgeid identify`` prints it
+        (:func:`format_diagnosis`)."""
         return format_diagnosis(self)
 
     @property
@@ -118,14 +148,29 @@ class Diagnosis:
         return self.final.names[self.n_base:]
 
     def deck_after(self) -> list[dict]:
-        """The deck's EI after the loop, per gauge line across the width
-        (:func:`deck_lines`); empty without effect load_distribution or a spanning line."""
+        """The deck's EI after the loop, per gauge line across the width.
+
+        Returns
+        -------
+        list of dict
+            As :func:`deck_lines` (EI and EI_std in N·m², x in m); empty without effect
+            load_distribution, a spanning line, or a forward model.
+        """
         if self.passage is None:
             return []
         return deck_lines(self.passage, self.final.state, self.EI_after, self.EI_std)
 
     def to_json(self) -> dict:
-        """The closed-loop keys of the JSON report, to merge into Identification.to_json()."""
+        """The closed-loop keys of the JSON report.
+
+        Returns
+        -------
+        dict
+            To merge into :meth:`Identification.to_json`: EI (the final model's, N·m²),
+            EI_before, EI_after, EI_std, EI_reliable, the residuals before and after
+            (normalised RMS), the effects added with their parameters and ΔBIC, unexplained,
+            and ``diagnosis`` (criterion, candidates, notes, frequencies in Hz).
+        """
         p = self.passage
         effects, base = [], {}
         off = 1
@@ -176,10 +221,26 @@ class Diagnosis:
 
 
 def deck_lines(p: ForwardModel, state: ModelState, EI: float, EI_std: float) -> list[dict]:
-    """The deck's EI per gauge line across the width: with the shares c_i of effect
-    load_distribution (geometric mean 1 per line) EI is that of the line's geometric-mean
-    share, and the width mean Σ q_i c_i (docs/method.md §3.8) turns it into the deck's,
-    EI_deck = EI / Σ q_i c_i. Empty without shares or without a line that spans the width."""
+    """The deck's EI per gauge line across the width, EI_deck = EI / Σ q_i c_i
+    (docs/method.md §3.8).
+
+    With the shares c_i of effect load_distribution (geometric mean 1 per line), EI is that
+    of the line's geometric-mean share, and the width mean Σ q_i c_i turns it into the deck's.
+
+    Parameters
+    ----------
+    p : ForwardModel
+    state : ModelState
+        The fitted model's state (its ``share``: the c_i).
+    EI, EI_std : float
+        The fitted EI and σ, N·m².
+
+    Returns
+    -------
+    list of dict
+        Per spanning gauge line: ``x`` (m), ``sensors``, ``EI`` and ``EI_std`` (N·m²) and
+        ``shares``. Empty without shares, a deck width, or a line that spans the width.
+    """
     width = p.site.structure.width
     if width is None or state.share is None:
         return []
@@ -202,18 +263,38 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
              ident: Identification, *, effects: list[Effect] | None = None,
              passage: ForwardModel | None = None, entry_free: bool = False,
              timing: dict[str, dict[str, float]] | None = None) -> Diagnosis:
-    """Run the loop of the module docstring on one passage and its core identification.
+    """Close the loop on one passage: trace the residual of its core identification to the
+    effect the model lacks (the procedure of the module docstring, docs/method.md §7.4).
 
-    entry_free: the vehicles were placed from the response (no axle detector, no position
-    channel timed them): their entry time is then a parameter of the base model
-    (:class:`~pipeline.loop.effects.EntryTime`), so the time the data give for it is not
-    reported as a missing effect (a time lag common to every sensor).
-    timing: the vehicles were timed by axle hits (:meth:`AxleHitMeasurement.timing`, per
-    vehicle the σ they leave on its entry time, s, and its time over the bridge, relative):
-    sampling leaves their speed and entry time uncertain by more than the response resolves,
-    so both are refined in the base model (:class:`~pipeline.loop.effects.EntryTime` and
-    :class:`~pipeline.loop.effects.SpeedProfile`, reported beside EI, never as effects), and
-    EI is that of the base fit when no effect is added."""
+    A pulse test (pulses, no vehicle) is not searched: EI and σ stay the identification's.
+
+    Parameters
+    ----------
+    site : SiteConfig
+    t : numpy.ndarray
+        Sample times, s.
+    channels : dict of str to numpy.ndarray
+        The record's columns on ``t`` (SI units).
+    ident : Identification
+        The core identification of this record.
+    effects : list of Effect, optional
+        The candidate effects; default: the whole library.
+    passage : ForwardModel, optional
+        A forward model already built for this record; default: built here.
+    entry_free : bool
+        The vehicles were placed from the response (no axle detector, no position channel
+        timed them): their entry time is then a parameter of the base model
+        (:class:`~pipeline.loop.effects.EntryTime`), not reported as a missing effect.
+    timing : dict of str to dict of str to float, optional
+        The vehicles were timed by axle hits (:meth:`AxleHitMeasurement.timing`: per vehicle,
+        ``entry_time_std`` in s and ``crossing_rel_std``, relative): their entry time and
+        speed profile are refined in the base model (reported beside EI, never as effects),
+        and EI is that of the base fit when no effect is added.
+
+    Returns
+    -------
+    Diagnosis
+    """
     p = passage or ForwardModel.build(site, t, channels, ident)
     p.meta["entry_free"] = bool(entry_free and site.vehicles
                                 and not any(p.positions_measured.values()))
@@ -307,8 +388,21 @@ def diagnose(site: SiteConfig, t: np.ndarray, channels: dict[str, np.ndarray],
 
 
 def acceptance_problem(p: ForwardModel, fit: ModelFit, names: tuple[str, ...]) -> str:
-    """Why the parameters of the effects ``names`` in ``fit`` are not identified (step 4 of
-    the module docstring), or "" when they are."""
+    """Why the parameters of some effects of a fit are not identified (step 4 of the module
+    docstring).
+
+    Parameters
+    ----------
+    p : ForwardModel
+    fit : ModelFit
+    names : tuple of str
+        The effects to check.
+
+    Returns
+    -------
+    str
+        The reason, or ``""`` when they are identified.
+    """
     m = Coordinates(p, fit.effects)
     lo, hi = m.bounds()
     su = fit.stds
@@ -344,7 +438,13 @@ def acceptance_problem(p: ForwardModel, fit: ModelFit, names: tuple[str, ...]) -
 
 
 def excess_share(current: ModelFit, fit: ModelFit) -> float:
-    """Share of the current excess χ² − dof that ``fit`` removes (1 when none is left)."""
+    """The share of the current model's excess χ² − dof that ``fit`` removes.
+
+    Returns
+    -------
+    float
+        (χ²_current − χ²_fit) / (χ²_current − dof_current); 1 when there is no excess.
+    """
     r0, r1 = current.residuals, fit.residuals
     excess = r0.chi2 - r0.dof
     if excess <= 0:
@@ -353,8 +453,14 @@ def excess_share(current: ModelFit, fit: ModelFit) -> float:
 
 
 def explains(current: ModelFit, fit: ModelFit) -> bool:
-    """The added effect(s) explain the misfit: nothing significant is left, or at least
-    MIN_SHARE of the excess χ² is gone."""
+    """Whether the effect(s) added in ``fit`` explain the current misfit.
+
+    Returns
+    -------
+    bool
+        True when ``fit`` leaves no significant residual, or removes at least ``MIN_SHARE``
+        of the current excess χ².
+    """
     return not fit.residuals.significant or excess_share(current, fit) >= MIN_SHARE
 
 
@@ -380,7 +486,18 @@ def _best_pair(p: ForwardModel, current: ModelFit, top: list[Candidate]):
 
 
 def format_diagnosis(d: Diagnosis) -> str:
-    """Plain-text summary for the terminal."""
+    """The diagnosis as plain text for the terminal.
+
+    Parameters
+    ----------
+    d : Diagnosis
+
+    Returns
+    -------
+    str
+        The residual before and after, EI before and after (N·m²), the effects added, the
+        base model's parameters, the deck's EI per gauge line, and an unexplained residual.
+    """
     js = d.to_json()
     rel = d.EI_after / d.EI_before - 1 if d.EI_before else float("nan")
     lines = ["closed loop:",

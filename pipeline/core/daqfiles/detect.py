@@ -31,13 +31,34 @@ _BY_SUFFIX = {".tdms": "tdms", ".mf4": "mdf", ".mdf": "mdf", ".dat": None, ".par
 
 
 def describe(fmt: str) -> str:
-    """A format's name as messages write it."""
+    """A format's name as messages write it.
+
+    Parameters
+    ----------
+    fmt : str
+        A key of :data:`BINARY` (or any other string, returned as given).
+
+    Returns
+    -------
+    str
+    """
     return _NAMES.get(fmt, fmt)
 
 
 def detect(head: bytes, path: str) -> str:
-    """The format of a file starting with ``head`` (at least 8 bytes): a key of
-    :data:`BINARY`, or ``"text"``.
+    """The format of a file, told by its first bytes.
+
+    Parameters
+    ----------
+    head : bytes
+        The file's first bytes (at least 8).
+    path : str
+        The file's name: its extension is checked against the bytes, and errors name it.
+
+    Returns
+    -------
+    str
+        A key of :data:`BINARY`, or ``"text"``.
 
     Raises
     ------
