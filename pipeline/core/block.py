@@ -33,15 +33,31 @@ class _Sampled:
 class SampleBlock(_Sampled):
     """Consecutive, uniformly sampled values of one channel.
 
-    channel: channel name as in the CSV header, e.g. ``"w:s4"`` (displacement, m),
-        ``"e:g1"`` (strain, 1), ``"F:T1a1"`` (force, N), ``"x:T1"`` (position, m).
-    start_ns: time of ``values[0]`` in integer nanoseconds.
-    rate_hz: sample rate in Hz.
-    values: float64 samples in SI units (after the device's scale and offset).
-    seq: block sequence number of this channel, starting at 0, +1 per block.
-    units: SI unit string (``"m"``, ``"N"``, ``"1"``).
-    source: id of the device that produced the block.
-    time_source: ``"device"`` when the protocol carries device time, ``"host"`` otherwise.
+    Attributes
+    ----------
+    channel : str
+        Channel name as in the CSV header, e.g. ``"w:s4"`` (displacement, m), ``"e:g1"``
+        (strain, 1), ``"F:T1a1"`` (force, N), ``"x:T1"`` (position, m).
+    start_ns : int
+        Time of ``values[0]``, integer ns.
+    rate_hz : float
+        Sample rate, Hz.
+    values : numpy.ndarray
+        float64 samples in SI units (after the device's scale and offset); other dtypes are
+        converted to float64, never truncated.
+    seq : int
+        Block sequence number of this channel, from 0, +1 per block.
+    units : str
+        SI unit string (``"m"``, ``"N"``, ``"1"``).
+    source : str
+        Id of the device that produced the block.
+    time_source : str
+        ``"device"`` when the protocol carries device time, ``"host"`` otherwise.
+
+    Raises
+    ------
+    ValueError
+        ``rate_hz`` is not > 0.
     """
 
     channel: str
@@ -69,7 +85,13 @@ class SampleBlock(_Sampled):
         return int(self.values.shape[0])
 
     def times(self) -> np.ndarray:
-        """Sample times in s (float64, epoch-relative)."""
+        """The sample times.
+
+        Returns
+        -------
+        numpy.ndarray
+            float64, s since the epoch of ``start_ns``.
+        """
         return self.start_ns * 1e-9 + np.arange(self.n) / self.rate_hz
 
 
@@ -77,11 +99,22 @@ class SampleBlock(_Sampled):
 class Event:
     """Something that happened at one instant: an axle detector hit, a fault, a rejected sample.
 
-    kind: e.g. ``"axle"``, ``"fault"``, ``"rejected"``, ``"gap"``, ``"passage_start"``.
-    time_ns: integer nanoseconds.
-    source: device or stage that raised it; channel: the channel concerned, if any.
-    data: small JSON-serialisable mapping (e.g. ``{"x": 0.0, "vehicle": "T1"}``);
-    raw: raw bytes that caused it (for rejected input), kept for the log.
+    Attributes
+    ----------
+    kind : str
+        E.g. ``"axle"``, ``"vehicle"``, ``"fault"``, ``"rejected"``, ``"gap"``,
+        ``"passage_start"``.
+    time_ns : int
+        When, integer ns.
+    source : str
+        The device or stage that raised it.
+    channel : str
+        The channel concerned, if any.
+    data : dict
+        A small JSON-serialisable mapping (e.g. ``{"x": 0.0, "vehicle": "T1"}``; a vehicle
+        event's ``entry_time_ns`` in integer ns and ``speed`` in m/s).
+    raw : bytes
+        The raw bytes that caused it (for rejected input), kept for the log.
     """
 
     kind: str
@@ -96,14 +129,32 @@ class Event:
 class FrameBlock(_Sampled):
     """Consecutive samples of several channels that share one clock (one device's frame).
 
-    source: id of the device; the frame's key on Zenoh and its MCAP topic (``/frame/<source>``).
-    start_ns: time of ``values[:, 0]`` in integer nanoseconds; rate_hz: sample rate in Hz.
-    channels: channel names (as in :class:`SampleBlock`), one per row of ``values``.
-    units: SI unit string per channel (same length as ``channels``).
-    values: float64 array of shape (len(channels), n), SI units; row k is ``channels[k]``.
-    seq: frame sequence number of this source, from 0, +1 per frame; it is every channel's block
-        seq too (:meth:`block`), so a frame and the per-channel blocks cut from it align alike.
-    time_source: ``"device"`` or ``"host"`` (as for SampleBlock).
+    Attributes
+    ----------
+    source : str
+        Id of the device; the frame's key on Zenoh and its MCAP topic (``/frame/<source>``).
+    start_ns : int
+        Time of ``values[:, 0]``, integer ns.
+    rate_hz : float
+        Sample rate, Hz.
+    channels : tuple of str
+        Channel names (as in :class:`SampleBlock`), one per row of ``values``.
+    units : tuple of str
+        SI unit string per channel (same length as ``channels``).
+    values : numpy.ndarray
+        float64 array of shape (len(channels), n), SI units; row k is ``channels[k]``.
+    seq : int
+        Frame sequence number of this source, from 0, +1 per frame; it is every channel's
+        block seq too (:meth:`block`), so a frame and the per-channel blocks cut from it
+        align alike.
+    time_source : str
+        ``"device"`` or ``"host"`` (as for SampleBlock).
+
+    Raises
+    ------
+    ValueError
+        ``values`` not of shape (len(channels), n), units not one per channel, duplicate
+        channel names, or ``rate_hz`` not > 0.
     """
 
     source: str
@@ -141,7 +192,18 @@ class FrameBlock(_Sampled):
         return int(self.values.shape[1])
 
     def block(self, k: int) -> SampleBlock:
-        """Row ``k`` as a SampleBlock (its values a view of the frame's row)."""
+        """Row ``k`` as a SampleBlock (its values a view of the frame's row).
+
+        Parameters
+        ----------
+        k : int
+            The row, ``0 <= k < len(channels)``.
+
+        Returns
+        -------
+        SampleBlock
+            With the frame's start, rate, seq, source and time source.
+        """
         return SampleBlock(self.channels[k], self.start_ns, self.rate_hz, self.values[k],
                            self.seq, self.units[k], self.source, self.time_source)
 
@@ -152,7 +214,26 @@ class FrameBlock(_Sampled):
     @classmethod
     def of_blocks(cls, source: str, blocks: list[SampleBlock], seq: int | None = None
                   ) -> FrameBlock:
-        """The frame of blocks that share start, rate and length (ValueError otherwise)."""
+        """The frame of blocks that share start, rate and length.
+
+        Parameters
+        ----------
+        source : str
+            The device's id.
+        blocks : list of SampleBlock
+            One per channel, in row order.
+        seq : int, optional
+            The frame's sequence number; default: the first block's.
+
+        Returns
+        -------
+        FrameBlock
+
+        Raises
+        ------
+        ValueError
+            No block, or blocks that differ in start (ns), rate (Hz) or length.
+        """
         if not blocks:
             raise ValueError(f"frame of {source!r}: no block")
         b0 = blocks[0]

@@ -65,7 +65,7 @@ class PassagePipeline:
     site : SiteConfig
         The bridge, its sensors and the declared vehicles.
     on_result : callable, optional
-        Called with each result dict (``stage`` "identify" or "diagnose", ``status``, ``EI``
+        Called with each result dict (``stage`` "identify" or "diagnosis", ``status``, ``EI``
         and ``EI_std`` in N·m², ...), in the thread that fed the block (or the diagnosis
         worker's, with ``diagnose_async``).
     channels : list of str, optional
@@ -128,9 +128,19 @@ class PassagePipeline:
 
     # -- inputs ------------------------------------------------------------------------------
     def feed_block(self, block: SampleBlock) -> None:
-        """Feed one block. A block the streaming stages refuse (another rate, non-finite values)
-        or that trips them never stops the pipeline: the passage in progress is reported
-        aborted with the reason, the stages restart from the next block (``counters.errors``)."""
+        """Feed one block of one channel.
+
+        A block the streaming stages refuse (another rate, non-finite values) or that trips
+        them never stops the pipeline: the passage in progress is reported aborted with the
+        reason and the stages restart from the next block (``counters.errors``,
+        :attr:`last_error`). A ``T:`` block joins the temperature mean; a block of a channel
+        not aligned is counted (``counters.ignored_blocks``) and ignored.
+
+        Parameters
+        ----------
+        block : SampleBlock
+            Samples of one channel, start time in integer ns, rate in Hz.
+        """
         c = self.counters
         if block.channel.startswith("T:") and block.n:
             self._add_temperature(block.channel, block.values)
@@ -142,8 +152,14 @@ class PassagePipeline:
 
     def feed_frame(self, frame: FrameBlock) -> None:
         """Feed one device's frame: the same as feeding each of its rows as a block (seq = the
-        frame's), done on the whole (channels, n) array when it continues the stream of every
-        aligned channel (:meth:`ChannelAligner.update_frame`)."""
+        frame's), done on the whole array at once when it continues the stream of every
+        aligned channel (:meth:`ChannelAligner.update_frame`).
+
+        Parameters
+        ----------
+        frame : FrameBlock
+            A (channels, n) array of samples, start time in integer ns, rate in Hz.
+        """
         c = self.counters
         plan = self._plans.get(frame.channels)
         if plan is None:
@@ -212,8 +228,20 @@ class PassagePipeline:
             self._assembler.add_axle(self._axle_of(ev))
 
     def feed_event(self, event: Event) -> None:
-        """Axle hits start a passage (they come before the vehicle enters); a vehicle event
-        (speed, entry time) sets the vehicle's timing and the earliest possible end."""
+        """Feed one event: axle hits start a passage (they come before the vehicle enters); a
+        vehicle event (speed, entry time) sets the vehicle's timing and the earliest possible
+        end. Other kinds are counted and ignored.
+
+        An event that fails :func:`~pipeline.core.event_limits.event_problem` (a time far from
+        the data clock, an impossible speed, ...) is rejected: counted
+        (``counters.rejected_events``), logged and kept in :attr:`last_error`.
+
+        Parameters
+        ----------
+        event : Event
+            ``kind`` ``"axle"`` (``time_ns``, integer ns) or ``"vehicle"`` (``data``:
+            ``entry_time_ns``, integer ns; ``speed``, m/s; optional ``vehicle`` id).
+        """
         self.counters.events += 1
         problem = event_problem(event, self._clock_ns)
         if problem is not None:
@@ -246,10 +274,13 @@ class PassagePipeline:
     # -- outputs -----------------------------------------------------------------------------
     @property
     def live_integrals(self) -> dict[str, float]:
+        """The running ∫y dt per channel of the passage in progress, in the channel's unit
+        times s (m·s for ``w:``); empty when idle."""
         return self._assembler.live_integrals()
 
     @property
     def active(self) -> bool:
+        """True while a passage is in progress (onset detected, not yet decayed)."""
         return self._assembler.active
 
     @property
@@ -296,7 +327,22 @@ class PassagePipeline:
                 <= w.end_ns]
 
     def passage_site(self, cp: CompletedPassage) -> SiteConfig:
-        """The site with its vehicles placed at this passage's entry time (s from cp.t0_ns)."""
+        """The site with its vehicles placed for this passage.
+
+        A matched vehicle event gives its vehicle's speed and entry time; without one the
+        vehicles keep their declared speeds and spacing in time, placed where the response
+        says they entered, else at the detected onset.
+
+        Parameters
+        ----------
+        cp : CompletedPassage
+
+        Returns
+        -------
+        SiteConfig
+            With each vehicle's ``entry_time`` in s from ``cp.t0_ns`` (the passage's sample 0)
+            and ``speed`` in m/s.
+        """
         if not self.site.vehicles:
             return self.site
         events = self._vehicle_events_of(cp)
@@ -322,17 +368,32 @@ class PassagePipeline:
         return replace(self.site, vehicles=tuple(vehicles))
 
     def entry_from_response(self, cp: CompletedPassage) -> bool:
-        """True when :meth:`passage_site` placed this passage's vehicles from the response:
-        no vehicle event (axle detectors) matched them."""
+        """Whether :meth:`passage_site` placed this passage's vehicles from the response.
+
+        Returns
+        -------
+        bool
+            True when the site declares vehicles and no vehicle event (axle detectors) lies
+            in the passage's window or one pre-window before it.
+        """
         return bool(self.site.vehicles) and not self._vehicle_events_of(cp)
 
     def incomplete_reason(self, cp: CompletedPassage) -> str:
-        """Why a detected passage cannot be a whole passage, or "" when it can.
+        """Why a detected passage cannot be a whole passage.
 
         After a gap (or when the stream starts, e.g. a pipeline restarted mid-passage) a vehicle
         may already be on the structure: a passage whose onset comes sooner after the data
         resumed than the slowest declared vehicle takes to cross, with no axle hit after the
         resumption to show where it began, may have been cut, and is never identified.
+
+        Parameters
+        ----------
+        cp : CompletedPassage
+
+        Returns
+        -------
+        str
+            The reason (``"incomplete: ..."``), or ``""`` when the passage can be whole.
         """
         if self._resume_ns is None or not self.site.vehicles:
             return ""
@@ -349,9 +410,21 @@ class PassagePipeline:
                 f"cross ({crossing:.1f} s), and no axle hit shows the vehicle entered after it")
 
     def speed_uncertainty(self, cp: CompletedPassage) -> float:
-        """Relative standard uncertainty of a speed measured by the axle detectors: each hit is
-        timed to one sample (uniform error, σ_t = Δt/√12), so per axle σ_v/v = √2·σ_t·v/Δx over
-        the detector spacing Δx, averaged over the axles. 0 without detector events."""
+        """The relative standard uncertainty of the speed the axle detectors measured.
+
+        Each hit is timed to one sample (uniform error, σ_t = Δt/√12), so per axle
+        σ_v/v = √2·σ_t·v/Δx over the detector spacing Δx (m), divided by √(n axles) for a
+        vehicle; the RMS over the passage's vehicle events.
+
+        Parameters
+        ----------
+        cp : CompletedPassage
+
+        Returns
+        -------
+        float
+            σ_v / v (dimensionless); 0 with fewer than two detectors or no vehicle event.
+        """
         dets = self.site.axle_detectors
         if len(dets) < 2:
             return 0.0
@@ -377,7 +450,23 @@ class PassagePipeline:
 
     def identify(self, cp: CompletedPassage, number: int | None = None) -> PassageResult:
         """Identify one completed passage (the result published on …/result).
-        ``number``: the passage's number (default: the next one)."""
+
+        With vehicle speeds measured by the axle detectors, ``EI_std`` also carries the
+        speed's relative uncertainty (:meth:`speed_uncertainty`), in quadrature.
+
+        Parameters
+        ----------
+        cp : CompletedPassage
+        number : int, optional
+            The passage's number; default: the next one.
+
+        Returns
+        -------
+        PassageResult
+            Stage ``"identify"``, status ``"ok"``, ``"timed_out"`` (the window was cut) or
+            ``"failed"`` (a :class:`BridgeidError` from the identification, its message the
+            reason; counted in ``counters.failed``, never raised).
+        """
         t, channels, window = passage_arrays(cp)
         number = self._next_number() if number is None else number
         try:
@@ -406,7 +495,7 @@ class PassagePipeline:
 
     @property
     def pending_diagnoses(self) -> int:
-        """Diagnoses queued or running on the worker (0 without one)."""
+        """The number of diagnoses queued or running on the worker (0 without one)."""
         return self._worker.pending if self._worker is not None else 0
 
     def close(self) -> None:
@@ -429,8 +518,27 @@ class PassagePipeline:
 
     def diagnosis(self, cp: CompletedPassage, result: PassageResult, ident, site: SiteConfig,
                   temperature: float | None) -> PassageResult:
-        """Close the loop on a passage identified (``ident``, on ``site`` with the vehicles
-        placed); add the series' joint fit and environmental trend (:class:`LiveSeries`)."""
+        """Close the loop on an identified passage and add it to the series' joint fit and
+        environmental trend (:class:`LiveSeries`).
+
+        Parameters
+        ----------
+        cp : CompletedPassage
+        result : PassageResult
+            The passage's identify-stage result (its number is reused).
+        ident : Identification
+            The identification it reported.
+        site : SiteConfig
+            The site with the vehicles placed as for that identification.
+        temperature : float or None
+            The mean of the ``T:`` channels since the previous passage, °C; None without.
+
+        Returns
+        -------
+        PassageResult
+            Stage ``"diagnosis"``, status ``"ok"`` or ``"failed"`` (a :class:`BridgeidError`,
+            its message the reason; never raised).
+        """
         from pipeline.loop.diagnose import diagnose
 
         t, channels, _ = passage_arrays(cp)
@@ -450,8 +558,22 @@ class PassagePipeline:
 
 
 def passage_arrays(cp: CompletedPassage) -> tuple[np.ndarray, dict[str, np.ndarray], Window]:
-    """(t, channels, window) of a completed passage as :meth:`PassagePipeline.identify` uses
-    them, for offline re-identification of the very same samples."""
+    """The arrays of a completed passage as :meth:`PassagePipeline.identify` uses them, for
+    offline re-identification of the very same samples.
+
+    Parameters
+    ----------
+    cp : CompletedPassage
+
+    Returns
+    -------
+    t : numpy.ndarray
+        Sample times, s from ``cp.t0_ns``.
+    channels : dict of str to numpy.ndarray
+        The passage's samples per channel.
+    window : Window
+        The detected window, s from ``cp.t0_ns`` (its tail: the decay hold).
+    """
     n = len(next(iter(cp.channels.values())))
     w = cp.window
     return (np.arange(n) / cp.rate_hz, dict(cp.channels),
