@@ -61,7 +61,14 @@ _FAULTS: tuple[type[BaseException], ...] = (OSError,)
 
 
 def fault_types() -> tuple[type[BaseException], ...]:
-    """Exception types treated as device faults (OSError, SerialException, can.CanError)."""
+    """The exception types treated as device faults.
+
+    Returns
+    -------
+    tuple of type
+        ``OSError`` (``serial.SerialException`` included), and ``can.CanError`` when
+        python-can is installed.
+    """
     global _FAULTS
     if len(_FAULTS) == 1:
         try:
@@ -75,17 +82,26 @@ def fault_types() -> tuple[type[BaseException], ...]:
 
 @dataclass
 class AdapterStats:
-    """Counters of one adapter (all cumulative since construction).
+    """Counters of one adapter, all cumulative since construction.
 
-    samples_ok: samples accepted into blocks.
-    lines_or_frames_rejected: rejected lines/frames by reason (``"malformed"``, ``"checksum"``,
-        ``"truncated"``, ``"sync"``, ``"overlong"``, ``"nonfinite"``, ``"saturated"``,
-        ``"unknown_head"``, ``"unknown_id"``, ``"error_frame"``, ``"remote_frame"``, ...).
-    blocks_emitted: blocks handed out (full and partial).
-    faults: device faults seen (each one ends a ``poll``/``open`` with DeviceError).
-    reconnects: successful ``open()`` calls after the first.
-    gaps: discontinuities inside a stream (lost samples, device-time jumps).
-    host_lag_ns: for host-timed streams, arrival time minus assigned time of the latest sample.
+    Attributes
+    ----------
+    samples_ok : int
+        Samples accepted into blocks.
+    lines_or_frames_rejected : dict of str to int
+        Rejected lines/frames by reason (``"malformed"``, ``"checksum"``, ``"truncated"``,
+        ``"sync"``, ``"overlong"``, ``"nonfinite"``, ``"saturated"``, ``"unknown_head"``,
+        ``"unknown_id"``, ``"error_frame"``, ``"remote_frame"``, ...).
+    blocks_emitted : int
+        Blocks handed out (full and partial).
+    faults : int
+        Device faults seen (each one ends a ``poll``/``open`` with DeviceError).
+    reconnects : int
+        Successful ``open()`` calls after the first.
+    gaps : int
+        Discontinuities inside a stream (lost samples, device-time jumps).
+    host_lag_ns : int
+        For host-timed streams, arrival time minus assigned time of the latest sample, ns.
     """
 
     samples_ok: int = 0
@@ -110,6 +126,26 @@ class BlockAssembler:
     current run (the partial block is emitted). Block start times are ``run_start_ns +
     round(k * 1e9 / rate_hz)`` for the block's first sample index ``k`` within the run, so
     rounding never accumulates.
+
+    Parameters
+    ----------
+    channel : str
+        The channel's name.
+    rate_hz : float
+        Sample rate, Hz.
+    block_size : int
+        Samples per full block.
+    units : str
+        SI unit string of the values.
+    source : str
+        The device's id.
+    time_source : str
+        ``"device"`` or ``"host"``.
+
+    Raises
+    ------
+    ValueError
+        ``block_size`` < 1.
     """
 
     def __init__(
@@ -141,7 +177,25 @@ class BlockAssembler:
         return self._n
 
     def add(self, values: np.ndarray, start_ns: int | None = None) -> list[SampleBlock]:
-        """Append samples; ``start_ns`` (time of ``values[0]``) is required when no run is open."""
+        """Append samples to the current run.
+
+        Parameters
+        ----------
+        values : numpy.ndarray
+            float64 samples continuing the run.
+        start_ns : int, optional
+            Time of ``values[0]``, integer ns; required when no run is open, ignored otherwise.
+
+        Returns
+        -------
+        list of SampleBlock
+            The full blocks completed (possibly none).
+
+        Raises
+        ------
+        ValueError
+            No run is open and ``start_ns`` is None.
+        """
         if self._run_start_ns is None:
             if start_ns is None:
                 raise ValueError(f"channel {self.channel!r}: first run needs start_ns")
@@ -163,7 +217,13 @@ class BlockAssembler:
         return out
 
     def break_run(self) -> list[SampleBlock]:
-        """End the current run: emit the partial block (if any) and forget the run's time."""
+        """End the current run: emit the partial block (if any) and forget the run's time.
+
+        Returns
+        -------
+        list of SampleBlock
+            The partial block, or an empty list when no sample was held.
+        """
         out = [self._make(np.concatenate(self._parts))] if self._n else []
         self._parts, self._n = [], 0
         self._run_start_ns = None
@@ -203,7 +263,18 @@ class DeviceClock:
         self._last_us = 0
 
     def unwrap(self, counts: np.ndarray) -> np.ndarray:
-        """Raw counter values (any int dtype) -> unwrapped counts (int64), e.g. µs."""
+        """Unwrap raw counter values, continuing from the previous call.
+
+        Parameters
+        ----------
+        counts : numpy.ndarray
+            Raw counter values (any int dtype), in stream order, e.g. µs.
+
+        Returns
+        -------
+        numpy.ndarray
+            int64 monotonic (unwrapped) counts in the counter's unit.
+        """
         mod = self.modulus
         raw = np.asarray(counts).astype(np.int64) % mod
         if raw.size == 0:
@@ -228,8 +299,17 @@ class _RunTimer:
 
 
 class Adapter(ABC):
-    """Abstract acquisition device. Subclasses implement ``_open_device``, ``_close_device`` and
-    ``_read(timeout)``; they report what they decode through ``_emit_*`` helpers."""
+    """Abstract acquisition device (see the module docstring for what it guarantees).
+
+    Subclasses implement ``_open_device``, ``_close_device`` and ``_read(timeout)``; they report
+    what they decode through the ``_emit_*`` helpers.
+
+    Parameters
+    ----------
+    spec : DeviceSpec
+        The device's ``[[devices]]`` entry: id, kind, ``rate_hz`` (Hz), ``block_size``
+        (samples), channels.
+    """
 
     #: registry kind, e.g. "serial"
     kind: str = ""
@@ -264,10 +344,17 @@ class Adapter(ABC):
 
     @property
     def is_open(self) -> bool:
+        """True between a successful :meth:`open` and :meth:`close`."""
         return self._is_open
 
     def open(self) -> None:
-        """Open the device (no-op if open). Raises DeviceError if it cannot be opened."""
+        """Open the device; a no-op if it is open.
+
+        Raises
+        ------
+        DeviceError
+            The device cannot be opened (the fault chained; counted in ``stats.faults``).
+        """
         if self._is_open:
             return
         try:
@@ -295,11 +382,26 @@ class Adapter(ABC):
                 self._push_blocks(asm.break_run())
 
     def poll(self, timeout: float) -> list[SampleBlock | Event]:
-        """Blocks completed and events raised since the last call (waits at most ``timeout`` s).
+        """The blocks completed and events raised since the last call.
 
         On a closed adapter returns what is pending (e.g. partial blocks flushed by ``close``)
-        without touching the device. A device fault raises DeviceError; items decoded before the
-        fault stay pending and are returned by ``drain()``.
+        without touching the device.
+
+        Parameters
+        ----------
+        timeout : float
+            The longest wait for the device, s (negative: 0).
+
+        Returns
+        -------
+        list of SampleBlock or Event
+            In the order they were decoded.
+
+        Raises
+        ------
+        DeviceError
+            A device fault (chained; counted in ``stats.faults``); items decoded before it
+            stay pending and are returned by :meth:`drain`.
         """
         if self._is_open:
             try:
@@ -310,7 +412,12 @@ class Adapter(ABC):
         return self.drain()
 
     def drain(self) -> list[SampleBlock | Event]:
-        """Return and clear the pending output without touching the device."""
+        """Return and clear the pending output without touching the device.
+
+        Returns
+        -------
+        list of SampleBlock or Event
+        """
         out, self._pending = self._pending, []
         return out
 

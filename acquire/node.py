@@ -38,7 +38,19 @@ Sink = Callable[[SampleBlock | FrameBlock | Event], None]
 
 @dataclass
 class NodeStats:
-    """Counters of the loop: items delivered, sink errors, faults, reopen attempts that failed."""
+    """Counters of the loop, cumulative.
+
+    Attributes
+    ----------
+    items : int
+        Items handed to the sink.
+    sink_errors : int
+        Sink calls that raised (logged, not re-raised).
+    faults : int
+        Device outages (a failed first open or a fault during a poll).
+    failed_opens : int
+        ``open()`` attempts that failed.
+    """
 
     items: int = 0
     sink_errors: int = 0
@@ -47,7 +59,25 @@ class NodeStats:
 
 
 class AcquisitionNode:
-    """Runs adapters in threads and forwards their output to ``sink`` (see module docstring)."""
+    """Runs adapters in threads and forwards their output to ``sink`` (see module docstring);
+    a context manager (start on enter, stop on exit).
+
+    Parameters
+    ----------
+    adapters : sequence of Adapter
+        The devices, with distinct ids.
+    sink : callable
+        Called with every SampleBlock, FrameBlock and Event, one call at a time.
+    poll_timeout : float
+        The longest wait of one ``poll``, s.
+    backoff_initial, backoff_max : float
+        The first and the largest wait between reopen attempts, s (doubling in between).
+
+    Raises
+    ------
+    ValueError
+        Adapter ids that are not distinct, or not 0 < backoff_initial <= backoff_max.
+    """
 
     def __init__(self, adapters: Sequence[Adapter], sink: Sink, poll_timeout: float = 0.05,
                  backoff_initial: float = 0.05, backoff_max: float = 1.0) -> None:
@@ -67,7 +97,13 @@ class AcquisitionNode:
         self._threads: list[threading.Thread] = []
 
     def start(self) -> AcquisitionNode:
-        """Start one thread per adapter (idempotent while running)."""
+        """Start one thread per adapter (idempotent while running).
+
+        Returns
+        -------
+        AcquisitionNode
+            ``self``.
+        """
         if self._threads:
             return self
         self._stop.clear()
@@ -79,7 +115,13 @@ class AcquisitionNode:
         return self
 
     def stop(self, timeout: float = 5.0) -> None:
-        """Stop the threads, close the adapters and deliver what they flush. Idempotent."""
+        """Stop the threads, close the adapters and deliver what they flush. Idempotent.
+
+        Parameters
+        ----------
+        timeout : float
+            The longest wait for each thread to end, s.
+        """
         self._stop.set()
         for t in self._threads:
             t.join(timeout)
@@ -93,6 +135,7 @@ class AcquisitionNode:
 
     @property
     def running(self) -> bool:
+        """True while any adapter's thread is alive."""
         return any(t.is_alive() for t in self._threads)
 
     # ---- per-adapter loop -----------------------------------------------------------------

@@ -28,19 +28,47 @@ _REGISTRY: dict[str, str] = {
 
 
 def kinds() -> tuple[str, ...]:
-    """Registered device kinds."""
+    """The registered device kinds, e.g. ``("serial", "can", ...)``."""
     return tuple(_REGISTRY)
 
 
 def register(kind: str, target: str) -> None:
-    """Register (or replace) ``kind`` -> ``"package.module:ClassName"``."""
+    """Register (or replace) the adapter class of a device kind; it is imported on first use.
+
+    Parameters
+    ----------
+    kind : str
+        The device kind, as ``[[devices]] kind`` names it.
+    target : str
+        ``"package.module:ClassName"``.
+
+    Raises
+    ------
+    ValueError
+        ``target`` has no ``:``.
+    """
     if ":" not in target:
         raise ValueError(f"target must be 'module:Class', got {target!r}")
     _REGISTRY[kind] = target
 
 
 def adapter_class(kind: str) -> type[Adapter]:
-    """Import and return the adapter class of ``kind``."""
+    """Import and return the adapter class of a device kind.
+
+    Parameters
+    ----------
+    kind : str
+
+    Returns
+    -------
+    type of Adapter
+
+    Raises
+    ------
+    DeviceError
+        An unknown kind, a module (or its optional dependency) that cannot be imported (named
+        in the message), or a target that is not an Adapter subclass.
+    """
     try:
         target = _REGISTRY[kind]
     except KeyError:
@@ -63,9 +91,27 @@ def adapter_class(kind: str) -> type[Adapter]:
 
 def make_adapter(spec: DeviceSpec,
                  signals: Mapping[str, np.ndarray] | None = None) -> Adapter:
-    """Build the adapter for ``spec`` through the registry.
+    """Build the adapter for a device through the registry.
 
-    ``signals`` (channel -> SI values) feed the simulated kinds and must be None for real ones.
+    Parameters
+    ----------
+    spec : DeviceSpec
+        The device's ``[[devices]]`` entry.
+    signals : mapping of str to numpy.ndarray, optional
+        Channel → values in SI units, fed by the simulated kinds (``sim_*``); must be None
+        for real ones.
+
+    Returns
+    -------
+    Adapter
+        Not yet opened.
+
+    Raises
+    ------
+    DeviceError
+        As :func:`adapter_class`.
+    ConfigError
+        A simulated kind without ``signals``, or a real kind with them.
     """
     cls = adapter_class(spec.kind)
     if spec.kind.startswith("sim_"):

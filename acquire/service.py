@@ -41,8 +41,21 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class AcquisitionCounters:
-    """Published blocks per channel (and their last sequence number), events by kind, the
-    health of each device (:class:`~acquire.device_status.DeviceHealth`)."""
+    """What the acquisition has published, cumulative.
+
+    Attributes
+    ----------
+    blocks, samples : dict of str to int
+        Per channel, blocks and samples published.
+    last_seq : dict of str to int
+        Per channel, the last block sequence number published.
+    events : dict of str to int
+        Events published, by kind.
+    last_value : dict of str to float
+        Per channel, the last sample published (SI units).
+    devices : dict of str to DeviceHealth
+        Per device id, its health (:class:`~acquire.device_status.DeviceHealth`).
+    """
 
     blocks: dict[str, int] = field(default_factory=dict)
     last_seq: dict[str, int] = field(default_factory=dict)
@@ -54,8 +67,31 @@ class AcquisitionCounters:
 
 def make_adapters(site: SiteConfig, specs: list[DeviceSpec],
                   signals: Mapping[str, np.ndarray] | None = None) -> list[Adapter]:
-    """The adapters of ``specs`` (registry), simulated kinds fed with ``signals``; opens
-    nothing, so a device that cannot be built fails before anything is started."""
+    """Build the adapters of some devices through the registry, opening nothing, so a device
+    that cannot be built fails before anything is started.
+
+    Parameters
+    ----------
+    site : SiteConfig
+        The site (its path names it in errors).
+    specs : list of DeviceSpec
+        The devices.
+    signals : mapping of str to numpy.ndarray, optional
+        Channel → values in SI units for the simulated kinds.
+
+    Returns
+    -------
+    list of Adapter
+        In the order of ``specs``, not opened.
+
+    Raises
+    ------
+    ConfigError
+        A simulated device without ``signals``, or a real one with them.
+    DeviceError
+        An unknown kind or an adapter that cannot be imported
+        (:func:`acquire.registry.adapter_class`).
+    """
     adapters = []
     for spec in specs:
         sig = None
@@ -71,12 +107,34 @@ def make_adapters(site: SiteConfig, specs: list[DeviceSpec],
 class AcquisitionService:
     """Runs the site's devices and publishes what they produce; a context manager.
 
-    zenoh: where to publish (ZenohSettings or an open session); signals: channel → SI values
-    for the simulated device kinds; preview_factor: decimation of the preview topic;
-    recorder: optional local McapRecorder receiving the published bytes; adapters: adapters
-    built by the caller (e.g. simulated devices with injected faults, or by
-    :func:`make_adapters` before anything started) instead of the site's; on_status, status_every
-    (s): see the module docstring.
+    Parameters
+    ----------
+    site : SiteConfig
+    zenoh : ZenohSettings or session
+        Where to publish: settings, or an open Zenoh session.
+    signals : mapping of str to numpy.ndarray, optional
+        Channel → values in SI units for the simulated device kinds.
+    specs : list of DeviceSpec, optional
+        The devices to run; default the site's ``[[devices]]``.
+    preview_factor : int
+        Decimation factor of the preview topic (0: no preview).
+    recorder : McapRecorder, optional
+        A local log receiving the very bytes published.
+    adapters : list of Adapter, optional
+        Adapters built by the caller (e.g. simulated devices with injected faults, or by
+        :func:`make_adapters` before anything started) instead of the site's; their specs
+        replace ``specs``.
+    on_status : callable, optional
+        Called with every status message (see the module docstring).
+    status_every : float
+        The interval between status messages, s.
+
+    Raises
+    ------
+    ConfigError
+        No device to acquire from, or as :func:`make_adapters`.
+    DeviceError
+        As :func:`make_adapters`.
     """
 
     def __init__(self, site: SiteConfig, zenoh, *, signals: Mapping[str, np.ndarray] | None = None,
@@ -179,7 +237,14 @@ class AcquisitionService:
             self._status_now.set()
 
     def status(self) -> dict:
-        """The acquisition's status message (samples/s since the previous call)."""
+        """The acquisition's status message.
+
+        Returns
+        -------
+        dict
+            ``{"node": "acquisition", "state": "acquiring", "devices": {id: health}}``, each
+            device's rates in samples/s since the previous call.
+        """
         now = time.monotonic()
         return {"node": "acquisition", "state": "acquiring",
                 "devices": {dev: h.snapshot(now) for dev, h in self.counters.devices.items()}}
@@ -214,6 +279,13 @@ class AcquisitionService:
                 last, next_at = now, now + self.status_every
 
     def start(self) -> AcquisitionService:
+        """Start the devices' threads and the status thread.
+
+        Returns
+        -------
+        AcquisitionService
+            ``self``.
+        """
         n_sim = sum(1 for ad in self.adapters if ad.spec.kind.startswith("sim_"))
         if n_sim:
             # Simulated devices share one start, once every one of them has opened.
