@@ -54,7 +54,20 @@ __all__ = [
 
 @dataclass(frozen=True)
 class TopicInfo:
-    """One MCAP channel: topic, kind and channel name (from the topic), schema, encoding, count."""
+    """One MCAP channel of a log.
+
+    Attributes
+    ----------
+    topic : str
+        The MCAP topic, e.g. ``/raw/w:s4``.
+    kind, channel : str
+        The bridgeid kind and channel name the topic gives (``""`` for a foreign topic or one
+        whose schema or encoding is not bridgeid's).
+    schema_name, message_encoding : str
+        As recorded.
+    count : int
+        Messages on the topic.
+    """
 
     topic: str
     kind: str
@@ -68,9 +81,22 @@ class TopicInfo:
 class LogMetadata:
     """What a log says about itself.
 
-    site / software_version / site_config_text: written by the recorder (``""`` if absent).
-    topics: topic -> TopicInfo. counts: topic -> messages. start_ns / end_ns: log-time range
-    (receipt times, ns). message_count: all messages. extra: every Metadata record by name.
+    Attributes
+    ----------
+    path : Path
+        The log file.
+    site, software_version, site_config_text : str
+        Written by the recorder (``""`` if absent).
+    topics : dict of str to TopicInfo
+        Per topic.
+    counts : dict of str to int
+        Per topic, its messages.
+    start_ns, end_ns : int
+        The log-time range (receipt times), integer ns.
+    message_count : int
+        All messages.
+    extra : dict of str to dict of str to str
+        Every Metadata record, by name.
     """
 
     path: Path
@@ -123,11 +149,27 @@ MAX_COMPRESSION_NAME = 64  # bytes; the names in use are "", "zstd", "lz4"
 
 
 def check_chunks(f: IO[bytes], size: int, chunk_indexes: Iterable[Any]) -> str:
-    """Why a chunk named by the summary cannot be read as it says, or "" when all can.
+    """Why a chunk named by the summary cannot be read as it says.
 
-    Reads each chunk's header (fixed part, compression name, data length: one read of at most
-    117 bytes) and checks the lengths against the index and the file: a damaged length would
-    make the reader allocate it."""
+    Reads each chunk's header (fixed part, compression name, data length: one short read) and
+    checks the lengths against the index and the file: a damaged length would make the reader
+    allocate it.
+
+    Parameters
+    ----------
+    f : binary file
+        The open log, seekable.
+    size : int
+        Its size, bytes.
+    chunk_indexes : iterable of ChunkIndex
+        The summary's chunk indexes.
+
+    Returns
+    -------
+    str
+        The first problem found, naming the chunk's byte offset, or ``""`` when every chunk
+        can be read.
+    """
     for ci in chunk_indexes:
         where = f"chunk at byte offset {ci.chunk_start_offset}"
         if ci.chunk_start_offset + ci.chunk_length > size:
@@ -153,10 +195,21 @@ def check_chunks(f: IO[bytes], size: int, chunk_indexes: Iterable[Any]) -> str:
 
 
 def foreign_topics(metadata: LogMetadata, kinds: Iterable[str]) -> list[str]:
-    """Topics named as bridgeid topics of ``kinds`` (``/raw/w:s4``, ``/event``) whose schema or
-    message encoding is not the one bridgeid writes: their messages would be skipped, so a
-    re-identification from such a log would silently miss them. Each as a phrase naming the
-    topic, its schema and encoding, and what was expected."""
+    """Topics named as bridgeid topics whose schema or message encoding is not the one
+    bridgeid writes: their messages would be skipped, so a re-identification from such a log
+    would silently miss them.
+
+    Parameters
+    ----------
+    metadata : LogMetadata
+    kinds : iterable of str
+        The bridgeid kinds to check (``"raw"``, ``"event"``, ...).
+
+    Returns
+    -------
+    list of str
+        One phrase per such topic, naming it, its schema and encoding, and what was expected.
+    """
     out = []
     for info in metadata.topics.values():
         try:
@@ -172,9 +225,20 @@ def foreign_topics(metadata: LogMetadata, kinds: Iterable[str]) -> list[str]:
 
 
 def describe_contents(metadata: LogMetadata, most: int = 4) -> str:
-    """What a log holds, for a message refusing it: its message count and its first ``most``
-    topics with schema, encoding and count, names escaped (:func:`pipeline.core.text.shown`):
-    another program wrote them."""
+    """What a log holds, for a message refusing it.
+
+    Parameters
+    ----------
+    metadata : LogMetadata
+    most : int
+        The number of topics to list (the busiest first).
+
+    Returns
+    -------
+    str
+        The message count and the first ``most`` topics with schema, encoding and count,
+        names escaped (:func:`pipeline.core.text.shown`: another program wrote them).
+    """
     infos = sorted(metadata.topics.values(), key=lambda i: (-i.count, i.topic))
     if not infos:
         return f"{metadata.message_count} messages and no channels"
@@ -186,7 +250,19 @@ def describe_contents(metadata: LogMetadata, most: int = 4) -> str:
 
 
 class LogFile:
-    """An open MCAP log (use :func:`open_log`). A context manager; iterate :meth:`messages`."""
+    """An open MCAP log (use :func:`open_log`). A context manager; iterate :meth:`messages`.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The log file (a regular file).
+
+    Raises
+    ------
+    LogError
+        Not a regular file, empty, without footer or summary (a log cut short: see
+        :func:`replay.recover.recover`), or with a damaged chunk.
+    """
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
@@ -246,10 +322,29 @@ class LogFile:
 
     def messages(self, topics: Iterable[str] | None = None, *, kinds: Iterable[str] | None = None,
                  decode: bool = True) -> Iterator[LogMessage]:
-        """Messages in log-time order, streamed; filter by MCAP topics and/or kinds.
+        """The messages in log-time order, streamed.
 
-        ``decode=False`` gives ``decoded=None`` (replay republishes the bytes untouched).
-        A message that does not decode raises DataError naming the file, topic and log time.
+        Parameters
+        ----------
+        topics : iterable of str, optional
+            MCAP topics to read; default all.
+        kinds : iterable of str, optional
+            Bridgeid kinds to read (``"raw"``, ``"frame"``, ``"event"``, ...); with
+            ``topics``, the topics of these kinds.
+        decode : bool
+            Decode bridgeid messages; False gives ``decoded=None`` (replay republishes the
+            bytes untouched).
+
+        Yields
+        ------
+        LogMessage
+
+        Raises
+        ------
+        DataError
+            A message that does not decode (naming the file, topic and log time in ns).
+        LogError
+            The log is damaged.
         """
         wanted = None if topics is None else list(topics)
         if kinds is not None:
@@ -301,6 +396,7 @@ class LogFile:
             yield channels[message.channel_id], message
 
     def close(self) -> None:
+        """Close the file (harmless when closed)."""
         self._file.close()
 
     def __enter__(self) -> Self:
@@ -311,7 +407,22 @@ class LogFile:
 
 
 def open_log(path: str | os.PathLike) -> LogFile:
-    """Open an MCAP log: ``.metadata`` (LogMetadata) and ``.messages()`` (LogMessage iterator)."""
+    """Open an MCAP log.
+
+    Parameters
+    ----------
+    path : str or PathLike
+
+    Returns
+    -------
+    LogFile
+        ``.metadata`` (LogMetadata) and ``.messages()`` (LogMessage iterator).
+
+    Raises
+    ------
+    LogError
+        As :class:`LogFile`.
+    """
     return LogFile(path)
 
 
@@ -323,9 +434,15 @@ def open_log(path: str | os.PathLike) -> LogFile:
 class Gap:
     """Missing samples of a channel between two blocks (``on_gap="mark"`` fills them with NaN).
 
-    after_seq / next_seq: block numbers around the gap; missing: samples missing
-    (0 when only block numbers are missing but the times join up); start_ns: time of the first
-    missing sample.
+    Attributes
+    ----------
+    channel : str
+    after_seq, next_seq : int
+        The block numbers around the gap.
+    missing : int
+        Samples missing (0 when only block numbers are missing but the times join up).
+    start_ns : int
+        Time of the first missing sample, integer ns.
     """
 
     channel: str
@@ -337,7 +454,22 @@ class Gap:
 
 @dataclass(frozen=True)
 class ChannelSeries:
-    """Uniformly sampled values of one channel: ``t_k = start_ns*1e-9 + k / rate_hz`` s."""
+    """Uniformly sampled values of one channel: ``t_k = start_ns*1e-9 + k / rate_hz`` s.
+
+    Attributes
+    ----------
+    channel : str
+    start_ns : int
+        Time of ``values[0]``, integer ns.
+    rate_hz : float
+        Sample rate, Hz.
+    values : numpy.ndarray
+        float64, SI units; NaN where a gap was marked.
+    units : str
+        SI unit string.
+    first_seq, last_seq : int
+        The first and last block numbers.
+    """
 
     channel: str
     start_ns: int
@@ -356,11 +488,22 @@ class ChannelSeries:
 class PassageArrays:
     """Channels of a log reassembled from blocks.
 
-    series: channel -> ChannelSeries (each on its own grid).
-    t / channels: the common grid and values over the interval all channels cover, when they
-        share one rate and their starts differ by whole samples; otherwise ``t`` is empty and
-        ``channels`` is empty (use ``series``). ``t`` is in s relative to ``start_ns``.
-    gaps: every gap found (only with ``on_gap="mark"``).
+    Attributes
+    ----------
+    series : dict of str to ChannelSeries
+        Each channel on its own grid.
+    t : numpy.ndarray
+        The common grid, s relative to ``start_ns``, over the interval all channels cover,
+        when they share one rate and their starts differ by whole samples; otherwise empty
+        (use ``series``).
+    channels : dict of str to numpy.ndarray
+        The values on ``t``; empty when ``t`` is.
+    start_ns : int
+        Time of ``t = 0``, integer ns (without a common grid: the first series' start).
+    rate_hz : float
+        The common rate, Hz (without one: the first series' rate).
+    gaps : list of Gap
+        Every gap found (only with ``on_gap="mark"``).
     """
 
     series: dict[str, ChannelSeries]
@@ -439,6 +582,27 @@ def load_passage_arrays(path: str | os.PathLike, channels: Iterable[str] | None 
     block ended (within a quarter sample). A gap raises DataError naming the channel, seq and
     time (``on_gap="error"``, default) or is filled with NaN and listed (``on_gap="mark"``);
     it is never silently bridged. Overlaps, repeats and rate changes always raise.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The MCAP log.
+    channels : iterable of str, optional
+        The channels to load; default all.
+    on_gap : {"error", "mark"}
+
+    Returns
+    -------
+    PassageArrays
+
+    Raises
+    ------
+    DataError
+        A gap (with ``on_gap="error"``), an overlap, repeat, rate change, a block off the
+        grid or more than a day after the previous one, a requested channel without blocks,
+        a log without raw blocks, or another ``on_gap``.
+    LogError
+        The log cannot be opened or read (:func:`open_log`).
     """
     if on_gap not in ("error", "mark"):
         raise DataError(f"on_gap must be 'error' or 'mark', got {on_gap!r}")

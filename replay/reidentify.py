@@ -25,13 +25,11 @@ from replay.reader import LogMetadata, describe_contents, foreign_topics, open_l
 #: Result fields compared between a log and its re-identification.
 COMPARED = ("EI", "EI_std")
 #: Largest relative difference of a reproduced result, per stage. On another CPU the same
-#: arithmetic is rounded differently: OpenBLAS picks its kernels by CPU (the golden log came back
-#: 1.05e-15 apart with this machine's, and exactly with ``OPENBLAS_CORETYPE=SkylakeX``). An
-#: identification is linear algebra: 1e-12 is a thousand times that rounding and 10⁹ times below
-#: any σ. The loop's fits stop within their tolerance (xtol 1e-7) and its σ comes from a
-#: finite-difference Jacobian, which magnify the last bit: a log whose loop fitted a time_lag
-#: came back 1.5e-11 apart in EI and up to 1.5e-8 in EI_std across three OpenBLAS kernels, so a
-#: diagnosis is reproduced within 1e-6. Unknown stages take the identification's tolerance.
+#: arithmetic is rounded differently (OpenBLAS picks its kernels by CPU). An identification is
+#: linear algebra: 1e-12 is far above that rounding and far below any σ. The loop's fits stop
+#: within their tolerance (xtol 1e-7) and its σ comes from a finite-difference Jacobian, which
+#: magnify the last bit, so a diagnosis is reproduced within 1e-6. Unknown stages take the
+#: identification's tolerance.
 REPRODUCED_RTOL = {"identify": 1e-12, "diagnosis": 1e-6}
 #: The kinds of message a re-identification reads.
 READ_KINDS = ("raw", "frame", "event", "result")
@@ -45,8 +43,22 @@ SAMPLE_KINDS = ("raw", "frame")
 class Reidentification:
     """Results recomputed from a log, the results logged in it, and the site used.
 
-    backwards: what :class:`BackwardsTimes` found (one sentence, ``""`` when the sample times of
-    every topic run forwards)."""
+    Attributes
+    ----------
+    site : SiteConfig
+        The site the log was re-identified with.
+    results : list of dict
+        The recomputed result messages, in the order published.
+    logged : list of dict
+        The result messages the log holds (without its diagnoses when not diagnosing).
+    messages : int
+        Messages read.
+    series : LiveSeries or None
+        The re-identified passages' series (with its members).
+    backwards : str
+        What :class:`BackwardsTimes` found (one sentence, ``""`` when the sample times of
+        every topic run forwards).
+    """
 
     site: SiteConfig
     results: list[dict]
@@ -60,9 +72,14 @@ def require_bridgeid(metadata: LogMetadata) -> None:
     """Refuse a log bridgeid did not write, or one without samples: re-identifying it would
     find nothing and look like success.
 
+    Parameters
+    ----------
+    metadata : LogMetadata
+
     Raises
     ------
-    LogError : a topic named as bridgeid's whose schema or encoding is not
+    LogError
+        A topic named as bridgeid's whose schema or encoding is not
         (:func:`replay.reader.foreign_topics`), or no topic of a sample kind
         (``/raw/<channel>`` as ``bridgeid.SampleBlock``, ``/frame/<device>``) with bridgeid's
         schema and encoding; the message says what the file holds instead
@@ -83,8 +100,27 @@ def require_bridgeid(metadata: LogMetadata) -> None:
 
 
 def log_site(path: str, site: SiteConfig | None = None) -> SiteConfig:
-    """The site of a log: the given one, else the configuration stored in the log (a log that
-    is not bridgeid's is refused first, :func:`require_bridgeid`)."""
+    """The site of a log: the given one, else the configuration stored in the log.
+
+    Parameters
+    ----------
+    path : str
+        The MCAP log.
+    site : SiteConfig, optional
+        Returned as given when not None (the log is not opened).
+
+    Returns
+    -------
+    SiteConfig
+
+    Raises
+    ------
+    LogError
+        The log cannot be read, is not bridgeid's (:func:`require_bridgeid`), or stores no
+        site configuration.
+    ConfigError
+        The stored configuration does not validate.
+    """
     if site is not None:
         return site
     with open_log(path) as log:
@@ -100,7 +136,13 @@ class BackwardsTimes:
     are fed (log-time order): a block whose first sample is earlier than the start of the block
     of its topic fed before it. The streaming stages take such a block as a restart, so the
     passages around it are lost; this says where and by how much instead of a bare "not
-    reproduced"."""
+    reproduced".
+
+    Parameters
+    ----------
+    origin_ns : int
+        The log's first log time, integer ns (messages say how far into the log, in s).
+    """
 
     def __init__(self, origin_ns: int = 0) -> None:
         self.origin_ns = origin_ns  # the log's first log time, ns
@@ -110,8 +152,18 @@ class BackwardsTimes:
         self.largest_ns = 0
 
     def see(self, topic: str, index: int, log_time_ns: int, start_ns: int) -> None:
-        """Note one message: its topic, its number in feed order (1-based), its log time and
-        its first sample's time (ns)."""
+        """Note one message.
+
+        Parameters
+        ----------
+        topic : str
+        index : int
+            Its number in feed order (1-based).
+        log_time_ns : int
+            Its log time, integer ns.
+        start_ns : int
+            Its first sample's time, integer ns.
+        """
         last = self._last.get(topic)
         self._last[topic] = start_ns
         if last is None or start_ns >= last:
@@ -138,11 +190,37 @@ def reidentify(path: str, site: SiteConfig | None = None, *,
                on_result: Callable[[dict], None] | None = None,
                progress: Callable[[int, int], None] | None = None,
                diagnose: bool = True, series: LiveSeries | None = None) -> Reidentification:
-    """Feed the log's raw blocks and events to a fresh pipeline; collect its results.
+    """Feed the log's raw blocks, frames and events, in log-time order, to a fresh
+    :class:`PassagePipeline`; collect its results.
 
-    diagnose=False skips closing the loop (seconds per passage); the logged diagnoses are then
-    left out of ``logged``, so :func:`compare_results` compares the identifications only.
-    series: the series the diagnosed passages join (default: the pipeline's own)."""
+    Parameters
+    ----------
+    path : str
+        The MCAP log.
+    site : SiteConfig, optional
+        The site; default the one stored in the log.
+    on_result : callable, optional
+        Called with each recomputed result dict as it is published.
+    progress : callable, optional
+        Called as ``progress(messages read, messages in the log)`` every 5000 messages.
+    diagnose : bool
+        Close the loop on every passage; False skips it and leaves the logged diagnoses out
+        of ``logged``, so :func:`compare_results` compares the identifications only.
+    series : LiveSeries, optional
+        The series the diagnosed passages join; default the pipeline's own.
+
+    Returns
+    -------
+    Reidentification
+
+    Raises
+    ------
+    LogError
+        The log cannot be read or is not bridgeid's (:func:`require_bridgeid`), or stores no
+        site and none is given.
+    DataError
+        A message that does not decode.
+    """
     if site is not None:  # else log_site refuses a log that is not bridgeid's
         with open_log(path) as log:
             require_bridgeid(log.metadata)
@@ -171,13 +249,37 @@ def reidentify(path: str, site: SiteConfig | None = None, *,
 
 
 def reproduced(diffs: dict[str, float]) -> bool:
-    """Whether :func:`compare_stages` differences are a reproduction (up to rounding)."""
+    """Whether :func:`compare_stages` differences are a reproduction (up to rounding).
+
+    Parameters
+    ----------
+    diffs : dict of str to float
+        Per stage, the largest relative difference.
+
+    Returns
+    -------
+    bool
+        True when every stage is within its :data:`REPRODUCED_RTOL` (an unknown stage: the
+        identification's).
+    """
     strict = REPRODUCED_RTOL["identify"]
     return all(d <= REPRODUCED_RTOL.get(stage, strict) for stage, d in diffs.items())
 
 
 def describe_reproduction(diffs: dict[str, float]) -> str:
-    """``yes``, ``yes (to rounding: …)`` or ``no (…)`` for :func:`compare_stages` figures."""
+    """Say whether :func:`compare_stages` differences are a reproduction.
+
+    Parameters
+    ----------
+    diffs : dict of str to float
+        Per stage, the largest relative difference.
+
+    Returns
+    -------
+    str
+        ``"yes"`` (no difference), ``"yes (to rounding: …)"`` or ``"no (…)"`` with the
+        differences per stage.
+    """
     if not any(diffs.values()):
         return "yes"
     detail = ", ".join(f"{stage} {d:.3g}" for stage, d in diffs.items() if d)
@@ -185,14 +287,36 @@ def describe_reproduction(diffs: dict[str, float]) -> str:
 
 
 def compare_results(new: list[dict], logged: list[dict]) -> float:
-    """Largest relative difference of EI and EI_std between matching passages (0 = identical);
-    inf when the passages differ in number or status."""
+    """The largest relative difference of EI and EI_std between matching results.
+
+    Parameters
+    ----------
+    new, logged : list of dict
+        Result messages, recomputed and logged.
+
+    Returns
+    -------
+    float
+        0 when identical; inf when the results differ in number, stage or status.
+    """
     return max(compare_stages(new, logged).values(), default=0.0)
 
 
 def compare_stages(new: list[dict], logged: list[dict]) -> dict[str, float]:
-    """:func:`compare_results` per stage (``identify``, ``diagnosis``), for
-    :func:`reproduced`; ``{"passages": inf}`` when they differ in number or status."""
+    """:func:`compare_results` per stage, for :func:`reproduced`; results matched by passage
+    and stage.
+
+    Parameters
+    ----------
+    new, logged : list of dict
+        Result messages, recomputed and logged.
+
+    Returns
+    -------
+    dict of str to float
+        Per stage (``identify``, ``diagnosis``), the largest relative difference;
+        ``{"passages": inf}`` when they differ in number, stage or status.
+    """
     differ = {"passages": float("inf")}
     if len(new) != len(logged):
         return differ
@@ -242,7 +366,20 @@ def explain_differences(new: list[dict], logged: list[dict], most: int = 5) -> l
     result (at most ``most``, then how many more): a result logged and not found again, one
     found and not logged, a status that differs, or a compared field whose relative difference
     exceeds its stage's tolerance (:data:`REPRODUCED_RTOL`) with both values and units.
-    Results are matched by passage and stage."""
+    Results are matched by passage and stage.
+
+    Parameters
+    ----------
+    new, logged : list of dict
+        Result messages, recomputed and logged.
+    most : int
+        The most sentences listed before "and N more difference(s)".
+
+    Returns
+    -------
+    list of str
+        Empty when nothing differs beyond tolerance.
+    """
     def key(r):
         return (r.get("passage", 0), r.get("stage", ""))
 
