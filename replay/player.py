@@ -22,7 +22,17 @@ __all__ = ["PlayReport", "Player", "Progress"]
 
 @dataclass(frozen=True)
 class Progress:
-    """Progress of a replay: messages sent of the total, log time reached (ns), wall time (s)."""
+    """Progress of a replay.
+
+    Attributes
+    ----------
+    sent, total : int
+        Messages sent, of the total to send.
+    log_time_ns : int
+        The log time reached, integer ns.
+    elapsed_s : float
+        Wall time since the start, s.
+    """
 
     sent: int
     total: int
@@ -32,8 +42,21 @@ class Progress:
 
 @dataclass(frozen=True)
 class PlayReport:
-    """What a replay sent: messages per kind, the log-time span covered (ns), wall time (s),
-    and whether it was stopped early."""
+    """What a replay sent.
+
+    Attributes
+    ----------
+    sent : dict of str to int
+        Messages sent, per kind.
+    total : int
+        Messages of the replayed kinds in the log.
+    log_span_ns : int
+        The log-time span covered, integer ns.
+    elapsed_s : float
+        Wall time, s.
+    stopped : bool
+        Stopped early by :meth:`Player.stop`.
+    """
 
     sent: dict[str, int] = field(default_factory=dict)
     total: int = 0
@@ -45,11 +68,26 @@ class PlayReport:
 class Player:
     """Republishes a log through a :class:`~pipeline.core.transport.Publisher`.
 
-    path: MCAP log. publisher: where to send (its site may differ from the recorded one).
-    speed: replay speed factor (> 0) or None for as fast as possible.
-    kinds: topic kinds to republish; default raw blocks, device frames and events (results, status and
-        previews are what a live pipeline computes again).
-    progress: called every ``progress_every`` messages and at the end with a Progress.
+    Parameters
+    ----------
+    path : str or PathLike
+        The MCAP log.
+    publisher : Publisher
+        Where to send (its site may differ from the recorded one).
+    speed : float or None
+        Replay speed factor (> 0; 1: real time), or None for as fast as possible.
+    kinds : iterable of str
+        Topic kinds to republish; default raw blocks, device frames and events (results,
+        status and previews are what a live pipeline computes again).
+    progress : callable, optional
+        Called with a :class:`Progress` every ``progress_every`` messages and at the end.
+    progress_every : int
+        Messages between progress calls (at least 1).
+
+    Raises
+    ------
+    DataError
+        ``speed`` is neither > 0 nor None.
     """
 
     def __init__(self, path: str | os.PathLike, publisher: Publisher, speed: float | None = 1.0,
@@ -71,7 +109,17 @@ class Player:
         self._stop.set()
 
     def run(self) -> PlayReport:
-        """Send the log; returns when done or stopped."""
+        """Send the log, paced by its log times; returns when done or stopped.
+
+        Returns
+        -------
+        PlayReport
+
+        Raises
+        ------
+        LogError
+            The log cannot be opened or read (:func:`replay.reader.open_log`).
+        """
         sent: dict[str, int] = {}
         n = 0
         first_log: int | None = None

@@ -89,13 +89,29 @@ def _valid_record(mm, p: int, end: int, *, allow_message: bool) -> bool:
 
 @dataclass(frozen=True)
 class RecoverReport:
-    """messages: copied; channels: MCAP channels (topics) copied; bytes_lost: bytes of the input
-    not copied (damaged records skipped and the unfinished tail); complete: the input had its
-    footer and nothing was skipped; error: why reading stopped (``""`` when complete);
-    damaged: (offset, length in bytes, reason) of each damaged record skipped;
-    expected: the messages the input's own summary counts (None when it has no readable
-    summary, as after a kill); orphaned: intact messages dropped because no channel record
-    (in the data or the summary) declares their channel."""
+    """What :func:`recover` copied and lost.
+
+    Attributes
+    ----------
+    messages : int
+        Messages copied.
+    channels : int
+        MCAP channels (topics) copied.
+    bytes_lost : int
+        Bytes of the input not copied (damaged records skipped and the unfinished tail).
+    complete : bool
+        The input had its footer and nothing was skipped.
+    error : str
+        Why reading stopped (``""`` when complete).
+    damaged : tuple of (int, int, str)
+        (byte offset, length in bytes, reason) of each damaged record skipped.
+    expected : int or None
+        The messages the input's own summary counts (None when it has no readable summary,
+        as after a kill).
+    orphaned : int
+        Intact messages dropped because no channel record (in the data or the summary)
+        declares their channel.
+    """
 
     messages: int
     channels: int
@@ -112,7 +128,18 @@ class RecoverReport:
         return None if self.expected is None else max(0, self.expected - self.messages)
 
     def line(self, fixed: str | os.PathLike) -> str:
-        """The one-line report both command lines print."""
+        """The one-line report both command lines print.
+
+        Parameters
+        ----------
+        fixed : str or PathLike
+            The recovered file, as the line names it.
+
+        Returns
+        -------
+        str
+            Escaped (:func:`pipeline.core.text.shown`): the reasons quote the damaged file.
+        """
         skipped = (f"; {len(self.damaged)} damaged record(s) skipped "
                    f"({sum(n for _, n, _ in self.damaged)} bytes, first at offset "
                    f"{self.damaged[0][0]}: {self.damaged[0][2]})" if self.damaged else "")
@@ -158,6 +185,25 @@ def recover(broken_path: str | os.PathLike, fixed_path: str | os.PathLike, *,
     intact; otherwise it is dropped and counted (``orphaned``).
     ``fixed_path`` must not exist (nothing is ever written over, the input least of all); the
     output is written beside it under a temporary name and linked into place only when done.
+
+    Parameters
+    ----------
+    broken_path : str or PathLike
+        The damaged or unfinished log (a regular file).
+    fixed_path : str or PathLike
+        The new log to write.
+    compression : CompressionType
+        The output's chunk compression.
+
+    Returns
+    -------
+    RecoverReport
+
+    Raises
+    ------
+    LogError
+        ``fixed_path`` exists or is the input, the input is not a regular file, the output
+        cannot be written, or the input has no complete MCAP header.
     """
     broken, fixed = Path(broken_path), Path(fixed_path)
     if fixed.exists() or broken.resolve() == fixed.resolve():
@@ -424,7 +470,18 @@ def _expected_messages(summary) -> int | None:
 
 
 def exit_status(report: RecoverReport) -> int:
-    """1 when anything of the input was lost past a damaged record (skipped records, messages
-    on undeclared channels, fewer messages than the input's summary counts), else 0."""
+    """The exit status of a recovery for the command line.
+
+    Parameters
+    ----------
+    report : RecoverReport
+
+    Returns
+    -------
+    int
+        1 when anything of the input was lost past a damaged record (skipped records,
+        messages on undeclared channels, fewer messages than the input's summary counts),
+        else 0 (an unfinished tail alone is 0).
+    """
     lost = report.lost_messages
     return 1 if report.damaged or report.orphaned or (lost is not None and lost > 0) else 0
