@@ -17,16 +17,24 @@ from pipeline.structure.influence import SensorSpec, sensor_load_vectors
 
 #: The 1/c convexity correction is applied once the bias it removes, (σ_c/c)²·EI, exceeds this
 #: fraction of σ_EI = (σ_c/c)·EI, i.e. once σ_c/c exceeds it: below, it is immaterial (a 1 %
-#: relative noise on W₀ biases EI by 0.01 σ) and leaving it out keeps results of well-measured
-#: passages bit-identical to those computed before it existed.
+#: relative noise on W₀ biases EI by 0.01 σ), and well-measured passages are left untouched.
 BIAS_CORRECTION_MIN_REL = 0.01
 
 
 @dataclass(frozen=True)
 class ScalarEstimate:
-    """EI (N m²) with its standard uncertainty, and the χ² of the fit (n − 1 degrees of freedom).
+    """One EI from several sensors (:func:`single_ei`).
 
-    bias_correction: N m², already included in EI (see :func:`single_ei`); 0 when not applied.
+    Attributes
+    ----------
+    EI, EI_std : float
+        EI and its standard uncertainty, N·m².
+    chi2 : float
+        The fit's χ².
+    dof : int
+        Its degrees of freedom, n − 1 for n sensors.
+    bias_correction : float
+        N·m², already included in EI; 0 when not applied.
     """
 
     EI: float
@@ -38,19 +46,29 @@ class ScalarEstimate:
 
 def single_ei(A: np.ndarray, W: np.ndarray, W_std: np.ndarray,
               A_std: np.ndarray | None = None) -> ScalarEstimate:
-    """Weighted least squares for c = 1/EI in W_i = A_i·c (A_i: response integral at EI = 1).
+    """One EI from several sensors: weighted least squares for the flexibility c = 1/EI in
+    Wᵢ = Aᵢ·c (docs/method.md §3.2).
 
-    Fitting the flexibility c (linear in the data) avoids the bias of averaging ratios. The
-    variance of each residual is σ_Wᵢ² + c² σ_Aᵢ² (noise in measured loads), iterated twice.
-    Returns EI = 1/c and σ_EI = σ_c/c², with 1/c's convexity bias removed. With ĉ = c (1 + δ),
-    E[δ] = 0, E[δ²] = r² = (σ_c/c)² (Gaussian), E[1/ĉ] = (1/c) E[1/(1 + δ)] = (1/c)(1 + r² +
-    3r⁴ + …). Only r̂ = σ_c/ĉ = r/(1 + δ) is known, and E[r̂²/ĉ] = (r²/c)(1 + 6r² + …), so
+    The variance of each residual is σ_Wᵢ² + c² σ_Aᵢ² (noise in measured loads), iterated
+    twice. EI = (1/ĉ)(1 − r̂² + 3r̂⁴) with r̂ = σ_c/ĉ removes 1/c's convexity bias to O(r⁶)
+    (docs/method.md §5.4); it is applied from r̂ ≥ ``BIAS_CORRECTION_MIN_REL``. σ_EI = σ_c/c².
 
-        EI = (1/ĉ)(1 − r̂² + 3r̂⁴)  has  E[EI] = (1/c)(1 + O(r⁶))
+    Parameters
+    ----------
+    A : numpy.ndarray
+        Per sensor, the response integral predicted at EI = 1 N·m² (N·m²·m·s, or N·m²·s for
+        strain).
+    W : numpy.ndarray
+        The measured response integrals, m·s (or s).
+    W_std : numpy.ndarray
+        Their standard uncertainties, same unit.
+    A_std : numpy.ndarray, optional
+        The standard uncertainties of A (measured loads); default 0.
 
-    (with −r̂² alone the plug-in over-corrects by 6r⁴: −1 % at r = 0.2). The term −r̂² + 3r̂⁴
-    times 1/ĉ is ``bias_correction``; it is applied from r̂ ≥ BIAS_CORRECTION_MIN_REL
-    (uncorrected, +4 % at r = 0.2; docs/method.md §5.4).
+    Returns
+    -------
+    ScalarEstimate
+        EI, EI_std in N·m² (EI_std 0 for noise-free data).
     """
     A = np.asarray(A, float)
     W = np.asarray(W, float)
@@ -74,8 +92,21 @@ def single_ei(A: np.ndarray, W: np.ndarray, W_std: np.ndarray,
 
 
 def combine(values: np.ndarray, stds: np.ndarray) -> tuple[float, float]:
-    """Inverse-variance weighted mean and its standard uncertainty (the seed's "arithmetic
-    mean" remark done properly)."""
+    """The inverse-variance weighted mean and its standard uncertainty.
+
+    Parameters
+    ----------
+    values : numpy.ndarray
+        The estimates (any one unit).
+    stds : numpy.ndarray
+        Their standard uncertainties, same unit.
+
+    Returns
+    -------
+    mean : float
+    std : float
+        1/√Σσᵢ⁻². With any σᵢ ≤ 0: the plain mean and 0.
+    """
     values = np.asarray(values, float)
     stds = np.asarray(stds, float)
     if np.any(stds <= 0):
@@ -86,11 +117,30 @@ def combine(values: np.ndarray, stds: np.ndarray) -> tuple[float, float]:
 
 def modal_series_ei(modes: Modes, sensor_vector: np.ndarray, R0: np.ndarray, corr: float,
                     W: float, n_terms: list[int]) -> dict[int, float]:
-    """Seed eq. (18) on the FE model (EI = 1 modes), cut after N eigenfunctions:
+    """Seed eq. (18) on the FE model (EI = 1 modes), cut after N eigenfunctions
+    (docs/method.md §3.4):
 
         W₀ = (1/EI) Σₙ ψₙ (φₙᵀR₀) / μₙ,  μₙ = ωₙ²(EI = 1),  ψₙ = sensor reading of mode n.
 
-    Returns {N: EI_N}. Only N ≤ number of modes computed are reported.
+    Parameters
+    ----------
+    modes : Modes
+        Eigenmodes of the beam at EI = 1 (ω in rad/s).
+    sensor_vector : numpy.ndarray
+        The sensor's reading vector Q over the dofs.
+    R0 : numpy.ndarray
+        The nodal load integral, N·s (N·m·s on rotations).
+    corr : float
+        The clamped-end strain term (0 for displacement).
+    W : float
+        The measured response integral, m·s (or s for strain).
+    n_terms : list of int
+        The numbers of modes N.
+
+    Returns
+    -------
+    dict of int to float
+        N → EI_N, N·m², for N not above the number of modes computed.
     """
     mu = modes.omega**2
     terms = (sensor_vector @ modes.shapes) * (modes.shapes.T @ R0) / mu
@@ -102,8 +152,22 @@ def modal_series_ei(modes: Modes, sensor_vector: np.ndarray, R0: np.ndarray, cor
 
 @dataclass(frozen=True)
 class Parameter:
-    """One stiffness parameter. kind: 'EI_group' (scales EI of the elements in ``elements``),
-    'k_v' / 'k_r' (support ``index``), 'eta' (lateral factor). value in SI units."""
+    """One stiffness parameter of :func:`fit_parameters` (docs/method.md §4.1).
+
+    Attributes
+    ----------
+    name : str
+    kind : str
+        ``"EI_group"`` (scales the EI of the elements in ``elements``, N·m²), ``"k_v"``
+        (N/m) or ``"k_r"`` (N·m/rad) of support ``index``, ``"eta"`` (lateral factor, 1).
+    value : float
+        The initial value, in ``unit``.
+    index : int
+        The support, for k_v and k_r.
+    elements : tuple of int
+        The elements, for EI_group.
+    unit : str
+    """
 
     name: str
     kind: str
@@ -115,8 +179,27 @@ class Parameter:
 
 @dataclass(frozen=True)
 class FitResult:
-    """Least-squares estimate: values, standard uncertainties and covariance (SI units), the
-    weighted residuals, χ² and the singular values of the weighted Jacobian (identifiability)."""
+    """The result of :func:`fit_parameters` (SI units: each parameter's own).
+
+    Attributes
+    ----------
+    names : tuple of str
+    values, stds : numpy.ndarray
+        The estimates and their standard uncertainties.
+    cov : numpy.ndarray
+        Their covariance.
+    residuals : numpy.ndarray
+        The weighted residuals (W − predicted)/σ, flattened.
+    chi2 : float
+    dof : int
+        Equations minus parameters.
+    singular_values : numpy.ndarray
+        Of the weighted Jacobian in log parameters (identifiability).
+    condition : float
+        Their ratio, largest over smallest.
+    predicted : numpy.ndarray
+        The predicted integrals at the solution, (n_sensors, n_passages).
+    """
 
     names: tuple[str, ...]
     values: np.ndarray
@@ -131,7 +214,23 @@ class FitResult:
 
 
 def apply_parameters(beam: Beam, params: list[Parameter], values: np.ndarray) -> tuple[Beam, float]:
-    """The beam with the parameters set, and η (1 unless a parameter sets it)."""
+    """Set parameters on a beam.
+
+    Parameters
+    ----------
+    beam : Beam
+    params : list of Parameter
+    values : numpy.ndarray
+        One value per parameter, in its unit.
+
+    Returns
+    -------
+    beam : Beam
+        The beam with the EI groups (keeping the element ratios inside each group) and the
+        support springs set.
+    eta : float
+        η, 1 unless a parameter sets it.
+    """
     EI = beam.EI.copy()
     supports = list(beam.supports)
     eta = 1.0
@@ -156,10 +255,21 @@ def apply_parameters(beam: Beam, params: list[Parameter], values: np.ndarray) ->
 
 def predict_integrals(beam: Beam, sensors: list[SensorSpec], R0: np.ndarray,
                       corr: np.ndarray) -> np.ndarray:
-    """Predicted response integrals (n_sensors, n_passages) = Qᵀ K⁻¹ R₀ + z/EI_e · corr.
+    """The predicted response integrals Qᵀ K⁻¹ R₀ + z/EI_e · corr.
 
-    R0: (n_dof, n_passages); corr: (n_sensors, n_passages) clamped-end terms (zero for
-    displacement sensors).
+    Parameters
+    ----------
+    beam : Beam
+    sensors : list of SensorSpec
+    R0 : numpy.ndarray
+        (n_dof, n_passages) nodal load integrals, N·s (N·m·s on rotations).
+    corr : numpy.ndarray
+        (n_sensors, n_passages) clamped-end terms (zero for displacement sensors).
+
+    Returns
+    -------
+    numpy.ndarray
+        (n_sensors, n_passages): m·s for displacement, s for strain.
     """
     Q, meta = sensor_load_vectors(beam, sensors)
     q = StaticSolver.of(beam).solve(R0)
@@ -173,9 +283,32 @@ def fit_parameters(beam: Beam, sensors: list[SensorSpec], params: list[Parameter
     """Weighted non-linear least squares for the parameters (in log space, so all stay positive)
     with covariance (JᵀJ)⁻¹ from the weighted Jacobian at the solution.
 
-    W, W_std: (n_sensors, n_passages). Refuses (IdentifiabilityError) a parameter set the
-    sensors cannot determine: fewer equations than parameters, or a weighted Jacobian whose
-    condition number exceeds cond_limit, naming the parameters in the unresolved direction.
+    docs/method.md §4.2–4.4.
+
+    Parameters
+    ----------
+    beam : Beam
+    sensors : list of SensorSpec
+    params : list of Parameter
+        The parameters with their initial values (> 0).
+    R0, corr : numpy.ndarray
+        As :func:`predict_integrals`.
+    W, W_std : numpy.ndarray
+        (n_sensors, n_passages) measured integrals and their standard uncertainties (m·s, or
+        s for strain).
+    cond_limit : float
+        The largest condition number of the weighted Jacobian accepted.
+
+    Returns
+    -------
+    FitResult
+
+    Raises
+    ------
+    IdentifiabilityError
+        Fewer equations than parameters, or a weighted Jacobian whose condition number exceeds
+        ``cond_limit`` (at the start or the solution), naming the parameters in the unresolved
+        direction.
     """
     W = np.atleast_2d(W)
     W_std = np.atleast_2d(W_std)
@@ -217,11 +350,26 @@ def fit_parameters(beam: Beam, sensors: list[SensorSpec], params: list[Parameter
 
 def log_jacobian(beam: Beam, sensors: list[SensorSpec], params: list[Parameter],
                  values: np.ndarray, R0: np.ndarray, corr: np.ndarray) -> np.ndarray:
-    """∂(predicted integrals)/∂(log parameter), shape (n_sensors·n_passages, n_params), exact.
+    """The exact Jacobian ∂(predicted integrals)/∂(log parameter) (docs/method.md §4.2).
 
     With q = K⁻¹R₀ and predicted = η (Qᵀq + z/EI_e·corr): an EI group scales its elements'
     stiffness K_g, so ∂q/∂log v = −K⁻¹K_g q (and the strain term of a gauge in the group scales
     as 1/v); a support spring k adds k·e eᵀ, so ∂q/∂log k = −K⁻¹(k q_d e_d); η multiplies all.
+
+    Parameters
+    ----------
+    beam : Beam
+    sensors : list of SensorSpec
+    params : list of Parameter
+    values : numpy.ndarray
+        The parameters' values, in their units.
+    R0, corr : numpy.ndarray
+        As :func:`predict_integrals`.
+
+    Returns
+    -------
+    numpy.ndarray
+        (n_sensors·n_passages, n_params), in the integrals' units (m·s or s) per unit log.
     """
     b, eta = apply_parameters(beam, params, values)
     R0 = R0.reshape(b.n_dof, -1)
@@ -271,8 +419,26 @@ def _check_rank(J: np.ndarray, names: tuple[str, ...], cond_limit: float) -> np.
 # --- Second-moment estimator (seed eqs. 23a, 24) ----------------------------------------------
 
 def load_autocorrelation(P: np.ndarray, max_lag: int) -> np.ndarray:
-    """K_PP(τ) at lags 0..max_lag samples from one measured load history (seed eq. 24), N²:
-    the time average of P(t)P(t+τ) over the record (stationary, ergodic load)."""
+    """The load's autocorrelation K_PP(τ), the time average of P(t)P(t+τ) over the record
+    (seed eq. 24, docs/method.md §3.5; a stationary, ergodic load).
+
+    Parameters
+    ----------
+    P : numpy.ndarray
+        One measured load history, N, uniformly sampled.
+    max_lag : int
+        The largest lag, samples.
+
+    Returns
+    -------
+    numpy.ndarray
+        K_PP at lags 0..max_lag samples, N².
+
+    Raises
+    ------
+    ValueError
+        ``max_lag`` outside [0, len(P) − 1].
+    """
     P = np.asarray(P, float)
     n = len(P)
     if not 0 <= max_lag < n:
@@ -285,11 +451,24 @@ def load_autocorrelation(P: np.ndarray, max_lag: int) -> np.ndarray:
 
 
 def second_moment_ei(W0: np.ndarray, g: np.ndarray, K_pp: np.ndarray) -> tuple[float, float]:
-    """Seed eq. (23a) discretised: EI² = gᵀ K_PP g / E[W₀²].
+    """Seed eq. (23a) discretised: EI² = gᵀ K_PP g / E[W₀²] (docs/method.md §3.5).
 
-    W0: passage integrals of the ensemble (m s); g: (n,) weights cⱼ·g(x₀, s(tⱼ)) for EI = 1 along
-    the common path (m³ s per N·…); K_pp: autocorrelation at lags 0..n−1 (N²), a Toeplitz
-    K_PP(τ₁ − τ₂). Returns (EI, σ_EI) with σ from the spread of W₀² over the ensemble.
+    Parameters
+    ----------
+    W0 : numpy.ndarray
+        The passage integrals of the ensemble, m·s.
+    g : numpy.ndarray
+        (n,) weights cⱼ·g(x₀, s(tⱼ)) for EI = 1 along the common path.
+    K_pp : numpy.ndarray
+        The load autocorrelation at lags 0..n−1, N² (:func:`load_autocorrelation`), read as
+        the Toeplitz K_PP(τ₁ − τ₂).
+
+    Returns
+    -------
+    EI : float
+        N·m².
+    EI_std : float
+        N·m², from the spread of W₀² over the ensemble; NaN for one passage.
     """
     W0 = np.asarray(W0, float)
     n = len(g)

@@ -26,7 +26,18 @@ from pipeline.core.errors import DataError
 
 @dataclass(frozen=True)
 class Window:
-    """Integration window, s: from start to end, with the last ``tail`` s averaged."""
+    """Integration window.
+
+    Attributes
+    ----------
+    start, end : float
+        The window, s on the record's time axis.
+    tail : float
+        The last ``tail`` s over which the running integral is averaged (the tail kernel), s.
+    timed_out : bool
+        The response did not decay within the record or ``identify.max_duration``: the window
+        was cut.
+    """
 
     start: float
     end: float
@@ -35,16 +46,30 @@ class Window:
 
     @property
     def duration(self) -> float:
+        """``end − start``, s."""
         return self.end - self.start
 
 
 @dataclass(frozen=True)
 class Baseline:
-    """Quiet-data baseline a + b (t − t_ref) of one channel.
+    """Quiet-data baseline a + b (t − t_ref) of one channel; calling it evaluates it at t (s).
 
-    offset a and drift b in the channel's unit and unit/s; sigma: residual noise std; rate_var: S,
-    long-run variance rate (unit² s); cov: 2×2 covariance of (a, b); coloured: S exceeded the
-    white-noise value significantly.
+    Attributes
+    ----------
+    offset, drift : float
+        a in the channel's unit and b in unit/s (0 when not fitted).
+    t_ref : float
+        The reference time, s.
+    sigma : float
+        The residual noise's standard deviation, channel's unit.
+    rate_var : float
+        S, the long-run variance rate of the noise, unit²·s.
+    cov : numpy.ndarray
+        The 2×2 covariance of (a, b).
+    n : int
+        Quiet samples fitted.
+    coloured : bool
+        S exceeded the white-noise value σ²Δt significantly.
     """
 
     offset: float
@@ -62,7 +87,31 @@ class Baseline:
 
 def fit_baseline(t: np.ndarray, y: np.ndarray, t_ref: float, *, drift: bool = False,
                  channel: str = "") -> Baseline:
-    """Least-squares baseline on quiet samples (t, y) and the noise statistics of its residual."""
+    """Least-squares baseline on quiet samples and the noise statistics of its residual
+    (docs/method.md §5.1).
+
+    Parameters
+    ----------
+    t : numpy.ndarray
+        Times of the quiet samples, s.
+    y : numpy.ndarray
+        Their values, in the channel's unit.
+    t_ref : float
+        The reference time of the drift term, s.
+    drift : bool
+        Fit the drift b too (else b = 0).
+    channel : str
+        Named in errors.
+
+    Returns
+    -------
+    Baseline
+
+    Raises
+    ------
+    DataError
+        Fewer than 20 quiet samples.
+    """
     n = len(t)
     if n < 20:
         raise DataError(f"channel {channel}: only {n} quiet samples before the event; need ≥ 20 "
@@ -109,9 +158,26 @@ def fit_baseline(t: np.ndarray, y: np.ndarray, t_ref: float, *, drift: bool = Fa
 
 
 def window_weights(t: np.ndarray, window: Window) -> np.ndarray:
-    """Weights cⱼ (s) on the samples t: trapezoid over [start, end] times the tail kernel.
+    """The weights cⱼ on the samples: trapezoid over [start, end] times the tail kernel
+    (docs/method.md §5.1).
 
     Samples outside the window get 0. The window is snapped to the sample grid.
+
+    Parameters
+    ----------
+    t : numpy.ndarray
+        Sample times, s, increasing.
+    window : Window
+
+    Returns
+    -------
+    numpy.ndarray
+        cⱼ, s, one per sample.
+
+    Raises
+    ------
+    DataError
+        The window holds fewer than 2 samples.
     """
     c = np.zeros(len(t))
     i0 = int(np.searchsorted(t, window.start - 1e-9))
@@ -130,7 +196,16 @@ def window_weights(t: np.ndarray, window: Window) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ChannelIntegral:
-    """Passage integral of one channel: W (unit·s), its standard uncertainty, and the baseline."""
+    """Passage integral of one channel.
+
+    Attributes
+    ----------
+    channel : str
+    W, W_std : float
+        The integral and its standard uncertainty, channel's unit·s (m·s for ``w:``).
+    baseline : Baseline or None
+        The baseline subtracted (None: none).
+    """
 
     channel: str
     W: float
@@ -141,9 +216,36 @@ class ChannelIntegral:
 def integrate_channel(t: np.ndarray, y: np.ndarray, weights: np.ndarray, window: Window,
                       quiet_mask: np.ndarray | None, *, channel: str = "",
                       drift: bool = False) -> ChannelIntegral:
-    """W = Σ cⱼ (yⱼ − baseline(tⱼ)) with the baseline fitted on the quiet samples.
+    """The passage integral W = Σ cⱼ (yⱼ − a − b (tⱼ − t_ref)) with the baseline fitted on
+    the quiet samples, and its standard uncertainty (docs/method.md §5.1).
 
-    quiet_mask None: no baseline (e.g. an axle-load channel that reads absolute load); W_std 0.
+    Parameters
+    ----------
+    t : numpy.ndarray
+        Sample times, s.
+    y : numpy.ndarray
+        The channel's samples, in its unit.
+    weights : numpy.ndarray
+        cⱼ, s (:func:`window_weights`).
+    window : Window
+        Its start is the baseline's reference time t_ref.
+    quiet_mask : numpy.ndarray or None
+        Boolean mask of the quiet samples; None: no baseline (e.g. an axle-load channel that
+        reads absolute load) and W_std 0.
+    channel : str
+        Named in the result and in errors.
+    drift : bool
+        Fit a baseline drift.
+
+    Returns
+    -------
+    ChannelIntegral
+        W and W_std in the channel's unit·s.
+
+    Raises
+    ------
+    DataError
+        Fewer than 20 quiet samples (:func:`fit_baseline`).
     """
     if quiet_mask is None:
         return ChannelIntegral(channel, float(weights @ y), 0.0, None)
