@@ -66,9 +66,29 @@ _GN_ITER = 20
 
 @dataclass(frozen=True)
 class HitFit:
-    """A least-squares fit of hit times: entry time t₀ (s, front axle at x = 0), speed v₀ at
-    t₀ (m/s), acceleration a (m/s², 0 when not fitted), their σ, the RMS and largest residual
-    (s), the spacings from the front axle (m) with their σ, and the degrees of freedom."""
+    """A least-squares fit of hit times (:func:`fit_geometry`).
+
+    Attributes
+    ----------
+    entry_time, entry_time_std : float
+        t₀, the front axle at x = 0, and its σ, s.
+    speed, speed_std : float
+        v₀ at t₀ and its σ, m/s.
+    residual_rms, residual_max : float
+        The RMS and largest hit-time residual, s.
+    spacings : tuple of float
+        Each axle's offset behind the front axle, m (0 first).
+    dof : int
+        Degrees of freedom.
+    acceleration, acceleration_std : float
+        a and its σ, m/s² (a = 0 when not fitted).
+    spacings_std : tuple of float
+        The offsets' σ, m.
+    accelerates : bool
+        a was kept (resolved by the hits).
+    speed_acceleration_cov : float
+        cov(v₀, a), m²/s³.
+    """
 
     entry_time: float
     entry_time_std: float
@@ -85,9 +105,20 @@ class HitFit:
     speed_acceleration_cov: float = 0.0  # m²/s³, cov(v₀, a)
 
     def crossing_rel_std(self, length: float) -> float:
-        """Relative standard uncertainty of the time the front axle takes over the first
-        ``length`` m of the bridge (W₀ ∝ that time for declared loads: EI's share, 1), from
-        the σ of v₀ and of a (also when a was not resolved and 0 is used)."""
+        """The relative standard uncertainty of the time the front axle takes over the first
+        ``length`` m of the bridge, from the σ of v₀ and of a (also when a was not resolved
+        and 0 is used). W₀ ∝ that time for declared loads, so it is EI's share too.
+
+        Parameters
+        ----------
+        length : float
+            m.
+
+        Returns
+        -------
+        float
+            Relative (dimensionless).
+        """
         tau, R = _travel(np.array([length]), self.speed, self.acceleration)
         g = np.array([-tau[0] / R[0], -0.5 * tau[0] ** 2 / R[0]])
         # An unresolved speed change (a = 0 kept) still counts with its σ: the hits allow it.
@@ -98,7 +129,30 @@ class HitFit:
 
 @dataclass(frozen=True)
 class VehicleFromHits:
-    """One vehicle as its axle hits measured it, with what the site file declared."""
+    """One vehicle as its axle hits measured it, with what the site file declared.
+
+    Attributes
+    ----------
+    vehicle : str
+        The vehicle's id.
+    detectors : tuple of str
+        The detectors' ids, in order of x.
+    method : str
+        ``"two detectors"`` (or ``"N detectors"``), or ``"one detector and the declared axle
+        spacings"``.
+    fit : HitFit
+    declared_speed : float
+        m/s.
+    declared_entry_time : float
+        s.
+    declared_spacings : tuple of float
+        The declared offsets behind the front axle, m, sorted.
+    sample_interval : float
+        Δt of the hits, s.
+    notes : tuple of str
+    spacing_std : float
+        The declared spacings' standard uncertainty used, m (0: the declared ones were fixed).
+    """
 
     vehicle: str
     detectors: tuple[str, ...]
@@ -113,11 +167,15 @@ class VehicleFromHits:
 
     @property
     def speed_differs(self) -> bool:
+        """The measured speed differs from the declared one beyond K_SIGMA σ and the declared
+        precision (:mod:`pipeline.identification.findings`)."""
         return _differs(self.declared_speed, self.fit.speed, self.fit.speed_std, DECLARED_REL
                         * self.declared_speed)
 
     @property
     def entry_differs(self) -> bool:
+        """The measured entry time differs from the declared one beyond K_SIGMA σ and half a
+        sample interval."""
         return _differs(self.declared_entry_time, self.fit.entry_time, self.fit.entry_time_std,
                         0.5 * self.sample_interval)
 
@@ -131,6 +189,7 @@ class VehicleFromHits:
                 if _differs(self.declared_spacings[k], f.spacings[k], stds[k], self.spacing_std)]
 
     def text(self) -> str:
+        """The measurement in one line, as ``bridgeid identify`` prints it (residuals in ms)."""
         f = self.fit
         dets = ", ".join(PREFIX + d for d in self.detectors)
         acc = (f", acceleration {f.acceleration:+.3f} ± {f.acceleration_std:.2g} m/s²"
@@ -146,7 +205,15 @@ class VehicleFromHits:
                 "values are used")
 
     def findings(self) -> list[Finding]:
-        """Declared against measured, as :mod:`pipeline.identification.findings` reports a track."""
+        """Declared against measured, as :mod:`pipeline.identification.findings` reports a
+        track.
+
+        Returns
+        -------
+        list of Finding
+            Speed (m/s), entry time (s), acceleration (m/s²) and axle spacings (m) that
+            differ from the declared ones.
+        """
         f, out = self.fit, []
         src = ", ".join(PREFIX + d for d in self.detectors)
         if self.speed_differs:
@@ -178,6 +245,7 @@ class VehicleFromHits:
         return out
 
     def to_json(self) -> dict:
+        """The measurement for the JSON report (SI units: m/s, m/s², s, m)."""
         f = self.fit
         return {"vehicle": self.vehicle, "detectors": list(self.detectors),
                 "method": self.method, "speed": f.speed, "speed_std": f.speed_std,
@@ -197,33 +265,62 @@ class VehicleFromHits:
 
 @dataclass(frozen=True)
 class AxleHitMeasurement:
-    """Every vehicle measured from a record's hits, and the site with those vehicles placed."""
+    """Every vehicle measured from a record's hits (:func:`measure_vehicles`).
+
+    Attributes
+    ----------
+    site : SiteConfig
+        The site with those vehicles placed on their measured geometry.
+    vehicles : tuple of VehicleFromHits
+        In the order of their declared entry times.
+    """
 
     site: SiteConfig
     vehicles: tuple[VehicleFromHits, ...]
 
     def to_json(self) -> list[dict]:
+        """Every vehicle's :meth:`VehicleFromHits.to_json`."""
         return [v.to_json() for v in self.vehicles]
 
     def findings(self) -> list[Finding]:
+        """Every vehicle's :meth:`VehicleFromHits.findings`."""
         return [f for v in self.vehicles for f in v.findings()]
 
     def lines(self) -> list[str]:
+        """The lines ``bridgeid identify`` prints: one per vehicle, then the notes."""
         return [f"axle hits: {v.text()}" for v in self.vehicles] + [
             f"note: {n}" for v in self.vehicles for n in v.notes]
 
     def timing(self) -> dict[str, dict[str, float]]:
-        """Per vehicle, the standard uncertainties the hits leave on its timing (entry time s,
-        the relative one of its time over the bridge): within them the response may not call a
-        speed or timing error a missing effect (:mod:`pipeline.loop.effects`)."""
+        """The standard uncertainties the hits leave on each vehicle's timing: within them the
+        response may not call a speed or timing error a missing effect
+        (:mod:`pipeline.loop.effects`).
+
+        Returns
+        -------
+        dict of str to dict of str to float
+            Per vehicle id: ``entry_time_std`` (s) and ``crossing_rel_std`` (relative, the
+            time over the bridge).
+        """
         L = self.site.structure.length
         return {v.vehicle: {"entry_time_std": v.fit.entry_time_std,
                             "crossing_rel_std": v.fit.crossing_rel_std(L)}
                 for v in self.vehicles}
 
     def EI_rel_std(self, length: float) -> float:
-        """Relative standard uncertainty of EI from the vehicles' measured timing: the largest
-        over the vehicles of the crossing time's (:meth:`HitFit.crossing_rel_std`)."""
+        """The relative standard uncertainty of EI from the vehicles' measured timing: the
+        largest over the vehicles of the crossing time's (:meth:`HitFit.crossing_rel_std`).
+
+        Parameters
+        ----------
+        length : float
+            The bridge's length, m.
+
+        Returns
+        -------
+        float
+            Relative (dimensionless).
+        """
         return max(v.fit.crossing_rel_std(length) for v in self.vehicles)
 
 
@@ -235,9 +332,29 @@ def _differs(declared: float, measured: float, std: float, precision: float) -> 
 
 def hit_times(t: np.ndarray, flags: np.ndarray, channel: str,
               fires: str = "at_or_after") -> np.ndarray:
-    """Arrival times (s) of the runs of non-zero samples in ``flags``: the leading edge's
-    sample t[i], less Δt/2 for a detector that fires at the first sample at or after the
-    arrival (module docstring)."""
+    """The arrival times of the runs of non-zero samples in a detector's flags.
+
+    Parameters
+    ----------
+    t : numpy.ndarray
+        Sample times, s, uniform.
+    flags : numpy.ndarray
+        The ``h:`` column on ``t``.
+    channel : str
+        Named in errors.
+    fires : {"at_or_after", "nearest"}
+        The detector's stamping (module docstring).
+
+    Returns
+    -------
+    numpy.ndarray
+        Per run, the leading edge's sample t[i], s, less Δt/2 for ``"at_or_after"``.
+
+    Raises
+    ------
+    DataError
+        A hit is on at the record's first sample.
+    """
     on = np.asarray(flags) != 0
     if on.size and on[0]:
         raise DataError(f"channel {channel}: a hit is on at the record's first sample "
@@ -257,10 +374,35 @@ def _travel(u: np.ndarray, v0: float, a: float) -> tuple[np.ndarray, np.ndarray]
 
 def fit_geometry(x: np.ndarray, times: np.ndarray, declared: np.ndarray, spacing_std: float,
                  sigma_t: float, *, accelerate: bool) -> HitFit:
-    """Hit times (s, D detectors × n axles) at detectors x (m) of a vehicle whose axles are
-    declared at offsets ``declared`` (m, from the front, ± ``spacing_std`` m): t₀, v₀, a (with
-    ``accelerate``) and the offsets by weighted least squares (module docstring). spacing_std
-    0: the offsets are the declared ones; inf: the hits alone give them (two detectors)."""
+    """Fit t₀, v₀, a and the axle offsets to a vehicle's hit times by weighted least squares
+    (Gauss–Newton; the model of the module docstring, docs/method.md §2.8).
+
+    Parameters
+    ----------
+    x : numpy.ndarray
+        The detectors' positions, m (D, increasing).
+    times : numpy.ndarray
+        Hit times, s, D detectors × n axles.
+    declared : numpy.ndarray
+        The declared offsets behind the front axle, m (n, from 0).
+    spacing_std : float
+        Their standard uncertainty, m; 0: the offsets are the declared ones; inf: the hits
+        alone give them (two detectors or more).
+    sigma_t : float
+        A hit time's standard uncertainty, s.
+    accelerate : bool
+        Fit the acceleration a (else a = 0).
+
+    Returns
+    -------
+    HitFit
+
+    Raises
+    ------
+    DataError
+        The hits do not advance along the vehicle's axles (detector positions not increasing
+        in the direction of travel).
+    """
     D, n = times.shape
     free_o = n > 1 and spacing_std > 0
     # Start: constant speed through the mean hit time per detector (front to rear).
@@ -330,8 +472,31 @@ def fit_geometry(x: np.ndarray, times: np.ndarray, declared: np.ndarray, spacing
 
 def measure_vehicle(vehicle: Vehicle, detectors: list[AxleDetector], times: np.ndarray,
                     dt: float) -> VehicleFromHits:
-    """One vehicle from its hits: ``times`` s, one row per detector (sorted by x), one column
-    per axle (in the order of the declared offsets). Errors name the numbers that disagree."""
+    """Measure one vehicle from its hits (module docstring).
+
+    Parameters
+    ----------
+    vehicle : Vehicle
+        As declared.
+    detectors : list of AxleDetector
+        Sorted by x.
+    times : numpy.ndarray
+        Hit times, s: one row per detector, one column per axle (in the order of the declared
+        offsets).
+    dt : float
+        The hits' sample interval, s (σ_t = Δt/√12).
+
+    Returns
+    -------
+    VehicleFromHits
+
+    Raises
+    ------
+    DataError
+        One detector and no two axles at different offsets; spacings that cannot be the
+        declared vehicle's (beyond ``SPACING_LIMIT_M``/``SPACING_LIMIT_REL``); hits that do
+        not advance; a speed outside ``SPEED_RANGE``. Errors name the numbers that disagree.
+    """
     x = np.array([d.x for d in detectors])
     order = sorted(vehicle.axles, key=lambda a: a.offset)
     offsets = np.array([a.offset for a in order])
@@ -391,7 +556,21 @@ def measure_vehicle(vehicle: Vehicle, detectors: list[AxleDetector], times: np.n
 
 
 def placed_vehicle(vehicle: Vehicle, m: VehicleFromHits) -> Vehicle:
-    """The vehicle on its measured geometry: speed, entry time, speed change, axle offsets."""
+    """The vehicle on its measured geometry.
+
+    Parameters
+    ----------
+    vehicle : Vehicle
+        As declared.
+    m : VehicleFromHits
+        Its measurement.
+
+    Returns
+    -------
+    Vehicle
+        With the measured speed (m/s), entry time (s), acceleration (m/s²) and axle offsets
+        (m).
+    """
     by_offset = sorted(range(len(vehicle.axles)), key=lambda k: vehicle.axles[k].offset)
     axles = list(vehicle.axles)
     for rank, k in enumerate(by_offset):
@@ -410,6 +589,28 @@ def measure_vehicles(site: SiteConfig, t: np.ndarray, channels: dict[str, np.nda
     for a detector recorded on a finer grid than t (:mod:`pipeline.core.daqfiles.merge`, which
     places each leading edge as a detector firing at or after the arrival); its flags in
     ``channels`` are then not used, and Δt of the fit is the coarsest detector's.
+
+    Parameters
+    ----------
+    site : SiteConfig
+    t : numpy.ndarray
+        Sample times, s, uniform.
+    channels : dict of str to numpy.ndarray
+        The record's columns; the ``h:`` ones are read.
+    hits : dict of str to (numpy.ndarray, float), optional
+        As above.
+
+    Returns
+    -------
+    AxleHitMeasurement or None
+        None when the record has no ``h:`` column.
+
+    Raises
+    ------
+    DataError
+        An ``h:`` channel with no ``[[axle_detectors]]`` of its id, hits without a declared
+        vehicle, a detector counting another number of hits than the vehicles have axles, or
+        as :func:`measure_vehicle`.
     """
     names = sorted(ch for ch in channels if ch.startswith(PREFIX))
     if not names:
