@@ -31,10 +31,20 @@ _HALF_BAND = 3
 class Beam:
     """A meshed beam. Build it with :func:`build_beam`.
 
-    nodes: node coordinates, m, strictly increasing, from 0 to the total length.
-    EI: flexural rigidity per element, N m² (len = len(nodes) − 1).
-    mass: mass per unit length per element, kg/m.
-    supports: the supports; ``support_nodes`` holds their node indices.
+    Attributes
+    ----------
+    nodes : numpy.ndarray
+        Node coordinates, m, strictly increasing, from 0 to the total length.
+    EI : numpy.ndarray
+        Flexural rigidity per element, N·m² (len = len(nodes) − 1).
+    mass : numpy.ndarray
+        Mass per unit length per element, kg/m.
+    supports : tuple of Support
+        The supports (k_v in N/m, k_r in N·m/rad; None: rigid, or free to rotate).
+    support_nodes : tuple of int
+        Their node indices.
+    free : numpy.ndarray
+        Indices of the free dofs into the 2·n_nodes dofs (w, θ per node).
     """
 
     nodes: np.ndarray
@@ -46,21 +56,49 @@ class Beam:
 
     @property
     def length(self) -> float:
+        """The total length, m."""
         return float(self.nodes[-1] - self.nodes[0])
 
     @property
     def n_dof(self) -> int:
+        """The number of dofs, 2 per node (deflection m, slope rad)."""
         return 2 * len(self.nodes)
 
     def node_index(self, x: float) -> int:
-        """Index of the node at x (m); raises if x is not a node."""
+        """The index of the node at a position.
+
+        Parameters
+        ----------
+        x : float
+            m.
+
+        Returns
+        -------
+        int
+
+        Raises
+        ------
+        ValueError
+            x is not a node (beyond 1e-9 of the length, or of 1 m).
+        """
         i = int(np.argmin(np.abs(self.nodes - x)))
         if abs(self.nodes[i] - x) > 1e-9 * max(1.0, self.length):
             raise ValueError(f"x = {x} m is not a node of the mesh")
         return i
 
     def element_of(self, s) -> np.ndarray:
-        """Element index containing each position s (m); −1 where s is off the beam."""
+        """The element containing each position.
+
+        Parameters
+        ----------
+        s : float or array_like
+            Positions, m.
+
+        Returns
+        -------
+        numpy.ndarray
+            Element indices; −1 where s is off the beam.
+        """
         s = np.asarray(s, dtype=float)
         e = np.searchsorted(self.nodes, s, side="right") - 1
         e = np.clip(e, 0, len(self.nodes) - 2)
@@ -68,12 +106,37 @@ class Beam:
         return np.where(off, -1, e)
 
     def with_EI(self, EI: np.ndarray) -> Beam:
-        """The same mesh with other element rigidities, N m²."""
+        """The same mesh with other element rigidities.
+
+        Parameters
+        ----------
+        EI : numpy.ndarray
+            Per element, N·m².
+
+        Returns
+        -------
+        Beam
+        """
         return Beam(self.nodes, np.asarray(EI, float), self.mass, self.supports,
                     self.support_nodes, self.free)
 
     def with_supports(self, supports: tuple[Support, ...]) -> Beam:
-        """The same mesh with other support stiffnesses at the same positions."""
+        """The same mesh with other support stiffnesses at the same positions.
+
+        Parameters
+        ----------
+        supports : tuple of Support
+            One per support, at the same x (m).
+
+        Returns
+        -------
+        Beam
+
+        Raises
+        ------
+        ValueError
+            The supports' positions differ from the beam's.
+        """
         if [s.x for s in supports] != [s.x for s in self.supports]:
             raise ValueError("with_supports keeps the support positions")
         return Beam(self.nodes, self.EI, self.mass, tuple(supports), self.support_nodes,
@@ -98,11 +161,34 @@ def build_beam(
 ) -> Beam:
     """Mesh a continuous beam.
 
-    spans: span lengths, m. supports: one per span end (len(spans) + 1), default rigid pins.
-    EI: one value for all, N m² (or one per span).
-    max_element / elements_per_span: mesh density (default 10 elements per span).
-    points: extra positions that must be nodes (sensors, pulse positions, segment ends), m.
-    segment_EI: (x_start, x_end, EI) overrides for segments (damage, haunches).
+    Parameters
+    ----------
+    spans : list of float or numpy.ndarray
+        Span lengths, m.
+    EI : float or numpy.ndarray
+        One value for all, or one per span, N·m².
+    mass_per_length : float
+        kg/m.
+    supports : list of Support, optional
+        One per span end (len(spans) + 1); default rigid pins.
+    max_element : float, optional
+        The longest element, m; overrides ``elements_per_span``.
+    elements_per_span : int, optional
+        Mesh density; default 10 elements per span.
+    points : list of float or numpy.ndarray
+        Extra positions that must be nodes (sensors, pulse positions, segment ends), m.
+    segment_EI : list of (float, float, float)
+        (x_start m, x_end m, EI N·m²) overrides for segments (damage, haunches).
+
+    Returns
+    -------
+    Beam
+
+    Raises
+    ------
+    ConfigError
+        Spans not positive, supports not one per span end or not at the span ends, a point
+        outside the structure, EI not a scalar or one per span, or EI not positive.
     """
     spans = np.asarray(spans, dtype=float)
     if spans.ndim != 1 or len(spans) == 0 or np.any(spans <= 0):
@@ -174,7 +260,18 @@ def _assemble_sparse(beam: Beam, blocks: np.ndarray) -> scipy.sparse.csr_matrix:
 
 
 def stiffness_matrix(beam: Beam) -> scipy.sparse.csr_matrix:
-    """Global stiffness on all dofs, springs included, rigid supports not yet removed."""
+    """The global stiffness matrix on all dofs, springs included, rigid supports not yet
+    removed.
+
+    Parameters
+    ----------
+    beam : Beam
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        (n_dof, n_dof): N/m, N, N·m/rad by dof pair.
+    """
     K = _assemble_sparse(beam, _element_blocks(np.diff(beam.nodes), beam.EI, "K")).tolil()
     for s, i in zip(beam.supports, beam.support_nodes):
         if s.k_v is not None:
@@ -185,7 +282,17 @@ def stiffness_matrix(beam: Beam) -> scipy.sparse.csr_matrix:
 
 
 def mass_matrix(beam: Beam) -> scipy.sparse.csr_matrix:
-    """Global consistent mass on all dofs."""
+    """The global consistent mass matrix on all dofs.
+
+    Parameters
+    ----------
+    beam : Beam
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix
+        (n_dof, n_dof), kg (and kg·m, kg·m² on rotations).
+    """
     return _assemble_sparse(beam, _element_blocks(np.diff(beam.nodes), beam.mass, "M"))
 
 
@@ -203,6 +310,7 @@ class StaticSolver:
     """Cholesky-factored banded stiffness of one beam; solves K q = f for many load vectors.
 
     Rigid supports are eliminated (those dofs stay zero); f and q are on all 2·n_nodes dofs.
+    Build it with :meth:`of`.
     """
 
     beam: Beam
@@ -210,6 +318,21 @@ class StaticSolver:
 
     @classmethod
     def of(cls, beam: Beam) -> StaticSolver:
+        """Factor the beam's stiffness.
+
+        Parameters
+        ----------
+        beam : Beam
+
+        Returns
+        -------
+        StaticSolver
+
+        Raises
+        ------
+        ConfigError
+            The structure is a mechanism (singular stiffness): check the supports.
+        """
         K = stiffness_matrix(beam)[beam.free][:, beam.free]
         ab = _upper_banded(K.tocsr(), _HALF_BAND)
         try:
@@ -221,7 +344,19 @@ class StaticSolver:
         return cls(beam, cho)
 
     def solve(self, f: np.ndarray) -> np.ndarray:
-        """q = K⁻¹ f; f shape (n_dof,) or (n_dof, k); returns the same shape, m and rad."""
+        """Solve K q = f.
+
+        Parameters
+        ----------
+        f : numpy.ndarray
+            Nodal loads, (n_dof,) or (n_dof, k): N on deflections, N·m on slopes (or their
+            time integrals, N·s and N·m·s).
+
+        Returns
+        -------
+        numpy.ndarray
+            q = K⁻¹ f, the same shape: m and rad (or m·s and rad·s), zero at rigid supports.
+        """
         f = np.asarray(f, dtype=float)
         q = np.zeros_like(f)
         q[self.beam.free] = scipy.linalg.cho_solve_banded((self.cho, False), f[self.beam.free])
@@ -231,11 +366,24 @@ class StaticSolver:
 # --- Hermite interpolation --------------------------------------------------------------------
 
 def hermite_shape(beam: Beam, s) -> tuple[np.ndarray, np.ndarray]:
-    """Consistent load weights of a unit point load at each s (m).
+    """Consistent load weights of a unit point load at each position.
 
-    Returns (dofs, N): dofs (n, 4) int indices into the dof vector, N (n, 4) shape-function values
-    (zero where s is off the beam). f = Σ N ⊗ dofs is the exact consistent load vector, and
-    N · q[dofs] the Hermite interpolation of the nodal field q at s.
+    f = Σ N ⊗ dofs is the exact consistent load vector, and N · q[dofs] the Hermite
+    interpolation of the nodal field q at s.
+
+    Parameters
+    ----------
+    beam : Beam
+    s : float or array_like
+        Positions, m.
+
+    Returns
+    -------
+    dofs : numpy.ndarray
+        (n, 4) int indices into the dof vector.
+    N : numpy.ndarray
+        (n, 4) shape-function values (1 on deflections, m on slopes); zero where s is off the
+        beam.
     """
     s = np.atleast_1d(np.asarray(s, dtype=float))
     e = beam.element_of(s)
@@ -257,11 +405,30 @@ def hermite_shape(beam: Beam, s) -> tuple[np.ndarray, np.ndarray]:
 
 def path_response(beam: Beam, s: np.ndarray, load: np.ndarray, X: np.ndarray,
                   shapes: tuple | None = None) -> np.ndarray:
-    """Σ load·N(s)·X at each sample of a load path: the reading of nodal fields X (n_dof, k)
-    under a load (N) at s (m), (n, k), zero where s is off the beam. The shapes are evaluated
-    only where the load is on the beam (a long record holds it there briefly); ``shapes``:
-    :func:`path_shapes` of this ``s``, when the caller kept them (the same path read with other
-    fields)."""
+    """Σ load·N(s)·X at each sample of a load path: the reading of nodal fields under a
+    moving load.
+
+    The shapes are evaluated only where the load is on the beam (a long record holds it there
+    briefly).
+
+    Parameters
+    ----------
+    beam : Beam
+    s : numpy.ndarray
+        The load's position per sample, m.
+    load : numpy.ndarray
+        The load per sample, N.
+    X : numpy.ndarray
+        (n_dof, k) nodal fields.
+    shapes : tuple, optional
+        :func:`path_shapes` of this ``s``, when the caller kept them (the same path read with
+        other fields).
+
+    Returns
+    -------
+    numpy.ndarray
+        (n, k): N times the fields' unit; zero where s is off the beam.
+    """
     out = np.zeros((len(s), X.shape[1]))
     near, dofs, N = path_shapes(beam, s) if shapes is None else shapes
     out[near] = np.einsum("ij,ijk->ik", N * load[near, None], X[dofs])
@@ -269,31 +436,88 @@ def path_response(beam: Beam, s: np.ndarray, load: np.ndarray, X: np.ndarray,
 
 
 def path_shapes(beam: Beam, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(samples on the beam, their dofs, their shape-function values) of a load path s (m), as
-    :func:`path_response` uses them."""
+    """The shape functions of a load path, as :func:`path_response` uses them.
+
+    Parameters
+    ----------
+    beam : Beam
+    s : numpy.ndarray
+        Positions per sample, m.
+
+    Returns
+    -------
+    near : numpy.ndarray
+        Indices of the samples on the beam.
+    dofs, N : numpy.ndarray
+        Their :func:`hermite_shape`.
+    """
     near = np.nonzero((s >= beam.nodes[0]) & (s <= beam.nodes[-1]))[0]
     dofs, N = hermite_shape(beam, s[near])
     return near, dofs, N
 
 
 def interpolate(beam: Beam, q: np.ndarray, s) -> np.ndarray:
-    """Field value at s (m) from nodal dofs q (deflection and slope): exact for static fields."""
+    """The Hermite interpolation of a nodal field: exact for static fields.
+
+    Parameters
+    ----------
+    beam : Beam
+    q : numpy.ndarray
+        Nodal dofs (deflection and slope), (n_dof,).
+    s : float or array_like
+        Positions, m.
+
+    Returns
+    -------
+    numpy.ndarray
+        The field at s, in the deflection dofs' unit (m for a displacement field).
+    """
     dofs, N = hermite_shape(beam, s)
     return np.einsum("ij,ij->i", N, q[dofs])
 
 
 def consistent_load(beam: Beam, s, weights) -> np.ndarray:
-    """Σⱼ weightⱼ · (consistent load vector of a unit load at sⱼ), on all dofs (N, N m or N s…)."""
+    """Σⱼ weightⱼ · (consistent load vector of a unit load at sⱼ), on all dofs.
+
+    Parameters
+    ----------
+    beam : Beam
+    s : float or array_like
+        Positions, m.
+    weights : float or array_like
+        The load at each, N (or N·s for a load integral).
+
+    Returns
+    -------
+    numpy.ndarray
+        (n_dof,): the weights' unit on deflections, times m on slopes.
+    """
     dofs, N = hermite_shape(beam, s)
     w = np.broadcast_to(np.asarray(weights, dtype=float), (N.shape[0],))
     return np.bincount(dofs.ravel(), weights=(N * w[:, None]).ravel(), minlength=beam.n_dof)
 
 
 def uniform_load(beam: Beam, a: float | None = None, b: float | None = None) -> np.ndarray:
-    """Consistent load vector of a unit uniform load (1 N/m) from a to b, exact.
+    """The consistent load vector of a unit uniform load (1 N/m) from a to b, exact.
 
     Per element of length L: [L/2, L²/12, L/2, −L²/12]. This is ∫ N(s) ds, the load integral of a
     constant unit axle load crossing the whole structure at unit speed.
+
+    Parameters
+    ----------
+    beam : Beam
+    a, b : float, optional
+        The loaded stretch, m, both nodes; default the whole beam.
+
+    Returns
+    -------
+    numpy.ndarray
+        (n_dof,): N on deflections, N·m on slopes.
+
+    Raises
+    ------
+    ValueError
+        a or b is not a node.
     """
     a = beam.nodes[0] if a is None else a
     b = beam.nodes[-1] if b is None else b
@@ -308,7 +532,19 @@ def uniform_load(beam: Beam, a: float | None = None, b: float | None = None) -> 
 
 
 def integrate_field(beam: Beam, q: np.ndarray) -> float:
-    """∫ q(s) ds over the beam of the Hermite-interpolated field, exact: equals uniform_load · q."""
+    """∫ q(s) ds over the beam of the Hermite-interpolated field, exact: uniform_load · q.
+
+    Parameters
+    ----------
+    beam : Beam
+    q : numpy.ndarray
+        Nodal dofs, (n_dof,).
+
+    Returns
+    -------
+    float
+        The field's unit times m.
+    """
     return float(uniform_load(beam) @ q)
 
 
@@ -318,7 +554,13 @@ def integrate_field(beam: Beam, q: np.ndarray) -> float:
 class Modes:
     """Mass-normalised eigenmodes: K φ = ω² M φ, φᵀ M φ = 1.
 
-    omega: rad/s, shape (n,); shapes: (n_dof, n) on all dofs (zeros at rigid supports).
+    Attributes
+    ----------
+    omega : numpy.ndarray
+        Angular frequencies, rad/s, shape (n,), increasing.
+    shapes : numpy.ndarray
+        (n_dof, n) on all dofs (zeros at rigid supports), signed so that their deflections
+        sum positive.
     """
 
     omega: np.ndarray
@@ -326,11 +568,24 @@ class Modes:
 
     @property
     def frequencies_hz(self) -> np.ndarray:
+        """ω / 2π, Hz."""
         return self.omega / (2 * np.pi)
 
 
 def eigenmodes(beam: Beam, n_modes: int) -> Modes:
-    """The n_modes lowest eigenmodes (shift-invert Lanczos on the sparse K, M)."""
+    """The lowest eigenmodes (shift-invert Lanczos on the sparse K, M; dense for small
+    models), reproducible from call to call.
+
+    Parameters
+    ----------
+    beam : Beam
+    n_modes : int
+        How many; at most the number of free dofs.
+
+    Returns
+    -------
+    Modes
+    """
     K = stiffness_matrix(beam)[beam.free][:, beam.free].tocsc()
     M = mass_matrix(beam)[beam.free][:, beam.free].tocsc()
     n_free = K.shape[0]

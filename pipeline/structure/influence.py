@@ -24,10 +24,20 @@ from pipeline.structure.beam import Beam, StaticSolver, hermite_shape, uniform_l
 
 @dataclass(frozen=True)
 class InfluenceLine:
-    """Response of one sensor to a unit downward load at s: ``N(s)·u + corr(s)``.
+    """Response of one sensor to a unit downward load at s: ``N(s)·u + corr(s)``
+    (docs/method.md §3.1). Calling it evaluates the line.
 
-    u: nodal field (all dofs). For strain, ``element``/``end`` locate the local correction and
-    ``corr_scale`` = z / EI_e multiplies the clamped-end moment of a load inside that element.
+    Attributes
+    ----------
+    sensor : SensorSpec
+    u : numpy.ndarray
+        The nodal field on all dofs.
+    element, end : int
+        For strain, where the local correction applies: the element next to the gauge and
+        which of its nodes the gauge is on (0 left, 1 right); −1 and 0 for displacement.
+    corr_scale : float
+        For strain, z / EI_e (m per N·m²), multiplying the clamped-end moment of a load inside
+        that element; 0 for displacement.
     """
 
     sensor: SensorSpec
@@ -37,7 +47,20 @@ class InfluenceLine:
     corr_scale: float = 0.0
 
     def __call__(self, beam: Beam, s) -> np.ndarray:
-        """Response (m/N or 1/N) at each load position s (m)."""
+        """The response at each load position.
+
+        Parameters
+        ----------
+        beam : Beam
+            The beam the line was computed on.
+        s : float or array_like
+            Load positions, m.
+
+        Returns
+        -------
+        numpy.ndarray
+            m/N (displacement) or 1/N (strain).
+        """
         dofs, N = hermite_shape(beam, s)
         out = np.einsum("ij,ij->i", N, self.u[dofs])
         if self.corr_scale:
@@ -45,7 +68,17 @@ class InfluenceLine:
         return out
 
     def area(self, beam: Beam) -> float:
-        """∫ response ds over the whole beam, exact (m²/N·… ; for EI = 1 beams, G(x₀) in m⁴)."""
+        """∫ response ds over the whole beam, exact.
+
+        Parameters
+        ----------
+        beam : Beam
+
+        Returns
+        -------
+        float
+            m²/N (displacement) or m/N (strain).
+        """
         total = float(uniform_load(beam) @ self.u)
         if self.corr_scale:
             L = beam.nodes[self.element + 1] - beam.nodes[self.element]
@@ -54,9 +87,23 @@ class InfluenceLine:
 
 
 def clamped_end_moment(beam: Beam, element: int, end: int, s) -> np.ndarray:
-    """Sagging end moment (N m per N) of a fully clamped element under a unit load at s.
+    """The sagging end moment of a fully clamped element under a unit load.
 
     Left end: −a b²/L²; right end: −a² b/L²; zero for s outside the element.
+
+    Parameters
+    ----------
+    beam : Beam
+    element : int
+    end : int
+        0 the left end, 1 the right.
+    s : float or array_like
+        Load positions, m.
+
+    Returns
+    -------
+    numpy.ndarray
+        N·m per N (m).
     """
     s = np.atleast_1d(np.asarray(s, dtype=float))
     x1, x2 = beam.nodes[element], beam.nodes[element + 1]
@@ -69,7 +116,20 @@ def clamped_end_moment(beam: Beam, element: int, end: int, s) -> np.ndarray:
 
 
 def curvature_row(L: float, end: int) -> np.ndarray:
-    """w'' at an element end as a row acting on (w₁, θ₁, w₂, θ₂), 1/m (Hermite cubic)."""
+    """w'' at an element end as a row acting on (w₁, θ₁, w₂, θ₂) (Hermite cubic).
+
+    Parameters
+    ----------
+    L : float
+        The element's length, m.
+    end : int
+        0 the left end, 1 the right.
+
+    Returns
+    -------
+    numpy.ndarray
+        (4,): 1/m² on deflections, 1/m on slopes.
+    """
     if end == 0:
         return np.array([-6.0 / L**2, -4.0 / L, 6.0 / L**2, -2.0 / L])
     return np.array([6.0 / L**2, 2.0 / L, -6.0 / L**2, 4.0 / L])
@@ -78,7 +138,23 @@ def curvature_row(L: float, end: int) -> np.ndarray:
 def sensor_load_vectors(beam: Beam, sensors: list[SensorSpec]):
     """The reciprocal load vector of each sensor and its strain-correction data.
 
-    Returns (Q, meta): Q (n_dof, n_sensors); meta per sensor (element, end, corr_scale).
+    Parameters
+    ----------
+    beam : Beam
+    sensors : list of SensorSpec
+        Each at a node.
+
+    Returns
+    -------
+    Q : numpy.ndarray
+        (n_dof, n_sensors): the sensor's reading is Qᵀq.
+    meta : list of (int, int, float)
+        Per sensor (element, end, corr_scale), as :class:`InfluenceLine`.
+
+    Raises
+    ------
+    ValueError
+        A sensor not at a node, or of an unknown quantity.
     """
     Q = np.zeros((beam.n_dof, len(sensors)))
     meta = []
@@ -101,7 +177,29 @@ def sensor_load_vectors(beam: Beam, sensors: list[SensorSpec]):
 
 def influence_lines(beam: Beam, sensors: list[SensorSpec],
                     solver: StaticSolver | None = None) -> list[InfluenceLine]:
-    """One banded solve per sensor (all right-hand sides at once) for the beam as given."""
+    """The sensors' influence lines: one banded solve per sensor (all right-hand sides at
+    once) for the beam as given (docs/method.md §3.1).
+
+    Parameters
+    ----------
+    beam : Beam
+    sensors : list of SensorSpec
+        Each at a node.
+    solver : StaticSolver, optional
+        The beam's factored stiffness, when the caller has it.
+
+    Returns
+    -------
+    list of InfluenceLine
+        In the order of ``sensors``.
+
+    Raises
+    ------
+    ValueError
+        As :func:`sensor_load_vectors`.
+    ConfigError
+        The structure is a mechanism (:meth:`StaticSolver.of`).
+    """
     solver = solver or StaticSolver.of(beam)
     Q, meta = sensor_load_vectors(beam, sensors)
     U = solver.solve(Q)
