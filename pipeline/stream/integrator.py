@@ -37,9 +37,17 @@ TILE = 1024
 class IntegralResult:
     """The trapezoidal ∫y dt of one channel over the samples from ``start_ns`` to ``end_ns``.
 
-    integral: ∫y dt, (unit of y)·s. n: samples used. rate_hz: sample rate.
-    start_ns / end_ns: times of the first / last sample used (equal when n == 1; both -1 when
-    n == 0). The duration T = (n − 1)/rate_hz.
+    Attributes
+    ----------
+    integral : float
+        ∫y dt, (unit of y)·s (m·s for a displacement).
+    n : int
+        Samples used.
+    rate_hz : float
+        Sample rate, Hz.
+    start_ns, end_ns : int
+        Times of the first and last sample used, integer ns (equal when n == 1; both −1 when
+        n == 0). The duration T = (n − 1)/rate_hz.
     """
 
     integral: float
@@ -54,17 +62,40 @@ class IntegralResult:
         return max(self.n - 1, 0) / self.rate_hz
 
     def moment(self, t_ref_ns: int) -> float:
-        """∫(t − t_ref) dt over the samples used, s² (exact for the trapezoidal rule)."""
+        """∫(t − t_ref) dt over the samples used (exact for the trapezoidal rule).
+
+        Parameters
+        ----------
+        t_ref_ns : int
+            The reference time, integer ns.
+
+        Returns
+        -------
+        float
+            s²; 0 for fewer than 2 samples.
+        """
         if self.n < 2:
             return 0.0
         mid_minus_ref = (self.start_ns + self.end_ns - 2 * int(t_ref_ns)) * 0.5e-9
         return self.duration * mid_minus_ref
 
     def corrected(self, offset: float, drift: float = 0.0, t_ref_ns: int | None = None) -> float:
-        """W = ∫y dt − a·T − b·∫(t − t_ref) dt for the baseline a + b(t − t_ref).
+        """W = ∫y dt − a·T − b·∫(t − t_ref) dt for the baseline a + b(t − t_ref)
+        (docs/method.md §5.1).
 
-        offset a in units of y, drift b in units of y per s; ``t_ref_ns`` defaults to the window
-        start, where ∫(t − t_ref) dt = T²/2.
+        Parameters
+        ----------
+        offset : float
+            a, in units of y.
+        drift : float
+            b, in units of y per s.
+        t_ref_ns : int, optional
+            t_ref, integer ns; default ``start_ns``, where ∫(t − t_ref) dt = T²/2.
+
+        Returns
+        -------
+        float
+            W, (unit of y)·s.
         """
         t_ref = self.start_ns if t_ref_ns is None else t_ref_ns
         return self.integral - offset * self.duration - drift * self.moment(t_ref)
@@ -80,12 +111,28 @@ def _neumaier_add(s: np.ndarray, c: np.ndarray, v: np.ndarray) -> tuple[np.ndarr
 class RunningIntegrator:
     """Streaming trapezoidal ∫y dt of ``n_channels`` channels sharing one sample grid.
 
-    rate_hz: sample rate, Hz. t0_ns: time of the first sample that will be fed (needed for raw
-    arrays; a SampleBlock's own ``start_ns`` is checked against it). window: optional
-    ``(start_ns, end_ns)``; only samples with start_ns <= t <= end_ns are integrated, the others are
-    counted in ``skipped``. ``update`` takes a SampleBlock (one channel), a 1-D array (one channel)
-    or a 2-D array of shape (n_channels, n); it returns ``self``. ``value`` is the live integral
-    per channel, ``result(i)`` the named result of channel ``i``.
+    ``update`` takes a SampleBlock (one channel), a 1-D array (one channel) or a 2-D array of
+    shape (n_channels, n) and returns ``self``; :attr:`value` is the live integral per channel,
+    :meth:`result` the named result of one channel. Samples outside the window are counted in
+    ``skipped``; ``n`` counts those integrated.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Sample rate, Hz.
+    t0_ns : int, optional
+        Time of the first sample that will be fed, integer ns; needed for raw arrays with a
+        window (a SampleBlock's ``start_ns`` sets it, or is checked against it).
+    n_channels : int
+        Channels per update.
+    window : (int, int), optional
+        ``(start_ns, end_ns)``, inclusive: only samples with start_ns <= t <= end_ns are
+        integrated.
+
+    Raises
+    ------
+    ValueError
+        ``rate_hz`` not > 0 or ``n_channels`` < 1.
     """
 
     def __init__(
@@ -126,7 +173,26 @@ class RunningIntegrator:
 
     # -- feeding -----------------------------------------------------------------------------
     def update(self, x: SampleBlock | np.ndarray) -> RunningIntegrator:
-        """Integrate the next samples (contiguous with the previous ones)."""
+        """Integrate the next samples (contiguous with the previous ones).
+
+        Parameters
+        ----------
+        x : SampleBlock or numpy.ndarray
+            A block of one channel, a 1-D array (one channel) or a (n_channels, n) array;
+            integer arrays are converted to float64, never truncated.
+
+        Returns
+        -------
+        RunningIntegrator
+            ``self``.
+
+        Raises
+        ------
+        DataError
+            A block with more than one integrator channel, another rate, or a start not where
+            the previous samples ended (gap or overlap); an array of the wrong shape; raw
+            arrays to a windowed integrator without ``t0_ns``.
+        """
         if isinstance(x, SampleBlock):
             block = x
             if self.n_channels != 1:
@@ -205,7 +271,7 @@ class RunningIntegrator:
     # -- reading -----------------------------------------------------------------------------
     @property
     def value(self) -> np.ndarray:
-        """Live ∫y dt per channel, shape (n_channels,), (unit of y)·s."""
+        """The live ∫y dt per channel, shape (n_channels,), (unit of y)·s."""
         if self.n == 0:
             return np.zeros(self.n_channels)
         s, c = self._s, self._c
@@ -220,7 +286,22 @@ class RunningIntegrator:
         return self._hi is not None and self._fed > self._hi
 
     def result(self, channel: int = 0) -> IntegralResult:
-        """Named result of one channel (index into the channel axis)."""
+        """The named result of one channel.
+
+        Parameters
+        ----------
+        channel : int
+            Index into the channel axis.
+
+        Returns
+        -------
+        IntegralResult
+
+        Raises
+        ------
+        DataError
+            Samples were fed as raw arrays without ``t0_ns`` (no sample times).
+        """
         if self.n == 0:
             return IntegralResult(0.0, 0, self.rate_hz, -1, -1)
         if self._t0_ns is None:
@@ -238,17 +319,35 @@ class RunningIntegrator:
         return last if self._hi is None else min(last, self._hi)
 
     def results(self) -> list[IntegralResult]:
-        """Named results of every channel, in channel order."""
+        """The named results of every channel, in channel order (as :meth:`result`)."""
         return [self.result(i) for i in range(self.n_channels)]
 
 
 def integrate(
     t0_ns: int, rate_hz: float, y: np.ndarray, window: tuple[int, int] | None = None
 ) -> IntegralResult:
-    """Batch twin of :class:`RunningIntegrator` for one channel: trapezoidal ∫y dt.
+    """Batch twin of :class:`RunningIntegrator` for one channel: the trapezoidal ∫y dt,
+    bit for bit the streaming result.
 
-    t0_ns: time of ``y[0]``; rate_hz: sample rate, Hz; window: optional ``(start_ns, end_ns)``,
-    inclusive, selecting the samples integrated. Gives bit-for-bit the streaming result.
+    Parameters
+    ----------
+    t0_ns : int
+        Time of ``y[0]``, integer ns.
+    rate_hz : float
+        Sample rate, Hz.
+    y : numpy.ndarray
+        1-D samples.
+    window : (int, int), optional
+        ``(start_ns, end_ns)``, inclusive, selecting the samples integrated.
+
+    Returns
+    -------
+    IntegralResult
+
+    Raises
+    ------
+    DataError
+        ``y`` is not 1-D.
     """
     y = np.asarray(y)
     if y.ndim != 1:
