@@ -189,16 +189,34 @@ class PendingBlocks:
 
 
 class DecayDetector(BlockTriage):
-    """Streaming passage detector (onset + decay) over one multi-channel sample grid.
+    """Streaming passage detector (onset + decay) over one multi-channel sample grid
+    (docs/method.md §6.2; the steps of the module docstring).
 
-    rate_hz: sample rate, Hz; t0_ns: time of the first sample fed; channels: names of the
-    channels the frames carry (roles by prefix, see :class:`DetectParams`). ``update(frame)``
-    takes a mapping name → 1-D array (or an object with ``.channels`` such a mapping and
-    ``.start_ns``) of the next samples and returns ``self``; ``pop_completed()`` returns the
-    passages that ended since the last call, each exactly once. ``add_axle`` schedules an axle
-    event; one that arrives after the samples at its time is counted in ``late_events`` and
-    handled as the module docstring says (step 3). noise_hint: σ per response channel of the
-    data before a gap, or None (step 1).
+    ``update(frame)`` takes the next samples and returns ``self``; :meth:`pop_completed`
+    returns the passages that ended since the last call, each exactly once. :meth:`add_axle`
+    schedules an axle event; one that arrives after the samples at its time is counted in
+    ``late_events`` and handled as the module docstring says (step 3), or counted in
+    ``ignored_events``. ``fired`` counts the passages completed, ``refused_references`` the
+    references refused after a gap.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Sample rate, Hz.
+    t0_ns : int
+        Time of the first sample fed, integer ns.
+    channels : sequence of str
+        Names of the channels the frames carry (roles by prefix, see :class:`DetectParams`).
+    params : DetectParams
+        Thresholds (in units of the reference σ) and durations (s).
+    noise_hint : numpy.ndarray, optional
+        σ per response channel of the data before a gap, in the channels' units (step 1).
+
+    Raises
+    ------
+    ConfigError
+        ``rate_hz`` not > 0, no response channel among ``channels``, or durations the rate
+        cannot take (:class:`SampleCounts`).
     """
 
     def __init__(
@@ -254,7 +272,18 @@ class DecayDetector(BlockTriage):
 
     # -- inputs ------------------------------------------------------------------------------
     def add_axle(self, event: AxleEvent) -> DecayDetector:
-        """Schedule an axle event (see module docstring, step 3)."""
+        """Schedule an axle event (module docstring, step 3).
+
+        Parameters
+        ----------
+        event : AxleEvent
+            Its time and optional earliest end, integer ns.
+
+        Returns
+        -------
+        DecayDetector
+            ``self``.
+        """
         self._flush()  # blocks kept aside are evaluated first: the event's lateness is as
         # it would have been without them
         idx = index_at_or_after(self.t0_ns, self.rate_hz, event.time_ns)
@@ -293,7 +322,26 @@ class DecayDetector(BlockTriage):
         self._activate(idx, ee)
 
     def update(self, frame: Mapping[str, np.ndarray] | object) -> DecayDetector:
-        """Process the next samples of every channel (contiguous with the previous ones)."""
+        """Process the next samples of every channel (contiguous with the previous ones).
+
+        Parameters
+        ----------
+        frame : mapping of str to numpy.ndarray, or object
+            Channel name → 1-D array of the next samples (all of one length), or an object
+            with ``.channels`` (such a mapping) and ``.start_ns`` (integer ns, checked
+            against where the previous samples ended).
+
+        Returns
+        -------
+        DecayDetector
+            ``self``.
+
+        Raises
+        ------
+        DataError
+            A channel missing or not 1-D of the frame's length, a non-finite sample, or a
+            start not where the previous samples ended (a gap: start a new detector).
+        """
         channels = getattr(frame, "channels", frame)
         start_ns = getattr(frame, "start_ns", None)
         if start_ns is not None:
@@ -303,8 +351,27 @@ class DecayDetector(BlockTriage):
         return self._feed(y, f, lambda: nonfinite(self.response, y) or nonfinite(self.force, f))
 
     def update_stacked(self, arr: np.ndarray, start_ns: int | None = None) -> DecayDetector:
-        """Like :meth:`update` for an array of shape (len(channels), n) whose rows follow the
-        ``channels`` order given at construction (saves building a mapping per block)."""
+        """Like :meth:`update` for an array whose rows follow the ``channels`` order given at
+        construction (saves building a mapping per block).
+
+        Parameters
+        ----------
+        arr : numpy.ndarray
+            (len(channels), n).
+        start_ns : int, optional
+            Time of the first column, integer ns, checked as in :meth:`update`.
+
+        Returns
+        -------
+        DecayDetector
+            ``self``.
+
+        Raises
+        ------
+        DataError
+            Another shape, a non-finite sample, or a start not where the previous samples
+            ended.
+        """
         arr = np.asarray(arr, dtype=np.float64)
         if arr.ndim != 2 or arr.shape[0] != len(self._names):
             raise DataError(f"expected shape ({len(self._names)}, n) for channels "
@@ -362,20 +429,27 @@ class DecayDetector(BlockTriage):
 
     # -- outputs -----------------------------------------------------------------------------
     def pop_completed(self) -> list[PassageWindow]:
-        """Passages completed since the last call, in time order."""
+        """The passages completed since the last call, in time order.
+
+        Returns
+        -------
+        list of PassageWindow
+            Times in integer ns.
+        """
         done, self._done = self._done, []
         return done
 
     @property
     def active(self) -> ActivePassage | None:
-        """The passage in progress, or None."""
+        """The passage in progress (its window start and onset, integer ns), or None."""
         if not self._active:
             return None
         return ActivePassage(self._time(self._start), self._time(self._onset))
 
     @property
     def noise(self) -> np.ndarray | None:
-        """σ per response channel of the reference in effect (None before the first)."""
+        """σ per response channel of the reference in effect, in the channels' units (None
+        before the first)."""
         return None if self._ref is None else self._exact(self._ref)[1]
 
     @property
@@ -390,7 +464,8 @@ class DecayDetector(BlockTriage):
 
     @property
     def envelope(self) -> float:
-        """Latest RMS envelope in units of the reference σ (max over response channels)."""
+        """The latest RMS envelope in units of the reference σ (max over response channels;
+        dimensionless)."""
         self._flush()
         if self._i == 0:
             return math.sqrt(QMAX / (self.n.env * SCALE))
@@ -548,8 +623,29 @@ def detect_passages(
 ) -> list[PassageWindow]:
     """Batch twin of :class:`DecayDetector`: the completed passages of a whole record.
 
-    t0_ns: time of the first sample; rate_hz: Hz; channels: name → 1-D array (same length).
     A passage still in progress at the end of the record is not returned.
+
+    Parameters
+    ----------
+    t0_ns : int
+        Time of the first sample, integer ns.
+    rate_hz : float
+        Sample rate, Hz.
+    channels : mapping of str to numpy.ndarray
+        Name → 1-D array, all of one length.
+    params : DetectParams
+    axles : sequence of AxleEvent
+        Axle events, scheduled before the samples are processed.
+
+    Returns
+    -------
+    list of PassageWindow
+        In time order, times in integer ns.
+
+    Raises
+    ------
+    ConfigError, DataError
+        As :class:`DecayDetector` and :meth:`DecayDetector.update`.
     """
     det = DecayDetector(rate_hz, t0_ns, list(channels), params)
     for ev in axles:
