@@ -117,7 +117,8 @@ class Identification:
     load_sources : dict of str to str
         Per axle or pulse id, where its load and position came from.
     f1_hz : float
-        The FE model's fundamental frequency used to place the window, Hz.
+        The FE model's fundamental frequency at the design EI (without one: at a first
+        pass's EI), Hz; it sets the decay window.
     findings : list of Finding
         Declared versus measured quantities.
     warnings : list of str
