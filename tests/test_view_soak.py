@@ -1,6 +1,6 @@
 """Soak (≤ 60 s): the demo's simulated devices through the pipeline child, its live view under
 a hostile client (subscriptions to unknown ids, garbage, reconnecting each time the guard
-drops it) while a fresh client connects every 3 s. Every fresh client is served, every passage
+drops it) while a fresh client connects every second. Every fresh client is served, every passage
 identified, the log complete."""
 
 from __future__ import annotations
@@ -24,7 +24,9 @@ pytestmark = pytest.mark.timeout(240)
 DEMO_TOML = resources.files("pipeline.sites").joinpath("demo.toml").read_text("utf-8")
 PASSAGES = 2  # the run ≈ 20 s of simulated devices at 20 × real time
 TEXT = DEMO_TOML.replace("passages = 3", f"passages = {PASSAGES}")
-FRESH_EVERY_S = 3.0
+#: the devices run for ≈ 6–9 s of wall time (their pace, not the machine's speed, sets it): a
+#: fresh client each second gives several in any run
+FRESH_EVERY_S = 1.0
 
 
 def test_view_under_a_hostile_client_serves_every_fresh_one(tmp_path) -> None:
@@ -64,7 +66,7 @@ def test_view_under_a_hostile_client_serves_every_fresh_one(tmp_path) -> None:
         def running() -> bool:
             return not done.is_set() and child.finished_passages() < PASSAGES
 
-        while not done.wait(FRESH_EVERY_S) and running():
+        def visit() -> None:
             t0 = time.monotonic()
             try:
                 c = FoxgloveClient(url, open_timeout=5)
@@ -72,13 +74,22 @@ def test_view_under_a_hostile_client_serves_every_fresh_one(tmp_path) -> None:
                 if running():
                     fresh.append((False, f"not let in: {exc!r}"))
                 return
-            got = c.wait_for(lambda c=c: bool(c.messages.get("/bridgeid/status")), 10)
+            got = c.wait_for(lambda: bool(c.messages.get("/bridgeid/status")), 10)
             took = time.monotonic() - t0
             c.close()
             if got or running():
                 fresh.append((got, f"{took:.1f} s" if got else
                               f"no status in 10 s; channels {len(c.channels)}, "
                               f"closed {c.closed.is_set()}"))
+
+        # one fresh client every FRESH_EVERY_S, each on its own thread: a slow one does not
+        # delay the next
+        visits = []
+        while not done.wait(FRESH_EVERY_S) and running():
+            visits.append(threading.Thread(target=visit, daemon=True))
+            visits[-1].start()
+        for v in visits:
+            v.join(20)
 
     runner = threading.Thread(target=run, daemon=True)
     runner.start()
