@@ -22,31 +22,9 @@ from pipeline.core.errors import ConfigError, DataError
 from pipeline.core.site.config import parse_site
 from pipeline.identification.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
+from tests.support.sites import one_span_site
 
-SITE = """
-[site]
-name = "import"
-[structure]
-spans = [20.0]
-mass_per_length = 5000.0
-EI_design = 5e9
-elements_per_span = 10
-[[sensors]]
-id = "s1"
-x = 10.0
-[[sensors]]
-id = "g2"
-x = 7.0
-quantity = "strain"
-z = 0.4
-[[vehicles]]
-id = "T"
-speed = 10.0
-entry_time = 2.0
-[[vehicles.axles]]
-id = "a1"
-load = 100000.0
-"""
+SITE = one_span_site("import")
 
 V_PER_STRAIN = 2.0e-5  # the headerless file's strain column in volts: strain = V × 2e-5
 

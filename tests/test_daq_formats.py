@@ -27,31 +27,9 @@ from pipeline.identification.record import identify_passage
 from pipeline.sim.scenario import SimulationOptions, simulate_site
 from pipeline.sim.streams import axle_hit_flags
 from tests.support.campaign import campaign_site_toml
+from tests.support.sites import one_span_site
 
-SITE = """
-[site]
-name = "formats"
-[structure]
-spans = [20.0]
-mass_per_length = 5000.0
-EI_design = 5e9
-elements_per_span = 10
-[[sensors]]
-id = "s1"
-x = 10.0
-[[sensors]]
-id = "g2"
-x = 7.0
-quantity = "strain"
-z = 0.4
-[[vehicles]]
-id = "T"
-speed = 10.0
-entry_time = 2.0
-[[vehicles.axles]]
-id = "a1"
-load = 100000.0
-"""
+SITE = one_span_site("formats")
 RATE = 200.0
 START = datetime(2026, 12, 25, 9, 30, 0, 125000, tzinfo=UTC)  # the passage's first sample
 BERLIN = "Europe/Berlin"  # UTC+1 in December
