@@ -14,23 +14,20 @@ import json
 import struct
 from pathlib import Path
 
-import numpy as np
 import pytest
 from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.reader import make_reader
 from mcap.records import Chunk
-from mcap.writer import CompressionType, Writer
+from mcap.writer import Writer
 from reliability_harness import SHORT_SPAN
 
 from pipeline.app.cli import main as cli_main
-from pipeline.core.block import SampleBlock
 from pipeline.service.recorder import (
     CONFIG_ATTACHMENT,
     METADATA_NAME,
-    LoggingSettings,
-    McapRecorder,
 )
 from replay.recover import exit_status, recover
+from tests.support.logs import message_time_span, recorded_log, rewrite_log
 
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "recordings" / "demo-golden.mcap"
@@ -91,43 +88,16 @@ def test_a_series_of_foreign_logs_fails_and_says_why(foreign, tmp_path, capsys):
     assert "none of the 2 passage(s)" in cap.err
 
 
-def _rewrite(out: Path, edit) -> Path:
-    """The golden log copied record by record through mcap's Writer, ``edit(topic, log_time,
-    data) -> (log_time, data)`` applied to every message."""
-    with open(GOLDEN, "rb") as f:
-        r = make_reader(f)
-        s = r.get_summary()
-        lo, hi = s.statistics.message_start_time, s.statistics.message_end_time
-        with open(out, "wb") as g:
-            w = Writer(g, compression=CompressionType.ZSTD)
-            h = r.get_header()
-            w.start(profile=h.profile, library=h.library)
-            sm = {sc.id: w.register_schema(sc.name, sc.encoding, sc.data)
-                  for sc in s.schemas.values()}
-            cm = {ch.id: w.register_channel(ch.topic, ch.message_encoding,
-                                            sm.get(ch.schema_id, 0), dict(ch.metadata))
-                  for ch in s.channels.values()}
-            for m in r.iter_metadata():
-                w.add_metadata(m.name, dict(m.metadata))
-            for a in r.iter_attachments():
-                w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-            for _, ch, m in r.iter_messages(log_time_order=False):
-                t, data = edit(ch.topic, m.log_time, m.data, lo, hi)
-                w.add_message(cm[ch.id], t, data, t, m.sequence)
-            w.finish()
-    return out
-
-
 def test_a_result_not_reproduced_names_the_passage_stage_key_and_both_values(tmp_path, capsys):
-    def nudge(topic, t, data, lo, hi):
+    def nudge(topic, t, pt, data):
         if topic == "/result":
             r = json.loads(data)
             if r.get("passage") == 2 and r.get("stage") == "identify":
                 r["EI"] *= 1 + 1e-6
-                return t, json.dumps(r).encode()
-        return t, data
+                return t, t, json.dumps(r).encode()
+        return t, t, data
 
-    log = _rewrite(tmp_path / "nudged.mcap", nudge)
+    log = rewrite_log(GOLDEN, tmp_path / "nudged.mcap", message=nudge)
     assert cli_main(["identify", str(log), "--no-diagnose"]) == 1
     err = capsys.readouterr().err
     assert "the logged results were not reproduced" in err
@@ -137,8 +107,9 @@ def test_a_result_not_reproduced_names_the_passage_stage_key_and_both_values(tmp
 
 
 def test_a_log_whose_times_run_backwards_says_where_and_by_how_much(tmp_path, capsys):
-    log = _rewrite(tmp_path / "backwards.mcap",
-                   lambda topic, t, data, lo, hi: (hi + lo - t, data))
+    lo, hi = message_time_span(GOLDEN)
+    log = rewrite_log(GOLDEN, tmp_path / "backwards.mcap",
+                      message=lambda topic, t, pt, data: (hi + lo - t, hi + lo - t, data))
     assert cli_main(["identify", str(log), "--no-diagnose"]) == 1
     err = capsys.readouterr().err
     [warning] = [ln for ln in err.splitlines() if "WARNING: sample times run backwards" in ln]
@@ -154,14 +125,8 @@ def test_a_log_whose_times_run_backwards_says_where_and_by_how_much(tmp_path, ca
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("recorded")
-    rng = np.random.default_rng(11)
-    with McapRecorder(d, "short-span", SHORT_SPAN, "test",
-                      LoggingSettings(chunk_size=16 * 1024)) as rec:
-        for i in range(BLOCKS):
-            b = SampleBlock("w:s1", 10**9 + i * 10**8, RATE, 1e-6 * rng.standard_normal(N), i)
-            rec.write_block(b, log_time_ns=b.end_ns)
-        return rec.current_path
+    return recorded_log(tmp_path_factory.mktemp("recorded"), SHORT_SPAN, blocks=BLOCKS,
+                        rate_hz=RATE, samples=N)
 
 
 def _records(data: bytes) -> list[tuple[int, int, int]]:

@@ -18,11 +18,10 @@ from mcap.reader import make_reader
 from reliability_harness import SHORT_SPAN
 
 from pipeline.app.cli import main as cli_main
-from pipeline.core.block import SampleBlock
 from pipeline.core.errors import LogError
-from pipeline.service.recorder import LoggingSettings, McapRecorder
 from replay.reader import open_log
 from replay.recover import recover
+from tests.support.logs import recorded_log
 
 RATE, N = 1000.0, 100
 BLOCKS = 300
@@ -30,14 +29,8 @@ BLOCKS = 300
 
 @pytest.fixture(scope="module")
 def log(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("hostile")
-    rng = np.random.default_rng(11)
-    with McapRecorder(d, "short-span", SHORT_SPAN, "test",
-                      LoggingSettings(chunk_size=16 * 1024)) as rec:
-        for i in range(BLOCKS):
-            b = SampleBlock("w:s1", 10**9 + i * 10**8, RATE, 1e-6 * rng.standard_normal(N), i)
-            rec.write_block(b, log_time_ns=b.end_ns)
-        return rec.current_path
+    return recorded_log(tmp_path_factory.mktemp("hostile"), SHORT_SPAN, blocks=BLOCKS,
+                        rate_hz=RATE, samples=N)
 
 
 def _chunks(path: Path) -> list[tuple[int, int]]:

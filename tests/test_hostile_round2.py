@@ -23,8 +23,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from mcap.reader import make_reader
-from mcap.writer import CompressionType, Writer
+from mcap.writer import Writer
+
+from tests.support.logs import rewrite_log
 
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "recordings" / "demo-golden.mcap"
@@ -38,40 +39,14 @@ def _limited() -> None:
     resource.setrlimit(resource.RLIMIT_AS, (LIMIT_BYTES, LIMIT_BYTES))
 
 
-def _rewrite(out: Path, edit) -> None:
-    """The golden log copied through mcap's Writer; ``edit(topic, data)`` may change a message
-    (topic ``/result``) or an attachment (topic ``@<name>``)."""
-    with open(GOLDEN, "rb") as f:
-        r = make_reader(f)
-        s = r.get_summary()
-        with open(out, "wb") as g:
-            w = Writer(g, compression=CompressionType.ZSTD)
-            h = r.get_header()
-            w.start(profile=h.profile, library=h.library)
-            sm = {sc.id: w.register_schema(sc.name, sc.encoding, sc.data)
-                  for sc in s.schemas.values()}
-            cm = {ch.id: w.register_channel(ch.topic, ch.message_encoding,
-                                            sm.get(ch.schema_id, 0), dict(ch.metadata))
-                  for ch in s.channels.values()}
-            for m in r.iter_metadata():
-                w.add_metadata(m.name, dict(m.metadata))
-            for a in r.iter_attachments():
-                w.add_attachment(a.create_time, a.log_time, a.name, a.media_type,
-                                 edit("@" + a.name, a.data))
-            for _, ch, m in r.iter_messages(log_time_order=False):
-                w.add_message(cm[ch.id], m.log_time, edit(ch.topic, m.data), m.publish_time,
-                              m.sequence)
-            w.finish()
-
-
 def _result_edit(passage: int, key: str, value):
-    def edit(topic: str, data: bytes) -> bytes:
+    def edit(topic: str, t: int, pt: int, data: bytes) -> tuple[int, int, bytes]:
         if topic == "/result":
             r = json.loads(data)
             if r.get("passage") == passage and r.get("stage") == "identify":
                 r[key] = value
-                return json.dumps(r).encode()
-        return data
+                return t, pt, json.dumps(r).encode()
+        return t, pt, data
     return edit
 
 
@@ -165,20 +140,20 @@ def _probes(d: Path) -> list[tuple[str, list[str], int, str]]:
           "broken_fifo.mcap: a FIFO (named pipe), expected an MCAP log to recover")
     probe("recover into a missing folder", ["recover", g, "no/such/dir/fixed.mcap"], 2,
           "recover: cannot write no/such/dir/fixed.mcap: No such file or directory")
-    _rewrite(d / "nan_ei.mcap", _result_edit(2, "EI", float("nan")))
+    rewrite_log(GOLDEN, d / "nan_ei.mcap", message=_result_edit(2, "EI", float("nan")))
     probe("logged EI = NaN", ["identify", "nan_ei.mcap", "--no-diagnose"], 1,
           "passage 2 identify: EI = nan N m² logged")
-    _rewrite(d / "inf_ei.mcap", _result_edit(1, "EI", float("inf")))
+    rewrite_log(GOLDEN, d / "inf_ei.mcap", message=_result_edit(1, "EI", float("inf")))
     probe("logged EI = inf", ["identify", "inf_ei.mcap", "--no-diagnose"], 1,
           "passage 1 identify: EI = inf N m² logged")
-    _rewrite(d / "esc.mcap", _result_edit(3, "stage", "identify\x1b]0;owned\x07\u202e"))
+    rewrite_log(GOLDEN, d / "esc.mcap", message=_result_edit(3, "stage", "identify\x1b]0;owned\x07\u202e"))
     probe("terminal escapes in a logged result", ["identify", "esc.mcap", "--no-diagnose"], 1,
           "passage 3 identify: found by the re-identification ('ok'), not in the log")
 
-    def rtl(topic: str, data: bytes) -> bytes:
-        return data.replace(b'id = "s4"', 'id = "s\u202e4"'.encode()) if topic == "@site.toml" \
+    def rtl(name: str, data: bytes) -> bytes:
+        return data.replace(b'id = "s4"', 'id = "s\u202e4"'.encode()) if name == "site.toml" \
             else data
-    _rewrite(d / "rtl.mcap", rtl)
+    rewrite_log(GOLDEN, d / "rtl.mcap", attachment=rtl)
     probe("stored site file with U+202E", ["identify", "rtl.mcap"], 2,
           "rtl.mcap (stored site configuration): sensors[1].id: must be printable text")
     return out
