@@ -33,10 +33,6 @@ from pipeline.core.errors import ConfigError
 from pipeline.core.site.paths import site_relative
 
 KINDS = ("canopen",)
-DEVICE_KEYS = {"id", "kind", "rate_hz", "block_size", "frames", "channels", "interface",
-               "channel", "bitrate", "bus_options", "eds", "node_id"}
-CHANNEL_KEYS = {"name", "scale", "offset", "range", "units", "unit", "object", "counter",
-                "period_ms"}
 
 
 @dataclass(frozen=True)

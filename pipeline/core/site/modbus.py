@@ -45,9 +45,6 @@ PARITIES = ("N", "E", "O")
 #: registers one read request may ask for (Modbus application protocol, 0x03/0x04)
 MAX_READ = 125
 
-DEVICE_KEYS = {"id", "kind", "poll_hz", "block_size", "frames", "channels", "host", "port",
-               "baudrate", "parity", "stopbits", "unit", "timeout_s"}
-CHANNEL_KEYS = {"address", "register", "data_type", "word_order", "byte_order"}
 
 
 @dataclass(frozen=True)
@@ -154,13 +151,9 @@ def device_keywords(ctx: Any, item: Mapping[str, Any], path: str,
         kw["baudrate"] = ctx.get(item, "baudrate", path, int, 19200)
         if kw["baudrate"] < 1:
             raise ctx.fail(f"{path}.baudrate", f"must be >= 1, got {kw['baudrate']}")
+        # allowed values: the schema's (pipeline/core/site/devices.py)
         parity = ctx.get(item, "parity", path, str, "N")
-        if parity not in PARITIES:
-            raise ctx.fail(f"{path}.parity", f"expected one of {', '.join(PARITIES)}, "
-                                             f"got {parity!r}")
         stopbits = ctx.get(item, "stopbits", path, int, 1)
-        if stopbits not in (1, 2):
-            raise ctx.fail(f"{path}.stopbits", f"expected 1 or 2, got {stopbits}")
         link = {"transport": "rtu", "parity": parity, "stopbits": stopbits}
     registers = []
     for j, ch in enumerate(channels):
@@ -175,21 +168,14 @@ def device_keywords(ctx: Any, item: Mapping[str, Any], path: str,
 
 
 def parse_register(ctx: Any, item: Mapping[str, Any], path: str) -> Register:
-    """The register of one channel table (its keys :data:`CHANNEL_KEYS`)."""
+    """The register of one channel table (its keys ``address``, ``register``, ``data_type``,
+    ``word_order``, ``byte_order``; their allowed values checked by the schema)."""
     address = ctx.get(item, "address", path, int)
     if not 0 <= address <= 0xFFFF:
         raise ctx.fail(f"{path}.address", f"must be 0..65535, got {address}")
-    choices = {"register": REGISTERS, "data_type": tuple(DATA_TYPES), "word_order": ORDERS,
-               "byte_order": ORDERS}
     defaults = {"register": "holding", "data_type": "uint16", "word_order": "big",
                 "byte_order": "big"}
-    kw = {}
-    for key, allowed in choices.items():
-        value = ctx.get(item, key, path, str, defaults[key])
-        if value not in allowed:
-            raise ctx.fail(f"{path}.{key}", f"expected one of {', '.join(allowed)}, "
-                                            f"got {value!r}")
-        kw[key] = value
+    kw = {key: ctx.get(item, key, path, str, default) for key, default in defaults.items()}
     reg = Register(address=address, **kw)
     if address + reg.count > 0x10000:
         raise ctx.fail(f"{path}.address", f"{reg.data_type} at {address} runs past register "
